@@ -1,0 +1,46 @@
+# The README's two commands are `make serve` and `make test`; both create .venv on first use.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: chromium serve test lint typecheck bench simulate clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'
+	touch $(STAMP)
+
+serve: $(STAMP)
+	$(BIN)/wand-teleop serve
+
+# The browser tests need Debian's Chromium; install it once when it is missing (as root).
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  echo "installing Debian's chromium for the browser tests"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; }
+
+test: $(STAMP) chromium
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
+	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+
+typecheck: $(STAMP)
+	$(BIN)/mypy
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/servo.py
+	$(BIN)/python benchmarks/study.py
+	$(BIN)/python benchmarks/ingest.py
+	$(BIN)/python benchmarks/report.py
+
+simulate: $(STAMP)
+	$(BIN)/wand-teleop simulate --participants 20 --seed 1 --db data/study.sqlite
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,64 @@
+"""Exceptions of the experiment package.
+
+One base class, :class:`WandError`; each subclass carries what went wrong so that a person can
+act on the message. Only ``app/api.py`` translates them into HTTP status codes.
+"""
+
+from __future__ import annotations
+
+
+class WandError(Exception):
+    """Base class of every error raised by the ``app`` package."""
+
+
+class InvalidPose(WandError, ValueError):
+    """A pose that cannot be used: NaN, wrong shape, a quaternion far from unit norm, ..."""
+
+
+class UnknownFrame(WandError, KeyError):
+    """A pose was given in a frame that has no registration.
+
+    Attributes:
+        frame: the frame that was asked for.
+        known: the frames that exist.
+    """
+
+    def __init__(self, frame: str, known: list[str]) -> None:
+        self.frame = frame
+        self.known = sorted(known)
+        super().__init__(f"unknown frame {frame!r}; known frames: {', '.join(self.known)}")
+
+    def __str__(self) -> str:  # KeyError would quote the whole message otherwise
+        return str(self.args[0])
+
+
+class RegistrationError(WandError, ValueError):
+    """Corresponding points that do not determine a rigid transform."""
+
+
+class InvalidAnswer(WandError, ValueError):
+    """A questionnaire answer outside the protocol's scale or conditions."""
+
+
+class DuplicateAnswer(WandError):
+    """A questionnaire for this participant, mode and feedback condition already exists."""
+
+
+class SessionStateError(WandError):
+    """A command that the session cannot carry out in its current state.
+
+    Attributes:
+        state: the session state when the command arrived.
+    """
+
+    def __init__(self, message: str, state: str) -> None:
+        self.state = state
+        super().__init__(f"{message} (session state: {state})")
+
+
+class NotFound(WandError, LookupError):
+    """A participant, session or trial that does not exist."""
+
+
+class StorageError(WandError):
+    """The database file cannot be opened or has an unexpected schema."""
