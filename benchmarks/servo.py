@@ -1,0 +1,141 @@
+"""Cost of one control step of the Gen3 servo, against a bare baseline measured in the same run.
+
+Rows (times per step, microseconds; ratios against the baseline's median):
+
+- baseline: the bare resolved-rate step: Pinocchio forward kinematics, updateFramePlacement,
+  log6 of the pose error, computeFrameJacobian (LOCAL) and a 6x6 damped least-squares solve
+  (the same LAPACK routine the servo uses), nothing else;
+- full step: ArmController.step (backend read, servo with every limit, watchdog bookkeeping,
+  command) + SimulatedArm.step (1 ms);
+- servo only: ResolvedRateServo.compute at the same configurations;
+- pink: pink.solve_ik with one FrameTask (Configuration.update + set_target + solve_ik) on the
+  same configurations and targets, with the first installed QP solver.
+
+The three are interleaved sample by sample, so machine load affects them alike.
+Goal: the full step within 2x the baseline.
+
+Run: ``.venv/bin/python benchmarks/servo.py [--steps N]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pinocchio as pin
+from scipy.linalg import lapack
+
+from robot import ArmController, ResolvedRateServo, SimulatedArm, load_robot
+
+
+def make_targets(n: int, seed: int) -> list[pin.SE3]:
+    """Reachable targets: the effector at random configurations near home."""
+    robot = load_robot("gen3")
+    rng = np.random.default_rng(seed)
+    return [robot.forward(robot.q_home + rng.uniform(-0.4, 0.4, robot.nq)) for _ in range(n)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20000, help="control steps to time")
+    parser.add_argument("--pink-every", type=int, default=10, help="time pink every N steps")
+    args = parser.parse_args()
+
+    robot = load_robot("gen3")
+    sim = SimulatedArm(robot)
+    controller = ArmController(robot, sim)
+    servo = ResolvedRateServo(robot)
+    targets = make_targets(20, seed=0)
+    dt = 0.001
+
+    model, fid = robot.model, robot.ee_frame_id
+    base_data = robot.new_data()
+    lam2_eye = np.eye(6) * servo.config.damping**2
+
+    def baseline(q: np.ndarray, T_des: pin.SE3) -> np.ndarray:
+        pin.forwardKinematics(model, base_data, q)
+        T = pin.updateFramePlacement(model, base_data, fid)
+        twist = 0.5 * pin.log6(T.actInv(T_des)).vector
+        J = pin.computeFrameJacobian(model, base_data, q, fid, pin.LOCAL)
+        _, y, _ = lapack.dposv(J.dot(J.T) + lam2_eye, twist)
+        return J.T.dot(y)
+
+    pink_step: Callable[[np.ndarray, pin.SE3], np.ndarray] | None = None
+    pink_note = ""
+    try:
+        import pink
+        import qpsolvers
+
+        solvers = list(qpsolvers.available_solvers)
+        if solvers:
+            qp = "daqp" if "daqp" in solvers else solvers[0]
+            configuration = pink.Configuration(model, robot.new_data(), robot.q_home.copy())
+            # pink's task gain is per step (J v = -gain e / dt): gain k dt is our servo's k.
+            task = pink.tasks.FrameTask(
+                robot.ee_frame,
+                position_cost=1.0,
+                orientation_cost=1.0,
+                gain=servo.config.gain * dt,
+            )
+
+            def pink_step(q: np.ndarray, T_des: pin.SE3) -> np.ndarray:
+                configuration.update(q)
+                task.set_target(T_des)
+                return pink.solve_ik(configuration, [task], dt, solver=qp)
+
+            pink_note = f"pink {pink.__version__}, QP solver {qp}"
+        else:
+            pink_note = "pink: no QP solver installed (qpsolvers.available_solvers is empty)"
+    except ImportError:
+        pink_note = "pink not installed (pip install pin-pink)"
+
+    n = args.steps
+    t_full = np.empty(n)
+    t_base = np.empty(n)
+    t_servo = np.empty(n)
+    t_pink: list[float] = []
+    clock = time.perf_counter_ns
+    t = 0.0
+    retarget = 2000  # a new target every 2 s of simulated time
+    for i in range(n):
+        T_des = targets[(i // retarget) % len(targets)]
+        controller.set_desired(T_des, t)
+        q = sim.read_state().q
+        a = clock()
+        baseline(q, T_des)
+        b = clock()
+        servo.compute(q, T_des)
+        c = clock()
+        controller.step(t)
+        sim.step(dt)
+        d = clock()
+        t_base[i], t_servo[i], t_full[i] = b - a, c - b, d - c
+        if pink_step is not None and i % args.pink_every == 0:
+            e = clock()
+            pink_step(q, T_des)
+            t_pink.append(clock() - e)
+        t += dt
+
+    def row(name: str, samples: np.ndarray, ref: float) -> str:
+        us = samples / 1000.0
+        med, p99 = float(np.median(us)), float(np.percentile(us, 99))
+        return f"| {name:<34} | {len(us):>7} | {med:>9.1f} | {p99:>9.1f} | {med / ref:>7.2f} |"
+
+    ref = float(np.median(t_base)) / 1000.0
+    print(f"Gen3 control step, {n} steps at 1 ms, targets changed every 2 s. {pink_note}")
+    print("| step                               | samples | median us |    p99 us | x base |")
+    print("|------------------------------------|---------|-----------|-----------|--------|")
+    print(row("baseline (FK+frame+log6+J+DLS)", t_base, ref))
+    print(row("full (ArmController + SimulatedArm)", t_full, ref))
+    print(row("servo only (compute)", t_servo, ref))
+    if t_pink:
+        print(row("pink solve_ik (update+target+solve)", np.asarray(t_pink), ref))
+    ratio = float(np.median(t_full)) / float(np.median(t_base))
+    verdict = "met" if ratio <= 2.0 else "NOT met"
+    print(f"full / baseline (median) = {ratio:.2f}; goal <= 2.0: {verdict}")
+
+
+if __name__ == "__main__":
+    main()

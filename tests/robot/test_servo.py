@@ -1,0 +1,227 @@
+"""The resolved-rate servo: convergence at rate k, and every limit kept on any target."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from robot import ArmController, ResolvedRateServo, ServoConfig, SimulatedArm, load_robot
+from robot.errors import InvalidServoConfig
+
+ROBOTS = {name: load_robot(name) for name in ("gen3", "panda", "ur5")}
+
+
+def run(robot, T_desired, seconds, dt=0.002, q0=None, lag=0.0, config=None, check=None):
+    """Close the loop (ArmController + SimulatedArm) on a static target; returns states."""
+    sim = SimulatedArm(robot, q0=q0, velocity_lag_s=lag)
+    controller = ArmController(robot, sim, servo_config=config)
+    states = []
+    t = 0.0
+    for _ in range(round(seconds / dt)):
+        controller.set_desired(T_desired, t)
+        state = controller.step(t)
+        if check is not None:
+            check(state, controller.last_command)
+        states.append(state)
+        sim.step(dt)
+        t += dt
+    return states
+
+
+def offset_target(robot, dp, axis_angle=(0.0, 0.0, 0.0)) -> pin.SE3:
+    """Home effector pose moved by dp (base frame, m) and rotated by an axis-angle (rad)."""
+    T = robot.forward(robot.q_home)
+    return pin.SE3(pin.exp3(np.array(axis_angle)) @ T.rotation, T.translation + np.array(dp))
+
+
+def effector_twist(robot, data, q, dq) -> np.ndarray:
+    J = pin.computeFrameJacobian(robot.model, data, q, robot.ee_frame_id, pin.LOCAL)
+    return J @ dq
+
+
+@pytest.mark.parametrize("name", ["gen3", "panda"])
+def test_reaches_a_reachable_target_within_tolerance(name) -> None:
+    robot = ROBOTS[name]
+    T_desired = offset_target(robot, (0.08, -0.12, 0.06), (0.25, -0.3, 0.35))
+    states = run(robot, T_desired, seconds=16.0, dt=0.004)
+    final = states[-1]
+    assert final.position_error_m < 0.02
+    assert math.degrees(final.angle_error_rad) < 10.0
+    # Zero steady-state error: it keeps converging, well past the task tolerance.
+    assert final.position_error_m < 1e-3 and final.angle_error_rad < 1e-3
+
+
+@pytest.mark.parametrize("name", ["gen3", "panda"])
+def test_translation_error_decays_at_the_gain_rate(name) -> None:
+    robot = ROBOTS[name]
+    gain = 0.5
+    T_desired = offset_target(robot, (-0.05, 0.10, -0.08))
+    states = run(robot, T_desired, seconds=6.0, dt=0.001, config=ServoConfig(gain=gain))
+    t = np.array([s.t for s in states])
+    e = np.array([s.position_error_m for s in states])
+    keep = (t > 0.2) & (e > 1e-5)
+    slope, _ = np.polyfit(t[keep], np.log(e[keep]), 1)
+    tau = -1.0 / slope
+    assert tau == pytest.approx(1.0 / gain, rel=0.2)
+    # A pure translation in the local frame decays as one exponential: no rotation appears.
+    assert max(s.angle_error_rad for s in states) < 1e-3
+
+
+def test_gain_is_configurable() -> None:
+    robot = ROBOTS["gen3"]
+    T_desired = offset_target(robot, (0.0, 0.1, 0.0))
+    slow = run(robot, T_desired, seconds=1.0, config=ServoConfig(gain=0.5))[-1]
+    fast = run(robot, T_desired, seconds=1.0, config=ServoConfig(gain=2.0))[-1]
+    assert fast.position_error_m == pytest.approx(0.1 * math.exp(-2.0), rel=0.2)
+    assert slow.position_error_m == pytest.approx(0.1 * math.exp(-0.5), rel=0.2)
+
+
+def test_scaling_keeps_the_direction_of_the_motion() -> None:
+    robot = ROBOTS["gen3"]
+    T_far = offset_target(robot, (1.5, 1.0, 0.5), (0.0, 1.2, 0.0))
+    capped = ResolvedRateServo(robot).compute(robot.q_home, T_far)
+    free_robot = dataclasses.replace(
+        robot, v_max=robot.v_max * 1e6, max_linear_speed_mps=1e6, max_angular_speed_rps=1e6
+    )
+    free = ResolvedRateServo(free_robot).compute(robot.q_home, T_far)
+    assert free.scale == 1.0 and 0.0 < capped.scale < 1.0
+    np.testing.assert_allclose(capped.dq, capped.scale * free.dq, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(capped.twist, capped.scale * free.twist, rtol=1e-9, atol=1e-12)
+
+
+def test_command_reports_errors_and_condition_number() -> None:
+    robot = ROBOTS["gen3"]
+    T_desired = offset_target(robot, (0.03, 0.04, 0.0), (0.0, 0.0, 0.2))
+    cmd = ResolvedRateServo(robot).compute(robot.q_home, T_desired)
+    assert cmd.position_error_m == pytest.approx(0.05)
+    assert cmd.angle_error_rad == pytest.approx(0.2)
+    J = pin.computeFrameJacobian(robot.model, robot.new_data(), robot.q_home,
+                                 robot.ee_frame_id, pin.LOCAL)  # fmt: skip
+    assert cmd.condition_number == pytest.approx(np.linalg.cond(J), rel=1e-6)
+    # The produced effector twist is the commanded one (small damping).
+    np.testing.assert_allclose(J @ cmd.dq, cmd.twist, atol=2e-3 * float(np.linalg.norm(cmd.twist)))
+
+
+def test_slows_down_towards_a_singularity_instead_of_racing() -> None:
+    robot = ROBOTS["gen3"]
+    config = ServoConfig()
+    q0 = np.radians([0.0, 30.0, 0.0, -50.0, 0.0, 20.0, 0.0])
+    T_up = pin.SE3(robot.forward(np.zeros(7)).rotation, np.array([0.0, -0.0249, 2.5]))
+    servo = ResolvedRateServo(robot, config)
+    states = run(robot, T_up, seconds=8.0, q0=q0)
+    conds = [servo.compute(s.q, T_up).condition_number for s in states]
+    assert max(conds) > config.singularity_lower_threshold  # it did go near the singularity
+    assert max(conds) < 1.05 * config.singularity_hard_threshold  # and stopped before it
+    assert states[-1].scale < 0.05
+    # Back out of it: a target near home is reached from there at full speed.
+    T_back = offset_target(robot, (0.0, 0.0, 0.1))
+    back = run(robot, T_back, seconds=14.0, q0=states[-1].q)
+    assert back[-1].position_error_m < 0.02 and math.degrees(back[-1].angle_error_rad) < 10.0
+
+
+def test_bad_configs_are_refused() -> None:
+    bad: list[dict[str, float]] = [
+        {"gain": 0.0},
+        {"damping": -1.0},
+        {"joint_margin_rad": math.nan},
+        {"singularity_lower_threshold": 50.0, "singularity_hard_threshold": 40.0},
+    ]
+    for kwargs in bad:
+        with pytest.raises(InvalidServoConfig):
+            ServoConfig(**kwargs)
+
+
+# --- properties: every limit on any target ------------------------------------------------
+
+
+class LimitChecker:
+    """Asserts, at every control step, what the servo must respect."""
+
+    def __init__(self, robot) -> None:
+        self.robot = robot
+        self.data = robot.new_data()
+        self.tol = 1e-9
+
+    def __call__(self, state, command) -> None:
+        robot, tol = self.robot, self.tol
+        for arr in (state.q, state.dq, state.T_base_ee.homogeneous):
+            assert np.all(np.isfinite(arr))
+        assert math.isfinite(state.position_error_m) and math.isfinite(state.angle_error_rad)
+        assert 0.0 <= state.scale <= 1.0
+        assert np.all(state.q >= robot.q_lower - tol) and np.all(state.q <= robot.q_upper + tol)
+        assert np.all(np.abs(state.dq) <= robot.v_max * (1 + tol))
+        twist = effector_twist(robot, self.data, state.q, state.dq)
+        assert np.linalg.norm(twist[:3]) <= robot.max_linear_speed_mps * (1 + 1e-6)
+        assert np.linalg.norm(twist[3:]) <= robot.max_angular_speed_rps * (1 + 1e-6)
+        if command is not None:
+            # inf only at an exact singularity (rank-deficient J); never NaN.
+            assert not math.isnan(command.condition_number)
+            assert np.all(np.isfinite(command.twist))
+
+
+def _target(draw, robot, kind: str) -> tuple[pin.SE3, np.ndarray | None]:
+    rot = np.array(draw(st.tuples(*[st.floats(-2.5, 2.5)] * 3)))
+    if kind == "reachable-ish":
+        dp = np.array(draw(st.tuples(*[st.floats(-0.4, 0.4)] * 3)))
+        return offset_target(robot, dp, rot), None
+    if kind == "far":
+        direction = np.array(draw(st.tuples(*[st.floats(-1, 1)] * 3))) + 1e-3
+        dist = draw(st.floats(1.5, 20.0))
+        dp = direction / np.linalg.norm(direction) * dist
+        return offset_target(robot, dp, rot), None
+    # near-singular: the stretched q = 0 pose (perturbed), started near it too
+    dq = np.array(draw(st.tuples(*[st.floats(-0.15, 0.15)] * robot.nq)))
+    q_start = np.clip(np.zeros(robot.nq) + dq, robot.q_lower, robot.q_upper)
+    q_target = np.clip(np.zeros(robot.nq) + dq[::-1], robot.q_lower, robot.q_upper)
+    T = robot.forward(q_target)
+    lift = draw(st.floats(0.0, 0.5))
+    return pin.SE3(T.rotation, T.translation * (1 + lift)), q_start
+
+
+@st.composite
+def scenario(draw, robot_names=("gen3", "panda", "ur5")):
+    name = draw(st.sampled_from(robot_names))
+    robot = ROBOTS[name]
+    kind = draw(st.sampled_from(["reachable-ish", "far", "near-singular"]))
+    T, q0 = _target(draw, robot, kind)
+    if q0 is None and draw(st.booleans()):
+        # Start somewhere random inside the limits, some joints close to them.
+        lo = np.where(np.isfinite(robot.q_lower), robot.q_lower, -math.pi)
+        hi = np.where(np.isfinite(robot.q_upper), robot.q_upper, math.pi)
+        u = np.array(draw(st.tuples(*[st.floats(0.0, 1.0)] * robot.nq)))
+        q0 = lo + (hi - lo) * u
+    lag = draw(st.sampled_from([0.0, 0.0, 0.02]))
+    dt = draw(st.sampled_from([0.002, 0.005, 0.01]))
+    return name, T, q0, lag, dt
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenario())
+def test_limits_are_never_exceeded_and_nothing_is_nan(case) -> None:
+    name, T, q0, lag, dt = case
+    robot = ROBOTS[name]
+    run(robot, T, seconds=3.0, dt=dt, q0=q0, lag=lag, check=LimitChecker(robot))
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.integers(1, 2**31))
+def test_joint_limits_hold_when_a_joint_is_pushed_into_its_limit(seed) -> None:
+    # Start a bounded joint just inside its margin and ask for a pose beyond it.
+    robot = ROBOTS["gen3"]
+    rng = np.random.default_rng(seed)
+    q0 = robot.q_home.copy()
+    j = int(rng.choice([1, 3, 5]))
+    q0[j] = robot.q_upper[j] - rng.uniform(0.0, 0.2)
+    q_beyond = q0.copy()
+    q_beyond[j] = robot.q_upper[j] + 0.5
+    T = robot.forward(q_beyond)
+    margin = ServoConfig().joint_margin_rad
+    states = run(robot, T, seconds=3.0, dt=0.004, q0=q0, check=LimitChecker(robot))
+    top = max(s.q[j] for s in states)
+    assert top <= max(q0[j], robot.q_upper[j] - margin) + 1e-9

@@ -1,0 +1,110 @@
+"""The simulated arm integrates what it is told, clamps nothing, and reports the pose."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robot import SimulatedArm, load_robot
+from robot.errors import InvalidConfiguration, InvalidServoConfig
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot("gen3")
+
+
+def test_starts_at_home_at_rest(robot) -> None:
+    state = SimulatedArm(robot).read_state()
+    assert state.t == 0.0
+    np.testing.assert_array_equal(state.q, robot.q_home)
+    np.testing.assert_array_equal(state.dq, np.zeros(7))
+    assert np.allclose(state.T_base_ee.homogeneous, robot.forward(robot.q_home).homogeneous)
+
+
+def test_integrates_constant_velocity(robot) -> None:
+    sim = SimulatedArm(robot, q0=np.zeros(7))
+    dq = np.linspace(-0.5, 0.5, 7)
+    sim.command_joint_velocities(dq)
+    for _ in range(1000):
+        sim.step(0.001)
+    state = sim.read_state()
+    assert state.t == pytest.approx(1.0)
+    np.testing.assert_allclose(state.q, dq, atol=1e-12)
+    np.testing.assert_allclose(state.dq, dq)
+    assert np.allclose(state.T_base_ee.homogeneous, robot.forward(dq).homogeneous)
+
+
+def test_long_step_is_split_into_control_periods(robot) -> None:
+    a = SimulatedArm(robot, velocity_lag_s=0.05)
+    b = SimulatedArm(robot, velocity_lag_s=0.05)
+    for sim in (a, b):
+        sim.command_joint_velocities(np.full(7, 0.3))
+    a.step(0.1)
+    for _ in range(100):
+        b.step(0.001)
+    np.testing.assert_allclose(a.read_state().q, b.read_state().q, atol=1e-12)
+
+
+def test_velocity_lag_is_first_order(robot) -> None:
+    tau = 0.05
+    sim = SimulatedArm(robot, velocity_lag_s=tau)
+    sim.command_joint_velocities(np.full(7, 1.0))
+    for _ in range(50):
+        sim.step(0.001)
+    expected = 1.0 - math.exp(-0.05 / tau)
+    np.testing.assert_allclose(sim.read_state().dq, expected, rtol=1e-9)
+
+
+def test_clamps_nothing(robot) -> None:
+    # Beyond joint speed caps and position limits: the simulator integrates it as told;
+    # respecting limits is the servo's job and the tests check the servo.
+    sim = SimulatedArm(robot)
+    dq = robot.v_max * 3.0
+    sim.command_joint_velocities(dq)
+    sim.step(2.0)
+    state = sim.read_state()
+    np.testing.assert_allclose(state.dq, dq)
+    assert state.q[1] > robot.q_upper[1]
+
+
+def test_rejects_bad_commands_and_keeps_the_previous_one(robot) -> None:
+    sim = SimulatedArm(robot)
+    sim.command_joint_velocities(np.full(7, 0.1))
+    with pytest.raises(InvalidConfiguration):
+        sim.command_joint_velocities(np.array([math.nan] + [0.0] * 6))
+    with pytest.raises(InvalidConfiguration):
+        sim.command_joint_velocities(np.array([math.inf] + [0.0] * 6))
+    with pytest.raises(InvalidConfiguration):
+        sim.command_joint_velocities(np.zeros(6))
+    sim.step(0.01)
+    np.testing.assert_allclose(sim.read_state().dq, 0.1)
+
+
+def test_stop_zeroes_velocity_at_once_even_with_lag(robot) -> None:
+    sim = SimulatedArm(robot, velocity_lag_s=0.2)
+    sim.command_joint_velocities(np.full(7, 0.5))
+    sim.step(0.5)
+    sim.stop()
+    q = sim.read_state().q
+    assert np.all(sim.read_state().dq == 0.0)
+    sim.step(0.5)
+    np.testing.assert_array_equal(sim.read_state().q, q)
+
+
+def test_state_arrays_are_copies(robot) -> None:
+    sim = SimulatedArm(robot)
+    state = sim.read_state()
+    state.q[:] = 0.0
+    np.testing.assert_array_equal(sim.read_state().q, robot.q_home)
+
+
+def test_rejects_bad_construction_and_steps(robot) -> None:
+    with pytest.raises(InvalidConfiguration):
+        SimulatedArm(robot, q0=np.zeros(3))
+    with pytest.raises(InvalidServoConfig):
+        SimulatedArm(robot, velocity_lag_s=-1.0)
+    with pytest.raises(InvalidServoConfig):
+        SimulatedArm(robot).step(-0.001)
