@@ -104,7 +104,9 @@ def se3_from_matrix(matrix: object) -> pin.SE3:
     """
     m = _as_finite(matrix, (4, 4), "matrix")
     if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise InvalidPose(f"the last row of a pose matrix must be [0, 0, 0, 1], got {m[3].tolist()}")
+        raise InvalidPose(
+            f"the last row of a pose matrix must be [0, 0, 0, 1], got {m[3].tolist()}"
+        )
     r = m[:3, :3]
     if not np.allclose(r.T @ r, np.eye(3), atol=1e-3) or np.linalg.det(r) < 0:
         raise InvalidPose("the rotation block of the matrix is not a proper rotation")

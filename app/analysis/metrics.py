@@ -1,0 +1,581 @@
+"""Per-target metrics of a trial: pure, vectorised functions over numpy arrays.
+
+Conventions: positions in metres in the world frame W; orientations as unit quaternions in
+**wxyz** order in W (the storage order); times in seconds on the session clock; angles in
+radians. Nothing here touches the database: :mod:`app.analysis.data` reads a trial,
+:func:`reduce_trial` turns it into one row of numbers per target plus fixed-size resampled
+profiles, and the report aggregates those.
+
+Definitions (the report repeats them):
+
+* **Time per target**: ``t_reached - t_shown``, from the target's appearance to success (the
+  robot held within 2 cm and 10 deg for 1 s). NaN when the target was never reached.
+* **Overshoot** of the *desired* effector, translation: with ``p0`` the desired position when
+  the target appears, ``p*`` the target and ``d0 = |p* - p0|``, the progress along the approach
+  direction ``u = (p* - p0) / d0`` is ``s(t) = (p(t) - p0) . u``. The excursion past the target
+  is ``max_t s(t) - d0``; the overshoot is ``max(0, excursion - tolerance) / d0 * 100`` %, with
+  the 2 cm tolerance. Rotation: the same in the tangent space at the initial orientation ``R0``:
+  ``w* = log(R0^T R*)``, ``theta0 = |w*|``, ``a = w* / theta0``, ``s(t) = log(R0^T R(t)) . a``,
+  excursion ``max_t s(t) - theta0``, tolerance 10 deg. The window is ``[t_shown, t_reached]``.
+  NaN when the initial distance is within the tolerance (nothing to overshoot).
+* **80 % response time** of the *robot* effector: the first time after ``t_shown`` at which its
+  position error to the target is at most 20 % of the error at ``t_shown`` (linear interpolation
+  between samples); the same for the angle error. NaN when never reached in the window or when
+  the initial error is within the tolerance.
+* **Normalised profiles**: for each target, the error ``e(t)`` between a pose stream and the
+  target over ``[t_shown, t_reached]`` is mapped to time ``(t - t_shown)/(t_reached - t_shown)``
+  in [0, 1] and amplitude ``(e - e_end)/(e_0 - e_end)`` (1 at appearance, 0 at success), and
+  resampled on ``PROFILE_POINTS`` evenly spaced points. The normalised speed is
+  ``-d e_norm / d t_norm`` on that grid (1 on average over a monotone approach).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+#: Success tolerances of the protocol (position in m, angle in rad).
+TOLERANCE_POSITION_M = 0.02
+TOLERANCE_ANGLE_RAD = math.radians(10.0)
+#: Fraction of the initial error covered for the response time.
+RESPONSE_FRACTION = 0.8
+#: Points of every resampled profile on normalised time [0, 1].
+PROFILE_POINTS = 101
+#: Points of a ballistic-phase coordination curve.
+COORDINATION_POINTS = 51
+
+
+# --------------------------------------------------------------------------------------------
+# Quaternions (wxyz, vectorised). Only used on stored data; poses at interfaces go through
+# app.frames. These are the array versions that keep a trial's metrics free of Python loops.
+# --------------------------------------------------------------------------------------------
+
+
+def quat_normalize(q: FloatArray) -> FloatArray:
+    """Unit quaternions (wxyz, shape (..., 4))."""
+    q = np.asarray(q, dtype=np.float64)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def quat_conjugate(q: FloatArray) -> FloatArray:
+    """Conjugate (the inverse rotation for unit quaternions), wxyz."""
+    q = np.asarray(q, dtype=np.float64)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_multiply(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Hamilton product ``a * b`` of wxyz quaternions, broadcasting over leading axes.
+
+    As rotations: ``R(a * b) = R(a) @ R(b)``.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        (
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ),
+        axis=-1,
+    )
+
+
+def quat_from_rotvec(rotvec: FloatArray) -> FloatArray:
+    """wxyz quaternions of rotation vectors (axis * angle, rad), shape (..., 3) -> (..., 4)."""
+    rotvec = np.asarray(rotvec, dtype=np.float64)
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    # sin(x/2)/x -> 1/2 at 0; guard the division rather than special-casing rows.
+    safe = np.where(angle > 1e-12, angle, 1.0)
+    scale = np.where(angle > 1e-12, np.sin(angle / 2.0) / safe, 0.5)
+    return np.concatenate((np.cos(angle / 2.0), rotvec * scale), axis=-1)
+
+
+def rotvec_between(q_from: FloatArray, q_to: FloatArray) -> FloatArray:
+    """Rotation vector (rad) of ``R_from^T R_to``, expressed in the ``from`` frame.
+
+    The log map of the relative rotation; the shorter of the two quaternion signs is taken so
+    the angle is in [0, pi]. Shapes broadcast: (4,) against (N, 4) gives (N, 3).
+    """
+    rel = quat_multiply(quat_conjugate(quat_normalize(q_from)), quat_normalize(q_to))
+    rel = np.where(rel[..., :1] < 0.0, -rel, rel)
+    v = rel[..., 1:]
+    sin_half = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(sin_half, rel[..., :1])
+    safe = np.where(sin_half > 1e-15, sin_half, 1.0)
+    return np.where(sin_half > 1e-15, v * (angle / safe), 2.0 * v)
+
+
+def quat_angle(q1: FloatArray, q2: FloatArray) -> FloatArray:
+    """Geodesic angle (rad, in [0, pi]) between two arrays of wxyz quaternions.
+
+    ``2 * arccos(|<q1, q2>|)`` computed as ``2 * atan2(|v|, |w|)`` of the relative quaternion,
+    which is the same angle without arccos's loss of precision near 0.
+    """
+    rel = quat_multiply(quat_conjugate(quat_normalize(q1)), quat_normalize(q2))
+    return np.asarray(
+        2.0 * np.arctan2(np.linalg.norm(rel[..., 1:], axis=-1), np.abs(rel[..., 0])),
+        dtype=np.float64,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Scalar metrics of one target window
+# --------------------------------------------------------------------------------------------
+
+
+def overshoot_position_pct(
+    p: FloatArray, p_target: FloatArray, tolerance_m: float = TOLERANCE_POSITION_M
+) -> float:
+    """Translation overshoot (%) of a trajectory ``p`` (N, 3) towards ``p_target`` (3,).
+
+    See the module docstring: the largest excursion past the target along the approach
+    direction, minus the tolerance, relative to the initial distance ``|p_target - p[0]|``.
+    NaN when the initial distance is within the tolerance or there are fewer than 2 samples.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    if len(p) < 2:
+        return math.nan
+    d = np.asarray(p_target, dtype=np.float64) - p[0]
+    d0 = float(np.linalg.norm(d))
+    if d0 <= tolerance_m:
+        return math.nan
+    progress = (p - p[0]) @ (d / d0)
+    excursion = float(progress.max()) - d0
+    return max(0.0, excursion - tolerance_m) / d0 * 100.0
+
+
+def overshoot_angle_pct(
+    q: FloatArray, q_target: FloatArray, tolerance_rad: float = TOLERANCE_ANGLE_RAD
+) -> float:
+    """Rotation overshoot (%) of an orientation trajectory ``q`` (N, 4 wxyz) towards ``q_target``.
+
+    The rotation analogue of :func:`overshoot_position_pct`, in the tangent space at the initial
+    orientation: progress is the rotation vector from ``q[0]`` projected on the axis of the
+    rotation from ``q[0]`` to the target.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    if len(q) < 2:
+        return math.nan
+    w_target = rotvec_between(q[0], q_target)
+    theta0 = float(np.linalg.norm(w_target))
+    if theta0 <= tolerance_rad:
+        return math.nan
+    progress = rotvec_between(q[0], q) @ (w_target / theta0)
+    excursion = float(progress.max()) - theta0
+    return max(0.0, excursion - tolerance_rad) / theta0 * 100.0
+
+
+def response_time(
+    t: FloatArray,
+    error: FloatArray,
+    fraction: float = RESPONSE_FRACTION,
+    min_initial: float = 0.0,
+) -> float:
+    """Time (s, from ``t[0]``) until ``error`` first falls to ``(1 - fraction) * error[0]``.
+
+    Linear interpolation between the two samples around the crossing. NaN when the error never
+    gets there, when there are fewer than 2 samples, or when ``error[0] <= min_initial``.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    error = np.asarray(error, dtype=np.float64)
+    if len(t) < 2 or not error[0] > min_initial:
+        return math.nan
+    level = (1.0 - fraction) * error[0]
+    below = np.flatnonzero(error <= level)
+    if len(below) == 0:
+        return math.nan
+    i = int(below[0])
+    if i == 0:
+        return 0.0
+    e_a, e_b = error[i - 1], error[i]
+    alpha = (e_a - level) / (e_a - e_b) if e_a != e_b else 1.0
+    return float(t[i - 1] + alpha * (t[i] - t[i - 1]) - t[0])
+
+
+class Profile(NamedTuple):
+    """A normalised error profile on the grid ``linspace(0, 1, n)``: error 1 -> 0 and speed."""
+
+    error: FloatArray
+    speed: FloatArray
+
+
+def profile_grid(n_points: int = PROFILE_POINTS) -> FloatArray:
+    """Normalised time of every resampled profile point."""
+    return np.linspace(0.0, 1.0, n_points)
+
+
+def normalised_profile(
+    t: FloatArray, error: FloatArray, n_points: int = PROFILE_POINTS, min_amplitude: float = 0.0
+) -> Profile:
+    """Time- and amplitude-normalised error profile of one target, resampled.
+
+    Time ``(t - t[0]) / (t[-1] - t[0])``, amplitude ``(e - e[-1]) / (e[0] - e[-1])``; the speed
+    is ``-d e_norm / d t_norm`` on the grid. All NaN when the window is degenerate (fewer than 2
+    samples, zero duration) or the amplitude ``e[0] - e[-1]`` is at most ``min_amplitude``.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    error = np.asarray(error, dtype=np.float64)
+    nan = np.full(n_points, math.nan)
+    if len(t) < 2 or not t[-1] > t[0]:
+        return Profile(nan, nan.copy())
+    amplitude = error[0] - error[-1]
+    if not amplitude > max(min_amplitude, 1e-12):
+        return Profile(nan, nan.copy())
+    grid = profile_grid(n_points)
+    tn = (t - t[0]) / (t[-1] - t[0])
+    en = (error - error[-1]) / amplitude
+    resampled = np.interp(grid, tn, en)
+    return Profile(resampled, -np.gradient(resampled, grid))
+
+
+# --------------------------------------------------------------------------------------------
+# A whole trial
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrialSamples:
+    """The samples of one trial, ordered by time.
+
+    ``hand``, ``des`` and ``rob`` are (N, 7) arrays: position (m) then wxyz quaternion, in W.
+    """
+
+    t: FloatArray
+    target_index: IntArray
+    hand: FloatArray
+    des: FloatArray
+    rob: FloatArray
+
+
+@dataclass(frozen=True)
+class TrialTargets:
+    """The targets of one trial: ``hand`` and ``eff`` are (K, 7) target poses in W."""
+
+    target_index: IntArray
+    kind: tuple[str, ...]
+    hand: FloatArray
+    eff: FloatArray
+    t_shown: FloatArray
+    t_reached: FloatArray
+
+
+#: Profile streams kept per target: (pose stream, component).
+PROFILE_KEYS = (
+    "des_position",
+    "des_angle",
+    "hand_position",
+    "hand_angle",
+)
+
+
+class TargetMetrics(NamedTuple):
+    """Scalar metrics of one target (see the module docstring for the definitions)."""
+
+    target_index: int
+    kind: str
+    reached: bool
+    time_s: float
+    overshoot_position_pct: float
+    overshoot_angle_pct: float
+    response80_position_s: float
+    response80_angle_s: float
+    initial_distance_m: float
+    initial_angle_rad: float
+
+
+class TrialReduction(NamedTuple):
+    """A trial reduced to one row per target and fixed-size profiles.
+
+    ``profiles[key]`` and ``speeds[key]`` are (K, PROFILE_POINTS) arrays, one row per target in
+    the order of ``metrics``, for every key of :data:`PROFILE_KEYS`.
+    """
+
+    metrics: list[TargetMetrics]
+    profiles: dict[str, FloatArray]
+    speeds: dict[str, FloatArray]
+
+
+def target_window(
+    samples: TrialSamples, target_index: int, t_shown: float, t_reached: float
+) -> npt.NDArray[np.intp]:
+    """Indices of the samples of one target between its appearance and its success.
+
+    Samples logged while the target was active (``target_index`` matches) with
+    ``t_shown <= t <= t_reached``; an unreached target (NaN ``t_reached``) keeps all of its
+    samples after ``t_shown``.
+    """
+    mask = samples.target_index == target_index
+    if np.isfinite(t_shown):
+        mask &= samples.t >= t_shown - 1e-9
+    if np.isfinite(t_reached):
+        mask &= samples.t <= t_reached + 1e-9
+    return np.flatnonzero(mask)
+
+
+def reduce_trial(
+    samples: TrialSamples,
+    targets: TrialTargets,
+    n_points: int = PROFILE_POINTS,
+    tolerance_m: float = TOLERANCE_POSITION_M,
+    tolerance_rad: float = TOLERANCE_ANGLE_RAD,
+    fraction: float = RESPONSE_FRACTION,
+) -> TrialReduction:
+    """Per-target metrics and normalised profiles of one trial (pure; see the module docstring).
+
+    Overshoot uses the desired effector against the effector target, the response time the
+    robot effector against the effector target, the profiles the desired effector (against the
+    effector target) and the hand (against the hand target).
+    """
+    k = len(targets.target_index)
+    profiles = {key: np.full((k, n_points), math.nan) for key in PROFILE_KEYS}
+    speeds = {key: np.full((k, n_points), math.nan) for key in PROFILE_KEYS}
+    metrics: list[TargetMetrics] = []
+    if k == 0:
+        return TrialReduction(metrics, profiles, speeds)
+    # Every sample's errors against its own target, for the whole trial at once (a few array
+    # operations per trial instead of per target); samples of unknown targets are never used.
+    order = np.argsort(targets.target_index, kind="stable")
+    sorted_index = targets.target_index[order]
+    pos = np.clip(np.searchsorted(sorted_index, samples.target_index), 0, k - 1)
+    eff_s = targets.eff[order[pos]]
+    hand_s = targets.hand[order[pos]]
+    errors = {
+        "des_position": np.linalg.norm(samples.des[:, :3] - eff_s[:, :3], axis=1),
+        "des_angle": quat_angle(samples.des[:, 3:], eff_s[:, 3:]),
+        "hand_position": np.linalg.norm(samples.hand[:, :3] - hand_s[:, :3], axis=1),
+        "hand_angle": quat_angle(samples.hand[:, 3:], hand_s[:, 3:]),
+    }
+    tolerances = {
+        "des_position": tolerance_m,
+        "des_angle": tolerance_rad,
+        "hand_position": tolerance_m,
+        "hand_angle": tolerance_rad,
+    }
+    rob_position_error = np.linalg.norm(samples.rob[:, :3] - eff_s[:, :3], axis=1)
+    rob_angle_error = quat_angle(samples.rob[:, 3:], eff_s[:, 3:])
+    for row in range(k):
+        index = int(targets.target_index[row])
+        t_shown = float(targets.t_shown[row])
+        t_reached = float(targets.t_reached[row])
+        reached = bool(np.isfinite(t_reached))
+        time_s = t_reached - t_shown if reached and np.isfinite(t_shown) else math.nan
+        window = target_window(samples, index, t_shown, t_reached)
+        eff = targets.eff[row]
+        if len(window) < 2:
+            metrics.append(
+                TargetMetrics(index, targets.kind[row], reached, time_s, *([math.nan] * 6))
+            )
+            continue
+        t = samples.t[window]
+        des = samples.des[window]
+        for key, error in errors.items():
+            profile = normalised_profile(t, error[window], n_points, min_amplitude=tolerances[key])
+            profiles[key][row] = profile.error
+            speeds[key][row] = profile.speed
+        metrics.append(
+            TargetMetrics(
+                target_index=index,
+                kind=targets.kind[row],
+                reached=reached,
+                time_s=time_s,
+                overshoot_position_pct=overshoot_position_pct(des[:, :3], eff[:3], tolerance_m),
+                overshoot_angle_pct=overshoot_angle_pct(des[:, 3:], eff[3:], tolerance_rad),
+                response80_position_s=response_time(
+                    t, rob_position_error[window], fraction, min_initial=tolerance_m
+                ),
+                response80_angle_s=response_time(
+                    t, rob_angle_error[window], fraction, min_initial=tolerance_rad
+                ),
+                initial_distance_m=float(errors["des_position"][window[0]]),
+                initial_angle_rad=float(errors["des_angle"][window[0]]),
+            )
+        )
+    return TrialReduction(metrics, profiles, speeds)
+
+
+# --------------------------------------------------------------------------------------------
+# Aggregates over targets
+# --------------------------------------------------------------------------------------------
+
+
+class ProfileSummary(NamedTuple):
+    """Median and standard deviation across targets of normalised profiles (NaN rows ignored)."""
+
+    grid: FloatArray
+    error_median: FloatArray
+    error_sd: FloatArray
+    speed_median: FloatArray
+    speed_sd: FloatArray
+    n_targets: int
+
+
+def summarise_profiles(errors: FloatArray, speeds: FloatArray) -> ProfileSummary:
+    """Median and sd at each normalised time of (M, n) profile rows; all-NaN rows are dropped."""
+    errors = np.asarray(errors, dtype=np.float64)
+    speeds = np.asarray(speeds, dtype=np.float64)
+    n = errors.shape[1]
+    keep = np.all(np.isfinite(errors), axis=1) & np.all(np.isfinite(speeds), axis=1)
+    errors, speeds = errors[keep], speeds[keep]
+    if len(errors) == 0:
+        nan = np.full(n, math.nan)
+        return ProfileSummary(profile_grid(n), nan, nan, nan, nan, 0)
+    return ProfileSummary(
+        profile_grid(n),
+        np.median(errors, axis=0),
+        errors.std(axis=0),
+        np.median(speeds, axis=0),
+        speeds.std(axis=0),
+        len(errors),
+    )
+
+
+class PhaseSplit(NamedTuple):
+    """The end of the ballistic phase on normalised time, and the amplitude covered by then.
+
+    ``method`` names the rule that found it: ``"speed-sd minimum"`` or ``"speed below 10 %"``.
+    """
+
+    time_fraction: float
+    amplitude_fraction: float
+    method: str
+
+
+#: Moving-average width (grid points) applied to the speed sd before looking for its minimum.
+SPLIT_SMOOTHING = 5
+#: Share of the sd's range above its minimum still counted as the minimum (flat stretches).
+SPLIT_PLATEAU_SHARE = 0.02
+#: A speed-sd minimum only splits the phases once the median speed is below this share of its peak.
+SPLIT_MAX_SPEED_SHARE = 0.25
+#: Fallback rule: the ballistic phase ends when the median speed falls below this share of its peak.
+SPLIT_FALLBACK_SPEED_SHARE = 0.1
+
+
+def phase_split(summary: ProfileSummary) -> PhaseSplit:
+    """Split a normalised movement into its ballistic and adjustment phases.
+
+    Method (after the paper, which reads it from the sd of the velocity): the corrective
+    sub-movements are what makes the speed vary between targets, and between the primary and
+    the corrective sub-movements every target slows down, so the across-target sd of the
+    normalised speed dips there. On that sd (smoothed over ``SPLIT_SMOOTHING`` points), starting
+    at the peak of the median speed: climb to the sd's next local maximum, then descend to its
+    first local minimum, or to where it first comes within ``SPLIT_PLATEAU_SHARE`` of its range
+    above its lowest value (a flat stretch: every target at rest); a minimum where the median
+    speed is still above ``SPLIT_MAX_SPEED_SHARE`` of its peak is passed over (targets of
+    different durations crossing). That point, searched up to 95 % of the time, is the split.
+    When the search reaches 95 % without finding one, the split falls back to the first time
+    after the peak at which the median speed drops below ``SPLIT_FALLBACK_SPEED_SHARE`` of its
+    peak. The amplitude fraction is ``1 - median error`` at
+    the split.
+    """
+    grid = summary.grid
+    if summary.n_targets == 0 or not np.all(np.isfinite(summary.speed_median)):
+        return PhaseSplit(math.nan, math.nan, "no profiles")
+    n = len(grid)
+    i_peak = int(np.argmax(summary.speed_median))
+    i_end = int(np.searchsorted(grid, 0.95))
+    kernel = np.ones(SPLIT_SMOOTHING) / SPLIT_SMOOTHING
+    pad = SPLIT_SMOOTHING // 2
+    sd = np.convolve(np.pad(summary.speed_sd, pad, mode="edge"), kernel, mode="valid")[:n]
+    method = "speed-sd minimum"
+    i_split = -1
+    if i_end - i_peak >= 3:
+        window = sd[i_peak : i_end + 1]
+        floor = window.min() + SPLIT_PLATEAU_SHARE * (window.max() - window.min())
+        slow = SPLIT_MAX_SPEED_SHARE * summary.speed_median[i_peak]
+        i = i_peak
+        while i < i_end:
+            while i < i_end and sd[i + 1] > sd[i]:  # the sd may peak a little after the speed
+                i += 1
+            while i < i_end and sd[i + 1] <= sd[i] and sd[i] > floor:
+                i += 1
+            # A dip while the median movement is still fast is targets of different durations
+            # crossing, not the pause between sub-movements: keep looking.
+            if i < i_end and (sd[i] <= floor or summary.speed_median[i] <= slow):
+                i_split = i
+                break
+    if i_split < 0:
+        method = "speed below 10 %"
+        peak = summary.speed_median[i_peak]
+        after = np.flatnonzero(summary.speed_median[i_peak:] < SPLIT_FALLBACK_SPEED_SHARE * peak)
+        i_split = i_peak + int(after[0]) if len(after) else n - 1
+    return PhaseSplit(float(grid[i_split]), float(1.0 - summary.error_median[i_split]), method)
+
+
+class CoordinationCurve(NamedTuple):
+    """Ballistic-phase spatial coordination: normalised position (x) and rotation (y) errors."""
+
+    position: FloatArray
+    rotation: FloatArray
+    n_targets: int
+
+
+def coordination_curve(
+    position_profiles: FloatArray,
+    rotation_profiles: FloatArray,
+    split_time: float,
+    n_points: int = COORDINATION_POINTS,
+) -> CoordinationCurve:
+    """Median normalised rotation error against position error during the ballistic phase.
+
+    Each target's profiles (rows on the full-movement grid) are cut at ``split_time``,
+    resampled on ``n_points`` points of ``[0, split_time]`` and renormalised in amplitude on that
+    phase (1 at the start, 0 at the end of the ballistic phase). The curve is the median across
+    targets, at each ballistic time, of the position error (x) and of the rotation error (y);
+    targets lacking either profile are left out.
+    """
+    position_profiles = np.atleast_2d(np.asarray(position_profiles, dtype=np.float64))
+    rotation_profiles = np.atleast_2d(np.asarray(rotation_profiles, dtype=np.float64))
+    nan = np.full(n_points, math.nan)
+    if not (np.isfinite(split_time) and split_time > 0):
+        return CoordinationCurve(nan, nan.copy(), 0)
+    keep = np.all(np.isfinite(position_profiles), axis=1) & np.all(
+        np.isfinite(rotation_profiles), axis=1
+    )
+    if not keep.any():
+        return CoordinationCurve(nan, nan.copy(), 0)
+    grid = profile_grid(position_profiles.shape[1])
+    ballistic = np.linspace(0.0, split_time, n_points)
+
+    def cut(rows: FloatArray) -> FloatArray:
+        # Linear interpolation of every row at once: the grid is shared.
+        idx = np.clip(np.searchsorted(grid, ballistic, side="right") - 1, 0, len(grid) - 2)
+        w = (ballistic - grid[idx]) / (grid[idx + 1] - grid[idx])
+        values = rows[:, idx] * (1.0 - w) + rows[:, idx + 1] * w
+        start, end = values[:, :1], values[:, -1:]
+        span = start - end
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = (values - end) / span
+        out[np.abs(span[:, 0]) < 1e-9] = math.nan
+        return out
+
+    pos = cut(position_profiles[keep])
+    rot = cut(rotation_profiles[keep])
+    valid = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(rot), axis=1)
+    if not valid.any():
+        return CoordinationCurve(nan, nan.copy(), 0)
+    return CoordinationCurve(
+        np.median(pos[valid], axis=0), np.median(rot[valid], axis=0), int(valid.sum())
+    )
+
+
+def median_curve(curves: list[CoordinationCurve]) -> CoordinationCurve:
+    """Pointwise median of per-participant coordination curves (empty ones ignored)."""
+    usable = [c for c in curves if c.n_targets > 0]
+    if not usable:
+        nan = np.full(COORDINATION_POINTS, math.nan)
+        return CoordinationCurve(nan, nan.copy(), 0)
+    return CoordinationCurve(
+        np.median(np.stack([c.position for c in usable]), axis=0),
+        np.median(np.stack([c.rotation for c in usable]), axis=0),
+        sum(c.n_targets for c in usable),
+    )

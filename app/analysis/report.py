@@ -1,0 +1,574 @@
+"""``wand-teleop report --db study.sqlite --out report/``: the paper's analysis as HTML.
+
+Writes ``index.html`` with its figures as PNG files beside it and every table as CSV. The
+samples are streamed one trial at a time (``WHERE trial_id = ?``), each trial is reduced to
+per-target metrics and fixed-size resampled profiles (:func:`app.analysis.metrics.reduce_trial`),
+and only those reductions are aggregated, so memory does not grow with the logging rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import html
+import math
+import sqlite3
+import sys
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from app.analysis import figures
+from app.analysis.data import (
+    QUESTIONS,
+    TrialInfo,
+    load_questionnaires,
+    load_targets,
+    load_trial_samples,
+    load_trials,
+    open_study,
+    participant_labels,
+)
+from app.analysis.metrics import (
+    PROFILE_KEYS,
+    PROFILE_POINTS,
+    RESPONSE_FRACTION,
+    SPLIT_FALLBACK_SPEED_SHARE,
+    SPLIT_MAX_SPEED_SHARE,
+    SPLIT_PLATEAU_SHARE,
+    SPLIT_SMOOTHING,
+    TOLERANCE_ANGLE_RAD,
+    TOLERANCE_POSITION_M,
+    CoordinationCurve,
+    FloatArray,
+    PhaseSplit,
+    ProfileSummary,
+    coordination_curve,
+    median_curve,
+    phase_split,
+    reduce_trial,
+    summarise_profiles,
+)
+from app.analysis.stats import (
+    CONDITIONS,
+    QUESTION_TEXT,
+    TEST_NAME,
+    QuestionnaireStats,
+    condition_label,
+    questionnaire_stats,
+)
+from app.errors import StorageError
+
+MODES = ("direct", "wand")
+COMPONENTS = ("position", "angle")
+STREAMS = ("hand", "des")
+STREAM_TEXT = {"hand": "hand", "des": "desired effector"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``wand-teleop report``."""
+    parser.add_argument("--db", required=True, type=Path, help="study database (SQLite) to read")
+    parser.add_argument(
+        "--out", required=True, type=Path, help="directory to write index.html, PNG and CSV into"
+    )
+    parser.add_argument(
+        "--no-progress", action="store_true", help="do not show the progress bar on stderr"
+    )
+
+
+@dataclass
+class StudyAnalysis:
+    """Everything the report shows, computed from one database."""
+
+    db_path: Path
+    participants: list[str]
+    trials: list[TrialInfo]
+    targets: pd.DataFrame
+    n_samples: int
+    sample_rates_hz: list[float]
+    profiles: dict[str, dict[str, ProfileSummary]]
+    splits: dict[str, dict[str, PhaseSplit]]
+    coordination: dict[str, dict[str, dict[str, CoordinationCurve]]]
+    coordination_median: dict[str, dict[str, CoordinationCurve]]
+    answers: pd.DataFrame
+    questionnaire: QuestionnaireStats
+    notes: list[str] = field(default_factory=list)
+
+
+TARGET_COLUMNS = (
+    "participant",
+    "trial_id",
+    "mode",
+    "trial_number",
+    "feedback",
+    "target_index",
+    "kind",
+    "reached",
+    "time_s",
+    "overshoot_position_pct",
+    "overshoot_angle_pct",
+    "response80_position_s",
+    "response80_angle_s",
+    "initial_distance_m",
+    "initial_angle_rad",
+)
+
+
+def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> StudyAnalysis:
+    """Stream every trial, reduce it, and aggregate the study (see the module docstring)."""
+    notes: list[str] = []
+    trials = load_trials(conn)
+    participants = participant_labels(conn)
+    rows: list[tuple[object, ...]] = []
+    # (participant, mode) -> key -> list of (K, n) arrays; trials with feedback only.
+    profile_parts: dict[tuple[str, str], dict[str, list[FloatArray]]] = defaultdict(
+        lambda: defaultdict(list)
+    )
+    speed_parts: dict[tuple[str, str], dict[str, list[FloatArray]]] = defaultdict(
+        lambda: defaultdict(list)
+    )
+    n_samples = 0
+    for trial in tqdm(trials, desc="trials", unit="trial", disable=not progress, file=sys.stderr):
+        samples = load_trial_samples(conn, trial.trial_id)
+        targets = load_targets(conn, trial.trial_id)
+        n_samples += len(samples.t)
+        reduction = reduce_trial(samples, targets)
+        for m in reduction.metrics:
+            rows.append(
+                (
+                    trial.participant,
+                    trial.trial_id,
+                    trial.mode,
+                    trial.trial_number,
+                    trial.feedback,
+                    *m,
+                )
+            )
+        if trial.feedback:
+            key = (trial.participant, trial.mode)
+            for name in PROFILE_KEYS:
+                profile_parts[key][name].append(reduction.profiles[name])
+                speed_parts[key][name].append(reduction.speeds[name])
+    targets_frame = pd.DataFrame(rows, columns=list(TARGET_COLUMNS))
+    if not trials:
+        notes.append("The database holds no trials: there are no motion metrics or figures.")
+    elif targets_frame.empty:
+        notes.append("The trials hold no targets: there are no motion metrics or figures.")
+    elif n_samples == 0:
+        notes.append("The trials hold no samples: only the times per target are available.")
+
+    def stacked(
+        parts: dict[tuple[str, str], dict[str, list[FloatArray]]], key: tuple[str, str], name: str
+    ) -> FloatArray:
+        arrays = parts.get(key, {}).get(name, [])
+        return np.vstack(arrays) if arrays else np.zeros((0, PROFILE_POINTS))
+
+    def all_of(
+        parts: dict[tuple[str, str], dict[str, list[FloatArray]]], mode: str, name: str
+    ) -> FloatArray:
+        arrays = [stacked(parts, key, name) for key in parts if key[1] == mode]
+        return np.vstack(arrays) if arrays else np.zeros((0, PROFILE_POINTS))
+
+    profiles: dict[str, dict[str, ProfileSummary]] = {}
+    splits: dict[str, dict[str, PhaseSplit]] = {}
+    for mode in MODES:
+        profiles[mode] = {}
+        splits[mode] = {}
+        for component in COMPONENTS:
+            name = f"des_{component}"
+            summary = summarise_profiles(
+                all_of(profile_parts, mode, name), all_of(speed_parts, mode, name)
+            )
+            profiles[mode][component] = summary
+            splits[mode][component] = phase_split(summary)
+
+    coordination: dict[str, dict[str, dict[str, CoordinationCurve]]] = {}
+    coordination_median: dict[str, dict[str, CoordinationCurve]] = {}
+    for stream in STREAMS:
+        coordination[stream] = {}
+        coordination_median[stream] = {}
+        for mode in MODES:
+            split_time = splits[mode]["position"].time_fraction
+            curves = {
+                label: coordination_curve(
+                    stacked(profile_parts, (label, mode), f"{stream}_position"),
+                    stacked(profile_parts, (label, mode), f"{stream}_angle"),
+                    split_time,
+                )
+                for label in participants
+                if (label, mode) in profile_parts
+            }
+            coordination[stream][mode] = curves
+            coordination_median[stream][mode] = median_curve(list(curves.values()))
+
+    answers = load_questionnaires(conn)
+    qstats = questionnaire_stats(answers)
+    notes.extend(qstats.notes)
+    rates = sorted({t.sample_rate_hz for t in trials})
+    return StudyAnalysis(
+        db_path=db_path,
+        participants=participants,
+        trials=trials,
+        targets=targets_frame,
+        n_samples=n_samples,
+        sample_rates_hz=rates,
+        profiles=profiles,
+        splits=splits,
+        coordination=coordination,
+        coordination_median=coordination_median,
+        answers=answers,
+        questionnaire=qstats,
+        notes=notes,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Tables
+
+
+def summary_table(analysis: StudyAnalysis) -> pd.DataFrame:
+    """Participants, targets reached and median time per target, per mode and feedback."""
+    rows = []
+    t = analysis.targets
+    for mode, feedback in CONDITIONS:
+        sel = t[(t["mode"] == mode) & (t["feedback"] == feedback)] if len(t) else t
+        times = sel["time_s"].to_numpy(dtype=np.float64) if len(sel) else np.zeros(0)
+        finite = times[np.isfinite(times)]
+        rows.append(
+            {
+                "mode": mode,
+                "feedback": "with" if feedback else "without",
+                "participants": int(sel["participant"].nunique()) if len(sel) else 0,
+                "trials": int(sel["trial_id"].nunique()) if len(sel) else 0,
+                "targets": len(sel),
+                "targets reached": int(sel["reached"].sum()) if len(sel) else 0,
+                "median time per target (s)": float(np.median(finite)) if len(finite) else math.nan,
+            }
+        )
+    rows.append(
+        {
+            "mode": "all",
+            "feedback": "all",
+            "participants": len(analysis.participants),
+            "trials": len(analysis.trials),
+            "targets": len(t),
+            "targets reached": int(t["reached"].sum()) if len(t) else 0,
+            "median time per target (s)": (
+                float(np.nanmedian(t["time_s"]))
+                if len(t) and t["time_s"].notna().any()
+                else math.nan
+            ),
+        }
+    )
+    return pd.DataFrame(rows)
+
+
+def split_table(analysis: StudyAnalysis) -> pd.DataFrame:
+    """The ballistic/adjustment split per mode and component."""
+    return pd.DataFrame(
+        [
+            {
+                "mode": mode,
+                "component": component,
+                "targets": analysis.profiles[mode][component].n_targets,
+                "ballistic time share": split.time_fraction,
+                "ballistic amplitude share": split.amplitude_fraction,
+                "method": split.method,
+            }
+            for mode in MODES
+            for component, split in analysis.splits[mode].items()
+        ]
+    )
+
+
+def profile_table(analysis: StudyAnalysis) -> pd.DataFrame:
+    """Median and sd profiles in long form (mode, component, t, error/speed median/sd)."""
+    frames = []
+    for mode in MODES:
+        for component, s in analysis.profiles[mode].items():
+            frames.append(
+                pd.DataFrame(
+                    {
+                        "mode": mode,
+                        "component": component,
+                        "t_normalised": s.grid,
+                        "error_median": s.error_median,
+                        "error_sd": s.error_sd,
+                        "speed_median": s.speed_median,
+                        "speed_sd": s.speed_sd,
+                    }
+                )
+            )
+    return pd.concat(frames, ignore_index=True)
+
+
+def coordination_table(analysis: StudyAnalysis) -> pd.DataFrame:
+    """Every coordination curve in long form (stream, mode, participant or 'median', point)."""
+    frames = []
+    for stream in STREAMS:
+        for mode in MODES:
+            curves = dict(analysis.coordination[stream][mode])
+            curves["median"] = analysis.coordination_median[stream][mode]
+            for label, c in curves.items():
+                if c.n_targets == 0:
+                    continue
+                frames.append(
+                    pd.DataFrame(
+                        {
+                            "stream": stream,
+                            "mode": mode,
+                            "participant": label,
+                            "point": np.arange(len(c.position)),
+                            "position_error": c.position,
+                            "rotation_error": c.rotation,
+                        }
+                    )
+                )
+    columns = ["stream", "mode", "participant", "point", "position_error", "rotation_error"]
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=columns)
+
+
+def pvalue_table(analysis: StudyAnalysis) -> pd.DataFrame:
+    """The 4x4 p-value matrices stacked: one row per (question, condition)."""
+    labels = [condition_label(*c) for c in CONDITIONS]
+    frames = []
+    for question, matrix in analysis.questionnaire.pvalues.items():
+        frame = pd.DataFrame(matrix, columns=labels)
+        frame.insert(0, "condition", labels)
+        frame.insert(0, "question", question)
+        frames.append(frame)
+    return pd.concat(frames, ignore_index=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+
+
+def _fmt(value: object) -> str:
+    if isinstance(value, float):
+        return "n/a" if not math.isfinite(value) else f"{value:.3g}"
+    return html.escape(str(value))
+
+
+def _html_table(frame: pd.DataFrame) -> str:
+    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in frame.columns)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in row) + "</tr>"
+        for row in frame.itertuples(index=False)
+    )
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _img(name: str, alt: str) -> str:
+    return f'<figure><img src="{html.escape(name)}" alt="{html.escape(alt)}"></figure>'
+
+
+_CSS = """
+body { font-family: sans-serif; max-width: 1150px; margin: 2em auto; color: #222; }
+table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.9em; }
+th, td { border: 1px solid #bbb; padding: 0.25em 0.6em; text-align: right; }
+th { background: #eee; }
+img { max-width: 100%; }
+.note { background: #fff4d6; border-left: 4px solid #e0a800; padding: 0.5em 1em; }
+code { background: #f2f2f2; padding: 0 0.2em; }
+"""
+
+DEFINITIONS = f"""
+<ul>
+<li><b>Time per target</b>: from the target's appearance (<code>t_shown</code>) to success
+(<code>t_reached</code>: the robot effector held within {TOLERANCE_POSITION_M * 100:.0f} cm and
+{math.degrees(TOLERANCE_ANGLE_RAD):.0f}° of the target for 1 s).</li>
+<li><b>Overshoot</b> of the desired effector, translation: with <i>p</i><sub>0</sub> the desired
+position when the target appears, <i>p</i>* the target and <i>d</i><sub>0</sub> =
+|<i>p</i>* − <i>p</i><sub>0</sub>|, the progress along the approach direction <i>u</i> is
+<i>s</i>(t) = (<i>p</i>(t) − <i>p</i><sub>0</sub>)·<i>u</i>; the overshoot is
+max(0, max<sub>t</sub> <i>s</i>(t) − <i>d</i><sub>0</sub> − tolerance) / <i>d</i><sub>0</sub> ×
+100 %, over [t_shown, t_reached]. Rotation: the same with the rotation vector
+log(R<sub>0</sub><sup>T</sup>R(t)) projected on the axis of log(R<sub>0</sub><sup>T</sup>R*),
+tolerance {math.degrees(TOLERANCE_ANGLE_RAD):.0f}°. Targets whose initial distance is within the
+tolerance have no overshoot (n/a).</li>
+<li><b>{RESPONSE_FRACTION:.0%} response time</b> of the robot effector: the first time after
+<code>t_shown</code> at which its position error (resp. angle error) to the target is at most
+{1 - RESPONSE_FRACTION:.0%} of its initial value (linear interpolation between samples).</li>
+<li><b>Normalised profiles</b> (desired effector, trials with feedback): each target's error is
+mapped to time 0 (shown) … 1 (reached) and amplitude 1 … 0, resampled on {PROFILE_POINTS} points;
+the speed is −d(error)/d(time) in these units. Median and standard deviation across targets.</li>
+<li><b>Ballistic / adjustment split</b>: read from the across-target standard deviation of the
+normalised speed (moving average over {SPLIT_SMOOTHING} points), which dips where the primary
+sub-movement has ended for every target and the corrective ones have not yet spread the speeds:
+from the peak of the median speed, past the next maximum of the sd, to its first minimum (or to
+where it first flattens out within {SPLIT_PLATEAU_SHARE:.0%} of its range above its lowest
+value), once the median speed is below {SPLIT_MAX_SPEED_SHARE:.0%} of its peak, searched up to
+95 % of the time; failing that, the first time after the peak at which the
+median speed falls below {SPLIT_FALLBACK_SPEED_SHARE:.0%} of its peak. The amplitude share is
+1 − median error at the split.</li>
+<li><b>Spatial coordination</b> (ballistic phase): each target's position and rotation error
+profiles are cut at the mode's position split, renormalised 1 … 0 on that phase, and the median
+across a participant's targets of the rotation error is drawn against that of the position error
+(light lines); the bold line is the pointwise median of the participants' curves. The same for
+the hand (against the hand target) and the desired effector (against the effector target).</li>
+<li><b>Box plots</b>: box = quartiles with the median; whiskers = mean ± 1.96 sd (drawn with
+matplotlib's <code>bxp</code> from these computed statistics, not Tukey's 1.5 IQR); green =
+trials with feedback, magenta = without.</li>
+<li><b>Questionnaires</b>: Shapiro-Wilk per condition; {html.escape(TEST_NAME)} for every pair of
+conditions over the participants who answered both. Exact distribution without ties or zero
+differences, normal approximation otherwise; fewer than 3 paired participants or all differences
+zero give n/a with a note.</li>
+</ul>
+"""
+
+
+def write_report(analysis: StudyAnalysis, out: Path) -> Path:
+    """Write index.html, the PNG figures and the CSV tables into ``out``; the HTML's path."""
+    out.mkdir(parents=True, exist_ok=True)
+    t = analysis.targets
+    summary = summary_table(analysis)
+    tables: dict[str, pd.DataFrame] = {
+        "summary.csv": summary,
+        "targets.csv": t,
+        "phase_split.csv": split_table(analysis),
+        "profiles.csv": profile_table(analysis),
+        "coordination.csv": coordination_table(analysis),
+        "questionnaire_answers.csv": analysis.answers,
+        "questionnaire_normality.csv": analysis.questionnaire.normality,
+        "questionnaire_wilcoxon.csv": analysis.questionnaire.pairs,
+        "questionnaire_pvalues.csv": pvalue_table(analysis),
+    }
+    for name, frame in tables.items():
+        frame.to_csv(out / name, index=False)
+
+    parts: list[str] = [
+        "<!DOCTYPE html><html><head><meta charset='utf-8'>",
+        "<title>wand-teleop report</title>",
+        f"<style>{_CSS}</style></head><body>",
+        "<h1>wand-teleop study report</h1>",
+        f"<p>Database: <code>{html.escape(str(analysis.db_path))}</code>; "
+        f"{len(analysis.participants)} participant(s), {len(analysis.trials)} trial(s), "
+        f"{analysis.n_samples} samples logged at "
+        f"{', '.join(f'{r:g}' for r in analysis.sample_rates_hz) or 'n/a'} Hz.</p>",
+        "<h2>Summary</h2>",
+        _html_table(summary),
+    ]
+    for note in analysis.notes:
+        parts.append(f"<p class='note'>{html.escape(note)}</p>")
+    parts += ["<h2>Definitions</h2>", DEFINITIONS]
+
+    have_targets = not t.empty and analysis.n_samples > 0
+    parts.append("<h2>Time per target, overshoot and response time</h2>")
+    if t.empty:
+        parts.append("<p class='note'>No targets in the database: no box plots.</p>")
+    else:
+        boxes = [
+            ("time_per_target.png", "time_s", "time per target (s)", "Time per target"),
+            (
+                "overshoot_translation.png",
+                "overshoot_position_pct",
+                "overshoot (% of initial distance)",
+                "Desired-effector overshoot beyond the tolerance, translation",
+            ),
+            (
+                "overshoot_rotation.png",
+                "overshoot_angle_pct",
+                "overshoot (% of initial angle)",
+                "Desired-effector overshoot beyond the tolerance, rotation",
+            ),
+            (
+                "response80_position.png",
+                "response80_position_s",
+                "80 % response time (s)",
+                "Robot effector 80 % response time, position",
+            ),
+            (
+                "response80_angle.png",
+                "response80_angle_s",
+                "80 % response time (s)",
+                "Robot effector 80 % response time, angle",
+            ),
+        ]
+        for name, column, ylabel, title in boxes:
+            if column != "time_s" and not have_targets:
+                continue
+            figures.trial_boxplots(t, column, ylabel, title, out / name)
+            parts += [f"<h3>{html.escape(title)}</h3>", _img(name, title)]
+        if not have_targets:
+            parts.append("<p class='note'>No samples: overshoot and response times need them.</p>")
+
+    parts.append("<h2>Normalised motion and speed profiles (desired effector)</h2>")
+    if have_targets:
+        parts.append(_html_table(split_table(analysis)))
+        for mode in MODES:
+            name = f"profiles_{mode}.png"
+            figures.profile_figure(analysis.profiles[mode], analysis.splits[mode], mode, out / name)
+            parts.append(_img(name, f"{mode} profiles"))
+        parts.append("<h2>Spatial coordination in the ballistic phase</h2>")
+        for stream in STREAMS:
+            name = f"coordination_{stream}.png"
+            figures.coordination_figure(
+                analysis.coordination[stream],
+                analysis.coordination_median[stream],
+                stream,
+                out / name,
+            )
+            parts += [f"<h3>{STREAM_TEXT[stream].capitalize()}</h3>", _img(name, name)]
+    else:
+        parts.append("<p class='note'>No samples: no profiles and no coordination curves.</p>")
+
+    parts.append("<h2>Questionnaires</h2>")
+    labels = [condition_label(*c) for c in CONDITIONS]
+    if analysis.answers.empty:
+        parts.append("<p class='note'>No questionnaires in the database: no statistics.</p>")
+    else:
+        figures.questionnaire_figure(
+            analysis.answers, CONDITIONS, labels, QUESTION_TEXT, out / "questionnaire.png"
+        )
+        figures.pvalue_figure(
+            analysis.questionnaire.pvalues, labels, QUESTION_TEXT, TEST_NAME, out / "pvalues.png"
+        )
+        parts += [
+            _img("questionnaire.png", "questionnaire answers"),
+            f"<p>Test: {html.escape(TEST_NAME)}.</p>",
+            _img("pvalues.png", "p-value matrices"),
+            "<h3>Shapiro-Wilk normality per condition</h3>",
+            _html_table(analysis.questionnaire.normality),
+            "<h3>Pairwise Wilcoxon signed-rank tests</h3>",
+            _html_table(analysis.questionnaire.pairs),
+        ]
+        questions = ", ".join(f"{q}: {QUESTION_TEXT[q]}" for q in QUESTIONS)
+        parts.append(f"<p>Questions: {html.escape(questions)}.</p>")
+
+    parts.append("<h2>Tables (CSV)</h2><ul>")
+    parts += [f"<li><a href='{name}'>{name}</a></li>" for name in tables]
+    parts.append("</ul></body></html>")
+    index = out / "index.html"
+    index.write_text("\n".join(parts), encoding="utf-8")
+    return index
+
+
+def run(args: argparse.Namespace) -> int:
+    """Exit code 0 on success, 2 when the database cannot be read or the report not written."""
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"wand-teleop report: --out {out} is a file; give a directory", file=sys.stderr)
+        return 2
+    try:
+        conn = open_study(args.db)
+    except StorageError as exc:
+        print(f"wand-teleop report: {exc}", file=sys.stderr)
+        return 2
+    try:
+        analysis = analyse(conn, Path(args.db), progress=not args.no_progress)
+    except sqlite3.DatabaseError as exc:
+        print(f"wand-teleop report: cannot read {args.db}: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        conn.close()
+    try:
+        index = write_report(analysis, out)
+    except OSError as exc:
+        print(f"wand-teleop report: cannot write the report into {out}: {exc}", file=sys.stderr)
+        return 2
+    print(f"report written to {index}")
+    return 0

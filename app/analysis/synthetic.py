@@ -1,0 +1,349 @@
+"""Synthetic studies with known answers, for the analysis tests and the report benchmark.
+
+Each target's motion is built in closed form so its metrics are known exactly:
+
+* the desired effector follows a minimum-jerk progress ``s(t)`` from its start pose to
+  ``1 + a`` times the way to the target in ``move_s`` seconds, then back to the target in
+  ``back_s`` seconds (``a``: the overshoot ratio, separately for translation and rotation);
+  rotations are ``R0 exp(s * w*)`` with ``w* = log(R0^T R*)``, so the progress along the
+  approach axis is exactly ``s * theta0``;
+* the robot effector closes its error to the target exponentially, ``e(t) = e0 exp(-k t)``
+  (``k`` drawn per target around 0.5 1/s), so its 80 % response time is ``ln(5) / k`` in both
+  translation and rotation;
+* the target is reached when both errors are within the tolerance, plus the 1 s dwell;
+* the hand is the desired effector shifted by a constant offset (same orientation).
+
+Poses are in W, position (m) + wxyz quaternion; times in seconds on the session clock. The file
+is written through :class:`app.storage.Recorder` (and :class:`app.storage.Store` for the
+questionnaires); ``bulk_samples=True`` inserts the samples with one ``executemany`` per trial
+instead, for benchmark-sized studies.
+"""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pandas as pd
+from tqdm import tqdm
+
+from app.analysis.metrics import (
+    TOLERANCE_ANGLE_RAD,
+    TOLERANCE_POSITION_M,
+    quat_from_rotvec,
+    quat_multiply,
+    rotvec_between,
+)
+
+FloatArray = npt.NDArray[np.float64]
+
+CENTRE_M = np.array([0.45, 0.0, 0.35])
+CENTRE_WXYZ = np.array([0.0, 1.0, 0.0, 0.0])  # effector pointing down
+HAND_OFFSET_M = np.array([-0.45, 0.0, 0.0])
+DWELL_S = 1.0
+ROBOT_GAIN = 0.5
+#: Trial numbers 1..7 of a mode; 4 and 6 without feedback (the protocol).
+TRIAL_NUMBERS = (1, 2, 3, 4, 5, 6, 7)
+NO_FEEDBACK_TRIALS = (4, 6)
+
+
+def min_jerk(x: FloatArray) -> FloatArray:
+    """Minimum-jerk progress 0 -> 1 over x in [0, 1] (clipped outside)."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.asarray(x**3 * (10.0 - 15.0 * x + 6.0 * x * x), dtype=np.float64)
+
+
+def overshoot_progress(tau: FloatArray, ratio: float, move_s: float, back_s: float) -> FloatArray:
+    """Progress towards the target: 0 -> 1 + ratio in move_s, back to 1 in back_s, then 1."""
+    forward = (1.0 + ratio) * min_jerk(tau / move_s)
+    back = (1.0 + ratio) - ratio * min_jerk((tau - move_s) / back_s)
+    return np.where(tau < move_s, forward, back)
+
+
+@dataclass(frozen=True)
+class TargetMotion:
+    """The parameters of one synthetic target and its known metrics."""
+
+    t_shown: float
+    t_reached: float
+    p0: FloatArray
+    q0: FloatArray
+    p_target: FloatArray
+    q_target: FloatArray
+    ratio_position: float
+    ratio_angle: float
+    move_s: float
+    back_s: float
+    robot_gain: float = ROBOT_GAIN
+
+    @property
+    def initial_distance_m(self) -> float:
+        return float(np.linalg.norm(self.p_target - self.p0))
+
+    @property
+    def initial_angle_rad(self) -> float:
+        return float(np.linalg.norm(rotvec_between(self.q0, self.q_target)))
+
+    def known(self) -> dict[str, float]:
+        """The metrics this target must give (definitions in app.analysis.metrics)."""
+        d0, th0 = self.initial_distance_m, self.initial_angle_rad
+
+        def pct(ratio: float, size: float, tol: float) -> float:
+            return math.nan if size <= tol else max(0.0, ratio * size - tol) / size * 100.0
+
+        return {
+            "time_s": self.t_reached - self.t_shown,
+            "overshoot_position_pct": pct(self.ratio_position, d0, TOLERANCE_POSITION_M),
+            "overshoot_angle_pct": pct(self.ratio_angle, th0, TOLERANCE_ANGLE_RAD),
+            "response80_position_s": (
+                math.log(5.0) / self.robot_gain if d0 > TOLERANCE_POSITION_M else math.nan
+            ),
+            "response80_angle_s": (
+                math.log(5.0) / self.robot_gain if th0 > TOLERANCE_ANGLE_RAD else math.nan
+            ),
+        }
+
+    def n_samples(self, rate_hz: float) -> int:
+        """Samples logged at ``rate_hz`` from ``t_shown`` to ``t_reached`` (both included)."""
+        return math.floor((self.t_reached - self.t_shown) * rate_hz + 1e-9) + 1
+
+    def samples(self, rate_hz: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Sample times and the hand, desired and robot poses (N, 7) in W."""
+        tau = np.arange(self.n_samples(rate_hz)) / rate_hz
+        w_target = rotvec_between(self.q0, self.q_target)
+        dp = self.p_target - self.p0
+        s_p = overshoot_progress(tau, self.ratio_position, self.move_s, self.back_s)
+        s_r = overshoot_progress(tau, self.ratio_angle, self.move_s, self.back_s)
+        des_p = self.p0 + s_p[:, None] * dp
+        des_q = quat_multiply(self.q0, quat_from_rotvec(s_r[:, None] * w_target))
+        decay = np.exp(-self.robot_gain * tau)
+        rob_p = self.p_target - decay[:, None] * dp
+        rob_q = quat_multiply(self.q0, quat_from_rotvec((1.0 - decay)[:, None] * w_target))
+        des = np.hstack((des_p, des_q))
+        rob = np.hstack((rob_p, rob_q))
+        hand = des.copy()
+        hand[:, :3] += HAND_OFFSET_M
+        return self.t_shown + tau, hand, des, rob
+
+
+def _fibonacci_directions(n: int) -> FloatArray:
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(1.0 - z * z)
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * i
+    return np.stack((r * np.cos(phi), r * np.sin(phi), z), axis=1)
+
+
+def target_poses(n_targets: int, seed: int) -> tuple[list[str], FloatArray, FloatArray]:
+    """Kinds and effector target poses: even indices outer (15 cm, 0-45 deg), odd the centre."""
+    rng = np.random.default_rng(seed)
+    n_outer = (n_targets + 1) // 2
+    directions = _fibonacci_directions(max(n_outer, 1))
+    kinds, positions, quats = [], [], []
+    for k in range(n_targets):
+        if k % 2 == 0:
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            angle = rng.uniform(0.0, math.radians(45.0))
+            kinds.append("outer")
+            positions.append(CENTRE_M + 0.15 * directions[k // 2])
+            quats.append(quat_multiply(CENTRE_WXYZ, quat_from_rotvec(axis * angle)))
+        else:
+            kinds.append("centre")
+            positions.append(CENTRE_M.copy())
+            quats.append(CENTRE_WXYZ.copy())
+    return kinds, np.array(positions), np.array(quats)
+
+
+def trial_motions(
+    kinds: Sequence[str],
+    positions: FloatArray,
+    quats: FloatArray,
+    rng: np.random.Generator,
+    t_start: float,
+) -> list[TargetMotion]:
+    """One trial's targets, one after the other, starting from the centre pose at ``t_start``."""
+    motions = []
+    p0, q0, t = CENTRE_M.copy(), CENTRE_WXYZ.copy(), t_start
+    for k in range(len(kinds)):
+        p_target, q_target = positions[k], quats[k]
+        d0 = float(np.linalg.norm(p_target - p0))
+        th0 = float(np.linalg.norm(rotvec_between(q0, q_target)))
+        gain = float(rng.uniform(0.8, 1.2)) * ROBOT_GAIN
+        settle = max(
+            math.log(max(d0, 1e-9) / TOLERANCE_POSITION_M) / gain,
+            math.log(max(th0, 1e-9) / TOLERANCE_ANGLE_RAD) / gain,
+            0.0,
+        )
+        motion = TargetMotion(
+            t_shown=t,
+            t_reached=t + settle + DWELL_S,
+            p0=p0,
+            q0=q0,
+            p_target=p_target,
+            q_target=q_target,
+            ratio_position=float(rng.uniform(0.0, 0.4)),
+            ratio_angle=float(rng.uniform(0.0, 0.4)),
+            move_s=float(rng.uniform(0.6, 1.2)),
+            back_s=float(rng.uniform(0.3, 0.8)),
+            robot_gain=gain,
+        )
+        motions.append(motion)
+        p0, q0, t = p_target, q_target, motion.t_reached
+    return motions
+
+
+@dataclass(frozen=True)
+class SyntheticStudy:
+    """What was written: the file and one row of known metrics per target."""
+
+    path: Path
+    known: pd.DataFrame  # participant, mode, trial_number, feedback, target_index, kind, metrics
+    n_samples: int
+
+
+_SAMPLE_INSERT = (
+    "INSERT INTO samples(trial_id, t, target_index, feedback, mode, "
+    + ", ".join(
+        f"{p}_{c}"
+        for p in ("hand", "des", "rob")
+        for c in ("px", "py", "pz", "qw", "qx", "qy", "qz")
+    )
+    + ", q) VALUES ("
+    + ", ".join("?" * 27)
+    + ")"
+)
+
+
+def _sample_rows(
+    trial_id: int,
+    target_index: int,
+    feedback: bool,
+    mode: str,
+    t: FloatArray,
+    hand: FloatArray,
+    des: FloatArray,
+    rob: FloatArray,
+    q_blob: bytes,
+) -> Iterator[tuple[object, ...]]:
+    values = np.hstack((t[:, None], hand, des, rob)).tolist()
+    fb = int(feedback)
+    for v in values:
+        yield (trial_id, v[0], target_index, fb, mode, *v[1:], q_blob)
+
+
+def write_synthetic_study(
+    path: str | Path,
+    participants: int = 2,
+    trial_numbers: Sequence[int] = TRIAL_NUMBERS,
+    targets_per_trial: int = 30,
+    sample_rate_hz: float = 100.0,
+    seed: int = 0,
+    questionnaires: bool = True,
+    bulk_samples: bool = False,
+    progress: bool = False,
+) -> SyntheticStudy:
+    """Write a synthetic study (schema version 1) and return its known per-target metrics.
+
+    Every participant does both modes (direct first for even indices) with ``trial_numbers``;
+    trials 4 and 6 have no feedback. Questionnaire answers are random integers in -3..3 (four
+    per participant) when ``questionnaires`` is true.
+    """
+    from app.storage import Recorder, Store  # the writer is optional for the reading side
+
+    path = Path(path)
+    rng = np.random.default_rng(seed)
+    kinds, positions, quats = target_poses(targets_per_trial, seed)
+    q_blob = np.zeros(7, dtype="<f8").tobytes()
+    known_rows: list[dict[str, object]] = []
+    n_samples = 0
+    bulk: list[tuple[int, int, bool, str, TargetMotion]] = []
+    recorder = Recorder(path)
+    try:
+        for p in tqdm(range(participants), desc="synthetic study", disable=not progress):
+            label = f"S{p + 1:02d}"
+            participant_id = recorder.ensure_participant(label, p, simulated=True)
+            session_id = recorder.create_session(
+                participant_id, "gen3", 0.45, 0.01, sample_rate_hz, seed=seed + p
+            )
+            modes = ("direct", "wand") if p % 2 == 0 else ("wand", "direct")
+            t = 0.0
+            for mode in modes:
+                for number in trial_numbers:
+                    feedback = number not in NO_FEEDBACK_TRIALS
+                    trial_id = recorder.start_trial(session_id, mode, number, feedback, t)
+                    hand_targets = np.hstack((positions + HAND_OFFSET_M, quats))
+                    eff_targets = np.hstack((positions, quats))
+                    recorder.add_targets(
+                        trial_id,
+                        [
+                            (k, kinds[k], hand_targets[k], eff_targets[k])
+                            for k in range(targets_per_trial)
+                        ],
+                    )
+                    for k, motion in enumerate(trial_motions(kinds, positions, quats, rng, t)):
+                        recorder.target_shown(trial_id, k, motion.t_shown)
+                        if bulk_samples:
+                            bulk.append((trial_id, k, feedback, mode, motion))
+                            n_samples += motion.n_samples(sample_rate_hz)
+                        else:
+                            ts, hand, des, rob = motion.samples(sample_rate_hz)
+                            for i in range(len(ts)):
+                                recorder.sample(
+                                    trial_id,
+                                    ts[i],
+                                    k,
+                                    feedback,
+                                    mode,
+                                    hand[i],
+                                    des[i],
+                                    rob[i],
+                                    np.zeros(7),
+                                )
+                            n_samples += len(ts)
+                        recorder.target_reached(trial_id, k, motion.t_reached)
+                        known_rows.append(
+                            {
+                                "participant": label,
+                                "mode": mode,
+                                "trial_number": number,
+                                "feedback": feedback,
+                                "target_index": k,
+                                "kind": kinds[k],
+                                **motion.known(),
+                            }
+                        )
+                        t = motion.t_reached
+                    recorder.end_trial(trial_id, t, completed=True)
+                    t += 5.0
+            recorder.end_session(session_id)
+    finally:
+        recorder.close()
+    if bulk:
+        conn = sqlite3.connect(path)
+        try:
+            for trial_id, k, feedback, mode, motion in tqdm(
+                bulk, desc="samples", disable=not progress
+            ):
+                ts, hand, des, rob = motion.samples(sample_rate_hz)
+                conn.executemany(
+                    _SAMPLE_INSERT,
+                    _sample_rows(trial_id, k, feedback, mode, ts, hand, des, rob, q_blob),
+                )
+            conn.commit()
+        finally:
+            conn.close()
+    if questionnaires:
+        with Store(path) as store:
+            for p in range(participants):
+                pid = store.participant(f"S{p + 1:02d}").id
+                for mode in ("direct", "wand"):
+                    for feedback in (True, False):
+                        answers = [int(v) for v in rng.integers(-3, 4, size=6)]
+                        store.add_questionnaire(pid, mode, feedback, answers)
+    return SyntheticStudy(path, pd.DataFrame(known_rows), n_samples)

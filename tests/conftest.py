@@ -1,0 +1,142 @@
+"""Shared fixtures: a real ``wand-teleop serve`` subprocess on free loopback ports."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+STARTUP_TIMEOUT_S = 90.0
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+@dataclass
+class ServeProcess:
+    """A running ``serve``: its URLs, database and process (output in ``log_path``)."""
+
+    process: subprocess.Popen[bytes]
+    api_port: int
+    viser_port: int
+    db_path: Path
+    log_path: Path
+
+    @property
+    def api_url(self) -> str:
+        return f"http://127.0.0.1:{self.api_port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://127.0.0.1:{self.api_port}/api/ws/pose"
+
+    @property
+    def viser_url(self) -> str:
+        return f"http://127.0.0.1:{self.viser_port}"
+
+    def output(self) -> str:
+        return self.log_path.read_text(encoding="utf-8", errors="replace")
+
+    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 30.0) -> int:
+        """Send ``sig`` (Ctrl-C by default) and wait for the exit status."""
+        if self.process.poll() is None:
+            self.process.send_signal(sig)
+            try:
+                self.process.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+                raise AssertionError(f"serve did not stop on {sig!r}:\n{self.output()}") from None
+        return int(self.process.returncode)
+
+
+def start_serve(tmp_dir: Path, *extra: str) -> ServeProcess:
+    """Start ``wand-teleop serve`` on free ports with a database in ``tmp_dir``; wait for it."""
+    api_port, viser_port = free_port(), free_port()
+    while viser_port == api_port:
+        viser_port = free_port()
+    db_path = tmp_dir / "study.sqlite"
+    log_path = tmp_dir / "serve.log"
+    cmd = [
+        sys.executable,
+        "-m",
+        "app.cli",
+        "serve",
+        "--host",
+        "127.0.0.1",
+        "--api-port",
+        str(api_port),
+        "--viser-port",
+        str(viser_port),
+        "--db",
+        str(db_path),
+        *extra,
+    ]
+    log = log_path.open("wb")
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    process = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=env)
+    serve = ServeProcess(process, api_port, viser_port, db_path, log_path)
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise AssertionError(f"serve exited with {process.returncode}:\n{serve.output()}")
+        # viser moves to the next port when the one asked for was taken meanwhile: use the one
+        # serve printed.
+        printed = re.search(r"viser view:\s+http://127\.0\.0\.1:(\d+)", serve.output())
+        if printed and _port_open(api_port):
+            serve.viser_port = int(printed.group(1))
+            try:
+                if httpx.get(f"{serve.api_url}/api/state", timeout=2.0).status_code == 200:
+                    return serve
+            except httpx.HTTPError:
+                pass
+        time.sleep(0.2)
+    serve.stop(signal.SIGKILL)
+    raise AssertionError(f"serve did not come up in {STARTUP_TIMEOUT_S} s:\n{serve.output()}")
+
+
+@pytest.fixture
+def serve_factory(tmp_path: Path) -> Iterator[Callable[..., ServeProcess]]:
+    """Start extra ``serve`` processes (with extra flags) in this test; stopped at the end."""
+    started: list[ServeProcess] = []
+
+    def factory(*extra: str) -> ServeProcess:
+        directory = tmp_path / f"serve{len(started)}"
+        directory.mkdir()
+        started.append(start_serve(directory, *extra))
+        return started[-1]
+
+    yield factory
+    for process in started:
+        process.stop()
+
+
+@pytest.fixture(scope="module")
+def serve(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServeProcess]:
+    """One ``serve`` per test module (tests in a module share its session)."""
+    process = start_serve(tmp_path_factory.mktemp("serve"))
+    try:
+        yield process
+    finally:
+        process.stop()
