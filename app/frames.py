@@ -81,18 +81,30 @@ def position_wxyz_from_se3(T: pin.SE3) -> tuple[FloatArray, FloatArray]:
     return np.array(T.translation, dtype=np.float64), wxyz_from_rotation(T.rotation)
 
 
-def pose_row(T: pin.SE3) -> tuple[float, ...]:
-    """A pose as the 7 numbers stored in a row: px, py, pz, qw, qx, qy, qz."""
-    p, q = position_wxyz_from_se3(T)
-    return (*p.tolist(), *q.tolist())
+#: Pinocchio's XYZQUAT layout is (px, py, pz, qx, qy, qz, qw); a row is (px, py, pz, qw, qx, qy, qz).
+_ROW_FROM_XYZQUAT = np.array([0, 1, 2, 6, 3, 4, 5])
+_XYZQUAT_FROM_ROW = np.array([0, 1, 2, 4, 5, 6, 3])
+
+
+def pose_row(T: pin.SE3) -> FloatArray:
+    """A pose as the 7 numbers stored in a row: px, py, pz, qw, qx, qy, qz (w >= 0).
+
+    A new float64 array (the Recorder takes numpy rows as they are). Called for every logged
+    sample, so it goes through Pinocchio's ``SE3ToXYZQUAT`` (one C++ call) rather than
+    :func:`position_wxyz_from_se3`; both give the same numbers.
+    """
+    row = pin.SE3ToXYZQUAT(T)[_ROW_FROM_XYZQUAT]
+    if row[3] < 0.0:  # q and -q are the same rotation; the stored one has w >= 0
+        row[3:] *= -1.0
+    return row
 
 
 def se3_from_row(row: FloatArray) -> pin.SE3:
-    """Inverse of :func:`pose_row` (px, py, pz, qw, qx, qy, qz); trusted stored data."""
-    w, x, y, z = row[3:7]
-    quat = pin.Quaternion(float(w), float(x), float(y), float(z))
-    quat.normalize()
-    return pin.SE3(quat.toRotationMatrix(), np.asarray(row[:3], dtype=np.float64))
+    """Inverse of :func:`pose_row` (px, py, pz, qw, qx, qy, qz); trusted stored data, the
+    quaternion normalised."""
+    xyzquat = np.asarray(row, dtype=np.float64)[_XYZQUAT_FROM_ROW]
+    xyzquat[3:] /= math.sqrt(float(xyzquat[3:].dot(xyzquat[3:])))
+    return pin.XYZQUATToSE3(xyzquat)
 
 
 def se3_from_matrix(matrix: object) -> pin.SE3:

@@ -36,6 +36,8 @@ DEFAULT_WAND_LENGTH_M = 0.45
 #: least squares from home then from the centre (``app.targets.check_reachability``), over
 #: target seeds 0..11. Result: every target of seeds 0..6 passes (>= 10.5 deg from the limits,
 #: condition number <= 36); over seeds 0..19, 13 seeds pass fully and 99.25 % of all targets pass.
+#: The few raw draws that fail get a new rotation in ``app.targets.reachable_targets`` (what a
+#: session uses), after which every seed of 0..99 passes in both modes (at most 5 redraws).
 GEN3_EFFECTOR_START_M: Vec3 = (0.465, 0.199, 0.074)
 #: Tilt of the wand about the world y axis, degrees; negative: the hand is above the effector and
 #: the wand points down at it.

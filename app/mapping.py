@@ -20,6 +20,7 @@ desired pose jumping. All poses are in the world frame W, in metres.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from enum import StrEnum
 
 import numpy as np
@@ -48,7 +49,7 @@ def _check_finite(T: pin.SE3, what: str) -> None:
         raise InvalidPose(f"{what} contains NaN or infinity")
 
 
-class _AnchoredMapping:
+class _AnchoredMapping(ABC):
     """Shared anchoring bookkeeping; subclasses define the two rigid transforms."""
 
     mode: Mode
@@ -84,8 +85,9 @@ class _AnchoredMapping:
         self._T_world_desired0 = T_world_desired0.copy()
         self._on_anchor(self._T_world_hand0, self._T_world_desired0)
 
+    @abstractmethod
     def _on_anchor(self, T_world_hand0: pin.SE3, T_world_desired0: pin.SE3) -> None:
-        raise NotImplementedError
+        """Precompute the mapping's constant transform from the anchor poses."""
 
     def _require(self, value: pin.SE3 | None) -> pin.SE3:
         if value is None:

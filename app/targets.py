@@ -16,14 +16,24 @@ Conventions (chosen here, relied on by the analysis):
 - Random draws come from ``numpy.random.default_rng(seed)``, per outer target in order: the axis
   (three standard normals, normalised), then the angle (uniform in [0, max_rotation_deg]).
 - Indices: outer target k is at index 2k, the centre after it at 2k + 1.
+
+Reachability (:func:`reachable_targets`, what a session uses): the draws above are kept for every
+outer target that a robot reaches with margins in *both* modes (:class:`ReachabilityCriteria`).
+Only a target that fails is changed, and only its rotation, its direction is kept: first up to
+``max_redraws`` new (axis, angle) pairs, drawn in the same way from that target's own stream
+``numpy.random.default_rng([seed, REDRAW_STREAM, k])``, then, if every one fails, the first
+draw's angle shrunk toward 0 in ``shrink_steps`` equal steps (the last step is a pure translation).
+Seeds whose targets all pass therefore give exactly :func:`generate_hand_targets`'s targets, and
+fixing one target never moves another. The count of redraws and shrink steps of every target is
+recorded in the :class:`ReachabilityReport`.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator, Sequence
 from collections.abc import Mapping as MappingABC
-from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, NamedTuple, Protocol
 
 import numpy as np
@@ -39,6 +49,14 @@ FloatArray = npt.NDArray[np.float64]
 TargetKind = Literal["outer", "centre"]
 
 GOLDEN_RATIO = (1.0 + math.sqrt(5.0)) / 2.0
+
+#: Tag of the per-target redraw streams (``default_rng([seed, REDRAW_STREAM, k])``): any constant
+#: works; it keeps these streams apart from ``default_rng(seed)`` and from other users of the seed.
+REDRAW_STREAM = 0x7EDA
+#: Default bound on the rotation redraws of one unreachable outer target.
+DEFAULT_MAX_REDRAWS = 12
+#: Default number of steps in which the angle is then shrunk to 0.
+DEFAULT_SHRINK_STEPS = 4
 
 
 class UnreachableLayout(WandError, RuntimeError):
@@ -112,23 +130,43 @@ def generate_hand_targets(
     frame) and rotated about the palm by an angle uniform in [0, ``max_rotation_deg``] about a
     uniformly random world axis. See the module docstring for the exact draw order.
     """
+    _check_target_parameters(n_outer, distance_m, max_rotation_deg)
+    rng = np.random.default_rng(seed)
+    targets = []
+    for direction in fibonacci_sphere(n_outer):
+        axis, angle = _draw_rotation(rng, max_rotation_deg)
+        targets.append(_hand_target(T_world_hand_start, direction, distance_m, axis, angle))
+    return targets
+
+
+def _check_target_parameters(n_outer: int, distance_m: float, max_rotation_deg: float) -> None:
     if n_outer < 1:
         raise ValueError(f"n_outer must be >= 1, got {n_outer}")
     if not (math.isfinite(distance_m) and distance_m >= 0):
         raise ValueError(f"distance_m must be a finite number >= 0, got {distance_m}")
     if not (0.0 <= max_rotation_deg <= 180.0):
         raise ValueError(f"max_rotation_deg must be in [0, 180], got {max_rotation_deg}")
-    rng = np.random.default_rng(seed)
-    directions = fibonacci_sphere(n_outer)
-    targets = []
-    for direction in directions:
-        axis = rng.standard_normal(3)
-        axis /= np.linalg.norm(axis)
-        angle = math.radians(float(rng.uniform(0.0, max_rotation_deg)))
-        rotation = pin.exp3(angle * axis) @ T_world_hand_start.rotation
-        translation = T_world_hand_start.translation + distance_m * direction
-        targets.append(pin.SE3(rotation, translation))
-    return targets
+
+
+def _draw_rotation(rng: np.random.Generator, max_rotation_deg: float) -> tuple[FloatArray, float]:
+    """One (unit axis, angle in rad) draw: three normals, normalised, then a uniform angle."""
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    angle = math.radians(float(rng.uniform(0.0, max_rotation_deg)))
+    return axis, angle
+
+
+def _hand_target(
+    T_world_hand_start: pin.SE3,
+    direction: FloatArray,
+    distance_m: float,
+    axis: FloatArray,
+    angle_rad: float,
+) -> pin.SE3:
+    """The start pose moved along the world ``direction`` and rotated about the palm."""
+    rotation = pin.exp3(angle_rad * axis) @ T_world_hand_start.rotation
+    translation = T_world_hand_start.translation + distance_m * direction
+    return pin.SE3(rotation, translation)
 
 
 def effector_targets(
@@ -153,11 +191,20 @@ def trial_targets(
 ) -> tuple[Target, ...]:
     """The ``2 * n_outer`` targets of every trial in ``mode``: outer_0, centre, outer_1, ...
 
-    The centre target is the nominal start (hand and effector start poses of ``layout``).
+    The centre target is the nominal start (hand and effector start poses of ``layout``). These
+    are the raw draws, whether or not a robot reaches them; a session uses
+    :func:`reachable_targets`, which replaces the unreachable ones.
     """
     hands = generate_hand_targets(
         layout.T_world_hand_start, seed, n_outer, distance_m, max_rotation_deg
     )
+    return _assemble_trial(mode, layout, hands)
+
+
+def _assemble_trial(
+    mode: Mode | str, layout: Layout, hands: Sequence[pin.SE3]
+) -> tuple[Target, ...]:
+    """Outer hand targets -> the trial's targets in ``mode``, each followed by the centre."""
     effectors = effector_targets(
         mode, hands, layout.T_world_hand_start, layout.T_world_effector_start
     )
@@ -260,13 +307,66 @@ class TargetReach:
 
 
 @dataclass(frozen=True)
+class TargetAdjustment:
+    """How one outer target's rotation was chosen by :func:`reachable_targets`.
+
+    Attributes:
+        outer: the outer target's number k, 0..n_outer-1 (its trial index is ``2 * k``).
+        redraws: how many rotations were drawn after the first one (0: the first draw passed).
+        shrink_steps: how many times the first draw's angle was then shrunk (0: not shrunk).
+        drawn_angle_deg: the first draw's rotation angle (``generate_hand_targets``'s).
+        angle_deg: the rotation angle of the target kept.
+        ok: the kept target passes the criteria in both modes.
+    """
+
+    outer: int
+    redraws: int
+    shrink_steps: int
+    drawn_angle_deg: float
+    angle_deg: float
+    ok: bool
+
+    @property
+    def index(self) -> int:
+        """The target's index in the trial."""
+        return 2 * self.outer
+
+    @property
+    def changed(self) -> bool:
+        """The target differs from the first draw."""
+        return self.redraws > 0 or self.shrink_steps > 0
+
+    def describe(self) -> str:
+        """``"target 16: 3 redraws"`` or ``"target 8: 12 redraws, shrunk 2x 40.1 -> 20.1 deg"``."""
+        text = f"target {self.index}: {self.redraws} redraw{'s' if self.redraws != 1 else ''}"
+        if self.shrink_steps:
+            text += (
+                f", angle shrunk {self.shrink_steps}x from {self.drawn_angle_deg:.1f} "
+                f"to {self.angle_deg:.1f} deg"
+            )
+        else:
+            text += f" ({self.drawn_angle_deg:.1f} -> {self.angle_deg:.1f} deg)"
+        return text + ("" if self.ok else ", still failing")
+
+
+@dataclass(frozen=True)
 class ReachabilityReport:
-    """Per-target reachability of every effector target of every mode."""
+    """Per-target reachability of every effector target of every mode.
+
+    Attributes:
+        robot_name: the arm checked.
+        criteria: what passing means.
+        q_centre: the IK solution of the centre pose (from ``q_home``).
+        results: one entry per (mode, target), modes in order.
+        adjustments: per outer target, how :func:`reachable_targets` chose its rotation (empty
+            when the targets were checked as given, by :func:`check_reachability`).
+    """
 
     robot_name: str
     criteria: ReachabilityCriteria
     q_centre: FloatArray
     results: tuple[TargetReach, ...]
+    adjustments: tuple[TargetAdjustment, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -288,13 +388,50 @@ class ReachabilityReport:
         """The largest Jacobian condition number over all targets."""
         return max(r.condition_number for r in self.results)
 
+    @property
+    def redrawn(self) -> tuple[TargetAdjustment, ...]:
+        """The outer targets whose rotation differs from the first draw."""
+        return tuple(a for a in self.adjustments if a.changed)
+
     def summary(self) -> str:
-        """A few lines for a person: the worst margins and every failing target."""
+        """Lines for a person: the verdict, the worst margins, the redrawn and failing targets.
+
+        For example::
+
+            gen3: 60 targets (direct, wand), 0 failing: all reachable with margins
+              worst joint-limit margin 10.4 deg (joint_4, wand target 16; required >= 10.0 deg)
+              worst condition number 37.12 (direct target 8; required <= 40.0)
+              targets redrawn: 1 of 15 (target 16: 2 redraws (41.0 -> 12.3 deg))
+        """
+        c = self.criteria
+        modes = ", ".join(dict.fromkeys(r.mode.value for r in self.results))
+        n_fail = len(self.failures)
+        verdict = "all reachable with margins" if n_fail == 0 else "NOT all reachable"
         lines = [
-            f"{self.robot_name}: {len(self.results)} targets, {len(self.failures)} failing; "
-            f"worst joint-limit margin {math.degrees(self.worst_limit_margin_rad):.1f} deg, "
-            f"worst condition number {self.worst_condition_number:.2f}"
+            f"{self.robot_name}: {len(self.results)} targets ({modes}), {n_fail} failing: {verdict}"
         ]
+        if self.results:
+            m = min(self.results, key=lambda r: r.limit_margin_rad)
+            k = max(self.results, key=lambda r: r.condition_number)
+            lines.append(
+                f"  worst joint-limit margin {math.degrees(m.limit_margin_rad):.1f} deg "
+                f"({m.limit_joint or 'no bounded joint'}, {m.mode.value} target {m.index}; "
+                f"required >= {c.min_limit_margin_deg} deg)"
+            )
+            lines.append(
+                f"  worst condition number {k.condition_number:.2f} ({k.mode.value} target "
+                f"{k.index}; required <= {c.max_condition_number})"
+            )
+        if self.adjustments:
+            redrawn = self.redrawn
+            detail = f" ({'; '.join(a.describe() for a in redrawn)})" if redrawn else ""
+            lines.append(f"  targets redrawn: {len(redrawn)} of {len(self.adjustments)}{detail}")
+            stuck = [a.index for a in self.adjustments if not a.ok]
+            if stuck:
+                lines.append(
+                    f"  no rotation tried made target(s) {', '.join(map(str, stuck))} reachable: "
+                    "their direction is out of reach; move the layout or shorten distance_m"
+                )
         for r in self.failures:
             lines.append(f"  {r.mode.value} target {r.index} ({r.kind}): {'; '.join(r.problems)}")
         return "\n".join(lines)
@@ -402,57 +539,202 @@ def check_reachability(
         UnreachableLayout: the centre pose itself cannot be reached from ``q_home`` (the layout
             is unusable for this robot).
     """
-    criteria = ReachabilityCriteria() if criteria is None else criteria
-    T_base_world = layout.T_world_base.inverse()
-    centre = solve_ik(robot, T_base_world * layout.T_world_effector_start, robot.q_home)
-    if not centre.converged:
-        raise UnreachableLayout(
-            f"the layout's effector start pose is not reachable by {robot.name} from q_home "
-            f"(error {centre.position_error_m * 1e3:.1f} mm, "
-            f"{math.degrees(centre.angle_error_rad):.1f} deg): move T_world_effector_start"
+    checker = _Checker(robot, layout, criteria)
+    results = [
+        checker.reach(parse_mode(mode_key), target)
+        for mode_key, targets in targets_by_mode.items()
+        for target in targets
+    ]
+    return ReachabilityReport(robot.name, checker.criteria, checker.q_centre, tuple(results))
+
+
+class _Checker:
+    """Solves the centre once, then checks effector targets from it (base frame IK)."""
+
+    def __init__(
+        self, robot: _RobotLike, layout: Layout, criteria: ReachabilityCriteria | None
+    ) -> None:
+        self.robot = robot
+        self.criteria = ReachabilityCriteria() if criteria is None else criteria
+        self.T_base_world = layout.T_world_base.inverse()
+        self.data = robot.model.createData()
+        centre = solve_ik(robot, self.T_base_world * layout.T_world_effector_start, robot.q_home)
+        if not centre.converged:
+            raise UnreachableLayout(
+                f"the layout's effector start pose is not reachable by {robot.name} from q_home "
+                f"(error {centre.position_error_m * 1e3:.1f} mm, "
+                f"{math.degrees(centre.angle_error_rad):.1f} deg): move T_world_effector_start"
+            )
+        self.q_centre = centre.q
+
+    def reach(self, mode: Mode, target: Target) -> TargetReach:
+        """IK of ``target``'s effector pose from the centre solution, judged by the criteria."""
+        robot, criteria, data = self.robot, self.criteria, self.data
+        T_base_target = self.T_base_world * target.T_world_effector
+        ik = solve_ik(robot, T_base_target, self.q_centre)
+        pin.framesForwardKinematics(robot.model, data, ik.q)
+        error = pose_error(data.oMf[robot.ee_frame_id], T_base_target)
+        margin, joint = _limit_margin(robot, ik.q)
+        cond = condition_number(robot, ik.q, data)
+        converged = error.position_m <= criteria.position_tol_m and error.angle_rad <= (
+            math.radians(criteria.angle_tol_deg)
         )
-    data = robot.model.createData()
-    results: list[TargetReach] = []
-    for mode_key, targets in targets_by_mode.items():
-        mode = parse_mode(mode_key)
-        for target in targets:
-            T_base_target = T_base_world * target.T_world_effector
-            ik = solve_ik(robot, T_base_target, centre.q)
-            pin.framesForwardKinematics(robot.model, data, ik.q)
-            error = pose_error(data.oMf[robot.ee_frame_id], T_base_target)
-            margin, joint = _limit_margin(robot, ik.q)
-            cond = condition_number(robot, ik.q, data)
-            converged = error.position_m <= criteria.position_tol_m and error.angle_rad <= (
-                math.radians(criteria.angle_tol_deg)
+        problems = []
+        if not converged:
+            problems.append(
+                f"IK did not converge ({error.position_m * 1e3:.1f} mm, "
+                f"{math.degrees(error.angle_rad):.2f} deg from the target)"
             )
-            problems = []
-            if not converged:
-                problems.append(
-                    f"IK did not converge ({error.position_m * 1e3:.1f} mm, "
-                    f"{math.degrees(error.angle_rad):.2f} deg from the target)"
-                )
-            if margin < math.radians(criteria.min_limit_margin_deg):
-                problems.append(
-                    f"{joint} is {math.degrees(margin):.1f} deg from its limit "
-                    f"(< {criteria.min_limit_margin_deg} deg)"
-                )
-            if cond > criteria.max_condition_number:
-                problems.append(
-                    f"Jacobian condition number {cond:.1f} > {criteria.max_condition_number}"
-                )
-            results.append(
-                TargetReach(
-                    mode=mode,
-                    index=target.index,
-                    kind=target.kind,
-                    converged=converged,
-                    position_error_m=error.position_m,
-                    angle_error_rad=error.angle_rad,
-                    limit_margin_rad=margin,
-                    limit_joint=joint,
-                    condition_number=cond,
-                    q=ik.q,
-                    problems=tuple(problems),
-                )
+        if margin < math.radians(criteria.min_limit_margin_deg):
+            problems.append(
+                f"{joint} is {math.degrees(margin):.1f} deg from its limit "
+                f"(< {criteria.min_limit_margin_deg} deg)"
             )
-    return ReachabilityReport(robot.name, criteria, centre.q, tuple(results))
+        if cond > criteria.max_condition_number:
+            problems.append(
+                f"Jacobian condition number {cond:.1f} > {criteria.max_condition_number}"
+            )
+        return TargetReach(
+            mode=mode,
+            index=target.index,
+            kind=target.kind,
+            converged=converged,
+            position_error_m=error.position_m,
+            angle_error_rad=error.angle_rad,
+            limit_margin_rad=margin,
+            limit_joint=joint,
+            condition_number=cond,
+            q=ik.q,
+            problems=tuple(problems),
+        )
+
+
+# --------------------------------------------------------------------------- reachable targets
+
+
+class ReachableTargets(NamedTuple):
+    """What :func:`reachable_targets` returns.
+
+    Attributes:
+        targets: each mode's ``2 * n_outer`` trial targets (the same hand targets in both).
+        report: their reachability, with the redraws of every outer target.
+    """
+
+    targets: dict[Mode, tuple[Target, ...]]
+    report: ReachabilityReport
+
+
+def reachable_targets(
+    robot: _RobotLike,
+    layout: Layout,
+    seed: int,
+    n_outer: int = 15,
+    distance_m: float = 0.15,
+    max_rotation_deg: float = 45.0,
+    criteria: ReachabilityCriteria | None = None,
+    max_redraws: int = DEFAULT_MAX_REDRAWS,
+    shrink_steps: int = DEFAULT_SHRINK_STEPS,
+) -> ReachableTargets:
+    """Both modes' trial targets, with every outer target reachable by ``robot`` if possible.
+
+    Each outer target starts as :func:`generate_hand_targets` draws it and is kept when its
+    effector targets pass ``criteria`` in both modes (IK from the centre, as in
+    :func:`check_reachability`). A failing one keeps its direction and gets up to
+    ``max_redraws`` new rotations from its own stream ``default_rng([seed, REDRAW_STREAM, k])``
+    (axis then angle, as in the first draw), then the first draw's angle shrunk toward 0 in
+    ``shrink_steps`` steps; the first candidate that passes is kept. If none passes (the
+    direction itself is out of reach) the pure translation is kept and the report says it fails.
+    Deterministic: the same arguments give bit-identical targets.
+
+    Raises:
+        UnreachableLayout: the layout's centre pose cannot be reached from ``q_home``.
+        ValueError: a target parameter, ``max_redraws`` or ``shrink_steps`` is out of range.
+    """
+    _check_target_parameters(n_outer, distance_m, max_rotation_deg)
+    if max_redraws < 0 or shrink_steps < 0:
+        raise ValueError(
+            f"max_redraws and shrink_steps must be >= 0, got {max_redraws} and {shrink_steps}"
+        )
+    checker = _Checker(robot, layout, criteria)
+    T_start = layout.T_world_hand_start
+    modes = tuple(Mode)
+    mappings = {}
+    for mode in modes:
+        mappings[mode] = make_mapping(mode)
+        mappings[mode].anchor(T_start, layout.T_world_effector_start)
+    centre = {
+        mode: checker.reach(mode, Target(1, "centre", T_start, layout.T_world_effector_start))
+        for mode in modes
+    }
+
+    def judge(k: int, hand: pin.SE3) -> tuple[TargetReach, ...]:
+        return tuple(
+            checker.reach(mode, Target(2 * k, "outer", hand, mappings[mode].desired(hand)))
+            for mode in modes
+        )
+
+    rng = np.random.default_rng(seed)
+    hands: list[pin.SE3] = []
+    outer_results: list[tuple[TargetReach, ...]] = []
+    adjustments: list[TargetAdjustment] = []
+    for k, direction in enumerate(fibonacci_sphere(n_outer)):
+        # The first draw always comes from the main stream, so later targets do not depend on
+        # whether this one is redrawn.
+        axis0, angle0 = _draw_rotation(rng, max_rotation_deg)
+        candidates = _rotation_candidates(
+            seed, k, axis0, angle0, max_rotation_deg, max_redraws, shrink_steps
+        )
+        for candidate in candidates:
+            hand = _hand_target(T_start, direction, distance_m, candidate.axis, candidate.angle)
+            results = judge(k, hand)
+            if all(r.ok for r in results):
+                break
+        redraws, shrunk, _, angle = candidate
+        hands.append(hand)
+        outer_results.append(results)
+        adjustments.append(
+            TargetAdjustment(
+                outer=k,
+                redraws=redraws,
+                shrink_steps=shrunk,
+                drawn_angle_deg=math.degrees(angle0),
+                angle_deg=math.degrees(angle),
+                ok=all(r.ok for r in results),
+            )
+        )
+    by_mode = {mode: _assemble_trial(mode, layout, hands) for mode in modes}
+    ordered: list[TargetReach] = []
+    for i, mode in enumerate(modes):
+        for k, results in enumerate(outer_results):
+            ordered.append(results[i])
+            ordered.append(replace(centre[mode], index=2 * k + 1))
+    report = ReachabilityReport(
+        robot.name, checker.criteria, checker.q_centre, tuple(ordered), tuple(adjustments)
+    )
+    return ReachableTargets(by_mode, report)
+
+
+def _rotation_candidates(
+    seed: int,
+    k: int,
+    axis0: FloatArray,
+    angle0: float,
+    max_rotation_deg: float,
+    max_redraws: int,
+    shrink_steps: int,
+) -> Iterator[_Candidate]:
+    """Outer target ``k``'s rotations to try, in order."""
+    yield _Candidate(0, 0, axis0, angle0)
+    redraw_rng = np.random.default_rng([seed, REDRAW_STREAM, k])
+    for redraw in range(1, max_redraws + 1):
+        axis, angle = _draw_rotation(redraw_rng, max_rotation_deg)
+        yield _Candidate(redraw, 0, axis, angle)
+    for step in range(1, shrink_steps + 1):
+        yield _Candidate(max_redraws, step, axis0, angle0 * (1.0 - step / shrink_steps))
+
+
+class _Candidate(NamedTuple):
+    redraws: int
+    shrink_steps: int
+    axis: FloatArray
+    angle: float

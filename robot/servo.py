@@ -137,22 +137,24 @@ class ResolvedRateServo:
         self._fid = robot.ee_frame_id
         self._nv = robot.model.nv
         self._damping_diag = np.eye(6) * cfg.damping**2
-        v_max = np.asarray(robot.v_max, dtype=np.float64)
-        # Joint speed and position limits as one set of one-sided constraints, row 0 for
-        # motion in +q, row 1 for motion in -q: s * sign * dq <= room, with
-        # room = min(v_max, limit_gain * distance to the edge of the allowed region
-        # [lower + margin, upper - margin]); the distance is inf for continuous joints.
+        # Joint speed and position limits as one-sided constraints per joint, checked in plain
+        # Python on the 7 floats (a dozen numpy calls on 2 x 7 arrays cost more than the math):
+        # moving in +q the speed is at most room = min(v_max, limit_gain * (upper - margin - q)),
+        # in -q at most min(v_max, limit_gain * (q - lower - margin)); the distance is inf for
+        # continuous joints, so only v_max binds there.
         hi = np.asarray(robot.q_upper, dtype=np.float64) - cfg.joint_margin_rad
         lo = np.asarray(robot.q_lower, dtype=np.float64) + cfg.joint_margin_rad
-        self._sign = np.array([[1.0], [-1.0]])
-        self._g_bounds = cfg.limit_gain * np.vstack([hi, -lo])
-        self._g_sign = cfg.limit_gain * self._sign
-        self._v_max2 = np.vstack([v_max, v_max])
-        self._room = np.empty((2, self._nv))
-        self._ratio = np.empty((2, self._nv))
+        gain = float(cfg.limit_gain)
+        self._rows_t = (
+            tuple((gain * hi).tolist()),
+            tuple((gain * lo).tolist()),
+            tuple(np.asarray(robot.v_max, dtype=np.float64).tolist()),
+        )
+        self._limit_gain = gain
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
         self._A = np.empty((6, 6))
+        self._T_base_ee = pin.SE3.Identity()
 
     def compute(self, q: Vector, T_base_desired: pin.SE3) -> ServoCommand:
         """Joint velocities that move the effector towards ``T_base_desired``.
@@ -166,16 +168,20 @@ class ResolvedRateServo:
         """
         cfg = self.config
         model, data, fid = self._model, self._data, self._fid
-        pin.forwardKinematics(model, data, q)
-        T_base_ee = pin.updateFramePlacement(model, data, fid)
+        # One pass over the chain: joint placements and joint Jacobians together; the frame
+        # placement and its LOCAL Jacobian are then read off without a second pass.
+        pin.computeJointJacobians(model, data, q)
+        T_base_ee = pin.updateFramePlacement(model, data, fid)  # a copy, not a view into data
+        self._T_base_ee = T_base_ee
+        J = pin.getFrameJacobian(model, data, fid, pin.LOCAL)
         T_ee_desired = T_base_ee.actInv(T_base_desired)
         err_motion = pin.log6(T_ee_desired)  # keep it alive: .vector is a view into it
         err = err_motion.vector
         # |t| of T_ee_desired is the base-frame distance (a rotation keeps norms).
         position_error = math.hypot(*T_ee_desired.translation.tolist())
-        angle_error = math.hypot(*err[3:].tolist())
+        e = err.tolist()
+        angle_error = math.hypot(e[3], e[4], e[5])
         twist = cfg.gain * err  # an array of its own (returned to the caller)
-        J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
 
         A = self._A
         np.dot(J, J.T, out=A)
@@ -188,7 +194,7 @@ class ResolvedRateServo:
             return ServoCommand(
                 np.zeros(self._nv), twist * 0.0, position_error, angle_error, 0.0, condition_number
             )
-        dq = J.T.dot(y)
+        dq = y.dot(J)  # = J^T y
 
         scale = self._constraint_scale(q, dq, J)
         if condition_number > cfg.singularity_lower_threshold and scale > 0.0:
@@ -197,6 +203,12 @@ class ResolvedRateServo:
             dq *= scale
             twist *= scale
         return ServoCommand(dq, twist, position_error, angle_error, scale, condition_number)
+
+    @property
+    def last_T_base_ee(self) -> pin.SE3:
+        """Effector pose in the base frame at the ``q`` of the last :meth:`compute` (the
+        model's forward kinematics; identity before the first call). Not a copy to mutate."""
+        return self._T_base_ee
 
     def limit_scale(self, q: Vector, dq: Vector) -> float:
         """Largest s in [0, 1] such that ``s * dq`` meets the joint speed and position limits.
@@ -208,16 +220,21 @@ class ResolvedRateServo:
         Returns:
             The uniform scale factor (used by the controller's stop ramp too).
         """
-        room, ratio = self._room, self._ratio
-        np.multiply(self._g_sign, q, out=room)
-        np.subtract(self._g_bounds, room, out=room)
-        # At (or past) an edge the room is a tiny positive number rather than 0: moving
-        # towards it is then scaled to nothing, and the division needs no special case.
-        np.maximum(room, _ROOM_FLOOR, out=room)
-        np.minimum(room, self._v_max2, out=room)
-        np.multiply(self._sign, dq, out=ratio)
-        np.divide(ratio, room, out=ratio)  # > 1 where a constraint is violated
-        worst = max(ratio.ravel().tolist())  # <= 0 entries: moving away, never binding
+        gain = self._limit_gain
+        worst = 0.0  # largest speed / room over the binding directions; <= 1 is feasible
+        for qi, di, hi_g, lo_g, v_max in zip(q.tolist(), dq.tolist(), *self._rows_t, strict=True):
+            if di > 0.0:
+                room = hi_g - gain * qi
+            elif di < 0.0:
+                room = gain * qi - lo_g
+                di = -di
+            else:
+                continue  # not moving: never binding
+            # At (or past) an edge the room is a tiny positive number rather than 0: moving
+            # towards it is then scaled to nothing, and the division needs no special case.
+            ratio = di / min(max(room, _ROOM_FLOOR), v_max)
+            if ratio > worst:
+                worst = ratio
         return 1.0 / worst if worst > 1.0 else 1.0
 
     # --- the scalings ---------------------------------------------------------------------

@@ -39,6 +39,7 @@ from app.analysis.metrics import (
     quat_multiply,
     rotvec_between,
 )
+from app.targets import fibonacci_sphere
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -131,19 +132,11 @@ class TargetMotion:
         return self.t_shown + tau, hand, des, rob
 
 
-def _fibonacci_directions(n: int) -> FloatArray:
-    i = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * i / n
-    r = np.sqrt(1.0 - z * z)
-    phi = math.pi * (3.0 - math.sqrt(5.0)) * i
-    return np.stack((r * np.cos(phi), r * np.sin(phi), z), axis=1)
-
-
 def target_poses(n_targets: int, seed: int) -> tuple[list[str], FloatArray, FloatArray]:
     """Kinds and effector target poses: even indices outer (15 cm, 0-45 deg), odd the centre."""
     rng = np.random.default_rng(seed)
     n_outer = (n_targets + 1) // 2
-    directions = _fibonacci_directions(max(n_outer, 1))
+    directions = fibonacci_sphere(max(n_outer, 1))
     kinds, positions, quats = [], [], []
     for k in range(n_targets):
         if k % 2 == 0:

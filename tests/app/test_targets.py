@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numpy as np
@@ -16,11 +17,13 @@ from app.layout import Layout, default_layout
 from app.mapping import Mode, make_mapping
 from app.targets import (
     ReachabilityCriteria,
+    Target,
     UnreachableLayout,
     check_reachability,
     effector_targets,
     fibonacci_sphere,
     generate_hand_targets,
+    reachable_targets,
     solve_ik,
     targets_by_mode,
     trial_targets,
@@ -192,8 +195,9 @@ def test_ik_reports_an_unreachable_pose(gen3: RobotModel) -> None:
     assert np.all(result.q >= gen3.q_lower) and np.all(result.q <= gen3.q_upper)
 
 
-# Seeds 0 and 1 are the session's default and `make simulate`'s. Not every seed passes: with
-# the Gen3's joint limits, 13 of seeds 0..19 do (99.25 % of their targets pass; see app/layout.py).
+# Seeds 0 and 1 are the session's default and `make simulate`'s. Not every seed's raw draws pass:
+# with the Gen3's joint limits, 13 of seeds 0..19 do (99.25 % of their targets pass; see
+# app/layout.py); `reachable_targets` redraws the others (tested below).
 @pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
 def test_default_layout_reaches_every_target_of_both_modes_with_margins(
     gen3,
@@ -247,6 +251,184 @@ def test_reachability_is_computed_in_the_robot_base_frame(gen3: RobotModel, layo
     assert b.ok
     for ra, rb in zip(a.results, b.results, strict=True):
         assert np.allclose(ra.q, rb.q, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- reachable targets
+
+# SHA-256 of the 15 hand targets' 4x4 matrices (float64, little endian, in order) of the default
+# Gen3 layout, captured from `generate_hand_targets` before `reachable_targets` existed: the
+# redraw must leave the targets of seeds whose draws already pass bit-identical.
+HAND_TARGETS_SHA256 = {
+    0: "7c387dd283c3b299cd10b9b22f22da29f1bb36b5703724ef6e3854871aad8961",
+    1: "36211c9fefca01b7d3bbd792d501ef215cb54e0ba6a3bb6e2c5462406e671a8a",
+}
+#: Seeds of 0..19 whose raw draws fail for the default Gen3 layout.
+GEN3_FAILING_SEEDS = (7, 10, 12, 14, 16, 17, 19)
+
+
+def _digest(hands: list[pin.SE3]) -> str:
+    data = b"".join(np.ascontiguousarray(T.homogeneous, dtype="<f8").tobytes() for T in hands)
+    return hashlib.sha256(data).hexdigest()
+
+
+def _outer_hands(targets: tuple[Target, ...]) -> list[pin.SE3]:
+    return [t.T_world_hand for t in targets if t.kind == "outer"]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_reachable_targets_keep_the_draws_of_seeds_that_already_pass(
+    gen3: RobotModel, layout: Layout, seed: int
+) -> None:
+    assert (
+        _digest(generate_hand_targets(layout.T_world_hand_start, seed))
+        == (HAND_TARGETS_SHA256[seed])
+    )
+    result = reachable_targets(gen3, layout, seed)
+    assert result.report.ok, result.report.summary()
+    assert result.report.redrawn == ()
+    for mode in Mode:
+        assert _digest(_outer_hands(result.targets[mode])) == HAND_TARGETS_SHA256[seed]
+        raw = trial_targets(mode, layout, seed)
+        for a, b in zip(result.targets[mode], raw, strict=True):
+            assert np.array_equal(a.T_world_effector.homogeneous, b.T_world_effector.homogeneous)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_every_seed_gives_targets_reachable_in_both_modes(
+    gen3: RobotModel, layout: Layout, seed: int
+) -> None:
+    targets, report = reachable_targets(gen3, layout, seed)
+    assert report.ok, report.summary()
+    # An independent check of the returned targets agrees, target by target.
+    again = check_reachability(gen3, layout, targets)
+    assert again.ok, again.summary()
+    assert [(r.mode, r.index, r.kind) for r in again.results] == [
+        (r.mode, r.index, r.kind) for r in report.results
+    ]
+    for a, b in zip(again.results, report.results, strict=True):
+        assert np.array_equal(a.q, b.q)
+        assert a.condition_number == b.condition_number
+    # Still the paper's targets: 30 alternating, shared hand targets, 15 cm along the
+    # Fibonacci directions, at most 45 deg; an unchanged target is exactly the raw draw.
+    raw = generate_hand_targets(layout.T_world_hand_start, seed)
+    start = layout.T_world_hand_start
+    hands = _outer_hands(targets[Mode.DIRECT])
+    assert len(report.adjustments) == 15
+    for mode in Mode:
+        assert [t.kind for t in targets[mode]] == ["outer", "centre"] * 15
+        for h, t in zip(hands, _outer_hands(targets[mode]), strict=True):
+            assert np.array_equal(h.homogeneous, t.homogeneous)
+    for k, (hand, drawn, adj) in enumerate(zip(hands, raw, report.adjustments, strict=True)):
+        assert adj.outer == k and adj.ok
+        assert np.array_equal(hand.translation, drawn.translation)
+        assert pose_error(start, hand).angle_rad <= math.radians(45.0) + TOL
+        assert pose_error(start, hand).angle_rad == pytest.approx(
+            math.radians(adj.angle_deg), abs=1e-9
+        )
+        if not adj.changed:
+            assert np.array_equal(hand.homogeneous, drawn.homogeneous)
+
+
+@pytest.mark.parametrize("seed", GEN3_FAILING_SEEDS)
+def test_only_the_failing_draws_are_redrawn_and_the_count_is_recorded(
+    gen3: RobotModel, layout: Layout, seed: int
+) -> None:
+    raw_report = check_reachability(gen3, layout, targets_by_mode(layout, seed))
+    assert not raw_report.ok
+    failing = {r.index for r in raw_report.failures}
+    targets, report = reachable_targets(gen3, layout, seed)
+    assert report.ok, report.summary()
+    assert {a.index for a in report.redrawn} == failing
+    assert all(1 <= a.redraws <= 12 and a.shrink_steps == 0 for a in report.redrawn)
+    raw = generate_hand_targets(layout.T_world_hand_start, seed)
+    for hand, drawn, adj in zip(
+        _outer_hands(targets[Mode.WAND]), raw, report.adjustments, strict=True
+    ):
+        assert np.array_equal(hand.homogeneous, drawn.homogeneous) == (adj.index not in failing)
+
+
+def test_reachable_targets_are_deterministic(gen3: RobotModel, layout: Layout) -> None:
+    a = reachable_targets(gen3, layout, 7)
+    b = reachable_targets(gen3, layout, 7)
+    assert a.report.adjustments == b.report.adjustments
+    for mode in Mode:
+        for x, y in zip(a.targets[mode], b.targets[mode], strict=True):
+            assert np.array_equal(x.T_world_hand.homogeneous, y.T_world_hand.homogeneous)
+            assert np.array_equal(x.T_world_effector.homogeneous, y.T_world_effector.homogeneous)
+    c = reachable_targets(gen3, layout, 8)
+    assert not np.array_equal(
+        a.targets[Mode.WAND][0].T_world_hand.rotation, c.targets[Mode.WAND][0].T_world_hand.rotation
+    )
+
+
+def test_seed_7_report_says_what_was_redrawn(gen3: RobotModel, layout: Layout) -> None:
+    report = reachable_targets(gen3, layout, 7).report
+    assert [(a.index, a.redraws) for a in report.redrawn] == [(8, 1), (16, 5)]
+    text = report.summary()
+    assert "0 failing: all reachable with margins" in text
+    assert "worst joint-limit margin" in text and "worst condition number" in text
+    assert "targets redrawn: 2 of 15" in text and "target 16: 5 redraws" in text
+
+
+def test_without_redraws_the_angle_is_shrunk_and_the_direction_kept(
+    gen3: RobotModel, layout: Layout
+) -> None:
+    targets, report = reachable_targets(gen3, layout, 7, max_redraws=0)
+    assert report.ok, report.summary()
+    shrunk = [a for a in report.adjustments if a.shrink_steps > 0]
+    assert [a.index for a in shrunk] == [8, 16]
+    raw = generate_hand_targets(layout.T_world_hand_start, 7)
+    for adj in shrunk:
+        assert adj.redraws == 0 and adj.angle_deg < adj.drawn_angle_deg
+        hand = targets[Mode.DIRECT][adj.index].T_world_hand
+        drawn = raw[adj.outer]
+        assert np.array_equal(hand.translation, drawn.translation)
+        # same axis as the first draw, smaller angle
+        w_hand, w_drawn = (
+            pin.log3(hand.rotation @ layout.T_world_hand_start.rotation.T),
+            pin.log3(drawn.rotation @ layout.T_world_hand_start.rotation.T),
+        )
+        assert np.allclose(
+            w_hand / np.linalg.norm(w_hand), w_drawn / np.linalg.norm(w_drawn), atol=1e-9
+        )
+    # with neither redraws nor shrinking nothing changes, and the report says the draws fail
+    _, unchanged = reachable_targets(gen3, layout, 7, max_redraws=0, shrink_steps=0)
+    assert not unchanged.ok and unchanged.redrawn == ()
+    assert {a.index for a in unchanged.adjustments if not a.ok} == {8, 16}
+
+
+def test_a_direction_out_of_reach_is_reported_not_hidden(gen3: RobotModel, layout: Layout) -> None:
+    # 30 cm away some Fibonacci directions leave the Gen3's margins whatever the rotation.
+    targets, report = reachable_targets(gen3, layout, 0, distance_m=0.3, max_redraws=2)
+    assert not report.ok
+    stuck = [a for a in report.adjustments if not a.ok]
+    assert stuck and {a.index for a in stuck} == {r.index for r in report.failures}
+    for adj in stuck:
+        assert (adj.redraws, adj.shrink_steps, adj.angle_deg) == (2, 4, 0.0)
+        hand = targets[Mode.DIRECT][adj.index].T_world_hand
+        assert np.allclose(hand.rotation, layout.T_world_hand_start.rotation, atol=TOL)
+    assert "out of reach" in report.summary() and "NOT all reachable" in report.summary()
+
+
+@pytest.mark.parametrize("name", ["panda", "ur5"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_other_arms_get_reachable_targets(name: str, seed: int) -> None:
+    robot = load_robot(name)
+    layout = default_layout(name)
+    targets, report = reachable_targets(robot, layout, seed)
+    assert report.ok, report.summary()
+    assert check_reachability(robot, layout, targets).ok
+    assert report.robot_name == name
+
+
+def test_reachable_targets_parameters_are_validated(gen3: RobotModel, layout: Layout) -> None:
+    with pytest.raises(ValueError, match="max_redraws"):
+        reachable_targets(gen3, layout, 0, max_redraws=-1)
+    with pytest.raises(ValueError, match="n_outer"):
+        reachable_targets(gen3, layout, 0, n_outer=0)
+    far = Layout(pin.SE3(np.eye(3), np.array([3.0, 0.0, 0.3])))
+    with pytest.raises(UnreachableLayout, match="move T_world_effector_start"):
+        reachable_targets(gen3, far, 0)
 
 
 # --------------------------------------------------------------------------- layout
