@@ -707,7 +707,7 @@ def reachable_targets(
     for i, mode in enumerate(modes):
         for k, results in enumerate(outer_results):
             ordered.append(results[i])
-            ordered.append(replace(centre[mode], index=2 * k + 1))
+            ordered.append(replace(centre[mode], index=2 * k + 1, q=centre[mode].q.copy()))
     report = ReachabilityReport(
         robot.name, checker.criteria, checker.q_centre, tuple(ordered), tuple(adjustments)
     )

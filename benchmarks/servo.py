@@ -2,12 +2,14 @@
 
 Rows (times per step, microseconds; ratios against the baseline's median):
 
-- baseline: the bare resolved-rate step: Pinocchio forward kinematics, updateFramePlacement,
-  log6 of the pose error, computeFrameJacobian (LOCAL) and a 6x6 damped least-squares solve
-  (the same LAPACK routine the servo uses), nothing else;
+- baseline: the bare resolved-rate step, ``baseline.make_bare_step``: Pinocchio forward
+  kinematics, updateFramePlacement, log6 of the pose error, computeFrameJacobian (LOCAL) and a
+  6x6 damped least-squares solve (the same LAPACK routine the servo uses), nothing else;
 - full step: ArmController.step (backend read, servo with every limit, watchdog bookkeeping,
   command) + SimulatedArm.step (1 ms);
 - servo only: ResolvedRateServo.compute at the same configurations;
+- set_desired: ArmController.set_desired (validation and copy of the pose), which the session
+  calls once per tick too;
 - pink: pink.solve_ik with one FrameTask (Configuration.update + set_target + solve_ik) on the
   same configurations and targets, with the first installed QP solver.
 
@@ -25,7 +27,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg import lapack
+from baseline import make_bare_step
 
 from robot import ArmController, ResolvedRateServo, SimulatedArm, load_robot
 
@@ -50,17 +52,8 @@ def main() -> None:
     targets = make_targets(20, seed=0)
     dt = 0.001
 
-    model, fid = robot.model, robot.ee_frame_id
-    base_data = robot.new_data()
-    lam2_eye = np.eye(6) * servo.config.damping**2
-
-    def baseline(q: np.ndarray, T_des: pin.SE3) -> np.ndarray:
-        pin.forwardKinematics(model, base_data, q)
-        T = pin.updateFramePlacement(model, base_data, fid)
-        twist = 0.5 * pin.log6(T.actInv(T_des)).vector
-        J = pin.computeFrameJacobian(model, base_data, q, fid, pin.LOCAL)
-        _, y, _ = lapack.dposv(J.dot(J.T) + lam2_eye, twist)
-        return J.T.dot(y)
+    model = robot.model
+    baseline = make_bare_step(robot, servo.config.damping, servo.config.gain)
 
     pink_step: Callable[[np.ndarray, pin.SE3], np.ndarray] | None = None
     pink_note = ""
@@ -95,13 +88,16 @@ def main() -> None:
     t_full = np.empty(n)
     t_base = np.empty(n)
     t_servo = np.empty(n)
+    t_set = np.empty(n)
     t_pink: list[float] = []
     clock = time.perf_counter_ns
     t = 0.0
     retarget = 2000  # a new target every 2 s of simulated time
     for i in range(n):
         T_des = targets[(i // retarget) % len(targets)]
+        z = clock()
         controller.set_desired(T_des, t)
+        t_set[i] = clock() - z
         q = sim.read_state().q
         a = clock()
         baseline(q, T_des)
@@ -130,6 +126,7 @@ def main() -> None:
     print(row("baseline (FK+frame+log6+J+DLS)", t_base, ref))
     print(row("full (ArmController + SimulatedArm)", t_full, ref))
     print(row("servo only (compute)", t_servo, ref))
+    print(row("set_desired", t_set, ref))
     if t_pink:
         print(row("pink solve_ik (update+target+solve)", np.asarray(t_pink), ref))
     ratio = float(np.median(t_full)) / float(np.median(t_base))

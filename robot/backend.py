@@ -7,8 +7,7 @@ same three methods.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -17,9 +16,9 @@ import pinocchio as pin
 Vector = npt.NDArray[np.float64]
 
 
-@dataclass(frozen=True, eq=False, slots=True)
-class RobotState:
-    """A snapshot of the arm.
+class RobotState(NamedTuple):
+    """A snapshot of the arm (immutable; a NamedTuple because one is read every control tick
+    and it costs half of a frozen dataclass).
 
     Attributes:
         t: time of the snapshot on the backend's clock, s.

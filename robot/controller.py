@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -29,9 +29,9 @@ from robot.servo import ResolvedRateServo, ServoCommand, ServoConfig
 Vector = npt.NDArray[np.float64]
 
 
-@dataclass(frozen=True, eq=False, slots=True)
-class ControllerState:
-    """What the controller did at one step.
+class ControllerState(NamedTuple):
+    """What the controller did at one step (immutable; a NamedTuple because one is built every
+    tick and costs a third of a frozen dataclass).
 
     Attributes:
         t: time of the step, s.
@@ -114,12 +114,17 @@ class ArmController:
         """
         if not isinstance(T_base_desired, pin.SE3):
             raise InvalidTarget(f"desired pose must be a pinocchio.SE3, got {type(T_base_desired)}")
-        if not (np.all(np.isfinite(T_base_desired.homogeneous)) and math.isfinite(t)):
+        h = T_base_desired.homogeneous.ravel().tolist()
+        # The sum of the 16 entries is finite if every entry is (NaN and inf propagate); if it is
+        # not, check entry by entry so that huge but finite entries are not refused. (Python's
+        # float sum: cheaper than numpy's on 16 values, and it overflows without a warning.)
+        if not (math.isfinite(t) and (math.isfinite(sum(h)) or all(map(math.isfinite, h)))):
             raise InvalidTarget(f"desired pose and time must be finite, got t={t}")
+        desired = T_base_desired.copy()  # the caller may change its SE3 afterwards
         with self._lock:
             if self._estopped:
                 return
-            self._desired = pin.SE3(T_base_desired)
+            self._desired = desired
             self._t_desired = float(t)
 
     def emergency_stop(self) -> None:

@@ -145,16 +145,19 @@ class ResolvedRateServo:
         hi = np.asarray(robot.q_upper, dtype=np.float64) - cfg.joint_margin_rad
         lo = np.asarray(robot.q_lower, dtype=np.float64) + cfg.joint_margin_rad
         gain = float(cfg.limit_gain)
-        self._rows_t = (
-            tuple((gain * hi).tolist()),
-            tuple((gain * lo).tolist()),
-            tuple(np.asarray(robot.v_max, dtype=np.float64).tolist()),
+        # Per joint: (limit_gain * (upper - margin), limit_gain * (lower + margin), v_max).
+        self._limit_rows: tuple[tuple[float, float, float], ...] = tuple(
+            zip(
+                (gain * hi).tolist(),
+                (gain * lo).tolist(),
+                np.asarray(robot.v_max, dtype=np.float64).tolist(),
+                strict=True,
+            )
         )
         self._limit_gain = gain
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
         self._A = np.empty((6, 6))
-        self._T_base_ee = pin.SE3.Identity()
 
     def compute(self, q: Vector, T_base_desired: pin.SE3) -> ServoCommand:
         """Joint velocities that move the effector towards ``T_base_desired``.
@@ -171,8 +174,7 @@ class ResolvedRateServo:
         # One pass over the chain: joint placements and joint Jacobians together; the frame
         # placement and its LOCAL Jacobian are then read off without a second pass.
         pin.computeJointJacobians(model, data, q)
-        T_base_ee = pin.updateFramePlacement(model, data, fid)  # a copy, not a view into data
-        self._T_base_ee = T_base_ee
+        T_base_ee = pin.updateFramePlacement(model, data, fid)
         J = pin.getFrameJacobian(model, data, fid, pin.LOCAL)
         T_ee_desired = T_base_ee.actInv(T_base_desired)
         err_motion = pin.log6(T_ee_desired)  # keep it alive: .vector is a view into it
@@ -181,7 +183,7 @@ class ResolvedRateServo:
         position_error = math.hypot(*T_ee_desired.translation.tolist())
         e = err.tolist()
         angle_error = math.hypot(e[3], e[4], e[5])
-        twist = cfg.gain * err  # an array of its own (returned to the caller)
+        twist = err * cfg.gain  # an array of its own (returned to the caller)
 
         A = self._A
         np.dot(J, J.T, out=A)
@@ -190,9 +192,11 @@ class ResolvedRateServo:
         # Damped least squares on the 6x6 system (J J^T + lambda^2 I) y = twist; dq = J^T y.
         # A is symmetric: its transpose is the Fortran-ordered view LAPACK takes as is.
         _, y, info = lapack.dposv(A.T, twist, overwrite_a=1)
-        if info != 0:  # not for lambda > 0 and a finite J; keep the arm still if it happens
+        # info != 0: not for lambda > 0 and a finite J. A non-finite error: a finite but absurd
+        # target (|t| ~ 1e308) overflows in the pose error. Keep the arm still in both cases.
+        if info != 0 or not math.isfinite(position_error + sum(e)):
             return ServoCommand(
-                np.zeros(self._nv), twist * 0.0, position_error, angle_error, 0.0, condition_number
+                np.zeros(self._nv), np.zeros(6), position_error, angle_error, 0.0, condition_number
             )
         dq = y.dot(J)  # = J^T y
 
@@ -203,12 +207,6 @@ class ResolvedRateServo:
             dq *= scale
             twist *= scale
         return ServoCommand(dq, twist, position_error, angle_error, scale, condition_number)
-
-    @property
-    def last_T_base_ee(self) -> pin.SE3:
-        """Effector pose in the base frame at the ``q`` of the last :meth:`compute` (the
-        model's forward kinematics; identity before the first call). Not a copy to mutate."""
-        return self._T_base_ee
 
     def limit_scale(self, q: Vector, dq: Vector) -> float:
         """Largest s in [0, 1] such that ``s * dq`` meets the joint speed and position limits.
@@ -222,7 +220,9 @@ class ResolvedRateServo:
         """
         gain = self._limit_gain
         worst = 0.0  # largest speed / room over the binding directions; <= 1 is feasible
-        for qi, di, hi_g, lo_g, v_max in zip(q.tolist(), dq.tolist(), *self._rows_t, strict=True):
+        for qi, di, (hi_g, lo_g, v_max) in zip(
+            q.tolist(), dq.tolist(), self._limit_rows, strict=True
+        ):
             if di > 0.0:
                 room = hi_g - gain * qi
             elif di < 0.0:
@@ -232,7 +232,12 @@ class ResolvedRateServo:
                 continue  # not moving: never binding
             # At (or past) an edge the room is a tiny positive number rather than 0: moving
             # towards it is then scaled to nothing, and the division needs no special case.
-            ratio = di / min(max(room, _ROOM_FLOOR), v_max)
+            # (Comparisons rather than min/max: this runs every tick and they cost half.)
+            if room < _ROOM_FLOOR:
+                room = _ROOM_FLOOR
+            if room > v_max:
+                room = v_max
+            ratio = di / room
             if ratio > worst:
                 worst = ratio
         return 1.0 / worst if worst > 1.0 else 1.0
@@ -269,9 +274,20 @@ class ResolvedRateServo:
 
     @staticmethod
     def _condition_number(JJt: npt.NDArray[np.float64]) -> float:
-        """sigma_max / sigma_min of J from the eigenvalues of J J^T (inf if rank deficient)."""
+        """sigma_max / sigma_min of J from the eigenvalues of J J^T (inf if rank deficient).
+
+        Exact (to rounding) every tick, as reported in ServoCommand. Measured alternatives that
+        did not pay: Eigen's SelfAdjointEigenSolver through eigenpy (same cost within noise), and
+        skipping the eigenvalues when the bound cond^2 <= trace(JJ^T) trace((JJ^T)^-1) is below
+        the lower threshold (true in ~90 % of the workspace near home, but the bound needs a
+        triangular inverse and two norms, timed at about half of dsyev, and the reported value
+        would then be a bound, not the condition number).
+        """
         w, _, info = lapack.dsyev(JJt, compute_v=0)  # symmetric: C order is fine
-        lo, hi = float(w[0]), float(w[-1])
-        if info != 0 or not lo > 0.0:
+        if info != 0:
+            return math.inf
+        ev = w.tolist()  # ascending
+        lo, hi = ev[0], ev[-1]
+        if not lo > 0.0:
             return math.inf
         return math.sqrt(hi / lo)

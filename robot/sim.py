@@ -68,7 +68,8 @@ class SimulatedArm:
     def read_state(self) -> RobotState:
         """Return the current state; ``T_base_ee`` from the model's forward kinematics."""
         pin.forwardKinematics(self._model, self._data, self._q)
-        T_base_ee = pin.SE3(pin.updateFramePlacement(self._model, self._data, self._fid))
+        # updateFramePlacement returns a new SE3 (a copy of data.oMf[fid]): no copy needed.
+        T_base_ee = pin.updateFramePlacement(self._model, self._data, self._fid)
         return RobotState(self._t, self._q.copy(), self._dq.copy(), T_base_ee)
 
     def command_joint_velocities(self, dq: Vector) -> None:
@@ -80,7 +81,7 @@ class SimulatedArm:
         """
         arr = np.asarray(dq, dtype=np.float64)
         # dq . dq is finite only if every entry is: one cheap check for NaN and inf.
-        if arr.shape != self._dq_cmd.shape or not math.isfinite(float(arr.dot(arr))):
+        if arr.shape != self._dq_cmd.shape or not math.isfinite(arr.dot(arr)):
             raise InvalidConfiguration(
                 f"{self.robot.name}: expected {self.robot.nq} finite joint velocities (rad/s), "
                 f"got {np.asarray(dq).tolist()}"
@@ -104,15 +105,16 @@ class SimulatedArm:
             raise InvalidServoConfig(f"step dt must be finite and >= 0, got {dt}")
         if dt == 0.0:
             return
-        n = max(1, math.ceil(dt / self.control_period_s - 1e-9))
-        h = dt / n
         if self.velocity_lag_s > 0.0:
+            n = max(1, math.ceil(dt / self.control_period_s - 1e-9))
+            h = dt / n
             # Exact discretisation of the first-order lag over one sub-step.
             alpha = -math.expm1(-h / self.velocity_lag_s)
             for _ in range(n):
                 self._dq += alpha * (self._dq_cmd - self._dq)
                 self._q += h * self._dq
         else:
+            # Without a lag the velocity is constant over dt: sub-steps would change nothing.
             np.copyto(self._dq, self._dq_cmd)
             self._q += dt * self._dq
         self._t += dt

@@ -255,19 +255,24 @@ def test_reachability_is_computed_in_the_robot_base_frame(gen3: RobotModel, layo
 
 # --------------------------------------------------------------------------- reachable targets
 
-# SHA-256 of the 15 hand targets' 4x4 matrices (float64, little endian, in order) of the default
+# SHA-256 of the 15 hand targets' 4x4 matrices (float64 rounded to 1e-9, in order) of the default
 # Gen3 layout, captured from `generate_hand_targets` before `reachable_targets` existed: the
-# redraw must leave the targets of seeds whose draws already pass bit-identical.
+# redraw must leave the targets of seeds whose draws already pass unchanged.
 HAND_TARGETS_SHA256 = {
-    0: "7c387dd283c3b299cd10b9b22f22da29f1bb36b5703724ef6e3854871aad8961",
-    1: "36211c9fefca01b7d3bbd792d501ef215cb54e0ba6a3bb6e2c5462406e671a8a",
+    0: "57de94fcf5703d51e1649848b171fc4bdcb714c3a58fef605fcf3c02ad171540",
+    1: "9d3b893750841c7ca6ac8f75e7dfe0ccbc11f6858486c06b14a5231d2bd9b7d9",
 }
 #: Seeds of 0..19 whose raw draws fail for the default Gen3 layout.
 GEN3_FAILING_SEEDS = (7, 10, 12, 14, 16, 17, 19)
 
 
 def _digest(hands: list[pin.SE3]) -> str:
-    data = b"".join(np.ascontiguousarray(T.homogeneous, dtype="<f8").tobytes() for T in hands)
+    # Rounded to 1e-9 so that the last bits of a different BLAS or CPU do not matter; a changed
+    # draw moves the poses by far more than that.
+    data = b"".join(
+        np.ascontiguousarray(np.round(T.homogeneous, 9) + 0.0, dtype="<f8").tobytes()
+        for T in hands
+    )
     return hashlib.sha256(data).hexdigest()
 
 

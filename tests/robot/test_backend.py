@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -13,8 +11,11 @@ from robot import RobotBackend, RobotState, SimulatedArm, load_robot
 
 def test_robot_state_is_frozen() -> None:
     state = RobotState(0.0, np.zeros(7), np.zeros(7), pin.SE3.Identity())
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    with pytest.raises(AttributeError):  # immutable (dataclasses.FrozenInstanceError is one too)
         state.t = 1.0  # type: ignore[misc]
+    with pytest.raises(AttributeError):
+        state.extra = 1.0  # type: ignore[attr-defined]
+    assert state.t == 0.0
 
 
 def test_simulated_arm_implements_the_protocol() -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -117,8 +116,9 @@ def test_state_reports_errors_to_the_desired_pose(robot) -> None:
     assert state.T_base_desired is not None
     assert np.allclose(state.T_base_desired.homogeneous, T.homogeneous)
     assert state.scale == 1.0
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    with pytest.raises(AttributeError):  # immutable (dataclasses.FrozenInstanceError is one too)
         state.t = 1.0
+    assert state.t == 0.0
 
 
 def test_desired_pose_is_copied(robot) -> None:
@@ -140,7 +140,22 @@ def test_invalid_inputs_are_refused(robot) -> None:
         controller.set_desired(np.eye(4), 0.0)
     with pytest.raises(InvalidTarget):
         controller.set_desired(pin.SE3.Identity(), math.inf)
+    for value in (math.inf, -math.inf, math.nan):
+        for i in range(3):
+            bad = pin.SE3.Identity()
+            rotation = bad.rotation
+            rotation[i, (i + 1) % 3] = value
+            bad.rotation = rotation
+            with pytest.raises(InvalidTarget):
+                controller.set_desired(bad, 0.0)
     assert controller.step(0.0).T_base_desired is None
+    # Huge but finite entries are not mistaken for non-finite ones (their sum overflows).
+    huge = pin.SE3(np.eye(3), np.array([1.7e308, 1.7e308, 0.0]))
+    controller.set_desired(huge, 0.0)
+    state = controller.step(0.0)
+    assert state.T_base_desired is not None
+    # Its error overflows: the servo holds the arm still rather than commanding NaN.
+    assert state.scale == 0.0 and np.all(state.dq == 0.0)
     with pytest.raises(InvalidServoConfig):
         ArmController(robot, sim, watchdog_timeout_s=0.0)
 

@@ -225,3 +225,59 @@ def test_joint_limits_hold_when_a_joint_is_pushed_into_its_limit(seed) -> None:
     states = run(robot, T, seconds=3.0, dt=0.004, q0=q0, check=LimitChecker(robot))
     top = max(s.q[j] for s in states)
     assert top <= max(q0[j], robot.q_upper[j] - margin) + 1e-9
+
+
+def _reference_limit_scale(robot, config, q, dq) -> float:
+    """The joint limits written out directly: the largest s in [0, 1] with, for every joint,
+    |s dq_i| <= v_max_i and, towards a bounded limit, s |dq_i| <= limit_gain * distance left
+    to (limit -+ margin), floored at 1e-12 rad/s."""
+    hi = robot.q_upper - config.joint_margin_rad
+    lo = robot.q_lower + config.joint_margin_rad
+    room_up = np.minimum(np.maximum(config.limit_gain * (hi - q), 1e-12), robot.v_max)
+    room_down = np.minimum(np.maximum(config.limit_gain * (q - lo), 1e-12), robot.v_max)
+    ratio = np.where(dq > 0, dq / room_up, np.where(dq < 0, -dq / room_down, 0.0))
+    worst = float(np.max(ratio))
+    return 1.0 / worst if worst > 1.0 else 1.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.sampled_from(["gen3", "panda", "ur5"]),
+    st.integers(0, 2**31),
+    st.sampled_from([1e-3, 0.3, 10.0]),
+)
+def test_limit_scale_is_the_largest_feasible_uniform_scale(name, seed, speed) -> None:
+    robot = ROBOTS[name]
+    config = ServoConfig()
+    servo = ResolvedRateServo(robot, config)
+    rng = np.random.default_rng(seed)
+    lo = np.where(np.isfinite(robot.q_lower), robot.q_lower, -7.0)
+    hi = np.where(np.isfinite(robot.q_upper), robot.q_upper, 7.0)
+    q = rng.uniform(lo - 0.05, hi + 0.05)  # some joints past their margin or limit
+    dq = rng.normal(0.0, speed, robot.nq) * (rng.uniform(size=robot.nq) > 0.2)
+    s = servo.limit_scale(q, dq)
+    assert s == pytest.approx(_reference_limit_scale(robot, config, q, dq), rel=1e-12)
+    assert 0.0 < s <= 1.0
+    assert np.all(np.abs(s * dq) <= robot.v_max * (1 + 1e-12))
+    # Inside the allowed region, one control period at limit_gain never crosses the margin.
+    inside = (q >= robot.q_lower + config.joint_margin_rad) & (
+        q <= robot.q_upper - config.joint_margin_rad
+    )
+    q_next = q + s * dq / config.limit_gain
+    assert np.all(q_next[inside] <= robot.q_upper[inside] - config.joint_margin_rad + 1e-9)
+    assert np.all(q_next[inside] >= robot.q_lower[inside] + config.joint_margin_rad - 1e-9)
+
+
+def test_one_pass_kinematics_match_pinocchio_away_from_home() -> None:
+    robot = ROBOTS["gen3"]
+    servo = ResolvedRateServo(robot)
+    q = robot.q_home + 0.2
+    T_desired = offset_target(robot, (0.05, -0.02, 0.03), (0.1, 0.0, -0.1))
+    cmd = servo.compute(q, T_desired)
+    T_err = robot.forward(q).actInv(T_desired)
+    assert cmd.position_error_m == pytest.approx(float(np.linalg.norm(T_err.translation)))
+    assert cmd.angle_error_rad == pytest.approx(float(np.linalg.norm(pin.log3(T_err.rotation))))
+    J = pin.computeFrameJacobian(robot.model, robot.new_data(), q, robot.ee_frame_id, pin.LOCAL)
+    assert cmd.condition_number == pytest.approx(np.linalg.cond(J), rel=1e-9)
+    # The one-pass Jacobian is the LOCAL frame Jacobian: J dq is the commanded twist.
+    np.testing.assert_allclose(J @ cmd.dq, cmd.twist, atol=2e-3 * float(np.linalg.norm(cmd.twist)))
