@@ -81,7 +81,8 @@ def position_wxyz_from_se3(T: pin.SE3) -> tuple[FloatArray, FloatArray]:
     return np.array(T.translation, dtype=np.float64), wxyz_from_rotation(T.rotation)
 
 
-#: Pinocchio's XYZQUAT layout is (px, py, pz, qx, qy, qz, qw); a row is (px, py, pz, qw, qx, qy, qz).
+#: Pinocchio's XYZQUAT layout is (px, py, pz, qx, qy, qz, qw); a stored row is
+#: (px, py, pz, qw, qx, qy, qz). These index arrays reorder one into the other.
 _ROW_FROM_XYZQUAT = np.array([0, 1, 2, 6, 3, 4, 5])
 _XYZQUAT_FROM_ROW = np.array([0, 1, 2, 4, 5, 6, 3])
 

@@ -149,6 +149,12 @@ def _next_slot(slot: float, period: float, t: float) -> float:
     return slot + period * (1 + math.floor((t + 1e-9 - slot) / period))
 
 
+def _norm(v: FloatArray) -> float:
+    """Euclidean norm of a 3-vector (np.linalg.norm costs four times more at this size)."""
+    x, y, z = v.tolist()
+    return math.hypot(x, y, z)
+
+
 def _min_jerk(s: float) -> float:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
@@ -235,13 +241,13 @@ class SimulatedParticipant:
 
     def _start_move(self, t: float, dp: FloatArray, dtheta: FloatArray, noisy: bool) -> None:
         p = self.params
-        size = float(np.linalg.norm(dp)) + RADIUS_FOR_ANGLE_M * float(np.linalg.norm(dtheta))
+        size = _norm(dp) + RADIUS_FOR_ANGLE_M * _norm(dtheta)
         width = self.session.config.position_tolerance_m
         duration = p.fitts_a_s + p.fitts_b_s * math.log2(1.0 + size / width)
         if noisy:
             rng = self._rng
-            sd_p = p.endpoint_noise * float(np.linalg.norm(dp)) + p.endpoint_noise_floor_m
-            sd_r = p.endpoint_noise * float(np.linalg.norm(dtheta)) + p.endpoint_noise_floor_rad
+            sd_p = p.endpoint_noise * _norm(dp) + p.endpoint_noise_floor_m
+            sd_r = p.endpoint_noise * _norm(dtheta) + p.endpoint_noise_floor_rad
             dp = dp + rng.normal(0.0, sd_p / math.sqrt(3.0), 3)
             dtheta = dtheta + rng.normal(0.0, sd_r / math.sqrt(3.0), 3)
         hand = self._hand
@@ -300,7 +306,7 @@ class SimulatedParticipant:
         self._going_to_start = True
         self._target = None
         dp, dtheta = _difference(self._hand, snap.T_world_start_hand)
-        if float(np.linalg.norm(dp)) < 1e-4 and float(np.linalg.norm(dtheta)) < 1e-3:
+        if _norm(dp) < 1e-4 and _norm(dtheta) < 1e-3:
             return
         self._start_move(t + self.params.reaction_time_s, dp, dtheta, noisy=False)
 
@@ -347,8 +353,8 @@ class SimulatedParticipant:
         cfg = self.session.config
         dp_e, dth_e = _difference(T_seen, seen.T_target)
         scale = p.satisfied_fraction * self._threshold_scale
-        satisfied = float(np.linalg.norm(dp_e)) < scale * cfg.position_tolerance_m and float(
-            np.linalg.norm(dth_e)
+        satisfied = _norm(dp_e) < scale * cfg.position_tolerance_m and _norm(
+            dth_e
         ) < scale * math.radians(cfg.angle_tolerance_deg)
         # Waiting is right while the robot still moves; once it has settled off the target
         # for patience_s, correct anyway with a tighter threshold (never a deadlock).
@@ -370,8 +376,8 @@ class SimulatedParticipant:
         # singularity) would wind the hand up without bound; a person backs off and retries.
         new_p = self._hand.translation + dp
         new_R = pin.exp3(dtheta) @ self._hand.rotation
-        off_p = float(np.linalg.norm(new_p - H_goal.translation))
-        off_a = float(np.linalg.norm(pin.log3(new_R @ H_goal.rotation.T)))
+        off_p = _norm(new_p - H_goal.translation)
+        off_a = _norm(pin.log3(new_R @ H_goal.rotation.T))
         outside = off_p > TRUST_RADIUS_M or off_a > TRUST_ANGLE_RAD
         far_outside = off_p > 2.0 * TRUST_RADIUS_M or off_a > 2.0 * TRUST_ANGLE_RAD
         # Outside while the robot still moves is ordinary over-correction (no feedback); outside
@@ -405,9 +411,7 @@ class SimulatedParticipant:
         if dt <= 0.0:
             return True
         dp, dtheta = _difference(before.T_effector, seen.T_effector)
-        return float(np.linalg.norm(dp)) < speed_mps * dt and float(np.linalg.norm(dtheta)) < (
-            speed_rps * dt
-        )
+        return _norm(dp) < speed_mps * dt and _norm(dtheta) < (speed_rps * dt)
 
     def _predicted_robot(self, t: float, seen: _Seen) -> pin.SE3 | None:
         """The robot's delayed effector, extrapolated ``lag_prediction_s`` ahead from its speed."""

@@ -35,7 +35,7 @@ import math
 import threading
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from enum import StrEnum
 from typing import Any
 
@@ -366,6 +366,8 @@ class Session:
         self._results: list[TargetResult] = []
         self._trials_started = 0
         self._next_sample = 0.0
+        # The active target's (position, rotation) in the base frame, for the per-tick check.
+        self._target_base: tuple[FloatArray, FloatArray] = (np.zeros(3), np.eye(3))
 
     # ------------------------------------------------------------------ pose input
 
@@ -411,7 +413,7 @@ class Session:
             self._controller.set_desired(self._T_base_world * desired, t)
         cs = self._read_robot(t)
         # Target check in the base frame (targets converted once per trial): cheap per tick.
-        p_target, R_target = self._targets_base[self._mode_of_trial()][self._k]
+        p_target, R_target = self._target_base
         T = cs.T_base_ee
         d = T.translation - p_target
         within = float(d @ d) <= self._pos_tol2
@@ -435,10 +437,6 @@ class Session:
             )
         if self._in_tol and t - self._t_enter + _TIME_EPS >= self._dwell:
             self._target_reached(t)
-
-    def _mode_of_trial(self) -> Mode:
-        assert self._trial is not None
-        return self._trial.mode
 
     def _at_start(self) -> bool:
         """Hand within the start tolerance of the start point, and the robot of its start."""
@@ -516,7 +514,7 @@ class Session:
             "trial_number": trial.number,
             "feedback": self._feedback,
             "step_index": self._step if trial.step is not None else None,
-            "hand": pose_row(self._hand) if self._hand is not None else None,
+            "hand": pose_row(self._hand).tolist() if self._hand is not None else None,
         }
         self._event(t, "trial_started", detail=detail)
         self._reached = 0
@@ -527,7 +525,9 @@ class Session:
         self._next_sample = t + self._sample_period
 
     def _show_target(self, k: int, t: float) -> None:
+        assert self._trial is not None
         self._k = k
+        self._target_base = self._targets_base[self._trial.mode][k]
         self._t_shown = t
         self._in_tol = False
         self._state = SessionState.TARGET_ACTIVE
@@ -840,7 +840,7 @@ class Session:
         hand = self._hand
         nxt = self.steps[self._step] if self._step < len(self.steps) else None
         trial_number = trial.number if trial is not None else (nxt.number if nxt else 0)
-        return SessionSnapshot(
+        return _build_snapshot(
             t=self._t,
             state=state,
             trial_running=running,
@@ -880,6 +880,26 @@ class Session:
             T_world_wand_tip=_copy(desired) if self._mode is Mode.WAND else None,
             mapping=self._mapping if running else None,
         )
+
+
+_SNAPSHOT_FIELDS = frozenset(f.name for f in fields(SessionSnapshot))
+
+
+def _build_snapshot(**values: Any) -> SessionSnapshot:
+    """A :class:`SessionSnapshot` from all its fields, without the frozen ``__init__``.
+
+    The simulated participant takes about 30 snapshots per simulated second; the generated
+    frozen ``__init__`` sets its ~40 fields one ``object.__setattr__`` at a time, which cost
+    more than building the values. The instance is as frozen as one from ``__init__``
+    (attribute assignment still raises); every field must be given (checked).
+    """
+    if values.keys() != _SNAPSHOT_FIELDS:
+        missing = sorted(_SNAPSHOT_FIELDS - values.keys())
+        extra = sorted(values.keys() - _SNAPSHOT_FIELDS)
+        raise TypeError(f"snapshot fields missing {missing} or unknown {extra}")
+    snap = object.__new__(SessionSnapshot)
+    snap.__dict__.update(values)
+    return snap
 
 
 def default_questionnaires(steps: Sequence[TrialSpec]) -> dict[int, tuple[Condition, ...]]:

@@ -39,6 +39,16 @@ from app.errors import StorageError, WandError
 from app.mapping import Mode
 from app.session import SessionConfig, SessionState, TargetResult
 
+#: ``simulate``'s control period (s). Coarser than ``serve``'s 1 ms because the results do not
+#: depend on it: the servo's bandwidth is k = 0.5 1/s (a 2 s time constant), the dwell is
+#: measured on ticks (quantisation <= one period against 1 s) and the watchdog (0.1 s) is 25
+#: periods; benchmarks/study.py shows the median time per target at 1 ms and at this period and
+#: tests/app/test_simulate.py checks a shortened run. Not 10 ms (which the session's timing
+#: would allow, tests/app/test_session.py): at 10 ms the servo's singularity slowdown can step
+#: onto its hard threshold (condition number 120, speed factor exactly 0) and the arm then never
+#: moves again towards most targets (seed 1: participant S02, wand trial 7, target 10).
+DEFAULT_CONTROL_PERIOD_S = 0.004
+
 #: Simulated seconds a trial may take before the run is declared stuck (30 targets).
 MAX_TRIAL_S_PER_TARGET = 120.0
 
@@ -129,6 +139,54 @@ def _start_configuration(robot: Any, layout: Any) -> Any:
     return ik.q
 
 
+class TrialDeferredRecorder:
+    """The session's recorder under ``simulate``: a trial's records held in memory and handed
+    to the real :class:`app.storage.Recorder` between trials (:meth:`write`).
+
+    The Recorder's writer thread inserts while the control loop runs: right for ``serve``
+    (never block a tick), but headless on a small machine its inserts run against the loop (on
+    two cores, 100 Hz of samples cost about as much as the servo: benchmarks/study.py, table 1).
+    ``simulate`` has no clock to keep, so it lets the loop run alone and writes each trial
+    after it, waiting for the commit. The calls and their order are the Recorder's: the file
+    content is the same. Calls that return a value (``start_trial``) write what is held first.
+    """
+
+    def __init__(self, recorder: Any) -> None:
+        self._recorder = recorder
+        self._held: list[tuple[Callable[..., Any], tuple[Any, ...]]] = []
+
+    def write(self) -> None:
+        """Hand everything held to the Recorder and wait until it is committed."""
+        held, self._held = self._held, []
+        for call, args in held:
+            call(*args)
+        self._recorder.flush()
+
+    def start_trial(self, *args: Any) -> int:
+        self.write()
+        trial_id: int = self._recorder.start_trial(*args)
+        return trial_id
+
+    # The session's per-trial calls: held (the arguments are new objects each call).
+    def sample(self, *args: Any) -> None:
+        self._held.append((self._recorder.sample, args))
+
+    def event(self, *args: Any) -> None:
+        self._held.append((self._recorder.event, args))
+
+    def add_targets(self, *args: Any) -> None:
+        self._held.append((self._recorder.add_targets, args))
+
+    def target_shown(self, *args: Any) -> None:
+        self._held.append((self._recorder.target_shown, args))
+
+    def target_reached(self, *args: Any) -> None:
+        self._held.append((self._recorder.target_reached, args))
+
+    def end_trial(self, *args: Any) -> None:
+        self._held.append((self._recorder.end_trial, args))
+
+
 def simulate_participant(
     config: StudyConfig,
     index: int,
@@ -174,13 +232,14 @@ def simulate_participant(
             seed=config.seed,
             config={**session_config.as_dict(), "source": "simulate"},
         )
+        deferred = TrialDeferredRecorder(recorder)
         session = Session(
             robot,
             arm,
             layout,
             protocol,
             config=session_config,
-            recorder=recorder,
+            recorder=deferred,
             session_id=session_id,
             participant_label=label,
             participant_index=index,
@@ -198,30 +257,34 @@ def simulate_participant(
                 SessionState.FINISHED,
             )
 
-        while session.state is not SessionState.FINISHED:
-            state = session.state
-            if state is SessionState.QUESTIONNAIRE_DUE:
-                due = session.acknowledge_questionnaire()
-                answers.append((due.mode, due.feedback))
-                continue
-            spec = session.start_trial()
-            max_s = MAX_TRIAL_S_PER_TARGET * session_config.n_targets
-            # Check for the end every 50 ms of simulated time (cheap; reports progress too).
-            check = max(1, round(0.05 / config.control_period_s))
-            t_trial = loop.t
-            while not trial_over():
-                if loop.t - t_trial > max_s:
-                    snap = session.snapshot()
-                    raise WandError(
-                        f"{label}: {spec} did not finish in {max_s:.0f} simulated s (target "
-                        f"{snap.target_index} of {snap.n_targets} still active); the target "
-                        "may be out of the robot's reach"
-                    )
-                loop.step_n(check, on_tick)
-                if on_target is not None:
-                    while reported < session.targets_reached_total:
-                        reported += 1
-                        on_target()
+        try:
+            while session.state is not SessionState.FINISHED:
+                state = session.state
+                if state is SessionState.QUESTIONNAIRE_DUE:
+                    due = session.acknowledge_questionnaire()
+                    answers.append((due.mode, due.feedback))
+                    continue
+                spec = session.start_trial()
+                max_s = MAX_TRIAL_S_PER_TARGET * session_config.n_targets
+                # Check for the end every 50 ms of simulated time (cheap; reports progress too).
+                check = max(1, round(0.05 / config.control_period_s))
+                t_trial = loop.t
+                while not trial_over():
+                    if loop.t - t_trial > max_s:
+                        snap = session.snapshot()
+                        raise WandError(
+                            f"{label}: {spec} did not finish in {max_s:.0f} simulated s (target "
+                            f"{snap.target_index} of {snap.n_targets} still active); the target "
+                            "may be out of the robot's reach"
+                        )
+                    loop.step_n(check, on_tick)
+                    if on_target is not None:
+                        while reported < session.targets_reached_total:
+                            reported += 1
+                            on_target()
+                deferred.write()  # the trial's rows, while the loop waits
+        finally:
+            deferred.write()  # a failed trial's rows too: the file shows where it got stuck
         results = tuple(session.target_results())
         recorder.end_session(session_id)
         recorder.flush()
@@ -239,6 +302,57 @@ def simulate_participant(
         loop.t,
         time.perf_counter() - wall0,
     )
+
+
+def protocol_trials(
+    control_period_s: float,
+    trial_numbers: Sequence[int],
+    n_targets: int,
+    study_seed: int = 1,
+    index: int = 0,
+    robot_name: str = "gen3",
+) -> list[TargetResult]:
+    """Participant ``index``'s trials ``trial_numbers`` (1..7, with the protocol's feedback:
+    none in 4 and 6) in both modes at ``control_period_s``, without a database.
+
+    The same participant (parameters and seeds from ``study_seed``) and the same targets at any
+    period, so two periods can be compared target by target (``benchmarks/study.py``).
+
+    Raises:
+        WandError: a trial did not finish in ``MAX_TRIAL_S_PER_TARGET`` per target.
+    """
+    from app.layout import default_layout
+    from app.loop import ControlLoop
+    from app.participant import ParticipantParams, SimulatedParticipant
+    from app.protocol import Protocol
+    from app.session import Session
+    from robot.model import load_robot
+    from robot.sim import SimulatedArm
+
+    robot = load_robot(robot_name)
+    layout = default_layout(robot_name)
+    seed = participant_seed(study_seed, index)
+    arm = SimulatedArm(
+        robot, q0=_start_configuration(robot, layout), control_period_s=control_period_s
+    )
+    config = SessionConfig(control_period_s=control_period_s, n_targets=n_targets, seed=study_seed)
+    session = Session(robot, arm, layout, Protocol.for_participant(index), config)
+    person = SimulatedParticipant(session, ParticipantParams.from_seed(seed), seed)
+    loop = ControlLoop(session, arm, control_period_s)
+    modes = [t.mode for t in Protocol.for_participant(index).trials]
+    for mode in dict.fromkeys(modes):  # the participant's order of the modes
+        for number in trial_numbers:
+            session.start_trial(mode=mode, feedback=number not in (4, 6))
+            done = loop.run_until(
+                lambda: session.state is SessionState.TRIAL_DONE,
+                MAX_TRIAL_S_PER_TARGET * n_targets,
+                person.on_tick,
+            )
+            if not done:
+                raise WandError(
+                    f"{mode.value} trial {number} did not finish at {control_period_s} s"
+                )
+    return session.target_results()
 
 
 # ----------------------------------------------------------------------------- merging
@@ -406,8 +520,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--control-period",
         type=float,
-        default=0.004,
-        help="control period in s (serve uses 0.001; 0.004 gives the same results, faster)",
+        default=DEFAULT_CONTROL_PERIOD_S,
+        help=(
+            f"control period in s (default {DEFAULT_CONTROL_PERIOD_S}; serve uses 0.001: the "
+            "median time per target differs by < 2 %%, see benchmarks/study.py)"
+        ),
     )
     parser.add_argument("--sample-rate", type=float, default=100.0, help="samples per s")
     parser.add_argument("--targets", type=int, default=30, help="targets per trial (even)")

@@ -13,11 +13,12 @@ from app.mapping import Mode
 from app.participant import ParticipantParams, SimulatedParticipant
 from app.protocol import Protocol
 from app.session import Session, SessionConfig, SessionState, TargetResult
+from app.simulate import DEFAULT_CONTROL_PERIOD_S
 from app.targets import check_reachability, solve_ik, targets_by_mode
 from robot.model import load_robot
 from robot.sim import SimulatedArm
 
-DT = 0.004
+DT = DEFAULT_CONTROL_PERIOD_S  # what simulate runs at
 
 
 @pytest.fixture(scope="module")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -91,7 +92,8 @@ def q_start(robot: Any, layout: Any) -> Any:
 
 
 class Rig:
-    """A session on a teleport arm, ticked at 1 ms; the test moves the 'robot' itself."""
+    """A session on a teleport arm, ticked at the config's period (1 ms by default); the test
+    moves the 'robot' itself."""
 
     def __init__(self, robot: Any, layout: Any, config: SessionConfig | None = None) -> None:
         self.layout = layout
@@ -109,10 +111,11 @@ class Rig:
             participant_label="T01",
         )
         self.k = 0
+        self.dt = self.config.control_period_s
 
     @property
     def t(self) -> float:
-        return self.k * DT
+        return self.k * self.dt
 
     def tick(self, n: int = 1) -> None:
         for _ in range(n):
@@ -255,7 +258,7 @@ def test_rotation_outside_the_angle_tolerance_does_not_count(rig: Rig) -> None:
     assert snap_of(rig.session).target_index == 1
 
 
-@pytest.mark.parametrize("period", [0.001, 0.004])
+@pytest.mark.parametrize("period", [0.001, 0.004, 0.01])
 def test_samples_are_logged_at_100_hz_of_session_time(
     robot: Any, layout: Any, period: float
 ) -> None:
@@ -442,6 +445,44 @@ def test_watchdog_trips_when_the_hand_stream_stops(rig: Rig) -> None:
     assert not snap_of(s).watchdog_tripped
     kinds = [(round(t, 3), kind) for t, kind, _, _ in rig.rec.events() if "watchdog" in kind]
     assert kinds == [(0.101, "watchdog_tripped"), (0.201, "watchdog_cleared")]
+
+
+@pytest.mark.parametrize("period", [0.001, 0.01])
+def test_dwell_and_watchdog_are_faithful_at_a_coarse_period(
+    robot: Any, layout: Any, period: float
+) -> None:
+    # simulate runs coarser than 1 ms (4 ms; --control-period up to 20 ms): at 10 ms the dwell
+    # is still 1 s measured on ticks (the entry is seen at
+    # most one period late) and the watchdog still trips 0.1 s after the last hand pose.
+    rig = Rig(robot, layout, SessionConfig(control_period_s=period, n_targets=4))
+    rig.start()
+    rig.tick(7)
+    rig.put_robot_on_target(offset_m=0.01)
+    t_enter = rig.t
+    rig.tick(round(1.0 / period))  # ticks t_enter .. t_enter + 1 s - period
+    assert snap_of(rig.session).target_index == 0
+    rig.tick()
+    reached = rig.rec.events("target_reached")
+    assert [(e[0], e[2]) for e in reached] == [(pytest.approx(t_enter + 1.0, abs=1e-9), 0)]
+    t_last_pose = rig.t - period
+    s = rig.session
+    while not snap_of(s).watchdog_tripped:
+        s.tick(rig.t)  # no hand pose any more
+        rig.k += 1
+    (tripped,) = rig.rec.events("watchdog_tripped")
+    assert 0.1 - 1e-9 < tripped[0] - t_last_pose <= 0.1 + period + 1e-9
+
+
+def test_snapshot_has_every_field_and_is_frozen(rig: Rig) -> None:
+    rig.start()
+    snap = rig.session.snapshot()
+    # Built without the dataclass __init__ (for speed): it must still carry exactly the fields.
+    names = [f.name for f in dataclasses.fields(snap)]
+    rebuilt = type(snap)(**{n: getattr(snap, n) for n in names})
+    assert vars(rebuilt).keys() == vars(snap).keys() == set(names)
+    assert snap.T_world_target is not None and snap.target_index == 0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        snap.t = 1.0  # type: ignore[misc]
 
 
 def test_feedback_switch_is_recorded_and_shown(rig: Rig) -> None:

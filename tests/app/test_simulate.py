@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import sqlite3
+import statistics
 from pathlib import Path
 
 import pytest
@@ -13,7 +14,13 @@ from app.cli import main
 from app.errors import StorageError
 from app.mapping import Mode
 from app.session import TargetResult
-from app.simulate import merge_database, participant_label, simulated_answers
+from app.simulate import (
+    DEFAULT_CONTROL_PERIOD_S,
+    merge_database,
+    participant_label,
+    protocol_trials,
+    simulated_answers,
+)
 from app.storage import Store
 
 TARGETS = 2  # 1 outer + 1 centre per trial keeps the whole protocol to ~3 simulated minutes
@@ -61,7 +68,8 @@ def test_whole_protocol_is_recorded_with_every_target_reached(
             participant.params is not None and participant.params["questionnaires"] == "simulated"
         )
         (session,) = store.sessions()
-        assert session.control_period_s == 0.004 and session.sample_rate_hz == 100.0
+        assert session.control_period_s == DEFAULT_CONTROL_PERIOD_S == 0.004
+        assert session.sample_rate_hz == 100.0
         trials = store.trials(session.id)
         assert len(trials) == 14 and all(t.completed for t in trials)
         assert [(t.mode, t.trial_number, t.feedback) for t in trials[:7]] == [
@@ -88,6 +96,22 @@ def test_whole_protocol_is_recorded_with_every_target_reached(
             ("wand", True),
         ]
         assert all(-3 <= a <= 3 for q in answers for a in q.answers)
+
+
+def test_default_control_period_gives_the_times_of_1_ms() -> None:
+    # simulate's coarser period must not change the results: one trial of 10 targets per mode,
+    # the same participant, at serve's 1 ms and at the default (benchmarks/study.py: 2 trials
+    # of 30 targets, with and without feedback).
+    fine = protocol_trials(0.001, [1], 10)
+    coarse = protocol_trials(DEFAULT_CONTROL_PERIOD_S, [1], 10)
+    for results in (fine, coarse):
+        assert [(r.mode, r.target_index) for r in results] == [
+            (mode, k) for mode in (Mode.DIRECT, Mode.WAND) for k in range(10)
+        ]
+    for mode in (Mode.DIRECT, Mode.WAND):
+        a = statistics.median(r.time_s for r in fine if r.mode is mode)
+        b = statistics.median(r.time_s for r in coarse if r.mode is mode)
+        assert abs(b - a) / a < 0.02, (mode, a, b)
 
 
 def test_parallel_jobs_give_the_same_results(one_participant: Path, tmp_path: Path) -> None:
