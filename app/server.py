@@ -122,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
             f"participant {runtime.participant_label}, database {args.db}; Ctrl-C to stop",
             flush=True,
         )
+        print(runtime.session.reachability.summary(), flush=True)
         if not runtime.realtime_scheduling:
             print(
                 "note: no real-time priority for the control loop (needs CAP_SYS_NICE); "

@@ -48,7 +48,7 @@ from app.frames import PoseError, pose_error, pose_row
 from app.layout import Layout
 from app.mapping import Mapping, Mode, make_mapping, parse_mode
 from app.protocol import Condition, Protocol, TrialSpec
-from app.targets import Target, trial_targets
+from app.targets import ReachabilityReport, ReachableTargets, Target, reachable_targets
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -335,6 +335,7 @@ class Session:
         self._T_world_start_hand = layout.T_world_hand_start
         self._T_world_start_eff = layout.T_world_effector_start
         self._T_base_start_eff = self._T_base_world * self._T_world_start_eff
+        self._reachable: ReachableTargets | None = None
         self._targets: dict[Mode, tuple[Target, ...]] = {}
         self._targets_base: dict[Mode, tuple[tuple[FloatArray, FloatArray], ...]] = {}
 
@@ -455,17 +456,29 @@ class Session:
 
     # ------------------------------------------------------------------ trial bookkeeping
 
-    def _targets_for(self, mode: Mode) -> tuple[Target, ...]:
-        if mode not in self._targets:
+    @property
+    def reachability(self) -> ReachabilityReport:
+        """The targets' reachability check (both modes), computed once per session."""
+        return self._reachable_targets().report
+
+    def _reachable_targets(self) -> ReachableTargets:
+        # The same hand targets for both modes, each checked reachable by the arm in both;
+        # the few raw draws that fail get a new rotation (app.targets.reachable_targets).
+        if self._reachable is None:
             cfg = self.config
-            targets = trial_targets(
-                mode,
+            self._reachable = reachable_targets(
+                self.robot,
                 self.layout,
                 cfg.seed,
                 n_outer=cfg.n_targets // 2,
                 distance_m=cfg.target_distance_m,
                 max_rotation_deg=cfg.max_rotation_deg,
             )
+        return self._reachable
+
+    def _targets_for(self, mode: Mode) -> tuple[Target, ...]:
+        if mode not in self._targets:
+            targets = self._reachable_targets().targets[mode]
             self._targets[mode] = targets
             self._targets_base[mode] = tuple(
                 (

@@ -36,8 +36,10 @@ from typing import Any
 import numpy as np
 
 from app.errors import StorageError, WandError
+from app.layout import default_layout
 from app.mapping import Mode
 from app.session import SessionConfig, SessionState, TargetResult
+from app.targets import reachable_targets
 
 #: ``simulate``'s control period (s). Coarser than ``serve``'s 1 ms because the results do not
 #: depend on it: the servo's bandwidth is k = 0.5 1/s (a 2 s time constant), the dwell is
@@ -82,6 +84,22 @@ class StudyConfig:
             n_targets=self.n_targets,
             seed=self.seed,
         )
+
+
+def targets_report(config: StudyConfig) -> str:
+    """The study targets' reachability check, as lines for a person (same for every participant)."""
+    from robot.model import load_robot
+
+    cfg = config.session_config()
+    report = reachable_targets(
+        load_robot(config.robot),
+        default_layout(config.robot, cfg.wand_length_m),
+        cfg.seed,
+        n_outer=cfg.n_targets // 2,
+        distance_m=cfg.target_distance_m,
+        max_rotation_deg=cfg.max_rotation_deg,
+    ).report
+    return f"targets of seed {cfg.seed}: " + report.summary()
 
 
 @dataclass(frozen=True)
@@ -601,6 +619,7 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, WandError) as exc:
         print(f"wand-teleop simulate: error: {exc}", file=sys.stderr)
         return 2
+    print(targets_report(config), flush=True)
     started = time.perf_counter()
     try:
         runs = run_study(config)

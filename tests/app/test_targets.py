@@ -270,8 +270,7 @@ def _digest(hands: list[pin.SE3]) -> str:
     # Rounded to 1e-9 so that the last bits of a different BLAS or CPU do not matter; a changed
     # draw moves the poses by far more than that.
     data = b"".join(
-        np.ascontiguousarray(np.round(T.homogeneous, 9) + 0.0, dtype="<f8").tobytes()
-        for T in hands
+        np.ascontiguousarray(np.round(T.homogeneous, 9) + 0.0, dtype="<f8").tobytes() for T in hands
     )
     return hashlib.sha256(data).hexdigest()
 
