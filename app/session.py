@@ -375,8 +375,13 @@ class Session:
     def submit_hand_pose(self, T_world_hand: pin.SE3, t: float) -> None:
         """The hand's pose in W (already converted and validated at the edge), at time ``t``."""
         with self._lock:
-            self._hand = T_world_hand.copy()  # the caller may reuse its object
+            hand = T_world_hand.copy()  # the caller may reuse its object
+            self._hand = hand
             self._hand_new = True
+            # The desired pose follows the hand at once (one SE3 product), so a snapshot never
+            # shows a new hand with the previous desired pose; the tick servoes towards it.
+            if self._mapping is not None and self._state in RUNNING_STATES:
+                self._T_world_desired = self._mapping.desired(hand)
 
     # ------------------------------------------------------------------ the control tick
 
@@ -407,11 +412,9 @@ class Session:
         return cs
 
     def _tick_running(self, t: float) -> None:
-        if self._hand_new and self._mapping is not None and self._hand is not None:
+        if self._hand_new and self._T_world_desired is not None:
             self._hand_new = False
-            desired = self._mapping.desired(self._hand)
-            self._T_world_desired = desired
-            self._controller.set_desired(self._T_base_world * desired, t)
+            self._controller.set_desired(self._T_base_world * self._T_world_desired, t)
         cs = self._read_robot(t)
         # Target check in the base frame (targets converted once per trial): cheap per tick.
         p_target, R_target = self._target_base
