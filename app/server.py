@@ -19,7 +19,8 @@ from types import FrameType
 from app.runtime import DEFAULT_DB, Runtime, RuntimeConfig
 
 LOOPBACK_NAMES = {"localhost"}
-SWITCH_INTERVAL_S = 2e-4
+#: Python thread switch interval under serve, s (see the measurement in run()).
+SWITCH_INTERVAL_S = 0.001
 
 
 def is_loopback(host: str) -> bool:
@@ -85,9 +86,11 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
-    # The control thread must get the GIL back within a fraction of its 1 ms period when it
-    # wakes; Python's default switch interval (5 ms) would make it miss deadlines whenever the
-    # viewer or a web thread is busy.
+    # The control thread must get the GIL back within its 1 ms period when it wakes, and the
+    # pose stream must not be preempted too often. Measured with benchmarks/ingest.py (p50 / p99
+    # of the WebSocket ack against a bare echo, missed ticks): 0.2 ms gave 1.61x / 2.37x,
+    # 1 ms 1.32-1.45x / 1.73-1.87x with 0.01-0.06 % missed ticks, 5 ms (Python's default)
+    # 1.66x / 2.14x.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     signal.signal(signal.SIGTERM, _terminate)
     runtime = Runtime(
