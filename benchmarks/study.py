@@ -140,19 +140,24 @@ def tick_costs(n: int) -> None:
     print()
 
 
+def _study_config(tmp: Path, participants: int, n_targets: int, jobs: int) -> StudyConfig:
+    """The benchmark's study: seed 1, Gen3, the default period, 100 Hz samples, no progress bar."""
+    return StudyConfig(
+        participants=participants,
+        seed=1,
+        db=tmp / "study.sqlite",
+        robot="gen3",
+        control_period_s=DT,
+        sample_rate_hz=100.0,
+        n_targets=n_targets,
+        jobs=jobs,
+        progress=False,
+    )
+
+
 def whole_protocol(n_targets: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
-        config = StudyConfig(
-            participants=1,
-            seed=1,
-            db=Path(tmp) / "study.sqlite",
-            robot="gen3",
-            control_period_s=DT,
-            sample_rate_hz=100.0,
-            n_targets=n_targets,
-            jobs=1,
-            progress=False,
-        )
+        config = _study_config(Path(tmp), 1, n_targets, jobs=1)
         run = simulate_participant(config, 0, config.db)
     speed = run.simulated_s / run.wall_s
     print(
@@ -226,17 +231,7 @@ def parallel_jobs(participants: int, n_targets: int) -> None:
     print("|------|-----------------|-------------|--------|------------------------|")
     for jobs in (1, 2):
         with tempfile.TemporaryDirectory() as tmp:
-            config = StudyConfig(
-                participants=participants,
-                seed=1,
-                db=Path(tmp) / "study.sqlite",
-                robot="gen3",
-                control_period_s=DT,
-                sample_rate_hz=100.0,
-                n_targets=n_targets,
-                jobs=jobs,
-                progress=False,
-            )
+            config = _study_config(Path(tmp), participants, n_targets, jobs)
             wall0 = time.perf_counter()
             runs = run_study(config)
             wall = time.perf_counter() - wall0

@@ -7,7 +7,6 @@ from typing import Any
 
 import pytest
 
-from app.layout import default_layout
 from app.loop import ControlLoop
 from app.mapping import Mode
 from app.participant import ParticipantParams, SimulatedParticipant
@@ -15,20 +14,9 @@ from app.protocol import Protocol
 from app.session import Session, SessionConfig, SessionState, TargetResult
 from app.simulate import DEFAULT_CONTROL_PERIOD_S
 from app.targets import check_reachability, solve_ik, targets_by_mode
-from robot.model import load_robot
 from robot.sim import SimulatedArm
 
 DT = DEFAULT_CONTROL_PERIOD_S  # what simulate runs at
-
-
-@pytest.fixture(scope="module")
-def robot() -> Any:
-    return load_robot("gen3")
-
-
-@pytest.fixture(scope="module")
-def layout() -> Any:
-    return default_layout("gen3")
 
 
 def run_trial(

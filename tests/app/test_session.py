@@ -11,14 +11,12 @@ import pinocchio as pin
 import pytest
 
 from app.errors import SessionStateError
-from app.layout import default_layout
 from app.loop import ControlLoop
 from app.mapping import Mode
 from app.protocol import Protocol
 from app.session import Session, SessionConfig, SessionState, default_questionnaires
 from app.targets import solve_ik
 from robot.backend import RobotState
-from robot.model import load_robot
 from robot.sim import SimulatedArm
 
 DT = 0.001
@@ -72,16 +70,6 @@ class TeleportArm:
 
     def stop(self) -> None:
         pass
-
-
-@pytest.fixture(scope="module")
-def robot() -> Any:
-    return load_robot("gen3")
-
-
-@pytest.fixture(scope="module")
-def layout() -> Any:
-    return default_layout("gen3")
 
 
 @pytest.fixture(scope="module")

@@ -34,13 +34,8 @@ TOL = 1e-9
 
 
 @pytest.fixture(scope="module")
-def gen3() -> RobotModel:
-    return load_robot("gen3")
-
-
-@pytest.fixture(scope="module")
-def layout() -> Layout:
-    return default_layout()
+def gen3(robot: RobotModel) -> RobotModel:
+    return robot  # tests/app/conftest.py's Gen3, named for what the tests here compare
 
 
 @pytest.mark.parametrize("n", [1, 2, 15, 16, 101])
