@@ -33,7 +33,7 @@ class ControlLoop:
         session: called with ``tick(t)`` once per control period.
         backend: the robot backend; if it has ``step(dt)`` (the simulated arm) it is integrated
             for ``dt`` seconds after each session tick.
-        control_period_s: seconds between ticks (0.001 under ``serve``, 0.004 by default under
+        control_period_s: seconds between ticks (0.001 under ``serve``, 0.01 by default under
             ``simulate``).
         t_start: the session time of the first simulated tick.
     """

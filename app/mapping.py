@@ -113,7 +113,7 @@ class DirectMapping(_AnchoredMapping):
 
     def desired(self, T_world_hand: pin.SE3) -> pin.SE3:
         """Desired effector world pose for the hand's world pose."""
-        return self._require(self._T_left) * T_world_hand
+        return self._require(self._T_left).act(T_world_hand)
 
     def hand_for(self, T_world_desired: pin.SE3) -> pin.SE3:
         """The hand's world pose that gives ``T_world_desired`` (inverse of :meth:`desired`)."""
@@ -144,7 +144,7 @@ class WandMapping(_AnchoredMapping):
 
     def desired(self, T_world_hand: pin.SE3) -> pin.SE3:
         """Desired effector world pose (the wand tip) for the hand's world pose."""
-        return T_world_hand * self._require(self._T_hand_tip)
+        return T_world_hand.act(self._require(self._T_hand_tip))
 
     def hand_for(self, T_world_desired: pin.SE3) -> pin.SE3:
         """The hand's world pose that puts the tip at ``T_world_desired``."""

@@ -2,9 +2,10 @@
 
 The model (all poses in W, metres; rotations about the palm, expressed in W):
 
-- Perception: the participant looks at the session's snapshot ``perception_rate_hz`` times a
-  second and acts on what it saw ``visual_delay_s`` ago (the red/green target, the magenta
-  robot effector, and the blue desired effector only while the feedback is shown).
+- Perception: the participant looks at the headset view (:meth:`app.session.Session.view`)
+  ``perception_rate_hz`` times a second and acts on what it saw ``visual_delay_s`` ago (the
+  red/green target, the magenta robot effector, and the blue desired effector only while the
+  feedback is shown); the delay counts from the time the view shows (the last tick's).
 - Internal model: the hand pose that would put the desired effector on the target is
   ``mapping.hand_for(target)``, misjudged by a per-target bias (``model_error_*``).
 - Ballistic movement: ``reaction_time_s`` after a new target appears, a minimum-jerk movement
@@ -26,7 +27,7 @@ The model (all poses in W, metres; rotations about the palm, expressed in W):
   ``RETREAT_WAIT_S`` and makes a new ballistic movement.
 
 It drives the session only through :meth:`app.session.Session.submit_hand_pose` (at
-``submit_rate_hz``, like a tracker) and reads only :meth:`app.session.Session.snapshot`.
+``submit_rate_hz``, like a tracker) and reads only :meth:`app.session.Session.view`.
 Random draws come from a generator per (participant seed, trial, target), so the control period
 changes the timing of a decision by at most one tick, never the random numbers it uses.
 """
@@ -42,7 +43,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from app.session import RUNNING_STATES, Session, SessionSnapshot, SessionState
+from app.session import RUNNING_STATES, HeadsetView, Session, SessionState
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -117,20 +118,6 @@ class ParticipantParams:
         return asdict(self)
 
 
-class _Seen(NamedTuple):
-    """One look at the view (the snapshot at time ``t``)."""
-
-    t: float
-    state: SessionState
-    trial: int
-    target_index: int | None
-    in_tolerance: bool
-    feedback: bool
-    T_target: pin.SE3 | None
-    T_effector: pin.SE3 | None
-    T_desired: pin.SE3 | None
-
-
 class _Movement(NamedTuple):
     """A minimum-jerk movement of the hand from (p0, R0) by (dp, dtheta) in W."""
 
@@ -186,9 +173,9 @@ class SimulatedParticipant:
         self._submit_period = 1.0 / params.submit_rate_hz
         self._next_perceive = -math.inf
         self._next_submit = -math.inf
-        self._seen: deque[_Seen] = deque(maxlen=64)
-        start = session.layout.T_world_hand_start
-        self._hand = pin.SE3(start)
+        self._seen: deque[HeadsetView] = deque(maxlen=64)
+        self._start = session.layout.T_world_hand_start.copy()
+        self._hand = self._start.copy()
         self._move: _Movement | None = None
         self._t_decide: float | None = None  # when to look at the error and decide
         self._trial_key: int | None = None
@@ -212,7 +199,10 @@ class SimulatedParticipant:
             self._next_perceive = _next_slot(self._next_perceive, self._perceive_period, t)
             self._look(t)
         if t + 1e-9 >= self._next_submit:
-            self._next_submit = _next_slot(self._next_submit, self._submit_period, t)
+            nxt = self._next_submit + self._submit_period  # the usual case, without the call
+            self._next_submit = (
+                nxt if nxt > t + 1e-9 else _next_slot(self._next_submit, self._submit_period, t)
+            )
             if self._move is not None:
                 self._advance(t)
             self.session.submit_hand_pose(self._hand, t)
@@ -237,7 +227,7 @@ class SimulatedParticipant:
             self._t_decide = t + self.params.correction_delay_s + self._extra_wait_s
             self._extra_wait_s = 0.0
         f = _min_jerk(s)
-        self._hand = pin.SE3(pin.exp3(f * move.dtheta) @ move.R0, move.p0 + f * move.dp)
+        self._hand = pin.SE3(pin.exp3(f * move.dtheta).dot(move.R0), move.p0 + f * move.dp)
 
     def _start_move(self, t: float, dp: FloatArray, dtheta: FloatArray, noisy: bool) -> None:
         p = self.params
@@ -260,20 +250,8 @@ class SimulatedParticipant:
     # ------------------------------------------------------------------ perception, decisions
 
     def _look(self, t: float) -> None:
-        snap = self.session.snapshot()
-        self._seen.append(
-            _Seen(
-                t,
-                snap.state,
-                snap.trials_started,
-                snap.target_index,
-                snap.in_tolerance,
-                snap.feedback_visible,
-                snap.T_world_target,
-                snap.T_world_effector,
-                snap.T_world_desired if snap.feedback_visible else None,
-            )
-        )
+        snap = self.session.view()
+        self._seen.append(snap)
         seen = self._delayed(t)
         if seen is None:
             return
@@ -283,14 +261,14 @@ class SimulatedParticipant:
         self._going_to_start = False
         if seen.state not in RUNNING_STATES or snap.mapping is None:
             return
-        if seen.trial != self._trial_key or seen.target_index != self._target:
+        if seen.trials_started != self._trial_key or seen.target_index != self._target:
             self._new_target(t, seen)
             return
         if self._move is not None or self._t_decide is None or t < self._t_decide:
             return
         self._decide(t, seen, snap)
 
-    def _delayed(self, t: float, extra_s: float = 0.0) -> _Seen | None:
+    def _delayed(self, t: float, extra_s: float = 0.0) -> HeadsetView | None:
         """The latest look at least ``visual_delay_s + extra_s`` old (None if none yet)."""
         cutoff = t - self.params.visual_delay_s - extra_s + 1e-9
         found = None
@@ -300,34 +278,34 @@ class SimulatedParticipant:
                 break
         return found
 
-    def _go_to_start(self, t: float, snap: SessionSnapshot) -> None:
+    def _go_to_start(self, t: float, snap: HeadsetView) -> None:
         if self._going_to_start or self._move is not None:
             return
         self._going_to_start = True
         self._target = None
-        dp, dtheta = _difference(self._hand, snap.T_world_start_hand)
+        dp, dtheta = _difference(self._hand, self._start)
         if _norm(dp) < 1e-4 and _norm(dtheta) < 1e-3:
             return
         self._start_move(t + self.params.reaction_time_s, dp, dtheta, noisy=False)
 
-    def _new_target(self, t: float, seen: _Seen) -> None:
-        self._trial_key = seen.trial
+    def _new_target(self, t: float, seen: HeadsetView) -> None:
+        self._trial_key = seen.trials_started
         self._target = seen.target_index
-        self._rng = np.random.default_rng([self.seed, seen.trial, seen.target_index or 0])
+        self._rng = np.random.default_rng([self.seed, seen.trials_started, seen.target_index or 0])
         self._threshold_scale = 1.0
         self._move = None
         # The ballistic movement is planned when it starts; _decide with ballistic=True does it.
         self._t_decide = t + max(0.0, self.params.reaction_time_s - self.params.visual_delay_s)
         self._ballistic_pending = True
 
-    def _decide(self, t: float, seen: _Seen, snap: SessionSnapshot) -> None:
+    def _decide(self, t: float, seen: HeadsetView, snap: HeadsetView) -> None:
         p = self.params
         mapping = snap.mapping
-        assert mapping is not None and seen.T_target is not None
+        assert mapping is not None and seen.T_world_target is not None
         if self._ballistic_pending:
             self._ballistic_pending = False
             rng = self._rng
-            goal = mapping.hand_for(seen.T_target)
+            goal = mapping.hand_for(seen.T_world_target)
             dp, dtheta = _difference(self._hand, goal)
             # Misjudged goal: a bias of the internal model, drawn once per target.
             dp = dp + rng.normal(0.0, p.model_error_m / math.sqrt(3.0), 3)
@@ -339,8 +317,8 @@ class SimulatedParticipant:
             self._t_decide = t
             self._t_last_action = t
             return
-        if seen.feedback and seen.T_desired is not None:
-            T_seen, gain = seen.T_desired, p.gain_feedback
+        if seen.feedback_visible and seen.T_world_desired is not None:
+            T_seen, gain = seen.T_world_desired, p.gain_feedback
         else:
             # Only the robot is visible: wait until it slows down to see where it is going.
             if not self._robot_settled(t, seen, p.settle_speed_mps, p.settle_speed_rps):
@@ -351,7 +329,7 @@ class SimulatedParticipant:
             self._t_decide = t
             return
         cfg = self.session.config
-        dp_e, dth_e = _difference(T_seen, seen.T_target)
+        dp_e, dth_e = _difference(T_seen, seen.T_world_target)
         scale = p.satisfied_fraction * self._threshold_scale
         satisfied = _norm(dp_e) < scale * cfg.position_tolerance_m and _norm(
             dth_e
@@ -368,7 +346,7 @@ class SimulatedParticipant:
             self._threshold_scale *= 0.7
         # Map the seen effector error into hand space: the hand that would give the seen pose
         # vs the hand that gives the target.
-        H_goal = mapping.hand_for(seen.T_target)
+        H_goal = mapping.hand_for(seen.T_world_target)
         dp, dtheta = _difference(mapping.hand_for(T_seen), H_goal)
         dp, dtheta = gain * dp, gain * dtheta
         # Where that correction would put the hand, against where it believes the hand belongs:
@@ -388,9 +366,9 @@ class SimulatedParticipant:
         self.corrections += 1
         self._start_move(t, dp, dtheta, True)
 
-    def _retreat(self, t: float, snap: SessionSnapshot, H_goal: pin.SE3) -> None:
+    def _retreat(self, t: float, snap: HeadsetView, H_goal: pin.SE3) -> None:
         """Move the hand part of the way back towards the start, wait, then a new ballistic."""
-        dp_back, dth_back = _difference(H_goal, snap.T_world_start_hand)
+        dp_back, dth_back = _difference(H_goal, self._start)
         retreat = pin.SE3(
             pin.exp3(RETREAT_FRACTION * dth_back) @ H_goal.rotation,
             H_goal.translation + RETREAT_FRACTION * dp_back,
@@ -402,26 +380,28 @@ class SimulatedParticipant:
         self._extra_wait_s = RETREAT_WAIT_S
         self._ballistic_pending = True
 
-    def _robot_settled(self, t: float, seen: _Seen, speed_mps: float, speed_rps: float) -> bool:
+    def _robot_settled(
+        self, t: float, seen: HeadsetView, speed_mps: float, speed_rps: float
+    ) -> bool:
         """Whether the robot's visible effector moves slower than these speeds (m/s, rad/s)."""
         before = self._delayed(t, extra_s=0.2)
-        if seen.T_effector is None or before is None or before.T_effector is None:
+        if seen.T_world_effector is None or before is None or before.T_world_effector is None:
             return True
         dt = seen.t - before.t
         if dt <= 0.0:
             return True
-        dp, dtheta = _difference(before.T_effector, seen.T_effector)
+        dp, dtheta = _difference(before.T_world_effector, seen.T_world_effector)
         return _norm(dp) < speed_mps * dt and _norm(dtheta) < (speed_rps * dt)
 
-    def _predicted_robot(self, t: float, seen: _Seen) -> pin.SE3 | None:
+    def _predicted_robot(self, t: float, seen: HeadsetView) -> pin.SE3 | None:
         """The robot's delayed effector, extrapolated ``lag_prediction_s`` ahead from its speed."""
-        if seen.T_effector is None:
+        if seen.T_world_effector is None:
             return None
         before = self._delayed(t, extra_s=0.1)
-        if before is None or before.T_effector is None or before.t >= seen.t:
-            return seen.T_effector
+        if before is None or before.T_world_effector is None or before.t >= seen.t:
+            return seen.T_world_effector
         dt = seen.t - before.t
-        dp, dtheta = _difference(before.T_effector, seen.T_effector)
+        dp, dtheta = _difference(before.T_world_effector, seen.T_world_effector)
         k = self.params.lag_prediction_s / dt
-        T = seen.T_effector
+        T = seen.T_world_effector
         return pin.SE3(pin.exp3(k * dtheta) @ T.rotation, T.translation + k * dp)

@@ -132,6 +132,7 @@ class Runtime:
         self.recorder = Recorder(config.db_path)
         self._lock = threading.Lock()
         self._last_external_t = -np.inf
+        self._last_external_hand: pin.SE3 | None = None
         self._stop = threading.Event()
         self._loop_thread: threading.Thread | None = None
         self._closed = False
@@ -325,11 +326,20 @@ class Runtime:
             t = self.clock()
             self.session.submit_hand_pose(T_world_hand, t)
         self._last_external_t = t
+        self._last_external_hand = converted[-1]
         return float(t)
 
     def external_stream_active(self) -> bool:
         """Whether an API client sent a hand pose recently (the gizmo then only follows)."""
         return bool(self.clock() - self._last_external_t < EXTERNAL_STREAM_TIMEOUT_S)
+
+    def streamed_hand(self) -> pin.SE3 | None:
+        """The last hand pose an API client submitted, in W (None before the first).
+
+        What the viewer's gizmo follows: read without the session lock or a snapshot, so
+        following a 1 kHz stream costs the display thread (and the GIL) next to nothing.
+        """
+        return self._last_external_hand
 
     def submit_gizmo_pose(self, T_world_hand: pin.SE3) -> None:
         """The viewer's drag gizmo as the hand; ignored while an external stream is active."""

@@ -4,13 +4,19 @@ The control loop runs in its own thread (real-time paced, 1 kHz by default), the
 from snapshots in another, viser serves its page from its own thread, and uvicorn runs in the
 main thread; it turns Ctrl-C and SIGTERM into a graceful exit, after which the viewer, the
 loop and the recorder are stopped in that order so the database is left consistent.
+
+All these threads share the GIL, so only one of them runs Python at a time; ``serve`` keeps them
+on one CPU (``--cpu``) so that handing the GIL over is a switch on that CPU rather than a wake-up
+of a thread on another one (see :func:`pin_to_one_cpu`).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import ipaddress
+import os
 import signal
 import sys
 from pathlib import Path
@@ -31,6 +37,47 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def pin_to_one_cpu(cpu: int | None) -> int | None:
+    """Restrict this thread, and every thread it starts from now on, to one CPU.
+
+    ``cpu`` None: the last CPU this process may run on. Returns the CPU, or None when there is
+    nothing to choose (one CPU allowed, or no ``sched_setaffinity`` on this platform).
+
+    Why: the control thread wakes every millisecond and needs the GIL, which the event loop
+    thread often holds while it answers a pose. On separate CPUs each such hand-over puts the
+    waiting thread to sleep and wakes it on another CPU later, which is what made the tail of the
+    WebSocket acknowledgement (benchmarks/ingest.py; the numbers are in run()). On one CPU it is
+    a context switch, and the real-time control thread still preempts everything else there.
+    The threads lose no parallelism they had: they run Python one at a time anyway.
+
+    Raises:
+        ValueError: ``cpu`` is not one this process may run on.
+    """
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu is None:
+        if len(allowed) < 2:
+            return None
+        cpu = allowed[-1]
+    if cpu not in allowed:
+        raise ValueError(f"CPU {cpu} is not available to this process (allowed: {allowed})")
+    os.sched_setaffinity(0, {cpu})  # 0: the calling thread; threads started later inherit it
+    return cpu
+
+
+#: ``--cpu any``: do not pin the threads.
+ANY_CPU = -1
+
+
+def _cpu(text: str) -> int:
+    if text == "any":
+        return ANY_CPU
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"--cpu takes a CPU number or 'any', got {text}")
+    return int(text)
 
 
 def _terminate(signum: int, frame: FrameType | None) -> None:
@@ -69,6 +116,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--participant", default=None, help="participant label (created if new; default: next P<n>)"
     )
+    parser.add_argument(
+        "--cpu",
+        type=_cpu,
+        default=None,
+        help="CPU that all of serve's threads share (default: the last one available; "
+        "'any': let the OS spread them)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,8 +144,15 @@ def run(args: argparse.Namespace) -> int:
     # pose stream must not be preempted too often. Measured with benchmarks/ingest.py (p50 / p99
     # of the WebSocket ack against a bare echo, missed ticks): 0.2 ms gave 1.61x / 2.37x,
     # 1 ms 1.32-1.45x / 1.73-1.87x with 0.01-0.06 % missed ticks, 5 ms (Python's default)
-    # 1.66x / 2.14x.
+    # 1.66x / 2.14x. With the cheaper pose path and one CPU (below), 0.5 ms and 2 ms were no
+    # better than 1 ms within the run-to-run noise.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    # Before any thread starts (the recorder's starts in Runtime()), so that all inherit it. On
+    # the 2-CPU benchmark machine the ack p99 went from 1.24-2.44x of the echo over the OS's
+    # placement to 1.11-1.46x on one CPU (p50 1.13-1.47x), missed ticks <= 0.07 %, in 7 of 8
+    # runs; in one, while other benchmarks ran on the machine, 5.2x and 1.7 % missed ticks
+    # (threads that cannot move away share their CPU with whatever lands on it: --cpu any).
+    cpu = None if args.cpu == ANY_CPU else pin_to_one_cpu(args.cpu)
     signal.signal(signal.SIGTERM, _terminate)
     runtime = Runtime(
         RuntimeConfig(
@@ -126,12 +187,19 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
         print(runtime.session.reachability.summary(), flush=True)
+        if cpu is not None:
+            print(f"threads on CPU {cpu} (--cpu any to spread them)", flush=True)
         if not runtime.realtime_scheduling:
             print(
                 "note: no real-time priority for the control loop (needs CAP_SYS_NICE); "
                 "it may miss deadlines on a busy machine",
                 flush=True,
             )
+        # Everything built so far (the modules, the model, viser's scene, the app) lives as long
+        # as serve: frozen out of the cyclic collector, whose full collections then scan only
+        # what came later instead of pausing every thread for the whole heap.
+        gc.collect()
+        gc.freeze()
         # uvicorn handles Ctrl-C / SIGTERM, then re-raises the signal it caught.
         with contextlib.suppress(KeyboardInterrupt):
             api_server.run()

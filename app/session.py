@@ -37,14 +37,14 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from enum import StrEnum
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
 from app.errors import SessionStateError
-from app.frames import PoseError, pose_error, pose_row
+from app.frames import PoseError, pose_error, pose_row, pose_values
 from app.layout import Layout
 from app.mapping import Mapping, Mode, make_mapping, parse_mode
 from app.protocol import Condition, Protocol, TrialSpec
@@ -67,6 +67,9 @@ class SessionState(StrEnum):
     QUESTIONNAIRE_DUE = "questionnaire_due"
     FINISHED = "finished"
 
+
+#: Mode -> its stored name, looked up per sample.
+_MODE_VALUES = {mode: mode.value for mode in Mode}
 
 #: The states of a running trial (the architecture's ``trial_running``).
 RUNNING_STATES = frozenset({SessionState.TARGET_ACTIVE, SessionState.IN_TOLERANCE})
@@ -242,6 +245,28 @@ class TargetResult:
     t_reached: float
 
 
+class HeadsetView(NamedTuple):
+    """What the headset shows at time ``t`` (poses in W): the view a participant acts on.
+
+    A small, immutable subset of :class:`SessionSnapshot`, cheap enough to take at a person's
+    perception rate (the simulated participant looks 30 times a second): the target (red, or
+    green ``in_tolerance``), the robot's effector (magenta) and the desired effector (blue;
+    None while the feedback is hidden, as in the headset), plus the running trial's anchored
+    mapping (what the participant's internal model of the tool stands for).
+    """
+
+    t: float
+    state: SessionState
+    trials_started: int
+    target_index: int | None
+    in_tolerance: bool
+    feedback_visible: bool
+    T_world_target: pin.SE3 | None
+    T_world_effector: pin.SE3 | None
+    T_world_desired: pin.SE3 | None
+    mapping: Mapping | None
+
+
 @dataclass(frozen=True)
 class _Trial:
     """The trial waiting or running: a protocol step, or a practice trial (number 0)."""
@@ -337,7 +362,8 @@ class Session:
         self._T_base_start_eff = self._T_base_world * self._T_world_start_eff
         self._reachable: ReachableTargets | None = None
         self._targets: dict[Mode, tuple[Target, ...]] = {}
-        self._targets_base: dict[Mode, tuple[tuple[FloatArray, FloatArray], ...]] = {}
+        # Per mode: each target's (position as 3 floats, rotation) in the base frame.
+        self._targets_base: dict[Mode, tuple[tuple[Any, FloatArray], ...]] = {}
 
         # --- state ---
         self._state = SessionState.IDLE
@@ -368,7 +394,7 @@ class Session:
         self._trials_started = 0
         self._next_sample = 0.0
         # The active target's (position, rotation) in the base frame, for the per-tick check.
-        self._target_base: tuple[FloatArray, FloatArray] = (np.zeros(3), np.eye(3))
+        self._target_base: tuple[Any, FloatArray] = ((0.0, 0.0, 0.0), np.eye(3))
 
     # ------------------------------------------------------------------ pose input
 
@@ -414,13 +440,13 @@ class Session:
     def _tick_running(self, t: float) -> None:
         if self._hand_new and self._T_world_desired is not None:
             self._hand_new = False
-            self._controller.set_desired(self._T_base_world * self._T_world_desired, t)
+            self._controller.set_desired(self._T_base_world.act(self._T_world_desired), t)
         cs = self._read_robot(t)
         # Target check in the base frame (targets converted once per trial): cheap per tick.
-        p_target, R_target = self._target_base
+        (px, py, pz), R_target = self._target_base
         T = cs.T_base_ee
-        d = T.translation - p_target
-        within = float(d @ d) <= self._pos_tol2
+        x, y, z = T.translation.tolist()
+        within = (x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2 <= self._pos_tol2
         if within:
             # cos(angle) = (trace(R_t^T R) - 1) / 2; compared with cos(tolerance) (no arccos).
             within = (float(np.vdot(R_target, T.rotation)) - 1.0) * 0.5 >= self._cos_half_tol
@@ -483,12 +509,9 @@ class Session:
         if mode not in self._targets:
             targets = self._reachable_targets().targets[mode]
             self._targets[mode] = targets
+            in_base = [self._T_base_world * tg.T_world_effector for tg in targets]
             self._targets_base[mode] = tuple(
-                (
-                    np.array((self._T_base_world * tg.T_world_effector).translation),
-                    np.array((self._T_base_world * tg.T_world_effector).rotation),
-                )
-                for tg in targets
+                (tuple(T.translation.tolist()), np.array(T.rotation)) for T in in_base
             )
         return self._targets[mode]
 
@@ -611,10 +634,10 @@ class Session:
             t,
             self._k,
             self._feedback,
-            self._mode.value,
-            pose_row(hand),
-            pose_row(desired),
-            pose_row(self._T_world_base * cs.T_base_ee),
+            _MODE_VALUES[self._mode],  # Enum.value is a descriptor call: 1 us per sample
+            pose_values(hand),
+            pose_values(desired),
+            pose_values(self._T_world_base.act(cs.T_base_ee)),
             cs.q,
         )
 
@@ -835,6 +858,32 @@ class Session:
     def controller(self) -> Any:
         """The session's ``robot.controller.ArmController`` (for tests and benchmarks)."""
         return self._controller
+
+    def view(self) -> HeadsetView:
+        """What the headset shows now (see :class:`HeadsetView`), taken under the lock."""
+        with self._lock:
+            state = self._state
+            running = state is SessionState.TARGET_ACTIVE or state is SessionState.IN_TOLERANCE
+            cs = self._cs
+            effector = None if cs is None else self._T_world_base.act(cs.T_base_ee)
+            target = desired = mapping = None
+            if running and self._trial is not None:
+                target = self._targets[self._trial.mode][self._k].T_world_effector.copy()
+                mapping = self._mapping
+                if self._feedback and self._T_world_desired is not None:
+                    desired = self._T_world_desired.copy()
+            return HeadsetView(
+                self._t,
+                state,
+                self._trials_started,
+                self._k if running else None,
+                running and self._in_tol,
+                self._feedback,
+                target,
+                effector,
+                desired,
+                mapping,
+            )
 
     def snapshot(self) -> SessionSnapshot:
         """A consistent copy of everything shown, taken under the lock."""

@@ -39,17 +39,19 @@ from app.errors import StorageError, WandError
 from app.layout import default_layout
 from app.mapping import Mode
 from app.session import SessionConfig, SessionState, TargetResult
+from app.storage import sample_row
 from app.targets import reachable_targets
 
 #: ``simulate``'s control period (s). Coarser than ``serve``'s 1 ms because the results do not
-#: depend on it: the servo's bandwidth is k = 0.5 1/s (a 2 s time constant), the dwell is
-#: measured on ticks (quantisation <= one period against 1 s) and the watchdog (0.1 s) is 25
-#: periods; benchmarks/study.py shows the median time per target at 1 ms and at this period and
-#: tests/app/test_simulate.py checks a shortened run. Not 10 ms (which the session's timing
-#: would allow, tests/app/test_session.py): at 10 ms the servo's singularity slowdown can step
-#: onto its hard threshold (condition number 120, speed factor exactly 0) and the arm then never
-#: moves again towards most targets (seed 1: participant S02, wand trial 7, target 10).
-DEFAULT_CONTROL_PERIOD_S = 0.004
+#: depend on it: the servo's bandwidth is k = 0.5 1/s (a 2 s time constant, k * period = 0.005),
+#: the dwell is measured on ticks (quantisation <= one period against 1 s), the watchdog (0.1 s)
+#: is 10 periods and the samples (100 Hz) one per tick; benchmarks/study.py shows the median
+#: time per target at 1 ms and at this period (within 0.6 %) and tests/app/test_simulate.py
+#: checks a shortened run. 10 ms is the coarsest period that keeps the 100 Hz samples, and the
+#: Gen3's own high-level interface takes commands at about 40 Hz. (Until the servo's singularity
+#: slowdown acted on the motion towards the singularity only, a coarse step could land on its
+#: hard threshold and stop the arm for good: robot/servo.py.)
+DEFAULT_CONTROL_PERIOD_S = 0.01
 
 #: Simulated seconds a trial may take before the run is declared stuck (30 targets).
 MAX_TRIAL_S_PER_TARGET = 120.0
@@ -165,44 +167,57 @@ class TrialDeferredRecorder:
     (never block a tick), but headless on a small machine its inserts run against the loop (on
     two cores, 100 Hz of samples cost about as much as the servo: benchmarks/study.py, table 1).
     ``simulate`` has no clock to keep, so it lets the loop run alone and writes each trial
-    after it, waiting for the commit. The calls and their order are the Recorder's: the file
-    content is the same. Calls that return a value (``start_trial``) write what is held first.
+    after it, waiting for the commit. The calls and their order are the Recorder's, and sample
+    rows are built (and checked) by the same :func:`app.storage.sample_row` as the Recorder's:
+    the file content is the same. Calls that return a value (``start_trial``) write what is
+    held first.
     """
 
     def __init__(self, recorder: Any) -> None:
         self._recorder = recorder
         self._held: list[tuple[Callable[..., Any], tuple[Any, ...]]] = []
+        self._rows: list[tuple[Any, ...]] = []  # samples since the last held call
 
     def write(self) -> None:
         """Hand everything held to the Recorder and wait until it is committed."""
+        self._hold_rows()
         held, self._held = self._held, []
         for call, args in held:
             call(*args)
         self._recorder.flush()
+
+    def _hold_rows(self) -> None:
+        if self._rows:
+            self._held.append((self._recorder.add_sample_rows, (self._rows,)))
+            self._rows = []
+
+    def _hold(self, call: Callable[..., Any], args: tuple[Any, ...]) -> None:
+        self._hold_rows()  # the samples before this call are written before it
+        self._held.append((call, args))
 
     def start_trial(self, *args: Any) -> int:
         self.write()
         trial_id: int = self._recorder.start_trial(*args)
         return trial_id
 
-    # The session's per-trial calls: held (the arguments are new objects each call).
     def sample(self, *args: Any) -> None:
-        self._held.append((self._recorder.sample, args))
+        self._rows.append(sample_row(*args))
 
+    # The session's other per-trial calls: held (the arguments are new objects each call).
     def event(self, *args: Any) -> None:
-        self._held.append((self._recorder.event, args))
+        self._hold(self._recorder.event, args)
 
     def add_targets(self, *args: Any) -> None:
-        self._held.append((self._recorder.add_targets, args))
+        self._hold(self._recorder.add_targets, args)
 
     def target_shown(self, *args: Any) -> None:
-        self._held.append((self._recorder.target_shown, args))
+        self._hold(self._recorder.target_shown, args)
 
     def target_reached(self, *args: Any) -> None:
-        self._held.append((self._recorder.target_reached, args))
+        self._hold(self._recorder.target_reached, args)
 
     def end_trial(self, *args: Any) -> None:
-        self._held.append((self._recorder.end_trial, args))
+        self._hold(self._recorder.end_trial, args)
 
 
 def simulate_participant(

@@ -882,6 +882,47 @@ def encode_q(q: npt.ArrayLike) -> bytes:
 _Op = tuple[str, Any]
 
 
+def sample_row(
+    trial_id: int,
+    t: float,
+    target_index: int,
+    feedback: bool,
+    mode: Any,
+    hand_row7: Any,
+    des_row7: Any,
+    rob_row7: Any,
+    q: npt.ArrayLike,
+) -> tuple[Any, ...]:
+    """One ``samples`` row (columns :data:`SAMPLE_COLUMNS`), checked: poses in W as px, py, pz,
+    qw, qx, qy, qz (lists of 7 floats, as :func:`app.frames.pose_values` gives them, take the
+    fast path; any other 7-sequence is converted), q in rad.
+
+    Raises:
+        InvalidAnswer: an unknown mode.
+        InvalidPose: a pose that is not 7 values.
+    """
+    if mode.__class__ is not str:  # a Mode member (a str subclass sqlite3 would not bind)
+        mode = getattr(mode, "value", mode)
+    if mode not in MODES:
+        raise InvalidAnswer(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if list is hand_row7.__class__ is des_row7.__class__ is rob_row7.__class__:
+        if len(hand_row7) != 7 or len(des_row7) != 7 or len(rob_row7) != 7:
+            raise InvalidPose("sample poses must be 7 values (px, py, pz, qw, qx, qy, qz)")
+        poses = hand_row7 + des_row7 + rob_row7
+    else:
+        poses = _row7(hand_row7, "hand pose") + _row7(des_row7, "desired pose")
+        poses += _row7(rob_row7, "robot pose")
+    return (
+        trial_id,
+        float(t),
+        int(target_index),  # numpy integers cannot be bound by sqlite3
+        1 if feedback else 0,
+        mode,
+        *poses,
+        np.ascontiguousarray(q, dtype="<f8").tobytes(),
+    )
+
+
 class Recorder:
     """The session's non-blocking writer to the study database.
 
@@ -1119,24 +1160,8 @@ class Recorder:
         on the disk: the row goes to memory and the batch to the writer thread."""
         if self._error is not None or self._closed:
             self._check()
-        mode = getattr(mode, "value", mode)
-        if mode not in MODES:
-            raise InvalidAnswer(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-        try:  # the fast path: numpy rows, as the session passes them
-            if len(hand_row7) != 7 or len(des_row7) != 7 or len(rob_row7) != 7:
-                raise InvalidPose("sample poses must be 7 values (px, py, pz, qw, qx, qy, qz)")
-            poses = hand_row7.tolist() + des_row7.tolist() + rob_row7.tolist()
-        except AttributeError:
-            poses = _row7(hand_row7, "hand pose") + _row7(des_row7, "desired pose")
-            poses += _row7(rob_row7, "robot pose")
-        row = (
-            trial_id,
-            float(t),
-            int(target_index),  # numpy integers cannot be bound by sqlite3
-            1 if feedback else 0,
-            mode,
-            *poses,
-            np.ascontiguousarray(q, dtype="<f8").tobytes(),
+        row = sample_row(
+            trial_id, t, target_index, feedback, mode, hand_row7, des_row7, rob_row7, q
         )
         with self._lock:
             self._samples.append(row)
@@ -1145,6 +1170,12 @@ class Recorder:
                 or time.monotonic() - self._samples_since >= self._flush_interval_s
             ):
                 self._hand_off_locked()
+
+    def add_sample_rows(self, rows: list[tuple[Any, ...]]) -> None:
+        """Queue rows built by :func:`sample_row`, in order, after everything recorded so far
+        (``simulate`` holds a trial's rows and hands them over between trials)."""
+        if rows:
+            self._put(_INSERT_SAMPLE, rows)
 
     def flush(self) -> None:
         """Block until everything recorded so far is committed; raise a writer error if any."""

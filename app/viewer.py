@@ -265,8 +265,10 @@ class ConsoleViewer:
         """
         if self.runtime.external_stream_active():
             self._following_stream = True
-            if not self._gizmo_dragging:
-                self._move_gizmo(self.runtime.snapshot().T_world_hand)
+            # Followed only while someone looks (a client that connects gets the next frame),
+            # from the runtime's copy of the streamed pose: no snapshot, no message per frame.
+            if not self._gizmo_dragging and self.server.get_clients():
+                self._move_gizmo(self.runtime.streamed_hand())
             return
         if self._following_stream:
             self._following_stream = False

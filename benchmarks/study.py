@@ -155,22 +155,34 @@ def _study_config(tmp: Path, participants: int, n_targets: int, jobs: int) -> St
     )
 
 
-def whole_protocol(n_targets: int) -> None:
-    with tempfile.TemporaryDirectory() as tmp:
-        config = _study_config(Path(tmp), 1, n_targets, jobs=1)
-        run = simulate_participant(config, 0, config.db)
-    speed = run.simulated_s / run.wall_s
+def whole_protocol(n_targets: int, repeats: int) -> None:
+    rows = []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            config = _study_config(Path(tmp), 1, n_targets, jobs=1)
+            cpu0 = time.process_time()  # this process: the loop, and the Recorder's thread
+            run = simulate_participant(config, 0, config.db)
+            rows.append((run, time.process_time() - cpu0))
     print(
         f"Table 2: one participant's whole protocol ({n_targets} targets x 14 trials, "
-        f"{DT * 1e3:.0f} ms, with its database)"
+        f"{DT * 1e3:.0f} ms, with its database), {repeats} run(s); CPU s: this process's"
     )
-    print("| targets reached | simulated s | wall s | simulated s per wall s | goal         |")
-    print("|-----------------|-------------|--------|------------------------|--------------|")
-    verdict = "met" if speed >= 200 else "NOT met"
     print(
-        f"| {run.targets_reached:>7}/{run.targets_total:<7} | {run.simulated_s:>11.0f} | "
-        f"{run.wall_s:>6.1f} | {speed:>22.1f} | 200x {verdict:<7} |"
+        "| targets reached | simulated s | wall s | CPU s | simulated s per wall s | "
+        "per CPU s | goal         |"
     )
+    print(
+        "|-----------------|-------------|--------|-------|------------------------|"
+        "-----------|--------------|"
+    )
+    for run, cpu in rows:
+        speed = run.simulated_s / run.wall_s
+        verdict = "met" if speed >= 200 else "NOT met"
+        print(
+            f"| {run.targets_reached:>7}/{run.targets_total:<7} | {run.simulated_s:>11.0f} | "
+            f"{run.wall_s:>6.1f} | {cpu:>5.1f} | {speed:>22.1f} | "
+            f"{run.simulated_s / cpu:>9.1f} | 200x {verdict:<7} |"
+        )
     print()
 
 
@@ -249,6 +261,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=5000, help="ticks timed in table 1")
     parser.add_argument("--targets", type=int, default=30, help="targets per trial, table 2")
+    parser.add_argument("--repeats", type=int, default=1, help="runs of table 2")
     parser.add_argument("--compare-trials", type=int, default=2, help="trials per mode, table 3")
     parser.add_argument("--compare-targets", type=int, default=30, help="targets, table 3")
     parser.add_argument(
@@ -263,7 +276,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     tick_costs(args.ticks)
-    whole_protocol(args.targets)
+    whole_protocol(args.targets, args.repeats)
     compare_periods(args.compare_trials, args.compare_targets, tuple(args.extra_period))
     if args.jobs_participants > 0:
         parallel_jobs(args.jobs_participants, args.targets)

@@ -10,19 +10,28 @@ decays exactly exponentially with time constant 1/k. The joint velocities come f
 effector's LOCAL frame Jacobian by damped least squares, solving the 6x6 system
 (J J^T + lambda^2 I) y = twist and taking dq = J^T y.
 
-Every limit is enforced by ONE uniform scale factor on dq, so the direction of the joint motion
-(and of the effector twist J dq) is kept:
+The limits:
 
-- joint speeds: |dq_i| <= v_max_i;
+- joint speeds: |dq_i| <= v_max_i, by one uniform scale factor on dq (the direction of the
+  joint motion, and of the effector twist J dq, is kept);
+- Cartesian caps: ||v|| <= max_linear_speed_mps, ||w|| <= max_angular_speed_rps, with
+  [v; w] = J dq the twist the joints actually produce, by the same uniform factor;
 - joint positions: near a bounded joint's limit (inside ``joint_margin_rad``) the speed towards
   it is at most ``limit_gain`` times the distance left to the margin, so the joint approaches
-  ``limit -+ margin`` exponentially and never crosses it; continuous joints are skipped;
-- Cartesian caps: ||v|| <= max_linear_speed_mps, ||w|| <= max_angular_speed_rps, with
-  [v; w] = J dq the twist the joints actually produce;
+  ``limit -+ margin`` exponentially and never crosses it; continuous joints are skipped. This
+  one clamps the joint concerned only: a uniform factor would stop the whole arm when one joint
+  reaches its margin while the target pulls it on, and the arm could never move towards that
+  target again;
 - singularities (as MoveIt Servo does with the Jacobian's condition number): full speed below
-  ``singularity_lower_threshold``, linear decrease to zero at ``singularity_hard_threshold``,
-  applied only when the motion goes towards a higher condition number (so the servo never
-  speeds up into a singularity and can always back out of one).
+  ``singularity_lower_threshold``; above it, the part of the joint motion that raises the
+  condition number (its component along the condition number's gradient in joint space) is
+  scaled down linearly, to zero at ``singularity_hard_threshold`` and reversed beyond it (so a
+  coarse step that lands past the threshold is pulled back), while the rest of the motion keeps
+  its speed. So the servo never speeds up into a singularity, always backs out of one, and does
+  not lock up at the threshold: MoveIt's uniform slowdown stops the whole motion there, and an
+  arm whose way to the target (or back) first raises the condition number (the Gen3's wrist
+  with joint_6 near 0) then never moves again. The speed limits and caps then scale the
+  resulting motion uniformly.
 """
 
 from __future__ import annotations
@@ -59,8 +68,8 @@ class ServoConfig:
             10-25 is the ordinary workspace, a few hundred is close to a stretched arm.
         singularity_hard_threshold: condition number at which motion towards the
             singularity stops.
-        singularity_probe_rad: joint-space step used to tell whether the motion goes towards
-            a higher condition number, rad.
+        singularity_probe_rad: joint-space step of the finite differences that give the
+            condition number's gradient, rad.
         stop_deceleration_rps2: deceleration of the fastest joint when the controller brings
             the arm to rest (watchdog), rad/s^2.
     """
@@ -105,7 +114,9 @@ class ServoCommand(NamedTuple):
         twist: commanded effector twist after scaling, LOCAL effector frame, [v (m/s); w (rad/s)].
         position_error_m: distance from the effector to the desired position, m.
         angle_error_rad: geodesic angle between current and desired orientation, rad.
-        scale: the uniform factor in [0, 1] applied to the unconstrained solution.
+        scale: the speed factor in [0, 1]: the uniform factor of the joint limits and caps,
+            times the singularity factor of the motion towards a singularity (1 when there is
+            none; 0 at the hard threshold, where only motion across the gradient is left).
         condition_number: condition number of the 6 x nv Jacobian (sigma_max / sigma_min).
     """
 
@@ -183,7 +194,7 @@ class ResolvedRateServo:
         position_error = math.hypot(*T_ee_desired.translation.tolist())
         e = err.tolist()
         angle_error = math.hypot(e[3], e[4], e[5])
-        twist = err * cfg.gain  # an array of its own (returned to the caller)
+        rhs = err * cfg.gain  # the commanded twist (dposv overwrites it with y)
 
         A = self._A
         np.dot(J, J.T, out=A)
@@ -191,7 +202,7 @@ class ResolvedRateServo:
         A += self._damping_diag
         # Damped least squares on the 6x6 system (J J^T + lambda^2 I) y = twist; dq = J^T y.
         # A is symmetric: its transpose is the Fortran-ordered view LAPACK takes as is.
-        _, y, info = lapack.dposv(A.T, twist, overwrite_a=1)
+        _, y, info = lapack.dposv(A.T, rhs, overwrite_a=1, overwrite_b=1)
         # info != 0: not for lambda > 0 and a finite J. A non-finite error: a finite but absurd
         # target (|t| ~ 1e308) overflows in the pose error. Keep the arm still in both cases.
         if info != 0 or not math.isfinite(position_error + sum(e)):
@@ -200,13 +211,65 @@ class ResolvedRateServo:
             )
         dq = y.dot(J)  # = J^T y
 
-        scale = self._constraint_scale(q, dq, J)
-        if condition_number > cfg.singularity_lower_threshold and scale > 0.0:
-            scale *= self._singularity_scale(q, dq, condition_number)
+        singular = 1.0
+        if condition_number > cfg.singularity_lower_threshold:
+            singular, dq = self._away_from_singularity(q, dq, condition_number)
+        dq, scale = self._joint_limits(q, dq)
+        twist = J.dot(dq)  # what the joints produce (the commanded twist unless clamped)
+        v = twist.tolist()
+        lin = math.hypot(v[0], v[1], v[2])
+        ang = math.hypot(v[3], v[4], v[5])
+        if lin * scale > self._max_v:
+            scale = self._max_v / lin
+        if ang * scale > self._max_w:
+            scale = self._max_w / ang
         if scale < 1.0:
             dq *= scale
             twist *= scale
-        return ServoCommand(dq, twist, position_error, angle_error, scale, condition_number)
+        return ServoCommand(
+            dq, twist, position_error, angle_error, scale * singular, condition_number
+        )
+
+    def _joint_limits(self, q: Vector, dq: Vector) -> tuple[Vector, float]:
+        """The position limits, per joint, then the speed limits, uniformly.
+
+        Each joint's speed towards its limit is cut to the room it has left (``limit_gain``
+        times the distance to the margin): per joint, not uniform, because a uniform factor
+        would stop the whole arm as soon as one joint reaches its margin while the target still
+        pulls it on, and the arm could then never move towards that target again; clamped, the
+        other joints go on reducing the error.
+
+        Returns:
+            (dq, or a new array if a joint was clamped; the largest uniform scale in [0, 1]
+            that keeps every |dq_i| <= v_max_i).
+        """
+        gain = self._limit_gain
+        values = dq.tolist()
+        clamped = False
+        worst = 0.0  # largest |dq_i| / v_max_i
+        rows = zip(q.tolist(), values, self._limit_rows, strict=True)
+        for i, (qi, di, (hi_g, lo_g, v_max)) in enumerate(rows):
+            if di > 0.0:
+                room = hi_g - gain * qi  # inf for a continuous joint
+                if di > room:
+                    di = room if room > 0.0 else 0.0
+                    values[i] = di
+                    clamped = True
+                ratio = di / v_max
+            elif di < 0.0:
+                room = gain * qi - lo_g
+                if -di > room:
+                    di = -room if room > 0.0 else 0.0
+                    values[i] = di
+                    clamped = True
+                ratio = -di / v_max
+            else:
+                ratio = 0.0
+            if ratio > worst:
+                worst = ratio
+        if clamped:
+            dq = np.array(values)
+        return dq, (1.0 / worst if worst > 1.0 else 1.0)
 
     def limit_scale(self, q: Vector, dq: Vector) -> float:
         """Largest s in [0, 1] such that ``s * dq`` meets the joint speed and position limits.
@@ -244,33 +307,42 @@ class ResolvedRateServo:
 
     # --- the scalings ---------------------------------------------------------------------
 
-    def _constraint_scale(self, q: Vector, dq: Vector, J: npt.NDArray[np.float64]) -> float:
-        """Largest s in [0, 1] such that s * dq meets joint speed, limit and Cartesian caps."""
-        scale = self.limit_scale(q, dq)
-        v = J.dot(dq).tolist()
-        lin = math.hypot(v[0], v[1], v[2])
-        ang = math.hypot(v[3], v[4], v[5])
-        if lin * scale > self._max_v:
-            scale = self._max_v / lin
-        if ang * scale > self._max_w:
-            scale = self._max_w / ang
-        return scale
+    def _away_from_singularity(
+        self, q: Vector, dq: Vector, condition_number: float
+    ) -> tuple[float, Vector]:
+        """Above the lower threshold: slow the part of ``dq`` that raises the condition number.
 
-    def _singularity_scale(self, q: Vector, dq: Vector, condition_number: float) -> float:
-        """MoveIt-style slowdown: 1 below the lower threshold, 0 at the hard one.
+        The gradient g of the condition number in joint space comes from forward differences
+        (one Jacobian per joint, only in this band). The component of dq along g, if it points
+        up the gradient, is multiplied by s = (hard - c) / (hard - lower), clipped to [-1, 1]
+        (negative past the hard threshold: back down); the component across g is kept.
 
-        Applied only if a small step along dq increases the condition number.
+        Returns:
+            (s clipped to [0, 1], the new joint velocities); (1, dq) when the motion does not
+            raise the condition number.
         """
         cfg = self.config
-        norm = math.sqrt(float(dq.dot(dq)))
-        if norm == 0.0:
-            return 1.0
-        q_probe = q + (cfg.singularity_probe_rad / norm) * dq
-        J = pin.computeFrameJacobian(self._model, self._probe_data, q_probe, self._fid, pin.LOCAL)
-        if self._condition_number(J.dot(J.T)) <= condition_number:
-            return 1.0  # moving away from the singularity: never slowed down
+        h = cfg.singularity_probe_rad
+        grad = np.empty(self._nv)
+        q_probe = q.copy()
+        for i in range(self._nv):
+            q_probe[i] = q[i] + h
+            J = pin.computeFrameJacobian(
+                self._model, self._probe_data, q_probe, self._fid, pin.LOCAL
+            )
+            grad[i] = (self._condition_number(J.dot(J.T)) - condition_number) / h
+            q_probe[i] = q[i]
         lo, hi = cfg.singularity_lower_threshold, cfg.singularity_hard_threshold
-        return max(0.0, min(1.0, (hi - condition_number) / (hi - lo)))
+        s = max(-1.0, min(1.0, (hi - condition_number) / (hi - lo)))
+        if not math.isfinite(float(grad.sum())):
+            # A probe landed on an exact singularity: no gradient, slow everything (MoveIt).
+            return max(0.0, s), dq * max(0.0, s)
+        rate = float(grad.dot(dq))  # d(cond)/dt along dq
+        gg = float(grad.dot(grad))
+        if not (rate > 0.0 and gg > 0.0):
+            return 1.0, dq  # moving away from the singularity (or along it): never slowed
+        dq_up = (rate / gg) * grad  # the component along the gradient
+        return max(0.0, s), dq + (s - 1.0) * dq_up
 
     @staticmethod
     def _condition_number(JJt: npt.NDArray[np.float64]) -> float:

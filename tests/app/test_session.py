@@ -439,7 +439,7 @@ def test_watchdog_trips_when_the_hand_stream_stops(rig: Rig) -> None:
 def test_dwell_and_watchdog_are_faithful_at_a_coarse_period(
     robot: Any, layout: Any, period: float
 ) -> None:
-    # simulate runs coarser than 1 ms (4 ms; --control-period up to 20 ms): at 10 ms the dwell
+    # simulate runs coarser than 1 ms (10 ms; --control-period up to 20 ms): at 10 ms the dwell
     # is still 1 s measured on ticks (the entry is seen at
     # most one period late) and the watchdog still trips 0.1 s after the last hand pose.
     rig = Rig(robot, layout, SessionConfig(control_period_s=period, n_targets=4))
@@ -482,6 +482,37 @@ def test_feedback_switch_is_recorded_and_shown(rig: Rig) -> None:
     assert [e[1] for e in rig.rec.events("feedback_changed")] == ["feedback_changed"]
     rig.tick(10)
     assert rig.rec.samples()[-1][3] is False
+
+
+def test_headset_view_shows_what_the_snapshot_shows_and_hides_the_blue_cube(rig: Rig) -> None:
+    s = rig.session
+    idle = s.view()
+    assert idle.state is SessionState.IDLE and idle.target_index is None
+    assert idle.T_world_target is None and idle.T_world_desired is None and idle.mapping is None
+    rig.start()
+    rig.tick(5)
+    view, snap = s.view(), snap_of(s)
+    assert (view.t, view.state, view.target_index, view.in_tolerance) == (
+        snap.t,
+        snap.state,
+        snap.target_index,
+        snap.in_tolerance,
+    )
+    assert view.trials_started == snap.trials_started == 1 and view.feedback_visible
+    for a, b in [
+        (view.T_world_target, snap.T_world_target),
+        (view.T_world_effector, snap.T_world_effector),
+        (view.T_world_desired, snap.T_world_desired),
+    ]:
+        assert a is not None and b is not None and a.isApprox(b, 1e-12)
+    assert view.mapping is snap.mapping is not None
+    # Copies: changing what the view holds changes nothing in the session.
+    view.T_world_target.translation = np.zeros(3)
+    assert s.view().T_world_target.isApprox(snap.T_world_target, 1e-12)
+    s.set_feedback(False)
+    hidden = s.view()
+    assert not hidden.feedback_visible and hidden.T_world_desired is None
+    assert hidden.T_world_effector is not None and hidden.T_world_target is not None
 
 
 def test_config_is_validated() -> None:

@@ -68,7 +68,7 @@ def test_whole_protocol_is_recorded_with_every_target_reached(
             participant.params is not None and participant.params["questionnaires"] == "simulated"
         )
         (session,) = store.sessions()
-        assert session.control_period_s == DEFAULT_CONTROL_PERIOD_S == 0.004
+        assert session.control_period_s == DEFAULT_CONTROL_PERIOD_S == 0.01
         assert session.sample_rate_hz == 100.0
         trials = store.trials(session.id)
         assert len(trials) == 14 and all(t.completed for t in trials)

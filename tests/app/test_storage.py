@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
-from app.storage import SCHEMA_VERSION, Recorder, Store, decode_q, encode_q
+from app.storage import SCHEMA_VERSION, Recorder, Store, decode_q, encode_q, sample_row
 
 POSE = np.array([0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0])
 
@@ -250,6 +250,30 @@ def test_recorder_round_trip(tmp_path: Path) -> None:
             np.testing.assert_array_equal(got, poses[:, k, :])
         assert chunk["q"].dtype == np.float64
         np.testing.assert_array_equal(chunk["q"], qs)  # the BLOB decodes bit for bit
+
+
+def test_sample_rows_are_the_same_from_lists_arrays_and_prebuilt_rows(tmp_path: Path) -> None:
+    # The session passes lists of 7 floats (app.frames.pose_values), other callers arrays;
+    # simulate hands prebuilt rows over in bulk (add_sample_rows). All three store the same.
+    pose = [0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0]
+    q = np.linspace(-1.0, 1.0, 7)
+    args = (0, 0.5, 3, True, "wand")
+    with Recorder(tmp_path / "s.db") as rec:
+        _, sid = _session(rec)
+        trial = rec.start_trial(sid, "wand", 1, True, 0.0)
+        args = (trial, *args[1:])
+        rec.sample(*args, pose, pose, pose, q)
+        rec.sample(*args, np.array(pose), np.array(pose), np.array(pose), q)
+        rec.add_sample_rows([sample_row(*args, pose, pose, pose, q)] * 2)
+        rec.event(sid, trial, 0.6, "trial_ended")  # queued after the rows: written after them
+    with Store(tmp_path / "s.db") as store:
+        rows = store.connection.execute("SELECT * FROM samples").fetchall()
+        assert len(rows) == 4 and len({tuple(r) for r in rows}) == 1
+        assert [e.kind for e in store.events(session_id=sid)] == ["trial_ended"]
+    with pytest.raises(InvalidPose, match="7 values"):
+        sample_row(*args, pose[:6], pose, pose, q)
+    with pytest.raises(InvalidAnswer, match="mode"):
+        sample_row(trial, 0.5, 3, True, "velocity", pose, pose, pose, q)
 
 
 def test_q_blob_is_little_endian_float64(tmp_path: Path) -> None:

@@ -104,8 +104,12 @@ def test_command_reports_errors_and_condition_number() -> None:
     J = pin.computeFrameJacobian(robot.model, robot.new_data(), robot.q_home,
                                  robot.ee_frame_id, pin.LOCAL)  # fmt: skip
     assert cmd.condition_number == pytest.approx(np.linalg.cond(J), rel=1e-6)
-    # The produced effector twist is the commanded one (small damping).
-    np.testing.assert_allclose(J @ cmd.dq, cmd.twist, atol=2e-3 * float(np.linalg.norm(cmd.twist)))
+    # The reported twist is the one the joints produce, and it is the commanded k log6(error)
+    # up to the small damping (no limit binds this close to home).
+    np.testing.assert_allclose(J @ cmd.dq, cmd.twist, rtol=1e-12, atol=1e-15)
+    commanded = ServoConfig().gain * pin.log6(robot.forward(robot.q_home).actInv(T_desired)).vector
+    assert cmd.scale == 1.0
+    np.testing.assert_allclose(cmd.twist, commanded, atol=2e-3 * float(np.linalg.norm(commanded)))
 
 
 def test_slows_down_towards_a_singularity_instead_of_racing() -> None:
@@ -123,6 +127,49 @@ def test_slows_down_towards_a_singularity_instead_of_racing() -> None:
     T_back = offset_target(robot, (0.0, 0.0, 0.1))
     back = run(robot, T_back, seconds=14.0, q0=states[-1].q)
     assert back[-1].position_error_m < 0.02 and math.degrees(back[-1].angle_error_rad) < 10.0
+
+
+def test_backs_out_of_the_wrist_singularity_where_a_uniform_slowdown_locks_up() -> None:
+    # Found by the headless study at a 10 ms period: joint_6 near 0 (wrist singularity), the
+    # condition number just past the hard threshold, and the straight way back to a pose the
+    # arm had come from raising it further. MoveIt's uniform slowdown scaled everything to 0
+    # there (24.6 cm away for ever); with only the part up the gradient slowed, it gets back.
+    robot = ROBOTS["gen3"]
+    config = ServoConfig()
+    q0 = np.radians([28.4, 66.7, 155.2, -101.4, 92.9, 3.4, 133.0])
+    servo = ResolvedRateServo(robot, config)
+    T_back = robot.forward(robot.q_home)
+    first = servo.compute(q0, T_back)
+    assert first.condition_number > config.singularity_hard_threshold
+    assert first.position_error_m > 0.2
+    for dt in (0.01, 0.001):
+        states = run(robot, T_back, seconds=20.0, dt=dt, q0=q0)
+        conds = [servo.compute(s.q, T_back).condition_number for s in states[::50]]
+        assert max(conds) < 1.05 * config.singularity_hard_threshold  # never deeper into it
+        assert states[-1].position_error_m < 1e-3
+        assert states[-1].angle_error_rad < 1e-3
+
+
+def test_a_joint_at_its_margin_stops_alone_and_the_others_go_on() -> None:
+    # joint_4 at its lower margin, the target a little beyond it: a uniform factor would stop
+    # the whole arm at once (the error would stay 6.8 cm); clamped, joint_4 stays at the margin
+    # and the other joints take the effector most of the way.
+    robot = ROBOTS["gen3"]
+    config = ServoConfig()
+    q0 = np.array(robot.q_home, dtype=np.float64)
+    margin_q4 = robot.q_lower[3] + config.joint_margin_rad
+    q0[3] = margin_q4
+    q_target = q0.copy()
+    q_target[3] = robot.q_lower[3] + math.radians(0.5)
+    q_target[1] += math.radians(15.0)
+    q_target[5] += math.radians(15.0)
+    T_target = robot.forward(q_target)
+    first = ResolvedRateServo(robot, config).compute(q0, T_target)
+    assert first.dq[3] == 0.0  # the joint at its margin is not pushed on
+    assert np.count_nonzero(first.dq) >= 5  # the others move
+    states = run(robot, T_target, seconds=10.0, dt=0.004, q0=q0)
+    assert min(s.q[3] for s in states) >= margin_q4 - 1e-9
+    assert states[-1].position_error_m < 0.3 * first.position_error_m
 
 
 def test_bad_configs_are_refused() -> None:
@@ -280,4 +327,5 @@ def test_one_pass_kinematics_match_pinocchio_away_from_home() -> None:
     J = pin.computeFrameJacobian(robot.model, robot.new_data(), q, robot.ee_frame_id, pin.LOCAL)
     assert cmd.condition_number == pytest.approx(np.linalg.cond(J), rel=1e-9)
     # The one-pass Jacobian is the LOCAL frame Jacobian: J dq is the commanded twist.
-    np.testing.assert_allclose(J @ cmd.dq, cmd.twist, atol=2e-3 * float(np.linalg.norm(cmd.twist)))
+    commanded = ServoConfig().gain * pin.log6(T_err).vector
+    np.testing.assert_allclose(J @ cmd.dq, commanded, atol=2e-3 * float(np.linalg.norm(commanded)))
