@@ -256,7 +256,7 @@ class SimulatedParticipant:
         if seen is None:
             return
         if seen.state is SessionState.WAITING_FOR_START:
-            self._go_to_start(t, snap)
+            self._go_to_start(t)
             return
         self._going_to_start = False
         if seen.state not in RUNNING_STATES or snap.mapping is None:
@@ -278,7 +278,7 @@ class SimulatedParticipant:
                 break
         return found
 
-    def _go_to_start(self, t: float, snap: HeadsetView) -> None:
+    def _go_to_start(self, t: float) -> None:
         if self._going_to_start or self._move is not None:
             return
         self._going_to_start = True
@@ -361,12 +361,12 @@ class SimulatedParticipant:
         # Outside while the robot still moves is ordinary over-correction (no feedback); outside
         # with the robot not following, or far outside, is a stuck robot.
         if far_outside or (outside and self._robot_settled(t, seen, 0.005, math.radians(3.0))):
-            self._retreat(t, snap, H_goal)
+            self._retreat(t, H_goal)
             return
         self.corrections += 1
         self._start_move(t, dp, dtheta, True)
 
-    def _retreat(self, t: float, snap: HeadsetView, H_goal: pin.SE3) -> None:
+    def _retreat(self, t: float, H_goal: pin.SE3) -> None:
         """Move the hand part of the way back towards the start, wait, then a new ballistic."""
         dp_back, dth_back = _difference(H_goal, self._start)
         retreat = pin.SE3(

@@ -15,6 +15,7 @@ from app.frames import (
     angle_deg,
     pose_error,
     pose_row,
+    pose_values,
     position_wxyz_from_se3,
     rotation_angle,
     rotation_from_wxyz,
@@ -57,6 +58,28 @@ def test_pose_row_round_trip(T: pin.SE3) -> None:
     row = pose_row(T)
     assert len(row) == 7
     assert np.allclose(se3_from_row(np.array(row)).homogeneous, T.homogeneous, atol=1e-12)
+
+
+@SETTINGS
+@given(poses(), st.floats(0.995, 1.005))
+def test_plain_lists_and_arrays_give_the_same_pose(T: pin.SE3, norm: float) -> None:
+    # JSON poses arrive as lists of floats (the fast path); arrays take the numpy path. Both
+    # normalise a quaternion within the tolerance and agree to rounding.
+    p, q = position_wxyz_from_se3(T)
+    q = q * norm
+    from_lists = se3_from_position_wxyz(p.tolist(), q.tolist())
+    from_arrays = se3_from_position_wxyz(p, q)
+    assert np.allclose(from_lists.homogeneous, from_arrays.homogeneous, atol=1e-12)
+    assert np.allclose(from_lists.homogeneous, T.homogeneous, atol=1e-12)
+    ints = se3_from_position_wxyz([0, 0, 1], [1, 0, 0, 0])  # JSON integers are numbers too
+    assert np.allclose(ints.homogeneous, pin.SE3(np.eye(3), np.array([0.0, 0.0, 1.0])).homogeneous)
+
+
+@SETTINGS
+@given(poses())
+def test_pose_values_are_the_pose_row(T: pin.SE3) -> None:
+    assert pose_values(T) == pose_row(T).tolist()
+    assert pose_values(T)[3] >= 0.0  # w >= 0: one of q and -q
 
 
 def test_slightly_unnormalised_quaternion_is_normalised() -> None:
