@@ -325,8 +325,8 @@ class Runtime:
         for T_world_hand in converted:
             t = self.clock()
             self.session.submit_hand_pose(T_world_hand, t)
+        self._last_external_hand = converted[-1]  # before the time that makes the stream active
         self._last_external_t = t
-        self._last_external_hand = converted[-1]
         return float(t)
 
     def external_stream_active(self) -> bool:

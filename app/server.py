@@ -26,7 +26,7 @@ from app.runtime import DEFAULT_DB, Runtime, RuntimeConfig
 
 LOOPBACK_NAMES = {"localhost"}
 #: Python thread switch interval under serve, s (see the measurement in run()).
-SWITCH_INTERVAL_S = 0.001
+SWITCH_INTERVAL_S = 0.0002
 
 
 def is_loopback(host: str) -> bool:
@@ -140,12 +140,15 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
-    # The control thread must get the GIL back within its 1 ms period when it wakes, and the
-    # pose stream must not be preempted too often. Measured with benchmarks/ingest.py (p50 / p99
-    # of the WebSocket ack against a bare echo, missed ticks): 0.2 ms gave 1.61x / 2.37x,
-    # 1 ms 1.32-1.45x / 1.73-1.87x with 0.01-0.06 % missed ticks, 5 ms (Python's default)
-    # 1.66x / 2.14x. With the cheaper pose path and one CPU (below), 0.5 ms and 2 ms were no
-    # better than 1 ms within the run-to-run noise.
+    # The control thread must get the GIL back within its 1 ms period when it wakes: a thread
+    # that waits for the GIL asks the holder to drop it only after the switch interval, so with
+    # 1 ms every collision with the viewer's drawing (or viser's sending) cost a deadline.
+    # Measured with benchmarks/ingest.py (p50 / p99 of the WebSocket ack against a bare echo,
+    # missed ticks), all threads on one CPU: with a viser client connected (--viewer), 1 ms gave
+    # p99 2.6-2.9x and 3.5-4.1 % missed ticks, 0.2 ms p99 1.7-2.0x and 0.01-0.02 % (0.1 ms: no
+    # better); without a client, 0.2 ms gave p50 1.06-1.39x, p99 1.17-1.26x, <= 0.02 % missed
+    # in 5 runs (1 ms: 1.09-1.59x / 1.17-1.56x). Earlier, over the OS's thread placement: 0.2 ms
+    # 1.61x / 2.37x, 1 ms 1.32-1.45x / 1.73-1.87x, 5 ms (Python's default) 1.66x / 2.14x.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     # Before any thread starts (the recorder's starts in Runtime()), so that all inherit it. On
     # the 2-CPU benchmark machine the ack p99 went from 1.24-2.44x of the echo over the OS's

@@ -24,7 +24,7 @@ import viser
 import viser.uplot
 
 from app.errors import WandError
-from app.frames import angle_deg, position_wxyz_from_se3, se3_from_position_wxyz
+from app.frames import angle_deg, pose_values, position_wxyz_from_se3, se3_from_position_wxyz
 
 if TYPE_CHECKING:
     from app.runtime import Runtime, ViewState
@@ -52,15 +52,39 @@ def _rgb(rgba: tuple[float, float, float, float]) -> tuple[int, int, int]:
     return (int(rgba[0] * 255), int(rgba[1] * 255), int(rgba[2] * 255))
 
 
-def _place(handle: Any, T: pin.SE3) -> None:
-    """Move a scene handle to a world pose (wxyz through app.frames); unchanged: nothing sent."""
-    position, wxyz = position_wxyz_from_se3(T)
-    # Every assignment is a message to every client: skip the nodes that did not move (a
-    # still arm, a target waiting to be reached).
-    if not np.array_equal(handle.position, position):
+#: What each scene handle was last sent: (position, wxyz) as tuples of floats.
+_Sent = dict[int, tuple[tuple[float, ...], tuple[float, ...]]]
+
+
+def _place(handle: Any, T: pin.SE3, sent: _Sent | None) -> None:
+    """Move a scene handle to a world pose (wxyz through app.frames); unchanged: nothing sent.
+
+    Every assignment is a message to every client, built while this thread holds the GIL that
+    the control loop and the pose stream need: the nodes that did not move (a still arm, a
+    target waiting to be reached) send nothing. The comparison is on plain tuples against what
+    was sent last (``sent``, per handle); None for a handle that clients move too (the
+    gizmo), which is compared with the handle's own state instead.
+    """
+    values = pose_values(T)
+    position, wxyz = tuple(values[:3]), tuple(values[3:])
+    if sent is None:
+        if not np.array_equal(handle.position, position):
+            handle.position = position
+        if not np.array_equal(handle.wxyz, wxyz):
+            handle.wxyz = wxyz
+        return
+    last = sent.get(id(handle))
+    if last is not None and last == (position, wxyz):
+        return
+    if last is None or last[0] != position:
         handle.position = position
-    if not np.array_equal(handle.wxyz, wxyz):
+    if last is None or last[1] != wxyz:
         handle.wxyz = wxyz
+    sent[id(handle)] = (position, wxyz)
+
+
+#: The held stick's grip in the hand frame: along the hand's +x axis (the cylinder is along z).
+_GRIP = pin.SE3(pin.exp3(np.array([0.0, np.pi / 2, 0.0])), np.zeros(3))
 
 
 def _wand_pose(T_world_hand: pin.SE3, T_world_tip: pin.SE3) -> tuple[pin.SE3, float]:
@@ -97,6 +121,7 @@ class ConsoleViewer:
         self.server = server
         self.runtime = runtime
         self.display_period_s = 1.0 / display_rate_hz
+        self._sent: _Sent = {}  # what each scene handle was last sent (see _place)
         self.robot = runtime.robot
         self.layout = runtime.layout
         # Our own Pinocchio data: the robot model's data belongs to the control thread.
@@ -156,7 +181,7 @@ class ConsoleViewer:
         self.start_marker = scene.add_icosphere(
             "/start_marker", radius=0.02, color=START_RGB, opacity=0.7, visible=False
         )
-        _place(self.start_marker, self.layout.T_world_hand_start)
+        _place(self.start_marker, self.layout.T_world_hand_start, self._sent)
         p, q = position_wxyz_from_se3(self.layout.T_world_hand_start)
         self.gizmo = scene.add_transform_controls(
             "/gizmo_hand", scale=0.15, position=p, wxyz=q, depth_test=False, opacity=0.8
@@ -279,7 +304,7 @@ class ConsoleViewer:
 
     def _move_gizmo(self, T_world_hand: pin.SE3 | None) -> None:
         if T_world_hand is not None:
-            _place(self.gizmo, T_world_hand)
+            _place(self.gizmo, T_world_hand, None)
 
     def draw(self, view: ViewState) -> None:
         """Update every scene node and status widget from one view state."""
@@ -288,8 +313,12 @@ class ConsoleViewer:
         pin.framesForwardKinematics(model, self._data, view.q)
         with self.server.atomic():
             for handle, visual in zip(self.link_handles, self.visuals, strict=True):
-                _place(handle, T_world_base * self._data.oMf[visual.frame_id] * visual.T_frame_mesh)
-            _place(self.effector, view.T_world_effector)
+                _place(
+                    handle,
+                    T_world_base * self._data.oMf[visual.frame_id] * visual.T_frame_mesh,
+                    self._sent,
+                )
+            _place(self.effector, view.T_world_effector, self._sent)
             self._draw_desired(view)
             self._draw_target(view)
             self._draw_hand(view)
@@ -297,38 +326,42 @@ class ConsoleViewer:
         self._draw_status(view)
         self.frames_drawn += 1
 
+    # A hidden node is not moved (nothing to send); it is placed before it is shown again.
+
     def _draw_desired(self, view: ViewState) -> None:
         show = view.feedback and view.T_world_desired is not None
+        if show and view.T_world_desired is not None:
+            _place(self.desired, view.T_world_desired, self._sent)
         self.desired.visible = show
-        if view.T_world_desired is not None:
-            _place(self.desired, view.T_world_desired)
         wand = show and view.mode == "wand" and view.T_world_hand is not None
-        self.wand.visible = wand
         if wand and view.T_world_hand is not None and view.T_world_desired is not None:
             T, length = _wand_pose(view.T_world_hand, view.T_world_desired)
-            _place(self.wand, T)
+            _place(self.wand, T, self._sent)
             length = max(round(length, 4), 1e-4)  # 0.1 mm steps: no message for tremor
             if self.wand.height != length:
                 self.wand.height = length
+        self.wand.visible = wand
 
     def _draw_target(self, view: ViewState) -> None:
-        has_target = view.T_world_target is not None
-        self.target.visible = has_target and not view.in_tolerance
-        self.target_ok.visible = has_target and view.in_tolerance
-        if view.T_world_target is not None:
-            _place(self.target, view.T_world_target)
-            _place(self.target_ok, view.T_world_target)
+        T_target = view.T_world_target
+        shown = self.target_ok if view.in_tolerance else self.target
+        hidden = self.target if view.in_tolerance else self.target_ok
+        if T_target is not None:
+            _place(shown, T_target, self._sent)
+        shown.visible = T_target is not None
+        hidden.visible = False
 
     def _draw_hand(self, view: ViewState) -> None:
         T_hand = view.T_world_hand
-        self.held_cube.visible = T_hand is not None and view.mode == "direct"
-        self.held_stick_grip.visible = T_hand is not None and view.mode == "wand"
-        if T_hand is None:
-            return
-        _place(self.held_cube, T_hand)
-        # The grip lies along the hand's +x axis, the wand's direction.
-        grip = pin.SE3(pin.exp3(np.array([0.0, np.pi / 2, 0.0])), np.zeros(3))
-        _place(self.held_stick_grip, T_hand * grip)
+        cube = T_hand is not None and view.mode == "direct"
+        stick = T_hand is not None and view.mode == "wand"
+        if cube and T_hand is not None:
+            _place(self.held_cube, T_hand, self._sent)
+        if stick and T_hand is not None:
+            # The grip lies along the hand's +x axis, the wand's direction.
+            _place(self.held_stick_grip, T_hand.act(_GRIP), self._sent)
+        self.held_cube.visible = cube
+        self.held_stick_grip.visible = stick
 
     def _draw_status(self, view: ViewState) -> None:
         recent = ", ".join(f"{x:.1f}" for x in view.recent_target_times_s) or "none yet"

@@ -3,14 +3,15 @@
 One client on loopback streams hand poses at a fixed rate for a bounded time, first to a bare
 FastAPI WebSocket endpoint that parses the JSON and acknowledges it (the baseline: the cost of
 uvicorn, the WebSocket and JSON alone), then to ``wand-teleop serve``'s ``/api/ws/pose`` during
-a running trial (the pose is validated, converted to the world frame and handed to the session
-before the acknowledgement; the control loop maps it to the desired effector at its next tick,
-at most one control period later). Latency is send -> acknowledgement, per sequence number.
+a running trial (the pose is validated, converted to the world frame and handed to the session,
+which maps it to the desired effector, before the acknowledgement; the control loop servoes
+towards it at its next tick). Latency is send -> acknowledgement, per sequence number.
 
 Goal: 1000 poses/s sustained, p50 and p99 within 1.5x of the echo's, under 1 % missed control
-ticks while streaming.
+ticks while streaming. ``--viewer`` keeps a viser client connected to the view meanwhile (the
+headset view open in a browser, so serve also sends its scene updates at the display rate).
 
-    .venv/bin/python benchmarks/ingest.py [--rate 1000] [--duration 10]
+    .venv/bin/python benchmarks/ingest.py [--rate 1000] [--duration 10] [--viewer]
 """
 
 from __future__ import annotations
@@ -88,6 +89,60 @@ def pose_messages(start: dict[str, list[float]] | None, n: int, rate: float) -> 
     return out
 
 
+class ViewerLoad(NamedTuple):
+    messages: int
+    bytes: int
+
+
+async def watch_view(url: str, stop: asyncio.Event) -> ViewerLoad:
+    """A viser client (the headset view in a browser, without the drawing): receives every
+    scene update ``serve`` sends until ``stop`` is set."""
+    import msgspec
+    import viser
+
+    n = size = 0
+    async with websockets.connect(
+        url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+    ) as ws:
+        # viser counts a client as connected (and serve draws for it) from its first camera
+        # message, as a browser sends when the page opens.
+        camera = {
+            "type": "ViewerCameraMessage",
+            "wxyz": [1.0, 0.0, 0.0, 0.0],
+            "position": [0.0, 0.0, 1.0],
+            "fov": 1.0,
+            "near": 0.01,
+            "far": 100.0,
+            "image_height": 720,
+            "image_width": 1280,
+            "look_at": [0.0, 0.0, 0.0],
+            "up_direction": [0.0, 0.0, 1.0],
+        }
+        await ws.send(msgspec.msgpack.encode(camera))
+        while not stop.is_set():
+            try:
+                message = await asyncio.wait_for(ws.recv(), 0.1)
+            except TimeoutError:
+                continue
+            n += 1
+            size += len(message)
+    return ViewerLoad(n, size)
+
+
+async def stream_watched(
+    url: str, messages: list[str], rate: float, view_url: str | None
+) -> tuple[StreamResult, ViewerLoad | None]:
+    """:func:`stream`, with a viser client connected meanwhile when ``view_url`` is given."""
+    if view_url is None:
+        return await stream(url, messages, rate), None
+    stop = asyncio.Event()
+    watcher = asyncio.create_task(watch_view(view_url, stop))
+    await asyncio.sleep(1.0)  # connected and sent the initial scene before the stream starts
+    result = await stream(url, messages, rate)
+    stop.set()
+    return result, await watcher
+
+
 async def stream(url: str, messages: list[str], rate: float) -> StreamResult:
     """Send ``messages`` at ``rate`` per second (paced on a schedule), timing each ack."""
     n = len(messages)
@@ -150,6 +205,18 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=1000.0, help="poses per second")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of streaming")
+    parser.add_argument(
+        "--viewer",
+        action="store_true",
+        help="keep a viser client connected to serve's view while streaming (the headset view "
+        "open in a browser: serve then sends its scene updates too)",
+    )
+    parser.add_argument(
+        "--serve-arg",
+        action="append",
+        default=[],
+        help="an extra argument for serve (repeatable), e.g. --serve-arg=--cpu --serve-arg=any",
+    )
     parser.add_argument("--echo-server", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo_server is not None:
@@ -161,6 +228,7 @@ def main() -> int:
     echo_port, api_port, viser_port = free_port(), free_port(), free_port()
     results: dict[str, StreamResult] = {}
     loop: dict[str, float] = {}
+    viewer: ViewerLoad | None = None
     with tempfile.TemporaryDirectory() as tmp:
         echo = subprocess.Popen(
             [sys.executable, __file__, "--echo-server", str(echo_port)],
@@ -179,6 +247,7 @@ def main() -> int:
                 str(viser_port),
                 "--db",
                 str(Path(tmp) / "bench.sqlite"),
+                *args.serve_arg,
             ],
             cwd=REPO,
             env=env,
@@ -198,8 +267,11 @@ def main() -> int:
             r.raise_for_status()
             time.sleep(0.5)
             before = httpx.get(f"{api}/api/state").json()["loop"]
-            results["serve /api/ws/pose"] = asyncio.run(
-                stream(f"ws://127.0.0.1:{api_port}/api/ws/pose", messages, args.rate)
+            view_url = f"ws://127.0.0.1:{viser_port}" if args.viewer else None
+            results["serve /api/ws/pose"], viewer = asyncio.run(
+                stream_watched(
+                    f"ws://127.0.0.1:{api_port}/api/ws/pose", messages, args.rate, view_url
+                )
             )
             after = httpx.get(f"{api}/api/state").json()
             if after["state"] not in ("target_active", "in_tolerance"):
@@ -211,6 +283,13 @@ def main() -> int:
             stop(serve)
             stop(echo)
     print_table(results, loop, args.rate, args.duration)
+    if viewer is not None:
+        print(
+            f"viser client connected meanwhile: {viewer.messages} messages, "
+            f"{viewer.bytes / 1e6:.1f} MB of scene updates"
+        )
+    else:
+        print("no viser client connected (--viewer: with the headset view open)")
     return 0
 
 
