@@ -37,6 +37,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/servo.py
 	$(BIN)/python benchmarks/study.py
 	$(BIN)/python benchmarks/ingest.py
+	$(BIN)/python benchmarks/ingest.py --viewer
 	$(BIN)/python benchmarks/report.py
 
 simulate: $(STAMP)
