@@ -109,31 +109,23 @@ def position_wxyz_from_se3(T: pin.SE3) -> tuple[FloatArray, FloatArray]:
 
 
 #: Pinocchio's XYZQUAT layout is (px, py, pz, qx, qy, qz, qw); a stored row is
-#: (px, py, pz, qw, qx, qy, qz). These index arrays reorder one into the other.
-_ROW_FROM_XYZQUAT = np.array([0, 1, 2, 6, 3, 4, 5])
+#: (px, py, pz, qw, qx, qy, qz). This index array reorders a row into XYZQUAT.
 _XYZQUAT_FROM_ROW = np.array([0, 1, 2, 4, 5, 6, 3])
 
 
 def pose_values(T: pin.SE3) -> list[float]:
-    """:func:`pose_row` as a list of 7 floats (px, py, pz, qw, qx, qy, qz; w >= 0): what a
-    sample row binds, built without numpy indexing (one per logged pose, 300 a second)."""
+    """A pose as the 7 numbers stored in a row: px, py, pz, qw, qx, qy, qz (w >= 0), a list of
+    floats (what a sample row binds; one per logged pose, 300 a second). One Pinocchio call
+    (``SE3ToXYZQUAT``) reordered here; the same numbers as :func:`position_wxyz_from_se3`."""
     x, y, z, qx, qy, qz, qw = pin.SE3ToXYZQUAT(T).tolist()
-    if qw < 0.0:
+    if qw < 0.0:  # q and -q are the same rotation; the stored one has w >= 0
         return [x, y, z, -qw, -qx, -qy, -qz]
     return [x, y, z, qw, qx, qy, qz]
 
 
 def pose_row(T: pin.SE3) -> FloatArray:
-    """A pose as the 7 numbers stored in a row: px, py, pz, qw, qx, qy, qz (w >= 0).
-
-    A new float64 array (the Recorder takes numpy rows as they are). Called for every logged
-    sample, so it goes through Pinocchio's ``SE3ToXYZQUAT`` (one C++ call) rather than
-    :func:`position_wxyz_from_se3`; both give the same numbers.
-    """
-    row = pin.SE3ToXYZQUAT(T)[_ROW_FROM_XYZQUAT]
-    if row[3] < 0.0:  # q and -q are the same rotation; the stored one has w >= 0
-        row[3:] *= -1.0
-    return row
+    """:func:`pose_values` as a new float64 array (targets, event details, exports)."""
+    return np.array(pose_values(T))
 
 
 def se3_from_row(row: FloatArray) -> pin.SE3:

@@ -516,7 +516,7 @@ class Session:
         return self._targets[mode]
 
     def _T_world_effector(self) -> pin.SE3 | None:
-        return None if self._cs is None else self._T_world_base * self._cs.T_base_ee
+        return None if self._cs is None else self._T_world_base.act(self._cs.T_base_ee)
 
     def _anchor(self, mode: Mode, T_world_desired: pin.SE3) -> None:
         """A new mapping for ``mode`` anchored on the current hand and ``T_world_desired``."""
@@ -626,7 +626,8 @@ class Session:
         if self.recorder is None or self._trial_id is None:
             return
         cs = self._cs
-        assert cs is not None  # a tick has read the robot before any sample
+        T_world_ee = self._T_world_effector()
+        assert cs is not None and T_world_ee is not None  # a tick has read the robot first
         hand = self._hand if self._hand is not None else self._T_world_start_hand
         desired = self._T_world_desired if self._T_world_desired is not None else hand
         self.recorder.sample(
@@ -637,7 +638,7 @@ class Session:
             _MODE_VALUES[self._mode],  # Enum.value is a descriptor call: 1 us per sample
             pose_values(hand),
             pose_values(desired),
-            pose_values(self._T_world_base.act(cs.T_base_ee)),
+            pose_values(T_world_ee),
             cs.q,
         )
 
@@ -864,8 +865,7 @@ class Session:
         with self._lock:
             state = self._state
             running = state is SessionState.TARGET_ACTIVE or state is SessionState.IN_TOLERANCE
-            cs = self._cs
-            effector = None if cs is None else self._T_world_base.act(cs.T_base_ee)
+            effector = self._T_world_effector()
             target = desired = mapping = None
             if running and self._trial is not None:
                 target = self._targets[self._trial.mode][self._k].T_world_effector.copy()

@@ -574,29 +574,31 @@ class Store:
         with self._lock, _Transaction(self._conn) as conn:
             _end_session(conn, session_id, time.time())
 
-    def sessions(self, participant_id: int | None = None) -> list[SessionRow]:
-        where, args = (
-            ("WHERE participant_id = ?", (participant_id,))
-            if participant_id is not None
-            else ("", ())
-        )
+    def _select(self, table: str, order_by: str = "id", **equal: int | None) -> list[sqlite3.Row]:
+        """``SELECT *`` from ``table`` where every column given equals its value (a None value
+        is no filter), ordered; the readers below build their rows from it."""
+        filters = [(column, value) for column, value in equal.items() if value is not None]
+        where = " AND ".join(f"{column} = ?" for column, _ in filters)
+        sql = f"SELECT * FROM {table} {'WHERE ' + where if where else ''} ORDER BY {order_by}"
         with self._lock:
-            rows = self._conn.execute(f"SELECT * FROM sessions {where} ORDER BY id", args)
-            return [
-                SessionRow(
-                    id=r["id"],
-                    participant_id=r["participant_id"],
-                    robot=r["robot"],
-                    wand_length_m=r["wand_length_m"],
-                    control_period_s=r["control_period_s"],
-                    sample_rate_hz=r["sample_rate_hz"],
-                    seed=r["seed"],
-                    config=_unjson(r["config_json"]),
-                    started_wall=r["started_wall"],
-                    ended_wall=r["ended_wall"],
-                )
-                for r in rows.fetchall()
-            ]
+            return self._conn.execute(sql, [value for _, value in filters]).fetchall()
+
+    def sessions(self, participant_id: int | None = None) -> list[SessionRow]:
+        return [
+            SessionRow(
+                id=r["id"],
+                participant_id=r["participant_id"],
+                robot=r["robot"],
+                wand_length_m=r["wand_length_m"],
+                control_period_s=r["control_period_s"],
+                sample_rate_hz=r["sample_rate_hz"],
+                seed=r["seed"],
+                config=_unjson(r["config_json"]),
+                started_wall=r["started_wall"],
+                ended_wall=r["ended_wall"],
+            )
+            for r in self._select("sessions", participant_id=participant_id)
+        ]
 
     def add_registration(
         self,
@@ -618,23 +620,18 @@ class Store:
             return int(conn.execute(_INSERT_REGISTRATION, row).lastrowid or 0)
 
     def registrations(self, session_id: int | None = None) -> list[Registration]:
-        where, args = (
-            ("WHERE session_id = ?", (session_id,)) if session_id is not None else ("", ())
-        )
-        with self._lock:
-            rows = self._conn.execute(f"SELECT * FROM registrations {where} ORDER BY id", args)
-            return [
-                Registration(
-                    id=r["id"],
-                    session_id=r["session_id"],
-                    frame=r["frame"],
-                    matrix=tuple(tuple(row) for row in json.loads(r["matrix_json"])),
-                    rms_m=r["rms_m"],
-                    worst_m=r["worst_m"],
-                    n_points=r["n_points"],
-                )
-                for r in rows.fetchall()
-            ]
+        return [
+            Registration(
+                id=r["id"],
+                session_id=r["session_id"],
+                frame=r["frame"],
+                matrix=tuple(tuple(row) for row in json.loads(r["matrix_json"])),
+                rms_m=r["rms_m"],
+                worst_m=r["worst_m"],
+                n_points=r["n_points"],
+            )
+            for r in self._select("registrations", session_id=session_id)
+        ]
 
     # -- questionnaires ------------------------------------------------------------------------
 
@@ -671,90 +668,63 @@ class Store:
             return int(cursor.lastrowid or 0)
 
     def questionnaires(self, participant_id: int | None = None) -> list[Questionnaire]:
-        where, args = (
-            ("WHERE participant_id = ?", (participant_id,))
-            if participant_id is not None
-            else ("", ())
-        )
-        with self._lock:
-            rows = self._conn.execute(f"SELECT * FROM questionnaires {where} ORDER BY id", args)
-            return [
-                Questionnaire(
-                    id=r["id"],
-                    participant_id=r["participant_id"],
-                    mode=r["mode"],
-                    feedback=bool(r["feedback"]),
-                    answers=(r["q1"], r["q2"], r["q3"], r["q4"], r["q5"], r["q6"]),
-                    submitted_wall=r["submitted_wall"],
-                )
-                for r in rows.fetchall()
-            ]
+        return [
+            Questionnaire(
+                id=r["id"],
+                participant_id=r["participant_id"],
+                mode=r["mode"],
+                feedback=bool(r["feedback"]),
+                answers=(r["q1"], r["q2"], r["q3"], r["q4"], r["q5"], r["q6"]),
+                submitted_wall=r["submitted_wall"],
+            )
+            for r in self._select("questionnaires", participant_id=participant_id)
+        ]
 
     # -- trials, targets, events (written by the Recorder; read here) --------------------------
 
     def trials(self, session_id: int | None = None) -> list[Trial]:
-        where, args = (
-            ("WHERE session_id = ?", (session_id,)) if session_id is not None else ("", ())
-        )
-        with self._lock:
-            rows = self._conn.execute(f"SELECT * FROM trials {where} ORDER BY id", args)
-            return [
-                Trial(
-                    id=r["id"],
-                    session_id=r["session_id"],
-                    mode=r["mode"],
-                    trial_number=r["trial_number"],
-                    feedback=bool(r["feedback"]),
-                    t_start=r["t_start"],
-                    t_end=r["t_end"],
-                    completed=bool(r["completed"]),
-                )
-                for r in rows.fetchall()
-            ]
+        return [
+            Trial(
+                id=r["id"],
+                session_id=r["session_id"],
+                mode=r["mode"],
+                trial_number=r["trial_number"],
+                feedback=bool(r["feedback"]),
+                t_start=r["t_start"],
+                t_end=r["t_end"],
+                completed=bool(r["completed"]),
+            )
+            for r in self._select("trials", session_id=session_id)
+        ]
 
     def targets(self, trial_id: int | None = None) -> list[Target]:
-        where, args = ("WHERE trial_id = ?", (trial_id,)) if trial_id is not None else ("", ())
-        with self._lock:
-            rows = self._conn.execute(
-                f"SELECT * FROM targets {where} ORDER BY trial_id, target_index", args
+        return [
+            Target(
+                id=r["id"],
+                trial_id=r["trial_id"],
+                target_index=r["target_index"],
+                kind=r["kind"],
+                hand=tuple(r[c] for c in HAND_COLUMNS),
+                eff=tuple(r[c] for c in EFF_COLUMNS),
+                t_shown=r["t_shown"],
+                t_reached=r["t_reached"],
             )
-            return [
-                Target(
-                    id=r["id"],
-                    trial_id=r["trial_id"],
-                    target_index=r["target_index"],
-                    kind=r["kind"],
-                    hand=tuple(r[c] for c in HAND_COLUMNS),
-                    eff=tuple(r[c] for c in EFF_COLUMNS),
-                    t_shown=r["t_shown"],
-                    t_reached=r["t_reached"],
-                )
-                for r in rows.fetchall()
-            ]
+            for r in self._select("targets", "trial_id, target_index", trial_id=trial_id)
+        ]
 
     def events(self, session_id: int | None = None, trial_id: int | None = None) -> list[Event]:
-        clauses, args = [], []
-        if session_id is not None:
-            clauses.append("session_id = ?")
-            args.append(session_id)
-        if trial_id is not None:
-            clauses.append("trial_id = ?")
-            args.append(trial_id)
-        where = f"WHERE {' AND '.join(clauses)}" if clauses else ""
-        with self._lock:
-            rows = self._conn.execute(f"SELECT * FROM events {where} ORDER BY id", args)
-            return [
-                Event(
-                    id=r["id"],
-                    session_id=r["session_id"],
-                    trial_id=r["trial_id"],
-                    t=r["t"],
-                    kind=r["kind"],
-                    target_index=r["target_index"],
-                    detail=_unjson(r["detail_json"]),
-                )
-                for r in rows.fetchall()
-            ]
+        return [
+            Event(
+                id=r["id"],
+                session_id=r["session_id"],
+                trial_id=r["trial_id"],
+                t=r["t"],
+                kind=r["kind"],
+                target_index=r["target_index"],
+                detail=_unjson(r["detail_json"]),
+            )
+            for r in self._select("events", session_id=session_id, trial_id=trial_id)
+        ]
 
     def sample_count(self, trial_ids: Iterable[int] | None = None) -> int:
         with self._lock:
