@@ -15,6 +15,15 @@ class InvalidPose(WandError, ValueError):
     """A pose that cannot be used: NaN, wrong shape, a quaternion far from unit norm, ..."""
 
 
+class MappingNotAnchored(WandError, RuntimeError):
+    """A mapping was used before :meth:`app.mapping.DirectMapping.anchor` gave it its start
+    poses."""
+
+
+class UnknownMode(WandError, ValueError):
+    """A mode name other than ``"direct"`` and ``"wand"``."""
+
+
 class UnknownFrame(WandError, KeyError):
     """A pose was given in a frame that has no registration.
 

@@ -26,7 +26,7 @@ from enum import StrEnum
 import numpy as np
 import pinocchio as pin
 
-from app.errors import InvalidPose, WandError
+from app.errors import InvalidPose, MappingNotAnchored, UnknownMode
 
 
 class Mode(StrEnum):
@@ -34,14 +34,6 @@ class Mode(StrEnum):
 
     DIRECT = "direct"
     WAND = "wand"
-
-
-class MappingNotAnchored(WandError, RuntimeError):
-    """A mapping was used before :meth:`anchor` gave it its start poses."""
-
-
-class UnknownMode(WandError, ValueError):
-    """A mode name other than ``"direct"`` and ``"wand"``."""
 
 
 def _check_finite(T: pin.SE3, what: str) -> None:

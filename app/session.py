@@ -35,7 +35,7 @@ import math
 import threading
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 from typing import Any, NamedTuple
 
@@ -244,6 +244,12 @@ class TargetResult:
     time_s: float
     t_reached: float
 
+    def __reduce__(self) -> tuple[type[TargetResult], tuple[Any, ...]]:
+        # Pickled by its fields (simulate --jobs sends results between processes): the default
+        # sets attributes one by one, which a compiled frozen dataclass refuses.
+        values = (self.mode, self.trial_number, self.feedback)
+        return (TargetResult, (*values, self.target_index, self.time_s, self.t_reached))
+
 
 class HeadsetView(NamedTuple):
     """What the headset shows at time ``t`` (poses in W): the view a participant acts on.
@@ -378,6 +384,7 @@ class Session:
         self._mapping: Mapping | None = None
         self._hand: pin.SE3 | None = None
         self._hand_new = False
+        self._hand_poses = 0  # submitted since the session was made
         self._T_world_desired: pin.SE3 | None = None
         self._T_base_hold: pin.SE3 | None = None  # desired held outside a trial (base frame)
         self._cs: Any | None = None  # last robot.controller.ControllerState
@@ -404,6 +411,7 @@ class Session:
             hand = T_world_hand.copy()  # the caller may reuse its object
             self._hand = hand
             self._hand_new = True
+            self._hand_poses += 1
             # The desired pose follows the hand at once (one SE3 product), so a snapshot never
             # shows a new hand with the previous desired pose; the tick servoes towards it.
             if self._mapping is not None and self._state in RUNNING_STATES:
@@ -856,6 +864,11 @@ class Session:
         return len(self._results)
 
     @property
+    def hand_poses_received(self) -> int:
+        """How many hand poses :meth:`submit_hand_pose` has taken since the session was made."""
+        return self._hand_poses
+
+    @property
     def controller(self) -> Any:
         """The session's ``robot.controller.ArmController`` (for tests and benchmarks)."""
         return self._controller
@@ -905,7 +918,7 @@ class Session:
         hand = self._hand
         nxt = self.steps[self._step] if self._step < len(self.steps) else None
         trial_number = trial.number if trial is not None else (nxt.number if nxt else 0)
-        return _build_snapshot(
+        return SessionSnapshot(
             t=self._t,
             state=state,
             trial_running=running,
@@ -945,26 +958,6 @@ class Session:
             T_world_wand_tip=_copy(desired) if self._mode is Mode.WAND else None,
             mapping=self._mapping if running else None,
         )
-
-
-_SNAPSHOT_FIELDS = frozenset(f.name for f in fields(SessionSnapshot))
-
-
-def _build_snapshot(**values: Any) -> SessionSnapshot:
-    """A :class:`SessionSnapshot` from all its fields, without the frozen ``__init__``.
-
-    The simulated participant takes about 30 snapshots per simulated second; the generated
-    frozen ``__init__`` sets its ~40 fields one ``object.__setattr__`` at a time, which cost
-    more than building the values. The instance is as frozen as one from ``__init__``
-    (attribute assignment still raises); every field must be given (checked).
-    """
-    if values.keys() != _SNAPSHOT_FIELDS:
-        missing = sorted(_SNAPSHOT_FIELDS - values.keys())
-        extra = sorted(values.keys() - _SNAPSHOT_FIELDS)
-        raise TypeError(f"snapshot fields missing {missing} or unknown {extra}")
-    snap = object.__new__(SessionSnapshot)
-    snap.__dict__.update(values)
-    return snap
 
 
 def default_questionnaires(steps: Sequence[TrialSpec]) -> dict[int, tuple[Condition, ...]]:

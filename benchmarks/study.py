@@ -15,7 +15,9 @@ baseline's median, all interleaved tick by tick so machine load affects them ali
 Table 2: one simulated participant's whole protocol (both modes, 14 trials of ``--targets``
 targets) at the default control period, written to a temporary study database: simulated
 seconds per wall second. Goal: >= 200x real time on one core (the ~45 simulated minutes in
-under 15 s).
+under 15 s). The compiled build (robot/native.py) ``--repeats`` times, then once on the
+interpreted sources in a child process (``WAND_TELEOP_PURE_PYTHON=1``; ``--no-source`` skips
+it): the baseline of the same run.
 
 Table 3: the same participant seed at 1 ms (serve's period) and at the default, trials 1 (with
 feedback) and 4 (without) of each mode, all targets: median time per target; goal: they differ
@@ -30,7 +32,11 @@ Run: ``.venv/bin/python benchmarks/study.py [--targets 30] [--ticks 5000] [--com
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -54,6 +60,7 @@ from app.simulate import (
     simulate_participant,
 )
 from app.storage import Recorder
+from robot import native
 from robot.model import load_robot
 from robot.servo import ServoConfig
 from robot.sim import SimulatedArm
@@ -155,34 +162,59 @@ def _study_config(tmp: Path, participants: int, n_targets: int, jobs: int) -> St
     )
 
 
-def whole_protocol(n_targets: int, repeats: int) -> None:
-    rows = []
-    for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as tmp:
-            config = _study_config(Path(tmp), 1, n_targets, jobs=1)
-            cpu0 = time.process_time()  # this process: the loop, and the Recorder's thread
-            run = simulate_participant(config, 0, config.db)
-            rows.append((run, time.process_time() - cpu0))
+def _one_protocol(n_targets: int) -> dict[str, float]:
+    """One participant's whole protocol into a temporary database: the figures of table 2."""
+    with tempfile.TemporaryDirectory() as tmp:
+        config = _study_config(Path(tmp), 1, n_targets, jobs=1)
+        cpu0 = time.process_time()  # this process: the loop, and the Recorder's thread
+        run = simulate_participant(config, 0, config.db)
+        cpu = time.process_time() - cpu0
+    return {
+        "reached": run.targets_reached,
+        "total": run.targets_total,
+        "simulated_s": run.simulated_s,
+        "wall_s": run.wall_s,
+        "cpu_s": cpu,
+    }
+
+
+def whole_protocol(n_targets: int, repeats: int, source_too: bool) -> None:
+    rows = [("compiled" if native.running() == "compiled" else "source", _one_protocol(n_targets))]
+    for _ in range(repeats - 1):
+        rows.append((rows[0][0], _one_protocol(n_targets)))
+    if source_too and rows[0][0] == "compiled":
+        # The same protocol on the interpreted sources (the baseline), in a child process.
+        out = subprocess.run(
+            [sys.executable, __file__, "--protocol-json", str(n_targets)],
+            env={**os.environ, native.PURE_ENV: "1"},
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        rows.append(("source", json.loads(out.stdout.strip().splitlines()[-1])))
     print(
         f"Table 2: one participant's whole protocol ({n_targets} targets x 14 trials, "
-        f"{DT * 1e3:.0f} ms, with its database), {repeats} run(s); CPU s: this process's"
+        f"{DT * 1e3:.0f} ms, with its database); CPU s: that process's"
     )
     print(
-        "| targets reached | simulated s | wall s | CPU s | simulated s per wall s | "
+        "| build    | targets reached | simulated s | wall s | CPU s | simulated s per wall s | "
         "per CPU s | goal         |"
     )
     print(
-        "|-----------------|-------------|--------|-------|------------------------|"
+        "|----------|-----------------|-------------|--------|-------|------------------------|"
         "-----------|--------------|"
     )
-    for run, cpu in rows:
-        speed = run.simulated_s / run.wall_s
+    for build, r in rows:
+        speed = r["simulated_s"] / r["wall_s"]
         verdict = "met" if speed >= 200 else "NOT met"
         print(
-            f"| {run.targets_reached:>7}/{run.targets_total:<7} | {run.simulated_s:>11.0f} | "
-            f"{run.wall_s:>6.1f} | {cpu:>5.1f} | {speed:>22.1f} | "
-            f"{run.simulated_s / cpu:>9.1f} | 200x {verdict:<7} |"
+            f"| {build:<8} | {r['reached']:>7.0f}/{r['total']:<7.0f} | {r['simulated_s']:>11.0f} | "
+            f"{r['wall_s']:>6.1f} | {r['cpu_s']:>5.1f} | {speed:>22.1f} | "
+            f"{r['simulated_s'] / r['cpu_s']:>9.1f} | 200x {verdict:<7} |"
         )
+    if rows[-1][0] == "source" and rows[0][0] == "compiled":
+        compiled = statistics.median(r["wall_s"] for b, r in rows if b == "compiled")
+        print(f"compiled build vs sources, wall time: {rows[-1][1]['wall_s'] / compiled:.2f}x")
     print()
 
 
@@ -274,9 +306,18 @@ def main() -> None:
     parser.add_argument(
         "--jobs-participants", type=int, default=2, help="participants in table 4 (0: skip)"
     )
+    parser.add_argument(
+        "--no-source", action="store_true", help="table 2 without the run on the sources"
+    )
+    parser.add_argument("--protocol-json", type=int, help=argparse.SUPPRESS)  # the child run
     args = parser.parse_args()
+    if args.protocol_json is not None:
+        print(json.dumps(_one_protocol(args.protocol_json)))
+        return
+    print(f"build: {native.running()}")
     tick_costs(args.ticks)
-    whole_protocol(args.targets, args.repeats)
+    if args.repeats > 0:
+        whole_protocol(args.targets, args.repeats, not args.no_source)
     compare_periods(args.compare_trials, args.compare_targets, tuple(args.extra_period))
     if args.jobs_participants > 0:
         parallel_jobs(args.jobs_participants, args.targets)

@@ -5,6 +5,11 @@ Knows nothing of the web, the experiment or storage.
 
 from __future__ import annotations
 
+# First: decides whether the compiled build or the source runs (robot/native.py).
+from robot import native
+
+native.install()
+
 from robot.backend import RobotBackend, RobotState
 from robot.controller import ArmController, ControllerState
 from robot.errors import (

@@ -38,13 +38,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 from scipy.linalg import lapack
 
+from robot import native
 from robot.errors import InvalidServoConfig
 from robot.model import RobotModel
 
@@ -133,21 +134,41 @@ class ResolvedRateServo:
 
     Holds its own Pinocchio data (one servo per thread) and preallocated buffers.
 
+    The 6x6 algebra (J J^T, its condition number, the damped least squares, the twist) runs in
+    numpy and LAPACK (:meth:`_damped_least_squares`, the reference), or, in the compiled build,
+    in ``robot/_servo_kernel.c``: one call instead of a dozen, the same numbers to rounding
+    (tests/robot/test_servo_kernel.py).
+
     Args:
         robot: the arm.
         config: parameters; defaults to ``ServoConfig()``.
+        use_kernel: None for the C kernel when the compiled build runs (robot.native), False
+            for the numpy path, True to require the kernel.
+
+    Raises:
+        InvalidServoConfig: ``use_kernel=True`` but this process runs the sources.
     """
 
-    def __init__(self, robot: RobotModel, config: ServoConfig | None = None) -> None:
+    def __init__(
+        self,
+        robot: RobotModel,
+        config: ServoConfig | None = None,
+        use_kernel: bool | None = None,
+    ) -> None:
         self.robot = robot
         self.config = config if config is not None else ServoConfig()
         cfg = self.config
+        kernel = native.servo_kernel() if use_kernel is not False else None
+        if use_kernel and kernel is None:
+            raise InvalidServoConfig(f"no servo kernel: this process runs {native.running()}")
+        self._kernel: Any = kernel
         self._model = robot.model
         self._data = robot.new_data()
         self._probe_data = robot.new_data()
         self._fid = robot.ee_frame_id
         self._nv = robot.model.nv
-        self._damping_diag = np.eye(6) * cfg.damping**2
+        self._damping_sq = float(cfg.damping) ** 2
+        self._damping_diag = np.eye(6) * self._damping_sq
         # Joint speed and position limits as one-sided constraints per joint, checked in plain
         # Python on the 7 floats (a dozen numpy calls on 2 x 7 arrays cost more than the math):
         # moving in +q the speed is at most room = min(v_max, limit_gain * (upper - margin - q)),
@@ -194,31 +215,31 @@ class ResolvedRateServo:
         position_error = math.hypot(*T_ee_desired.translation.tolist())
         e = err.tolist()
         angle_error = math.hypot(e[3], e[4], e[5])
-        rhs = err * cfg.gain  # the commanded twist (dposv overwrites it with y)
-
-        A = self._A
-        np.dot(J, J.T, out=A)
-        condition_number = self._condition_number(A)
-        A += self._damping_diag
-        # Damped least squares on the 6x6 system (J J^T + lambda^2 I) y = twist; dq = J^T y.
-        # A is symmetric: its transpose is the Fortran-ordered view LAPACK takes as is.
-        _, y, info = lapack.dposv(A.T, rhs, overwrite_a=1, overwrite_b=1)
-        # info != 0: not for lambda > 0 and a finite J. A non-finite error: a finite but absurd
+        if self._kernel is not None:
+            dq = np.empty(self._nv)
+            ok, condition_number = self._kernel.dls(J, err, cfg.gain, self._damping_sq, dq)
+        else:
+            ok, condition_number, dq = self._damped_least_squares(J, err)
+        # Not ok: not for lambda > 0 and a finite J. A non-finite error: a finite but absurd
         # target (|t| ~ 1e308) overflows in the pose error. Keep the arm still in both cases.
-        if info != 0 or not math.isfinite(position_error + sum(e)):
+        if not ok or not math.isfinite(position_error + sum(e)):
             return ServoCommand(
                 np.zeros(self._nv), np.zeros(6), position_error, angle_error, 0.0, condition_number
             )
-        dq = y.dot(J)  # = J^T y
 
         singular = 1.0
         if condition_number > cfg.singularity_lower_threshold:
             singular, dq = self._away_from_singularity(q, dq, condition_number)
         dq, scale = self._joint_limits(q, dq)
-        twist = J.dot(dq)  # what the joints produce (the commanded twist unless clamped)
-        v = twist.tolist()
-        lin = math.hypot(v[0], v[1], v[2])
-        ang = math.hypot(v[3], v[4], v[5])
+        # What the joints produce (the commanded twist unless clamped), and its two norms.
+        if self._kernel is not None:
+            twist = np.empty(6)
+            lin, ang = self._kernel.twist(J, dq, twist)
+        else:
+            twist = J.dot(dq)
+            v = twist.tolist()
+            lin = math.hypot(v[0], v[1], v[2])
+            ang = math.hypot(v[3], v[4], v[5])
         if lin * scale > self._max_v:
             scale = self._max_v / lin
         if ang * scale > self._max_w:
@@ -229,6 +250,21 @@ class ResolvedRateServo:
         return ServoCommand(
             dq, twist, position_error, angle_error, scale * singular, condition_number
         )
+
+    def _damped_least_squares(self, J: Vector, err: Vector) -> tuple[bool, float, Vector]:
+        """The reference 6x6 algebra in numpy and LAPACK: (solved, cond(J), dq).
+
+        dq = J^T y with (J J^T + lambda^2 I) y = gain * err; cond(J) from the eigenvalues of
+        J J^T (:meth:`_condition_number`).
+        """
+        rhs = err * self.config.gain  # the commanded twist (dposv overwrites it with y)
+        A = self._A
+        np.dot(J, J.T, out=A)
+        condition_number = self._condition_number(A)
+        A += self._damping_diag
+        # A is symmetric: its transpose is the Fortran-ordered view LAPACK takes as is.
+        _, y, info = lapack.dposv(A.T, rhs, overwrite_a=1, overwrite_b=1)
+        return info == 0, condition_number, y.dot(J)  # y J = J^T y
 
     def _joint_limits(self, q: Vector, dq: Vector) -> tuple[Vector, float]:
         """The position limits, per joint, then the speed limits, uniformly.
@@ -330,7 +366,7 @@ class ResolvedRateServo:
             J = pin.computeFrameJacobian(
                 self._model, self._probe_data, q_probe, self._fid, pin.LOCAL
             )
-            grad[i] = (self._condition_number(J.dot(J.T)) - condition_number) / h
+            grad[i] = (self._jacobian_condition_number(J) - condition_number) / h
             q_probe[i] = q[i]
         lo, hi = cfg.singularity_lower_threshold, cfg.singularity_hard_threshold
         s = max(-1.0, min(1.0, (hi - condition_number) / (hi - lo)))
@@ -343,6 +379,12 @@ class ResolvedRateServo:
             return 1.0, dq  # moving away from the singularity (or along it): never slowed
         dq_up = (rate / gg) * grad  # the component along the gradient
         return max(0.0, s), dq + (s - 1.0) * dq_up
+
+    def _jacobian_condition_number(self, J: Vector) -> float:
+        """cond(J), by the same code as the tick's (the kernel's or :meth:`_condition_number`)."""
+        if self._kernel is not None:
+            return float(self._kernel.condition_number(J))
+        return self._condition_number(J.dot(J.T))
 
     @staticmethod
     def _condition_number(JJt: npt.NDArray[np.float64]) -> float:

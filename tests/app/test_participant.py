@@ -95,14 +95,11 @@ def test_poses_go_through_submit_hand_pose_at_tracker_rate(robot: Any, layout: A
     config = SessionConfig(control_period_s=0.001)
     arm = SimulatedArm(robot, control_period_s=0.001)
     session = Session(robot, arm, layout, Protocol.for_participant(0), config)
-    calls: list[float] = []
-    original = session.submit_hand_pose
-
-    def counting(T: Any, t: float) -> None:
-        calls.append(t)
-        original(T, t)
-
-    session.submit_hand_pose = counting  # type: ignore[method-assign,assignment]
     person = SimulatedParticipant(session, ParticipantParams.from_seed(0), 0)
-    ControlLoop(session, arm, 0.001).run_for(1.0, person.on_tick)
+    loop = ControlLoop(session, arm, 0.001)
+    calls: list[float] = []  # the ticks at which a new pose arrived
+    for _ in range(1000):
+        before = session.hand_poses_received
+        loop.step_n(1, person.on_tick)
+        calls.extend([loop.t] * (session.hand_poses_received - before))
     assert 235 <= len(calls) <= 241  # 240 Hz, quantised to 1 ms ticks

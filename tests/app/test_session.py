@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 from typing import Any
 
 import numpy as np
@@ -14,7 +15,7 @@ from app.errors import SessionStateError
 from app.loop import ControlLoop
 from app.mapping import Mode
 from app.protocol import Protocol
-from app.session import Session, SessionConfig, SessionState, default_questionnaires
+from app.session import Session, SessionConfig, SessionState, TargetResult, default_questionnaires
 from app.targets import solve_ik
 from robot.backend import RobotState
 from robot.sim import SimulatedArm
@@ -464,12 +465,11 @@ def test_dwell_and_watchdog_are_faithful_at_a_coarse_period(
 def test_snapshot_has_every_field_and_is_frozen(rig: Rig) -> None:
     rig.start()
     snap = rig.session.snapshot()
-    # Built without the dataclass __init__ (for speed): it must still carry exactly the fields.
     names = [f.name for f in dataclasses.fields(snap)]
-    rebuilt = type(snap)(**{n: getattr(snap, n) for n in names})
-    assert vars(rebuilt).keys() == vars(snap).keys() == set(names)
+    assert type(snap)(**{n: getattr(snap, n) for n in names}) == snap
     assert snap.T_world_target is not None and snap.target_index == 0
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    # Frozen (a FrozenInstanceError, an AttributeError, in both the source and the build).
+    with pytest.raises(AttributeError):
         snap.t = 1.0  # type: ignore[misc]
 
 
@@ -545,3 +545,9 @@ def test_snapshot_errors_are_robot_vs_target_and_desired(rig: Rig) -> None:
     )
     assert snap.hand_at_start and snap.trial_running and snap.trials_started == 1
     assert snap.T_world_wand_tip is None  # participant 0 starts in Direct mode
+
+
+def test_a_target_result_survives_pickling_between_processes() -> None:
+    # simulate --jobs sends these from worker processes, compiled build or not.
+    result = TargetResult(Mode.WAND, 3, False, 7, 4.25, 812.5)
+    assert pickle.loads(pickle.dumps(result)) == result

@@ -1,0 +1,283 @@
+/* The resolved-rate servo's 6x6 algebra in one call (robot/servo.py: ResolvedRateServo).
+ *
+ * The servo's reference is its numpy/LAPACK code path (what runs when the package is not
+ * compiled); this file computes the same quantities, and tests/robot/test_servo_kernel.py holds
+ * the two to 1e-12 on random and near-singular Jacobians. Called from the compiled servo, one
+ * call replaces a dozen numpy and LAPACK calls whose argument handling costs more than the
+ * arithmetic on matrices this small.
+ *
+ *   dls(J, err, gain, damping_sq, dq_out) -> (ok, condition_number)
+ *       A = J J^T (J is 6 x n, n <= 16); condition_number = sqrt(lmax / lmin) of A (inf when
+ *       lmin <= 0); solves (A + damping_sq I) y = gain * err by Cholesky and writes
+ *       dq_out = J^T y. ok is False (dq_out untouched) when err is not finite or the damped
+ *       matrix is not positive definite.
+ *   condition_number(J) -> the same condition number alone (the singularity gradient's probes).
+ *   twist(J, dq, twist_out) -> (linear_norm, angular_norm)
+ *       twist_out = J dq; the norms of its first and last three entries.
+ *
+ * The eigenvalues: Householder reduction to tridiagonal form, then the implicit QL iteration
+ * (eigenvalues only). Arrays come through the buffer protocol (any strides, float64), so the
+ * build needs no numpy headers.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+#define ROWS 6
+#define MAX_COLS 16
+
+/* Copies a float64 buffer of the given shape (rows x cols, or a vector when rows == 0) into a
+ * dense row-major array; raises and returns -1 on a wrong type or shape. */
+static int read_matrix(PyObject *obj, Py_ssize_t rows, Py_ssize_t *cols, double *out,
+                       const char *what) {
+    Py_buffer view;
+    if (PyObject_GetBuffer(obj, &view, PyBUF_STRIDES | PyBUF_FORMAT) != 0) return -1;
+    int ok = view.format != NULL && strcmp(view.format, "d") == 0;
+    if (ok && rows == 0) {
+        ok = view.ndim == 1 && view.shape[0] == *cols;
+    } else if (ok) {
+        ok = view.ndim == 2 && view.shape[0] == rows && view.shape[1] >= 1 &&
+             view.shape[1] <= MAX_COLS;
+        if (ok) *cols = view.shape[1];
+    }
+    if (!ok) {
+        PyBuffer_Release(&view);
+        PyErr_Format(PyExc_ValueError, "%s: wrong shape or not float64", what);
+        return -1;
+    }
+    const char *base = (const char *)view.buf;
+    if (rows == 0) {
+        for (Py_ssize_t j = 0; j < *cols; j++)
+            out[j] = *(const double *)(base + j * view.strides[0]);
+    } else {
+        for (Py_ssize_t i = 0; i < rows; i++)
+            for (Py_ssize_t j = 0; j < *cols; j++)
+                out[i * *cols + j] =
+                    *(const double *)(base + i * view.strides[0] + j * view.strides[1]);
+    }
+    PyBuffer_Release(&view);
+    return 0;
+}
+
+/* Writes n doubles into a writable 1-d float64 buffer of length n. */
+static int write_vector(PyObject *obj, Py_ssize_t n, const double *values, const char *what) {
+    Py_buffer view;
+    if (PyObject_GetBuffer(obj, &view, PyBUF_STRIDES | PyBUF_FORMAT | PyBUF_WRITABLE) != 0)
+        return -1;
+    if (view.format == NULL || strcmp(view.format, "d") != 0 || view.ndim != 1 ||
+        view.shape[0] != n) {
+        PyBuffer_Release(&view);
+        PyErr_Format(PyExc_ValueError, "%s: expected a writable float64 vector of %zd", what, n);
+        return -1;
+    }
+    for (Py_ssize_t j = 0; j < n; j++)
+        *(double *)((char *)view.buf + j * view.strides[0]) = values[j];
+    PyBuffer_Release(&view);
+    return 0;
+}
+
+/* Eigenvalues of the symmetric ROWS x ROWS matrix a (row-major, destroyed) into d; 0 on
+ * success, -1 if the QL iteration did not converge. */
+static int symmetric_eigenvalues(double a[ROWS][ROWS], double d[ROWS]) {
+    const int n = ROWS;
+    double e[ROWS];
+    /* Householder: for each column k, reflect a[k+1:, k] onto a multiple of the first axis. */
+    for (int k = 0; k < n - 2; k++) {
+        double norm2 = 0.0;
+        for (int i = k + 1; i < n; i++) norm2 += a[i][k] * a[i][k];
+        d[k] = a[k][k];
+        if (norm2 == 0.0) {
+            e[k] = 0.0;
+            continue;
+        }
+        double x0 = a[k + 1][k];
+        double alpha = x0 >= 0.0 ? -sqrt(norm2) : sqrt(norm2);
+        double v[ROWS], p[ROWS];
+        for (int i = k + 1; i < n; i++) v[i] = a[i][k];
+        v[k + 1] -= alpha;
+        double vtv = norm2 - 2.0 * alpha * x0 + alpha * alpha;
+        double beta = 2.0 / vtv;
+        double vp = 0.0;
+        for (int i = k + 1; i < n; i++) {
+            double s = 0.0;
+            for (int j = k + 1; j < n; j++) s += a[i][j] * v[j];
+            p[i] = beta * s;
+            vp += v[i] * p[i];
+        }
+        double kk = vp / vtv; /* q = p - kk v; the update is A -= v q^T + q v^T */
+        for (int i = k + 1; i < n; i++) p[i] -= kk * v[i];
+        for (int i = k + 1; i < n; i++)
+            for (int j = k + 1; j < n; j++) a[i][j] -= v[i] * p[j] + p[i] * v[j];
+        e[k] = alpha;
+    }
+    d[n - 2] = a[n - 2][n - 2];
+    e[n - 2] = a[n - 1][n - 2];
+    d[n - 1] = a[n - 1][n - 1];
+    e[n - 1] = 0.0;
+    /* Implicit QL on the tridiagonal (d, e), e[i] between d[i] and d[i + 1]. */
+    for (int l = 0; l < n; l++) {
+        int iterations = 0;
+        int m;
+        do {
+            for (m = l; m < n - 1; m++) {
+                double dd = fabs(d[m]) + fabs(d[m + 1]);
+                if (fabs(e[m]) + dd == dd) break;
+            }
+            if (m != l) {
+                if (iterations++ == 60) return -1;
+                double g = (d[l + 1] - d[l]) / (2.0 * e[l]);
+                double r = sqrt(g * g + 1.0);
+                g = d[m] - d[l] + e[l] / (g + copysign(r, g));
+                double s = 1.0, c = 1.0, p = 0.0;
+                int i;
+                for (i = m - 1; i >= l; i--) {
+                    double f = s * e[i], b = c * e[i];
+                    r = sqrt(f * f + g * g); /* hypot's overflow care costs 30 ns a call */
+                    e[i + 1] = r;
+                    if (r == 0.0) {
+                        d[i + 1] -= p;
+                        e[m] = 0.0;
+                        break;
+                    }
+                    s = f / r;
+                    c = g / r;
+                    g = d[i + 1] - p;
+                    r = (d[i] - g) * s + 2.0 * c * b;
+                    p = s * r;
+                    d[i + 1] = g + p;
+                    g = c * r - b;
+                }
+                if (r == 0.0 && i >= l) continue;
+                d[l] -= p;
+                e[l] = g;
+                e[m] = 0.0;
+            }
+        } while (m != l);
+    }
+    return 0;
+}
+
+/* sqrt(lmax / lmin) of A = J J^T (J is 6 x n, dense row-major); inf if lmin <= 0 or no
+ * convergence. */
+static double condition_number(const double *J, Py_ssize_t n, double A[ROWS][ROWS]) {
+    double work[ROWS][ROWS], w[ROWS];
+    for (int i = 0; i < ROWS; i++)
+        for (int j = 0; j <= i; j++) {
+            double s = 0.0;
+            for (Py_ssize_t k = 0; k < n; k++) s += J[i * n + k] * J[j * n + k];
+            A[i][j] = A[j][i] = s;
+        }
+    memcpy(work, A, sizeof(work));
+    if (symmetric_eigenvalues(work, w) != 0) return INFINITY;
+    double lo = w[0], hi = w[0];
+    for (int i = 1; i < ROWS; i++) {
+        if (w[i] < lo) lo = w[i];
+        if (w[i] > hi) hi = w[i];
+    }
+    return lo > 0.0 ? sqrt(hi / lo) : INFINITY;
+}
+
+static PyObject *servo_condition_number(PyObject *self, PyObject *arg) {
+    (void)self;
+    double J[ROWS * MAX_COLS], A[ROWS][ROWS];
+    Py_ssize_t n = 0;
+    if (read_matrix(arg, ROWS, &n, J, "J") != 0) return NULL;
+    return PyFloat_FromDouble(condition_number(J, n, A));
+}
+
+static PyObject *servo_dls(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "dls(J, err, gain, damping_sq, dq_out)");
+        return NULL;
+    }
+    double J[ROWS * MAX_COLS], err[ROWS];
+    Py_ssize_t n = 0, six = ROWS;
+    if (read_matrix(args[0], ROWS, &n, J, "J") != 0) return NULL;
+    if (read_matrix(args[1], 0, &six, err, "err") != 0) return NULL;
+    double gain = PyFloat_AsDouble(args[2]);
+    double damping_sq = PyFloat_AsDouble(args[3]);
+    if (PyErr_Occurred()) return NULL;
+
+    double A[ROWS][ROWS];
+    double condition = condition_number(J, n, A);
+    int finite = 1;
+    for (int i = 0; i < ROWS; i++) finite &= isfinite(err[i]);
+    /* Cholesky of A + damping_sq I (lower), then the two triangular solves. */
+    double L[ROWS][ROWS], y[ROWS];
+    int ok = finite;
+    for (int j = 0; ok && j < ROWS; j++) {
+        double s = A[j][j] + damping_sq;
+        for (int k = 0; k < j; k++) s -= L[j][k] * L[j][k];
+        if (!(s > 0.0)) {
+            ok = 0;
+            break;
+        }
+        L[j][j] = sqrt(s);
+        for (int i = j + 1; i < ROWS; i++) {
+            double t = A[i][j];
+            for (int k = 0; k < j; k++) t -= L[i][k] * L[j][k];
+            L[i][j] = t / L[j][j];
+        }
+    }
+    if (ok) {
+        for (int i = 0; i < ROWS; i++) {
+            double s = gain * err[i];
+            for (int k = 0; k < i; k++) s -= L[i][k] * y[k];
+            y[i] = s / L[i][i];
+        }
+        for (int i = ROWS - 1; i >= 0; i--) {
+            double s = y[i];
+            for (int k = i + 1; k < ROWS; k++) s -= L[k][i] * y[k];
+            y[i] = s / L[i][i];
+        }
+        double dq[MAX_COLS];
+        for (Py_ssize_t k = 0; k < n; k++) {
+            double s = 0.0;
+            for (int i = 0; i < ROWS; i++) s += J[i * n + k] * y[i];
+            dq[k] = s;
+        }
+        if (write_vector(args[4], n, dq, "dq_out") != 0) return NULL;
+    }
+    return Py_BuildValue("(Od)", ok ? Py_True : Py_False, condition);
+}
+
+static PyObject *servo_twist(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "twist(J, dq, twist_out)");
+        return NULL;
+    }
+    double J[ROWS * MAX_COLS], dq[MAX_COLS], tw[ROWS];
+    Py_ssize_t n = 0;
+    if (read_matrix(args[0], ROWS, &n, J, "J") != 0) return NULL;
+    if (read_matrix(args[1], 0, &n, dq, "dq") != 0) return NULL;
+    for (int i = 0; i < ROWS; i++) {
+        double s = 0.0;
+        for (Py_ssize_t k = 0; k < n; k++) s += J[i * n + k] * dq[k];
+        tw[i] = s;
+    }
+    if (write_vector(args[2], ROWS, tw, "twist_out") != 0) return NULL;
+    double lin = sqrt(tw[0] * tw[0] + tw[1] * tw[1] + tw[2] * tw[2]);
+    double ang = sqrt(tw[3] * tw[3] + tw[4] * tw[4] + tw[5] * tw[5]);
+    return Py_BuildValue("(dd)", lin, ang);
+}
+
+static PyMethodDef methods[] = {
+    {"dls", (PyCFunction)(void (*)(void))servo_dls, METH_FASTCALL,
+     "dls(J, err, gain, damping_sq, dq_out) -> (ok, condition_number)"},
+    {"condition_number", servo_condition_number, METH_O,
+     "condition_number(J) -> sqrt(lmax / lmin) of J J^T"},
+    {"twist", (PyCFunction)(void (*)(void))servo_twist, METH_FASTCALL,
+     "twist(J, dq, twist_out) -> (linear_norm, angular_norm)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "robot._servo_kernel",
+    "The resolved-rate servo's 6x6 algebra (see robot/servo.py).", -1, methods,
+    NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__servo_kernel(void) { return PyModule_Create(&module); }
