@@ -38,8 +38,8 @@ import numpy as np
 from app.errors import StorageError, WandError
 from app.layout import default_layout
 from app.mapping import Mode
+from app.recording import TrialDeferredRecorder
 from app.session import SessionConfig, SessionState, TargetResult
-from app.storage import sample_row
 from app.targets import reachable_targets
 
 #: ``simulate``'s control period (s). Coarser than ``serve``'s 1 ms because the results do not
@@ -157,67 +157,6 @@ def _start_configuration(robot: Any, layout: Any) -> Any:
             f"({ik.position_error_m * 1e3:.1f} mm off): choose another robot or layout"
         )
     return ik.q
-
-
-class TrialDeferredRecorder:
-    """The session's recorder under ``simulate``: a trial's records held in memory and handed
-    to the real :class:`app.storage.Recorder` between trials (:meth:`write`).
-
-    The Recorder's writer thread inserts while the control loop runs: right for ``serve``
-    (never block a tick), but headless on a small machine its inserts run against the loop (on
-    two cores, 100 Hz of samples cost about as much as the servo: benchmarks/study.py, table 1).
-    ``simulate`` has no clock to keep, so it lets the loop run alone and writes each trial
-    after it, waiting for the commit. The calls and their order are the Recorder's, and sample
-    rows are built (and checked) by the same :func:`app.storage.sample_row` as the Recorder's:
-    the file content is the same. Calls that return a value (``start_trial``) write what is
-    held first.
-    """
-
-    def __init__(self, recorder: Any) -> None:
-        self._recorder = recorder
-        self._held: list[tuple[Callable[..., Any], tuple[Any, ...]]] = []
-        self._rows: list[tuple[Any, ...]] = []  # samples since the last held call
-
-    def write(self) -> None:
-        """Hand everything held to the Recorder and wait until it is committed."""
-        self._hold_rows()
-        held, self._held = self._held, []
-        for call, args in held:
-            call(*args)
-        self._recorder.flush()
-
-    def _hold_rows(self) -> None:
-        if self._rows:
-            self._held.append((self._recorder.add_sample_rows, (self._rows,)))
-            self._rows = []
-
-    def _hold(self, call: Callable[..., Any], args: tuple[Any, ...]) -> None:
-        self._hold_rows()  # the samples before this call are written before it
-        self._held.append((call, args))
-
-    def start_trial(self, *args: Any) -> int:
-        self.write()
-        trial_id: int = self._recorder.start_trial(*args)
-        return trial_id
-
-    def sample(self, *args: Any) -> None:
-        self._rows.append(sample_row(*args))
-
-    # The session's other per-trial calls: held (the arguments are new objects each call).
-    def event(self, *args: Any) -> None:
-        self._hold(self._recorder.event, args)
-
-    def add_targets(self, *args: Any) -> None:
-        self._hold(self._recorder.add_targets, args)
-
-    def target_shown(self, *args: Any) -> None:
-        self._hold(self._recorder.target_shown, args)
-
-    def target_reached(self, *args: Any) -> None:
-        self._hold(self._recorder.target_reached, args)
-
-    def end_trial(self, *args: Any) -> None:
-        self._hold(self._recorder.end_trial, args)
 
 
 def simulate_participant(

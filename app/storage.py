@@ -34,10 +34,10 @@ import numpy as np
 import numpy.typing as npt
 
 from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
+from app.recording import MODES, row7, sample_row
 
 SCHEMA_VERSION = 1
 
-MODES = ("direct", "wand")
 TARGET_KINDS = ("centre", "outer")
 EVENT_KINDS = (
     "trial_started",
@@ -249,15 +249,6 @@ def _mode(mode: Any) -> str:
     if value not in MODES:
         raise InvalidAnswer(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     return str(value)
-
-
-def _row7(row: Any, what: str) -> list[float]:
-    values = row.tolist() if isinstance(row, np.ndarray) else [float(v) for v in row]
-    if len(values) != 7:
-        raise InvalidPose(
-            f"{what} must be 7 values (px, py, pz, qw, qx, qy, qz), got {len(values)}"
-        )
-    return values
 
 
 def _json(value: dict[str, Any] | None) -> str | None:
@@ -852,47 +843,6 @@ def encode_q(q: npt.ArrayLike) -> bytes:
 _Op = tuple[str, Any]
 
 
-def sample_row(
-    trial_id: int,
-    t: float,
-    target_index: int,
-    feedback: bool,
-    mode: Any,
-    hand_row7: Any,
-    des_row7: Any,
-    rob_row7: Any,
-    q: npt.ArrayLike,
-) -> tuple[Any, ...]:
-    """One ``samples`` row (columns :data:`SAMPLE_COLUMNS`), checked: poses in W as px, py, pz,
-    qw, qx, qy, qz (lists of 7 floats, as :func:`app.frames.pose_values` gives them, take the
-    fast path; any other 7-sequence is converted), q in rad.
-
-    Raises:
-        InvalidAnswer: an unknown mode.
-        InvalidPose: a pose that is not 7 values.
-    """
-    if mode.__class__ is not str:  # a Mode member (a str subclass sqlite3 would not bind)
-        mode = getattr(mode, "value", mode)
-    if mode not in MODES:
-        raise InvalidAnswer(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-    if list is hand_row7.__class__ is des_row7.__class__ is rob_row7.__class__:
-        if len(hand_row7) != 7 or len(des_row7) != 7 or len(rob_row7) != 7:
-            raise InvalidPose("sample poses must be 7 values (px, py, pz, qw, qx, qy, qz)")
-        poses = hand_row7 + des_row7 + rob_row7
-    else:
-        poses = _row7(hand_row7, "hand pose") + _row7(des_row7, "desired pose")
-        poses += _row7(rob_row7, "robot pose")
-    return (
-        trial_id,
-        float(t),
-        int(target_index),  # numpy integers cannot be bound by sqlite3
-        1 if feedback else 0,
-        mode,
-        *poses,
-        np.ascontiguousarray(q, dtype="<f8").tobytes(),
-    )
-
-
 class Recorder:
     """The session's non-blocking writer to the study database.
 
@@ -1063,8 +1013,8 @@ class Recorder:
                     trial_id,
                     int(target_index),
                     kind,
-                    *_row7(hand, "hand target"),
-                    *_row7(eff, "effector target"),
+                    *row7(hand, "hand target"),
+                    *row7(eff, "effector target"),
                 )
             )
         self._put(_INSERT_TARGET, rows)

@@ -223,6 +223,9 @@ def compare_periods(
 ) -> None:
     # Trial 1 has the feedback, trial 4 does not: both conditions with 2 trials per mode.
     numbers = [1, 4, 2, 3, 5, 6, 7][:n_trials_per_mode]
+    if not numbers:
+        print("Table 3: skipped (--compare-trials 0)\n")
+        return
     fine = protocol_trials(0.001, numbers, n_targets)
     coarse = protocol_trials(DT, numbers, n_targets)
     ms = f"{DT * 1e3:.0f} ms"

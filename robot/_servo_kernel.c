@@ -12,8 +12,14 @@
  *       dq_out = J^T y. ok is False (dq_out untouched) when err is not finite or the damped
  *       matrix is not positive definite.
  *   condition_number(J) -> the same condition number alone (the singularity gradient's probes).
- *   twist(J, dq, twist_out) -> (linear_norm, angular_norm)
- *       twist_out = J dq; the norms of its first and last three entries.
+ *   limit(J, q, dq, limits, limit_gain, max_linear, max_angular, twist_out) -> scale
+ *       The servo's limits after the solve (ResolvedRateServo._joint_limits and the Cartesian
+ *       caps in compute): limits is 3 x n, rows limit_gain * (upper - margin), limit_gain *
+ *       (lower + margin) and v_max. Each joint moving towards a position limit is clamped, in
+ *       place in dq, to the room it has left (limit_gain * q against the first two rows); then
+ *       one uniform scale keeps every |dq_i| <= v_max_i, and twist_out = J dq whose linear and
+ *       angular norms, scaled, stay within max_linear and max_angular. dq and twist_out are
+ *       multiplied by that scale when it is below 1; it is returned.
  *
  * The eigenvalues: Householder reduction to tridiagonal form, then the implicit QL iteration
  * (eigenvalues only). Arrays come through the buffer protocol (any strides, float64), so the
@@ -243,25 +249,62 @@ static PyObject *servo_dls(PyObject *self, PyObject *const *args, Py_ssize_t nar
     return Py_BuildValue("(Od)", ok ? Py_True : Py_False, condition);
 }
 
-static PyObject *servo_twist(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+static PyObject *servo_limit(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 3) {
-        PyErr_SetString(PyExc_TypeError, "twist(J, dq, twist_out)");
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError,
+                        "limit(J, q, dq, limits, limit_gain, max_linear, max_angular, twist_out)");
         return NULL;
     }
-    double J[ROWS * MAX_COLS], dq[MAX_COLS], tw[ROWS];
-    Py_ssize_t n = 0;
+    double J[ROWS * MAX_COLS], q[MAX_COLS], dq[MAX_COLS], lim[3 * MAX_COLS], tw[ROWS];
+    Py_ssize_t n = 0, n_lim = 0;
     if (read_matrix(args[0], ROWS, &n, J, "J") != 0) return NULL;
-    if (read_matrix(args[1], 0, &n, dq, "dq") != 0) return NULL;
+    if (read_matrix(args[1], 0, &n, q, "q") != 0) return NULL;
+    if (read_matrix(args[2], 0, &n, dq, "dq") != 0) return NULL;
+    if (read_matrix(args[3], 3, &n_lim, lim, "limits") != 0) return NULL;
+    if (n_lim != n) {
+        PyErr_SetString(PyExc_ValueError, "limits: expected 3 rows of one entry per joint");
+        return NULL;
+    }
+    double gain = PyFloat_AsDouble(args[4]);
+    double max_v = PyFloat_AsDouble(args[5]);
+    double max_w = PyFloat_AsDouble(args[6]);
+    if (PyErr_Occurred()) return NULL;
+
+    /* The joint position limits per joint, then the speed limits uniformly (the same
+     * operations, in the same order, as ResolvedRateServo._joint_limits). */
+    double worst = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double hi_g = lim[i], lo_g = lim[n + i], v_max = lim[2 * n + i];
+        double di = dq[i], ratio = 0.0;
+        if (di > 0.0) {
+            double room = hi_g - gain * q[i];
+            if (di > room) dq[i] = di = room > 0.0 ? room : 0.0;
+            ratio = di / v_max;
+        } else if (di < 0.0) {
+            double room = gain * q[i] - lo_g;
+            if (-di > room) dq[i] = di = room > 0.0 ? -room : 0.0;
+            ratio = -di / v_max;
+        }
+        if (ratio > worst) worst = ratio;
+    }
+    double scale = worst > 1.0 ? 1.0 / worst : 1.0;
     for (int i = 0; i < ROWS; i++) {
         double s = 0.0;
         for (Py_ssize_t k = 0; k < n; k++) s += J[i * n + k] * dq[k];
         tw[i] = s;
     }
-    if (write_vector(args[2], ROWS, tw, "twist_out") != 0) return NULL;
     double lin = sqrt(tw[0] * tw[0] + tw[1] * tw[1] + tw[2] * tw[2]);
     double ang = sqrt(tw[3] * tw[3] + tw[4] * tw[4] + tw[5] * tw[5]);
-    return Py_BuildValue("(dd)", lin, ang);
+    if (lin * scale > max_v) scale = max_v / lin;
+    if (ang * scale > max_w) scale = max_w / ang;
+    if (scale < 1.0) {
+        for (Py_ssize_t k = 0; k < n; k++) dq[k] *= scale;
+        for (int i = 0; i < ROWS; i++) tw[i] *= scale;
+    }
+    if (write_vector(args[2], n, dq, "dq") != 0) return NULL;
+    if (write_vector(args[7], ROWS, tw, "twist_out") != 0) return NULL;
+    return PyFloat_FromDouble(scale);
 }
 
 static PyMethodDef methods[] = {
@@ -269,8 +312,8 @@ static PyMethodDef methods[] = {
      "dls(J, err, gain, damping_sq, dq_out) -> (ok, condition_number)"},
     {"condition_number", servo_condition_number, METH_O,
      "condition_number(J) -> sqrt(lmax / lmin) of J J^T"},
-    {"twist", (PyCFunction)(void (*)(void))servo_twist, METH_FASTCALL,
-     "twist(J, dq, twist_out) -> (linear_norm, angular_norm)"},
+    {"limit", (PyCFunction)(void (*)(void))servo_limit, METH_FASTCALL,
+     "limit(J, q, dq, limits, limit_gain, max_linear, max_angular, twist_out) -> scale"},
     {NULL, NULL, 0, NULL},
 };
 

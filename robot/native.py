@@ -43,6 +43,7 @@ COMPILED: tuple[str, ...] = (
     "app.session",
     "app.participant",
     "app.loop",
+    "app.recording",
 )
 
 #: Extension modules written in C (``<module>.c`` beside the package's sources): the servo's

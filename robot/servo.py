@@ -186,6 +186,8 @@ class ResolvedRateServo:
                 strict=True,
             )
         )
+        # The same rows as one 3 x n array, for the kernel's ``limit``.
+        self._limit_array = np.array(self._limit_rows, dtype=np.float64).T.copy()
         self._limit_gain = gain
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
@@ -230,23 +232,26 @@ class ResolvedRateServo:
         singular = 1.0
         if condition_number > cfg.singularity_lower_threshold:
             singular, dq = self._away_from_singularity(q, dq, condition_number)
-        dq, scale = self._joint_limits(q, dq)
-        # What the joints produce (the commanded twist unless clamped), and its two norms.
+        twist = np.empty(6)
         if self._kernel is not None:
-            twist = np.empty(6)
-            lin, ang = self._kernel.twist(J, dq, twist)
+            # The limits below, in one call (dq is this tick's own array: scaled in place).
+            scale = self._kernel.limit(
+                J, q, dq, self._limit_array, self._limit_gain, self._max_v, self._max_w, twist
+            )
         else:
-            twist = J.dot(dq)
+            dq, scale = self._joint_limits(q, dq)
+            # What the joints produce (the commanded twist unless clamped), and its two norms.
+            np.dot(J, dq, out=twist)
             v = twist.tolist()
             lin = math.hypot(v[0], v[1], v[2])
             ang = math.hypot(v[3], v[4], v[5])
-        if lin * scale > self._max_v:
-            scale = self._max_v / lin
-        if ang * scale > self._max_w:
-            scale = self._max_w / ang
-        if scale < 1.0:
-            dq *= scale
-            twist *= scale
+            if lin * scale > self._max_v:
+                scale = self._max_v / lin
+            if ang * scale > self._max_w:
+                scale = self._max_w / ang
+            if scale < 1.0:
+                dq *= scale
+                twist *= scale
         return ServoCommand(
             dq, twist, position_error, angle_error, scale * singular, condition_number
         )

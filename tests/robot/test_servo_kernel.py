@@ -79,14 +79,63 @@ def test_a_rank_deficient_jacobian_has_an_infinite_condition_number() -> None:
     assert ok  # the damping keeps the system solvable
 
 
-def test_twist_and_its_norms() -> None:
-    J = jacobian(5, None)
-    dq = np.random.default_rng(6).normal(size=7)
-    out = np.empty(6)
-    lin, ang = KERNEL.twist(J, dq, out)
-    np.testing.assert_allclose(out, J @ dq, rtol=1e-13, atol=1e-15)
-    assert lin == pytest.approx(np.linalg.norm((J @ dq)[:3]), rel=1e-13)
-    assert ang == pytest.approx(np.linalg.norm((J @ dq)[3:]), rel=1e-13)
+def limit_reference(
+    J: np.ndarray, q: np.ndarray, dq: np.ndarray, limits: np.ndarray, gain: float, caps: tuple
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """The servo's limits written out with numpy: (dq, twist, scale)."""
+    hi_g, lo_g, v_max = limits
+    room_up, room_down = hi_g - gain * q, gain * q - lo_g
+    dq = np.where((dq > 0) & (dq > room_up), np.maximum(room_up, 0.0), dq)
+    dq = np.where((dq < 0) & (-dq > room_down), -np.maximum(room_down, 0.0), dq)
+    worst = float(np.max(np.abs(dq) / v_max))
+    scale = 1.0 / worst if worst > 1.0 else 1.0
+    twist = J @ dq
+    for norm, cap in ((np.linalg.norm(twist[:3]), caps[0]), (np.linalg.norm(twist[3:]), caps[1])):
+        if norm * scale > cap:
+            scale = cap / norm
+    return dq * min(scale, 1.0), twist * min(scale, 1.0), scale
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    spread=st.floats(0.0, 3.0),
+    speed=st.floats(1e-3, 20.0),
+    continuous=st.booleans(),
+)
+def test_limit_matches_the_reference(
+    seed: int, spread: float, speed: float, continuous: bool
+) -> None:
+    """Joint position clamps, the uniform speed scale and the Cartesian caps, as the servo's
+    own rule: q near and past the limits, speeds from tiny to far over every cap."""
+    robot = load_robot("gen3")
+    servo = ResolvedRateServo(robot, use_kernel=True)
+    limits = servo._limit_array.copy()
+    if not continuous:  # Gen3's continuous joints given finite limits: every row can bind
+        limits[0] = np.where(np.isfinite(limits[0]), limits[0], 2.0)
+        limits[1] = np.where(np.isfinite(limits[1]), limits[1], -2.0)
+    rng = np.random.default_rng(seed)
+    J = jacobian(seed, None)
+    q = robot.q_home + rng.normal(scale=spread, size=7)
+    dq = rng.normal(scale=speed, size=7)
+    gain = servo._limit_gain
+    caps = (servo._max_v, servo._max_w)
+    dq_ref, twist_ref, scale_ref = limit_reference(J, q, dq, limits, gain, caps)
+    twist = np.empty(6)
+    scale = KERNEL.limit(J, q, dq, limits, gain, caps[0], caps[1], twist)
+    assert scale == pytest.approx(scale_ref, rel=1e-12)
+    np.testing.assert_allclose(dq, dq_ref, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(twist, twist_ref, rtol=1e-12, atol=1e-14)
+    assert np.all(np.abs(dq) <= limits[2] * (1 + 1e-12))
+    assert np.linalg.norm(twist[:3]) <= caps[0] * (1 + 1e-12)
+    assert np.linalg.norm(twist[3:]) <= caps[1] * (1 + 1e-12)
+
+
+def test_limit_refuses_limits_of_another_arm() -> None:
+    with pytest.raises(ValueError, match="limits"):
+        KERNEL.limit(
+            jacobian(1, None), np.zeros(7), np.ones(7), np.ones((3, 6)), 1.0, 1.0, 1.0, np.empty(6)
+        )
 
 
 @pytest.mark.parametrize(
