@@ -48,7 +48,7 @@ COMPILED: tuple[str, ...] = (
 
 #: Extension modules written in C (``<module>.c`` beside the package's sources): the servo's
 #: 6x6 algebra. Built and used together with the mypyc build, never without it.
-C_KERNELS: tuple[str, ...] = ("robot._servo_kernel",)
+C_KERNELS: tuple[str, ...] = ("robot._tick_kernel",)
 
 #: The shared library mypyc builds for the group (``<GROUP>__mypyc.<abi>.so`` at the top level).
 GROUP = "wand_teleop_native"
@@ -136,11 +136,25 @@ class _SourceFinder(importlib.abc.MetaPathFinder):
 _mode: str | None = None
 
 
-def servo_kernel() -> ModuleType | None:
-    """``robot._servo_kernel`` when the compiled build runs, else None (the numpy path)."""
-    if running() != "compiled":
+def tick_kernel(use: bool | None = None) -> ModuleType | None:
+    """``robot._tick_kernel`` when the compiled build runs, else None (the numpy path).
+
+    Args:
+        use: None for the kernel if the build runs, False for never (the reference path), True
+            to require it.
+
+    Raises:
+        robot.errors.InvalidServoConfig: ``use=True`` in a process that runs the sources.
+    """
+    if use is False:
         return None
-    return importlib.import_module("robot._servo_kernel")
+    if running() != "compiled":
+        if use:
+            from robot.errors import InvalidServoConfig  # stdlib only at import (module doc)
+
+            raise InvalidServoConfig(f"no tick kernel: this process runs {running()}")
+        return None
+    return importlib.import_module("robot._tick_kernel")
 
 
 def running() -> str:

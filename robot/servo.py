@@ -136,8 +136,8 @@ class ResolvedRateServo:
 
     The 6x6 algebra (J J^T, its condition number, the damped least squares, the twist) runs in
     numpy and LAPACK (:meth:`_damped_least_squares`, the reference), or, in the compiled build,
-    in ``robot/_servo_kernel.c``: one call instead of a dozen, the same numbers to rounding
-    (tests/robot/test_servo_kernel.py).
+    in ``robot/_tick_kernel.c``: one call instead of a dozen, the same numbers to rounding
+    (tests/robot/test_tick_kernel.py).
 
     Args:
         robot: the arm.
@@ -158,10 +158,7 @@ class ResolvedRateServo:
         self.robot = robot
         self.config = config if config is not None else ServoConfig()
         cfg = self.config
-        kernel = native.servo_kernel() if use_kernel is not False else None
-        if use_kernel and kernel is None:
-            raise InvalidServoConfig(f"no servo kernel: this process runs {native.running()}")
-        self._kernel: Any = kernel
+        self._kernel: Any = native.tick_kernel(use_kernel)
         self._model = robot.model
         self._data = robot.new_data()
         self._probe_data = robot.new_data()

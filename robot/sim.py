@@ -7,11 +7,13 @@ and Cartesian caps are the servo's job, and the tests check the servo through th
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from robot import native
 from robot.backend import RobotState
 from robot.errors import InvalidConfiguration, InvalidServoConfig
 from robot.model import RobotModel
@@ -32,10 +34,13 @@ class SimulatedArm:
         velocity_lag_s: time constant of the first-order lag from commanded to actual joint
             velocity, s; 0 for none (actual = commanded).
         control_period_s: integration step, s (the arm's 1 kHz low-level loop by default).
+        use_kernel: None for the C kernel when the compiled build runs (robot.native), False
+            for the numpy path, True to require the kernel.
 
     Raises:
         InvalidConfiguration: ``q0`` has the wrong length or a non-finite entry.
-        InvalidServoConfig: a negative lag or a non-positive period.
+        InvalidServoConfig: a negative lag or a non-positive period; ``use_kernel=True`` but
+            this process runs the sources.
     """
 
     def __init__(
@@ -44,6 +49,7 @@ class SimulatedArm:
         q0: npt.ArrayLike | None = None,
         velocity_lag_s: float = 0.0,
         control_period_s: float = 0.001,
+        use_kernel: bool | None = None,
     ) -> None:
         if not (math.isfinite(velocity_lag_s) and velocity_lag_s >= 0.0):
             raise InvalidServoConfig(f"velocity_lag_s must be >= 0, got {velocity_lag_s}")
@@ -59,6 +65,9 @@ class SimulatedArm:
         self._dq = np.zeros(robot.nq)
         self._dq_cmd = np.zeros(robot.nq)
         self._t = 0.0
+        # The command check and the integration step in C in the compiled build (the numpy
+        # code below is the reference: the same operations, bit for bit).
+        self._kernel: Any = native.tick_kernel(use_kernel)
 
     @property
     def t(self) -> float:
@@ -80,13 +89,20 @@ class SimulatedArm:
                 and the previous one stays.
         """
         arr = np.asarray(dq, dtype=np.float64)
-        # dq . dq is finite only if every entry is: one cheap check for NaN and inf.
-        if arr.shape != self._dq_cmd.shape or not math.isfinite(arr.dot(arr)):
+        if arr.shape != self._dq_cmd.shape:
+            ok = False
+        elif self._kernel is not None:
+            ok = self._kernel.copy_finite(arr, self._dq_cmd)
+        else:
+            # dq . dq is finite only if every entry is: one cheap check for NaN and inf.
+            ok = math.isfinite(arr.dot(arr))
+            if ok:
+                np.copyto(self._dq_cmd, arr)
+        if not ok:
             raise InvalidConfiguration(
                 f"{self.robot.name}: expected {self.robot.nq} finite joint velocities (rad/s), "
                 f"got {np.asarray(dq).tolist()}"
             )
-        np.copyto(self._dq_cmd, arr)
 
     def stop(self) -> None:
         """Zero the commanded and the actual joint velocities at once."""
@@ -110,11 +126,16 @@ class SimulatedArm:
             h = dt / n
             # Exact discretisation of the first-order lag over one sub-step.
             alpha = -math.expm1(-h / self.velocity_lag_s)
+        else:
+            # Without a lag the velocity is constant over dt: sub-steps would change nothing.
+            n, h, alpha = 1, dt, 1.0
+        if self._kernel is not None:
+            self._kernel.advance(self._q, self._dq, self._dq_cmd, h, alpha, n)
+        elif alpha == 1.0:
+            np.copyto(self._dq, self._dq_cmd)
+            self._q += h * self._dq
+        else:
             for _ in range(n):
                 self._dq += alpha * (self._dq_cmd - self._dq)
                 self._q += h * self._dq
-        else:
-            # Without a lag the velocity is constant over dt: sub-steps would change nothing.
-            np.copyto(self._dq, self._dq_cmd)
-            self._q += dt * self._dq
         self._t += dt

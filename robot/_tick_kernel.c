@@ -1,10 +1,12 @@
-/* The resolved-rate servo's 6x6 algebra in one call (robot/servo.py: ResolvedRateServo).
+/* The control tick's small-vector algebra in C: the resolved-rate servo's 6 x n algebra
+ * (robot/servo.py: ResolvedRateServo) and the simulated arm's command and integration step
+ * (robot/sim.py: SimulatedArm).
  *
- * The servo's reference is its numpy/LAPACK code path (what runs when the package is not
- * compiled); this file computes the same quantities, and tests/robot/test_servo_kernel.py holds
- * the two to 1e-12 on random and near-singular Jacobians. Called from the compiled servo, one
- * call replaces a dozen numpy and LAPACK calls whose argument handling costs more than the
- * arithmetic on matrices this small.
+ * The reference is each caller's numpy/LAPACK code path (what runs when the package is not
+ * compiled); this file computes the same quantities, and tests/robot/test_tick_kernel.py holds
+ * the two to 1e-12 on random and near-singular Jacobians (bit for bit for the arm's step).
+ * Called from the compiled modules, one call replaces several numpy and LAPACK calls whose
+ * argument handling costs more than the arithmetic on arrays this small.
  *
  *   dls(J, err, gain, damping_sq, dq_out) -> (ok, condition_number)
  *       A = J J^T (J is 6 x n, n <= 16); condition_number = sqrt(lmax / lmin) of A (inf when
@@ -20,6 +22,12 @@
  *       one uniform scale keeps every |dq_i| <= v_max_i, and twist_out = J dq whose linear and
  *       angular norms, scaled, stay within max_linear and max_angular. dq and twist_out are
  *       multiplied by that scale when it is below 1; it is returned.
+ *   copy_finite(src, dst) -> ok
+ *       dst[:] = src when both are float64 vectors of one length and every entry of src is
+ *       finite; ok is False (dst untouched) when an entry is NaN or infinite.
+ *   advance(q, dq, dq_cmd, h, alpha, n)
+ *       n sub-steps of h seconds of a first-order velocity lag, in place: dq += alpha *
+ *       (dq_cmd - dq), then q += h * dq; alpha == 1 (no lag) sets dq = dq_cmd exactly.
  *
  * The eigenvalues: Householder reduction to tridiagonal form, then the implicit QL iteration
  * (eigenvalues only). Arrays come through the buffer protocol (any strides, float64), so the
@@ -307,6 +315,81 @@ static PyObject *servo_limit(PyObject *self, PyObject *const *args, Py_ssize_t n
     return PyFloat_FromDouble(scale);
 }
 
+/* Reads a writable 1-d float64 buffer's base and stride; its length must be n (or sets n when
+ * n is negative). */
+static int writable_vector(PyObject *obj, Py_buffer *view, Py_ssize_t *n, const char *what) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_STRIDES | PyBUF_FORMAT | PyBUF_WRITABLE) != 0)
+        return -1;
+    if (view->format == NULL || strcmp(view->format, "d") != 0 || view->ndim != 1 ||
+        view->shape[0] > MAX_COLS || (*n >= 0 && view->shape[0] != *n)) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_ValueError, "%s: expected a writable float64 vector of %s", what,
+                     *n >= 0 ? "the same length" : "at most 16 entries");
+        return -1;
+    }
+    *n = view->shape[0];
+    return 0;
+}
+
+#define AT(view, i) (*(double *)((char *)(view).buf + (i) * (view).strides[0]))
+
+static PyObject *tick_copy_finite(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "copy_finite(src, dst)");
+        return NULL;
+    }
+    Py_buffer dst;
+    Py_ssize_t n = -1;
+    if (writable_vector(args[1], &dst, &n, "dst") != 0) return NULL;
+    double src[MAX_COLS];
+    if (read_matrix(args[0], 0, &n, src, "src") != 0) {
+        PyBuffer_Release(&dst);
+        return NULL;
+    }
+    int ok = 1;
+    for (Py_ssize_t i = 0; i < n; i++) ok &= isfinite(src[i]);
+    if (ok)
+        for (Py_ssize_t i = 0; i < n; i++) AT(dst, i) = src[i];
+    PyBuffer_Release(&dst);
+    return PyBool_FromLong(ok);
+}
+
+static PyObject *tick_advance(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "advance(q, dq, dq_cmd, h, alpha, n)");
+        return NULL;
+    }
+    double h = PyFloat_AsDouble(args[3]);
+    double alpha = PyFloat_AsDouble(args[4]);
+    long steps = PyLong_AsLong(args[5]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer q, dq;
+    Py_ssize_t n = -1;
+    if (writable_vector(args[0], &q, &n, "q") != 0) return NULL;
+    if (writable_vector(args[1], &dq, &n, "dq") != 0) {
+        PyBuffer_Release(&q);
+        return NULL;
+    }
+    double cmd[MAX_COLS];
+    if (read_matrix(args[2], 0, &n, cmd, "dq_cmd") != 0) {
+        PyBuffer_Release(&q);
+        PyBuffer_Release(&dq);
+        return NULL;
+    }
+    for (long k = 0; k < steps; k++) {
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double v = alpha == 1.0 ? cmd[i] : AT(dq, i) + alpha * (cmd[i] - AT(dq, i));
+            AT(dq, i) = v;
+            AT(q, i) += h * v;
+        }
+    }
+    PyBuffer_Release(&q);
+    PyBuffer_Release(&dq);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"dls", (PyCFunction)(void (*)(void))servo_dls, METH_FASTCALL,
      "dls(J, err, gain, damping_sq, dq_out) -> (ok, condition_number)"},
@@ -314,13 +397,17 @@ static PyMethodDef methods[] = {
      "condition_number(J) -> sqrt(lmax / lmin) of J J^T"},
     {"limit", (PyCFunction)(void (*)(void))servo_limit, METH_FASTCALL,
      "limit(J, q, dq, limits, limit_gain, max_linear, max_angular, twist_out) -> scale"},
+    {"copy_finite", (PyCFunction)(void (*)(void))tick_copy_finite, METH_FASTCALL,
+     "copy_finite(src, dst) -> ok"},
+    {"advance", (PyCFunction)(void (*)(void))tick_advance, METH_FASTCALL,
+     "advance(q, dq, dq_cmd, h, alpha, n)"},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "robot._servo_kernel",
-    "The resolved-rate servo's 6x6 algebra (see robot/servo.py).", -1, methods,
+    PyModuleDef_HEAD_INIT, "robot._tick_kernel",
+    "The control tick's small-vector algebra (see robot/servo.py, robot/sim.py).", -1, methods,
     NULL, NULL, NULL, NULL,
 };
 
-PyMODINIT_FUNC PyInit__servo_kernel(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__tick_kernel(void) { return PyModule_Create(&module); }

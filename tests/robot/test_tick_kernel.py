@@ -1,4 +1,4 @@
-"""The servo's C kernel (robot/_servo_kernel.c) against the numpy/LAPACK reference path.
+"""The tick's C kernel (robot/_tick_kernel.c) against the numpy/LAPACK reference paths.
 
 The kernel only runs in the compiled build; under ``CI=true`` the build must be there (CI runs
 what users run), elsewhere these tests skip when the process runs the sources.
@@ -14,14 +14,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robot import ResolvedRateServo, ServoConfig, load_robot, native
+from robot import ResolvedRateServo, ServoConfig, SimulatedArm, load_robot, native
 from robot.errors import InvalidServoConfig
 
-KERNEL = native.servo_kernel()
+KERNEL = native.tick_kernel()
 if KERNEL is None:
     if os.environ.get("CI") == "true":
         pytest.fail(f"CI must run the compiled build; this process runs {native.running()}")
-    pytest.skip(f"no servo kernel: this process runs {native.running()}", allow_module_level=True)
+    pytest.skip(f"no tick kernel: this process runs {native.running()}", allow_module_level=True)
 
 DAMPING_SQ = ServoConfig().damping ** 2
 GAIN = ServoConfig().gain
@@ -171,6 +171,49 @@ def test_the_servo_gives_the_same_command_with_and_without_the_kernel() -> None:
 
 
 def test_asking_for_the_kernel_without_the_build_is_refused(monkeypatch) -> None:
-    monkeypatch.setattr(native, "servo_kernel", lambda: None)
-    with pytest.raises(InvalidServoConfig, match="no servo kernel"):
+    monkeypatch.setattr(native, "running", lambda: "source (a test)")
+    with pytest.raises(InvalidServoConfig, match="no tick kernel"):
         ResolvedRateServo(load_robot("gen3"), use_kernel=True)
+    with pytest.raises(InvalidServoConfig, match="no tick kernel"):
+        SimulatedArm(load_robot("gen3"), use_kernel=True)
+    assert SimulatedArm(load_robot("gen3")).read_state() is not None  # None: the numpy path
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    lag=st.sampled_from([0.0, 0.004, 0.05]),
+    dt=st.sampled_from([0.001, 0.004, 0.01, 0.0123]),
+)
+def test_the_arm_steps_bit_for_bit_as_the_reference(seed: int, lag: float, dt: float) -> None:
+    """copy_finite and advance against SimulatedArm's numpy path: the same floats exactly."""
+    robot = load_robot("gen3")
+    fast = SimulatedArm(robot, velocity_lag_s=lag, use_kernel=True)
+    slow = SimulatedArm(robot, velocity_lag_s=lag, use_kernel=False)
+    rng = np.random.default_rng(seed)
+    for _ in range(40):
+        dq = rng.normal(scale=0.5, size=7)
+        if rng.random() < 0.5:
+            dq = np.asfortranarray(dq[::-1])[::-1]  # a strided view, as a caller may pass
+        fast.command_joint_velocities(dq)
+        slow.command_joint_velocities(dq)
+        fast.step(dt)
+        slow.step(dt)
+    a, b = fast.read_state(), slow.read_state()
+    np.testing.assert_array_equal(a.q, b.q)
+    np.testing.assert_array_equal(a.dq, b.dq)
+
+
+def test_copy_finite_refuses_nan_and_inf_and_leaves_the_target_alone() -> None:
+    dst = np.full(7, 3.0)
+    for bad in (np.nan, np.inf, -np.inf):
+        src = np.ones(7)
+        src[4] = bad
+        assert KERNEL.copy_finite(src, dst) is False
+        assert np.all(dst == 3.0)
+    assert KERNEL.copy_finite(np.arange(7.0), dst) is True
+    np.testing.assert_array_equal(dst, np.arange(7.0))
+    with pytest.raises(ValueError):
+        KERNEL.copy_finite(np.ones(6), dst)  # lengths differ
+    with pytest.raises(ValueError):
+        KERNEL.copy_finite(np.ones(7), np.ones(7)[::-1].copy().astype(np.float32))
