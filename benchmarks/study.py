@@ -7,10 +7,11 @@ baseline's median, all interleaved tick by tick so machine load affects them ali
   updateFramePlacement, log6, LOCAL Jacobian, 6x6 damped least squares), nothing else;
 - session tick + arm step: ``Session.tick`` in a running trial with a fresh hand pose each tick
   (mapping, base-frame conversion, ``ArmController.step``, target and dwell check, a 100 Hz
-  sample to a real Recorder) + ``SimulatedArm.step``;
+  sample held for a real Recorder, as under ``simulate``) + ``SimulatedArm.step``;
 - simulated tick: the same plus the simulated participant (``on_tick``: looking at the
   snapshot at 30 Hz, moving the hand, submitting it at 240 Hz);
-- simulated tick, no recorder: the same without a database (what the Recorder costs).
+- simulated tick, no recorder: the same without a database (what building the rows costs);
+- the held rows' insert into the database after the timed ticks, per tick.
 
 Table 2: one simulated participant's whole protocol (both modes, 14 trials of ``--targets``
 targets) at the default control period, written to a temporary study database: simulated
@@ -50,6 +51,7 @@ from app.layout import default_layout
 from app.mapping import Mode
 from app.participant import ParticipantParams, SimulatedParticipant
 from app.protocol import Protocol
+from app.recording import TrialDeferredRecorder
 from app.session import Session, SessionConfig
 from app.simulate import (
     DEFAULT_CONTROL_PERIOD_S,
@@ -78,11 +80,14 @@ def tick_costs(n: int) -> None:
         recorder = Recorder(Path(tmp) / "bench.sqlite")
         pid = recorder.ensure_participant("B01", 0, simulated=True)
         sid = recorder.create_session(pid, "gen3", 0.45, DT, 100.0)
+        # As under simulate: the rows are held and written after the timed ticks (a writer
+        # thread inserting meanwhile would take the GIL from whatever tick runs at that moment).
+        deferred = TrialDeferredRecorder(recorder)
         config = SessionConfig(control_period_s=DT)
         # Three identical rigs: a scripted hand, the participant, the participant without a
         # database.
         rigs = []
-        for rec in (recorder, recorder, None):
+        for rec in (deferred, deferred, None):
             arm = SimulatedArm(robot, q0=q0, control_period_s=DT)
             s = Session(
                 robot,
@@ -127,6 +132,9 @@ def tick_costs(n: int) -> None:
             arm3.step(DT)
             e = clock()
             samples[:, i] = (b - a, c - b, d - c, e - d)
+        w0 = clock()
+        deferred.write()
+        write_ns = (clock() - w0) / (2 * n)  # two rigs recorded: per tick of one
         recorder.close()
     ref = float(np.median(samples[0])) / 1000.0
 
@@ -142,6 +150,10 @@ def tick_costs(n: int) -> None:
     print(row("session tick + arm step", samples[1]))
     print(row("simulated tick (+ participant)", samples[2]))
     print(row("simulated tick, no recorder", samples[3]))
+    print(
+        f"the held rows written after the ticks: {write_ns / 1000.0:.1f} us per tick of one rig "
+        f"({write_ns / 1000.0 / ref:.2f} x base)"
+    )
     budget = 1e6 / 200.0 * DT  # us of wall time per tick for 200x real time
     print(f"200x real time at {DT * 1e3:.0f} ms ticks allows {budget:.1f} us per tick")
     print()
