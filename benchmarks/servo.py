@@ -117,12 +117,12 @@ def main() -> None:
     def row(name: str, samples: np.ndarray, ref: float) -> str:
         us = samples / 1000.0
         med, p99 = float(np.median(us)), float(np.percentile(us, 99))
-        return f"| {name:<34} | {len(us):>7} | {med:>9.1f} | {p99:>9.1f} | {med / ref:>7.2f} |"
+        return f"| {name:<36} | {len(us):>7} | {med:>9.1f} | {p99:>9.1f} | {med / ref:>6.2f} |"
 
     ref = float(np.median(t_base)) / 1000.0
     print(f"Gen3 control step, {n} steps at 1 ms, targets changed every 2 s. {pink_note}")
-    print("| step                               | samples | median us |    p99 us | x base |")
-    print("|------------------------------------|---------|-----------|-----------|--------|")
+    print("| step                                 | samples | median us |    p99 us | x base |")
+    print("|--------------------------------------|---------|-----------|-----------|--------|")
     print(row("baseline (FK+frame+log6+J+DLS)", t_base, ref))
     print(row("full (ArmController + SimulatedArm)", t_full, ref))
     print(row("servo only (compute)", t_servo, ref))

@@ -134,10 +134,11 @@ class ResolvedRateServo:
 
     Holds its own Pinocchio data (one servo per thread) and preallocated buffers.
 
-    The 6x6 algebra (J J^T, its condition number, the damped least squares, the twist) runs in
-    numpy and LAPACK (:meth:`_damped_least_squares`, the reference), or, in the compiled build,
-    in ``robot/_tick_kernel.c``: one call instead of a dozen, the same numbers to rounding
-    (tests/robot/test_tick_kernel.py).
+    The algebra on J (J J^T, its condition number, the damped least squares; then the joint
+    limits, the twist and the Cartesian caps) runs in numpy and LAPACK
+    (:meth:`_damped_least_squares`, :meth:`_joint_limits`: the reference), or, in the compiled
+    build, in ``robot/_tick_kernel.c``: two calls instead of a few dozen, the same numbers to
+    rounding (tests/robot/test_tick_kernel.py).
 
     Args:
         robot: the arm.
