@@ -94,8 +94,9 @@ class SimulatedArm:
         elif self._kernel is not None:
             ok = self._kernel.copy_finite(arr, self._dq_cmd)
         else:
-            # dq . dq is finite only if every entry is: one cheap check for NaN and inf.
-            ok = math.isfinite(arr.dot(arr))
+            # dq . dq is finite if every entry is and none is huge (> 1e154): one cheap check
+            # for NaN and inf, entry by entry only when it fails (as the kernel: finite passes).
+            ok = math.isfinite(arr.dot(arr)) or bool(np.isfinite(arr).all())
             if ok:
                 np.copyto(self._dq_cmd, arr)
         if not ok:

@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from robot import ResolvedRateServo, ServoConfig, SimulatedArm, load_robot, native
-from robot.errors import InvalidServoConfig
+from robot.errors import InvalidConfiguration, InvalidServoConfig
 
 KERNEL = native.tick_kernel()
 if KERNEL is None:
@@ -202,6 +202,16 @@ def test_the_arm_steps_bit_for_bit_as_the_reference(seed: int, lag: float, dt: f
     a, b = fast.read_state(), slow.read_state()
     np.testing.assert_array_equal(a.q, b.q)
     np.testing.assert_array_equal(a.dq, b.dq)
+
+
+@pytest.mark.parametrize("use_kernel", [True, False])
+def test_the_arm_takes_huge_finite_commands_and_refuses_nan_either_way(use_kernel: bool) -> None:
+    arm = SimulatedArm(load_robot("gen3"), use_kernel=use_kernel)
+    arm.command_joint_velocities(np.full(7, 1e200))  # finite: taken (limits are the servo's)
+    with pytest.raises(InvalidConfiguration):
+        arm.command_joint_velocities(np.array([0, 0, np.nan, 0, 0, 0, 0.0]))
+    arm.step(0.001)
+    np.testing.assert_array_equal(arm.read_state().dq, np.full(7, 1e200))
 
 
 def test_copy_finite_refuses_nan_and_inf_and_leaves_the_target_alone() -> None:
