@@ -49,6 +49,7 @@ from app.layout import Layout
 from app.mapping import Mapping, Mode, make_mapping, parse_mode
 from app.protocol import Condition, Protocol, TrialSpec
 from app.targets import ReachabilityReport, ReachableTargets, Target, reachable_targets
+from robot.controller import ArmController, ControllerState
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -283,6 +284,15 @@ class _Trial:
     step: TrialSpec | None
 
 
+#: A target in the robot base frame, for the per-tick check: (position, rotation matrix).
+_BaseTarget = tuple[tuple[float, float, float], FloatArray]
+
+
+def _base_target(T: pin.SE3) -> _BaseTarget:
+    x, y, z = T.translation.tolist()
+    return (float(x), float(y), float(z)), np.array(T.rotation)
+
+
 def _copy(T: pin.SE3 | None) -> pin.SE3 | None:
     return None if T is None else T.copy()
 
@@ -322,8 +332,6 @@ class Session:
         servo_config: Any | None = None,
         questionnaires_after: dict[int, tuple[Condition, ...]] | None = None,
     ) -> None:
-        from robot.controller import ArmController  # robot/ is imported lazily by the CLI
-
         self.config = config if config is not None else SessionConfig()
         if recorder is not None and session_id is None:
             raise ValueError("a Session with a recorder needs the recorder's session_id")
@@ -357,8 +365,8 @@ class Session:
         )
         cfg = self.config
         self._pos_tol = cfg.position_tolerance_m
-        self._pos_tol2 = cfg.position_tolerance_m**2
-        self._cos_half_tol = math.cos(math.radians(cfg.angle_tolerance_deg))
+        self._pos_tol2: float = cfg.position_tolerance_m**2
+        self._cos_half_tol: float = math.cos(math.radians(cfg.angle_tolerance_deg))
         self._dwell = cfg.dwell_s
         self._sample_period = 1.0 / cfg.sample_rate_hz
         self._T_world_base = layout.T_world_base.copy()
@@ -369,7 +377,7 @@ class Session:
         self._reachable: ReachableTargets | None = None
         self._targets: dict[Mode, tuple[Target, ...]] = {}
         # Per mode: each target's (position as 3 floats, rotation) in the base frame.
-        self._targets_base: dict[Mode, tuple[tuple[Any, FloatArray], ...]] = {}
+        self._targets_base: dict[Mode, tuple[_BaseTarget, ...]] = {}
 
         # --- state ---
         self._state = SessionState.IDLE
@@ -387,7 +395,7 @@ class Session:
         self._hand_poses = 0  # submitted since the session was made
         self._T_world_desired: pin.SE3 | None = None
         self._T_base_hold: pin.SE3 | None = None  # desired held outside a trial (base frame)
-        self._cs: Any | None = None  # last robot.controller.ControllerState
+        self._cs: ControllerState | None = None
         self._watchdog = False
         self._estopped = False
         # --- target bookkeeping ---
@@ -401,7 +409,7 @@ class Session:
         self._trials_started = 0
         self._next_sample = 0.0
         # The active target's (position, rotation) in the base frame, for the per-tick check.
-        self._target_base: tuple[Any, FloatArray] = ((0.0, 0.0, 0.0), np.eye(3))
+        self._target_base: _BaseTarget = ((0.0, 0.0, 0.0), np.eye(3))
 
     # ------------------------------------------------------------------ pose input
 
@@ -437,7 +445,7 @@ class Session:
                     self._controller.set_desired(self._T_base_hold, t)
                 self._read_robot(t)
 
-    def _read_robot(self, t: float) -> Any:
+    def _read_robot(self, t: float) -> ControllerState:
         cs = self._controller.step(t)
         self._cs = cs
         if cs.watchdog_tripped != self._watchdog:
@@ -453,8 +461,9 @@ class Session:
         # Target check in the base frame (targets converted once per trial): cheap per tick.
         (px, py, pz), R_target = self._target_base
         T = cs.T_base_ee
-        x, y, z = T.translation.tolist()
-        within = (x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2 <= self._pos_tol2
+        p: list[float] = T.translation.tolist()  # typed: the arithmetic below runs on doubles
+        dx, dy, dz = p[0] - px, p[1] - py, p[2] - pz
+        within = dx * dx + dy * dy + dz * dz <= self._pos_tol2
         if within:
             # cos(angle) = (trace(R_t^T R) - 1) / 2; compared with cos(tolerance) (no arccos).
             within = (float(np.vdot(R_target, T.rotation)) - 1.0) * 0.5 >= self._cos_half_tol
@@ -518,9 +527,7 @@ class Session:
             targets = self._reachable_targets().targets[mode]
             self._targets[mode] = targets
             in_base = [self._T_base_world * tg.T_world_effector for tg in targets]
-            self._targets_base[mode] = tuple(
-                (tuple(T.translation.tolist()), np.array(T.rotation)) for T in in_base
-            )
+            self._targets_base[mode] = tuple(_base_target(T) for T in in_base)
         return self._targets[mode]
 
     def _T_world_effector(self) -> pin.SE3 | None:
@@ -869,8 +876,8 @@ class Session:
         return self._hand_poses
 
     @property
-    def controller(self) -> Any:
-        """The session's ``robot.controller.ArmController`` (for tests and benchmarks)."""
+    def controller(self) -> ArmController:
+        """The session's arm controller (for tests and benchmarks)."""
         return self._controller
 
     def view(self) -> HeadsetView:

@@ -7,30 +7,16 @@ same three methods.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
+
+from robot.state import RobotState
+
+__all__ = ["RobotBackend", "RobotState"]
 
 Vector = npt.NDArray[np.float64]
-
-
-class RobotState(NamedTuple):
-    """A snapshot of the arm (immutable; a NamedTuple because one is read every control tick
-    and it costs half of a frozen dataclass).
-
-    Attributes:
-        t: time of the snapshot on the backend's clock, s.
-        q: joint positions, rad.
-        dq: joint velocities, rad/s.
-        T_base_ee: effector pose in the base frame.
-    """
-
-    t: float
-    q: Vector
-    dq: Vector
-    T_base_ee: pin.SE3
 
 
 @runtime_checkable

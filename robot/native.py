@@ -35,6 +35,7 @@ from types import ModuleType
 
 #: The compiled modules, in the order mypyc is given them.
 COMPILED: tuple[str, ...] = (
+    "robot.state",
     "robot.servo",
     "robot.controller",
     "robot.sim",

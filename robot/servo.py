@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -107,8 +107,8 @@ class ServoConfig:
             )
 
 
-class ServoCommand(NamedTuple):
-    """One servo output.
+class ServoCommand:
+    """One servo output (read-only; a record class, as :class:`robot.state.RobotState`).
 
     Attributes:
         dq: joint velocities to command, rad/s (a new array each call).
@@ -121,12 +121,47 @@ class ServoCommand(NamedTuple):
         condition_number: condition number of the 6 x nv Jacobian (sigma_max / sigma_min).
     """
 
-    dq: Vector
-    twist: Vector
-    position_error_m: float
-    angle_error_rad: float
-    scale: float
-    condition_number: float
+    __slots__ = ("_angle", "_cond", "_dq", "_position", "_scale", "_twist")
+
+    def __init__(
+        self,
+        dq: Vector,
+        twist: Vector,
+        position_error_m: float,
+        angle_error_rad: float,
+        scale: float,
+        condition_number: float,
+    ) -> None:
+        self._dq = dq
+        self._twist = twist
+        self._position = position_error_m
+        self._angle = angle_error_rad
+        self._scale = scale
+        self._cond = condition_number
+
+    @property
+    def dq(self) -> Vector:
+        return self._dq
+
+    @property
+    def twist(self) -> Vector:
+        return self._twist
+
+    @property
+    def position_error_m(self) -> float:
+        return self._position
+
+    @property
+    def angle_error_rad(self) -> float:
+        return self._angle
+
+    @property
+    def scale(self) -> float:
+        return self._scale
+
+    @property
+    def condition_number(self) -> float:
+        return self._cond
 
 
 class ResolvedRateServo:

@@ -204,6 +204,7 @@ def test_the_arm_steps_bit_for_bit_as_the_reference(seed: int, lag: float, dt: f
     np.testing.assert_array_equal(a.dq, b.dq)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered in dot:RuntimeWarning")  # numpy path
 @pytest.mark.parametrize("use_kernel", [True, False])
 def test_the_arm_takes_huge_finite_commands_and_refuses_nan_either_way(use_kernel: bool) -> None:
     arm = SimulatedArm(load_robot("gen3"), use_kernel=use_kernel)
