@@ -24,7 +24,7 @@
  *       multiplied by that scale when it is below 1; it is returned.
  *   copy_finite(src, dst) -> ok
  *       dst[:] = src when both are float64 vectors of one length and every entry of src is
- *       finite; ok is False (dst untouched) when an entry is NaN or infinite.
+ *       finite; ok is False (dst untouched, and not checked) when an entry is NaN or infinite.
  *   advance(q, dq, dq_cmd, h, alpha, n)
  *       n sub-steps of h seconds of a first-order velocity lag, in place: dq += alpha *
  *       (dq_cmd - dq), then q += h * dq; alpha == 1 (no lag) sets dq = dq_cmd exactly.
@@ -41,15 +41,18 @@
 #define ROWS 6
 #define MAX_COLS 16
 
-/* Copies a float64 buffer of the given shape (rows x cols, or a vector when rows == 0) into a
- * dense row-major array; raises and returns -1 on a wrong type or shape. */
+/* Copies a float64 buffer of the given shape (rows x cols, or a vector of *cols when rows == 0;
+ * a negative *cols takes the vector's length, at most MAX_COLS, and sets it) into a dense
+ * row-major array; raises and returns -1 on a wrong type or shape. */
 static int read_matrix(PyObject *obj, Py_ssize_t rows, Py_ssize_t *cols, double *out,
                        const char *what) {
     Py_buffer view;
     if (PyObject_GetBuffer(obj, &view, PyBUF_STRIDES | PyBUF_FORMAT) != 0) return -1;
     int ok = view.format != NULL && strcmp(view.format, "d") == 0;
     if (ok && rows == 0) {
-        ok = view.ndim == 1 && view.shape[0] == *cols;
+        ok = view.ndim == 1 &&
+             (*cols < 0 ? view.shape[0] <= MAX_COLS : view.shape[0] == *cols);
+        if (ok) *cols = view.shape[0];
     } else if (ok) {
         ok = view.ndim == 2 && view.shape[0] == rows && view.shape[1] >= 1 &&
              view.shape[1] <= MAX_COLS;
@@ -315,43 +318,18 @@ static PyObject *servo_limit(PyObject *self, PyObject *const *args, Py_ssize_t n
     return PyFloat_FromDouble(scale);
 }
 
-/* Reads a writable 1-d float64 buffer's base and stride; its length must be n (or sets n when
- * n is negative). */
-static int writable_vector(PyObject *obj, Py_buffer *view, Py_ssize_t *n, const char *what) {
-    if (PyObject_GetBuffer(obj, view, PyBUF_STRIDES | PyBUF_FORMAT | PyBUF_WRITABLE) != 0)
-        return -1;
-    if (view->format == NULL || strcmp(view->format, "d") != 0 || view->ndim != 1 ||
-        view->shape[0] > MAX_COLS || (*n >= 0 && view->shape[0] != *n)) {
-        PyBuffer_Release(view);
-        PyErr_Format(PyExc_ValueError, "%s: expected a writable float64 vector of %s", what,
-                     *n >= 0 ? "the same length" : "at most 16 entries");
-        return -1;
-    }
-    *n = view->shape[0];
-    return 0;
-}
-
-#define AT(view, i) (*(double *)((char *)(view).buf + (i) * (view).strides[0]))
-
 static PyObject *tick_copy_finite(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     if (nargs != 2) {
         PyErr_SetString(PyExc_TypeError, "copy_finite(src, dst)");
         return NULL;
     }
-    Py_buffer dst;
-    Py_ssize_t n = -1;
-    if (writable_vector(args[1], &dst, &n, "dst") != 0) return NULL;
     double src[MAX_COLS];
-    if (read_matrix(args[0], 0, &n, src, "src") != 0) {
-        PyBuffer_Release(&dst);
-        return NULL;
-    }
+    Py_ssize_t n = -1;
+    if (read_matrix(args[0], 0, &n, src, "src") != 0) return NULL;
     int ok = 1;
     for (Py_ssize_t i = 0; i < n; i++) ok &= isfinite(src[i]);
-    if (ok)
-        for (Py_ssize_t i = 0; i < n; i++) AT(dst, i) = src[i];
-    PyBuffer_Release(&dst);
+    if (ok && write_vector(args[1], n, src, "dst") != 0) return NULL;
     return PyBool_FromLong(ok);
 }
 
@@ -365,28 +343,19 @@ static PyObject *tick_advance(PyObject *self, PyObject *const *args, Py_ssize_t 
     double alpha = PyFloat_AsDouble(args[4]);
     long steps = PyLong_AsLong(args[5]);
     if (PyErr_Occurred()) return NULL;
-    Py_buffer q, dq;
+    double q[MAX_COLS], dq[MAX_COLS], cmd[MAX_COLS];
     Py_ssize_t n = -1;
-    if (writable_vector(args[0], &q, &n, "q") != 0) return NULL;
-    if (writable_vector(args[1], &dq, &n, "dq") != 0) {
-        PyBuffer_Release(&q);
-        return NULL;
-    }
-    double cmd[MAX_COLS];
-    if (read_matrix(args[2], 0, &n, cmd, "dq_cmd") != 0) {
-        PyBuffer_Release(&q);
-        PyBuffer_Release(&dq);
-        return NULL;
-    }
+    if (read_matrix(args[0], 0, &n, q, "q") != 0) return NULL;
+    if (read_matrix(args[1], 0, &n, dq, "dq") != 0) return NULL;
+    if (read_matrix(args[2], 0, &n, cmd, "dq_cmd") != 0) return NULL;
     for (long k = 0; k < steps; k++) {
         for (Py_ssize_t i = 0; i < n; i++) {
-            double v = alpha == 1.0 ? cmd[i] : AT(dq, i) + alpha * (cmd[i] - AT(dq, i));
-            AT(dq, i) = v;
-            AT(q, i) += h * v;
+            dq[i] = alpha == 1.0 ? cmd[i] : dq[i] + alpha * (cmd[i] - dq[i]);
+            q[i] += h * dq[i];
         }
     }
-    PyBuffer_Release(&q);
-    PyBuffer_Release(&dq);
+    if (write_vector(args[0], n, q, "q") != 0) return NULL;
+    if (write_vector(args[1], n, dq, "dq") != 0) return NULL;
     Py_RETURN_NONE;
 }
 

@@ -48,7 +48,7 @@ COMPILED: tuple[str, ...] = (
 )
 
 #: Extension modules written in C (``<module>.c`` beside the package's sources): the servo's
-#: 6x6 algebra. Built and used together with the mypyc build, never without it.
+#: and the simulated arm's small-vector algebra. Built and used with the mypyc build only.
 C_KERNELS: tuple[str, ...] = ("robot._tick_kernel",)
 
 #: The shared library mypyc builds for the group (``<GROUP>__mypyc.<abi>.so`` at the top level).
