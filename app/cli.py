@@ -12,10 +12,16 @@ import sys
 
 #: subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "serve": ("app.server", "run the console: viser view, API and control loop on one session"),
-    "simulate": ("app.simulate", "run the whole protocol with simulated participants, headless"),
+    "serve": (
+        "app.console.server",
+        "run the console: viser view, API and control loop on one session",
+    ),
+    "simulate": (
+        "app.pilot.simulate",
+        "run the whole protocol with simulated participants, headless",
+    ),
     "report": ("app.analysis.report", "write the paper's metrics, statistics and figures as HTML"),
-    "export": ("app.export", "write the study database as tidy CSV or Parquet tables"),
+    "export": ("app.data.export", "write the study database as tidy CSV or Parquet tables"),
 }
 
 

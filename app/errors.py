@@ -1,7 +1,7 @@
 """Exceptions of the experiment package.
 
 One base class, :class:`WandError`; each subclass carries what went wrong so that a person can
-act on the message. Only ``app/api.py`` translates them into HTTP status codes.
+act on the message. Only ``app/console/api.py`` translates them into HTTP status codes.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ class InvalidPose(WandError, ValueError):
 
 
 class MappingNotAnchored(WandError, RuntimeError):
-    """A mapping was used before :meth:`app.mapping.DirectMapping.anchor` gave it its start
-    poses."""
+    """A mapping was used before :meth:`app.experiment.mapping.DirectMapping.anchor` gave it
+    its start poses."""
 
 
 class UnknownMode(WandError, ValueError):

@@ -1,4 +1,4 @@
-"""Sample-insert throughput of app.storage.Recorder against raw sqlite3, in the same run.
+"""Sample-insert throughput of app.data.storage.Recorder against raw sqlite3, in the same run.
 
     .venv/bin/python benchmarks/storage.py [--rows N]
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.storage import _INSERT_SAMPLE, Recorder, Store, _connect
+from app.data.storage import _INSERT_SAMPLE, Recorder, Store, _connect
 
 
 def main() -> None:

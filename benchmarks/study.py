@@ -16,9 +16,8 @@ baseline's median, all interleaved tick by tick so machine load affects them ali
 Table 2: one simulated participant's whole protocol (both modes, 14 trials of ``--targets``
 targets) at the default control period, written to a temporary study database: simulated
 seconds per wall second. Goal: >= 200x real time on one core (the ~45 simulated minutes in
-under 15 s). The compiled build (robot/native.py) ``--repeats`` times, then once on the
-interpreted sources in a child process (``WAND_TELEOP_PURE_PYTHON=1``; ``--no-source`` skips
-it): the baseline of the same run.
+under 15 s), ``--repeats`` times, each in a fresh child process (so no run inherits another's
+caches or heap), with their median.
 
 Table 3: the same participant seed at 1 ms (serve's period) and at the default, trials 1 (with
 feedback) and 4 (without) of each mode, all targets: median time per target; goal: they differ
@@ -34,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -46,14 +44,15 @@ import numpy as np
 import pinocchio as pin
 from baseline import make_bare_step
 
+from app.data.recording import TrialDeferredRecorder
+from app.data.storage import Recorder
 from app.errors import WandError
-from app.layout import default_layout
-from app.mapping import Mode
-from app.participant import ParticipantParams, SimulatedParticipant
-from app.protocol import Protocol
-from app.recording import TrialDeferredRecorder
-from app.session import Session, SessionConfig
-from app.simulate import (
+from app.experiment.layout import default_layout
+from app.experiment.mapping import Mode
+from app.experiment.participant import ParticipantParams, SimulatedParticipant
+from app.experiment.protocol import Protocol
+from app.experiment.session import Session, SessionConfig
+from app.pilot.simulate import (
     DEFAULT_CONTROL_PERIOD_S,
     StudyConfig,
     _start_configuration,
@@ -61,11 +60,9 @@ from app.simulate import (
     run_study,
     simulate_participant,
 )
-from app.storage import Recorder
-from robot import native
+from robot.backends.sim import SimulatedArm
 from robot.model import load_robot
 from robot.servo import ServoConfig
-from robot.sim import SimulatedArm
 
 DT = DEFAULT_CONTROL_PERIOD_S
 
@@ -190,43 +187,40 @@ def _one_protocol(n_targets: int) -> dict[str, float]:
     }
 
 
-def whole_protocol(n_targets: int, repeats: int, source_too: bool) -> None:
-    rows = [("compiled" if native.running() == "compiled" else "source", _one_protocol(n_targets))]
-    for _ in range(repeats - 1):
-        rows.append((rows[0][0], _one_protocol(n_targets)))
-    if source_too and rows[0][0] == "compiled":
-        # The same protocol on the interpreted sources (the baseline), in a child process.
+def whole_protocol(n_targets: int, repeats: int) -> None:
+    rows = []
+    for _ in range(repeats):
+        # Each run in a child process of its own: the same start for every repeat.
         out = subprocess.run(
             [sys.executable, __file__, "--protocol-json", str(n_targets)],
-            env={**os.environ, native.PURE_ENV: "1"},
             capture_output=True,
             text=True,
             check=True,
         )
-        rows.append(("source", json.loads(out.stdout.strip().splitlines()[-1])))
+        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     print(
         f"Table 2: one participant's whole protocol ({n_targets} targets x 14 trials, "
         f"{DT * 1e3:.0f} ms, with its database); CPU s: that process's"
     )
     print(
-        "| build    | targets reached | simulated s | wall s | CPU s | simulated s per wall s | "
+        "| run    | targets reached | simulated s | wall s | CPU s | simulated s per wall s | "
         "per CPU s | goal         |"
     )
     print(
-        "|----------|-----------------|-------------|--------|-------|------------------------|"
+        "|--------|-----------------|-------------|--------|-------|------------------------|"
         "-----------|--------------|"
     )
-    for build, r in rows:
+    for i, r in enumerate(rows, 1):
         speed = r["simulated_s"] / r["wall_s"]
         verdict = "met" if speed >= 200 else "NOT met"
         print(
-            f"| {build:<8} | {r['reached']:>7.0f}/{r['total']:<7.0f} | {r['simulated_s']:>11.0f} | "
+            f"| {i:<6} | {r['reached']:>7.0f}/{r['total']:<7.0f} | {r['simulated_s']:>11.0f} | "
             f"{r['wall_s']:>6.1f} | {r['cpu_s']:>5.1f} | {speed:>22.1f} | "
             f"{r['simulated_s'] / r['cpu_s']:>9.1f} | 200x {verdict:<7} |"
         )
-    if rows[-1][0] == "source" and rows[0][0] == "compiled":
-        compiled = statistics.median(r["wall_s"] for b, r in rows if b == "compiled")
-        print(f"compiled build vs sources, wall time: {rows[-1][1]['wall_s'] / compiled:.2f}x")
+    if rows:
+        median = statistics.median(r["simulated_s"] / r["wall_s"] for r in rows)
+        print(f"median: {median:.1f}x real time ({'met' if median >= 200 else 'NOT met'})")
     print()
 
 
@@ -321,18 +315,14 @@ def main() -> None:
     parser.add_argument(
         "--jobs-participants", type=int, default=2, help="participants in table 4 (0: skip)"
     )
-    parser.add_argument(
-        "--no-source", action="store_true", help="table 2 without the run on the sources"
-    )
     parser.add_argument("--protocol-json", type=int, help=argparse.SUPPRESS)  # the child run
     args = parser.parse_args()
     if args.protocol_json is not None:
         print(json.dumps(_one_protocol(args.protocol_json)))
         return
-    print(f"build: {native.running()}")
     tick_costs(args.ticks)
     if args.repeats > 0:
-        whole_protocol(args.targets, args.repeats, not args.no_source)
+        whole_protocol(args.targets, args.repeats)
     compare_periods(args.compare_trials, args.compare_targets, tuple(args.extra_period))
     if args.jobs_participants > 0:
         parallel_jobs(args.jobs_participants, args.targets)

@@ -1,4 +1,6 @@
-"""Cost and outcome of making every seed's targets reachable (``app.targets.reachable_targets``).
+"""Cost and outcome of making every seed's targets reachable.
+
+What ``app.experiment.targets.reachable_targets`` does.
 
 For each arm and each seed of ``--seeds`` (0..N-1) with the arm's default layout, timed in the
 same run:
@@ -22,8 +24,8 @@ import math
 import statistics
 import time
 
-from app.layout import default_layout
-from app.targets import check_reachability, reachable_targets, targets_by_mode
+from app.experiment.layout import default_layout
+from app.experiment.targets import check_reachability, reachable_targets, targets_by_mode
 from robot.model import load_robot
 
 

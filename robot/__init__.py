@@ -5,12 +5,7 @@ Knows nothing of the web, the experiment or storage.
 
 from __future__ import annotations
 
-# First: decides whether the compiled build or the source runs (robot/native.py).
-from robot import native
-
-native.install()
-
-from robot.backend import RobotBackend, RobotState
+from robot.backends import RobotBackend, RobotState, SimulatedArm
 from robot.controller import ArmController, ControllerState
 from robot.errors import (
     FrameNotFound,
@@ -23,7 +18,6 @@ from robot.errors import (
 )
 from robot.model import ROBOT_NAMES, LinkVisual, RobotModel, load_robot
 from robot.servo import ResolvedRateServo, ServoCommand, ServoConfig
-from robot.sim import SimulatedArm
 
 __all__ = [
     "ROBOT_NAMES",

@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import math
 import threading
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from robot.backend import RobotBackend
+from robot.backends.base import RobotBackend
 from robot.errors import InvalidServoConfig, InvalidTarget
 from robot.model import RobotModel
 from robot.servo import ResolvedRateServo, ServoCommand, ServoConfig
@@ -28,9 +29,8 @@ from robot.servo import ResolvedRateServo, ServoCommand, ServoConfig
 Vector = npt.NDArray[np.float64]
 
 
-class ControllerState:
-    """What the controller did at one step (read-only; a record class, as
-    :class:`robot.state.RobotState`: one is built every tick).
+class ControllerState(NamedTuple):
+    """What the controller did at one step.
 
     Attributes:
         t: time of the step, s.
@@ -47,82 +47,16 @@ class ControllerState:
         scale: the servo's uniform speed factor in [0, 1] (0 when not servoing).
     """
 
-    __slots__ = (
-        "_T_base_desired",
-        "_T_base_ee",
-        "_angle",
-        "_dq",
-        "_estopped",
-        "_position",
-        "_q",
-        "_scale",
-        "_t",
-        "_tripped",
-    )
-
-    def __init__(
-        self,
-        t: float,
-        q: Vector,
-        dq: Vector,
-        T_base_ee: pin.SE3,
-        T_base_desired: pin.SE3 | None,
-        position_error_m: float,
-        angle_error_rad: float,
-        watchdog_tripped: bool,
-        estopped: bool,
-        scale: float,
-    ) -> None:
-        self._t = t
-        self._q = q
-        self._dq = dq
-        self._T_base_ee = T_base_ee
-        self._T_base_desired = T_base_desired
-        self._position = position_error_m
-        self._angle = angle_error_rad
-        self._tripped = watchdog_tripped
-        self._estopped = estopped
-        self._scale = scale
-
-    @property
-    def t(self) -> float:
-        return self._t
-
-    @property
-    def q(self) -> Vector:
-        return self._q
-
-    @property
-    def dq(self) -> Vector:
-        return self._dq
-
-    @property
-    def T_base_ee(self) -> pin.SE3:
-        return self._T_base_ee
-
-    @property
-    def T_base_desired(self) -> pin.SE3 | None:
-        return self._T_base_desired
-
-    @property
-    def position_error_m(self) -> float:
-        return self._position
-
-    @property
-    def angle_error_rad(self) -> float:
-        return self._angle
-
-    @property
-    def watchdog_tripped(self) -> bool:
-        return self._tripped
-
-    @property
-    def estopped(self) -> bool:
-        return self._estopped
-
-    @property
-    def scale(self) -> float:
-        return self._scale
+    t: float
+    q: Vector
+    dq: Vector
+    T_base_ee: pin.SE3
+    T_base_desired: pin.SE3 | None
+    position_error_m: float
+    angle_error_rad: float
+    watchdog_tripped: bool
+    estopped: bool
+    scale: float
 
 
 class ArmController:

@@ -38,14 +38,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 from scipy.linalg import lapack
 
-from robot import native
 from robot.errors import InvalidServoConfig
 from robot.model import RobotModel
 
@@ -107,8 +106,8 @@ class ServoConfig:
             )
 
 
-class ServoCommand:
-    """One servo output (read-only; a record class, as :class:`robot.state.RobotState`).
+class ServoCommand(NamedTuple):
+    """One servo output.
 
     Attributes:
         dq: joint velocities to command, rad/s (a new array each call).
@@ -121,47 +120,12 @@ class ServoCommand:
         condition_number: condition number of the 6 x nv Jacobian (sigma_max / sigma_min).
     """
 
-    __slots__ = ("_angle", "_cond", "_dq", "_position", "_scale", "_twist")
-
-    def __init__(
-        self,
-        dq: Vector,
-        twist: Vector,
-        position_error_m: float,
-        angle_error_rad: float,
-        scale: float,
-        condition_number: float,
-    ) -> None:
-        self._dq = dq
-        self._twist = twist
-        self._position = position_error_m
-        self._angle = angle_error_rad
-        self._scale = scale
-        self._cond = condition_number
-
-    @property
-    def dq(self) -> Vector:
-        return self._dq
-
-    @property
-    def twist(self) -> Vector:
-        return self._twist
-
-    @property
-    def position_error_m(self) -> float:
-        return self._position
-
-    @property
-    def angle_error_rad(self) -> float:
-        return self._angle
-
-    @property
-    def scale(self) -> float:
-        return self._scale
-
-    @property
-    def condition_number(self) -> float:
-        return self._cond
+    dq: Vector
+    twist: Vector
+    position_error_m: float
+    angle_error_rad: float
+    scale: float
+    condition_number: float
 
 
 class ResolvedRateServo:
@@ -169,32 +133,23 @@ class ResolvedRateServo:
 
     Holds its own Pinocchio data (one servo per thread) and preallocated buffers.
 
-    The algebra on J (J J^T, its condition number, the damped least squares; then the joint
-    limits, the twist and the Cartesian caps) runs in numpy and LAPACK
-    (:meth:`_damped_least_squares`, :meth:`_joint_limits`: the reference), or, in the compiled
-    build, in ``robot/_tick_kernel.c``: two calls instead of a few dozen, the same numbers to
-    rounding (tests/robot/test_tick_kernel.py).
+    The algebra on J (J J^T, its condition number, the damped least squares) runs in numpy
+    and LAPACK (:meth:`_damped_least_squares`); the joint limits in plain Python on the seven
+    floats (:meth:`_joint_limits`), which costs less than a dozen numpy calls on 2 x 7 arrays.
 
     Args:
         robot: the arm.
         config: parameters; defaults to ``ServoConfig()``.
-        use_kernel: None for the C kernel when the compiled build runs (robot.native), False
-            for the numpy path, True to require the kernel.
-
-    Raises:
-        InvalidServoConfig: ``use_kernel=True`` but this process runs the sources.
     """
 
     def __init__(
         self,
         robot: RobotModel,
         config: ServoConfig | None = None,
-        use_kernel: bool | None = None,
     ) -> None:
         self.robot = robot
         self.config = config if config is not None else ServoConfig()
         cfg = self.config
-        self._kernel: Any = native.tick_kernel(use_kernel)
         self._model = robot.model
         self._data = robot.new_data()
         self._probe_data = robot.new_data()
@@ -219,8 +174,6 @@ class ResolvedRateServo:
                 strict=True,
             )
         )
-        # The same rows as one 3 x n array, for the kernel's ``limit``.
-        self._limit_array = np.array(self._limit_rows, dtype=np.float64).T.copy()
         self._limit_gain = gain
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
@@ -250,11 +203,7 @@ class ResolvedRateServo:
         position_error = math.hypot(*T_ee_desired.translation.tolist())
         e = err.tolist()
         angle_error = math.hypot(e[3], e[4], e[5])
-        if self._kernel is not None:
-            dq = np.empty(self._nv)
-            ok, condition_number = self._kernel.dls(J, err, cfg.gain, self._damping_sq, dq)
-        else:
-            ok, condition_number, dq = self._damped_least_squares(J, err)
+        ok, condition_number, dq = self._damped_least_squares(J, err)
         # Not ok: not for lambda > 0 and a finite J. A non-finite error: a finite but absurd
         # target (|t| ~ 1e308) overflows in the pose error. Keep the arm still in both cases.
         if not ok or not math.isfinite(position_error + sum(e)):
@@ -265,32 +214,25 @@ class ResolvedRateServo:
         singular = 1.0
         if condition_number > cfg.singularity_lower_threshold:
             singular, dq = self._away_from_singularity(q, dq, condition_number)
-        twist = np.empty(6)
-        if self._kernel is not None:
-            # The limits below, in one call (dq is this tick's own array: scaled in place).
-            scale = self._kernel.limit(
-                J, q, dq, self._limit_array, self._limit_gain, self._max_v, self._max_w, twist
-            )
-        else:
-            dq, scale = self._joint_limits(q, dq)
-            # What the joints produce (the commanded twist unless clamped), and its two norms.
-            np.dot(J, dq, out=twist)
-            v = twist.tolist()
-            lin = math.hypot(v[0], v[1], v[2])
-            ang = math.hypot(v[3], v[4], v[5])
-            if lin * scale > self._max_v:
-                scale = self._max_v / lin
-            if ang * scale > self._max_w:
-                scale = self._max_w / ang
-            if scale < 1.0:
-                dq *= scale
-                twist *= scale
+        dq, scale = self._joint_limits(q, dq)
+        # What the joints produce (the commanded twist unless clamped), and its two norms.
+        twist = J.dot(dq)
+        v = twist.tolist()
+        lin = math.hypot(v[0], v[1], v[2])
+        ang = math.hypot(v[3], v[4], v[5])
+        if lin * scale > self._max_v:
+            scale = self._max_v / lin
+        if ang * scale > self._max_w:
+            scale = self._max_w / ang
+        if scale < 1.0:
+            dq *= scale
+            twist *= scale
         return ServoCommand(
             dq, twist, position_error, angle_error, scale * singular, condition_number
         )
 
     def _damped_least_squares(self, J: Vector, err: Vector) -> tuple[bool, float, Vector]:
-        """The reference 6x6 algebra in numpy and LAPACK: (solved, cond(J), dq).
+        """The 6x6 algebra in numpy and LAPACK: (solved, cond(J), dq).
 
         dq = J^T y with (J J^T + lambda^2 I) y = gain * err; cond(J) from the eigenvalues of
         J J^T (:meth:`_condition_number`).
@@ -419,9 +361,7 @@ class ResolvedRateServo:
         return max(0.0, s), dq + (s - 1.0) * dq_up
 
     def _jacobian_condition_number(self, J: Vector) -> float:
-        """cond(J), by the same code as the tick's (the kernel's or :meth:`_condition_number`)."""
-        if self._kernel is not None:
-            return float(self._kernel.condition_number(J))
+        """cond(J), by the same code as the tick's (:meth:`_condition_number`)."""
         return self._condition_number(J.dot(J.T))
 
     @staticmethod

@@ -54,7 +54,8 @@ COORDINATION_POINTS = 51
 
 # --------------------------------------------------------------------------------------------
 # Quaternions (wxyz, vectorised). Only used on stored data; poses at interfaces go through
-# app.frames. These are the array versions that keep a trial's metrics free of Python loops.
+# app.experiment.frames. These are the array versions that keep a trial's metrics free of
+# Python loops.
 # --------------------------------------------------------------------------------------------
 
 

@@ -14,7 +14,7 @@ Each target's motion is built in closed form so its metrics are known exactly:
 * the hand is the desired effector shifted by a constant offset (same orientation).
 
 Poses are in W, position (m) + wxyz quaternion; times in seconds on the session clock. The file
-is written through :class:`app.storage.Recorder` (and :class:`app.storage.Store` for the
+is written through :class:`app.data.storage.Recorder` (and :class:`app.data.storage.Store` for the
 questionnaires); ``bulk_samples=True`` inserts the samples with one ``executemany`` per trial
 instead, for benchmark-sized studies.
 """
@@ -39,7 +39,7 @@ from app.analysis.metrics import (
     quat_multiply,
     rotvec_between,
 )
-from app.targets import fibonacci_sphere
+from app.experiment.targets import fibonacci_sphere
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -247,7 +247,7 @@ def write_synthetic_study(
     trials 4 and 6 have no feedback. Questionnaire answers are random integers in -3..3 (four
     per participant) when ``questionnaires`` is true.
     """
-    from app.storage import Recorder, Store  # the writer is optional for the reading side
+    from app.data.storage import Recorder, Store  # the writer is optional for the reading side
 
     path = Path(path)
     rng = np.random.default_rng(seed)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from app.layout import Layout, default_layout
+from app.experiment.layout import Layout, default_layout
 from robot.model import RobotModel, load_robot
 
 

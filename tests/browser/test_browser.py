@@ -27,7 +27,7 @@ import pinocchio as pin
 import pytest
 from PIL import Image
 
-from app.frames import position_wxyz_from_se3
+from app.experiment.frames import position_wxyz_from_se3
 
 pytestmark = pytest.mark.browser
 
@@ -77,9 +77,9 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     import uvicorn
     import viser
 
-    from app.api import create_app
-    from app.runtime import Runtime, RuntimeConfig
-    from app.viewer import ConsoleViewer
+    from app.console.api import create_app
+    from app.console.runtime import Runtime, RuntimeConfig
+    from app.console.viewer import ConsoleViewer
 
     runtime = Runtime(
         RuntimeConfig(db_path=tmp_path_factory.mktemp("db") / "study.sqlite", participant="B01")

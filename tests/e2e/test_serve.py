@@ -21,9 +21,9 @@ import pinocchio as pin
 import pytest
 from websockets.sync.client import connect
 
-from app.frames import position_wxyz_from_se3, se3_from_position_wxyz
-from app.mapping import DirectMapping, WandMapping
-from app.storage import Store
+from app.data.storage import Store
+from app.experiment.frames import position_wxyz_from_se3, se3_from_position_wxyz
+from app.experiment.mapping import DirectMapping, WandMapping
 
 pytestmark = pytest.mark.e2e
 

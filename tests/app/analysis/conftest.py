@@ -1,4 +1,4 @@
-"""Study databases for the analysis tests, written through app.storage with known answers."""
+"""Study databases for the analysis tests, written through app.data.storage with known answers."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from app.analysis.synthetic import SyntheticStudy, write_synthetic_study
-from app.storage import Store
+from app.data.storage import Store
 
 
 @pytest.fixture(scope="session")

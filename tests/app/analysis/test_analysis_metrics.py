@@ -30,7 +30,7 @@ from app.analysis.metrics import (
     summarise_profiles,
 )
 from app.analysis.synthetic import min_jerk, target_poses, trial_motions
-from app.frames import pose_error, se3_from_row
+from app.experiment.frames import pose_error, se3_from_row
 
 quaternions = st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
     lambda v: float(np.linalg.norm(v)) > 0.1

@@ -1,0 +1,361 @@
+"""The HTTP and WebSocket API of the console (FastAPI; OpenAPI docs at ``/docs``).
+
+Routes are thin adapters: pydantic models validate the edge (field constraints state the
+contract), the core (:class:`app.console.runtime.Runtime`) takes plain typed values, and this
+module is the only place where :mod:`app.errors` become HTTP status codes. A request that fails
+validation changes nothing: a malformed pose never reaches the session, so it never moves the robot.
+
+Every ``/api`` route hangs off one router created with ``dependencies``, so an access-token
+check can be added later in one place (``create_app(host, dependencies=[Depends(check)])``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import pinocchio as pin
+from fastapi import APIRouter, FastAPI, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from fastapi.params import Depends
+from fastapi.responses import HTMLResponse, JSONResponse
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from app.console.runtime import Runtime
+from app.errors import (
+    DuplicateAnswer,
+    InvalidAnswer,
+    InvalidPose,
+    NotFound,
+    SessionStateError,
+    UnknownFrame,
+    WandError,
+)
+from app.experiment.frames import position_wxyz_from_se3, se3_from_matrix, se3_from_position_wxyz
+
+WEB_ASSETS = Path(__file__).resolve().parents[2] / "web_assets"
+
+#: The frames a pose may be given in; each is converted to the world frame W on arrival.
+FrameName = Literal["world", "tracker", "headset", "robot_base"]
+ModeName = Literal["direct", "wand"]
+
+Vector3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Quaternion = Annotated[list[float], Field(min_length=4, max_length=4)]
+MatrixRow = Annotated[list[float], Field(min_length=4, max_length=4)]
+Matrix4 = Annotated[list[MatrixRow], Field(min_length=4, max_length=4)]
+
+
+class _Edge(BaseModel):
+    # NaN and infinity are refused at the edge (pydantic accepts them by default).
+    model_config = ConfigDict(allow_inf_nan=False, extra="forbid")
+
+
+class PoseIn(_Edge):
+    """One hand pose: a timestamp, the frame it is given in, and the pose."""
+
+    t_s: float = Field(
+        ge=0.0,
+        description="Capture time in seconds on the sender's clock (recorded, not used to move "
+        "the robot: the session timestamps the pose when it arrives).",
+    )
+    frame: FrameName = Field(
+        default="world",
+        description="Frame the pose is expressed in; converted to the world frame W on arrival.",
+    )
+    position_m: Vector3 | None = Field(
+        default=None, description="Position of the hand in `frame`, metres (x, y, z)."
+    )
+    wxyz: Quaternion | None = Field(
+        default=None,
+        description="Orientation of the hand in `frame` as a unit quaternion in **w, x, y, z** "
+        "order (scalar first); refused when its norm is further than 0.01 from 1.",
+    )
+    matrix: Matrix4 | None = Field(
+        default=None,
+        description="Alternative to position_m + wxyz: the 4x4 homogeneous transform T_frame_hand "
+        "(row-major, metres), a proper rigid transform.",
+    )
+
+    @model_validator(mode="after")
+    def _one_representation(self) -> PoseIn:
+        has_pq = self.position_m is not None or self.wxyz is not None
+        if self.matrix is not None and has_pq:
+            raise ValueError("give either position_m + wxyz or matrix, not both")
+        if self.matrix is None and (self.position_m is None or self.wxyz is None):
+            raise ValueError("a pose needs both position_m and wxyz, or a 4x4 matrix")
+        return self
+
+    def to_se3(self) -> pin.SE3:
+        """The pose in its own frame; raises InvalidPose (quaternion norm, rigidity)."""
+        if self.matrix is not None:
+            return se3_from_matrix(self.matrix)
+        return se3_from_position_wxyz(self.position_m, self.wxyz)
+
+
+class PoseBatchIn(_Edge):
+    """Several hand poses, applied in order (timestamps must not decrease)."""
+
+    poses: list[PoseIn] = Field(min_length=1, max_length=10_000)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> PoseBatchIn:
+        times = [p.t_s for p in self.poses]
+        if any(b < a for a, b in itertools.pairwise(times)):
+            raise ValueError("poses in a batch must be in non-decreasing t_s order")
+        return self
+
+
+class StreamPoseIn(PoseIn):
+    """A pose on the WebSocket stream; ``seq`` is echoed in the acknowledgement."""
+
+    seq: int | None = Field(default=None, ge=0, description="Sequence number, echoed in the ack.")
+
+
+class PoseAck(BaseModel):
+    """The session accepted the pose(s) and updated the desired effector."""
+
+    accepted: int = Field(description="Number of poses applied.")
+    t_session_s: float = Field(description="Session clock time at which the last one applied.")
+
+
+class Pose(BaseModel):
+    """A pose in the world frame W: position in metres and a wxyz quaternion."""
+
+    position_m: list[float]
+    wxyz: list[float]
+
+    @classmethod
+    def of(cls, T: pin.SE3 | None) -> Pose | None:
+        if T is None:
+            return None
+        p, q = position_wxyz_from_se3(T)
+        return cls(position_m=p.tolist(), wxyz=q.tolist())
+
+
+class TrialStartIn(_Edge):
+    """Start a trial; mode and feedback default to the protocol's next step."""
+
+    mode: ModeName | None = None
+    feedback: bool | None = Field(default=None, description="Whether the blue cube is shown.")
+    force: bool = Field(
+        default=False,
+        description="Begin at once instead of waiting for the hand and robot at the start point.",
+    )
+
+
+class ModeIn(_Edge):
+    mode: ModeName
+
+
+class FeedbackIn(_Edge):
+    visible: bool = Field(description="Show (true) or remove (false) the blue desired effector.")
+
+
+class ParticipantIn(_Edge):
+    label: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
+
+
+Likert = Annotated[int, Field(ge=-3, le=3)]
+
+
+class QuestionnaireIn(_Edge):
+    """One questionnaire: six answers from -3 (very little) to 3 (very much)."""
+
+    participant: str = Field(min_length=1, max_length=64)
+    mode: ModeName
+    feedback: bool = Field(description="Whether the blue feedback was shown in this condition.")
+    answers: Annotated[list[Likert], Field(min_length=6, max_length=6)] = Field(
+        description="Answers to questions 1..6 (physical effort, cognitive effort, control, "
+        "intuitiveness, extension of oneself, global score), integers in [-3, 3]."
+    )
+
+
+class QuestionnaireOut(BaseModel):
+    participant: str
+    mode: str
+    feedback: bool
+    answers: list[int]
+    submitted_wall: float
+
+
+def _status_of(exc: WandError) -> int:
+    if isinstance(exc, InvalidPose | UnknownFrame | InvalidAnswer):
+        return 422
+    if isinstance(exc, DuplicateAnswer | SessionStateError):
+        return 409
+    if isinstance(exc, NotFound):
+        return 404
+    return 400
+
+
+def _pydantic_message(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors(include_url=False):
+        where = ".".join(str(x) for x in err["loc"])
+        parts.append(f"{where}: {err['msg']}" if where else err["msg"])
+    return "; ".join(parts)
+
+
+def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
+    """The FastAPI application serving ``host``'s session, store and questionnaire page."""
+    app = FastAPI(
+        title="wand-teleop console API",
+        description="Hand poses in, session control, questionnaires. Quaternions are wxyz.",
+        version="1",
+    )
+    api = APIRouter(prefix="/api", dependencies=list(dependencies))
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_request(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # The default handler echoes the input, which fails to encode for NaN or infinity.
+        errors = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
+            for e in exc.errors()
+        ]
+        message = "; ".join(
+            f"{'.'.join(str(x) for x in e['loc'][1:]) or 'body'}: {e['msg']}" for e in errors
+        )
+        return JSONResponse(status_code=422, content={"detail": errors, "message": message})
+
+    @app.exception_handler(WandError)
+    async def _wand_error(_: Request, exc: WandError) -> JSONResponse:
+        return JSONResponse(status_code=_status_of(exc), content={"detail": str(exc)})
+
+    @api.post("/pose", response_model=PoseAck)
+    def post_pose(pose: PoseIn) -> PoseAck:
+        """Submit one hand pose."""
+        t = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)])
+        return PoseAck(accepted=1, t_session_s=t)
+
+    @api.post("/poses", response_model=PoseAck)
+    def post_poses(batch: PoseBatchIn) -> PoseAck:
+        """Submit a batch of hand poses (all validated before any is applied)."""
+        t = host.submit_hand_poses([(p.frame, p.to_se3(), p.t_s) for p in batch.poses])
+        return PoseAck(accepted=len(batch.poses), t_session_s=t)
+
+    @api.websocket("/ws/pose")
+    async def pose_stream(ws: WebSocket) -> None:
+        """Stream of StreamPoseIn JSON messages; each gets ``{"seq", "ok"}`` or an error."""
+        await ws.accept()
+        try:
+            while True:
+                text = await ws.receive_text()
+                await ws.send_text(_stream_one(host, text))
+        except WebSocketDisconnect:
+            return
+
+    @api.get("/state")
+    def get_state() -> dict[str, Any]:
+        """The session's current state: mode, trial, target, poses (world W), errors, dwell."""
+        return host.state()
+
+    @api.post("/trial/start")
+    def start_trial(body: TrialStartIn | None = None) -> dict[str, Any]:
+        """Start the next trial (mode and feedback default to the protocol's next step)."""
+        body = body or TrialStartIn()
+        host.start_trial(mode=body.mode, feedback=body.feedback, force=body.force)
+        return host.state()
+
+    @api.post("/trial/force-start")
+    def force_start() -> dict[str, Any]:
+        """Begin the trial that waits for the start point now, wherever the hand is."""
+        host.force_start()
+        return host.state()
+
+    @api.post("/trial/stop")
+    def stop_trial() -> dict[str, Any]:
+        """Stop the running trial (it is kept, marked not completed)."""
+        host.stop_trial()
+        return host.state()
+
+    @api.put("/mode")
+    def set_mode(body: ModeIn) -> dict[str, Any]:
+        """Switch the mapping (re-anchors, so the desired pose does not jump)."""
+        host.set_mode(body.mode)
+        return host.state()
+
+    @api.put("/feedback")
+    def set_feedback(body: FeedbackIn) -> dict[str, Any]:
+        """Show or remove the blue desired effector (and the wand); the robot is unaffected."""
+        host.set_feedback(body.visible)
+        return host.state()
+
+    @api.post("/reanchor")
+    def reanchor() -> dict[str, Any]:
+        """Re-anchor the mapping on the current hand and desired poses."""
+        host.reanchor()
+        return host.state()
+
+    @api.post("/estop")
+    def emergency_stop() -> dict[str, Any]:
+        """Emergency stop: the arm stops and ignores poses until re-armed."""
+        host.emergency_stop()
+        return host.state()
+
+    @api.post("/rearm")
+    def rearm() -> dict[str, Any]:
+        """Leave the emergency stop."""
+        host.rearm()
+        return host.state()
+
+    @api.put("/participant")
+    def set_participant(body: ParticipantIn) -> dict[str, Any]:
+        """Select the participant (created on demand) for the following trials."""
+        host.set_participant(body.label)
+        return host.state()
+
+    @api.post("/questionnaires", status_code=201, response_model=QuestionnaireOut)
+    def post_questionnaire(body: QuestionnaireIn) -> QuestionnaireOut:
+        """Store one questionnaire (one per participant, mode and feedback condition)."""
+        row = host.add_questionnaire(body.participant, body.mode, body.feedback, body.answers)
+        return QuestionnaireOut(**row)
+
+    @api.get("/questionnaires", response_model=list[QuestionnaireOut])
+    def get_questionnaires(participant: str | None = None) -> list[QuestionnaireOut]:
+        """The stored questionnaires, of one participant or of everyone."""
+        return [QuestionnaireOut(**row) for row in host.questionnaires(participant)]
+
+    app.include_router(api)
+
+    @app.get("/questionnaire", response_class=HTMLResponse, include_in_schema=False)
+    def questionnaire_page() -> HTMLResponse:
+        return HTMLResponse((WEB_ASSETS / "questionnaire.html").read_text(encoding="utf-8"))
+
+    @app.get("/", include_in_schema=False)
+    def index() -> HTMLResponse:
+        return HTMLResponse(
+            '<a href="/questionnaire">questionnaire</a> · <a href="/docs">API docs</a>'
+        )
+
+    return app
+
+
+def _stream_one(host: Runtime, text: str) -> str:
+    """Handle one stream message; errors are reported, the stream stays open."""
+    try:
+        # pydantic parses the JSON itself: faster than json.loads + validate at tracker rates.
+        pose = StreamPoseIn.model_validate_json(text)
+        host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)])
+    except ValidationError as exc:
+        return _stream_error(text, 422, _pydantic_message(exc))
+    except WandError as exc:
+        return _stream_error(text, _status_of(exc), str(exc))
+    return '{"seq": %s, "ok": true}' % ("null" if pose.seq is None else pose.seq)
+
+
+def _stream_error(text: str, status: int, message: str) -> str:
+    """The error acknowledgement, echoing ``seq`` when the message had a usable one."""
+    seq: int | None = None
+    try:
+        raw = json.loads(text)
+        if isinstance(raw, dict) and isinstance(raw.get("seq"), int):
+            seq = raw["seq"]
+    except json.JSONDecodeError:
+        pass
+    return json.dumps({"seq": seq, "ok": False, "status": status, "error": message})
+
+
+__all__ = ["WEB_ASSETS", "create_app"]

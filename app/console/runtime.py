@@ -1,0 +1,483 @@
+"""The console's runtime: the one object that owns the store, the session and the control loop.
+
+``serve`` builds one :class:`Runtime`; the API (:mod:`app.console.api`) and the viewer
+(:mod:`app.console.viewer`) both talk to it and never to each other. Commands go through it to the
+session; what they show comes from :meth:`Runtime.snapshot`. The session clock is
+``time.monotonic()`` (the control loop ticks with it), so every pose is timestamped on arrival.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from app.data.storage import Recorder, Store
+from app.errors import NotFound, SessionStateError
+from app.experiment.frames import angle_deg, position_wxyz_from_se3
+from app.experiment.layout import Layout, default_layout
+from app.experiment.loop import ControlLoop
+from app.experiment.protocol import TRIALS_PER_MODE, Protocol, TrialSpec
+from app.experiment.registration import FrameRegistry, Registration
+from app.experiment.session import (
+    RUNNING_STATES,
+    Session,
+    SessionConfig,
+    SessionSnapshot,
+    SessionState,
+)
+from app.inputs.hand import HandInput
+
+FloatArray = npt.NDArray[np.float64]
+
+DEFAULT_DB = Path("data") / "wand-teleop.sqlite"
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """What ``serve`` was asked for.
+
+    Attributes:
+        db_path: the SQLite study database (created if missing).
+        robot: robot name (``robot.model.ROBOT_NAMES``).
+        mode: the mapping to start in, ``"direct"`` or ``"wand"``.
+        wand_length_m: palm-to-effector distance at the start, metres.
+        participant: participant label; ``None`` creates the next ``P<n>``.
+        control_period_s: control loop period, seconds (1 kHz by default).
+        sample_rate_hz: rate at which the session records samples.
+        realtime_priority: SCHED_FIFO priority asked for the control thread (Linux, needs
+            CAP_SYS_NICE; without it the thread keeps the normal scheduler); None: never ask.
+    """
+
+    db_path: Path = DEFAULT_DB
+    robot: str = "gen3"
+    mode: str = "direct"
+    wand_length_m: float = 0.45
+    participant: str | None = None
+    control_period_s: float = 0.001
+    sample_rate_hz: float = 100.0
+    realtime_priority: int | None = 10
+
+
+@dataclass(frozen=True)
+class ViewState:
+    """Everything the viewer draws, in the world frame W (metres, radians)."""
+
+    q: FloatArray
+    T_world_effector: pin.SE3
+    T_world_desired: pin.SE3 | None
+    T_world_target: pin.SE3 | None
+    T_world_hand: pin.SE3 | None
+    in_tolerance: bool
+    feedback: bool
+    mode: str
+    state: str
+    estopped: bool
+    participant: str
+    trial_number: int | None
+    trials_per_mode: int
+    target_index: int | None
+    targets_per_trial: int
+    dwell_fraction: float
+    time_on_target_s: float
+    position_error_m: float | None
+    angle_error_rad: float | None
+    recent_target_times_s: tuple[float, ...]
+    show_start_marker: bool
+    external_stream: bool
+    next_step: str
+
+
+def _ask_realtime(priority: int | None) -> bool:
+    """Put the calling thread under SCHED_FIFO at ``priority``; whether it was granted.
+
+    A 1 kHz loop woken by a timer on a busy machine otherwise waits behind every other runnable
+    thread and misses deadlines. The loop sleeps most of each period, so it cannot starve the
+    machine (and Linux throttles real-time threads at 95 % of the CPU anyway).
+    """
+    if priority is None or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def pose_json(T: pin.SE3 | None) -> dict[str, list[float]] | None:
+    """A world pose as ``{"position_m": [...], "wxyz": [...]}`` (None stays None)."""
+    if T is None:
+        return None
+    p, q = position_wxyz_from_se3(T)
+    return {"position_m": p.tolist(), "wxyz": q.tolist()}
+
+
+class Runtime:
+    """Store + recorder + session + control loop thread, shared by the API and the viewer."""
+
+    def __init__(self, config: RuntimeConfig, clock: Any = time.monotonic) -> None:
+        self.config = config
+        self.clock = clock
+        self.layout: Layout = default_layout(config.robot, config.wand_length_m)
+        self.registry = FrameRegistry(
+            [Registration.from_transform("robot_base", self.layout.T_world_base)]
+        )
+        config.db_path.parent.mkdir(parents=True, exist_ok=True)
+        self.store = Store(config.db_path)
+        self.recorder = Recorder(config.db_path)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._loop_thread: threading.Thread | None = None
+        self._closed = False
+        self.realtime_scheduling = False
+        self._loop_ready = threading.Event()
+        from robot.backends.sim import SimulatedArm
+        from robot.model import load_robot
+
+        self.robot = load_robot(config.robot)
+        self.backend = SimulatedArm(self.robot)
+        self.session_config = SessionConfig(
+            control_period_s=config.control_period_s,
+            wand_length_m=config.wand_length_m,
+            sample_rate_hz=config.sample_rate_hz,
+        )
+        self.session_id: int | None = None
+        self.session = self._new_session(config.participant)
+        self.session.set_mode(config.mode)
+        # Every hand pose, streamed or dragged, reaches whichever session is current.
+        self.hand = HandInput(
+            self.registry, lambda T, t: self.session.submit_hand_pose(T, t), self.clock
+        )
+        # The loop ticks the runtime, which forwards to the current session, so that selecting
+        # another participant swaps the session without stopping the loop or the arm.
+        self.loop = ControlLoop(self, self.backend, config.control_period_s)
+
+    # --- sessions and participants ----------------------------------------------------------------
+    @property
+    def participant_label(self) -> str:
+        return self.session.participant_label
+
+    def _new_session(self, label: str | None) -> Session:
+        if label is None:
+            label = self._next_label()
+        index = self._participant_index_for(label)
+        participant_id = self.recorder.ensure_participant(label, index)
+        session_id = self.recorder.create_session(
+            participant_id,
+            self.config.robot,
+            self.config.wand_length_m,
+            self.config.control_period_s,
+            self.config.sample_rate_hz,
+            config={**self.session_config.as_dict(), "source": "serve"},
+        )
+        self.session_id = session_id
+        return Session(
+            self.robot,
+            self.backend,
+            self.layout,
+            Protocol.for_participant(index).trials,
+            config=self.session_config,
+            recorder=self.recorder,
+            session_id=session_id,
+            participant_label=label,
+            participant_index=index,
+        )
+
+    def _next_label(self) -> str:
+        taken = {p.label for p in self.store.participants()}
+        n = len(taken) + 1
+        while f"P{n:02d}" in taken:
+            n += 1
+        return f"P{n:02d}"
+
+    def set_participant(self, label: str) -> None:
+        """Continue with participant ``label`` (created if new) in a new session row.
+
+        Raises:
+            SessionStateError: a trial is waiting or running (stop it first).
+        """
+        with self._lock:
+            snap = self.session.snapshot()
+            if snap.state is SessionState.WAITING_FOR_START or snap.state in RUNNING_STATES:
+                raise SessionStateError("stop the trial before changing participant", snap.state)
+            if label == snap.participant_label:
+                return
+            old_id = self.session_id
+            mode = snap.mode
+            new = self._new_session(label)
+            new.set_mode(mode)
+            if snap.estopped:
+                new.emergency_stop()
+            self.session = new
+            if old_id is not None:
+                self.recorder.end_session(old_id)
+
+    def tick(self, t: float) -> None:
+        """One control tick of the current session (called by the control loop)."""
+        self.session.tick(t)
+
+    # --- commands (the viewer's buttons and the API's routes) ----------------------------------
+    def start_trial(
+        self, mode: str | None = None, feedback: bool | None = None, force: bool = False
+    ) -> None:
+        """Start the protocol's next trial (or a practice one with another mode/feedback).
+
+        It begins when the hand and the robot are at the start point, or at the next tick with
+        ``force``.
+        """
+        self.session.start_trial(mode=mode, feedback=feedback, force=force)
+
+    def force_start(self) -> None:
+        """Begin the waiting trial now, wherever the hand is."""
+        self.session.force_start()
+
+    def stop_trial(self) -> None:
+        self.session.stop_trial()
+
+    def set_mode(self, mode: str) -> None:
+        self.session.set_mode(mode)
+
+    def set_feedback(self, visible: bool) -> None:
+        self.session.set_feedback(visible)
+
+    def reanchor(self) -> None:
+        self.session.reanchor()
+
+    def emergency_stop(self) -> None:
+        self.session.emergency_stop()
+
+    def rearm(self) -> None:
+        self.session.rearm()
+
+    def snapshot(self) -> SessionSnapshot:
+        return self.session.snapshot()
+
+    def state(self) -> dict[str, Any]:
+        """What GET /api/state returns: the snapshot, the loop counters, the hand source."""
+        out = state_json(self.snapshot())
+        out["external_stream"] = self.external_stream_active()
+        out["loop"] = self.loop_stats()
+        return out
+
+    def view_state(self) -> ViewState | None:
+        """What the viewer draws, from one snapshot; None before the first control tick.
+
+        Only the snapshot is read: the robot model's and the backend's Pinocchio data belong
+        to the control thread.
+        """
+        snap = self.snapshot()
+        T_eff = snap.T_world_effector
+        if T_eff is None or not snap.q.size:
+            return None
+        q = snap.q
+        nxt = snap.next_step
+        if snap.questionnaire_due is not None:
+            due = snap.questionnaire_due
+            fb = "with" if due.feedback else "without"
+            next_step = f"questionnaire ({due.mode.value}, {fb} feedback)"
+        elif nxt is None:
+            next_step = "protocol finished"
+        else:
+            fb = "feedback shown" if nxt.feedback else "feedback removed"
+            next_step = f"{nxt.mode.value} trial {nxt.number} of {TRIALS_PER_MODE}, {fb}"
+        return ViewState(
+            q=q,
+            T_world_effector=T_eff,
+            T_world_desired=snap.T_world_desired,
+            T_world_target=snap.T_world_target,
+            T_world_hand=snap.T_world_hand,
+            in_tolerance=snap.in_tolerance,
+            feedback=snap.feedback_visible,
+            mode=snap.mode.value,
+            state=snap.state.value,
+            estopped=snap.estopped,
+            participant=snap.participant_label,
+            trial_number=snap.trial_number or None,
+            trials_per_mode=TRIALS_PER_MODE,
+            target_index=snap.target_index,
+            targets_per_trial=snap.n_targets,
+            dwell_fraction=snap.dwell_progress if snap.in_tolerance else 0.0,
+            time_on_target_s=snap.time_on_target_s,
+            position_error_m=snap.position_error_to_target_m,
+            angle_error_rad=snap.angle_error_to_target_rad,
+            recent_target_times_s=snap.recent_target_times_s,
+            show_start_marker=snap.state is SessionState.WAITING_FOR_START,
+            external_stream=self.external_stream_active(),
+            next_step=next_step,
+        )
+
+    # --- pose sources (app.inputs.hand) ----------------------------------------------------------
+    def submit_hand_poses(self, poses: Sequence[tuple[str, pin.SE3, float]]) -> float:
+        """An external stream's poses (frame, T_frame_hand, t_sent_s): see HandInput."""
+        return self.hand.submit_stream(poses)
+
+    def external_stream_active(self) -> bool:
+        """Whether an API client sent a hand pose recently (the gizmo then only follows)."""
+        return self.hand.external_stream_active()
+
+    def streamed_hand(self) -> pin.SE3 | None:
+        """The last hand pose an API client submitted, in W (None before the first)."""
+        return self.hand.streamed_hand()
+
+    def submit_gizmo_pose(self, T_world_hand: pin.SE3) -> None:
+        """The viewer's drag gizmo as the hand; ignored while an external stream is active."""
+        self.hand.submit_gizmo(T_world_hand)
+
+    # --- lifecycle ------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the control loop thread (real-time paced)."""
+        if self._loop_thread is not None:
+            return
+        self._loop_thread = threading.Thread(
+            target=self._run_loop, name="wand-teleop-control", daemon=True
+        )
+        self._loop_thread.start()
+
+        self._loop_ready.wait(timeout=5.0)
+
+    def _run_loop(self) -> None:
+        self.realtime_scheduling = _ask_realtime(self.config.realtime_priority)
+        self._loop_ready.set()
+        self.loop.run_realtime(self._stop, clock=self.clock)
+
+    def close(self) -> None:
+        """Stop the loop, stop the arm, close the recorder (everything written). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._loop_thread is not None:
+            self._loop_thread.join(timeout=5.0)
+        self.backend.stop()
+        self._close_session()
+        self.recorder.close()
+        self.store.close()
+
+    def _close_session(self) -> None:
+        snap = self.session.snapshot()
+        if snap.state in RUNNING_STATES or snap.state is SessionState.WAITING_FOR_START:
+            self.session.stop_trial()  # recorded as not completed
+        if self.session_id is not None:
+            self.recorder.end_session(self.session_id)
+
+    def loop_stats(self) -> dict[str, float]:
+        """Control loop counters since start (ticks run, deadlines missed)."""
+        return {
+            "ticks": float(self.loop.ticks),
+            "missed_ticks": float(self.loop.missed_ticks),
+            "missed_tick_fraction": float(self.loop.missed_tick_fraction),
+            "control_period_s": float(self.loop.control_period_s),
+            "realtime_scheduling": float(self.realtime_scheduling),
+        }
+
+    # --- questionnaires -------------------------------------------------------------------------
+    def add_questionnaire(
+        self, participant: str, mode: str, feedback: bool, answers: Sequence[int]
+    ) -> dict[str, Any]:
+        """Store one questionnaire; raises NotFound, InvalidAnswer or DuplicateAnswer."""
+        p = self.store.participant(participant)
+        qid = self.store.add_questionnaire(p.id, mode, feedback, answers)
+        session = self.session
+        if (
+            session.participant_label == p.label
+            and session.snapshot().state is SessionState.QUESTIONNAIRE_DUE
+        ):
+            # Answered ahead of time (not due yet): stored, nothing to acknowledge.
+            with contextlib.suppress(SessionStateError):
+                session.acknowledge_questionnaire(mode, feedback)
+        row = next(q for q in self.store.questionnaires(p.id) if q.id == qid)
+        return self._questionnaire_json(p.label, row)
+
+    def questionnaires(self, participant: str | None = None) -> list[dict[str, Any]]:
+        """Stored questionnaires (of one participant, or all); NotFound for an unknown label."""
+        labels = {p.id: p.label for p in self.store.participants()}
+        if participant is None:
+            rows = self.store.questionnaires()
+        else:
+            rows = self.store.questionnaires(self.store.participant(participant).id)
+        return [self._questionnaire_json(labels[q.participant_id], q) for q in rows]
+
+    @staticmethod
+    def _questionnaire_json(label: str, q: Any) -> dict[str, Any]:
+        return {
+            "participant": label,
+            "mode": q.mode,
+            "feedback": q.feedback,
+            "answers": list(q.answers),
+            "submitted_wall": q.submitted_wall,
+        }
+
+    def _participant_index_for(self, label: str) -> int:
+        try:
+            return self.store.participant(label).participant_index
+        except NotFound:
+            # A new participant takes the next index (the protocol alternates the start mode).
+            return len(self.store.participants())
+
+
+def _spec_json(spec: TrialSpec | None) -> dict[str, Any] | None:
+    if spec is None:
+        return None
+    return {"mode": spec.mode.value, "number": spec.number, "feedback": spec.feedback}
+
+
+def _deg(angle_rad: float | None) -> float | None:
+    return None if angle_rad is None else angle_deg(angle_rad)
+
+
+def state_json(snap: SessionSnapshot) -> dict[str, Any]:
+    """The snapshot as plain JSON values: poses in W (position_m + wxyz), angles in degrees."""
+    due = snap.questionnaire_due
+    return {
+        "t_s": snap.t,
+        "state": snap.state.value,
+        "trial_running": snap.trial_running,
+        "mode": snap.mode.value,
+        "feedback": snap.feedback_visible,
+        "participant": snap.participant_label,
+        "participant_index": snap.participant_index,
+        "step_index": snap.step_index,
+        "n_steps": snap.n_steps,
+        "trial": _spec_json(snap.trial),
+        "trial_number": snap.trial_number,
+        "trials_per_mode": TRIALS_PER_MODE,
+        "practice": snap.practice,
+        "next_step": _spec_json(snap.next_step),
+        "questionnaire_due": None
+        if due is None
+        else {"mode": due.mode.value, "feedback": due.feedback},
+        "target_index": snap.target_index,
+        "n_targets": snap.n_targets,
+        "target_kind": snap.target_kind,
+        "target": pose_json(snap.T_world_target),
+        "hand_target": pose_json(snap.T_world_hand_target),
+        "in_tolerance": snap.in_tolerance,
+        "dwell_progress": snap.dwell_progress,
+        "time_on_target_s": snap.time_on_target_s,
+        "recent_target_times_s": list(snap.recent_target_times_s),
+        "targets_reached": snap.targets_reached,
+        "hand": pose_json(snap.T_world_hand),
+        "desired": pose_json(snap.T_world_desired),
+        "effector": pose_json(snap.T_world_effector),
+        "q_rad": snap.q.tolist(),
+        "errors": {
+            "position_to_target_m": snap.position_error_to_target_m,
+            "angle_to_target_deg": _deg(snap.angle_error_to_target_rad),
+            "position_to_desired_m": snap.position_error_to_desired_m,
+            "angle_to_desired_deg": _deg(snap.angle_error_to_desired_rad),
+        },
+        "watchdog_tripped": snap.watchdog_tripped,
+        "estopped": snap.estopped,
+        "hand_at_start": snap.hand_at_start,
+        "start_hand": pose_json(snap.T_world_start_hand),
+        "start_effector": pose_json(snap.T_world_start_effector),
+    }

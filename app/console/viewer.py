@@ -1,0 +1,405 @@
+"""The console's viser scene (the headset view) and the experimenter's GUI.
+
+The viewer only sends commands to :class:`app.console.runtime.Runtime` and reads its snapshots. A
+display thread redraws the scene at ``display_rate_hz`` from the latest snapshot, so drawing never
+slows the control loop, and batches each frame's updates in ``server.atomic()``.
+
+Colours follow the paper: the robot's effector light magenta and semi-transparent, the desired
+effector dark blue, the target red (green while the robot is within tolerance), all cubes of the
+same size. In Wand mode a stick joins the hand to the desired effector. Removing feedback hides
+the blue cube and the wand, nothing else.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+import viser
+import viser.uplot
+
+from app.errors import WandError
+from app.experiment.frames import (
+    angle_deg,
+    pose_values,
+    position_wxyz_from_se3,
+    se3_from_position_wxyz,
+)
+
+if TYPE_CHECKING:
+    from app.console.runtime import Runtime, ViewState
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Edge of the three cubes (effector, desired, target) and of the held cube, metres.
+CUBE_SIZE_M = 0.06
+#: Radius of the drawn wand, metres.
+WAND_RADIUS_M = 0.006
+
+EFFECTOR_RGB = (255, 120, 230)  # light magenta
+EFFECTOR_OPACITY = 0.5
+DESIRED_RGB = (10, 30, 140)  # dark blue
+TARGET_RGB = (220, 30, 30)
+TARGET_OK_RGB = (30, 190, 60)
+HAND_RGB = (200, 170, 120)
+START_RGB = (250, 200, 0)
+
+#: How many points the live error plot keeps.
+PLOT_POINTS = 300
+
+
+def _rgb(rgba: tuple[float, float, float, float]) -> tuple[int, int, int]:
+    return (int(rgba[0] * 255), int(rgba[1] * 255), int(rgba[2] * 255))
+
+
+#: What each scene handle was last sent: (position, wxyz) as tuples of floats.
+_Sent = dict[int, tuple[tuple[float, ...], tuple[float, ...]]]
+
+
+def _place(handle: Any, T: pin.SE3, sent: _Sent | None) -> None:
+    """Move a scene handle to a world pose (wxyz through app.experiment.frames); unchanged:
+    nothing sent.
+
+    Every assignment is a message to every client, built while this thread holds the GIL that
+    the control loop and the pose stream need: the nodes that did not move (a still arm, a
+    target waiting to be reached) send nothing. The comparison is on plain tuples against what
+    was sent last (``sent``, per handle); None for a handle that clients move too (the
+    gizmo), which is compared with the handle's own state instead.
+    """
+    values = pose_values(T)
+    position, wxyz = tuple(values[:3]), tuple(values[3:])
+    if sent is None:
+        if not np.array_equal(handle.position, position):
+            handle.position = position
+        if not np.array_equal(handle.wxyz, wxyz):
+            handle.wxyz = wxyz
+        return
+    last = sent.get(id(handle))
+    if last is not None and last == (position, wxyz):
+        return
+    if last is None or last[0] != position:
+        handle.position = position
+    if last is None or last[1] != wxyz:
+        handle.wxyz = wxyz
+    sent[id(handle)] = (position, wxyz)
+
+
+#: The held stick's grip in the hand frame: along the hand's +x axis (the cylinder is along z).
+_GRIP = pin.SE3(pin.exp3(np.array([0.0, np.pi / 2, 0.0])), np.zeros(3))
+
+
+def _wand_pose(T_world_hand: pin.SE3, T_world_tip: pin.SE3) -> tuple[pin.SE3, float]:
+    """Pose of a cylinder (axis z, centred) joining the hand to the tip, and its length (m)."""
+    a = T_world_hand.translation
+    b = T_world_tip.translation
+    axis = b - a
+    length = float(np.linalg.norm(axis))
+    if length < 1e-9:
+        return pin.SE3(np.eye(3), a.copy()), 0.0
+    z = axis / length
+    # Any rotation taking +z onto the stick direction (the cylinder is symmetric about z).
+    rotation = pin.Quaternion.FromTwoVectors(np.array([0.0, 0.0, 1.0]), z).toRotationMatrix()
+    return pin.SE3(rotation, (a + b) / 2.0), length
+
+
+class ConsoleViewer:
+    """Builds the scene and GUI on ``server`` and keeps them in sync with ``runtime``.
+
+    Args:
+        server: the viser server (owned by the caller).
+        runtime: the session host (commands and snapshots).
+        display_rate_hz: how often the scene is redrawn from a snapshot.
+        questionnaire_url: the questionnaire page, linked from the GUI (None: no link).
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        runtime: Runtime,
+        display_rate_hz: float = 45.0,
+        questionnaire_url: str | None = None,
+    ) -> None:
+        self.server = server
+        self.runtime = runtime
+        self.display_period_s = 1.0 / display_rate_hz
+        self._sent: _Sent = {}  # what each scene handle was last sent (see _place)
+        self.robot = runtime.robot
+        self.layout = runtime.layout
+        # Our own Pinocchio data: the robot model's data belongs to the control thread.
+        self._data = self.robot.new_data()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._errors: deque[tuple[float, float, float]] = deque(maxlen=PLOT_POINTS)
+        self._last_plot_t = 0.0
+        self._gizmo_dragging = False
+        self._following_stream = False
+        self.frames_drawn = 0
+        self.questionnaire_url = questionnaire_url
+        self._build_scene()
+        self._build_gui()
+
+    # --- scene --------------------------------------------------------------------------------
+    def _build_scene(self) -> None:
+        scene = self.server.scene
+        scene.set_up_direction("+z")
+        scene.add_grid("/floor", width=3.0, height=3.0, cell_size=0.1, position=(0.0, 0.0, 0.0))
+        cam = self.server.initial_camera
+        cam.position = self.layout.eye_position_world
+        cam.look_at = self.layout.look_at_world
+        cam.up = (0.0, 0.0, 1.0)
+
+        # The effector's own visual is left out: the magenta cube stands for the effector, as in
+        # the paper's AR view, and an opaque tool would hide it.
+        self.visuals = tuple(v for v in self.robot.visuals if v.frame_id != self.robot.ee_frame_id)
+        self.link_handles = [
+            scene.add_mesh_simple(
+                f"/robot/link_{i}_{v.frame_name}",
+                vertices=np.asarray(v.mesh.vertices, dtype=np.float32),
+                faces=np.asarray(v.mesh.faces, dtype=np.uint32),
+                color=_rgb(v.rgba),
+                flat_shading=False,
+            )
+            for i, v in enumerate(self.visuals)
+        ]
+        size = (CUBE_SIZE_M, CUBE_SIZE_M, CUBE_SIZE_M)
+        self.effector = scene.add_box(
+            "/cubes/effector", color=EFFECTOR_RGB, dimensions=size, opacity=EFFECTOR_OPACITY
+        )
+        self.desired = scene.add_box("/cubes/desired", color=DESIRED_RGB, dimensions=size)
+        self.target = scene.add_box("/cubes/target", color=TARGET_RGB, dimensions=size)
+        self.target_ok = scene.add_box(
+            "/cubes/target_ok", color=TARGET_OK_RGB, dimensions=size, visible=False
+        )
+        self.wand = scene.add_cylinder(
+            "/hand/wand", radius=WAND_RADIUS_M, height=1.0, color=DESIRED_RGB, visible=False
+        )
+        self.held_cube = scene.add_box(
+            "/hand/held_cube", color=HAND_RGB, dimensions=size, opacity=0.8, visible=False
+        )
+        self.held_stick_grip = scene.add_cylinder(
+            "/hand/held_grip", radius=0.015, height=0.12, color=HAND_RGB, visible=False
+        )
+        self.start_marker = scene.add_icosphere(
+            "/start_marker", radius=0.02, color=START_RGB, opacity=0.7, visible=False
+        )
+        _place(self.start_marker, self.layout.T_world_hand_start, self._sent)
+        p, q = position_wxyz_from_se3(self.layout.T_world_hand_start)
+        self.gizmo = scene.add_transform_controls(
+            "/gizmo_hand", scale=0.15, position=p, wxyz=q, depth_test=False, opacity=0.8
+        )
+
+        @self.gizmo.on_update
+        def _(event: viser.TransformControlsEvent) -> None:
+            self._gizmo_dragging = event.phase != "end"
+            T = se3_from_position_wxyz(event.target.position, event.target.wxyz)
+            self.runtime.submit_gizmo_pose(T)
+
+    # --- GUI ----------------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        rt = self.runtime
+        with gui.add_folder("Participant"):
+            self.participant_text = gui.add_text("Label", initial_value=rt.participant_label)
+            self.participant_button = gui.add_button("Use participant (new or existing)")
+        with gui.add_folder("Condition"):
+            self.mode_control = gui.add_button_group("Mode", options=("Direct", "Wand"))
+            self.feedback_checkbox = gui.add_checkbox("Feedback shown", initial_value=True)
+            self.next_step = gui.add_markdown("")
+            if self.questionnaire_url:
+                gui.add_markdown(f"[Questionnaire page]({self.questionnaire_url})")
+        with gui.add_folder("Trial"):
+            self.start_button = gui.add_button("Start trial (next step)", color="green")
+            self.force_button = gui.add_button("Begin now (hand not at the start)")
+            self.stop_button = gui.add_button("Stop trial")
+            self.reanchor_button = gui.add_button("Re-anchor")
+            self.estop_button = gui.add_button("EMERGENCY STOP", color="red")
+            self.rearm_button = gui.add_button("Re-arm")
+        with gui.add_folder("Status"):
+            self.status = gui.add_markdown("")
+            self.dwell = gui.add_progress_bar(0.0, color="green")
+            self.message = gui.add_markdown("")
+            x = np.zeros(2)
+            self.plot = gui.add_uplot(
+                data=(x, x, x),
+                series=(
+                    viser.uplot.Series(label="t (s)"),
+                    viser.uplot.Series(label="position error (cm)", stroke="blue", width=2),
+                    viser.uplot.Series(label="angle error (deg)", stroke="red", width=2),
+                ),
+                title="Effector to target error",
+                aspect=1.6,
+            )
+
+        self.participant_button.on_click(
+            lambda _: self._command(rt.set_participant, self.participant_text.value.strip())
+        )
+        self.mode_control.on_click(
+            lambda event: self._command(rt.set_mode, str(event.target.value).lower())
+        )
+
+        @self.feedback_checkbox.on_update
+        def _(event: Any) -> None:
+            if event.client is not None:  # a click, not the display thread mirroring the state
+                self._command(rt.set_feedback, bool(self.feedback_checkbox.value))
+
+        self.start_button.on_click(lambda _: self._command(rt.start_trial))
+        self.force_button.on_click(lambda _: self._command(rt.force_start))
+        self.stop_button.on_click(lambda _: self._command(rt.stop_trial))
+        self.reanchor_button.on_click(lambda _: self._command(rt.reanchor))
+        self.estop_button.on_click(lambda _: self._command(rt.emergency_stop))
+        self.rearm_button.on_click(lambda _: self._command(rt.rearm))
+
+    def _command(self, fn: Any, *args: Any) -> None:
+        """Run a session command; a refusal is shown to the experimenter, not raised."""
+        try:
+            fn(*args)
+            self.message.content = ""
+        except WandError as exc:
+            self.message.content = f"**Refused:** {exc}"
+
+    # --- display thread -----------------------------------------------------------------------
+    def start(self) -> None:
+        """Start redrawing in a daemon thread."""
+        self._thread = threading.Thread(target=self._run, name="wand-teleop-viewer", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            # Nobody looking, nothing to draw: a client that connects gets the next frame.
+            view = self.runtime.view_state() if self.server.get_clients() else None
+            if view is not None:
+                self.draw(view)
+            self._gizmo_as_hand()
+            next_t += self.display_period_s
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.monotonic()
+
+    def _gizmo_as_hand(self) -> None:
+        """The gizmo follows a streamed hand, and is the hand when nothing streams.
+
+        When a stream stops, the gizmo takes over from the last streamed pose, so the hand
+        (and the robot) does not jump to wherever the gizmo was left.
+        """
+        if self.runtime.external_stream_active():
+            self._following_stream = True
+            # Followed only while someone looks (a client that connects gets the next frame),
+            # from the runtime's copy of the streamed pose: no snapshot, no message per frame.
+            if not self._gizmo_dragging and self.server.get_clients():
+                self._move_gizmo(self.runtime.streamed_hand())
+            return
+        if self._following_stream:
+            self._following_stream = False
+            self._move_gizmo(self.runtime.snapshot().T_world_hand)
+        # Submitted every frame, like a tracker would: the controller's watchdog stops the arm
+        # when poses stop arriving.
+        self.runtime.submit_gizmo_pose(se3_from_position_wxyz(self.gizmo.position, self.gizmo.wxyz))
+
+    def _move_gizmo(self, T_world_hand: pin.SE3 | None) -> None:
+        if T_world_hand is not None:
+            _place(self.gizmo, T_world_hand, None)
+
+    def draw(self, view: ViewState) -> None:
+        """Update every scene node and status widget from one view state."""
+        T_world_base = self.layout.T_world_base
+        model = self.robot.model
+        pin.framesForwardKinematics(model, self._data, view.q)
+        with self.server.atomic():
+            for handle, visual in zip(self.link_handles, self.visuals, strict=True):
+                _place(
+                    handle,
+                    T_world_base * self._data.oMf[visual.frame_id] * visual.T_frame_mesh,
+                    self._sent,
+                )
+            _place(self.effector, view.T_world_effector, self._sent)
+            self._draw_desired(view)
+            self._draw_target(view)
+            self._draw_hand(view)
+            self.start_marker.visible = view.show_start_marker
+        self._draw_status(view)
+        self.frames_drawn += 1
+
+    # A hidden node is not moved (nothing to send); it is placed before it is shown again.
+
+    def _draw_desired(self, view: ViewState) -> None:
+        show = view.feedback and view.T_world_desired is not None
+        if show and view.T_world_desired is not None:
+            _place(self.desired, view.T_world_desired, self._sent)
+        self.desired.visible = show
+        wand = show and view.mode == "wand" and view.T_world_hand is not None
+        if wand and view.T_world_hand is not None and view.T_world_desired is not None:
+            T, length = _wand_pose(view.T_world_hand, view.T_world_desired)
+            _place(self.wand, T, self._sent)
+            length = max(round(length, 4), 1e-4)  # 0.1 mm steps: no message for tremor
+            if self.wand.height != length:
+                self.wand.height = length
+        self.wand.visible = wand
+
+    def _draw_target(self, view: ViewState) -> None:
+        T_target = view.T_world_target
+        shown = self.target_ok if view.in_tolerance else self.target
+        hidden = self.target if view.in_tolerance else self.target_ok
+        if T_target is not None:
+            _place(shown, T_target, self._sent)
+        shown.visible = T_target is not None
+        hidden.visible = False
+
+    def _draw_hand(self, view: ViewState) -> None:
+        T_hand = view.T_world_hand
+        cube = T_hand is not None and view.mode == "direct"
+        stick = T_hand is not None and view.mode == "wand"
+        if cube and T_hand is not None:
+            _place(self.held_cube, T_hand, self._sent)
+        if stick and T_hand is not None:
+            # The grip lies along the hand's +x axis, the wand's direction.
+            _place(self.held_stick_grip, T_hand.act(_GRIP), self._sent)
+        self.held_cube.visible = cube
+        self.held_stick_grip.visible = stick
+
+    def _draw_status(self, view: ViewState) -> None:
+        recent = ", ".join(f"{x:.1f}" for x in view.recent_target_times_s) or "none yet"
+        pos_err = "-" if view.position_error_m is None else f"{view.position_error_m * 100:.1f} cm"
+        ang_err = "-" if view.angle_error_rad is None else f"{angle_deg(view.angle_error_rad):.1f}°"
+        lines = [
+            f"**{view.state}**{'  ·  **E-STOP**' if view.estopped else ''}",
+            f"Participant **{view.participant}** · mode **{view.mode}** · feedback "
+            f"**{'shown' if view.feedback else 'removed'}**",
+            f"Trial **{view.trial_number or '-'}** of {view.trials_per_mode} · target "
+            f"**{'-' if view.target_index is None else view.target_index + 1}** of "
+            f"{view.targets_per_trial}",
+            f"Time on target: {view.time_on_target_s:.1f} s · error {pos_err}, {ang_err}",
+            f"Last target times (s): {recent}",
+            f"Hand source: {'stream' if view.external_stream else 'gizmo (drag it)'}",
+        ]
+        # Only changed widgets are sent: the GUI is redrawn at the display rate.
+        status = "  \n".join(lines)
+        if self.status.content != status:
+            self.status.content = status
+        dwell = round(float(np.clip(view.dwell_fraction * 100.0, 0.0, 100.0)), 0)
+        if self.dwell.value != dwell:
+            self.dwell.value = dwell  # type: ignore[misc]
+        next_step = f"Next step: {view.next_step}"
+        if self.next_step.content != next_step:
+            self.next_step.content = next_step
+        if view.feedback != self.feedback_checkbox.value:
+            self.feedback_checkbox.value = view.feedback  # type: ignore[misc]
+        if view.position_error_m is not None and view.angle_error_rad is not None:
+            t = time.monotonic()
+            self._errors.append((t, view.position_error_m * 100.0, angle_deg(view.angle_error_rad)))
+            if t - self._last_plot_t > 0.1 and len(self._errors) >= 2:  # 10 Hz is enough
+                arr = np.array(self._errors, dtype=np.float64)
+                self.plot.data = (arr[:, 0] - arr[-1, 0], arr[:, 1], arr[:, 2])
+                self._last_plot_t = t

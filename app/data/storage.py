@@ -1,0 +1,1199 @@
+"""The study database: SQLite in WAL mode, schema version 1 (``docs/architecture.md``).
+
+Two ways in:
+
+- :class:`Store`: one connection, synchronous, for everything that is not the control loop
+  (participants, questionnaires from the API, the analysis and the export reading the data).
+- :class:`Recorder`: the session's writer. The control loop only appends rows to an in-memory
+  buffer; a background thread owns a second connection and inserts them in batches, one
+  transaction per batch, so the loop never waits for the disk.
+
+Units and frames: every ``t`` is seconds on the session clock, every ``*_wall`` a Unix time;
+poses are stored in the world frame W as position (m) and a unit quaternion in **wxyz** order.
+Joint positions ``q`` are stored as a BLOB of little-endian float64 values (rad).
+"""
+
+from __future__ import annotations
+
+import atexit
+import concurrent.futures
+import itertools
+import json
+import numbers
+import os
+import queue
+import sqlite3
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
+from app.data.recording import MODES, row7, sample_row
+
+SCHEMA_VERSION = 1
+
+TARGET_KINDS = ("centre", "outer")
+EVENT_KINDS = (
+    "trial_started",
+    "trial_ended",
+    "trial_stopped",
+    "target_shown",
+    "entered_tolerance",
+    "left_tolerance",
+    "target_reached",
+    "feedback_changed",
+    "mode_changed",
+    "reanchored",
+    "estop",
+    "rearmed",
+    "watchdog_tripped",
+    "watchdog_cleared",
+)
+N_QUESTIONS = 6
+LIKERT_MIN, LIKERT_MAX = -3, 3
+
+_POSE = ("px", "py", "pz", "qw", "qx", "qy", "qz")
+
+
+def _pose_columns(prefix: str) -> list[str]:
+    return [f"{prefix}_{c}" for c in _POSE]
+
+
+HAND_COLUMNS = _pose_columns("hand")
+DES_COLUMNS = _pose_columns("des")
+ROB_COLUMNS = _pose_columns("rob")
+EFF_COLUMNS = _pose_columns("eff")
+#: Columns of ``samples`` in table order (``q`` is the BLOB of joint positions).
+SAMPLE_COLUMNS = (
+    "trial_id",
+    "t",
+    "target_index",
+    "feedback",
+    "mode",
+    *HAND_COLUMNS,
+    *DES_COLUMNS,
+    *ROB_COLUMNS,
+    "q",
+)
+
+
+def _real(columns: Sequence[str]) -> str:
+    return ", ".join(f"{c} REAL" for c in columns)
+
+
+_SCHEMA = f"""
+CREATE TABLE schema_version(version INTEGER NOT NULL);
+CREATE TABLE participants(
+    id INTEGER PRIMARY KEY, label TEXT UNIQUE NOT NULL, participant_index INTEGER NOT NULL,
+    simulated INTEGER NOT NULL, params_json TEXT, created_wall REAL NOT NULL);
+CREATE TABLE sessions(
+    id INTEGER PRIMARY KEY, participant_id INTEGER NOT NULL REFERENCES participants(id),
+    robot TEXT NOT NULL, wand_length_m REAL NOT NULL, control_period_s REAL NOT NULL,
+    sample_rate_hz REAL NOT NULL, seed INTEGER, config_json TEXT, started_wall REAL NOT NULL,
+    ended_wall REAL);
+CREATE TABLE registrations(
+    id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id),
+    frame TEXT NOT NULL, matrix_json TEXT NOT NULL, rms_m REAL, worst_m REAL, n_points INTEGER);
+CREATE TABLE trials(
+    id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id),
+    mode TEXT NOT NULL CHECK(mode IN ('direct','wand')), trial_number INTEGER NOT NULL,
+    feedback INTEGER NOT NULL, t_start REAL NOT NULL, t_end REAL,
+    completed INTEGER NOT NULL DEFAULT 0);
+CREATE TABLE targets(
+    id INTEGER PRIMARY KEY, trial_id INTEGER NOT NULL REFERENCES trials(id),
+    target_index INTEGER NOT NULL, kind TEXT NOT NULL CHECK(kind IN ('centre','outer')),
+    {_real(HAND_COLUMNS)},
+    {_real(EFF_COLUMNS)},
+    t_shown REAL, t_reached REAL, UNIQUE(trial_id, target_index));
+CREATE TABLE events(
+    id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL, trial_id INTEGER, t REAL NOT NULL,
+    kind TEXT NOT NULL, target_index INTEGER, detail_json TEXT);
+CREATE TABLE samples(
+    trial_id INTEGER NOT NULL, t REAL NOT NULL, target_index INTEGER NOT NULL,
+    feedback INTEGER NOT NULL, mode TEXT NOT NULL,
+    {_real(HAND_COLUMNS)},
+    {_real(DES_COLUMNS)},
+    {_real(ROB_COLUMNS)},
+    q BLOB NOT NULL);
+CREATE INDEX samples_trial_t ON samples(trial_id, t);
+CREATE TABLE questionnaires(
+    id INTEGER PRIMARY KEY, participant_id INTEGER NOT NULL REFERENCES participants(id),
+    mode TEXT NOT NULL, feedback INTEGER NOT NULL,
+    {", ".join(f"q{i} INTEGER NOT NULL CHECK(q{i} BETWEEN -3 AND 3)" for i in range(1, 7))},
+    submitted_wall REAL NOT NULL, UNIQUE(participant_id, mode, feedback));
+-- Indexes beyond the documented schema: the foreign keys the analysis joins on.
+CREATE INDEX trials_session ON trials(session_id);
+CREATE INDEX events_session ON events(session_id, t);
+"""
+
+_INSERT_SAMPLE = (
+    f"INSERT INTO samples({', '.join(SAMPLE_COLUMNS)}) "
+    f"VALUES ({', '.join('?' * len(SAMPLE_COLUMNS))})"
+)
+_INSERT_TARGET = (
+    "INSERT INTO targets(trial_id, target_index, kind, "
+    f"{', '.join(HAND_COLUMNS)}, {', '.join(EFF_COLUMNS)}) VALUES ({', '.join('?' * 17)})"
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Rows
+
+
+@dataclass(frozen=True)
+class Participant:
+    """A participant (real or simulated); ``label`` is unique, ``participant_index`` 0-based."""
+
+    id: int
+    label: str
+    participant_index: int
+    simulated: bool
+    params: dict[str, Any] | None
+    created_wall: float
+
+
+@dataclass(frozen=True)
+class SessionRow:
+    """One run of the console or the simulator for one participant."""
+
+    id: int
+    participant_id: int
+    robot: str
+    wand_length_m: float
+    control_period_s: float
+    sample_rate_hz: float
+    seed: int | None
+    config: dict[str, Any] | None
+    started_wall: float
+    ended_wall: float | None
+
+
+@dataclass(frozen=True)
+class Registration:
+    """``matrix`` (4x4, m) maps coordinates of ``frame`` to the world W."""
+
+    id: int
+    session_id: int
+    frame: str
+    matrix: tuple[tuple[float, ...], ...]
+    rms_m: float | None
+    worst_m: float | None
+    n_points: int | None
+
+
+@dataclass(frozen=True)
+class Trial:
+    """A trial; ``t_start``/``t_end`` in seconds on the session clock."""
+
+    id: int
+    session_id: int
+    mode: str
+    trial_number: int
+    feedback: bool
+    t_start: float
+    t_end: float | None
+    completed: bool
+
+
+@dataclass(frozen=True)
+class Target:
+    """A target of a trial: hand and effector poses in W as (px, py, pz, qw, qx, qy, qz)."""
+
+    id: int
+    trial_id: int
+    target_index: int
+    kind: str
+    hand: tuple[float, ...]
+    eff: tuple[float, ...]
+    t_shown: float | None
+    t_reached: float | None
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something that happened at ``t`` (session clock); ``kind`` is one of :data:`EVENT_KINDS`."""
+
+    id: int
+    session_id: int
+    trial_id: int | None
+    t: float
+    kind: str
+    target_index: int | None
+    detail: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class Questionnaire:
+    """Six answers in [-3, 3] for one participant, mode and feedback condition."""
+
+    id: int
+    participant_id: int
+    mode: str
+    feedback: bool
+    answers: tuple[int, int, int, int, int, int]
+    submitted_wall: float
+
+
+# --------------------------------------------------------------------------------------------
+# Validation shared by Store and Recorder
+
+
+def _mode(mode: Any) -> str:
+    value = getattr(mode, "value", mode)  # accepts app.experiment.mapping.Mode as well as "direct"/"wand"
+    if value not in MODES:
+        raise InvalidAnswer(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    return str(value)
+
+
+def _json(value: dict[str, Any] | None) -> str | None:
+    return None if value is None else json.dumps(value, sort_keys=True, default=_json_default)
+
+
+def _json_default(value: Any) -> Any:
+    # numpy scalars and arrays (np.int64 is not a Python int) as plain numbers and lists.
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} cannot be stored as JSON: {value!r}")
+
+
+def _unjson(text: str | None) -> Any:
+    return None if text is None else json.loads(text)
+
+
+def _matrix_json(matrix: Any) -> str:
+    array = np.asarray(matrix, dtype=np.float64)
+    if array.shape != (4, 4) or not np.all(np.isfinite(array)):
+        raise InvalidPose(f"a registration matrix must be a finite 4x4 array, got {array.shape}")
+    return json.dumps(array.tolist())
+
+
+def _answers(answers: Iterable[Any]) -> tuple[int, int, int, int, int, int]:
+    values = list(answers)
+    if len(values) != N_QUESTIONS:
+        raise InvalidAnswer(f"a questionnaire has exactly {N_QUESTIONS} answers, got {len(values)}")
+    out: list[int] = []
+    for i, value in enumerate(values, start=1):
+        # bool is an int in Python, but True is not a Likert answer.
+        if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
+            raise InvalidAnswer(f"answer to question {i} must be an integer, got {value!r}")
+        if not LIKERT_MIN <= int(value) <= LIKERT_MAX:
+            raise InvalidAnswer(
+                f"answer to question {i} must be in [{LIKERT_MIN}, {LIKERT_MAX}], got {value}"
+            )
+        out.append(int(value))
+    return (out[0], out[1], out[2], out[3], out[4], out[5])
+
+
+def _feedback(feedback: Any) -> int:
+    if isinstance(feedback, bool | np.bool_) or feedback in (0, 1):
+        return int(bool(feedback))
+    raise InvalidAnswer(f"feedback must be a bool, got {feedback!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# Connection and the SQL both classes run
+
+
+def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
+    """Open (creating if needed) the database file, tuned and checked against the schema."""
+    file = Path(path)
+    if str(path) == ":memory:" or file.is_dir():
+        raise StorageError(f"{path}: the study database must be a file path")
+    file.parent.mkdir(parents=True, exist_ok=True)
+    # isolation_level=None: we issue BEGIN/COMMIT ourselves, one transaction per batch.
+    conn = sqlite3.connect(file, isolation_level=None, check_same_thread=False, timeout=30.0)
+    try:
+        mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+        if str(mode).lower() != "wal":
+            raise StorageError(f"{file}: cannot switch the database to WAL mode (got {mode})")
+        conn.execute("PRAGMA synchronous=NORMAL")
+        conn.execute("PRAGMA foreign_keys=ON")
+        conn.execute("PRAGMA temp_store=MEMORY")
+        conn.execute("PRAGMA cache_size=-65536")  # 64 MiB page cache: the samples index
+        # Fewer, larger checkpoints: copying the WAL back every 4 MB slows bulk inserts.
+        conn.execute("PRAGMA wal_autocheckpoint=10000")
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        if not tables:
+            conn.execute("BEGIN IMMEDIATE")
+            # Another process may have created the schema between our check and the lock.
+            if conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0] == 0:
+                for statement in _SCHEMA.split(";"):
+                    if statement.strip():
+                        conn.execute(statement)
+                conn.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
+            conn.execute("COMMIT")
+            tables = {
+                r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")
+            }
+        if "schema_version" not in tables:
+            raise StorageError(
+                f"{file} is an SQLite database but not a wand-teleop study database "
+                f"(no schema_version table; tables: {', '.join(sorted(tables))}); "
+                "choose another file"
+            )
+        versions = [r[0] for r in conn.execute("SELECT version FROM schema_version")]
+        if versions != [SCHEMA_VERSION]:
+            raise StorageError(
+                f"{file} has schema version {versions or 'none'}, this program reads version "
+                f"{SCHEMA_VERSION}; use the wand-teleop release that wrote it or a new file"
+            )
+    except sqlite3.DatabaseError as exc:
+        conn.close()
+        raise StorageError(f"{file} is not a wand-teleop study database: {exc}") from exc
+    except BaseException:
+        conn.close()
+        raise
+    return conn
+
+
+class _Transaction:
+    """``with _Transaction(conn):`` BEGIN ... COMMIT, ROLLBACK on any exception."""
+
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self.conn = conn
+
+    def __enter__(self) -> sqlite3.Connection:
+        # IMMEDIATE takes the write lock now, waiting up to the busy timeout if the other
+        # connection (Recorder vs Store) is writing; a deferred BEGIN that reads and then writes
+        # would fail at once with "database is locked" instead.
+        self.conn.execute("BEGIN IMMEDIATE")
+        return self.conn
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is None:
+            self.conn.execute("COMMIT")
+        elif self.conn.in_transaction:
+            self.conn.execute("ROLLBACK")
+
+
+def _ensure_participant(
+    conn: sqlite3.Connection,
+    label: str,
+    participant_index: int,
+    simulated: bool,
+    params: dict[str, Any] | None,
+) -> int:
+    if not isinstance(label, str) or not label.strip():
+        raise InvalidAnswer(f"a participant label must be a non-empty string, got {label!r}")
+    row = conn.execute("SELECT id FROM participants WHERE label = ?", (label,)).fetchone()
+    if row is not None:
+        return int(row[0])
+    cursor = conn.execute(
+        "INSERT INTO participants(label, participant_index, simulated, params_json, created_wall)"
+        " VALUES (?, ?, ?, ?, ?)",
+        (label, int(participant_index), int(bool(simulated)), _json(params), time.time()),
+    )
+    return int(cursor.lastrowid or 0)
+
+
+def _insert_session(
+    conn: sqlite3.Connection,
+    session_id: int | None,
+    participant_id: int,
+    robot: str,
+    wand_length_m: float,
+    control_period_s: float,
+    sample_rate_hz: float,
+    seed: int | None,
+    config: dict[str, Any] | None,
+) -> int:
+    if (
+        conn.execute("SELECT 1 FROM participants WHERE id = ?", (participant_id,)).fetchone()
+        is None
+    ):
+        raise NotFound(f"no participant with id {participant_id}; create it first")
+    cursor = conn.execute(
+        "INSERT INTO sessions(id, participant_id, robot, wand_length_m, control_period_s,"
+        " sample_rate_hz, seed, config_json, started_wall) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        (
+            session_id,
+            int(participant_id),
+            str(robot),
+            float(wand_length_m),
+            float(control_period_s),
+            float(sample_rate_hz),
+            None if seed is None else int(seed),
+            _json(config),
+            time.time(),
+        ),
+    )
+    return int(cursor.lastrowid or 0)
+
+
+def _end_session(conn: sqlite3.Connection, session_id: int, wall: float) -> None:
+    cursor = conn.execute("UPDATE sessions SET ended_wall = ? WHERE id = ?", (wall, session_id))
+    if cursor.rowcount == 0:
+        raise NotFound(f"no session with id {session_id}")
+
+
+def _registration_row(
+    session_id: int,
+    frame: str,
+    matrix: Any,
+    rms_m: float | None,
+    worst_m: float | None,
+    n_points: int | None,
+) -> tuple[Any, ...]:
+    return (
+        int(session_id),
+        str(frame),
+        _matrix_json(matrix),
+        None if rms_m is None else float(rms_m),
+        None if worst_m is None else float(worst_m),
+        None if n_points is None else int(n_points),
+    )
+
+
+_INSERT_REGISTRATION = (
+    "INSERT INTO registrations(session_id, frame, matrix_json, rms_m, worst_m, n_points)"
+    " VALUES (?, ?, ?, ?, ?, ?)"
+)
+
+
+def _participant(row: sqlite3.Row) -> Participant:
+    return Participant(
+        id=row["id"],
+        label=row["label"],
+        participant_index=row["participant_index"],
+        simulated=bool(row["simulated"]),
+        params=_unjson(row["params_json"]),
+        created_wall=row["created_wall"],
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Store
+
+
+class Store:
+    """Synchronous access to the study database file.
+
+    One connection; every method takes a lock, so a Store may be shared between threads (the
+    API's worker threads, for instance), though one Store per thread is the simpler use.
+    Read access for the analysis: :attr:`connection` for queries, :meth:`iter_samples` to
+    stream the samples table in chunks.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self._lock = threading.RLock()
+        self._conn = _connect(path)
+        self._conn.row_factory = sqlite3.Row
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str]) -> Store:
+        """Open or create the database at ``path``; same as ``Store(path)``."""
+        return cls(path)
+
+    @property
+    def connection(self) -> sqlite3.Connection:
+        """The connection, for read-only queries (rows are :class:`sqlite3.Row`)."""
+        return self._conn
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- participants and sessions -------------------------------------------------------------
+
+    def ensure_participant(
+        self,
+        label: str,
+        participant_index: int,
+        simulated: bool = False,
+        params: dict[str, Any] | None = None,
+    ) -> int:
+        """The id of the participant ``label``, created if it does not exist yet."""
+        with self._lock, _Transaction(self._conn) as conn:
+            return _ensure_participant(conn, label, participant_index, simulated, params)
+
+    def participant(self, label_or_id: str | int) -> Participant:
+        """The participant with this label (str) or id (int); :class:`NotFound` otherwise."""
+        column = "label" if isinstance(label_or_id, str) else "id"
+        key = label_or_id if isinstance(label_or_id, str) else int(label_or_id)
+        with self._lock:
+            row = self._conn.execute(
+                f"SELECT * FROM participants WHERE {column} = ?", (key,)
+            ).fetchone()
+        if row is None:
+            raise NotFound(f"no participant with {column} {label_or_id!r}")
+        return _participant(row)
+
+    def participants(self) -> list[Participant]:
+        with self._lock:
+            rows = self._conn.execute("SELECT * FROM participants ORDER BY id").fetchall()
+        return [_participant(r) for r in rows]
+
+    def create_session(
+        self,
+        participant_id: int,
+        robot: str,
+        wand_length_m: float,
+        control_period_s: float,
+        sample_rate_hz: float,
+        seed: int | None = None,
+        config: dict[str, Any] | None = None,
+    ) -> int:
+        """A new session row (started now); :class:`NotFound` for an unknown participant."""
+        with self._lock, _Transaction(self._conn) as conn:
+            return _insert_session(
+                conn,
+                None,
+                participant_id,
+                robot,
+                wand_length_m,
+                control_period_s,
+                sample_rate_hz,
+                seed,
+                config,
+            )
+
+    def end_session(self, session_id: int) -> None:
+        """Stamp the session's ``ended_wall`` with the current Unix time."""
+        with self._lock, _Transaction(self._conn) as conn:
+            _end_session(conn, session_id, time.time())
+
+    def _select(self, table: str, order_by: str = "id", **equal: int | None) -> list[sqlite3.Row]:
+        """``SELECT *`` from ``table`` where every column given equals its value (a None value
+        is no filter), ordered; the readers below build their rows from it."""
+        filters = [(column, value) for column, value in equal.items() if value is not None]
+        where = " AND ".join(f"{column} = ?" for column, _ in filters)
+        sql = f"SELECT * FROM {table} {'WHERE ' + where if where else ''} ORDER BY {order_by}"
+        with self._lock:
+            return self._conn.execute(sql, [value for _, value in filters]).fetchall()
+
+    def sessions(self, participant_id: int | None = None) -> list[SessionRow]:
+        return [
+            SessionRow(
+                id=r["id"],
+                participant_id=r["participant_id"],
+                robot=r["robot"],
+                wand_length_m=r["wand_length_m"],
+                control_period_s=r["control_period_s"],
+                sample_rate_hz=r["sample_rate_hz"],
+                seed=r["seed"],
+                config=_unjson(r["config_json"]),
+                started_wall=r["started_wall"],
+                ended_wall=r["ended_wall"],
+            )
+            for r in self._select("sessions", participant_id=participant_id)
+        ]
+
+    def add_registration(
+        self,
+        session_id: int,
+        frame: str,
+        matrix: Any,
+        rms_m: float | None,
+        worst_m: float | None,
+        n_points: int | None,
+    ) -> int:
+        """Store the 4x4 transform (m) from ``frame`` to W and its residuals (m)."""
+        row = _registration_row(session_id, frame, matrix, rms_m, worst_m, n_points)
+        with self._lock, _Transaction(self._conn) as conn:
+            if (
+                conn.execute("SELECT 1 FROM sessions WHERE id = ?", (session_id,)).fetchone()
+                is None
+            ):
+                raise NotFound(f"no session with id {session_id}")
+            return int(conn.execute(_INSERT_REGISTRATION, row).lastrowid or 0)
+
+    def registrations(self, session_id: int | None = None) -> list[Registration]:
+        return [
+            Registration(
+                id=r["id"],
+                session_id=r["session_id"],
+                frame=r["frame"],
+                matrix=tuple(tuple(row) for row in json.loads(r["matrix_json"])),
+                rms_m=r["rms_m"],
+                worst_m=r["worst_m"],
+                n_points=r["n_points"],
+            )
+            for r in self._select("registrations", session_id=session_id)
+        ]
+
+    # -- questionnaires ------------------------------------------------------------------------
+
+    def add_questionnaire(
+        self,
+        participant_id: int,
+        mode: Any,
+        feedback: bool,
+        answers: Iterable[int] | npt.NDArray[Any],
+    ) -> int:
+        """Store one questionnaire; raises InvalidAnswer, NotFound or DuplicateAnswer."""
+        mode_value = _mode(mode)
+        feedback_value = _feedback(feedback)
+        values = _answers(answers)
+        with self._lock, _Transaction(self._conn) as conn:
+            if (
+                conn.execute(
+                    "SELECT 1 FROM participants WHERE id = ?", (participant_id,)
+                ).fetchone()
+                is None
+            ):
+                raise NotFound(f"no participant with id {participant_id}")
+            try:
+                cursor = conn.execute(
+                    "INSERT INTO questionnaires(participant_id, mode, feedback, q1, q2, q3, q4, q5,"
+                    " q6, submitted_wall) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (participant_id, mode_value, feedback_value, *values, time.time()),
+                )
+            except sqlite3.IntegrityError as exc:
+                raise DuplicateAnswer(
+                    f"participant {participant_id} already answered the questionnaire for "
+                    f"{mode_value} mode {'with' if feedback_value else 'without'} feedback"
+                ) from exc
+            return int(cursor.lastrowid or 0)
+
+    def questionnaires(self, participant_id: int | None = None) -> list[Questionnaire]:
+        return [
+            Questionnaire(
+                id=r["id"],
+                participant_id=r["participant_id"],
+                mode=r["mode"],
+                feedback=bool(r["feedback"]),
+                answers=(r["q1"], r["q2"], r["q3"], r["q4"], r["q5"], r["q6"]),
+                submitted_wall=r["submitted_wall"],
+            )
+            for r in self._select("questionnaires", participant_id=participant_id)
+        ]
+
+    # -- trials, targets, events (written by the Recorder; read here) --------------------------
+
+    def trials(self, session_id: int | None = None) -> list[Trial]:
+        return [
+            Trial(
+                id=r["id"],
+                session_id=r["session_id"],
+                mode=r["mode"],
+                trial_number=r["trial_number"],
+                feedback=bool(r["feedback"]),
+                t_start=r["t_start"],
+                t_end=r["t_end"],
+                completed=bool(r["completed"]),
+            )
+            for r in self._select("trials", session_id=session_id)
+        ]
+
+    def targets(self, trial_id: int | None = None) -> list[Target]:
+        return [
+            Target(
+                id=r["id"],
+                trial_id=r["trial_id"],
+                target_index=r["target_index"],
+                kind=r["kind"],
+                hand=tuple(r[c] for c in HAND_COLUMNS),
+                eff=tuple(r[c] for c in EFF_COLUMNS),
+                t_shown=r["t_shown"],
+                t_reached=r["t_reached"],
+            )
+            for r in self._select("targets", "trial_id, target_index", trial_id=trial_id)
+        ]
+
+    def events(self, session_id: int | None = None, trial_id: int | None = None) -> list[Event]:
+        return [
+            Event(
+                id=r["id"],
+                session_id=r["session_id"],
+                trial_id=r["trial_id"],
+                t=r["t"],
+                kind=r["kind"],
+                target_index=r["target_index"],
+                detail=_unjson(r["detail_json"]),
+            )
+            for r in self._select("events", session_id=session_id, trial_id=trial_id)
+        ]
+
+    def sample_count(self, trial_ids: Iterable[int] | None = None) -> int:
+        with self._lock:
+            if trial_ids is None:
+                return int(self._conn.execute("SELECT count(*) FROM samples").fetchone()[0])
+            return sum(
+                int(
+                    self._conn.execute(
+                        "SELECT count(*) FROM samples WHERE trial_id = ?", (int(i),)
+                    ).fetchone()[0]
+                )
+                for i in trial_ids
+            )
+
+    def iter_samples(
+        self, trial_ids: Iterable[int] | None = None, chunk_rows: int = 100_000
+    ) -> Iterator[dict[str, npt.NDArray[Any]]]:
+        """Stream samples ordered by (trial_id, t), at most ``chunk_rows`` rows per chunk.
+
+        Each chunk is a dict of numpy columns named as in the ``samples`` table: ``trial_id``,
+        ``target_index`` (int64), ``t`` and the pose columns (float64; W, m, wxyz), ``feedback``
+        (bool), ``mode`` (str), and ``q`` decoded to float64 of shape (rows, nq) in rad. A chunk
+        never mixes joint counts, so it may be shorter than ``chunk_rows`` where nq changes.
+        Only one chunk is in memory at a time: a 50-million-row table streams in constant memory.
+        """
+        if chunk_rows < 1:
+            raise ValueError(f"chunk_rows must be >= 1, got {chunk_rows}")
+        select = f"SELECT {', '.join(SAMPLE_COLUMNS)} FROM samples"
+        # A plain cursor (tuples, not sqlite3.Row) on its own: faster, and the Row factory of
+        # the shared connection is not needed for column-wise conversion.
+        if trial_ids is None:
+            queries: Iterable[tuple[str, tuple[int, ...]]] = [
+                (f"{select} ORDER BY trial_id, t", ())
+            ]
+        else:
+            queries = ((f"{select} WHERE trial_id = ? ORDER BY t", (int(i),)) for i in trial_ids)
+        pending: list[tuple[Any, ...]] = []
+        for sql, args in queries:
+            cursor = self._conn.cursor()
+            cursor.row_factory = None
+            with self._lock:
+                cursor.execute(sql, args)
+            while True:
+                with self._lock:
+                    rows = cursor.fetchmany(chunk_rows - len(pending))
+                if not rows:
+                    break
+                pending.extend(rows)
+                if len(pending) >= chunk_rows:
+                    yield from _sample_chunks(pending)
+                    pending = []
+        if pending:
+            yield from _sample_chunks(pending)
+
+
+def _sample_chunks(rows: list[tuple[Any, ...]]) -> Iterator[dict[str, npt.NDArray[Any]]]:
+    """Column arrays for ``rows``, split where the length of the ``q`` BLOB changes."""
+    q_index = len(SAMPLE_COLUMNS) - 1
+    start = 0
+    for _, group in itertools.groupby(rows, key=lambda r: len(r[q_index])):
+        n = sum(1 for _ in group)
+        yield _columns(rows[start : start + n])
+        start += n
+
+
+def _columns(rows: list[tuple[Any, ...]]) -> dict[str, npt.NDArray[Any]]:
+    """Rows of one joint count -> numpy columns (see :meth:`Store.iter_samples`)."""
+    nbytes = len(rows[0][-1])
+    if nbytes == 0:  # numpy has no zero-width bytes field
+        return _columns_slow(rows)
+    # numpy converts a list of tuples into a structured array in C, about 3x faster than
+    # column-wise conversion; the q BLOBs land as fixed-width bytes and are reinterpreted.
+    fields = [(name, _FIELD_TYPES.get(name, "<f8")) for name in SAMPLE_COLUMNS[:-1]]
+    try:
+        table = np.array(rows, dtype=[*fields, ("q", f"S{nbytes}")])
+    except (TypeError, ValueError):  # NULLs in a pose column (a file not written by us)
+        return _columns_slow(rows)
+    out: dict[str, npt.NDArray[Any]] = {
+        name: np.ascontiguousarray(table[name]) for name, _ in fields
+    }
+    out["feedback"] = out["feedback"].astype(bool)
+    out["q"] = (
+        np.ascontiguousarray(table["q"]).view("<f8").astype(np.float64).reshape(len(rows), -1)
+    )
+    return out
+
+
+_FIELD_TYPES = {"trial_id": "<i8", "target_index": "<i8", "feedback": "<i8", "mode": "U16"}
+
+
+def _columns_slow(rows: list[tuple[Any, ...]]) -> dict[str, npt.NDArray[Any]]:
+    columns = list(zip(*rows, strict=True))
+    out: dict[str, npt.NDArray[Any]] = {}
+    for name, values in zip(SAMPLE_COLUMNS, columns, strict=True):
+        if name in ("trial_id", "target_index"):
+            out[name] = np.array(values, dtype=np.int64)
+        elif name == "feedback":
+            out[name] = np.array(values, dtype=bool)
+        elif name == "mode":
+            out[name] = np.array(values, dtype=str)
+        elif name == "q":
+            q = np.frombuffer(b"".join(values), dtype="<f8").astype(np.float64)
+            out[name] = q.reshape(len(rows), -1)
+        else:
+            out[name] = np.array(values, dtype=np.float64)  # NULL -> NaN
+    return out
+
+
+def decode_q(blob: bytes) -> npt.NDArray[np.float64]:
+    """Joint positions (rad) from a ``samples.q`` BLOB."""
+    return np.frombuffer(blob, dtype="<f8").astype(np.float64)
+
+
+def encode_q(q: npt.ArrayLike) -> bytes:
+    """The ``samples.q`` BLOB for joint positions ``q`` (rad): little-endian float64."""
+    return np.ascontiguousarray(q, dtype="<f8").tobytes()
+
+
+# --------------------------------------------------------------------------------------------
+# Recorder
+
+
+# A queued operation: (sql, rows) run with executemany, or a callable(conn) whose result goes
+# to a Future (synchronous calls), or a marker Event set once everything before it is committed.
+_Op = tuple[str, Any]
+
+
+class Recorder:
+    """The session's non-blocking writer to the study database.
+
+    ``sample`` and the other per-trial calls only append to memory; a daemon writer thread owns
+    its own connection and inserts everything in the order it was called, one transaction per
+    batch (``executemany``). Samples are handed to the writer every ``batch_rows`` rows or
+    ``flush_interval_s`` seconds, whichever comes first. ``ensure_participant`` and
+    ``create_session`` wait for their insert (they are called outside the control loop).
+
+    The Recorder must be the only writer of sessions, trials, targets, events and samples while
+    it is open: it allocates their ids in memory (``MAX(id)`` at start) so that ``start_trial``
+    returns at once.
+
+    An exception in the writer thread is not lost: it is raised, as a :class:`StorageError`
+    whose ``__cause__`` is the original, by the next call, ``flush`` or ``close``. The failing
+    statement is rolled back alone; everything else is still written.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        batch_rows: int = 2000,
+        flush_interval_s: float = 0.2,
+    ) -> None:
+        self.path = Path(path)
+        self._conn = _connect(path)  # used by the writer thread only after this constructor
+        self._batch_rows = max(1, int(batch_rows))
+        self._flush_interval_s = float(flush_interval_s)
+        self._lock = threading.Lock()
+        self._samples: list[tuple[Any, ...]] = []
+        self._samples_since = time.monotonic()
+        self._queue: queue.SimpleQueue[_Op] = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        self._closed = False
+        self._next_session = self._max_id("sessions")
+        self._next_trial = self._max_id("trials")
+        self._thread = threading.Thread(target=self._run, name="wand-teleop-recorder", daemon=True)
+        self._thread.start()
+        # A caller that dies (KeyboardInterrupt, an exception) still leaves a consistent file.
+        atexit.register(self.close)
+
+    def _max_id(self, table: str) -> int:
+        return int(self._conn.execute(f"SELECT coalesce(max(id), 0) FROM {table}").fetchone()[0])
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- the caller's side ---------------------------------------------------------------------
+
+    def _check(self) -> None:
+        if self._closed:
+            raise StorageError(f"the recorder of {self.path} is closed")
+        error, self._error = self._error, None
+        if error is not None:
+            raise StorageError(f"writing to {self.path} failed: {error}") from error
+
+    def _hand_off_locked(self) -> None:
+        if self._samples:
+            self._queue.put(("sql", (_INSERT_SAMPLE, self._samples)))
+            self._samples = []
+        self._samples_since = time.monotonic()
+
+    def _put(self, sql: str, rows: list[tuple[Any, ...]]) -> None:
+        self._check()
+        with self._lock:
+            if self._closed:  # closed by another thread since the check
+                raise StorageError(f"the recorder of {self.path} is closed")
+            self._hand_off_locked()  # samples recorded before this call are written before it
+            self._queue.put(("sql", (sql, rows)))
+
+    def _call(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:
+        self._check()
+        future: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        with self._lock:
+            if self._closed:
+                raise StorageError(f"the recorder of {self.path} is closed")
+            self._hand_off_locked()
+            self._queue.put(("call", (fn, future)))
+        return future.result()
+
+    def ensure_participant(
+        self,
+        label: str,
+        participant_index: int,
+        simulated: bool = False,
+        params: dict[str, Any] | None = None,
+    ) -> int:
+        """The participant's id, created if needed (waits for the writer)."""
+        return int(
+            self._call(
+                lambda conn: _ensure_participant(conn, label, participant_index, simulated, params)
+            )
+        )
+
+    def create_session(
+        self,
+        participant_id: int,
+        robot: str,
+        wand_length_m: float,
+        control_period_s: float,
+        sample_rate_hz: float,
+        seed: int | None = None,
+        config: dict[str, Any] | None = None,
+    ) -> int:
+        """A new session; waits for the insert, so an unknown participant raises NotFound."""
+        with self._lock:
+            self._next_session += 1
+            session_id = self._next_session
+        self._call(
+            lambda conn: _insert_session(
+                conn,
+                session_id,
+                participant_id,
+                robot,
+                wand_length_m,
+                control_period_s,
+                sample_rate_hz,
+                seed,
+                config,
+            )
+        )
+        return session_id
+
+    def end_session(self, session_id: int) -> None:
+        """Stamp ``ended_wall`` with the current Unix time (queued)."""
+        self._put("UPDATE sessions SET ended_wall = ? WHERE id = ?", [(time.time(), session_id)])
+
+    def add_registration(
+        self,
+        session_id: int,
+        frame: str,
+        matrix: Any,
+        rms_m: float | None,
+        worst_m: float | None,
+        n_points: int | None,
+    ) -> None:
+        """Queue the 4x4 transform (m) from ``frame`` to W and its residuals (m)."""
+        row = _registration_row(session_id, frame, matrix, rms_m, worst_m, n_points)
+        self._put(_INSERT_REGISTRATION, [row])
+
+    def start_trial(
+        self, session_id: int, mode: Any, trial_number: int, feedback: bool, t_start: float
+    ) -> int:
+        """The new trial's id, at once; the row is inserted by the writer."""
+        row_mode = _mode(mode)
+        self._check()
+        with self._lock:
+            self._next_trial += 1
+            trial_id = self._next_trial
+        self._put(
+            "INSERT INTO trials(id, session_id, mode, trial_number, feedback, t_start)"
+            " VALUES (?, ?, ?, ?, ?, ?)",
+            [(trial_id, session_id, row_mode, int(trial_number), int(bool(feedback)), t_start)],
+        )
+        return trial_id
+
+    def add_targets(self, trial_id: int, targets: Iterable[tuple[int, str, Any, Any]]) -> None:
+        """Queue the trial's targets: (target_index, kind, hand_row7, eff_row7), poses in W."""
+        rows = []
+        for target_index, kind, hand, eff in targets:
+            if kind not in TARGET_KINDS:
+                raise InvalidAnswer(f"target kind must be one of {TARGET_KINDS}, got {kind!r}")
+            rows.append(
+                (
+                    trial_id,
+                    int(target_index),
+                    kind,
+                    *row7(hand, "hand target"),
+                    *row7(eff, "effector target"),
+                )
+            )
+        self._put(_INSERT_TARGET, rows)
+
+    def target_shown(self, trial_id: int, target_index: int, t: float) -> None:
+        self._put(
+            "UPDATE targets SET t_shown = ? WHERE trial_id = ? AND target_index = ?",
+            [(float(t), trial_id, int(target_index))],
+        )
+
+    def target_reached(self, trial_id: int, target_index: int, t: float) -> None:
+        self._put(
+            "UPDATE targets SET t_reached = ? WHERE trial_id = ? AND target_index = ?",
+            [(float(t), trial_id, int(target_index))],
+        )
+
+    def end_trial(self, trial_id: int, t_end: float, completed: bool) -> None:
+        self._put(
+            "UPDATE trials SET t_end = ?, completed = ? WHERE id = ?",
+            [(float(t_end), int(bool(completed)), trial_id)],
+        )
+
+    def event(
+        self,
+        session_id: int,
+        trial_id: int | None,
+        t: float,
+        kind: str,
+        target_index: int | None = None,
+        detail: dict[str, Any] | None = None,
+    ) -> None:
+        """Queue an event; ``kind`` must be one of :data:`EVENT_KINDS`."""
+        if kind not in EVENT_KINDS:
+            raise StorageError(f"unknown event kind {kind!r}; known: {', '.join(EVENT_KINDS)}")
+        self._put(
+            "INSERT INTO events(session_id, trial_id, t, kind, target_index, detail_json)"
+            " VALUES (?, ?, ?, ?, ?, ?)",
+            [
+                (
+                    session_id,
+                    trial_id,
+                    float(t),
+                    kind,
+                    None if target_index is None else int(target_index),
+                    _json(detail),
+                )
+            ],
+        )
+
+    def sample(
+        self,
+        trial_id: int,
+        t: float,
+        target_index: int,
+        feedback: bool,
+        mode: Any,
+        hand_row7: Any,
+        des_row7: Any,
+        rob_row7: Any,
+        q: npt.ArrayLike,
+    ) -> None:
+        """Append one sample (poses in W as px, py, pz, qw, qx, qy, qz; q in rad). Never blocks
+        on the disk: the row goes to memory and the batch to the writer thread."""
+        if self._error is not None or self._closed:
+            self._check()
+        row = sample_row(
+            trial_id, t, target_index, feedback, mode, hand_row7, des_row7, rob_row7, q
+        )
+        with self._lock:
+            self._samples.append(row)
+            if (
+                len(self._samples) >= self._batch_rows
+                or time.monotonic() - self._samples_since >= self._flush_interval_s
+            ):
+                self._hand_off_locked()
+
+    def add_sample_rows(self, rows: list[tuple[Any, ...]]) -> None:
+        """Queue rows built by :func:`sample_row`, in order, after everything recorded so far
+        (``simulate`` holds a trial's rows and hands them over between trials)."""
+        if rows:
+            self._put(_INSERT_SAMPLE, rows)
+
+    def flush(self) -> None:
+        """Block until everything recorded so far is committed; raise a writer error if any."""
+        self._check()
+        done = threading.Event()
+        with self._lock:
+            self._hand_off_locked()
+            self._queue.put(("mark", done))
+        self._wait(done)
+        self._check()
+
+    def _wait(self, done: threading.Event) -> None:
+        while not done.wait(0.5):
+            if not self._thread.is_alive():  # cannot happen unless the interpreter is dying
+                raise StorageError(f"the writer thread of {self.path} has stopped")
+
+    def close(self) -> None:
+        """Write everything, stop the writer and close the file. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._hand_off_locked()
+            done = threading.Event()
+            self._queue.put(("stop", done))
+        atexit.unregister(self.close)
+        try:
+            if self._thread.is_alive():
+                self._wait(done)
+                self._thread.join()
+        finally:
+            self._conn.close()
+        error, self._error = self._error, None
+        if error is not None:
+            raise StorageError(f"writing to {self.path} failed: {error}") from error
+
+    # -- the writer thread ---------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while True:
+            try:
+                op = self._queue.get(timeout=self._flush_interval_s)
+            except queue.Empty:
+                # Nothing queued: write samples that have waited in memory for too long. Under
+                # the lock an empty queue means every earlier operation is already done, so the
+                # order (a trial before its samples) holds.
+                with self._lock:
+                    if not self._samples or not self._queue.empty():
+                        continue
+                    op = ("sql", (_INSERT_SAMPLE, self._samples))
+                    self._samples = []
+                    self._samples_since = time.monotonic()
+            batch = [op]
+            while len(batch) < 512:
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            self._write(batch)
+            for kind, payload in batch:
+                if kind in ("mark", "stop"):
+                    payload.set()
+                if kind == "stop":
+                    return
+
+    def _write(self, batch: list[_Op]) -> None:
+        work = [op for op in batch if op[0] in ("sql", "call")]
+        if not work:
+            return
+        results: list[Any] = []
+        try:
+            with _Transaction(self._conn) as conn:
+                results = [self._apply(conn, op) for op in work]
+        except Exception:
+            # Retry one by one, so only the failing operation is lost (and reported).
+            for op in work:
+                try:
+                    with _Transaction(self._conn) as conn:
+                        result = self._apply(conn, op)
+                except Exception as exc:
+                    if op[0] == "call":
+                        op[1][1].set_exception(exc)
+                    elif self._error is None:
+                        self._error = exc
+                else:
+                    if op[0] == "call":
+                        op[1][1].set_result(result)
+            return
+        for op, result in zip(work, results, strict=True):
+            if op[0] == "call":
+                op[1][1].set_result(result)
+
+    @staticmethod
+    def _apply(conn: sqlite3.Connection, op: _Op) -> Any:
+        kind, payload = op
+        if kind == "sql":
+            sql, rows = payload
+            conn.executemany(sql, rows)
+            return None
+        fn, _future = payload
+        return fn(conn)

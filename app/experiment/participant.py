@@ -1,0 +1,408 @@
+"""A simulated participant: a person doing the task from what the view shows.
+
+The model (all poses in W, metres; rotations about the palm, expressed in W):
+
+- Perception: the participant looks at the headset view
+  (:meth:`app.experiment.session.Session.view`) ``perception_rate_hz`` times a second and acts
+  on what it saw ``visual_delay_s`` ago (the red/green target, the magenta robot effector, and
+  the blue desired effector only while the feedback is shown); the delay counts from the time
+  the view shows (the last tick's).
+- Internal model: the hand pose that would put the desired effector on the target is
+  ``mapping.hand_for(target)``, misjudged by a per-target bias (``model_error_*``).
+- Ballistic movement: ``reaction_time_s`` after a new target appears, a minimum-jerk movement
+  covering ``ballistic_fraction`` (85-95 %) of the way to the (misjudged) hand goal, lasting
+  ``a + b log2(1 + D / W)`` (Fitts), with signal-dependent endpoint noise.
+- Corrections: ``correction_delay_s`` after a movement ends, if the error it sees is above its
+  satisfaction threshold, a smaller minimum-jerk movement by ``gain`` times that error (mapped
+  into hand space through the mapping). With the feedback the error is the blue cube's; without
+  it only the robot's delayed effector is visible: the participant waits until it slows below
+  ``settle_speed_*``, then extrapolates it ``lag_prediction_s`` ahead from its visible speed --
+  far shorter than the robot's real 2 s time constant (k = 0.5 1/s), so it over-corrects, the
+  robot overshoots and the target takes longer.
+- No deadlock: while a target is not reached the participant keeps checking; after
+  ``patience_s`` without success it corrects anyway and tightens its threshold. A correction
+  that would take the hand beyond ``TRUST_RADIUS_M`` / ``TRUST_ANGLE_RAD`` of where it believes
+  the hand belongs while the robot does not follow (stuck at a joint limit or a singularity;
+  without feedback the corrections would otherwise wind up without bound), or twice that far
+  in any case, is replaced by a retreat: the hand goes back to the start point, waits
+  ``RETREAT_WAIT_S`` and makes a new ballistic movement.
+
+It drives the session only through :meth:`app.experiment.session.Session.submit_hand_pose` (at
+``submit_rate_hz``, like a tracker) and reads only :meth:`app.experiment.session.Session.view`.
+Random draws come from a generator per (participant seed, trial, target), so the control period
+changes the timing of a decision by at most one tick, never the random numbers it uses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import asdict, dataclass
+from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from app.experiment.session import RUNNING_STATES, HeadsetView, Session, SessionState
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Metres per radian when a rotation and a translation are summed into one movement size.
+RADIUS_FOR_ANGLE_M = 0.1
+#: How far from where it believes the hand must be (``mapping.hand_for(target)``) a participant
+#: lets corrections take its hand before it concludes the robot is stuck, backs off and retries.
+TRUST_RADIUS_M = 0.10
+TRUST_ANGLE_RAD = math.radians(40.0)
+#: A retreat goes this fraction of the way back to the start point (all of it: the centre pose
+#: is well conditioned), then waits this long.
+RETREAT_FRACTION = 1.0
+RETREAT_WAIT_S = 1.5
+
+
+@dataclass(frozen=True)
+class ParticipantParams:
+    """One simulated participant's motor and perceptual parameters (seconds, metres, rad)."""
+
+    reaction_time_s: float
+    correction_delay_s: float
+    visual_delay_s: float
+    ballistic_fraction: float
+    fitts_a_s: float
+    fitts_b_s: float
+    endpoint_noise: float
+    endpoint_noise_floor_m: float
+    endpoint_noise_floor_rad: float
+    model_error_m: float
+    model_error_rad: float
+    gain_feedback: float
+    gain_robot: float
+    lag_prediction_s: float
+    satisfied_fraction: float
+    patience_s: float
+    settle_speed_mps: float
+    settle_speed_rps: float
+    perception_rate_hz: float = 30.0
+    submit_rate_hz: float = 240.0
+
+    @classmethod
+    def from_seed(cls, seed: int) -> ParticipantParams:
+        """Parameters drawn for participant ``seed`` (different seeds: different people)."""
+        rng = np.random.default_rng([0x5EED, seed])
+
+        def u(lo: float, hi: float) -> float:
+            return float(rng.uniform(lo, hi))
+
+        return cls(
+            reaction_time_s=u(0.22, 0.32),
+            correction_delay_s=u(0.15, 0.25),
+            visual_delay_s=u(0.08, 0.12),
+            ballistic_fraction=u(0.85, 0.95),
+            fitts_a_s=u(0.15, 0.25),
+            fitts_b_s=u(0.12, 0.18),
+            endpoint_noise=u(0.04, 0.08),
+            endpoint_noise_floor_m=u(0.0005, 0.0015),
+            endpoint_noise_floor_rad=math.radians(u(0.3, 0.8)),
+            model_error_m=u(0.005, 0.012),
+            model_error_rad=math.radians(u(1.5, 4.0)),
+            gain_feedback=u(0.75, 0.95),
+            gain_robot=u(0.75, 0.95),
+            lag_prediction_s=u(0.1, 0.35),
+            satisfied_fraction=u(0.35, 0.55),
+            patience_s=u(2.0, 3.0),
+            settle_speed_mps=u(0.06, 0.12),
+            settle_speed_rps=math.radians(u(12.0, 24.0)),
+        )
+
+    def as_dict(self) -> dict[str, float]:
+        """Plain values, for the participant's ``params_json``."""
+        return asdict(self)
+
+
+class _Movement(NamedTuple):
+    """A minimum-jerk movement of the hand from (p0, R0) by (dp, dtheta) in W."""
+
+    t0: float
+    duration: float
+    p0: FloatArray
+    R0: FloatArray
+    dp: FloatArray
+    dtheta: FloatArray
+
+
+def _next_slot(slot: float, period: float, t: float) -> float:
+    """The first slot of the schedule ``slot + k * period`` after ``t``."""
+    if not math.isfinite(slot) or t - slot > 10.0 * period:
+        return t + period  # first call, or a long gap: restart the schedule here
+    return slot + period * (1 + math.floor((t + 1e-9 - slot) / period))
+
+
+def _norm(v: FloatArray) -> float:
+    """Euclidean norm of a 3-vector (np.linalg.norm costs four times more at this size)."""
+    x, y, z = v.tolist()
+    return math.hypot(x, y, z)
+
+
+def _min_jerk(s: float) -> float:
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+def _difference(T_from: pin.SE3, T_to: pin.SE3) -> tuple[FloatArray, FloatArray]:
+    """Translation (m) and rotation vector (rad, in W, about the frame's origin) from one pose to
+    another: ``p_to = p_from + dp``, ``R_to = exp3(dtheta) R_from``."""
+    dp = T_to.translation - T_from.translation
+    dtheta = pin.log3(T_to.rotation @ T_from.rotation.T)
+    return dp, dtheta
+
+
+class SimulatedParticipant:
+    """Drives ``session`` like a person would, from ``params`` (see the module docstring).
+
+    Call :meth:`on_tick` at every control tick (``ControlLoop`` passes it as ``on_tick``).
+
+    Args:
+        session: the session to drive.
+        params: the participant's parameters (``ParticipantParams.from_seed(seed)``).
+        seed: the seed of the motor noise and misjudgements.
+    """
+
+    def __init__(self, session: Session, params: ParticipantParams, seed: int) -> None:
+        self.session = session
+        self.params = params
+        self.seed = int(seed)
+        self._perceive_period = 1.0 / params.perception_rate_hz
+        self._submit_period = 1.0 / params.submit_rate_hz
+        self._next_perceive = -math.inf
+        self._next_submit = -math.inf
+        self._seen: deque[HeadsetView] = deque(maxlen=64)
+        self._start = session.layout.T_world_hand_start.copy()
+        self._hand = self._start.copy()
+        self._move: _Movement | None = None
+        self._t_decide: float | None = None  # when to look at the error and decide
+        self._trial_key: int | None = None
+        self._target: int | None = None
+        self._rng = np.random.default_rng([self.seed, 0, 0])
+        self._threshold_scale = 1.0
+        self._t_last_action = 0.0
+        self._going_to_start = False
+        self._ballistic_pending = False
+        self._extra_wait_s = 0.0
+        self.corrections = 0  # corrective sub-movements made (all targets)
+        self.retreats = 0  # back-off-and-retry moves (the robot stuck at a limit)
+
+    # ------------------------------------------------------------------ the tick
+
+    def on_tick(self, t: float) -> None:
+        """Look (at the perception rate), decide, move the hand and send its pose."""
+        # Both rates run on their own schedule (k / rate), not "one period after the last tick
+        # that fired", so that a coarse control period does not lower them.
+        if t + 1e-9 >= self._next_perceive:
+            self._next_perceive = _next_slot(self._next_perceive, self._perceive_period, t)
+            self._look(t)
+        if t + 1e-9 >= self._next_submit:
+            nxt = self._next_submit + self._submit_period  # the usual case, without the call
+            self._next_submit = (
+                nxt if nxt > t + 1e-9 else _next_slot(self._next_submit, self._submit_period, t)
+            )
+            if self._move is not None:
+                self._advance(t)
+            self.session.submit_hand_pose(self._hand, t)
+
+    @property
+    def T_world_hand(self) -> pin.SE3:
+        """The hand's current pose in W (what the participant feels)."""
+        return self._hand
+
+    # ------------------------------------------------------------------ movement
+
+    def _advance(self, t: float) -> None:
+        move = self._move
+        assert move is not None
+        s = (t - move.t0) / move.duration
+        if s <= 0.0:
+            return
+        if s >= 1.0:
+            s = 1.0
+            self._move = None
+            self._t_last_action = t
+            self._t_decide = t + self.params.correction_delay_s + self._extra_wait_s
+            self._extra_wait_s = 0.0
+        f = _min_jerk(s)
+        self._hand = pin.SE3(pin.exp3(f * move.dtheta).dot(move.R0), move.p0 + f * move.dp)
+
+    def _start_move(self, t: float, dp: FloatArray, dtheta: FloatArray, noisy: bool) -> None:
+        p = self.params
+        size = _norm(dp) + RADIUS_FOR_ANGLE_M * _norm(dtheta)
+        width = self.session.config.position_tolerance_m
+        duration = p.fitts_a_s + p.fitts_b_s * math.log2(1.0 + size / width)
+        if noisy:
+            rng = self._rng
+            sd_p = p.endpoint_noise * _norm(dp) + p.endpoint_noise_floor_m
+            sd_r = p.endpoint_noise * _norm(dtheta) + p.endpoint_noise_floor_rad
+            dp = dp + rng.normal(0.0, sd_p / math.sqrt(3.0), 3)
+            dtheta = dtheta + rng.normal(0.0, sd_r / math.sqrt(3.0), 3)
+        hand = self._hand
+        self._move = _Movement(
+            t, duration, np.array(hand.translation), np.array(hand.rotation), dp, dtheta
+        )
+        self._t_decide = None
+        self._t_last_action = t
+
+    # ------------------------------------------------------------------ perception, decisions
+
+    def _look(self, t: float) -> None:
+        snap = self.session.view()
+        self._seen.append(snap)
+        seen = self._delayed(t)
+        if seen is None:
+            return
+        if seen.state is SessionState.WAITING_FOR_START:
+            self._go_to_start(t)
+            return
+        self._going_to_start = False
+        if seen.state not in RUNNING_STATES or snap.mapping is None:
+            return
+        if seen.trials_started != self._trial_key or seen.target_index != self._target:
+            self._new_target(t, seen)
+            return
+        if self._move is not None or self._t_decide is None or t < self._t_decide:
+            return
+        self._decide(t, seen, snap)
+
+    def _delayed(self, t: float, extra_s: float = 0.0) -> HeadsetView | None:
+        """The latest look at least ``visual_delay_s + extra_s`` old (None if none yet)."""
+        cutoff = t - self.params.visual_delay_s - extra_s + 1e-9
+        found = None
+        for seen in reversed(self._seen):
+            if seen.t <= cutoff:
+                found = seen
+                break
+        return found
+
+    def _go_to_start(self, t: float) -> None:
+        if self._going_to_start or self._move is not None:
+            return
+        self._going_to_start = True
+        self._target = None
+        dp, dtheta = _difference(self._hand, self._start)
+        if _norm(dp) < 1e-4 and _norm(dtheta) < 1e-3:
+            return
+        self._start_move(t + self.params.reaction_time_s, dp, dtheta, noisy=False)
+
+    def _new_target(self, t: float, seen: HeadsetView) -> None:
+        self._trial_key = seen.trials_started
+        self._target = seen.target_index
+        self._rng = np.random.default_rng([self.seed, seen.trials_started, seen.target_index or 0])
+        self._threshold_scale = 1.0
+        self._move = None
+        # The ballistic movement is planned when it starts; _decide with ballistic=True does it.
+        self._t_decide = t + max(0.0, self.params.reaction_time_s - self.params.visual_delay_s)
+        self._ballistic_pending = True
+
+    def _decide(self, t: float, seen: HeadsetView, snap: HeadsetView) -> None:
+        p = self.params
+        mapping = snap.mapping
+        assert mapping is not None and seen.T_world_target is not None
+        if self._ballistic_pending:
+            self._ballistic_pending = False
+            rng = self._rng
+            goal = mapping.hand_for(seen.T_world_target)
+            dp, dtheta = _difference(self._hand, goal)
+            # Misjudged goal: a bias of the internal model, drawn once per target.
+            dp = dp + rng.normal(0.0, p.model_error_m / math.sqrt(3.0), 3)
+            dtheta = dtheta + rng.normal(0.0, p.model_error_rad / math.sqrt(3.0), 3)
+            self._start_move(t, p.ballistic_fraction * dp, p.ballistic_fraction * dtheta, True)
+            return
+        if seen.in_tolerance:
+            # Green: hold still; look again later (it may turn red again).
+            self._t_decide = t
+            self._t_last_action = t
+            return
+        if seen.feedback_visible and seen.T_world_desired is not None:
+            T_seen, gain = seen.T_world_desired, p.gain_feedback
+        else:
+            # Only the robot is visible: wait until it slows down to see where it is going.
+            if not self._robot_settled(t, seen, p.settle_speed_mps, p.settle_speed_rps):
+                self._t_decide = t
+                return
+            T_seen, gain = self._predicted_robot(t, seen), p.gain_robot
+        if T_seen is None:
+            self._t_decide = t
+            return
+        cfg = self.session.config
+        dp_e, dth_e = _difference(T_seen, seen.T_world_target)
+        scale = p.satisfied_fraction * self._threshold_scale
+        satisfied = _norm(dp_e) < scale * cfg.position_tolerance_m and _norm(
+            dth_e
+        ) < scale * math.radians(cfg.angle_tolerance_deg)
+        # Waiting is right while the robot still moves; once it has settled off the target
+        # for patience_s, correct anyway with a tighter threshold (never a deadlock).
+        impatient = t - self._t_last_action > p.patience_s and self._robot_settled(
+            t, seen, 0.005, math.radians(3.0)
+        )
+        if satisfied and not impatient:
+            self._t_decide = t  # keep watching
+            return
+        if impatient:
+            self._threshold_scale *= 0.7
+        # Map the seen effector error into hand space: the hand that would give the seen pose
+        # vs the hand that gives the target.
+        H_goal = mapping.hand_for(seen.T_world_target)
+        dp, dtheta = _difference(mapping.hand_for(T_seen), H_goal)
+        dp, dtheta = gain * dp, gain * dtheta
+        # Where that correction would put the hand, against where it believes the hand belongs:
+        # corrections that keep pushing while the robot does not follow (a joint limit or a
+        # singularity) would wind the hand up without bound; a person backs off and retries.
+        new_p = self._hand.translation + dp
+        new_R = pin.exp3(dtheta) @ self._hand.rotation
+        off_p = _norm(new_p - H_goal.translation)
+        off_a = _norm(pin.log3(new_R @ H_goal.rotation.T))
+        outside = off_p > TRUST_RADIUS_M or off_a > TRUST_ANGLE_RAD
+        far_outside = off_p > 2.0 * TRUST_RADIUS_M or off_a > 2.0 * TRUST_ANGLE_RAD
+        # Outside while the robot still moves is ordinary over-correction (no feedback); outside
+        # with the robot not following, or far outside, is a stuck robot.
+        if far_outside or (outside and self._robot_settled(t, seen, 0.005, math.radians(3.0))):
+            self._retreat(t, H_goal)
+            return
+        self.corrections += 1
+        self._start_move(t, dp, dtheta, True)
+
+    def _retreat(self, t: float, H_goal: pin.SE3) -> None:
+        """Move the hand part of the way back towards the start, wait, then a new ballistic."""
+        dp_back, dth_back = _difference(H_goal, self._start)
+        retreat = pin.SE3(
+            pin.exp3(RETREAT_FRACTION * dth_back) @ H_goal.rotation,
+            H_goal.translation + RETREAT_FRACTION * dp_back,
+        )
+        dp, dtheta = _difference(self._hand, retreat)
+        self.retreats += 1
+        self._threshold_scale = 1.0
+        self._start_move(t, dp, dtheta, False)
+        self._extra_wait_s = RETREAT_WAIT_S
+        self._ballistic_pending = True
+
+    def _robot_settled(
+        self, t: float, seen: HeadsetView, speed_mps: float, speed_rps: float
+    ) -> bool:
+        """Whether the robot's visible effector moves slower than these speeds (m/s, rad/s)."""
+        before = self._delayed(t, extra_s=0.2)
+        if seen.T_world_effector is None or before is None or before.T_world_effector is None:
+            return True
+        dt = seen.t - before.t
+        if dt <= 0.0:
+            return True
+        dp, dtheta = _difference(before.T_world_effector, seen.T_world_effector)
+        return _norm(dp) < speed_mps * dt and _norm(dtheta) < (speed_rps * dt)
+
+    def _predicted_robot(self, t: float, seen: HeadsetView) -> pin.SE3 | None:
+        """The robot's delayed effector, extrapolated ``lag_prediction_s`` ahead from its speed."""
+        if seen.T_world_effector is None:
+            return None
+        before = self._delayed(t, extra_s=0.1)
+        if before is None or before.T_world_effector is None or before.t >= seen.t:
+            return seen.T_world_effector
+        dt = seen.t - before.t
+        dp, dtheta = _difference(before.T_world_effector, seen.T_world_effector)
+        k = self.params.lag_prediction_s / dt
+        T = seen.T_world_effector
+        return pin.SE3(pin.exp3(k * dtheta) @ T.rotation, T.translation + k * dp)

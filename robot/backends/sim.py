@@ -1,0 +1,129 @@
+"""A simulated arm: integrates commanded joint velocities, nothing else.
+
+It implements :class:`robot.backends.base.RobotBackend`. It clamps nothing: joint limits, speed caps
+and Cartesian caps are the servo's job, and the tests check the servo through this simulator.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from robot.backends.base import RobotState
+from robot.errors import InvalidConfiguration, InvalidServoConfig
+from robot.model import RobotModel
+
+Vector = npt.NDArray[np.float64]
+
+
+class SimulatedArm:
+    """Kinematic simulation of an arm under joint velocity control.
+
+    The commanded joint velocities are integrated at a fixed control period (explicit Euler on
+    the positions), optionally through a first-order lag on the joint velocities, which stands
+    for the arm's low-level velocity loop.
+
+    Args:
+        robot: the arm model.
+        q0: initial joint positions, rad; defaults to ``robot.q_home``.
+        velocity_lag_s: time constant of the first-order lag from commanded to actual joint
+            velocity, s; 0 for none (actual = commanded).
+        control_period_s: integration step, s (the arm's 1 kHz low-level loop by default).
+
+    Raises:
+        InvalidConfiguration: ``q0`` has the wrong length or a non-finite entry.
+        InvalidServoConfig: a negative lag or a non-positive period.
+    """
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        q0: npt.ArrayLike | None = None,
+        velocity_lag_s: float = 0.0,
+        control_period_s: float = 0.001,
+    ) -> None:
+        if not (math.isfinite(velocity_lag_s) and velocity_lag_s >= 0.0):
+            raise InvalidServoConfig(f"velocity_lag_s must be >= 0, got {velocity_lag_s}")
+        if not (math.isfinite(control_period_s) and control_period_s > 0.0):
+            raise InvalidServoConfig(f"control_period_s must be > 0, got {control_period_s}")
+        self.robot = robot
+        self.velocity_lag_s = float(velocity_lag_s)
+        self.control_period_s = float(control_period_s)
+        self._model = robot.model
+        self._data = robot.new_data()
+        self._fid = robot.ee_frame_id
+        self._q = robot.check_q(robot.q_home if q0 is None else q0).copy()
+        self._dq = np.zeros(robot.nq)
+        self._dq_cmd = np.zeros(robot.nq)
+        self._t = 0.0
+
+    @property
+    def t(self) -> float:
+        """Simulated time, s (advanced by :meth:`step`)."""
+        return self._t
+
+    def read_state(self) -> RobotState:
+        """Return the current state; ``T_base_ee`` from the model's forward kinematics."""
+        pin.forwardKinematics(self._model, self._data, self._q)
+        # updateFramePlacement returns a new SE3 (a copy of data.oMf[fid]): no copy needed.
+        T_base_ee = pin.updateFramePlacement(self._model, self._data, self._fid)
+        return RobotState(self._t, self._q.copy(), self._dq.copy(), T_base_ee)
+
+    def command_joint_velocities(self, dq: Vector) -> None:
+        """Set the commanded joint velocities, rad/s (held until the next command).
+
+        Raises:
+            InvalidConfiguration: wrong length or a non-finite entry; the command is refused
+                and the previous one stays.
+        """
+        arr = np.asarray(dq, dtype=np.float64)
+        if arr.shape != self._dq_cmd.shape:
+            ok = False
+        else:
+            # dq . dq is finite if every entry is and none is huge (> 1e154): one cheap check
+            # for NaN and inf, entry by entry only when it fails (huge but finite passes).
+            ok = math.isfinite(arr.dot(arr)) or bool(np.isfinite(arr).all())
+            if ok:
+                np.copyto(self._dq_cmd, arr)
+        if not ok:
+            raise InvalidConfiguration(
+                f"{self.robot.name}: expected {self.robot.nq} finite joint velocities (rad/s), "
+                f"got {np.asarray(dq).tolist()}"
+            )
+
+    def stop(self) -> None:
+        """Zero the commanded and the actual joint velocities at once."""
+        self._dq_cmd[:] = 0.0
+        self._dq[:] = 0.0
+
+    def step(self, dt: float) -> None:
+        """Advance the simulation by ``dt`` seconds.
+
+        ``dt`` is split into equal sub-steps no longer than the control period.
+
+        Raises:
+            InvalidServoConfig: ``dt`` negative or not finite.
+        """
+        if not (math.isfinite(dt) and dt >= 0.0):
+            raise InvalidServoConfig(f"step dt must be finite and >= 0, got {dt}")
+        if dt == 0.0:
+            return
+        if self.velocity_lag_s > 0.0:
+            n = max(1, math.ceil(dt / self.control_period_s - 1e-9))
+            h = dt / n
+            # Exact discretisation of the first-order lag over one sub-step.
+            alpha = -math.expm1(-h / self.velocity_lag_s)
+        else:
+            # Without a lag the velocity is constant over dt: sub-steps would change nothing.
+            n, h, alpha = 1, dt, 1.0
+        if alpha == 1.0:
+            np.copyto(self._dq, self._dq_cmd)
+            self._q += h * self._dq
+        else:
+            for _ in range(n):
+                self._dq += alpha * (self._dq_cmd - self._dq)
+                self._q += h * self._dq
+        self._t += dt

@@ -1,0 +1,213 @@
+"""The API in process (FastAPI's TestClient) on a real Runtime whose loop we step by hand."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from fastapi.testclient import TestClient
+
+from app.console.api import WEB_ASSETS, create_app
+from app.console.runtime import Runtime, RuntimeConfig
+from app.experiment.frames import position_wxyz_from_se3, se3_from_position_wxyz
+from app.experiment.registration import Registration
+
+
+@pytest.fixture
+def runtime(tmp_path: Path) -> Iterator[Runtime]:
+    rt = Runtime(RuntimeConfig(db_path=tmp_path / "study.sqlite", participant="P01"))
+    rt.loop.step_n(5)  # simulated ticks: a first robot state, no real-time thread
+    try:
+        yield rt
+    finally:
+        rt.close()
+
+
+@pytest.fixture
+def client(runtime: Runtime) -> TestClient:
+    return TestClient(create_app(runtime))
+
+
+def pose_body(T: pin.SE3, frame: str = "world", t_s: float = 1.0) -> dict[str, Any]:
+    p, q = position_wxyz_from_se3(T)
+    return {"t_s": t_s, "frame": frame, "position_m": p.tolist(), "wxyz": q.tolist()}
+
+
+def running(runtime: Runtime, client: TestClient) -> dict[str, Any]:
+    """A trial running with the hand at the start point."""
+    start = runtime.layout.T_world_hand_start
+    assert client.post("/api/pose", json=pose_body(start)).status_code == 200
+    assert client.post("/api/trial/start", json={"force": True}).status_code == 200
+    runtime.loop.step_n(3)
+    state = client.get("/api/state").json()
+    assert state["state"] == "target_active"
+    return state
+
+
+def world(state_pose: dict[str, list[float]]) -> pin.SE3:
+    return se3_from_position_wxyz(state_pose["position_m"], state_pose["wxyz"])
+
+
+def test_a_pose_reaches_the_session_in_world_coordinates(
+    runtime: Runtime, client: TestClient
+) -> None:
+    T = pin.SE3(pin.exp3(np.array([0.1, -0.2, 0.3])), np.array([0.9, 0.1, 0.4]))
+    response = client.post("/api/pose", json=pose_body(T))
+    assert response.status_code == 200, response.text
+    assert response.json()["accepted"] == 1
+    hand = world(client.get("/api/state").json()["hand"])
+    assert hand.isApprox(T, 1e-9)
+
+
+def test_a_matrix_pose_and_a_registered_frame_are_converted_to_world(
+    runtime: Runtime, client: TestClient
+) -> None:
+    T_world_tracker = pin.SE3(pin.exp3(np.array([0.0, 0.0, math.pi / 2])), np.array([1, 2, 0.5]))
+    runtime.registry.set(Registration.from_transform("tracker", T_world_tracker))
+    T_tracker_hand = pin.SE3(pin.exp3(np.array([0.2, 0.0, 0.0])), np.array([0.3, -0.1, 0.2]))
+    body = {"t_s": 2.0, "frame": "tracker", "matrix": T_tracker_hand.homogeneous.tolist()}
+    assert client.post("/api/pose", json=body).status_code == 200
+    hand = world(client.get("/api/state").json()["hand"])
+    assert hand.isApprox(T_world_tracker * T_tracker_hand, 1e-9)
+
+
+def test_the_openapi_schema_states_the_quaternion_order(client: TestClient) -> None:
+    schema = client.get("/openapi.json").json()
+    assert {"/api/pose", "/api/poses", "/api/state", "/api/questionnaires"} <= set(schema["paths"])
+    description = schema["components"]["schemas"]["PoseIn"]["properties"]["wxyz"]["description"]
+    assert "w, x, y, z" in description
+    assert client.get("/docs").status_code == 200
+
+
+BAD_POSES = {
+    "nan position": {"t_s": 1.0, "position_m": [float("nan"), 0, 0], "wxyz": [1, 0, 0, 0]},
+    "inf quaternion": {"t_s": 1.0, "position_m": [0, 0, 0], "wxyz": [float("inf"), 0, 0, 0]},
+    "short position": {"t_s": 1.0, "position_m": [0, 0], "wxyz": [1, 0, 0, 0]},
+    "long quaternion": {"t_s": 1.0, "position_m": [0, 0, 0], "wxyz": [1, 0, 0, 0, 0]},
+    "non-unit quaternion": {"t_s": 1.0, "position_m": [0, 0, 0], "wxyz": [2, 0, 0, 0]},
+    "zero quaternion": {"t_s": 1.0, "position_m": [0, 0, 0], "wxyz": [0, 0, 0, 0]},
+    "unknown frame": {"t_s": 1.0, "frame": "moon", "position_m": [0, 0, 0], "wxyz": [1, 0, 0, 0]},
+    "no orientation": {"t_s": 1.0, "position_m": [0, 0, 0]},
+    "both forms": {
+        "t_s": 1.0,
+        "position_m": [0, 0, 0],
+        "wxyz": [1, 0, 0, 0],
+        "matrix": np.eye(4).tolist(),
+    },
+    "3x3 matrix": {"t_s": 1.0, "matrix": np.eye(3).tolist()},
+    "scaled matrix": {"t_s": 1.0, "matrix": (2 * np.eye(4)).tolist()},
+    "negative time": {"t_s": -1.0, "position_m": [0, 0, 0], "wxyz": [1, 0, 0, 0]},
+    "string numbers": {"t_s": 1.0, "position_m": ["a", 0, 0], "wxyz": [1, 0, 0, 0]},
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_POSES))
+def test_a_malformed_pose_is_a_422_and_moves_nothing(
+    name: str, runtime: Runtime, client: TestClient
+) -> None:
+    before = running(runtime, client)
+    # json.dumps writes NaN and Infinity tokens (httpx's json= refuses them).
+    response = client.post(
+        "/api/pose",
+        content=json.dumps(BAD_POSES[name]),
+        headers={"content-type": "application/json"},
+    )
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"]
+    runtime.loop.step_n(10)
+    after = client.get("/api/state").json()
+    assert after["hand"] == before["hand"]
+    assert after["desired"] == before["desired"]
+
+
+def test_a_nan_sent_as_a_json_token_is_a_422(client: TestClient) -> None:
+    text = '{"t_s": 1.0, "position_m": [NaN, 0, 0], "wxyz": [1, 0, 0, 0]}'
+    response = client.post("/api/pose", content=text, headers={"content-type": "application/json"})
+    assert response.status_code == 422
+
+
+def test_a_batch_with_one_bad_pose_applies_none(runtime: Runtime, client: TestClient) -> None:
+    before = running(runtime, client)
+    good = pose_body(runtime.layout.T_world_hand_start * pin.SE3(np.eye(3), np.array([0, 0, 0.05])))
+    bad = dict(good, wxyz=[0.5, 0, 0, 0])
+    response = client.post("/api/poses", json={"poses": [good, bad]})
+    assert response.status_code == 422
+    assert client.get("/api/state").json()["hand"] == before["hand"]
+    response = client.post("/api/poses", json={"poses": [good, dict(good, t_s=0.5)]})
+    assert response.status_code == 422, "timestamps going backwards are refused"
+    response = client.post("/api/poses", json={"poses": [good, dict(good, t_s=1.5)]})
+    assert response.status_code == 200
+    assert response.json()["accepted"] == 2
+
+
+def test_session_errors_become_http_codes(runtime: Runtime, client: TestClient) -> None:
+    response = client.post("/api/trial/stop")
+    assert response.status_code == 409, "no trial to stop"
+    assert "no trial" in response.json()["detail"]
+    assert client.post("/api/rearm").status_code == 409
+    assert client.put("/api/mode", json={"mode": "joystick"}).status_code == 422
+    response = client.get("/api/questionnaires", params={"participant": "nobody"})
+    assert response.status_code == 404
+
+
+def test_mode_feedback_estop_and_rearm(runtime: Runtime, client: TestClient) -> None:
+    running(runtime, client)
+    state = client.put("/api/mode", json={"mode": "wand"}).json()
+    assert state["mode"] == "wand"
+    state = client.put("/api/feedback", json={"visible": False}).json()
+    assert state["feedback"] is False
+    assert client.post("/api/reanchor").status_code == 200
+    assert client.post("/api/estop").json()["estopped"] is True
+    assert client.post("/api/rearm").json()["estopped"] is False
+    assert client.post("/api/trial/stop").json()["state"] == "idle"
+
+
+ANSWERS = [3, -3, 0, 1, 2, -1]
+
+
+def test_questionnaires_round_trip(runtime: Runtime, client: TestClient) -> None:
+    body = {
+        "participant": "P01",
+        "mode": "wand",
+        "feedback": False,
+        "answers": ANSWERS,
+    }
+    response = client.post("/api/questionnaires", json=body)
+    assert response.status_code == 201, response.text
+    assert client.post("/api/questionnaires", json=body).status_code == 409
+    rows = client.get("/api/questionnaires", params={"participant": "P01"}).json()
+    assert [(r["mode"], r["feedback"], r["answers"]) for r in rows] == [("wand", False, ANSWERS)]
+    for answers in ([4, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0], [0.5, 0, 0, 0, 0, 0]):
+        bad = dict(body, feedback=True, answers=answers)
+        assert client.post("/api/questionnaires", json=bad).status_code == 422
+    unknown = dict(body, participant="P99")
+    assert client.post("/api/questionnaires", json=unknown).status_code == 404
+    assert len(client.get("/api/questionnaires").json()) == 1
+
+
+def test_the_questionnaire_page_is_self_contained(client: TestClient) -> None:
+    response = client.get("/questionnaire")
+    assert response.status_code == 200
+    html = response.text
+    assert html == (WEB_ASSETS / "questionnaire.html").read_text(encoding="utf-8")
+    assert not re.search(r"""(src|href)=["']?(https?:)?//""", html), "no external resources"
+    for words in ("physical effort", "cognitive effort", "control", "intuitive", "extension"):
+        assert words in html
+    assert "very little" in html and "very much" in html
+
+
+def test_selecting_a_participant_creates_it_and_a_new_session(
+    runtime: Runtime, client: TestClient
+) -> None:
+    state = client.put("/api/participant", json={"label": "P07"}).json()
+    assert state["participant"] == "P07"
+    assert [p.label for p in runtime.store.participants()] == ["P01", "P07"]
+    running(runtime, client)
+    assert client.put("/api/participant", json={"label": "P08"}).status_code == 409

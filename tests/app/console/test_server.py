@@ -1,0 +1,63 @@
+"""serve's process setup: the one-CPU pinning of its threads (in a child process, so that the
+test process itself is not pinned)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from app.console.server import ANY_CPU, _cpu
+
+pytestmark = pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs sched_setaffinity and at least two CPUs to choose from",
+)
+
+
+def _run(code: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+
+
+def test_pinning_puts_this_thread_and_later_threads_on_the_last_cpu() -> None:
+    allowed = sorted(os.sched_getaffinity(0))
+    out = _run(
+        """
+        import os, threading
+        from app.console.server import pin_to_one_cpu
+        cpu = pin_to_one_cpu(None)
+        seen = []
+        t = threading.Thread(target=lambda: seen.append(sorted(os.sched_getaffinity(0))))
+        t.start(); t.join()
+        print(cpu, sorted(os.sched_getaffinity(0)), seen[0])
+        """
+    )
+    assert out.returncode == 0, out.stderr
+    last = allowed[-1]
+    assert out.stdout.split(maxsplit=1) == [str(last), f"[{last}] [{last}]\n"]
+
+
+def test_a_cpu_the_process_may_not_use_is_refused() -> None:
+    out = _run(
+        """
+        from app.console.server import pin_to_one_cpu
+        pin_to_one_cpu(10_000)
+        """
+    )
+    assert out.returncode != 0 and "CPU 10000 is not available" in out.stderr
+
+
+def test_cpu_flag_parses_numbers_and_any() -> None:
+    assert _cpu("any") == ANY_CPU and _cpu("1") == 1
+    with pytest.raises(argparse.ArgumentTypeError, match=r"CPU number or 'any'"):
+        _cpu("last")

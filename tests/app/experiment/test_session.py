@@ -1,0 +1,559 @@
+"""The session state machine: transitions, commands, dwell, samples, events, e-stop."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pickle
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from app.errors import SessionStateError
+from app.experiment.loop import ControlLoop
+from app.experiment.mapping import Mode
+from app.experiment.protocol import Protocol
+from app.experiment.session import (
+    Session,
+    SessionConfig,
+    SessionState,
+    TargetResult,
+    default_questionnaires,
+)
+from app.experiment.targets import solve_ik
+from robot.backends.base import RobotState
+from robot.backends.sim import SimulatedArm
+
+DT = 0.001
+
+
+def snap_of(session: Session) -> Any:
+    """The snapshot, typed loosely: the tests know which optional fields are set."""
+    return session.snapshot()
+
+
+class FakeRecorder:
+    """Records every call the session makes, in order."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, tuple[Any, ...]]] = []
+        self._trial = 0
+
+    def start_trial(self, session_id: int, mode: Any, number: int, feedback: bool, t: float) -> int:
+        self._trial += 1
+        self.calls.append(("start_trial", (session_id, mode, number, feedback, t)))
+        return self._trial
+
+    def __getattr__(self, name: str) -> Any:
+        def record(*args: Any, **kwargs: Any) -> None:
+            self.calls.append((name, args))
+
+        return record
+
+    def events(self, kind: str | None = None) -> list[tuple[Any, ...]]:
+        """(t, kind, target_index, detail) of the events, optionally of one kind."""
+        out = [(a[2], a[3], a[4], a[5]) for n, a in self.calls if n == "event"]
+        return [e for e in out if kind is None or e[1] == kind]
+
+    def samples(self) -> list[tuple[Any, ...]]:
+        return [a for n, a in self.calls if n == "sample"]
+
+
+class TeleportArm:
+    """A backend whose effector is wherever the test puts it (servo commands are ignored)."""
+
+    def __init__(self, robot: Any, T_base_ee: pin.SE3) -> None:
+        self.q = np.array(robot.q_home, dtype=np.float64)
+        self.T_base_ee = T_base_ee.copy()
+        self.commands = 0
+
+    def read_state(self) -> RobotState:
+        return RobotState(0.0, self.q.copy(), np.zeros_like(self.q), self.T_base_ee.copy())
+
+    def command_joint_velocities(self, dq: Any) -> None:
+        self.commands += 1
+
+    def stop(self) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def q_start(robot: Any, layout: Any) -> Any:
+    ik = solve_ik(robot, layout.T_base_effector_start, robot.q_home)
+    assert ik.converged
+    return ik.q
+
+
+class Rig:
+    """A session on a teleport arm, ticked at the config's period (1 ms by default); the test
+    moves the 'robot' itself."""
+
+    def __init__(self, robot: Any, layout: Any, config: SessionConfig | None = None) -> None:
+        self.layout = layout
+        self.arm = TeleportArm(robot, layout.T_base_effector_start)
+        self.rec = FakeRecorder()
+        self.config = config or SessionConfig(control_period_s=DT, n_targets=4)
+        self.session = Session(
+            robot,
+            self.arm,
+            layout,
+            Protocol.for_participant(0),
+            config=self.config,
+            recorder=self.rec,
+            session_id=7,
+            participant_label="T01",
+        )
+        self.k = 0
+        self.dt = self.config.control_period_s
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    def tick(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.session.submit_hand_pose(self.layout.T_world_hand_start, self.t)
+            self.session.tick(self.t)
+            self.k += 1
+
+    def start(self) -> None:
+        self.session.start_trial()
+        self.tick()
+        assert self.session.state is SessionState.TARGET_ACTIVE
+
+    def put_robot_on_target(self, offset_m: float = 0.0) -> None:
+        snap = snap_of(self.session)
+        assert snap.T_world_target is not None
+        T_world = snap.T_world_target * pin.SE3(np.eye(3), np.array([offset_m, 0.0, 0.0]))
+        self.arm.T_base_ee = self.layout.T_world_base.inverse() * T_world
+
+
+@pytest.fixture
+def rig(robot: Any, layout: Any) -> Rig:
+    return Rig(robot, layout)
+
+
+def test_trial_waits_for_the_hand_at_the_start_point(robot: Any, layout: Any) -> None:
+    rig = Rig(robot, layout)
+    s = rig.session
+    assert s.state is SessionState.IDLE
+    spec = s.start_trial()
+    assert spec == Protocol.for_participant(0).trials[0]
+    far = layout.T_world_hand_start * pin.SE3(np.eye(3), np.array([0.0, 0.1, 0.0]))
+    for k in range(50):
+        s.submit_hand_pose(far, k * DT)
+        s.tick(k * DT)
+    snap = snap_of(s)
+    assert snap.state is SessionState.WAITING_FOR_START and not snap.hand_at_start
+    # The desired effector is held at the start pose so the robot goes back there.
+    assert s.controller.step(0.05).T_base_desired.isApprox(layout.T_base_effector_start)
+    near = layout.T_world_hand_start * pin.SE3(np.eye(3), np.array([0.02, 0.0, 0.0]))
+    s.submit_hand_pose(near, 0.05)
+    s.tick(0.05)
+    snap = snap_of(s)
+    assert snap.state is SessionState.TARGET_ACTIVE and snap.target_index == 0
+    started = rig.rec.events("trial_started")
+    assert len(started) == 1 and started[0][0] == pytest.approx(0.05)
+    assert rig.rec.events("target_shown")[0][:3] == (0.05, "target_shown", 0)
+    assert ("start_trial", (7, Mode.DIRECT, 1, True, 0.05)) in rig.rec.calls
+
+
+def test_force_start_begins_wherever_the_hand_is(rig: Rig) -> None:
+    s = rig.session
+    s.start_trial(force=True)
+    far = rig.layout.T_world_hand_start * pin.SE3(np.eye(3), np.array([0.0, 0.2, 0.0]))
+    s.submit_hand_pose(far, 0.0)
+    s.tick(0.0)
+    assert s.state is SessionState.TARGET_ACTIVE
+
+
+def test_nothing_moves_when_a_trial_starts(robot: Any, layout: Any, q_start: Any) -> None:
+    arm = SimulatedArm(robot, q0=q_start, control_period_s=DT)
+    s = Session(robot, arm, layout, Protocol.for_participant(1), SessionConfig(control_period_s=DT))
+    hand = layout.T_world_hand_start * pin.SE3(pin.exp3(np.array([0.0, 0.1, 0.0])), np.zeros(3))
+    s.submit_hand_pose(hand, 0.0)  # 5.7 deg off the start: within the start tolerance
+    s.start_trial()
+    ControlLoop(s, arm, DT).step_n(1)
+    snap = snap_of(s)
+    assert snap.state is SessionState.TARGET_ACTIVE and snap.mode is Mode.WAND
+    assert snap.T_world_desired.isApprox(snap.T_world_effector, 1e-12)
+    assert snap.position_error_to_desired_m == pytest.approx(0.0, abs=1e-12)
+
+
+def test_commands_in_the_wrong_state_raise(rig: Rig) -> None:
+    s = rig.session
+    for command in (s.stop_trial, s.reanchor, s.rearm, s.acknowledge_questionnaire, s.force_start):
+        with pytest.raises(SessionStateError) as info:
+            command()
+        assert info.value.state == "idle"
+    s.start_trial()
+    with pytest.raises(SessionStateError, match="waiting_for_start"):
+        s.start_trial()
+    with pytest.raises(SessionStateError):
+        s.set_mode("wand")
+    s.stop_trial()
+    assert s.state is SessionState.IDLE
+    rig.start()
+    with pytest.raises(SessionStateError, match="target_active"):
+        s.start_trial(mode="wand")
+
+
+def test_dwell_is_exactly_one_second_and_leaving_restarts_it(rig: Rig) -> None:
+    rig.start()
+    rig.put_robot_on_target(offset_m=0.019)  # inside the 2 cm tolerance
+    t_enter = rig.t
+    rig.tick(500)
+    assert rig.session.state is SessionState.IN_TOLERANCE
+    assert snap_of(rig.session).dwell_progress == pytest.approx(0.499, abs=1e-9)
+    rig.put_robot_on_target(offset_m=0.021)  # out, for one tick
+    t_left = rig.t
+    rig.tick()
+    assert rig.session.state is SessionState.TARGET_ACTIVE
+    rig.put_robot_on_target()
+    t_reenter = rig.t
+    rig.tick(1000)  # 0.999 s after re-entering: not yet
+    assert snap_of(rig.session).target_index == 0
+    rig.tick()  # exactly 1 s
+    snap = snap_of(rig.session)
+    assert snap.target_index == 1 and snap.recent_target_times_s == (
+        pytest.approx(t_reenter + 1.0 - 0.0),
+    )
+    events = [(t, kind, k) for t, kind, k, _ in rig.rec.events() if k == 0]
+    assert events == [
+        (pytest.approx(0.0), "target_shown", 0),
+        (pytest.approx(t_enter), "entered_tolerance", 0),
+        (pytest.approx(t_left), "left_tolerance", 0),
+        (pytest.approx(t_reenter), "entered_tolerance", 0),
+        (pytest.approx(t_reenter + 1.0), "target_reached", 0),
+    ]
+    assert rig.rec.events("target_shown")[1][:3] == (
+        pytest.approx(t_reenter + 1.0),
+        "target_shown",
+        1,
+    )
+
+
+def test_rotation_outside_the_angle_tolerance_does_not_count(rig: Rig) -> None:
+    rig.start()
+    snap = snap_of(rig.session)
+    tilted = snap.T_world_target * pin.SE3(
+        pin.exp3(np.array([math.radians(10.5), 0, 0])), np.zeros(3)
+    )
+    rig.arm.T_base_ee = rig.layout.T_world_base.inverse() * tilted
+    rig.tick(1500)
+    assert rig.session.state is SessionState.TARGET_ACTIVE
+    assert math.degrees(snap_of(rig.session).angle_error_to_target_rad) == pytest.approx(10.5)
+    tilted = snap.T_world_target * pin.SE3(
+        pin.exp3(np.array([math.radians(9.5), 0, 0])), np.zeros(3)
+    )
+    rig.arm.T_base_ee = rig.layout.T_world_base.inverse() * tilted
+    rig.tick(1001)
+    assert snap_of(rig.session).target_index == 1
+
+
+@pytest.mark.parametrize("period", [0.001, 0.004, 0.01])
+def test_samples_are_logged_at_100_hz_of_session_time(
+    robot: Any, layout: Any, period: float
+) -> None:
+    rig = Rig(robot, layout, SessionConfig(control_period_s=period, n_targets=4))
+    s = rig.session
+    s.start_trial()
+    n = round(2.0 / period)
+    for k in range(n):
+        s.submit_hand_pose(layout.T_world_hand_start, k * period)
+        s.tick(k * period)
+    times = np.array([a[1] for a in rig.rec.samples()])
+    assert len(times) == 200  # slots 0, 10, ..., 1990 ms: one sample each
+    slots = np.floor(times / 0.01 + 1e-6)
+    assert np.array_equal(slots, np.arange(200))
+    assert np.all(times - slots * 0.01 < period)  # the first tick in its slot
+    trial_id, _, target_index, feedback, mode, hand, des, rob, q = rig.rec.samples()[0]
+    assert (trial_id, target_index, feedback, mode) == (1, 0, True, "direct")
+    assert len(hand) == len(des) == len(rob) == 7 and len(q) == robot.nq
+
+
+def test_a_whole_trial_is_bookkept(rig: Rig) -> None:
+    rig.start()
+    for k in range(4):
+        rig.put_robot_on_target()
+        rig.tick(1001)
+        if k < 3:
+            assert snap_of(rig.session).target_index == k + 1
+    s = rig.session
+    snap = snap_of(s)
+    assert snap.state is SessionState.TRIAL_DONE and snap.step_index == 1
+    assert snap.next_step == Protocol.for_participant(0).trials[1]
+    names = [n for n, _ in rig.rec.calls]
+    assert names.count("target_reached") == 4 and names.count("target_shown") == 4
+    end = [a for n, a in rig.rec.calls if n == "end_trial"]
+    assert end == [(1, pytest.approx(4 * 1.001), True)]
+    assert [e[1] for e in rig.rec.events()][-1] == "trial_ended"
+    assert [r.target_index for r in s.target_results()] == [0, 1, 2, 3]
+
+
+def test_stop_trial_records_an_incomplete_trial_and_repeats_the_step(rig: Rig) -> None:
+    rig.start()
+    rig.tick(10)
+    rig.session.stop_trial()
+    assert rig.session.state is SessionState.IDLE
+    assert [a for n, a in rig.rec.calls if n == "end_trial"] == [(1, pytest.approx(0.010), False)]
+    assert rig.rec.events()[-1][1] == "trial_stopped"
+    assert rig.session.start_trial() == Protocol.for_participant(0).trials[0]
+
+
+def test_practice_trial_does_not_advance_the_protocol(rig: Rig) -> None:
+    assert rig.session.start_trial(mode="wand", feedback=False) is None
+    rig.tick()
+    snap = snap_of(rig.session)
+    assert snap.practice and snap.trial_number == 0 and snap.mode is Mode.WAND
+    for _ in range(4):
+        rig.put_robot_on_target()
+        rig.tick(1001)
+    snap = snap_of(rig.session)
+    assert snap.state is SessionState.TRIAL_DONE and snap.step_index == 0
+
+
+def test_protocol_runs_to_the_end_with_its_questionnaires(robot: Any, layout: Any) -> None:
+    config = SessionConfig(control_period_s=DT, n_targets=2, dwell_s=0.0)
+    rig = Rig(robot, layout, config)
+    s = rig.session
+    protocol = Protocol.for_participant(0)
+    seen_due = []
+    for i, spec in enumerate(protocol.trials):
+        assert s.start_trial() == spec
+        rig.tick()
+        for _ in range(2):
+            rig.put_robot_on_target()
+            rig.tick()
+        if spec.number == 7:
+            assert s.state is SessionState.QUESTIONNAIRE_DUE
+            with pytest.raises(SessionStateError, match="questionnaire"):
+                s.start_trial()
+            with pytest.raises(SessionStateError, match="not due"):
+                s.acknowledge_questionnaire(
+                    mode=Mode.WAND if spec.mode is Mode.DIRECT else "direct"
+                )
+            while s.state is SessionState.QUESTIONNAIRE_DUE:
+                seen_due.append(s.acknowledge_questionnaire())
+        expected = SessionState.FINISHED if i == 13 else SessionState.TRIAL_DONE
+        assert s.state is expected
+    assert [(d.mode, d.feedback) for d in seen_due] == [
+        (Mode.DIRECT, True),
+        (Mode.DIRECT, False),
+        (Mode.WAND, True),
+        (Mode.WAND, False),
+    ]
+    # A bare list of steps gives the same questionnaires as the Protocol.
+    assert default_questionnaires(protocol.trials) == {
+        6: tuple(q.condition for q in protocol.questionnaires_due[:2]),
+        13: tuple(q.condition for q in protocol.questionnaires_due[2:]),
+    }
+    with pytest.raises(SessionStateError, match="finished"):
+        s.start_trial()
+
+
+def test_mode_switch_and_reanchor_never_jump(robot: Any, layout: Any, q_start: Any) -> None:
+    arm = SimulatedArm(robot, q0=q_start, control_period_s=DT)
+    rec = FakeRecorder()
+    s = Session(robot, arm, layout, Protocol.for_participant(0), SessionConfig(), rec, 1)
+    loop = ControlLoop(s, arm, DT)
+    hand = layout.T_world_hand_start
+    s.submit_hand_pose(hand, 0.0)
+    s.start_trial()
+    loop.step_n(1)
+    # Move the hand: a rotation of 20 deg about the palm (Direct: the desired rotates in place).
+    moved = hand * pin.SE3(pin.exp3(np.array([0.0, 0.0, math.radians(20)])), np.zeros(3))
+    s.submit_hand_pose(moved, loop.t)
+    loop.step_n(200)
+    before = snap_of(s).T_world_desired
+    s.set_mode("wand")
+    after = snap_of(s)
+    assert after.mode is Mode.WAND and after.T_world_desired.isApprox(before, 1e-12)
+    s.submit_hand_pose(moved, loop.t)
+    loop.step_n(5)
+    assert snap_of(s).T_world_desired.isApprox(before, 1e-12)
+    # Now a hand rotation swings the wand tip: 2 L sin(a / 2) for a rotation a about the palm.
+    a = math.radians(10)
+    swung = moved * pin.SE3(pin.exp3(np.array([0.0, 0.0, a])), np.zeros(3))
+    s.submit_hand_pose(swung, loop.t)
+    loop.step_n(1)
+    moved_by = np.linalg.norm(snap_of(s).T_world_desired.translation - before.translation)
+    length = np.linalg.norm(before.translation - moved.translation)  # the wand: 45 cm
+    assert length == pytest.approx(0.45, abs=1e-3)
+    assert moved_by == pytest.approx(2 * length * math.sin(a / 2), rel=1e-9)
+    before = snap_of(s).T_world_desired
+    s.reanchor()
+    s.submit_hand_pose(hand, loop.t)  # the clutch: the hand goes back, the desired stays...
+    loop.step_n(1)
+    # ...as the wand re-anchored on (swung hand, desired): desired = hand * inv(swung) * before.
+    assert snap_of(s).T_world_desired.isApprox(hand * swung.inverse() * before, 1e-12)
+    kinds = [e[1] for e in rec.events()]
+    assert "mode_changed" in kinds and "reanchored" in kinds
+
+
+def test_emergency_stop_freezes_the_robot_and_rearm_does_not_jump(
+    robot: Any, layout: Any, q_start: Any
+) -> None:
+    arm = SimulatedArm(robot, q0=q_start, control_period_s=DT)
+    rec = FakeRecorder()
+    s = Session(robot, arm, layout, Protocol.for_participant(0), SessionConfig(), rec, 1)
+    loop = ControlLoop(s, arm, DT)
+    s.submit_hand_pose(layout.T_world_hand_start, 0.0)
+    s.start_trial()
+    loop.step_n(1)
+    target_hand = snap_of(s).T_world_hand_target
+    s.submit_hand_pose(target_hand, loop.t)
+    loop.step_n(300)
+    s.emergency_stop()
+    s.emergency_stop()  # idempotent, never refused
+    q0 = arm.read_state().q
+    for _ in range(100):
+        s.submit_hand_pose(target_hand, loop.t)
+        loop.step_n(1)
+    assert np.array_equal(arm.read_state().q, q0)
+    snap = snap_of(s)
+    assert snap.estopped and snap.state is SessionState.TARGET_ACTIVE
+    s.rearm()
+    snap = snap_of(s)
+    assert not snap.estopped and snap.T_world_desired.isApprox(snap.T_world_effector, 1e-12)
+    loop.step_n(50)  # the hand has not moved since: the robot stays
+    assert np.allclose(arm.read_state().q, q0, atol=1e-9)
+    assert [e[1] for e in rec.events() if e[1] in ("estop", "rearmed", "reanchored")] == [
+        "estop",
+        "rearmed",
+        "reanchored",
+    ]
+    with pytest.raises(SessionStateError):
+        s.rearm()
+
+
+def test_watchdog_trips_when_the_hand_stream_stops(rig: Rig) -> None:
+    rig.start()
+    s = rig.session
+    for _ in range(200):  # no hand pose for 200 ms
+        s.tick(rig.t)
+        rig.k += 1
+    assert snap_of(s).watchdog_tripped
+    rig.tick()
+    assert not snap_of(s).watchdog_tripped
+    kinds = [(round(t, 3), kind) for t, kind, _, _ in rig.rec.events() if "watchdog" in kind]
+    assert kinds == [(0.101, "watchdog_tripped"), (0.201, "watchdog_cleared")]
+
+
+@pytest.mark.parametrize("period", [0.001, 0.01])
+def test_dwell_and_watchdog_are_faithful_at_a_coarse_period(
+    robot: Any, layout: Any, period: float
+) -> None:
+    # simulate runs coarser than 1 ms (10 ms; --control-period up to 20 ms): at 10 ms the dwell
+    # is still 1 s measured on ticks (the entry is seen at
+    # most one period late) and the watchdog still trips 0.1 s after the last hand pose.
+    rig = Rig(robot, layout, SessionConfig(control_period_s=period, n_targets=4))
+    rig.start()
+    rig.tick(7)
+    rig.put_robot_on_target(offset_m=0.01)
+    t_enter = rig.t
+    rig.tick(round(1.0 / period))  # ticks t_enter .. t_enter + 1 s - period
+    assert snap_of(rig.session).target_index == 0
+    rig.tick()
+    reached = rig.rec.events("target_reached")
+    assert [(e[0], e[2]) for e in reached] == [(pytest.approx(t_enter + 1.0, abs=1e-9), 0)]
+    t_last_pose = rig.t - period
+    s = rig.session
+    while not snap_of(s).watchdog_tripped:
+        s.tick(rig.t)  # no hand pose any more
+        rig.k += 1
+    (tripped,) = rig.rec.events("watchdog_tripped")
+    assert 0.1 - 1e-9 < tripped[0] - t_last_pose <= 0.1 + period + 1e-9
+
+
+def test_snapshot_has_every_field_and_is_frozen(rig: Rig) -> None:
+    rig.start()
+    snap = rig.session.snapshot()
+    names = [f.name for f in dataclasses.fields(snap)]
+    assert type(snap)(**{n: getattr(snap, n) for n in names}) == snap
+    assert snap.T_world_target is not None and snap.target_index == 0
+    # Frozen (a FrozenInstanceError is an AttributeError).
+    with pytest.raises(AttributeError):
+        snap.t = 1.0  # type: ignore[misc]
+
+
+def test_feedback_switch_is_recorded_and_shown(rig: Rig) -> None:
+    rig.start()
+    rig.session.set_feedback(False)
+    rig.session.set_feedback(False)
+    snap = snap_of(rig.session)
+    assert not snap.feedback_visible
+    assert [e[1] for e in rig.rec.events("feedback_changed")] == ["feedback_changed"]
+    rig.tick(10)
+    assert rig.rec.samples()[-1][3] is False
+
+
+def test_headset_view_shows_what_the_snapshot_shows_and_hides_the_blue_cube(rig: Rig) -> None:
+    s = rig.session
+    idle = s.view()
+    assert idle.state is SessionState.IDLE and idle.target_index is None
+    assert idle.T_world_target is None and idle.T_world_desired is None and idle.mapping is None
+    rig.start()
+    rig.tick(5)
+    view, snap = s.view(), snap_of(s)
+    assert (view.t, view.state, view.target_index, view.in_tolerance) == (
+        snap.t,
+        snap.state,
+        snap.target_index,
+        snap.in_tolerance,
+    )
+    assert view.trials_started == snap.trials_started == 1 and view.feedback_visible
+    for a, b in [
+        (view.T_world_target, snap.T_world_target),
+        (view.T_world_effector, snap.T_world_effector),
+        (view.T_world_desired, snap.T_world_desired),
+    ]:
+        assert a is not None and b is not None and a.isApprox(b, 1e-12)
+    assert view.mapping is snap.mapping is not None
+    # Copies: changing what the view holds changes nothing in the session.
+    view.T_world_target.translation = np.zeros(3)
+    assert s.view().T_world_target.isApprox(snap.T_world_target, 1e-12)
+    s.set_feedback(False)
+    hidden = s.view()
+    assert not hidden.feedback_visible and hidden.T_world_desired is None
+    assert hidden.T_world_effector is not None and hidden.T_world_target is not None
+
+
+def test_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="n_targets"):
+        SessionConfig(n_targets=3)
+    with pytest.raises(ValueError, match="position_tolerance_m"):
+        SessionConfig(position_tolerance_m=0.0)
+
+
+def test_no_trial_starts_while_emergency_stopped(rig: Rig) -> None:
+    s = rig.session
+    s.emergency_stop()
+    s.start_trial()
+    rig.tick(20)  # the hand is at the start point, but the robot is stopped
+    assert s.state is SessionState.WAITING_FOR_START
+    s.rearm()
+    rig.tick()
+    assert s.state is SessionState.TARGET_ACTIVE
+
+
+def test_snapshot_errors_are_robot_vs_target_and_desired(rig: Rig) -> None:
+    rig.start()
+    rig.put_robot_on_target(offset_m=0.015)
+    rig.tick()
+    snap = snap_of(rig.session)
+    assert snap.position_error_to_target_m == pytest.approx(0.015)
+    assert snap.angle_error_to_target_rad == pytest.approx(0.0, abs=1e-7)
+    assert snap.position_error_to_desired_m == pytest.approx(
+        np.linalg.norm(snap.T_world_effector.translation - snap.T_world_desired.translation)
+    )
+    assert snap.hand_at_start and snap.trial_running and snap.trials_started == 1
+    assert snap.T_world_wand_tip is None  # participant 0 starts in Direct mode
+
+
+def test_a_target_result_survives_pickling_between_processes() -> None:
+    # simulate --jobs sends these from worker processes.
+    result = TargetResult(Mode.WAND, 3, False, 7, 4.25, 812.5)
+    assert pickle.loads(pickle.dumps(result)) == result

@@ -1,0 +1,189 @@
+"""``wand-teleop simulate`` end to end: a real SQLite file with every target reached."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import sqlite3
+import statistics
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from app.data.storage import Store
+from app.errors import StorageError
+from app.experiment.mapping import Mode
+from app.experiment.session import TargetResult
+from app.pilot.simulate import (
+    DEFAULT_CONTROL_PERIOD_S,
+    merge_database,
+    participant_label,
+    protocol_trials,
+    simulated_answers,
+)
+
+TARGETS = 2  # 1 outer + 1 centre per trial keeps the whole protocol to ~3 simulated minutes
+
+
+def simulate(tmp: Path, *extra: str) -> tuple[int, Path]:
+    db = tmp / "study.sqlite"
+    argv = ["simulate", "--seed", "1", "--db", str(db), "--targets", str(TARGETS), "--no-progress"]
+    return main([*argv, *extra]), db
+
+
+@pytest.fixture(scope="module")
+def one_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code, db = simulate(tmp_path_factory.mktemp("one"), "--participants", "1")
+    assert code == 0
+    return db, out.getvalue()
+
+
+@pytest.fixture(scope="module")
+def one_participant(one_run: tuple[Path, str]) -> Path:
+    return one_run[0]
+
+
+def target_times(db: Path) -> list[tuple[str, str, int, int, float]]:
+    with sqlite3.connect(db) as conn:
+        rows = conn.execute(
+            "SELECT p.label, tr.mode, tr.trial_number, tg.target_index, "
+            "tg.t_reached - tg.t_shown FROM targets tg JOIN trials tr ON tg.trial_id = tr.id "
+            "JOIN sessions s ON tr.session_id = s.id "
+            "JOIN participants p ON s.participant_id = p.id "
+            "ORDER BY p.label, tr.id, tg.target_index"
+        ).fetchall()
+    return [tuple(r) for r in rows]
+
+
+def test_whole_protocol_is_recorded_with_every_target_reached(
+    one_participant: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with Store(one_participant) as store:
+        (participant,) = store.participants()
+        assert participant.label == "S01" and participant.simulated
+        assert (
+            participant.params is not None and participant.params["questionnaires"] == "simulated"
+        )
+        (session,) = store.sessions()
+        assert session.control_period_s == DEFAULT_CONTROL_PERIOD_S == 0.01
+        assert session.sample_rate_hz == 100.0
+        trials = store.trials(session.id)
+        assert len(trials) == 14 and all(t.completed for t in trials)
+        assert [(t.mode, t.trial_number, t.feedback) for t in trials[:7]] == [
+            ("direct", n, n not in (4, 6)) for n in range(1, 8)
+        ]
+        assert {t.mode for t in trials[7:]} == {"wand"}
+        targets = store.targets()
+        assert len(targets) == 14 * TARGETS
+        for target in targets:
+            assert target.t_reached is not None and target.t_shown is not None
+            assert target.t_reached - target.t_shown >= 1.0  # the dwell alone is 1 s
+        # Samples at 100 Hz over each trial.
+        for trial in (trials[0], trials[-1]):
+            n = store.sample_count([trial.id])
+            assert trial.t_end is not None
+            assert n == pytest.approx((trial.t_end - trial.t_start) * 100, abs=2)
+        kinds = {e.kind for e in store.events(session.id)}
+        assert {"trial_started", "trial_ended", "target_shown", "target_reached"} <= kinds
+        answers = store.questionnaires(participant.id)
+        assert sorted((q.mode, q.feedback) for q in answers) == [
+            ("direct", False),
+            ("direct", True),
+            ("wand", False),
+            ("wand", True),
+        ]
+        assert all(-3 <= a <= 3 for q in answers for a in q.answers)
+
+
+def test_default_control_period_gives_the_times_of_1_ms() -> None:
+    # simulate's coarser period must not change the results: one trial of 10 targets per mode,
+    # the same participant, at serve's 1 ms and at the default (benchmarks/study.py: 2 trials
+    # of 30 targets, with and without feedback).
+    fine = protocol_trials(0.001, [1], 10)
+    coarse = protocol_trials(DEFAULT_CONTROL_PERIOD_S, [1], 10)
+    for results in (fine, coarse):
+        assert [(r.mode, r.target_index) for r in results] == [
+            (mode, k) for mode in (Mode.DIRECT, Mode.WAND) for k in range(10)
+        ]
+    for mode in (Mode.DIRECT, Mode.WAND):
+        a = statistics.median(r.time_s for r in fine if r.mode is mode)
+        b = statistics.median(r.time_s for r in coarse if r.mode is mode)
+        assert abs(b - a) / a < 0.02, (mode, a, b)
+
+
+def test_parallel_jobs_give_the_same_results(one_participant: Path, tmp_path: Path) -> None:
+    code, db = simulate(tmp_path, "--participants", "2", "--jobs", "2")
+    assert code == 0
+    times = target_times(db)
+    assert {r[0] for r in times} == {"S01", "S02"} and len(times) == 2 * 14 * TARGETS
+    # S01 is the same simulated person whether run alone or in a worker process.
+    assert [r for r in times if r[0] == "S01"] == target_times(one_participant)
+    with Store(db) as store:
+        assert len(store.sessions()) == 2 and all(t.completed for t in store.trials())
+        assert len(store.questionnaires()) == 8
+
+
+def test_summary_is_printed(one_run: tuple[Path, str]) -> None:
+    out = one_run[1]
+    assert "targets reached: 28/28" in out
+    assert "median time per target" in out
+    rows = [line for line in out.splitlines() if line.strip()[:1].isdigit() and "|" in line]
+    assert [int(r.split("|")[0]) for r in rows] == [1, 2, 3, 4, 5, 6, 7]
+    assert all("*" in r for r in rows if r.split("|")[0].strip() in ("4", "6"))
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--participants", "0"], "--participants"),
+        (["--targets", "3"], "--targets"),
+        (["--robot", "kuka"], "--robot"),
+        (["--jobs", "0"], "--jobs"),
+        (["--control-period", "-1"], "--control-period"),
+        (["--sample-rate", "1000"], "--sample-rate"),
+    ],
+)
+def test_bad_arguments_exit_2_with_a_message(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], message: str
+) -> None:
+    code, db = simulate(tmp_path, *args)
+    assert code == 2
+    assert message in capsys.readouterr().err
+    assert not db.exists()
+
+
+def test_existing_participants_are_not_overwritten(
+    one_participant: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["simulate", "--participants", "1", "--db", str(one_participant), "--no-progress"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "already has participants S01" in err and "--first-index 1" in err
+
+
+def test_simulated_answers_follow_the_documented_rule() -> None:
+    def result(mode: Mode, feedback: bool, time_s: float) -> TargetResult:
+        return TargetResult(mode, 1, feedback, 0, time_s, 0.0)
+
+    results = [result(Mode.DIRECT, True, 4.0)] * 5 + [result(Mode.WAND, False, 8.0)] * 5
+    fast = simulated_answers(results, Mode.DIRECT, True, seed=3)
+    slow = simulated_answers(results, Mode.WAND, False, seed=3)
+    assert all(-3 <= a <= 3 for a in fast + slow)
+    # Faster than its own median: less effort (q1, q2), more control and a better score (q3-q6).
+    assert sum(fast[2:]) - sum(fast[:2]) > sum(slow[2:]) - sum(slow[:2])
+    assert simulated_answers(results, Mode.DIRECT, True, seed=3) == fast
+    assert participant_label(0) == "S01" and participant_label(19) == "S20"
+
+
+def test_merge_refuses_a_table_it_does_not_know(tmp_path: Path) -> None:
+    source, target = tmp_path / "source.sqlite", tmp_path / "target.sqlite"
+    Store(source).close()
+    with sqlite3.connect(source) as conn:
+        conn.execute("CREATE TABLE calibrations(id INTEGER PRIMARY KEY, session_id INTEGER)")
+    with pytest.raises(StorageError, match="calibrations"):
+        merge_database(source, target)
+    with Store(target) as store:
+        assert store.participants() == []  # nothing half-merged
