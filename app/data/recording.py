@@ -45,8 +45,8 @@ def sample_row(
     q: npt.ArrayLike,
 ) -> tuple[Any, ...]:
     """One ``samples`` row (columns ``app.data.storage.SAMPLE_COLUMNS``), checked: poses in W as px,
-    py, pz, qw, qx, qy, qz (lists of 7 floats, as :func:`app.experiment.frames.pose_values` gives them,
-    take the fast path; any other 7-sequence is converted), q in rad.
+    py, pz, qw, qx, qy, qz (lists of 7 floats, as :func:`app.experiment.frames.pose_values` gives
+    them, take the fast path; any other 7-sequence is converted), q in rad.
 
     Raises:
         InvalidAnswer: an unknown mode.

@@ -33,8 +33,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 from app.data.recording import MODES, row7, sample_row
+from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 
 SCHEMA_VERSION = 1
 
@@ -245,7 +245,8 @@ class Questionnaire:
 
 
 def _mode(mode: Any) -> str:
-    value = getattr(mode, "value", mode)  # accepts app.experiment.mapping.Mode as well as "direct"/"wand"
+    # Accepts app.experiment.mapping.Mode as well as "direct"/"wand".
+    value = getattr(mode, "value", mode)
     if value not in MODES:
         raise InvalidAnswer(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     return str(value)
