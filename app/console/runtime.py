@@ -21,12 +21,13 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from app.data.storage import Recorder, Store
+from app.data.storage import CLOCK_AT_START_KEY, Recorder, Store
 from app.errors import NotFound, SessionStateError
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
-from app.experiment.protocol import TRIALS_PER_MODE, Protocol, TrialSpec
+from app.experiment.mapping import Mode
+from app.experiment.protocol import TRIALS_PER_MODE, Condition, Protocol, TrialSpec
 from app.experiment.registration import FrameRegistry, Registration
 from app.experiment.session import (
     RUNNING_STATES,
@@ -95,6 +96,7 @@ class ViewState:
     show_start_marker: bool
     external_stream: bool
     next_step: str
+    storage_problem: str | None = None
 
 
 def _ask_realtime(priority: int | None) -> bool:
@@ -131,9 +133,14 @@ class Runtime:
         self.registry = FrameRegistry(
             [Registration.from_transform("robot_base", self.layout.T_world_base)]
         )
-        config.db_path.parent.mkdir(parents=True, exist_ok=True)
-        self.store = Store(config.db_path)
+        # The recorder first: it takes the file's writer lock (a second serve stops here) and
+        # closes what a killed serve left open, before anything reads the protocol position.
         self.recorder = Recorder(config.db_path)
+        try:
+            self.store = Store(config.db_path)
+        except BaseException:
+            self.recorder.close()
+            raise
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._loop_thread: threading.Thread | None = None
@@ -168,29 +175,62 @@ class Runtime:
 
     def _new_session(self, label: str | None) -> Session:
         if label is None:
-            label = self._next_label()
+            label = self._resumed_label() or self._next_label()
         index = self._participant_index_for(label)
         participant_id = self.recorder.ensure_participant(label, index)
+        protocol = Protocol.for_participant(index)
+        completed, answered = self._progress(participant_id, protocol)
         session_id = self.recorder.create_session(
             participant_id,
             self.config.robot,
             self.config.wand_length_m,
             self.config.control_period_s,
             self.config.sample_rate_hz,
-            config={**self.session_config.as_dict(), "source": "serve"},
+            config={
+                **self.session_config.as_dict(),
+                "source": "serve",
+                CLOCK_AT_START_KEY: float(self.clock()),
+            },
         )
         self.session_id = session_id
         return Session(
             self.robot,
             self.backend,
             self.layout,
-            Protocol.for_participant(index).trials,
+            protocol,
             config=self.session_config,
             recorder=self.recorder,
             session_id=session_id,
             participant_label=label,
             participant_index=index,
+            completed=completed,
+            answered=answered,
         )
+
+    def _progress(
+        self, participant_id: int, protocol: Protocol
+    ) -> tuple[list[TrialSpec], list[Condition]]:
+        """The protocol steps this participant completed and the questionnaires answered,
+        from the database (every session of theirs, this serve's and earlier ones)."""
+        progress = self.recorder.progress(participant_id)
+        completed = [
+            spec
+            for spec in protocol.trials
+            if (spec.mode.value, spec.number, spec.feedback) in set(progress.completed)
+        ]
+        answered = [Condition(Mode(mode), feedback) for mode, feedback in progress.answered]
+        return completed, answered
+
+    def _resumed_label(self) -> str | None:
+        """With no participant asked for: the participant whose session this start closed as
+        interrupted (a crash or a kill), unless their protocol is finished."""
+        for label in reversed(self.recorder.interrupted.participants):
+            participant = self.store.participant(label)
+            protocol = Protocol.for_participant(participant.participant_index)
+            completed, _ = self._progress(participant.id, protocol)
+            if len(completed) < len(protocol.trials):
+                return label
+        return None
 
     def _next_label(self) -> str:
         taken = {p.label for p in self.store.participants()}
@@ -266,6 +306,18 @@ class Runtime:
         out = state_json(self.snapshot())
         out["external_stream"] = self.external_stream_active()
         out["loop"] = self.loop_stats()
+        out["storage"] = self.storage_state()
+        return out
+
+    def storage_state(self) -> dict[str, Any]:
+        """The recorder's health (``app.data.storage.StorageHealth``) and what this start
+        closed as interrupted: GET /api/state's ``storage``."""
+        out = self.recorder.health().as_json()
+        interrupted = self.recorder.interrupted
+        out["interrupted_at_start"] = {
+            "trials": list(interrupted.trials),
+            "sessions": list(interrupted.sessions),
+        }
         return out
 
     def view_state(self) -> ViewState | None:
@@ -313,6 +365,18 @@ class Runtime:
             show_start_marker=snap.state is SessionState.WAITING_FOR_START,
             external_stream=self.external_stream_active(),
             next_step=next_step,
+            storage_problem=self._storage_problem(),
+        )
+
+    def _storage_problem(self) -> str | None:
+        """One line for the console while rows do not reach the database, else None."""
+        health = self.recorder.health()
+        if health.ok:
+            return None
+        dropped = f", {health.dropped_rows} dropped" if health.dropped_rows else ""
+        return (
+            f"database writes failing: {health.error}; {health.held_rows} rows held in memory "
+            f"(at most {health.max_held_rows}){dropped}"
         )
 
     # --- pose sources (app.inputs.hand) ----------------------------------------------------------
@@ -358,9 +422,11 @@ class Runtime:
         if self._loop_thread is not None:
             self._loop_thread.join(timeout=5.0)
         self.backend.stop()
-        self._close_session()
-        self.recorder.close()
-        self.store.close()
+        try:
+            self._close_session()
+            self.recorder.close()
+        finally:
+            self.store.close()
 
     def _close_session(self) -> None:
         snap = self.session.snapshot()

@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import gc
 import ipaddress
 import os
 import signal
+import socket
 import sys
 from pathlib import Path
 from types import FrameType
@@ -80,6 +82,41 @@ def _cpu(text: str) -> int:
     return int(text)
 
 
+class StartupError(Exception):
+    """serve cannot start; the message is the one line it prints before exiting with 2."""
+
+
+#: serve's exit status when it cannot start (a port in use, the database read-only or served
+#: by another process).
+EXIT_CANNOT_START = 2
+
+
+def _bind(host: str, port: int, flag: str) -> socket.socket:
+    """A listening TCP socket on ``host:port``; StartupError naming the port if it is taken.
+
+    SO_REUSEADDR as uvicorn and asyncio set it: a port left in TIME_WAIT is free, one that
+    another program listens on is not.
+    """
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except socket.gaierror as exc:
+        raise StartupError(f"cannot resolve --host {host}: {exc}") from None
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(address)
+        sock.listen(2048)
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise StartupError(
+                f"port {port} ({flag}) on {host} is already in use by another program; "
+                f"stop it or choose another port with {flag}"
+            ) from None
+        raise StartupError(f"cannot listen on {host}:{port} ({flag}): {exc.strerror}") from None
+    return sock
+
+
 def _terminate(signum: int, frame: FrameType | None) -> None:
     # SIGTERM behaves like Ctrl-C: uvicorn shuts down gracefully, re-raises the signal it caught
     # after restoring this handler, and run() then closes the rest.
@@ -126,7 +163,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run until Ctrl-C or SIGTERM; returns the exit status."""
+    """Run until Ctrl-C or SIGTERM; returns the exit status (2: could not start, one line on
+    stderr saying why)."""
+    from app.errors import StorageError
+
+    try:
+        return _run(args)
+    except (StartupError, StorageError) as exc:
+        print(f"wand-teleop serve: {exc}".replace("\n", " "), file=sys.stderr, flush=True)
+        return EXIT_CANNOT_START
+
+
+def _run(args: argparse.Namespace) -> int:
     import uvicorn
     import viser
 
@@ -156,21 +204,31 @@ def run(args: argparse.Namespace) -> int:
     # runs; in one, while other benchmarks ran on the machine, 5.2x and 1.7 % missed ticks
     # (threads that cannot move away share their CPU with whatever lands on it: --cpu any).
     cpu = None if args.cpu == ANY_CPU else pin_to_one_cpu(args.cpu)
+    # Both ports before anything else: the API's socket is the one uvicorn serves on (no race),
+    # the view's is only tried, and viser's port is checked again after it binds (viser moves
+    # to port + 1 on its own when its port is taken).
+    api_socket = _bind(args.host, args.api_port, "--api-port")
+    try:
+        _bind(args.host, args.viser_port, "--viser-port").close()
+    except BaseException:
+        api_socket.close()
+        raise
     signal.signal(signal.SIGTERM, _terminate)
-    runtime = Runtime(
-        RuntimeConfig(
-            db_path=args.db,
-            robot=args.robot,
-            mode=args.mode,
-            wand_length_m=args.wand_length,
-            participant=args.participant,
-        )
-    )
+    try:
+        runtime = _runtime(args)
+    except BaseException:
+        api_socket.close()
+        raise
     server: viser.ViserServer | None = None
     viewer: ConsoleViewer | None = None
     try:
         runtime.start()
         server = viser.ViserServer(host=args.host, port=args.viser_port, verbose=False)
+        if args.viser_port and server.get_port() != args.viser_port:
+            raise StartupError(
+                f"port {args.viser_port} (--viser-port) on {args.host} was taken by another "
+                "program while serve started; stop it or choose another port with --viser-port"
+            )
         shown_host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
         api_url = f"http://{shown_host}:{args.api_port}"
         viewer = ConsoleViewer(server, runtime, questionnaire_url=f"{api_url}/questionnaire")
@@ -189,6 +247,13 @@ def run(args: argparse.Namespace) -> int:
             f"participant {runtime.participant_label}, database {args.db}; Ctrl-C to stop",
             flush=True,
         )
+        interrupted = runtime.recorder.interrupted
+        if interrupted.trials or interrupted.sessions:
+            print(
+                f"closed as interrupted (left open by a serve that was killed): "
+                f"{len(interrupted.trials)} trial(s), {len(interrupted.sessions)} session(s)",
+                flush=True,
+            )
         print(runtime.session.reachability.summary(), flush=True)
         if cpu is not None:
             print(f"threads on CPU {cpu} (--cpu any to spread them)", flush=True)
@@ -205,14 +270,29 @@ def run(args: argparse.Namespace) -> int:
         gc.freeze()
         # uvicorn handles Ctrl-C / SIGTERM, then re-raises the signal it caught.
         with contextlib.suppress(KeyboardInterrupt):
-            api_server.run()
+            api_server.run(sockets=[api_socket])
         return 0 if api_server.started else 1
     except KeyboardInterrupt:  # a signal while starting up
         return 0
     finally:
+        api_socket.close()
         if viewer is not None:
             viewer.stop()
-        runtime.close()
-        if server is not None:
-            server.stop()
-        print("stopped; database closed", flush=True)
+        try:
+            runtime.close()
+        finally:
+            if server is not None:
+                server.stop()
+            print("stopped; database closed", flush=True)
+
+
+def _runtime(args: argparse.Namespace) -> Runtime:
+    return Runtime(
+        RuntimeConfig(
+            db_path=args.db,
+            robot=args.robot,
+            mode=args.mode,
+            wand_length_m=args.wand_length,
+            participant=args.participant,
+        )
+    )

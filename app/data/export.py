@@ -30,8 +30,8 @@ import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from app.errors import StorageError
 from app.data.storage import EFF_COLUMNS, HAND_COLUMNS, SAMPLE_COLUMNS, Store
+from app.errors import StorageError
 
 QUESTION_NAMES = (
     "physical_effort",

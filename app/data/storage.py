@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import atexit
 import concurrent.futures
+import fcntl
 import itertools
 import json
 import numbers
@@ -28,13 +29,13 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
-from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 from app.data.recording import MODES, row7, sample_row
+from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 
 SCHEMA_VERSION = 1
 
@@ -54,7 +55,12 @@ EVENT_KINDS = (
     "rearmed",
     "watchdog_tripped",
     "watchdog_cleared",
+    "trial_interrupted",
+    "session_interrupted",
 )
+#: Key of ``sessions.config_json`` that holds the session clock (s) when the row was made, so
+#: that an interrupted session's ``ended_wall`` can be put at its last sample.
+CLOCK_AT_START_KEY = "clock_at_start_s"
 N_QUESTIONS = 6
 LIKERT_MIN, LIKERT_MAX = -3, 3
 
@@ -245,7 +251,8 @@ class Questionnaire:
 
 
 def _mode(mode: Any) -> str:
-    value = getattr(mode, "value", mode)  # accepts app.experiment.mapping.Mode as well as "direct"/"wand"
+    # Accepts app.experiment.mapping.Mode as well as "direct"/"wand".
+    value = getattr(mode, "value", mode)
     if value not in MODES:
         raise InvalidAnswer(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     return str(value)
@@ -305,9 +312,12 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
     file = Path(path)
     if str(path) == ":memory:" or file.is_dir():
         raise StorageError(f"{path}: the study database must be a file path")
-    file.parent.mkdir(parents=True, exist_ok=True)
-    # isolation_level=None: we issue BEGIN/COMMIT ourselves, one transaction per batch.
-    conn = sqlite3.connect(file, isolation_level=None, check_same_thread=False, timeout=30.0)
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        # isolation_level=None: we issue BEGIN/COMMIT ourselves, one transaction per batch.
+        conn = sqlite3.connect(file, isolation_level=None, check_same_thread=False, timeout=30.0)
+    except (OSError, sqlite3.Error) as exc:
+        raise StorageError(_open_failure(file, exc)) from exc
     try:
         mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
         if str(mode).lower() != "wal":
@@ -345,11 +355,31 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
             )
     except sqlite3.DatabaseError as exc:
         conn.close()
+        if _read_only(file) or isinstance(exc, sqlite3.OperationalError):
+            raise StorageError(_open_failure(file, exc)) from exc
         raise StorageError(f"{file} is not a wand-teleop study database: {exc}") from exc
     except BaseException:
         conn.close()
         raise
     return conn
+
+
+def _read_only(file: Path) -> bool:
+    """Whether this process cannot write the file (or, for WAL's side files, its folder)."""
+    folder = file.parent if file.parent.exists() else file.parent.parent
+    return (file.exists() and not os.access(file, os.W_OK)) or not os.access(folder, os.W_OK)
+
+
+def _open_failure(file: Path, exc: BaseException) -> str:
+    """One line saying why ``file`` could not be opened for the study."""
+    reason = str(exc).replace("\n", " ")
+    if _read_only(file):
+        return (
+            f"{file}: the study database is read-only ({reason}); it must be writable, with "
+            "its folder (SQLite writes the -wal and -shm files beside it): fix the permissions "
+            "or the mount, or choose another file"
+        )
+    return f"{file}: cannot open the study database ({reason})"
 
 
 class _Transaction:
@@ -430,6 +460,163 @@ def _end_session(conn: sqlite3.Connection, session_id: int, wall: float) -> None
     cursor = conn.execute("UPDATE sessions SET ended_wall = ? WHERE id = ?", (wall, session_id))
     if cursor.rowcount == 0:
         raise NotFound(f"no session with id {session_id}")
+
+
+class Interrupted(NamedTuple):
+    """What :func:`close_interrupted` closed: ids of trials and sessions left open by a process
+    that died (``kill -9``, a power cut) and the participants' labels of those sessions."""
+
+    trials: tuple[int, ...]
+    sessions: tuple[int, ...]
+    participants: tuple[str, ...]
+
+
+_INTERRUPTED_REASON = "the process writing it stopped without closing it (a crash or a kill)"
+
+
+def close_interrupted(conn: sqlite3.Connection) -> Interrupted:
+    """Close every trial and session left open, as interrupted, in one transaction.
+
+    A trial's ``t_end`` becomes its last sample's ``t`` (else its last event's, else its
+    ``t_start``), ``completed`` stays 0, and a ``trial_interrupted`` event at that time says so.
+    A session's ``ended_wall`` is put at its last sample or event: ``started_wall`` plus the
+    session clock elapsed since the row was made (``config_json``'s
+    :data:`CLOCK_AT_START_KEY`; without it, ``started_wall``); a ``session_interrupted`` event
+    is stamped with that last ``t``. Only the file's single writer may call this (the
+    :class:`Recorder` does, once it holds the file's lock), or it would close another
+    process's running trial.
+    """
+    closed_trials: list[int] = []
+    closed_sessions: list[int] = []
+    labels: list[str] = []
+    with _Transaction(conn):
+        open_trials = conn.execute(
+            "SELECT id, session_id, t_start FROM trials WHERE t_end IS NULL ORDER BY id"
+        ).fetchall()
+        for trial_id, session_id, t_start in open_trials:
+            last = conn.execute(
+                "SELECT max(t) FROM samples WHERE trial_id = ?", (trial_id,)
+            ).fetchone()[0]
+            if last is None:
+                last = conn.execute(
+                    "SELECT max(t) FROM events WHERE trial_id = ?", (trial_id,)
+                ).fetchone()[0]
+            t_end = float(t_start if last is None else max(last, t_start))
+            conn.execute(
+                "UPDATE trials SET t_end = ?, completed = 0 WHERE id = ?", (t_end, trial_id)
+            )
+            conn.execute(
+                "INSERT INTO events(session_id, trial_id, t, kind, detail_json)"
+                " VALUES (?, ?, ?, ?, ?)",
+                (
+                    session_id,
+                    trial_id,
+                    t_end,
+                    "trial_interrupted",
+                    _json({"reason": _INTERRUPTED_REASON}),
+                ),
+            )
+            closed_trials.append(int(trial_id))
+        open_sessions = conn.execute(
+            "SELECT s.id, s.started_wall, s.config_json, p.label FROM sessions s"
+            " JOIN participants p ON p.id = s.participant_id WHERE s.ended_wall IS NULL"
+            " ORDER BY s.id"
+        ).fetchall()
+        for session_id, started_wall, config_json, label in open_sessions:
+            last_sample = conn.execute(
+                "SELECT max(s.t) FROM samples s JOIN trials t ON t.id = s.trial_id"
+                " WHERE t.session_id = ?",
+                (session_id,),
+            ).fetchone()[0]
+            last_event = conn.execute(
+                "SELECT max(t) FROM events WHERE session_id = ?", (session_id,)
+            ).fetchone()[0]
+            lasts = [x for x in (last_sample, last_event) if x is not None]
+            clock0 = (_unjson(config_json) or {}).get(CLOCK_AT_START_KEY)
+            last_t = max(lasts) if lasts else (clock0 if clock0 is not None else 0.0)
+            ended = float(started_wall)
+            if clock0 is not None and lasts:
+                ended += max(0.0, float(last_t) - float(clock0))
+            conn.execute("UPDATE sessions SET ended_wall = ? WHERE id = ?", (ended, session_id))
+            conn.execute(
+                "INSERT INTO events(session_id, trial_id, t, kind, detail_json)"
+                " VALUES (?, NULL, ?, ?, ?)",
+                (
+                    session_id,
+                    float(last_t),
+                    "session_interrupted",
+                    _json({"reason": _INTERRUPTED_REASON}),
+                ),
+            )
+            closed_sessions.append(int(session_id))
+            labels.append(str(label))
+    return Interrupted(tuple(closed_trials), tuple(closed_sessions), tuple(dict.fromkeys(labels)))
+
+
+class Progress(NamedTuple):
+    """A participant's place in the protocol, from the database: the protocol trials completed
+    (mode, trial number 1..7, feedback), in the order they ended, and the questionnaires
+    answered (mode, feedback). Practice trials (number 0) and stopped trials do not count."""
+
+    completed: tuple[tuple[str, int, bool], ...]
+    answered: tuple[tuple[str, bool], ...]
+
+
+def _progress(conn: sqlite3.Connection, participant_id: int) -> Progress:
+    trials = conn.execute(
+        "SELECT t.mode, t.trial_number, t.feedback FROM trials t"
+        " JOIN sessions s ON s.id = t.session_id"
+        " WHERE s.participant_id = ? AND t.completed = 1 AND t.trial_number > 0"
+        " ORDER BY t.t_end, t.id",
+        (int(participant_id),),
+    ).fetchall()
+    answered = conn.execute(
+        "SELECT mode, feedback FROM questionnaires WHERE participant_id = ? ORDER BY id",
+        (int(participant_id),),
+    ).fetchall()
+    return Progress(
+        tuple(dict.fromkeys((str(m), int(n), bool(f)) for m, n, f in trials)),
+        tuple((str(m), bool(f)) for m, f in answered),
+    )
+
+
+def _lock_holder(path: Path) -> str:
+    """Best effort: 'pid N' of the process holding a flock on ``path`` (Linux /proc/locks)."""
+    try:
+        inode = os.stat(path).st_ino
+        with open("/proc/locks", encoding="ascii") as locks:
+            for line in locks:
+                fields = line.split()
+                if len(fields) > 5 and fields[1] == "FLOCK" and fields[5].endswith(f":{inode}"):
+                    return f"pid {fields[4]}"
+    except OSError:
+        pass
+    return "another process"
+
+
+def _take_writer_lock(path: Path) -> int:
+    """An exclusive ``flock`` on the database file itself, held while its Recorder is open.
+
+    SQLite locks with POSIX record locks, which on Linux are independent of ``flock``, so this
+    lock means only "one writer of trials and samples" and never blocks a reader. The kernel
+    drops it when the process dies, ``kill -9`` included, so a crash never leaves it behind.
+
+    Raises:
+        StorageError: another Recorder (this process or another) holds it.
+    """
+    fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise StorageError(
+            f"{path} is already being written by {_lock_holder(path)} (another wand-teleop "
+            "serve or simulate); stop it first or choose another database file"
+        ) from None
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
 def _registration_row(
@@ -842,6 +1029,43 @@ def encode_q(q: npt.ArrayLike) -> bytes:
 # to a Future (synchronous calls), or a marker Event set once everything before it is committed.
 _Op = tuple[str, Any]
 
+#: Default bound on the sample rows a Recorder holds in memory while the file cannot be written:
+#: 20 minutes at 100 Hz, about 105 MB (a row is about 880 bytes of Python objects).
+DEFAULT_MAX_HELD_ROWS = 120_000
+
+
+class StorageHealth(NamedTuple):
+    """Whether the Recorder's rows reach the file, and what waits in memory.
+
+    Attributes:
+        ok: the last write (or there was none yet) succeeded.
+        error: while failing, what the database said (``"database or disk is full"``,
+            ``"attempt to write a readonly database"``, ``"database is locked"``, ...).
+        held_rows: sample rows recorded and not yet committed (held in memory; written in
+            order once the file can be written again).
+        max_held_rows: the bound on ``held_rows`` while failing; past it new samples are
+            dropped (counted in ``dropped_rows``); trials, targets and events are always held.
+        dropped_rows: sample rows dropped since the Recorder opened because the bound was hit.
+        failing_since_wall: Unix time of the first failed write of this failure, or None.
+        last_commit_wall: Unix time of the last committed transaction, or None.
+    """
+
+    ok: bool
+    error: str | None
+    held_rows: int
+    max_held_rows: int
+    dropped_rows: int
+    failing_since_wall: float | None
+    last_commit_wall: float | None
+
+    def as_json(self) -> dict[str, Any]:
+        return self._asdict()
+
+
+def _sample_rows(op: _Op) -> int:
+    kind, payload = op
+    return len(payload[1]) if kind == "sql" and payload[0] == _INSERT_SAMPLE else 0
+
 
 class Recorder:
     """The session's non-blocking writer to the study database.
@@ -849,36 +1073,81 @@ class Recorder:
     ``sample`` and the other per-trial calls only append to memory; a daemon writer thread owns
     its own connection and inserts everything in the order it was called, one transaction per
     batch (``executemany``). Samples are handed to the writer every ``batch_rows`` rows or
-    ``flush_interval_s`` seconds, whichever comes first. ``ensure_participant`` and
-    ``create_session`` wait for their insert (they are called outside the control loop).
+    ``flush_interval_s`` seconds (50 ms), whichever comes first, and events at once, so a
+    process killed mid-trial loses at most about 100 ms of rows. ``ensure_participant``,
+    ``create_session`` and ``progress`` wait for the writer (they are called outside the
+    control loop).
 
-    The Recorder must be the only writer of sessions, trials, targets, events and samples while
-    it is open: it allocates their ids in memory (``MAX(id)`` at start) so that ``start_trial``
-    returns at once.
+    One writer per file: the Recorder holds an exclusive ``flock`` on the database file while it
+    is open, and a second Recorder on the same file (another ``serve``, say) is refused with a
+    :class:`StorageError`. Holding the lock, it first closes what a dead writer left open
+    (:func:`close_interrupted`; :attr:`interrupted` says what). It allocates the ids of
+    sessions and trials in memory (``MAX(id)`` at start) so that ``start_trial`` returns at once.
 
-    An exception in the writer thread is not lost: it is raised, as a :class:`StorageError`
-    whose ``__cause__`` is the original, by the next call, ``flush`` or ``close``. The failing
-    statement is rolled back alone; everything else is still written.
+    The file becoming unwritable (disk full, read-only, locked by another program for longer
+    than ``busy_timeout_s``, an I/O error: SQLite's OperationalError) never raises into the
+    caller: the rows are held in memory, in order, up to ``max_held_rows`` sample rows, and
+    written again every ``retry_interval_s``; :meth:`health` (and ``on_health``, called from
+    the writer thread on each change between ok and failing) says what failed and how much is
+    held. Synchronous calls fail at once with a :class:`StorageError` meanwhile.
+
+    Any other exception in the writer thread (a constraint violated by one statement) is not
+    lost: it is raised, as a :class:`StorageError` whose ``__cause__`` is the original, by the
+    next call, ``flush`` or ``close``. The failing statement is rolled back alone; everything
+    else is still written.
     """
 
     def __init__(
         self,
         path: str | os.PathLike[str],
         batch_rows: int = 2000,
-        flush_interval_s: float = 0.2,
+        flush_interval_s: float = 0.05,
+        max_held_rows: int = DEFAULT_MAX_HELD_ROWS,
+        retry_interval_s: float = 0.25,
+        busy_timeout_s: float = 1.0,
+        on_health: Callable[[StorageHealth], None] | None = None,
+        close_interrupted_rows: bool = True,
     ) -> None:
         self.path = Path(path)
         self._conn = _connect(path)  # used by the writer thread only after this constructor
+        try:
+            self._lock_fd = _take_writer_lock(self.path)
+        except BaseException:
+            self._conn.close()
+            raise
+        try:
+            # A file locked by another program: fail (and hold the rows) after this long rather
+            # than the 30 s a Store waits.
+            self._conn.execute(f"PRAGMA busy_timeout={max(0, int(busy_timeout_s * 1000))}")
+            self.interrupted = (
+                close_interrupted(self._conn) if close_interrupted_rows else Interrupted((), (), ())
+            )
+            self._next_session = self._max_id("sessions")
+            self._next_trial = self._max_id("trials")
+        except sqlite3.Error as exc:
+            self._release()
+            raise StorageError(_open_failure(self.path, exc)) from exc
+        except BaseException:
+            self._release()
+            raise
         self._batch_rows = max(1, int(batch_rows))
         self._flush_interval_s = float(flush_interval_s)
+        self._retry_interval_s = float(retry_interval_s)
+        self._max_held_rows = max(0, int(max_held_rows))
+        self._on_health = on_health
         self._lock = threading.Lock()
         self._samples: list[tuple[Any, ...]] = []
         self._samples_since = time.monotonic()
         self._queue: queue.SimpleQueue[_Op] = queue.SimpleQueue()
         self._error: BaseException | None = None
         self._closed = False
-        self._next_session = self._max_id("sessions")
-        self._next_trial = self._max_id("trials")
+        self._abandon = threading.Event()  # close() gave up waiting for a failing file
+        # Health, written by the writer thread, read under self._lock.
+        self._uncommitted = 0  # sample rows handed to the writer and not committed or dropped
+        self._dropped = 0
+        self._failure: str | None = None
+        self._failing_since: float | None = None
+        self._last_commit: float | None = None
         self._thread = threading.Thread(target=self._run, name="wand-teleop-recorder", daemon=True)
         self._thread.start()
         # A caller that dies (KeyboardInterrupt, an exception) still leaves a consistent file.
@@ -887,6 +1156,10 @@ class Recorder:
     def _max_id(self, table: str) -> int:
         return int(self._conn.execute(f"SELECT coalesce(max(id), 0) FROM {table}").fetchone()[0])
 
+    def _release(self) -> None:
+        self._conn.close()
+        os.close(self._lock_fd)  # drops the flock
+
     def __enter__(self) -> Recorder:
         return self
 
@@ -894,6 +1167,22 @@ class Recorder:
         self.close()
 
     # -- the caller's side ---------------------------------------------------------------------
+
+    def health(self) -> StorageHealth:
+        """Whether rows reach the file, and how many wait in memory (cheap; any thread)."""
+        with self._lock:
+            return self._health_locked()
+
+    def _health_locked(self) -> StorageHealth:
+        return StorageHealth(
+            ok=self._failure is None,
+            error=self._failure,
+            held_rows=self._uncommitted + len(self._samples),
+            max_held_rows=self._max_held_rows,
+            dropped_rows=self._dropped,
+            failing_since_wall=self._failing_since,
+            last_commit_wall=self._last_commit,
+        )
 
     def _check(self) -> None:
         if self._closed:
@@ -904,6 +1193,7 @@ class Recorder:
 
     def _hand_off_locked(self) -> None:
         if self._samples:
+            self._uncommitted += len(self._samples)
             self._queue.put(("sql", (_INSERT_SAMPLE, self._samples)))
             self._samples = []
         self._samples_since = time.monotonic()
@@ -914,6 +1204,8 @@ class Recorder:
             if self._closed:  # closed by another thread since the check
                 raise StorageError(f"the recorder of {self.path} is closed")
             self._hand_off_locked()  # samples recorded before this call are written before it
+            if sql == _INSERT_SAMPLE:
+                self._uncommitted += len(rows)
             self._queue.put(("sql", (sql, rows)))
 
     def _call(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:
@@ -939,6 +1231,12 @@ class Recorder:
                 lambda conn: _ensure_participant(conn, label, participant_index, simulated, params)
             )
         )
+
+    def progress(self, participant_id: int) -> Progress:
+        """The participant's completed protocol trials and answered questionnaires, read after
+        everything recorded so far is written (waits for the writer)."""
+        result: Progress = self._call(lambda conn: _progress(conn, participant_id))
+        return result
 
     def create_session(
         self,
@@ -1098,22 +1396,34 @@ class Recorder:
             self._put(_INSERT_SAMPLE, rows)
 
     def flush(self) -> None:
-        """Block until everything recorded so far is committed; raise a writer error if any."""
+        """Block until everything recorded so far is committed; raise a writer error if any,
+        or a :class:`StorageError` while the file cannot be written (the rows stay held)."""
         self._check()
         done = threading.Event()
         with self._lock:
             self._hand_off_locked()
             self._queue.put(("mark", done))
-        self._wait(done)
+        self._wait(done, fail_on_failure=True)
         self._check()
 
-    def _wait(self, done: threading.Event) -> None:
-        while not done.wait(0.5):
+    def _wait(self, done: threading.Event, fail_on_failure: bool = False) -> None:
+        while not done.wait(0.05 if fail_on_failure else 0.5):
             if not self._thread.is_alive():  # cannot happen unless the interpreter is dying
                 raise StorageError(f"the writer thread of {self.path} has stopped")
+            if fail_on_failure:
+                health = self.health()
+                if not health.ok:
+                    raise StorageError(
+                        f"writing to {self.path} fails ({health.error}); "
+                        f"{health.held_rows} rows held in memory"
+                    )
 
-    def close(self) -> None:
-        """Write everything, stop the writer and close the file. Idempotent."""
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write everything, stop the writer and close the file. Idempotent.
+
+        While the file cannot be written, close retries for ``timeout_s`` and then gives up:
+        the held rows are lost and a :class:`StorageError` says how many.
+        """
         with self._lock:
             if self._closed:
                 return
@@ -1122,71 +1432,187 @@ class Recorder:
             done = threading.Event()
             self._queue.put(("stop", done))
         atexit.unregister(self.close)
+        lost = 0
         try:
             if self._thread.is_alive():
+                if not done.wait(timeout_s):
+                    lost = self.health().held_rows
+                    self._abandon.set()
                 self._wait(done)
                 self._thread.join()
         finally:
-            self._conn.close()
+            self._release()
         error, self._error = self._error, None
+        if lost or self._failure is not None:
+            raise StorageError(
+                f"writing to {self.path} failed ({self._failure}); "
+                f"{lost} sample rows could not be written"
+            )
         if error is not None:
             raise StorageError(f"writing to {self.path} failed: {error}") from error
 
     # -- the writer thread ---------------------------------------------------------------------
 
     def _run(self) -> None:
+        held: list[_Op] = []  # operations not committed because the file cannot be written
+        held_rows = 0
+        next_try = 0.0
         while True:
             try:
-                op = self._queue.get(timeout=self._flush_interval_s)
+                op: _Op | None = self._queue.get(
+                    timeout=self._retry_interval_s if held else self._flush_interval_s
+                )
             except queue.Empty:
-                # Nothing queued: write samples that have waited in memory for too long. Under
-                # the lock an empty queue means every earlier operation is already done, so the
-                # order (a trial before its samples) holds.
-                with self._lock:
-                    if not self._samples or not self._queue.empty():
-                        continue
-                    op = ("sql", (_INSERT_SAMPLE, self._samples))
-                    self._samples = []
-                    self._samples_since = time.monotonic()
-            batch = [op]
-            while len(batch) < 512:
+                op = None
+                if not held:
+                    # Nothing queued: write samples that have waited in memory for too long.
+                    # Under the lock an empty queue means every earlier operation is already
+                    # done, so the order (a trial before its samples) holds.
+                    with self._lock:
+                        if not self._samples or not self._queue.empty():
+                            continue
+                        self._uncommitted += len(self._samples)
+                        op = ("sql", (_INSERT_SAMPLE, self._samples))
+                        self._samples = []
+                        self._samples_since = time.monotonic()
+            batch = [] if op is None else [op]
+            # While failing, drain everything, so that the bound below holds for the queue too.
+            while held or len(batch) < 512:
                 try:
                     batch.append(self._queue.get_nowait())
                 except queue.Empty:
                     break
-            self._write(batch)
-            for kind, payload in batch:
-                if kind in ("mark", "stop"):
-                    payload.set()
-                if kind == "stop":
+            if held:
+                held_rows = self._hold(held, held_rows, batch)
+                if self._abandon.is_set():
+                    self._give_up(held)
                     return
+                if time.monotonic() < next_try and not any(k == "stop" for k, _ in held):
+                    continue
+                batch, held, held_rows = held, [], 0
+            held = self._write(batch)
+            if held:
+                held_rows = sum(_sample_rows(o) for o in held)
+                next_try = time.monotonic() + self._retry_interval_s
+                # close() waits: try again until it gives up.
+                if any(k == "stop" for k, _ in held) and self._abandon.wait(self._retry_interval_s):
+                    self._give_up(held)
+                    return
+                continue
+            if any(kind == "stop" for kind, _ in batch):
+                return
 
-    def _write(self, batch: list[_Op]) -> None:
+    def _hold(self, held: list[_Op], held_rows: int, new: list[_Op]) -> int:
+        """Append ``new`` to ``held``, dropping sample rows past the bound; the new count."""
+        for op in new:
+            n = _sample_rows(op)
+            if n == 0:
+                if op[0] == "call":  # a caller waits: do not keep it waiting for the disk
+                    op[1][1].set_exception(
+                        StorageError(f"writing to {self.path} fails ({self._failure})")
+                    )
+                    continue
+                held.append(op)
+                continue
+            room = self._max_held_rows - held_rows
+            keep = max(0, min(n, room))
+            if keep < n:
+                with self._lock:
+                    self._dropped += n - keep
+                    self._uncommitted -= n - keep
+            if keep:
+                sql, rows = op[1]
+                held.append(("sql", (sql, rows[:keep])))
+                held_rows += keep
+        return held_rows
+
+    def _give_up(self, held: list[_Op]) -> None:
+        with self._lock:
+            self._uncommitted = 0
+        for kind, payload in held:
+            if kind in ("mark", "stop"):
+                payload.set()
+
+    def _committed(self, ops: list[_Op]) -> None:
+        rows = sum(_sample_rows(o) for o in ops)
+        with self._lock:
+            self._uncommitted -= rows
+            self._last_commit = time.time()
+            recovered = self._failure is not None
+            self._failure = None
+            self._failing_since = None
+            health = self._health_locked()
+        if recovered and self._on_health is not None:
+            self._on_health(health)
+
+    def _failing(self, ops: list[_Op], exc: BaseException) -> list[_Op]:
+        """The file cannot be written: keep ``ops`` (calls fail at once); returns them."""
+        with self._lock:
+            first = self._failure is None
+            self._failure = str(exc)
+            if first:
+                self._failing_since = time.time()
+            health = self._health_locked()
+        if first and self._on_health is not None:
+            self._on_health(health)
+        kept: list[_Op] = []
+        for op in ops:
+            if op[0] == "call":
+                op[1][1].set_exception(StorageError(f"writing to {self.path} fails ({exc})"))
+            else:
+                kept.append(op)
+        return kept
+
+    def _write(self, batch: list[_Op]) -> list[_Op]:
+        """Run ``batch`` in order; returns what could not be written because the file cannot
+        be written now (the first failing operation and everything after it)."""
         work = [op for op in batch if op[0] in ("sql", "call")]
-        if not work:
-            return
         results: list[Any] = []
-        try:
-            with _Transaction(self._conn) as conn:
-                results = [self._apply(conn, op) for op in work]
-        except Exception:
-            # Retry one by one, so only the failing operation is lost (and reported).
-            for op in work:
-                try:
-                    with _Transaction(self._conn) as conn:
-                        result = self._apply(conn, op)
-                except Exception as exc:
-                    if op[0] == "call":
-                        op[1][1].set_exception(exc)
-                    elif self._error is None:
-                        self._error = exc
-                else:
-                    if op[0] == "call":
-                        op[1][1].set_result(result)
-            return
+        if work:
+            try:
+                with _Transaction(self._conn) as conn:
+                    results = [self._apply(conn, op) for op in work]
+            except sqlite3.OperationalError as exc:
+                return self._failing(batch, exc)
+            except Exception:
+                return self._write_one_by_one(batch)
         for op, result in zip(work, results, strict=True):
             if op[0] == "call":
                 op[1][1].set_result(result)
+        self._committed(work)
+        self._set_marks(batch)
+        return []
+
+    def _write_one_by_one(self, batch: list[_Op]) -> list[_Op]:
+        # Retry one by one, so only the failing operation is lost (and reported).
+        for i, op in enumerate(batch):
+            if op[0] not in ("sql", "call"):
+                self._set_marks([op])
+                continue
+            try:
+                with _Transaction(self._conn) as conn:
+                    result = self._apply(conn, op)
+            except sqlite3.OperationalError as exc:
+                return self._failing(batch[i:], exc)
+            except Exception as exc:
+                if op[0] == "call":
+                    op[1][1].set_exception(exc)
+                else:
+                    if self._error is None:
+                        self._error = exc
+                    with self._lock:  # a failed statement's rows will never be written
+                        self._uncommitted -= _sample_rows(op)
+            else:
+                if op[0] == "call":
+                    op[1][1].set_result(result)
+                self._committed([op])
+        return []
+
+    @staticmethod
+    def _set_marks(batch: list[_Op]) -> None:
+        for kind, payload in batch:
+            if kind in ("mark", "stop"):
+                payload.set()
 
     @staticmethod
     def _apply(conn: sqlite3.Connection, op: _Op) -> Any:

@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 from typing import Any, NamedTuple
@@ -310,6 +310,11 @@ class Session:
         questionnaires_after: protocol step index -> questionnaires due after it (None: the
             protocol's, or for a bare list of steps the same rule, see
             :func:`default_questionnaires`).
+        completed: protocol steps this participant already completed (the database's
+            record): the session starts at the first step not completed, and a participant
+            who completed them all starts ``finished``. Steps not in ``protocol`` are ignored.
+        answered: questionnaires already answered; those due after a completed step and not
+            answered are due at once.
     """
 
     def __init__(
@@ -325,6 +330,8 @@ class Session:
         participant_index: int = 0,
         servo_config: Any | None = None,
         questionnaires_after: dict[int, tuple[Condition, ...]] | None = None,
+        completed: Iterable[TrialSpec] = (),
+        answered: Iterable[Condition] = (),
     ) -> None:
         self.config = config if config is not None else SessionConfig()
         if recorder is not None and session_id is None:
@@ -376,8 +383,16 @@ class Session:
         # --- state ---
         self._state = SessionState.IDLE
         self._t = 0.0
-        self._step = 0  # next (or running) protocol step
-        self._pending_q: deque[Condition] = deque()
+        self._done: set[TrialSpec] = {spec for spec in completed if spec in self.steps}
+        self._step = self._first_open_step()  # next (or running) protocol step
+        answered_set = set(answered)
+        self._pending_q: deque[Condition] = deque(
+            condition
+            for i, spec in enumerate(self.steps)
+            if spec in self._done
+            for condition in self._questionnaires_after.get(i, ())
+            if condition not in answered_set
+        )
         self._mode = self.steps[0].mode
         self._feedback = True
         self._trial: _Trial | None = None
@@ -392,6 +407,10 @@ class Session:
         self._cs: ControllerState | None = None
         self._watchdog = False
         self._estopped = False
+        if self._pending_q or self._step >= len(self.steps):
+            self._settle_state()
+        if self._step < len(self.steps):
+            self._mode = self.steps[self._step].mode
         # --- target bookkeeping ---
         self._k = 0
         self._t_shown = 0.0
@@ -619,9 +638,16 @@ class Session:
             return
         if trial.step is not None:
             self._pending_q.extend(self._questionnaires_after.get(self._step, ()))
-            self._step += 1
+            self._done.add(trial.step)
+            self._step = self._first_open_step()
         self._trial = None
         self._settle_state()
+
+    def _first_open_step(self) -> int:
+        """Index of the first protocol step not completed (len(steps) when all are)."""
+        return next(
+            (i for i, spec in enumerate(self.steps) if spec not in self._done), len(self.steps)
+        )
 
     def _settle_state(self) -> None:
         if self._pending_q:

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 from app.data.storage import SCHEMA_VERSION, Recorder, Store, decode_q, encode_q, sample_row
+from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 
 POSE = np.array([0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0])
 
@@ -253,8 +253,8 @@ def test_recorder_round_trip(tmp_path: Path) -> None:
 
 
 def test_sample_rows_are_the_same_from_lists_arrays_and_prebuilt_rows(tmp_path: Path) -> None:
-    # The session passes lists of 7 floats (app.experiment.frames.pose_values), other callers arrays;
-    # simulate hands prebuilt rows over in bulk (add_sample_rows). All three store the same.
+    # The session passes lists of 7 floats (app.experiment.frames.pose_values), other callers
+    # arrays; simulate hands prebuilt rows over in bulk (add_sample_rows). All three store the same.
     pose = [0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0]
     q = np.linspace(-1.0, 1.0, 7)
     args = (0, 0.5, 3, True, "wand")
