@@ -159,7 +159,7 @@ class Runtime:
         )
         self.session_id: int | None = None
         self.session = self._new_session(config.participant)
-        self.session.set_mode(config.mode)
+        _keep_mode(self.session, config.mode)
         # Every hand pose, streamed or dragged, reaches whichever session is current.
         self.hand = HandInput(
             self.registry, lambda T, t: self.session.submit_hand_pose(T, t), self.clock
@@ -254,7 +254,7 @@ class Runtime:
             old_id = self.session_id
             mode = snap.mode
             new = self._new_session(label)
-            new.set_mode(mode)
+            _keep_mode(new, mode)
             if snap.estopped:
                 new.emergency_stop()
             self.session = new
@@ -488,6 +488,13 @@ class Runtime:
         except NotFound:
             # A new participant takes the next index (the protocol alternates the start mode).
             return len(self.store.participants())
+
+
+def _keep_mode(session: Session, mode: Mode | str) -> None:
+    """Show ``mode`` before the next trial; a finished participant has no next trial, and no
+    mode to switch (the session refuses it)."""
+    if session.snapshot().state is not SessionState.FINISHED:
+        session.set_mode(mode)
 
 
 def _spec_json(spec: TrialSpec | None) -> dict[str, Any] | None:

@@ -1048,6 +1048,8 @@ class StorageHealth(NamedTuple):
         dropped_rows: sample rows dropped since the Recorder opened because the bound was hit.
         failing_since_wall: Unix time of the first failed write of this failure, or None.
         last_commit_wall: Unix time of the last committed transaction, or None.
+        recorded_rows: sample rows recorded since the Recorder opened (committed, held or
+            dropped): with nothing held, the file has ``recorded_rows - dropped_rows`` of them.
     """
 
     ok: bool
@@ -1057,6 +1059,7 @@ class StorageHealth(NamedTuple):
     dropped_rows: int
     failing_since_wall: float | None
     last_commit_wall: float | None
+    recorded_rows: int
 
     def as_json(self) -> dict[str, Any]:
         return self._asdict()
@@ -1145,6 +1148,7 @@ class Recorder:
         # Health, written by the writer thread, read under self._lock.
         self._uncommitted = 0  # sample rows handed to the writer and not committed or dropped
         self._dropped = 0
+        self._recorded = 0
         self._failure: str | None = None
         self._failing_since: float | None = None
         self._last_commit: float | None = None
@@ -1182,6 +1186,7 @@ class Recorder:
             dropped_rows=self._dropped,
             failing_since_wall=self._failing_since,
             last_commit_wall=self._last_commit,
+            recorded_rows=self._recorded,
         )
 
     def _check(self) -> None:
@@ -1206,6 +1211,7 @@ class Recorder:
             self._hand_off_locked()  # samples recorded before this call are written before it
             if sql == _INSERT_SAMPLE:
                 self._uncommitted += len(rows)
+                self._recorded += len(rows)
             self._queue.put(("sql", (sql, rows)))
 
     def _call(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:
@@ -1383,6 +1389,7 @@ class Recorder:
         )
         with self._lock:
             self._samples.append(row)
+            self._recorded += 1
             if (
                 len(self._samples) >= self._batch_rows
                 or time.monotonic() - self._samples_since >= self._flush_interval_s

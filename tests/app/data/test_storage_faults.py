@@ -86,9 +86,7 @@ def test_the_lock_of_a_killed_writer_is_free(tmp_path: Path) -> None:
         rec.ensure_participant("P01", 0)
         os.kill(os.getpid(), signal.SIGKILL)
         """
-    result = subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(script)], cwd=REPO, timeout=120
-    )
+    result = subprocess.run([sys.executable, "-c", textwrap.dedent(script)], cwd=REPO, timeout=120)
     assert result.returncode == -9
     with Recorder(path) as rec:
         assert rec.ensure_participant("P01", 0) == 1
@@ -119,9 +117,7 @@ def test_trials_and_sessions_left_open_are_closed_as_interrupted(tmp_path: Path)
         rec.flush()
         os.kill(os.getpid(), signal.SIGKILL)
         """
-    result = subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(script)], cwd=REPO, timeout=120
-    )
+    result = subprocess.run([sys.executable, "-c", textwrap.dedent(script)], cwd=REPO, timeout=120)
     assert result.returncode == -9
     with Store(path) as store:
         (session,) = store.sessions()
@@ -197,6 +193,7 @@ def test_disk_full_holds_rows_and_writes_them_when_space_returns(tmpfs: Path) ->
         _remount(tmpfs, "size=64m")
         assert _wait_for(lambda: rec.health().ok and rec.health().held_rows == 0)
         rec.flush()
+        assert rec.health().recorded_rows == n and rec.health().dropped_rows == 0
     finally:
         rec.close()
     assert [h.ok for h in health] == [False, True]
@@ -213,11 +210,11 @@ def test_held_rows_are_bounded_and_events_always_kept(tmpfs: Path) -> None:
         sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
         trial = rec.start_trial(sid, "wand", 1, True, 0.0)
         filler = tmpfs / "filler"
-        with filler.open("wb") as f:  # the disk is full before the first sample
-            with pytest.raises(OSError):
-                while True:
-                    f.write(b"\0" * 65536)
-                    f.flush()
+        # The disk is full before the first sample.
+        with filler.open("wb") as f, pytest.raises(OSError):
+            while True:
+                f.write(b"\0" * 65536)
+                f.flush()
         n = 0
         for _ in range(30):  # 3000 rows over ~0.3 s: three times the bound
             for _ in range(100):
@@ -236,7 +233,7 @@ def test_held_rows_are_bounded_and_events_always_kept(tmpfs: Path) -> None:
         rec.close()
     with Store(tmpfs / "s.db") as store:
         assert store.sample_count([trial]) == n - dropped
-        assert 1000 <= n - dropped
+        assert n - dropped >= 1000
         # The oldest rows were kept: they are the first ones recorded, in order.
         (times,) = [c["t"] for c in store.iter_samples([trial])]
         np.testing.assert_allclose(times[:100], np.arange(100) * 0.01)

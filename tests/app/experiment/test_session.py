@@ -557,3 +557,53 @@ def test_a_target_result_survives_pickling_between_processes() -> None:
     # simulate --jobs sends these from worker processes.
     result = TargetResult(Mode.WAND, 3, False, 7, 4.25, 812.5)
     assert pickle.loads(pickle.dumps(result)) == result
+
+
+def _resumed(robot: Any, layout: Any, completed: Any, answered: Any = ()) -> Session:
+    arm = TeleportArm(robot, layout.T_base_effector_start)
+    return Session(
+        robot,
+        arm,
+        layout,
+        Protocol.for_participant(0),
+        config=SessionConfig(control_period_s=DT, n_targets=2, dwell_s=0.0),
+        recorder=FakeRecorder(),
+        session_id=7,
+        completed=completed,
+        answered=answered,
+    )
+
+
+def test_a_resumed_session_starts_at_the_first_step_not_completed(robot: Any, layout: Any) -> None:
+    steps = Protocol.for_participant(0).trials
+    # Steps 1-3 done, and 5 (done in some earlier order): the next is 4, then 6.
+    s = _resumed(robot, layout, [steps[0], steps[1], steps[2], steps[4]])
+    snap = snap_of(s)
+    assert snap.state is SessionState.IDLE
+    assert snap.step_index == 3 and snap.next_step == steps[3]
+    assert snap.mode is steps[3].mode and snap.trial_number == steps[3].number
+    assert s.start_trial() == steps[3]
+
+
+def test_a_resumed_session_owes_the_questionnaires_not_answered(robot: Any, layout: Any) -> None:
+    steps = Protocol.for_participant(0).trials
+    first_mode = list(steps[:7])
+    s = _resumed(robot, layout, first_mode, answered=[(Mode.DIRECT, True)])
+    snap = snap_of(s)
+    assert snap.state is SessionState.QUESTIONNAIRE_DUE
+    assert (snap.questionnaire_due.mode, snap.questionnaire_due.feedback) == (Mode.DIRECT, False)
+    with pytest.raises(SessionStateError, match="questionnaire"):
+        s.start_trial()
+    s.acknowledge_questionnaire()
+    assert s.start_trial() == steps[7]
+
+
+def test_a_participant_who_completed_everything_is_finished(robot: Any, layout: Any) -> None:
+    steps = Protocol.for_participant(0).trials
+    conditions = [(Mode.DIRECT, True), (Mode.DIRECT, False), (Mode.WAND, True), (Mode.WAND, False)]
+    s = _resumed(robot, layout, steps, answered=conditions)
+    snap = snap_of(s)
+    assert snap.state is SessionState.FINISHED and snap.next_step is None
+    with pytest.raises(SessionStateError, match="finished"):
+        s.start_trial()
+    assert s.start_trial(mode="wand", feedback=True) is None  # practice is still allowed
