@@ -12,6 +12,7 @@ the blue cube and the wand, nothing else.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
@@ -51,6 +52,39 @@ START_RGB = (250, 200, 0)
 
 #: How many points the live error plot keeps.
 PLOT_POINTS = 300
+
+#: A view not updated for this long says "view stale" over the scene (s).
+STALE_AFTER_S = 0.5
+#: How often a drawn frame renews the heartbeat that keeps "view stale" away (s).
+HEARTBEAT_PERIOD_S = 0.1
+#: At most one logged traceback per this many seconds from the drawing thread (the others are
+#: counted): a frame that fails at 45 Hz would otherwise flood the log.
+ERROR_LOG_PERIOD_S = 5.0
+
+log = logging.getLogger("wand_teleop.viewer")
+
+
+def stale_overlay_html(beat: int) -> str:
+    """The panel's heartbeat: an overlay over the whole page that the browser itself shows
+    ``STALE_AFTER_S`` after it was last replaced.
+
+    A CSS animation with that delay turns it visible; every heartbeat sends new content (the
+    beat number changes), which makes the client rebuild the element and restart the delay.
+    So the browser shows "view stale" whatever stopped the updates (the drawing thread
+    failing, the server stopped or unreachable) while viser's badge may still say
+    "Connected". No script runs: viser renders this HTML as it is.
+    """
+    return (
+        "<style>@keyframes wand-view-stale{from{visibility:hidden}to{visibility:visible}}"
+        ".wand-view-stale{position:fixed;inset:0;z-index:10000;pointer-events:none;"
+        "display:flex;align-items:center;justify-content:center;visibility:hidden;"
+        "background:rgba(60,60,60,0.35);"
+        f"animation:wand-view-stale 0s linear {STALE_AFTER_S}s forwards}}"
+        ".wand-view-stale span{background:#b00020;color:#fff;font:bold 28px sans-serif;"
+        "padding:12px 24px;border-radius:6px}</style>"
+        f'<div class="wand-view-stale" data-beat="{beat}">'
+        f"<span>view stale: not updated for {STALE_AFTER_S:g} s</span></div>"
+    )
 
 
 def _rgb(rgba: tuple[float, float, float, float]) -> tuple[int, int, int]:
@@ -139,6 +173,12 @@ class ConsoleViewer:
         self._gizmo_dragging = False
         self._following_stream = False
         self.frames_drawn = 0
+        #: Frames whose drawing raised (logged, and drawing went on).
+        self.frame_errors = 0
+        self.last_frame_error: str | None = None
+        self._last_error_log = -float("inf")
+        self._beat = 0
+        self._last_beat = -float("inf")
         self.questionnaire_url = questionnaire_url
         self._build_scene()
         self._build_gui()
@@ -203,6 +243,7 @@ class ConsoleViewer:
     def _build_gui(self) -> None:
         gui = self.server.gui
         rt = self.runtime
+        self.stale_overlay = gui.add_html(stale_overlay_html(0), order=-1000.0)
         with gui.add_folder("Participant"):
             self.participant_text = gui.add_text("Label", initial_value=rt.participant_label)
             self.participant_button = gui.add_button("Use participant (new or existing)")
@@ -276,17 +317,47 @@ class ConsoleViewer:
     def _run(self) -> None:
         next_t = time.monotonic()
         while not self._stop.is_set():
-            # Nobody looking, nothing to draw: a client that connects gets the next frame.
-            view = self.runtime.view_state() if self.server.get_clients() else None
-            if view is not None:
-                self.draw(view)
-            self._gizmo_as_hand()
+            # The thread never ends on an error: a failed frame (viser's buffers shared with
+            # its own thread have raised "deque mutated during iteration" here) is logged and
+            # the next one drawn. The heartbeat is renewed only by a frame drawn whole, so the
+            # browser says "view stale" while frames keep failing.
+            try:
+                self._frame()
+            except Exception as exc:
+                self._frame_failed(exc)
             next_t += self.display_period_s
             delay = next_t - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
             else:
                 next_t = time.monotonic()
+
+    def _frame(self) -> None:
+        # Nobody looking, nothing to draw: a client that connects gets the next frame.
+        view = self.runtime.view_state() if self.server.get_clients() else None
+        if view is not None:
+            self.draw(view)
+            self._heartbeat()
+        self._gizmo_as_hand()
+
+    def _heartbeat(self) -> None:
+        now = time.monotonic()
+        if now - self._last_beat >= HEARTBEAT_PERIOD_S:
+            self._beat += 1
+            self.stale_overlay.content = stale_overlay_html(self._beat)
+            self._last_beat = now
+
+    def _frame_failed(self, exc: Exception) -> None:
+        self.frame_errors += 1
+        self.last_frame_error = f"{type(exc).__name__}: {exc}"
+        now = time.monotonic()
+        if now - self._last_error_log >= ERROR_LOG_PERIOD_S:
+            self._last_error_log = now
+            log.error(
+                "the view's drawing failed (%d frame(s) so far); drawing goes on",
+                self.frame_errors,
+                exc_info=exc,
+            )
 
     def _gizmo_as_hand(self) -> None:
         """The gizmo follows a streamed hand, and is the hand when nothing streams.
@@ -375,6 +446,7 @@ class ConsoleViewer:
         ang_err = "-" if view.angle_error_rad is None else f"{angle_deg(view.angle_error_rad):.1f}°"
         lines = [
             f"**{view.state}**{'  ·  **E-STOP**' if view.estopped else ''}",
+            *([f"**STORAGE: {view.storage_problem}**"] if view.storage_problem else []),
             f"Participant **{view.participant}** · mode **{view.mode}** · feedback "
             f"**{'shown' if view.feedback else 'removed'}**",
             f"Trial **{view.trial_number or '-'}** of {view.trials_per_mode} · target "

@@ -1,0 +1,97 @@
+"""The viewer's drawing thread: an exception in a frame is logged and drawing goes on; the
+heartbeat that keeps "view stale" away is renewed only by frames drawn whole. A real Runtime
+(SQLite file), a real viser server on loopback and the real drawing code."""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import viser
+
+from app.console.runtime import Runtime, RuntimeConfig
+from app.console.viewer import STALE_AFTER_S, ConsoleViewer, stale_overlay_html
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_for(predicate: Callable[[], bool], timeout_s: float = 30.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+@pytest.fixture
+def viewer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[ConsoleViewer]:
+    runtime = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="V01"))
+    runtime.tick(0.0)  # one control tick: there is a robot state to draw
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    # As if a browser were connected: the thread draws only for someone looking.
+    monkeypatch.setattr(server, "get_clients", lambda: {0: object()})
+    view = ConsoleViewer(server, runtime)
+    try:
+        yield view
+    finally:
+        view.stop()
+        runtime.close()
+        server.stop()
+
+
+def test_an_exception_in_a_frame_is_logged_and_drawing_goes_on(
+    viewer: ConsoleViewer, caplog: pytest.LogCaptureFixture
+) -> None:
+    real_draw = viewer.draw
+    failures = 3
+
+    def flaky_draw(view: Any) -> None:
+        nonlocal failures
+        if failures:
+            failures -= 1
+            raise RuntimeError("deque mutated during iteration")
+        real_draw(view)
+
+    viewer.draw = flaky_draw  # type: ignore[method-assign]
+    caplog.set_level(logging.ERROR, logger="wand_teleop.viewer")
+    viewer.start()
+    assert _wait_for(lambda: viewer.frames_drawn >= 5)
+    assert viewer._thread is not None and viewer._thread.is_alive()
+    assert viewer.frame_errors == 3
+    assert viewer.last_frame_error == "RuntimeError: deque mutated during iteration"
+    # Logged with its traceback, once (the next ones within ERROR_LOG_PERIOD_S only counted).
+    records = [r for r in caplog.records if r.name == "wand_teleop.viewer"]
+    assert len(records) == 1 and records[0].exc_info is not None
+    assert "drawing goes on" in records[0].getMessage()
+    # The heartbeat is renewed by the frames drawn since.
+    assert _wait_for(lambda: viewer._beat >= 2)
+    assert viewer.stale_overlay.content == stale_overlay_html(viewer._beat)
+
+
+def test_frames_that_keep_failing_let_the_view_go_stale(viewer: ConsoleViewer) -> None:
+    def broken_draw(view: Any) -> None:
+        raise RuntimeError("deque mutated during iteration")
+
+    viewer.draw = broken_draw  # type: ignore[method-assign]
+    before = viewer.stale_overlay.content
+    viewer.start()
+    assert _wait_for(lambda: viewer.frame_errors >= 20)
+    assert viewer._thread is not None and viewer._thread.is_alive()
+    assert viewer._beat == 0 and viewer.stale_overlay.content == before
+
+
+def test_the_overlay_shows_itself_after_the_stale_delay_unless_replaced() -> None:
+    html = stale_overlay_html(7)
+    assert f"{STALE_AFTER_S}s forwards" in html and "visibility:hidden" in html
+    assert 'data-beat="7"' in html and "view stale" in html
+    assert stale_overlay_html(8) != html  # each beat is new content: the delay restarts

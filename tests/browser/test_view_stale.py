@@ -1,0 +1,98 @@
+"""A real ``serve`` and Debian's Chromium: a view that stops being updated says "view stale"
+over the scene within about 0.5 s, and the words go away when updates come back.
+
+The serve process is frozen with SIGSTOP (its drawing thread, viser and the API all stop, the
+way a dead drawing thread stops the scene while the socket stays open) and resumed with
+SIGCONT. Screenshots go to ``test-output/browser/``.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.browser.test_browser import CHROMIUM, CHROMIUM_ARGS, OUTPUT, WAIT_S, _require_chromium
+from tests.conftest import ServeProcess, start_serve
+
+pytestmark = pytest.mark.browser
+
+STALE = ".wand-view-stale"
+
+
+@pytest.fixture
+def serve_proc(tmp_path: Path) -> Iterator[ServeProcess]:
+    process = start_serve(tmp_path)
+    try:
+        yield process
+    finally:
+        if process.process.poll() is None:
+            process.process.send_signal(signal.SIGCONT)
+        process.stop()
+
+
+def _visibility(page: Any) -> str:
+    result: str = page.evaluate(
+        "() => { const e = document.querySelector('.wand-view-stale');"
+        " return e ? getComputedStyle(e).visibility : 'absent'; }"
+    )
+    return result
+
+
+def _wait_visibility(page: Any, wanted: str, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if _visibility(page) == wanted:
+            return True
+        time.sleep(0.05)
+    return _visibility(page) == wanted
+
+
+def test_a_frozen_view_says_view_stale_over_the_scene(
+    serve_proc: ServeProcess, tmp_path: Path
+) -> None:
+    _require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    OUTPUT.mkdir(parents=True, exist_ok=True)
+    with sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=CHROMIUM_ARGS,
+            viewport={"width": 1280, "height": 800},
+        )
+        try:
+            page = context.new_page()
+            page.goto(serve_proc.viser_url)
+            page.wait_for_selector(STALE, state="attached", timeout=WAIT_S * 1000)
+            # Updated: the heartbeat keeps the words hidden (they may show for a moment while
+            # the page loads, before the first heartbeat arrives).
+            assert _wait_visibility(page, "hidden", WAIT_S), _visibility(page)
+            page.screenshot(path=str(OUTPUT / "view_live.png"))
+            time.sleep(1.0)
+            assert _visibility(page) == "hidden"  # stays hidden while updates come
+
+            serve_proc.process.send_signal(signal.SIGSTOP)
+            try:
+                frozen_at = time.monotonic()
+                assert _wait_visibility(page, "visible", 10.0)
+                shown_after_s = time.monotonic() - frozen_at
+                page.screenshot(path=str(OUTPUT / "view_stale.png"))
+                box = page.locator(f"{STALE} span").bounding_box()
+                text = page.locator(f"{STALE} span").inner_text()
+            finally:
+                serve_proc.process.send_signal(signal.SIGCONT)
+            assert "view stale" in text
+            # Over the scene (left of the panel), not inside the panel.
+            assert box is not None and box["x"] < 900, box
+            assert shown_after_s >= 0.3, shown_after_s  # not before ~0.5 s without updates
+
+            assert _wait_visibility(page, "hidden", WAIT_S), "updates came back"
+        finally:
+            context.close()
