@@ -1,0 +1,419 @@
+"""``serve`` under load: three pose streams, five views open and a client sending bad input.
+
+One ``wand-teleop serve`` on loopback, two phases of a bounded time each, both during a running
+trial:
+
+1. baseline: one clean stream of hand poses at 500 Hz over ``/api/ws/pose``, alone;
+2. load: three such streams at once, five viser clients receiving the scene (five browsers
+   with the view open, without drawing), and one client sending bad input: malformed JSON,
+   NaN, an unknown frame and a non-unit quaternion over the WebSocket and REST, and the largest
+   refused batch (one pose more than ``POST /api/poses`` takes, read from the API's OpenAPI
+   schema) once a second.
+
+Each stream, each viewer group and the bad client runs in its own process, so the clients do
+not share one interpreter. It prints the control loop's missed ticks in each phase, each
+stream's acknowledgement p50/p99 as a ratio of the baseline stream's (same run, same machine),
+what the bad client got back, and the samples the session recorded against those stored in
+the database (from the file after serve stopped), per trial, with the largest gap between two
+stored samples and which stream's poses the stored hand samples came from.
+
+Goals: under 1 % missed ticks, every stream's p99 within 2x of the single stream's, no sample
+lost (stored = recorded, no gap over 1.5 sample periods beyond those of the loop's own stalls).
+
+    .venv/bin/python benchmarks/load.py [--rate 500] [--duration 10] [--viewers 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import json
+import math
+import multiprocessing
+import os
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import httpx
+import numpy as np
+import websockets
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ingest import (
+    StreamResult,
+    ViewerLoad,
+    free_port,
+    stop,
+    stream,
+    wait_http,
+    watch_view,
+)
+
+REPO = Path(__file__).resolve().parent.parent
+#: Stream k's hand is offset by k times this along x, so a stored sample says which stream it
+#: came from (m).
+STREAM_OFFSET_M = 0.0005
+SAMPLE_RATE_HZ = 100.0
+
+
+def stream_messages(start: dict[str, list[float]], n: int, rate: float, k: int) -> list[str]:
+    """``n`` pose messages of stream ``k``: 2 cm back and forth around the start, offset."""
+    p0 = np.array(start["position_m"]) + np.array([k * STREAM_OFFSET_M, 0.0, 0.0])
+    out = []
+    for i in range(n):
+        p = p0 + np.array([0.0, 0.02 * math.sin(2 * math.pi * 0.5 * i / rate), 0.0])
+        msg = {
+            "seq": i,
+            "t_s": i / rate,
+            "frame": "world",
+            "position_m": p.tolist(),
+            "wxyz": start["wxyz"],
+        }
+        out.append(json.dumps(msg))
+    return out
+
+
+def _sleep_until(wall: float) -> None:
+    delay = wall - time.time()
+    if delay > 0:
+        time.sleep(delay)
+
+
+def stream_worker(url: str, messages: list[str], rate: float, start_wall: float) -> StreamResult:
+    _sleep_until(start_wall)
+    return asyncio.run(stream(url, messages, rate))
+
+
+def viewers_worker(url: str, n: int, duration_s: float, start_wall: float) -> list[ViewerLoad]:
+    async def run() -> list[ViewerLoad]:
+        stop_event = asyncio.Event()
+        tasks = [asyncio.create_task(watch_view(url, stop_event)) for _ in range(n)]
+        await asyncio.sleep(max(0.0, start_wall - time.time()) + duration_s)
+        stop_event.set()
+        return list(await asyncio.gather(*tasks))
+
+    return asyncio.run(run())
+
+
+class BadResult(NamedTuple):
+    sent: int
+    statuses: dict[str, int]  # "422", "413", "ws 422", ... -> count
+    accepted: int  # bad inputs that were acknowledged as ok (should be 0)
+    largest_batch: int  # poses in the largest refused batch
+
+
+def bad_worker(
+    api: str, ws_url: str, start: dict[str, Any], batch: int, duration_s: float, start_wall: float
+) -> BadResult:
+    p = start["position_m"]
+    q = start["wxyz"]
+    ws_bad = [
+        "{not json",
+        json.dumps({"seq": 1, "t_s": 0.0, "frame": "world", "position_m": [p[0], "nan", p[2]]}),
+        json.dumps({"seq": 2, "t_s": 0.0, "frame": "moon", "position_m": p, "wxyz": q}),
+        json.dumps({"seq": 3, "t_s": 0.0, "frame": "world", "position_m": p, "wxyz": [2, 0, 0, 0]}),
+        json.dumps({"seq": 4, "t_s": 0.0, "frame": "world", "position_m": [1e9, 0, 0], "wxyz": q}),
+    ]
+    rest_bad = {"t_s": 0.0, "frame": "world", "position_m": [p[0], p[1]], "wxyz": q}
+    one = {"t_s": 0.0, "frame": "world", "position_m": p, "wxyz": [2.0, 0.0, 0.0, 0.0]}
+    big = json.dumps({"poses": [one] * batch})
+
+    async def run() -> BadResult:
+        statuses: Counter[str] = Counter()
+        sent = accepted = 0
+        _sleep_until(start_wall)
+        t_end = time.monotonic() + duration_s
+        next_big = time.monotonic()
+        async with (
+            httpx.AsyncClient(base_url=api, timeout=30.0) as client,
+            websockets.connect(ws_url, max_queue=None) as ws,
+        ):
+            i = 0
+            while time.monotonic() < t_end:
+                await ws.send(ws_bad[i % len(ws_bad)])
+                ack = json.loads(await ws.recv())
+                sent += 1
+                statuses[f"ws {ack.get('status', 'ok')}"] += 1
+                accepted += bool(ack.get("ok"))
+                if i % 5 == 0:
+                    r = await client.post("/api/pose", json=rest_bad)
+                    sent += 1
+                    statuses[str(r.status_code)] += 1
+                    accepted += r.status_code < 400
+                if time.monotonic() >= next_big:
+                    r = await client.post(
+                        "/api/poses", content=big, headers={"content-type": "application/json"}
+                    )
+                    sent += 1
+                    statuses[f"batch {r.status_code}"] += 1
+                    accepted += r.status_code < 400
+                    next_big += 1.0
+                i += 1
+                await asyncio.sleep(0.05)  # 20 bad messages a second
+        return BadResult(sent, dict(statuses), accepted, batch)
+
+    return asyncio.run(run())
+
+
+def largest_refused_batch(api: str) -> int:
+    """One pose more than the API's batch limit (its OpenAPI ``maxItems``)."""
+    schema = httpx.get(f"{api}/openapi.json", timeout=10).json()
+    poses = schema["components"]["schemas"]["PoseBatchIn"]["properties"]["poses"]
+    return int(poses.get("maxItems", 10_000)) + 1
+
+
+def loop_delta(before: dict[str, float], after: dict[str, float]) -> tuple[float, float]:
+    ticks = after["ticks"] - before["ticks"]
+    missed = after["missed_ticks"] - before["missed_ticks"]
+    return ticks, missed
+
+
+class TrialSamples(NamedTuple):
+    duration_s: float
+    stored: int
+    max_gap_s: float
+    per_stream: dict[int, int]
+
+
+def stored_samples(db: Path, trial_id: int, start_x: float, streams: int) -> TrialSamples:
+    conn = sqlite3.connect(db)
+    try:
+        t_start, t_end = conn.execute(
+            "SELECT t_start, t_end FROM trials WHERE id = ?", (trial_id,)
+        ).fetchone()
+        rows = conn.execute(
+            "SELECT t, hand_px FROM samples WHERE trial_id = ? ORDER BY t", (trial_id,)
+        ).fetchall()
+    finally:
+        conn.close()
+    t = np.array([r[0] for r in rows])
+    x = np.array([r[1] for r in rows])
+    k = np.rint((x - start_x) / STREAM_OFFSET_M).astype(int)
+    per_stream = {s: int((k == s).sum()) for s in range(streams)}
+    gap = float(np.diff(t).max()) if len(t) > 1 else math.nan
+    return TrialSamples(float(t_end - t_start), len(rows), gap, per_stream)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rate", type=float, default=500.0, help="poses per second per stream")
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds of each phase")
+    parser.add_argument("--streams", type=int, default=3, help="pose streams under load")
+    parser.add_argument("--viewers", type=int, default=5, help="viser clients under load")
+    parser.add_argument(
+        "--serve-arg", action="append", default=[], help="an extra argument for serve"
+    )
+    args = parser.parse_args()
+    if not 0 < args.duration <= 120:
+        parser.error("--duration must be in (0, 120] s: the benchmark is bounded")
+
+    n = int(args.rate * args.duration)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    api_port, viser_port = free_port(), free_port()
+    api = f"http://127.0.0.1:{api_port}"
+    ws_url = f"ws://127.0.0.1:{api_port}/api/ws/pose"
+    view_url = f"ws://127.0.0.1:{viser_port}"
+    context = multiprocessing.get_context("spawn")
+    with tempfile.TemporaryDirectory() as tmp:
+        db = Path(tmp) / "load.sqlite"
+        serve = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "app.cli",
+                "serve",
+                "--api-port",
+                str(api_port),
+                "--viser-port",
+                str(viser_port),
+                "--db",
+                str(db),
+                *args.serve_arg,
+            ],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.DEVNULL,
+        )
+        try:
+            wait_http(f"{api}/api/state", serve)
+            start = httpx.get(f"{api}/api/state").json()["start_hand"]
+            batch = largest_refused_batch(api)
+            workers = args.streams + 2
+            with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+                # -- baseline: one clean stream alone ------------------------------------
+                before, base = run_phase(
+                    api,
+                    lambda w: [
+                        pool.submit(
+                            stream_worker,
+                            ws_url,
+                            stream_messages(start, n, args.rate, 0),
+                            args.rate,
+                            w,
+                        )
+                    ],
+                )
+                base_result = base[0].result()
+                base_ticks, base_missed = loop_delta(before[0], before[1])
+                # -- load: streams, viewers, bad input at once ---------------------------
+
+                def submit(w: float) -> list[concurrent.futures.Future[Any]]:
+                    futures: list[concurrent.futures.Future[Any]] = [
+                        pool.submit(
+                            stream_worker,
+                            ws_url,
+                            stream_messages(start, n, args.rate, k),
+                            args.rate,
+                            w,
+                        )
+                        for k in range(args.streams)
+                    ]
+                    futures.append(
+                        pool.submit(
+                            viewers_worker, view_url, args.viewers, args.duration + 1, w - 1
+                        )
+                    )
+                    futures.append(
+                        pool.submit(bad_worker, api, ws_url, start, batch, args.duration, w)
+                    )
+                    return futures
+
+                loads, futures = run_phase(api, submit)
+                results = [f.result() for f in futures]
+            load_ticks, load_missed = loop_delta(loads[0], loads[1])
+            storage = httpx.get(f"{api}/api/state").json()["storage"]
+        finally:
+            stop(serve)
+        conn = sqlite3.connect(db)
+        trial_ids = [r[0] for r in conn.execute("SELECT id FROM trials ORDER BY id")]
+        conn.close()
+        samples = {
+            name: stored_samples(db, trial_id, start["position_m"][0], args.streams)
+            for name, trial_id in zip(("baseline", "load"), trial_ids, strict=True)
+        }
+    streams: list[StreamResult] = results[: args.streams]
+    viewers: list[ViewerLoad] = results[args.streams]
+    bad: BadResult = results[args.streams + 1]
+    print_report(
+        args,
+        base_result,
+        (base_ticks, base_missed),
+        streams,
+        (load_ticks, load_missed),
+        viewers,
+        bad,
+        samples,
+        storage,
+    )
+    return 0
+
+
+def run_phase(api: str, submit: Any) -> tuple[list[dict[str, float]], Any]:
+    """Start a trial, run the clients ``submit(start_wall)`` returns, stop the trial; the loop
+    counters before and after the streaming, and the futures."""
+    r = httpx.post(f"{api}/api/trial/start", json={"force": True}, timeout=10)
+    r.raise_for_status()
+    deadline = time.monotonic() + 30
+    while not httpx.get(f"{api}/api/state").json()["trial_running"]:
+        if time.monotonic() > deadline:
+            raise RuntimeError("the trial did not start")
+        time.sleep(0.05)
+    start_wall = time.time() + 3.0  # the workers are spawned and connected by then
+    futures = submit(start_wall)
+    _sleep_until(start_wall)
+    before = httpx.get(f"{api}/api/state").json()["loop"]
+    concurrent.futures.wait(futures)
+    after = httpx.get(f"{api}/api/state").json()["loop"]
+    httpx.post(f"{api}/api/trial/stop", timeout=10)
+    return [before, after], futures
+
+
+def _p(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if len(x) else math.nan
+
+
+def print_report(
+    args: argparse.Namespace,
+    base: StreamResult,
+    base_loop: tuple[float, float],
+    streams: list[StreamResult],
+    load_loop: tuple[float, float],
+    viewers: list[ViewerLoad],
+    bad: BadResult,
+    samples: dict[str, TrialSamples],
+    storage: dict[str, Any],
+) -> None:
+    b50, b99 = _p(base.latencies_s, 50), _p(base.latencies_s, 99)
+    print(
+        f"\nserve under load, loopback: {args.streams} streams x {args.rate:.0f} poses/s, "
+        f"{args.viewers} viewers, 1 bad-input client, {args.duration:.0f} s per phase\n"
+    )
+    header = (
+        f"{'stream':<22} {'sent':>6} {'acked':>6} {'err':>4} "
+        f"{'p50 ms':>7} {'p99 ms':>7} {'p50 x':>6} {'p99 x':>6}"
+    )
+    print(header)
+    print("-" * len(header))
+    rows = [("baseline (alone)", base)] + [(f"load stream {k}", s) for k, s in enumerate(streams)]
+    worst_p99 = 0.0
+    for name, r in rows:
+        p50, p99 = _p(r.latencies_s, 50), _p(r.latencies_s, 99)
+        if name.startswith("load"):
+            worst_p99 = max(worst_p99, p99 / b99)
+        print(
+            f"{name:<22} {r.sent:>6} {r.acked:>6} {r.errors:>4} "
+            f"{p50 * 1e3:>7.3f} {p99 * 1e3:>7.3f} {p50 / b50:>6.2f} {p99 / b99:>6.2f}"
+        )
+    print()
+    fractions = {}
+    for name, (ticks, missed) in (("baseline", base_loop), ("load", load_loop)):
+        fractions[name] = missed / max(1.0, ticks + missed)
+        print(
+            f"control loop, {name:<8}: {ticks:.0f} ticks, {missed:.0f} missed "
+            f"({fractions[name] * 100:.2f} %)"
+        )
+    received = sum(v.messages for v in viewers)
+    mb = sum(v.bytes for v in viewers) / 1e6
+    print(f"viewers: {len(viewers)} clients received {received} messages, {mb:.1f} MB")
+    print(
+        f"bad input: {bad.sent} sent, {bad.accepted} accepted (should be 0); largest refused "
+        f"batch {bad.largest_batch} poses; answers {dict(sorted(bad.statuses.items()))}"
+    )
+    print()
+    header = (
+        f"{'trial':<10} {'s':>6} {'expected':>9} {'stored':>7} {'max gap ms':>10}  "
+        "stored hand samples per stream"
+    )
+    print(header)
+    print("-" * len(header))
+    for name, s in samples.items():
+        expected = s.duration_s * SAMPLE_RATE_HZ
+        per = ", ".join(f"{k}: {v}" for k, v in s.per_stream.items())
+        print(
+            f"{name:<10} {s.duration_s:>6.2f} {expected:>9.0f} {s.stored:>7} "
+            f"{s.max_gap_s * 1e3:>10.1f}  {per}"
+        )
+    recorded, dropped = storage["recorded_rows"], storage["dropped_rows"]
+    stored_total = sum(s.stored for s in samples.values())
+    print(
+        f"samples recorded by the session {recorded}, stored {stored_total}, dropped {dropped}, "
+        f"held at the end {storage['held_rows']}"
+    )
+    goals = [
+        ("missed ticks < 1 %", fractions["load"] < 0.01),
+        ("p99 <= 2x single stream", worst_p99 <= 2.0),
+        ("no sample lost", stored_total == recorded and dropped == 0),
+        ("no bad input accepted", bad.accepted == 0),
+    ]
+    print("goals: " + ", ".join(f"{g}: {'yes' if ok else 'NO'}" for g, ok in goals))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
