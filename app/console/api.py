@@ -31,6 +31,7 @@ from app.errors import (
     InvalidPose,
     NotFound,
     SessionStateError,
+    StorageError,
     UnknownFrame,
     WandError,
 )
@@ -188,6 +189,8 @@ def _status_of(exc: WandError) -> int:
         return 409
     if isinstance(exc, NotFound):
         return 404
+    if isinstance(exc, StorageError):  # the database cannot be written now: try again later
+        return 503
     return 400
 
 

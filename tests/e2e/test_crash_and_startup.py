@@ -207,11 +207,15 @@ def test_a_full_disk_mid_trial_is_reported_and_no_sample_is_lost(tmpfs: Path) ->
         assert state["storage"]["held_rows"] > 0
         assert state["trial_running"]  # the loop goes on; the lead wires this to the fault state
         time.sleep(0.5)
+        assert httpx.post(f"{serve.api_url}/api/trial/stop", timeout=10).status_code == 200
+        # What needs the file at once is refused with a message, and changes nothing.
+        switched = httpx.put(f"{serve.api_url}/api/participant", json={"label": "P02"}, timeout=10)
+        assert switched.status_code == 503 and "full" in switched.json()["detail"]
+        assert _state(serve)["participant"] == "P01"
         filler.unlink()
         assert _wait_for(
             lambda: _state(serve)["storage"]["ok"] and _state(serve)["storage"]["held_rows"] == 0
         )
-        assert httpx.post(f"{serve.api_url}/api/trial/stop", timeout=10).status_code == 200
         storage = _state(serve)["storage"]
         assert storage["ok"] and storage["held_rows"] == 0 and storage["dropped_rows"] == 0
         recorded = storage["recorded_rows"]
