@@ -44,9 +44,9 @@ def sample_row(
     rob_row7: Any,
     q: npt.ArrayLike,
 ) -> tuple[Any, ...]:
-    """One ``samples`` row (columns ``app.data.storage.SAMPLE_COLUMNS``), checked: poses in W as
-    px, py, pz, qw, qx, qy, qz (lists of 7 floats, as :func:`app.experiment.frames.pose_values`
-    gives them, take the fast path; any other 7-sequence is converted), q in rad.
+    """One ``samples`` row (columns ``app.data.storage.SAMPLE_COLUMNS``), checked: poses in W as px,
+    py, pz, qw, qx, qy, qz (lists of 7 floats, as :func:`app.experiment.frames.pose_values` gives
+    them, take the fast path; any other 7-sequence is converted), q in rad.
 
     Raises:
         InvalidAnswer: an unknown mode.
