@@ -110,7 +110,13 @@ class BadResult(NamedTuple):
 
 
 def bad_worker(
-    api: str, ws_url: str, start: dict[str, Any], batch: int, duration_s: float, start_wall: float
+    api: str,
+    ws_url: str,
+    start: dict[str, Any],
+    batch: int,
+    batch_every_s: float,
+    duration_s: float,
+    start_wall: float,
 ) -> BadResult:
     p = start["position_m"]
     q = start["wxyz"]
@@ -147,14 +153,14 @@ def bad_worker(
                     sent += 1
                     statuses[str(r.status_code)] += 1
                     accepted += r.status_code < 400
-                if time.monotonic() >= next_big:
+                if batch_every_s > 0 and time.monotonic() >= next_big:
                     r = await client.post(
                         "/api/poses", content=big, headers={"content-type": "application/json"}
                     )
                     sent += 1
                     statuses[f"batch {r.status_code}"] += 1
                     accepted += r.status_code < 400
-                    next_big += 1.0
+                    next_big += batch_every_s
                 i += 1
                 await asyncio.sleep(0.05)  # 20 bad messages a second
         return BadResult(sent, dict(statuses), accepted, batch)
@@ -207,6 +213,12 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of each phase")
     parser.add_argument("--streams", type=int, default=3, help="pose streams under load")
     parser.add_argument("--viewers", type=int, default=5, help="viser clients under load")
+    parser.add_argument(
+        "--batch-every",
+        type=float,
+        default=1.0,
+        help="seconds between two largest refused batches (0: none, to see what they cost)",
+    )
     parser.add_argument(
         "--serve-arg", action="append", default=[], help="an extra argument for serve"
     )
@@ -281,7 +293,16 @@ def main() -> int:
                         )
                     )
                     futures.append(
-                        pool.submit(bad_worker, api, ws_url, start, batch, args.duration, w)
+                        pool.submit(
+                            bad_worker,
+                            api,
+                            ws_url,
+                            start,
+                            batch,
+                            args.batch_every,
+                            args.duration,
+                            w,
+                        )
                     )
                     return futures
 
@@ -382,9 +403,10 @@ def print_report(
     received = sum(v.messages for v in viewers)
     mb = sum(v.bytes for v in viewers) / 1e6
     print(f"viewers: {len(viewers)} clients received {received} messages, {mb:.1f} MB")
+    every = f"every {args.batch_every:g} s" if args.batch_every > 0 else "never sent"
     print(
         f"bad input: {bad.sent} sent, {bad.accepted} accepted (should be 0); largest refused "
-        f"batch {bad.largest_batch} poses; answers {dict(sorted(bad.statuses.items()))}"
+        f"batch {bad.largest_batch} poses ({every}); answers {dict(sorted(bad.statuses.items()))}"
     )
     print()
     header = (
