@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import sqlite3
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -95,3 +96,29 @@ def test_the_overlay_shows_itself_after_the_stale_delay_unless_replaced() -> Non
     assert f"{STALE_AFTER_S}s forwards" in html and "visibility:hidden" in html
     assert 'data-beat="7"' in html and "view stale" in html
     assert stale_overlay_html(8) != html  # each beat is new content: the delay restarts
+
+
+def test_the_status_says_when_the_database_cannot_be_written(
+    viewer: ConsoleViewer, tmp_path: Path
+) -> None:
+    runtime = viewer.runtime
+    runtime.start()
+    runtime.start_trial(force=True)
+    assert _wait_for(lambda: runtime.snapshot().trial_running)
+    other = sqlite3.connect(runtime.config.db_path, isolation_level=None)
+    try:
+        other.execute("BEGIN EXCLUSIVE")  # another program holds the database
+        assert _wait_for(lambda: not runtime.recorder.health().ok)
+        view = runtime.view_state()
+        assert view is not None and view.storage_problem is not None
+        viewer.draw(view)
+        assert "STORAGE: database writes failing: database is locked" in viewer.status.content
+        assert "rows held in memory (at most 120000)" in viewer.status.content
+        other.execute("ROLLBACK")
+        assert _wait_for(lambda: runtime.recorder.health().ok)
+    finally:
+        other.close()
+    view = runtime.view_state()
+    assert view is not None and view.storage_problem is None
+    viewer.draw(view)
+    assert "STORAGE" not in viewer.status.content
