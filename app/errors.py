@@ -71,3 +71,7 @@ class NotFound(WandError, LookupError):
 
 class StorageError(WandError):
     """The database file cannot be opened or has an unexpected schema."""
+
+
+class InputError(WandError, RuntimeError):
+    """A pose source (tracker, stream) could not start or sent something unusable."""
