@@ -29,6 +29,7 @@ from __future__ import annotations
 import socket
 import struct
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -196,6 +197,23 @@ class MotiveSim:
         for client in clients:
             self._sock.sendto(datagram, client)
         return len(clients)
+
+    def stream(self, datagrams: Sequence[bytes], rate_hz: float) -> float:
+        """Send ``datagrams`` at ``rate_hz`` on a fixed schedule (as Motive's camera clock);
+        returns the seconds the schedule ran late at its worst."""
+        period = 1.0 / rate_hz
+        t0 = time.perf_counter()
+        worst = 0.0
+        for k, datagram in enumerate(datagrams):
+            due = t0 + k * period
+            delay = due - time.perf_counter()
+            if delay > 0.0005:
+                time.sleep(delay - 0.0005)
+            while time.perf_counter() < due:
+                pass
+            worst = max(worst, time.perf_counter() - due)
+            self.send(datagram)
+        return worst
 
     def set_bodies(self, bodies: Sequence[RigidBodyModel]) -> None:
         """Change the model list (as editing assets in Motive); the next MODELDEF describes it."""

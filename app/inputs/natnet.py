@@ -200,6 +200,9 @@ class NatNetSource:
             sock.bind((cfg.local_address, 0))
         except OSError as exc:
             raise InputError(f"NatNet: cannot open a UDP socket: {exc}") from exc
+        # Room for bursts (a 1 kHz stream while this thread waits for the GIL): 4 MiB asked, the
+        # kernel caps it at net.core.rmem_max.
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
         sock.settimeout(0.05)
         self._sock = sock
         self._thread = threading.Thread(target=self._run, name="wand-teleop-natnet", daemon=True)
