@@ -12,7 +12,7 @@ import contextlib
 import os
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -140,6 +140,7 @@ class Runtime:
         self._closed = False
         self.realtime_scheduling = False
         self._loop_ready = threading.Event()
+        self._input_status: dict[str, Callable[[], dict[str, Any]]] = {}
         from robot.backends.sim import SimulatedArm
         from robot.model import load_robot
 
@@ -265,6 +266,7 @@ class Runtime:
         """What GET /api/state returns: the snapshot, the loop counters, the hand source."""
         out = state_json(self.snapshot())
         out["external_stream"] = self.external_stream_active()
+        out["inputs"] = {name: status() for name, status in self._input_status.items()}
         out["loop"] = self.loop_stats()
         return out
 
@@ -327,6 +329,10 @@ class Runtime:
     def streamed_hand(self) -> pin.SE3 | None:
         """The last hand pose an API client submitted, in W (None before the first)."""
         return self.hand.streamed_hand()
+
+    def add_input_status(self, name: str, status: Callable[[], dict[str, Any]]) -> None:
+        """Show a pose source's status (a tracker's connection and counters) in the state."""
+        self._input_status[name] = status
 
     def submit_gizmo_pose(self, T_world_hand: pin.SE3) -> None:
         """The viewer's drag gizmo as the hand; ignored while an external stream is active."""

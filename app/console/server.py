@@ -23,6 +23,8 @@ from pathlib import Path
 from types import FrameType
 
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
+from app.errors import InputError
+from app.inputs import natnet
 
 LOOPBACK_NAMES = {"localhost"}
 #: Python thread switch interval under serve, s (see the measurement in run()).
@@ -117,6 +119,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--participant", default=None, help="participant label (created if new; default: next P<n>)"
     )
     parser.add_argument(
+        "--input",
+        choices=("api", "natnet"),
+        default="api",
+        help="the hand's source: the API's stream and the view's gizmo (default), or OptiTrack "
+        "Motive over NatNet",
+    )
+    natnet.add_arguments(parser)
+    parser.add_argument(
         "--cpu",
         type=_cpu,
         default=None,
@@ -168,7 +178,18 @@ def run(args: argparse.Namespace) -> int:
     )
     server: viser.ViserServer | None = None
     viewer: ConsoleViewer | None = None
+    tracker: natnet.NatNetHand | None = None
     try:
+        if args.input == "natnet":
+            try:
+                tracker = natnet.NatNetHand(
+                    natnet.config_from_args(args), runtime.hand, runtime.clock
+                )
+                tracker.start()
+            except InputError as exc:
+                print(f"error: {exc}", file=sys.stderr, flush=True)
+                return 2
+            runtime.add_input_status("natnet", tracker.status)
         runtime.start()
         server = viser.ViserServer(host=args.host, port=args.viser_port, verbose=False)
         shown_host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
@@ -212,6 +233,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if viewer is not None:
             viewer.stop()
+        if tracker is not None:
+            tracker.close()
         runtime.close()
         if server is not None:
             server.stop()

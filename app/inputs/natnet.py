@@ -42,8 +42,9 @@ from natnet.packet_buffer import PacketBuffer
 from natnet.server_info import ServerInfo
 from natnet.version import Version
 
-from app.errors import InputError
+from app.errors import InputError, WandError
 from app.experiment.frames import se3_from_position_wxyz
+from app.inputs.hand import HandInput
 
 log = logging.getLogger(__name__)
 
@@ -397,3 +398,85 @@ class NatNetSource:
             int(suffix.stamp_transmit or 0),
             self._clock_hz,
         )
+
+
+class NatNetHand:
+    """The NatNet rigid body as the operator's hand: tracker frames into a :class:`HandInput`.
+
+    A tracked frame is submitted as a stream pose in the ``tracker`` frame (converted to W by the
+    registration, then the session); a frame without the body submits nothing, so the stream
+    goes stale and the session's lost-input handling takes over. A pose the session refuses is
+    counted in the source's status, never raised into the reader thread.
+    """
+
+    def __init__(
+        self,
+        config: NatNetConfig,
+        hand: HandInput,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.hand = hand
+        self.source = NatNetSource(config, self._on_frame, clock=clock)
+        self.poses_refused = 0
+        self.last_refusal = ""
+
+    def _on_frame(self, frame: TrackerFrame) -> None:
+        if frame.T_tracker_body is None:
+            return
+        try:
+            self.hand.submit_stream([("tracker", frame.T_tracker_body, frame.t_arrival_s)])
+        except WandError as exc:
+            self.poses_refused += 1
+            self.last_refusal = str(exc)
+
+    def start(self) -> None:
+        """Connect to Motive (raises InputError when it does not answer)."""
+        self.source.start()
+
+    def close(self) -> None:
+        self.source.close()
+
+    def status(self) -> dict[str, Any]:
+        """The source's status plus the poses the session refused."""
+        return {
+            "kind": "natnet",
+            **self.source.status(),
+            "poses_refused": self.poses_refused,
+            "last_refusal": self.last_refusal,
+        }
+
+
+def add_arguments(parser: Any) -> None:
+    """``serve``'s NatNet flags (``--input natnet`` chooses this source)."""
+    group = parser.add_argument_group("OptiTrack Motive over NatNet (--input natnet)")
+    group.add_argument("--natnet-server", help="Motive's address (unicast)")
+    group.add_argument("--natnet-port", type=int, default=1510, help="Motive's command port")
+    group.add_argument("--rigid-body", help="the hand's rigid body in Motive: its name or id")
+    group.add_argument(
+        "--natnet-up", choices=("y", "z"), default="y", help="Motive's up axis (Y by default)"
+    )
+    group.add_argument(
+        "--natnet-local", default="", help="local address to receive on (default: any)"
+    )
+
+
+def config_from_args(args: Any) -> NatNetConfig:
+    """The NatNet configuration of ``serve``'s flags.
+
+    Raises:
+        InputError: ``--natnet-server`` or ``--rigid-body`` missing.
+    """
+    missing = [
+        f
+        for f, v in (("--natnet-server", args.natnet_server), ("--rigid-body", args.rigid_body))
+        if not v
+    ]
+    if missing:
+        raise InputError(f"--input natnet needs {' and '.join(missing)}")
+    return NatNetConfig(
+        server=args.natnet_server,
+        rigid_body=str(args.rigid_body),
+        command_port=args.natnet_port,
+        local_address=args.natnet_local,
+        up_axis=args.natnet_up,
+    )
