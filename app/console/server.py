@@ -25,6 +25,8 @@ from pathlib import Path
 from types import FrameType
 
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
+from app.errors import InputError
+from app.inputs import natnet
 
 LOOPBACK_NAMES = {"localhost"}
 #: Python thread switch interval under serve, s (see the measurement in run()).
@@ -154,6 +156,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--participant", default=None, help="participant label (created if new; default: next P<n>)"
     )
     parser.add_argument(
+        "--input",
+        choices=("api", "natnet"),
+        default="api",
+        help="the hand's source: the API's stream and the view's gizmo (default), or OptiTrack "
+        "Motive over NatNet",
+    )
+    natnet.add_arguments(parser)
+    parser.add_argument(
         "--cpu",
         type=_cpu,
         default=None,
@@ -221,7 +231,18 @@ def _run(args: argparse.Namespace) -> int:
         raise
     server: viser.ViserServer | None = None
     viewer: ConsoleViewer | None = None
+    tracker: natnet.NatNetHand | None = None
     try:
+        if args.input == "natnet":
+            try:
+                tracker = natnet.NatNetHand(
+                    natnet.config_from_args(args), runtime.hand, runtime.clock
+                )
+                tracker.start()
+            except InputError as exc:
+                print(f"error: {exc}", file=sys.stderr, flush=True)
+                return 2
+            runtime.add_input_status("natnet", tracker.status)
         runtime.start()
         server = viser.ViserServer(host=args.host, port=args.viser_port, verbose=False)
         if args.viser_port and server.get_port() != args.viser_port:
@@ -278,6 +299,8 @@ def _run(args: argparse.Namespace) -> int:
         api_socket.close()
         if viewer is not None:
             viewer.stop()
+        if tracker is not None:
+            tracker.close()
         try:
             runtime.close()
         finally:
