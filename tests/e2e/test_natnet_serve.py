@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import subprocess
 import sys
 import time
@@ -12,11 +13,18 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from conftest import REPO, free_port
 
 from app.inputs import motive_sim as ms
 
 pytestmark = pytest.mark.e2e
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def _natnet_flags(sim: ms.MotiveSim, *extra: str) -> tuple[str, ...]:
