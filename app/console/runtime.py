@@ -37,6 +37,7 @@ from app.experiment.session import (
     SessionState,
 )
 from app.inputs.hand import HandInput
+from app.inputs.natnet import TrackerFrame
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -393,6 +394,22 @@ class Runtime:
     def streamed_hand(self) -> pin.SE3 | None:
         """The last hand pose an API client submitted, in W (None before the first)."""
         return self.hand.streamed_hand()
+
+    def log_tracker_frame(self, source: str, frame: TrackerFrame) -> None:
+        """Log one tracker frame (arrival time on the session clock, Motive's stamps) in the
+        current session's ``tracker_frames``."""
+        if self.session_id is None:
+            return
+        stamps = (frame.stamp_mid_exposure, frame.stamp_data_received, frame.stamp_transmit)
+        self.recorder.tracker_frame(
+            self.session_id,
+            frame.t_arrival_s,
+            source,
+            frame.frame_number,
+            frame.T_tracker_body is not None,
+            stamps,
+            frame.clock_frequency_hz,
+        )
 
     def add_input_status(self, name: str, status: Callable[[], dict[str, Any]]) -> None:
         """Show a pose source's status (a tracker's connection and counters) in the state."""

@@ -236,7 +236,10 @@ def _run(args: argparse.Namespace) -> int:
         if args.input == "natnet":
             try:
                 tracker = natnet.NatNetHand(
-                    natnet.config_from_args(args), runtime.hand, runtime.clock
+                    natnet.config_from_args(args),
+                    runtime.hand,
+                    runtime.clock,
+                    log=lambda frame: runtime.log_tracker_frame("natnet", frame),
                 )
                 tracker.start()
             except InputError as exc:

@@ -83,6 +83,16 @@ _QUERIES: dict[str, str] = {
                       LEFT JOIN participants p ON p.id = se.participant_id
                       LEFT JOIN ({_TRIAL_CONTEXT}) c ON c.trial_id = e.trial_id
         ORDER BY e.id""",
+    "tracker_frames": """
+        SELECT tf.session_id, p.label AS participant_label, tf.t, tf.source, tf.frame_number,
+               tf.tracked, tf.stamp_mid_exposure, tf.stamp_data_received, tf.stamp_transmit,
+               tf.clock_hz,
+               CASE WHEN tf.clock_hz > 0
+                    THEN (tf.stamp_transmit - tf.stamp_mid_exposure) * 1.0 / tf.clock_hz
+               END AS tracker_latency_s
+        FROM tracker_frames tf JOIN sessions se ON se.id = tf.session_id
+                               JOIN participants p ON p.id = se.participant_id
+        ORDER BY tf.session_id, tf.t, tf.rowid""",
     "questionnaires_wide": """
         SELECT q.id AS questionnaire_id, q.participant_id, p.label AS participant_label, q.mode,
                q.feedback, q.q1, q.q2, q.q3, q.q4, q.q5, q.q6, q.submitted_wall
@@ -90,7 +100,7 @@ _QUERIES: dict[str, str] = {
 }
 
 #: Columns stored as 0/1 integers that are booleans.
-_BOOL_COLUMNS = ("simulated", "feedback", "completed")
+_BOOL_COLUMNS = ("simulated", "feedback", "completed", "tracked")
 #: Nullable integer columns (pandas would turn them into floats on the first NULL).
 _NULLABLE_INT = ("seed", "n_points", "target_index", "trial_id", "trial_number")
 
@@ -148,7 +158,10 @@ def export(store: Store, out: Path, fmt: str, chunk_rows: int = 200_000) -> dict
 def tables(store: Store) -> dict[str, pd.DataFrame]:
     """Every table but samples, as tidy data frames."""
     conn = store.connection
-    frames = {name: _typed(pd.read_sql_query(sql, conn)) for name, sql in _QUERIES.items()}
+    present = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    # A version 1 file opened read-only has no tracker_frames table: its export has none.
+    queries = {n: q for n, q in _QUERIES.items() if n != "tracker_frames" or n in present}
+    frames = {name: _typed(pd.read_sql_query(sql, conn)) for name, sql in queries.items()}
     frames["registrations"] = _expand_matrix(frames["registrations"])
     wide = frames["questionnaires_wide"]
     long = wide.melt(
@@ -165,6 +178,7 @@ def tables(store: Store) -> dict[str, pd.DataFrame]:
     )
     long = long.sort_values(["questionnaire_id", "question"], kind="stable").reset_index(drop=True)
     order = ["participants", "sessions", "registrations", "trials", "targets", "events"]
+    order += ["tracker_frames"] if "tracker_frames" in frames else []
     result = {name: frames[name] for name in order}
     result["questionnaires_wide"] = wide
     result["questionnaires_long"] = long

@@ -37,7 +37,19 @@ import numpy.typing as npt
 from app.data.recording import MODES, row7, sample_row
 from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Versions this program opens: version 1 files gain version 2's table (tracker_frames) when
+#: opened writable; read-only, they are read as they are.
+READABLE_SCHEMA_VERSIONS = (1, 2)
+
+# Version 2's addition: one row per tracker frame (a NatNet source's frames with Motive's stamps).
+_TRACKER_FRAMES_SCHEMA = """
+CREATE TABLE IF NOT EXISTS tracker_frames(
+    session_id INTEGER NOT NULL REFERENCES sessions(id), t REAL NOT NULL, source TEXT NOT NULL,
+    frame_number INTEGER NOT NULL, tracked INTEGER NOT NULL, stamp_mid_exposure INTEGER,
+    stamp_data_received INTEGER, stamp_transmit INTEGER, clock_hz INTEGER);
+CREATE INDEX IF NOT EXISTS tracker_frames_session_t ON tracker_frames(session_id, t)
+"""
 
 TARGET_KINDS = ("centre", "outer")
 EVENT_KINDS = (
@@ -93,7 +105,8 @@ def _real(columns: Sequence[str]) -> str:
     return ", ".join(f"{c} REAL" for c in columns)
 
 
-_SCHEMA = f"""
+_SCHEMA = (
+    f"""
 CREATE TABLE schema_version(version INTEGER NOT NULL);
 CREATE TABLE participants(
     id INTEGER PRIMARY KEY, label TEXT UNIQUE NOT NULL, participant_index INTEGER NOT NULL,
@@ -137,6 +150,8 @@ CREATE TABLE questionnaires(
 CREATE INDEX trials_session ON trials(session_id);
 CREATE INDEX events_session ON events(session_id, t);
 """
+    + _TRACKER_FRAMES_SCHEMA
+)
 
 _INSERT_SAMPLE = (
     f"INSERT INTO samples({', '.join(SAMPLE_COLUMNS)}) "
@@ -232,6 +247,27 @@ class Event:
     kind: str
     target_index: int | None
     detail: dict[str, Any] | None
+
+
+class TrackerFrameRow(NamedTuple):
+    """One logged tracker frame (see :meth:`Recorder.tracker_frame`); stamps in clock ticks."""
+
+    session_id: int
+    t: float
+    source: str
+    frame_number: int
+    tracked: int
+    stamp_mid_exposure: int | None
+    stamp_data_received: int | None
+    stamp_transmit: int | None
+    clock_hz: int | None
+
+    @property
+    def tracker_latency_s(self) -> float | None:
+        """Mid-exposure to transmit inside the tracker, s (None without a clock)."""
+        if not self.clock_hz or self.stamp_transmit is None or self.stamp_mid_exposure is None:
+            return None
+        return (self.stamp_transmit - self.stamp_mid_exposure) / self.clock_hz
 
 
 @dataclass(frozen=True)
@@ -348,11 +384,14 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
                 "choose another file"
             )
         versions = [r[0] for r in conn.execute("SELECT version FROM schema_version")]
-        if versions != [SCHEMA_VERSION]:
+        if len(versions) != 1 or versions[0] not in READABLE_SCHEMA_VERSIONS:
+            readable = ", ".join(map(str, READABLE_SCHEMA_VERSIONS))
             raise StorageError(
-                f"{file} has schema version {versions or 'none'}, this program reads version "
-                f"{SCHEMA_VERSION}; use the wand-teleop release that wrote it or a new file"
+                f"{file} has schema version {versions or 'none'}, this program reads versions "
+                f"{readable}; use the wand-teleop release that wrote it or a new file"
             )
+        if versions[0] < SCHEMA_VERSION and not _read_only(file):
+            _upgrade(conn)
     except sqlite3.DatabaseError as exc:
         conn.close()
         if _read_only(file) or isinstance(exc, sqlite3.OperationalError):
@@ -362,6 +401,20 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
         conn.close()
         raise
     return conn
+
+
+def _upgrade(conn: sqlite3.Connection) -> None:
+    """Version 1 -> 2: add the tracker_frames table (nothing else changes)."""
+    conn.execute("BEGIN IMMEDIATE")
+    try:
+        for statement in _TRACKER_FRAMES_SCHEMA.split(";"):
+            if statement.strip():
+                conn.execute(statement)
+        conn.execute("UPDATE schema_version SET version = ?", (SCHEMA_VERSION,))
+        conn.execute("COMMIT")
+    except BaseException:
+        conn.execute("ROLLBACK")
+        raise
 
 
 def _read_only(file: Path) -> bool:
@@ -904,6 +957,17 @@ class Store:
             for r in self._select("events", session_id=session_id, trial_id=trial_id)
         ]
 
+    def tracker_frames(self, session_id: int) -> list[TrackerFrameRow]:
+        """The tracker frames logged in a session, in arrival order (none in a version 1 file
+        opened read-only, which has no such table)."""
+        try:
+            rows = self._select("tracker_frames", order_by="t, rowid", session_id=session_id)
+        except sqlite3.OperationalError as exc:
+            if "no such table" in str(exc):
+                return []
+            raise
+        return [TrackerFrameRow(*tuple(r)) for r in rows]
+
     def sample_count(self, trial_ids: Iterable[int] | None = None) -> int:
         with self._lock:
             if trial_ids is None:
@@ -1367,6 +1431,32 @@ class Recorder:
                 )
             ],
         )
+
+    def tracker_frame(
+        self,
+        session_id: int,
+        t: float,
+        source: str,
+        frame_number: int,
+        tracked: bool,
+        stamps: tuple[int, int, int],
+        clock_hz: int,
+    ) -> None:
+        """Queue one tracker frame: its arrival time ``t`` (session clock), the frame number,
+        whether the hand's body was tracked, and the tracker's mid-exposure, data-received and
+        transmit stamps (ticks of ``clock_hz``), so the tracking latency can be read beside the
+        samples."""
+        self._put(
+            "INSERT INTO tracker_frames(session_id, t, source, frame_number, tracked, "
+            "stamp_mid_exposure, stamp_data_received, stamp_transmit, clock_hz) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [
+                (
+                    session_id, float(t), source, int(frame_number), int(bool(tracked)),
+                    *(int(v) for v in stamps), int(clock_hz),
+                )
+            ],
+        )  # fmt: skip
 
     def sample(
         self,

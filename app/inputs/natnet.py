@@ -403,6 +403,9 @@ class NatNetSource:
 class NatNetHand:
     """The NatNet rigid body as the operator's hand: tracker frames into a :class:`HandInput`.
 
+    Every frame also goes to ``log`` when given (``serve`` logs them in the study database's
+    ``tracker_frames`` table with Motive's stamps, so the lab can read its tracking latency).
+
     A tracked frame is submitted as a stream pose in the ``tracker`` frame (converted to W by the
     registration, then the session); a frame without the body submits nothing, so the stream
     goes stale and the session's lost-input handling takes over. A pose the session refuses is
@@ -414,13 +417,22 @@ class NatNetHand:
         config: NatNetConfig,
         hand: HandInput,
         clock: Callable[[], float] = time.monotonic,
+        log: Callable[[TrackerFrame], None] | None = None,
     ) -> None:
         self.hand = hand
         self.source = NatNetSource(config, self._on_frame, clock=clock)
+        self._log = log
         self.poses_refused = 0
         self.last_refusal = ""
+        self.log_errors = 0
 
     def _on_frame(self, frame: TrackerFrame) -> None:
+        if self._log is not None:
+            try:  # every frame, tracked or not, with Motive's stamps (the study database's log)
+                self._log(frame)
+            except WandError as exc:
+                self.log_errors += 1
+                self.last_refusal = f"logging the frame: {exc}"
         if frame.T_tracker_body is None:
             return
         try:
@@ -443,6 +455,7 @@ class NatNetHand:
             **self.source.status(),
             "poses_refused": self.poses_refused,
             "last_refusal": self.last_refusal,
+            "log_errors": self.log_errors,
         }
 
 

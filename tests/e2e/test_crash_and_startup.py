@@ -197,7 +197,7 @@ def test_a_full_disk_mid_trial_is_reported_and_no_sample_is_lost(tmpfs: Path) ->
         assert started.status_code == 200
         assert _wait_for(lambda: _state(serve)["trial_running"])
         filler = tmpfs / "filler"
-        with filler.open("wb") as f, pytest.raises(OSError):
+        with filler.open("wb", buffering=0) as f, pytest.raises(OSError):
             while True:
                 f.write(b"\0" * 65536)
                 f.flush()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import socket
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import httpx
 import numpy as np
 import pytest
 
+from app.data.storage import Store
 from app.inputs import motive_sim as ms
 
 pytestmark = pytest.mark.e2e
@@ -60,6 +62,18 @@ def test_motive_frames_drive_the_hand_in_serve(serve_factory: Callable[..., Any]
         assert natnet["frames_applied"] == 50 and natnet["poses_refused"] == 0
         np.testing.assert_allclose(state["hand"]["position_m"], [0.40, 0.10, 0.35], atol=1e-5)
         assert state["external_stream"] is True
+        assert natnet["log_errors"] == 0
+    # Every frame is in the study database with Motive's stamps and whether it was tracked.
+    serve.stop()
+    with Store(serve.db_path) as store:
+        (session,) = store.sessions()
+        frames = store.tracker_frames(session.id)
+    assert [f.frame_number for f in frames] == list(range(1, 51))
+    assert [f.frame_number for f in frames if not f.tracked] == [20]
+    assert all(f.source == "natnet" and f.clock_hz == ms.CLOCK_FREQUENCY_HZ for f in frames)
+    assert frames[9].stamp_mid_exposure == 1000 and frames[9].stamp_transmit == 1070
+    assert frames[9].tracker_latency_s == pytest.approx(70 / ms.CLOCK_FREQUENCY_HZ)
+    assert all(b.t > a.t for a, b in itertools.pairwise(frames))
 
 
 def test_serve_without_motive_says_so_and_exits_2(tmp_path: Path) -> None:

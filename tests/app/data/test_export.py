@@ -21,6 +21,7 @@ TABLES = (
     "trials",
     "targets",
     "events",
+    "tracker_frames",
     "questionnaires_wide",
     "questionnaires_long",
     "samples",

@@ -577,3 +577,42 @@ def test_iter_samples_reads_null_poses_as_nan(tmp_path: Path) -> None:
     assert chunk["hand_px"][0] == POSE[0] and np.isnan(chunk["hand_px"][1])
     assert chunk["feedback"].tolist() == [True, False]
     np.testing.assert_array_equal(chunk["q"], [np.arange(7.0), np.ones(7)])
+
+
+# -- tracker frames (schema version 2) ---------------------------------------------------------
+
+
+def test_tracker_frames_are_logged_with_their_stamps_and_read_back(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    with Recorder(path) as rec:
+        _, sid = _session(rec)
+        rec.tracker_frame(sid, 1.25, "natnet", 41, True, (1000, 1500, 2200), 10_000_000)
+        rec.tracker_frame(sid, 1.254, "natnet", 42, False, (2000, 2500, 3100), 10_000_000)
+    with Store(path) as store:
+        rows = store.tracker_frames(sid)
+    assert [(r.frame_number, r.tracked, r.t) for r in rows] == [(41, 1, 1.25), (42, 0, 1.254)]
+    assert rows[0].tracker_latency_s == pytest.approx(1200 / 10_000_000)
+    assert rows[1].stamp_data_received == 2500
+
+
+def test_a_version_1_file_gains_the_tracker_frames_table_and_keeps_its_rows(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "v1.sqlite"
+    with Recorder(path) as rec:
+        _, sid = _session(rec)
+    # Make it a file as version 1 wrote it: no tracker_frames, version 1.
+    conn = sqlite3.connect(path)
+    conn.execute("DROP TABLE tracker_frames")
+    conn.execute("UPDATE schema_version SET version = 1")
+    conn.commit()
+    conn.close()
+    with Store(path) as store:
+        assert [s.id for s in store.sessions()] == [sid]  # nothing lost
+        assert store.tracker_frames(sid) == []
+        version = store.connection.execute("SELECT version FROM schema_version").fetchall()
+    assert [tuple(r) for r in version] == [(2,)]
+    with Recorder(path) as rec:
+        rec.tracker_frame(sid, 0.5, "natnet", 1, True, (1, 2, 3), 100)
+    with Store(path) as store:
+        assert len(store.tracker_frames(sid)) == 1

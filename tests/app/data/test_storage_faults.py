@@ -211,7 +211,7 @@ def test_held_rows_are_bounded_and_events_always_kept(tmpfs: Path) -> None:
         trial = rec.start_trial(sid, "wand", 1, True, 0.0)
         filler = tmpfs / "filler"
         # The disk is full before the first sample.
-        with filler.open("wb") as f, pytest.raises(OSError):
+        with filler.open("wb", buffering=0) as f, pytest.raises(OSError):
             while True:
                 f.write(b"\0" * 65536)
                 f.flush()
@@ -271,7 +271,7 @@ def test_close_gives_up_on_a_file_that_stays_unwritable_and_says_so(tmpfs: Path)
     pid = rec.ensure_participant("P01", 0)
     sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
     trial = rec.start_trial(sid, "wand", 1, True, 0.0)
-    with (tmpfs / "filler").open("wb") as f, pytest.raises(OSError):
+    with (tmpfs / "filler").open("wb", buffering=0) as f, pytest.raises(OSError):
         while True:
             f.write(b"\0" * 65536)
             f.flush()
