@@ -88,11 +88,12 @@ class ArmController:
         self.backend = backend
         self.servo = ResolvedRateServo(robot, servo_config)
         self.watchdog_timeout_s = float(watchdog_timeout_s)
-        # Guards the desired pose, the e-stop flag and the last command; held around every
-        # backend command and stop so that no command can follow an emergency stop.
+        # Guards the e-stop flag and the writes of the desired pose; held around every backend
+        # command and stop so that no command can follow an emergency stop.
         self._lock = threading.Lock()
-        self._desired: pin.SE3 | None = None
-        self._t_desired = -math.inf
+        # (desired pose, time it was set), replaced as a whole: step reads it in one attribute
+        # load, which is atomic, so the pose and its time always belong together without the lock.
+        self._desired: tuple[pin.SE3, float] | None = None
         self._estopped = False
         self._dq_last = np.zeros(robot.nq)
         self._t_last: float | None = None
@@ -123,8 +124,7 @@ class ArmController:
         with self._lock:
             if self._estopped:
                 return
-            self._desired = desired
-            self._t_desired = float(t)
+            self._desired = (desired, float(t))
 
     def emergency_stop(self) -> None:
         """Stop at once (``backend.stop()``) and refuse to move until :meth:`rearm`."""
@@ -145,7 +145,6 @@ class ArmController:
                 return
             self._estopped = False
             self._desired = None
-            self._t_desired = -math.inf
             self._dq_last = np.zeros(self.robot.nq)
 
     def step(self, t: float) -> ControllerState:
@@ -155,22 +154,24 @@ class ArmController:
             What was measured and commanded.
         """
         state = self.backend.read_state()
-        with self._lock:
-            desired, t_desired = self._desired, self._t_desired
+        latest = self._desired  # one load: the pose and its time together
         dt = 0.0 if self._t_last is None else max(0.0, t - self._t_last)
         self._t_last = t
         tripped = False
         scale = 0.0
         position_error = angle_error = 0.0
-        if desired is None:
+        if latest is None:
+            desired = None
             dq = np.zeros(self.robot.nq)
-        elif t - t_desired > self.watchdog_timeout_s:
+        elif t - latest[1] > self.watchdog_timeout_s:
+            desired = latest[0]
             tripped = True
             dq = self._ramp_down(state.q, dt)
             T_err = state.T_base_ee.actInv(desired)
             position_error = float(np.linalg.norm(T_err.translation))
             angle_error = float(np.linalg.norm(pin.log3(T_err.rotation)))
         else:
+            desired = latest[0]
             command = self.servo.compute(state.q, desired)
             self._last_command = command
             dq = command.dq

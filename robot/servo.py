@@ -43,7 +43,7 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 
 from robot.errors import InvalidServoConfig
 from robot.model import RobotModel
@@ -155,8 +155,12 @@ class ResolvedRateServo:
         self._probe_data = robot.new_data()
         self._fid = robot.ee_frame_id
         self._nv = robot.model.nv
-        self._damping_sq = float(cfg.damping) ** 2
-        self._damping_diag = np.eye(6) * self._damping_sq
+        self._inv_gain = 1.0 / float(cfg.gain)
+        # lambda^2 I of the damped least squares, divided by the gain as J J^T is.
+        # (Fortran order, as dsyrk returns J J^T: an add across orders costs three times more.)
+        self._damping_diag = np.asfortranarray(
+            np.eye(6) * (float(cfg.damping) ** 2 * self._inv_gain)
+        )
         # Joint speed and position limits as one-sided constraints per joint, checked in plain
         # Python on the 7 floats (a dozen numpy calls on 2 x 7 arrays cost more than the math):
         # moving in +q the speed is at most room = min(v_max, limit_gain * (upper - margin - q)),
@@ -177,7 +181,6 @@ class ResolvedRateServo:
         self._limit_gain = gain
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
-        self._A = np.empty((6, 6))
 
     def compute(self, q: Vector, T_base_desired: pin.SE3) -> ServoCommand:
         """Joint velocities that move the effector towards ``T_base_desired``.
@@ -232,18 +235,20 @@ class ResolvedRateServo:
         )
 
     def _damped_least_squares(self, J: Vector, err: Vector) -> tuple[bool, float, Vector]:
-        """The 6x6 algebra in numpy and LAPACK: (solved, cond(J), dq).
+        """The 6x6 algebra in BLAS and LAPACK: (solved, cond(J), dq).
 
-        dq = J^T y with (J J^T + lambda^2 I) y = gain * err; cond(J) from the eigenvalues of
-        J J^T (:meth:`_condition_number`).
+        dq = J^T y with (J J^T + lambda^2 I) y = gain * err, solved as the same system divided
+        by the gain, (J J^T / gain + lambda^2 / gain I) y = err: BLAS's dsyrk forms J J^T / gain
+        in one call (its upper triangle, which is all dsyev and dposv read), so neither the
+        twist nor the matrix needs a scaling of its own. cond(J) from the eigenvalues of that
+        matrix (:meth:`_condition_number`; a positive factor does not change their ratio).
+
+        ``err`` is overwritten (with y).
         """
-        rhs = err * self.config.gain  # the commanded twist (dposv overwrites it with y)
-        A = self._A
-        np.dot(J, J.T, out=A)
+        A = blas.dsyrk(self._inv_gain, J)  # Fortran order, upper triangle
         condition_number = self._condition_number(A)
         A += self._damping_diag
-        # A is symmetric: its transpose is the Fortran-ordered view LAPACK takes as is.
-        _, y, info = lapack.dposv(A.T, rhs, overwrite_a=1, overwrite_b=1)
+        _, y, info = lapack.dposv(A, err, overwrite_a=1, overwrite_b=1)
         return info == 0, condition_number, y.dot(J)  # y J = J^T y
 
     def _joint_limits(self, q: Vector, dq: Vector) -> tuple[Vector, float]:
@@ -362,7 +367,7 @@ class ResolvedRateServo:
 
     def _jacobian_condition_number(self, J: Vector) -> float:
         """cond(J), by the same code as the tick's (:meth:`_condition_number`)."""
-        return self._condition_number(J.dot(J.T))
+        return self._condition_number(blas.dsyrk(self._inv_gain, J))
 
     @staticmethod
     def _condition_number(JJt: npt.NDArray[np.float64]) -> float:
@@ -375,7 +380,7 @@ class ResolvedRateServo:
         triangular inverse and two norms, timed at about half of dsyev, and the reported value
         would then be a bound, not the condition number).
         """
-        w, _, info = lapack.dsyev(JJt, compute_v=0)  # symmetric: C order is fine
+        w, _, info = lapack.dsyev(JJt, compute_v=0)  # reads the upper triangle only
         if info != 0:
             return math.inf
         ev = w.tolist()  # ascending

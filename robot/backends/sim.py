@@ -80,24 +80,24 @@ class SimulatedArm:
                 and the previous one stays.
         """
         arr = np.asarray(dq, dtype=np.float64)
-        if arr.shape != self._dq_cmd.shape:
-            ok = False
-        else:
-            # dq . dq is finite if every entry is and none is huge (> 1e154): one cheap check
-            # for NaN and inf, entry by entry only when it fails (huge but finite passes).
-            ok = math.isfinite(arr.dot(arr)) or bool(np.isfinite(arr).all())
-            if ok:
-                np.copyto(self._dq_cmd, arr)
-        if not ok:
-            raise InvalidConfiguration(
-                f"{self.robot.name}: expected {self.robot.nq} finite joint velocities (rad/s), "
-                f"got {np.asarray(dq).tolist()}"
-            )
+        # dq . dq is finite if every entry is and none is huge (> 1e154): one cheap check for
+        # NaN and inf, entry by entry only when it fails (huge but finite passes).
+        if arr.shape == self._dq_cmd.shape and (
+            math.isfinite(arr.dot(arr)) or bool(np.isfinite(arr).all())
+        ):
+            # A copy of its own (the caller may change its array afterwards), never written
+            # in place: step() may then share it as the actual velocity.
+            self._dq_cmd = arr.copy()
+            return
+        raise InvalidConfiguration(
+            f"{self.robot.name}: expected {self.robot.nq} finite joint velocities (rad/s), "
+            f"got {np.asarray(dq).tolist()}"
+        )
 
     def stop(self) -> None:
         """Zero the commanded and the actual joint velocities at once."""
-        self._dq_cmd[:] = 0.0
-        self._dq[:] = 0.0
+        self._dq_cmd = np.zeros(self.robot.nq)
+        self._dq = np.zeros(self.robot.nq)
 
     def step(self, dt: float) -> None:
         """Advance the simulation by ``dt`` seconds.
@@ -119,11 +119,13 @@ class SimulatedArm:
         else:
             # Without a lag the velocity is constant over dt: sub-steps would change nothing.
             n, h, alpha = 1, dt, 1.0
+        # The velocity arrays are replaced, never written in place: the actual velocity may be
+        # the command's own array (no lag), which command_joint_velocities replaces too.
         if alpha == 1.0:
-            np.copyto(self._dq, self._dq_cmd)
+            self._dq = self._dq_cmd
             self._q += h * self._dq
         else:
             for _ in range(n):
-                self._dq += alpha * (self._dq_cmd - self._dq)
+                self._dq = self._dq + alpha * (self._dq_cmd - self._dq)
                 self._q += h * self._dq
         self._t += dt
