@@ -172,7 +172,8 @@ class ArmController:
             angle_error = float(np.linalg.norm(pin.log3(T_err.rotation)))
         else:
             desired = latest[0]
-            command = self.servo.compute(state.q, desired)
+            # The backend's pose at q: the servo need not redo the forward kinematics.
+            command = self.servo.compute(state.q, desired, state.T_base_ee)
             self._last_command = command
             dq = command.dq
             position_error, angle_error = command.position_error_m, command.angle_error_rad

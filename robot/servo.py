@@ -169,36 +169,39 @@ class ResolvedRateServo:
         hi = np.asarray(robot.q_upper, dtype=np.float64) - cfg.joint_margin_rad
         lo = np.asarray(robot.q_lower, dtype=np.float64) + cfg.joint_margin_rad
         gain = float(cfg.limit_gain)
-        # Per joint: (limit_gain * (upper - margin), limit_gain * (lower + margin), v_max).
-        self._limit_rows: tuple[tuple[float, float, float], ...] = tuple(
-            zip(
-                (gain * hi).tolist(),
-                (gain * lo).tolist(),
-                np.asarray(robot.v_max, dtype=np.float64).tolist(),
-                strict=True,
-            )
-        )
+        # Per joint, as floats: limit_gain * (upper - margin), limit_gain * (lower + margin) and
+        # v_max (three flat tuples zipped with q and dq: cheaper than unpacking nested rows).
+        self._upper_g: tuple[float, ...] = tuple((gain * hi).tolist())
+        self._lower_g: tuple[float, ...] = tuple((gain * lo).tolist())
+        self._v_max: tuple[float, ...] = tuple(np.asarray(robot.v_max, dtype=np.float64).tolist())
         self._limit_gain = gain
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
 
-    def compute(self, q: Vector, T_base_desired: pin.SE3) -> ServoCommand:
+    def compute(
+        self, q: Vector, T_base_desired: pin.SE3, T_base_ee: pin.SE3 | None = None
+    ) -> ServoCommand:
         """Joint velocities that move the effector towards ``T_base_desired``.
 
         Args:
             q: current joint positions, rad, length nv (trusted: validated by the caller).
             T_base_desired: desired effector pose in the base frame.
+            T_base_ee: the effector pose at ``q`` in the base frame, if the caller has it: the
+                backend's :class:`robot.backends.base.RobotState` reports it (the simulated arm
+                from the same forward kinematics), so the controller passes it on rather than
+                have the servo redo that pass. Computed from ``q`` when None.
 
         Returns:
             The command; ``dq`` respects every limit listed in the module docstring.
         """
         cfg = self.config
         model, data, fid = self._model, self._data, self._fid
-        # One pass over the chain: joint placements and joint Jacobians together; the frame
-        # placement and its LOCAL Jacobian are then read off without a second pass.
-        pin.computeJointJacobians(model, data, q)
-        T_base_ee = pin.updateFramePlacement(model, data, fid)
-        J = pin.getFrameJacobian(model, data, fid, pin.LOCAL)
+        if T_base_ee is None:
+            pin.forwardKinematics(model, data, q)
+            T_base_ee = pin.updateFramePlacement(model, data, fid)
+        # The LOCAL Jacobian of the effector frame in one pass over its chain (it leaves the
+        # data's placements as they were: the pose above does not come from it).
+        J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
         T_ee_desired = T_base_ee.actInv(T_base_desired)
         err_motion = pin.log6(T_ee_desired)  # keep it alive: .vector is a view into it
         err = err_motion.vector
@@ -248,7 +251,9 @@ class ResolvedRateServo:
         A = blas.dsyrk(self._inv_gain, J)  # Fortran order, upper triangle
         condition_number = self._condition_number(A)
         A += self._damping_diag
-        _, y, info = lapack.dposv(A, err, overwrite_a=1, overwrite_b=1)
+        # Positional (lower=0, overwrite_a=1, overwrite_b=1): f2py's keyword parsing alone
+        # costs a third of this call.
+        _, y, info = lapack.dposv(A, err, 0, 1, 1)
         return info == 0, condition_number, y.dot(J)  # y J = J^T y
 
     def _joint_limits(self, q: Vector, dq: Vector) -> tuple[Vector, float]:
@@ -265,31 +270,31 @@ class ResolvedRateServo:
             that keeps every |dq_i| <= v_max_i).
         """
         gain = self._limit_gain
-        values = dq.tolist()
+        out = []
         clamped = False
         worst = 0.0  # largest |dq_i| / v_max_i
-        rows = zip(q.tolist(), values, self._limit_rows, strict=True)
-        for i, (qi, di, (hi_g, lo_g, v_max)) in enumerate(rows):
+        for qi, di, hi_g, lo_g, v_max in zip(
+            q.tolist(), dq.tolist(), self._upper_g, self._lower_g, self._v_max, strict=True
+        ):
             if di > 0.0:
                 room = hi_g - gain * qi  # inf for a continuous joint
                 if di > room:
                     di = room if room > 0.0 else 0.0
-                    values[i] = di
                     clamped = True
                 ratio = di / v_max
             elif di < 0.0:
                 room = gain * qi - lo_g
                 if -di > room:
                     di = -room if room > 0.0 else 0.0
-                    values[i] = di
                     clamped = True
                 ratio = -di / v_max
             else:
                 ratio = 0.0
             if ratio > worst:
                 worst = ratio
+            out.append(di)
         if clamped:
-            dq = np.array(values)
+            dq = np.array(out)
         return dq, (1.0 / worst if worst > 1.0 else 1.0)
 
     def limit_scale(self, q: Vector, dq: Vector) -> float:
@@ -304,8 +309,8 @@ class ResolvedRateServo:
         """
         gain = self._limit_gain
         worst = 0.0  # largest speed / room over the binding directions; <= 1 is feasible
-        for qi, di, (hi_g, lo_g, v_max) in zip(
-            q.tolist(), dq.tolist(), self._limit_rows, strict=True
+        for qi, di, hi_g, lo_g, v_max in zip(
+            q.tolist(), dq.tolist(), self._upper_g, self._lower_g, self._v_max, strict=True
         ):
             if di > 0.0:
                 room = hi_g - gain * qi
@@ -380,7 +385,8 @@ class ResolvedRateServo:
         triangular inverse and two norms, timed at about half of dsyev, and the reported value
         would then be a bound, not the condition number).
         """
-        w, _, info = lapack.dsyev(JJt, compute_v=0)  # reads the upper triangle only
+        # compute_v=0, positional (f2py parses keywords slowly); reads the upper triangle only.
+        w, _, info = lapack.dsyev(JJt, 0)
         if info != 0:
             return math.inf
         ev = w.tolist()  # ascending

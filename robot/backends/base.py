@@ -25,7 +25,9 @@ class RobotState(NamedTuple):
         t: time of the snapshot on the backend's clock, s.
         q: joint positions, rad.
         dq: joint velocities, rad/s.
-        T_base_ee: effector pose in the base frame.
+        T_base_ee: pose of the model's effector frame (``RobotModel.ee_frame``) in the base
+            frame at ``q``. The controller's servo takes its pose error from it (and its
+            Jacobian from ``q``), so a real arm's driver must report this same frame.
     """
 
     t: float
