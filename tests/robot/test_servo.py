@@ -329,3 +329,28 @@ def test_one_pass_kinematics_match_pinocchio_away_from_home() -> None:
     # The one-pass Jacobian is the LOCAL frame Jacobian: J dq is the commanded twist.
     commanded = ServoConfig().gain * pin.log6(T_err).vector
     np.testing.assert_allclose(J @ cmd.dq, commanded, atol=2e-3 * float(np.linalg.norm(commanded)))
+
+
+@pytest.mark.parametrize("name", ["gen3", "panda", "ur5"])
+def test_the_backends_pose_gives_the_command_the_servos_own_kinematics_give(name) -> None:
+    # The controller hands the servo the backend's T_base_ee instead of redoing the forward
+    # kinematics: same command, limits and condition number, near home, near the stretched
+    # (singular) pose and against a joint limit.
+    robot = ROBOTS[name]
+    servo = ResolvedRateServo(robot)
+    rng = np.random.default_rng(7)
+    lo = np.where(np.isfinite(robot.q_lower), robot.q_lower, -math.pi)
+    hi = np.where(np.isfinite(robot.q_upper), robot.q_upper, math.pi)
+    configurations = [robot.q_home + rng.uniform(-0.3, 0.3, robot.nq) for _ in range(5)]
+    configurations += [np.clip(rng.uniform(-0.1, 0.1, robot.nq), lo, hi) for _ in range(5)]
+    configurations += [np.where(np.arange(robot.nq) == 1, hi - 1e-3, robot.q_home)]
+    for q in configurations:
+        T_desired = offset_target(robot, rng.uniform(-0.3, 0.3, 3), rng.uniform(-1, 1, 3))
+        own = servo.compute(q, T_desired)
+        given_pose = servo.compute(q, T_desired, SimulatedArm(robot, q0=q).read_state().T_base_ee)
+        np.testing.assert_allclose(given_pose.dq, own.dq, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(given_pose.twist, own.twist, rtol=1e-9, atol=1e-12)
+        assert given_pose.position_error_m == own.position_error_m
+        assert given_pose.angle_error_rad == own.angle_error_rad
+        assert given_pose.scale == pytest.approx(own.scale, rel=1e-9)
+        assert given_pose.condition_number == pytest.approx(own.condition_number, rel=1e-12)

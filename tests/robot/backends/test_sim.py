@@ -108,3 +108,18 @@ def test_rejects_bad_construction_and_steps(robot) -> None:
         SimulatedArm(robot, velocity_lag_s=-1.0)
     with pytest.raises(InvalidServoConfig):
         SimulatedArm(robot).step(-0.001)
+
+
+def test_command_is_kept_as_given_even_if_the_caller_changes_its_array(robot) -> None:
+    sim = SimulatedArm(robot, q0=np.zeros(7))
+    dq = np.full(7, 0.2)
+    sim.command_joint_velocities(dq)
+    dq[:] = 5.0  # the caller reuses its buffer: the arm must not see it
+    sim.step(0.5)
+    state = sim.read_state()
+    np.testing.assert_allclose(state.q, 0.1, atol=1e-12)
+    np.testing.assert_array_equal(state.dq, 0.2)
+    state.dq[:] = 3.0  # nor may a reader change what the arm does
+    sim.step(0.5)
+    np.testing.assert_allclose(sim.read_state().q, 0.2, atol=1e-12)
+    np.testing.assert_array_equal(sim.read_state().dq, 0.2)
