@@ -16,7 +16,17 @@ Rows (times per step, microseconds; ratios against the baseline's median):
 The three are interleaved sample by sample, so machine load affects them alike.
 Goal: the full step within 2x the baseline.
 
-Run: ``.venv/bin/python benchmarks/servo.py [--steps N]``
+With ``--parts``, a second table (a second run of the same steps, so the first table's numbers
+are not disturbed) says where the full step's time goes: the baseline and each part of the full
+step timed alone at the same configuration, interleaved sample by sample: the backend's read,
+the servo as the controller calls it (with the backend's pose) and its pieces (the Jacobian, the
+pose error, the 6x6 algebra and its condition number, the joint limits), the command and the
+simulated arm's step. "controller's own" is the full step minus its four top-level parts (the
+watchdog and e-stop bookkeeping, the lock, the records).
+
+Run: ``.venv/bin/python benchmarks/servo.py [--steps N] [--parts]`` from the repository root; in
+a git worktree put the worktree first on the path (``PYTHONPATH=.``) if the venv's editable
+install points at another checkout.
 """
 
 from __future__ import annotations
@@ -29,7 +39,7 @@ import numpy as np
 import pinocchio as pin
 from baseline import make_bare_step
 
-from robot import ArmController, ResolvedRateServo, SimulatedArm, load_robot
+from robot import ArmController, ResolvedRateServo, RobotModel, SimulatedArm, load_robot
 
 
 def make_targets(n: int, seed: int) -> list[pin.SE3]:
@@ -43,6 +53,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20000, help="control steps to time")
     parser.add_argument("--pink-every", type=int, default=10, help="time pink every N steps")
+    parser.add_argument("--parts", action="store_true", help="also time the full step's parts")
     args = parser.parse_args()
 
     robot = load_robot("gen3")
@@ -132,6 +143,88 @@ def main() -> None:
     ratio = float(np.median(t_full)) / float(np.median(t_base))
     verdict = "met" if ratio <= 2.0 else "NOT met"
     print(f"full / baseline (median) = {ratio:.2f}; goal <= 2.0: {verdict}")
+    if args.parts:
+        print()
+        print_parts(robot, targets, n, baseline, row)
+
+
+def print_parts(
+    robot: RobotModel,
+    targets: list[pin.SE3],
+    n: int,
+    baseline: Callable[[np.ndarray, pin.SE3], np.ndarray],
+    row: Callable[[str, np.ndarray, float], str],
+) -> None:
+    """Where the full step's time goes: each part timed alone, interleaved with the baseline."""
+    sim = SimulatedArm(robot)
+    controller = ArmController(robot, sim)
+    # A second arm given the same commands follows the same trajectory: the backend's parts
+    # are timed on it, at the configuration the controller's step started from.
+    other = SimulatedArm(robot)
+    servo = controller.servo
+    model, data, fid = robot.model, robot.new_data(), robot.ee_frame_id
+    dt = 0.001
+    names = [
+        "baseline (FK+frame+log6+J+DLS)",
+        "full (ArmController + SimulatedArm)",
+        "sim.read_state",
+        "servo.compute(q, T, state.T_base_ee)",
+        "  computeFrameJacobian (LOCAL)",
+        "  pose error (actInv + log6)",
+        "  _damped_least_squares",
+        "    _condition_number (dsyev)",
+        "  _joint_limits",
+        "sim.command_joint_velocities",
+        "sim.step",
+    ]
+    samples = {name: np.empty(n) for name in names}
+    clock = time.perf_counter_ns
+    t = 0.0
+    for i in range(n):
+        T_des = targets[(i // 2000) % len(targets)]
+        controller.set_desired(T_des, t)
+        state = sim.read_state()
+        q, T_ee = state.q, state.T_base_ee
+        J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
+        err = pin.log6(T_ee.actInv(T_des)).vector.copy()  # the 6x6 solve overwrites it
+        JJt = J.dot(J.T)
+        ticks = [clock()]
+        baseline(q, T_des)
+        ticks.append(clock())
+        controller.step(t)
+        sim.step(dt)
+        ticks.append(clock())
+        other.read_state()
+        ticks.append(clock())
+        command = servo.compute(q, T_des, T_ee)
+        ticks.append(clock())
+        pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
+        ticks.append(clock())
+        pin.log6(T_ee.actInv(T_des))
+        ticks.append(clock())
+        servo._damped_least_squares(J, err)
+        ticks.append(clock())
+        servo._condition_number(JJt)
+        ticks.append(clock())
+        servo._joint_limits(q, command.dq)
+        ticks.append(clock())
+        other.command_joint_velocities(command.dq)
+        ticks.append(clock())
+        other.step(dt)
+        ticks.append(clock())
+        for name, a, b in zip(names, ticks[:-1], ticks[1:], strict=True):
+            samples[name][i] = b - a
+        t += dt
+    ref = float(np.median(samples[names[0]])) / 1000.0
+    print("Where the full step's time goes (each part timed alone, interleaved):")
+    print("| part                                 | samples | median us |    p99 us | x base |")
+    print("|--------------------------------------|---------|-----------|-----------|--------|")
+    for name in names:
+        print(row(name, samples[name], ref))
+    top = [names[2], names[3], names[9], names[10]]
+    own = float(np.median(samples[names[1]])) - sum(float(np.median(samples[k])) for k in top)
+    label = "controller's own (full - 4 parts)"
+    print(f"| {label:<36} |         | {own / 1000:>9.1f} |           | {own / 1000 / ref:>6.2f} |")
 
 
 if __name__ == "__main__":

@@ -155,8 +155,7 @@ class ArmController:
         """
         state = self.backend.read_state()
         latest = self._desired  # one load: the pose and its time together
-        dt = 0.0 if self._t_last is None else max(0.0, t - self._t_last)
-        self._t_last = t
+        t_last, self._t_last = self._t_last, t
         tripped = False
         scale = 0.0
         position_error = angle_error = 0.0
@@ -166,7 +165,7 @@ class ArmController:
         elif t - latest[1] > self.watchdog_timeout_s:
             desired = latest[0]
             tripped = True
-            dq = self._ramp_down(state.q, dt)
+            dq = self._ramp_down(state.q, 0.0 if t_last is None else max(0.0, t - t_last))
             T_err = state.T_base_ee.actInv(desired)
             position_error = float(np.linalg.norm(T_err.translation))
             angle_error = float(np.linalg.norm(pin.log3(T_err.rotation)))
