@@ -111,20 +111,17 @@ class SimulatedArm:
             raise InvalidServoConfig(f"step dt must be finite and >= 0, got {dt}")
         if dt == 0.0:
             return
-        if self.velocity_lag_s > 0.0:
+        # The velocity arrays are replaced, never written in place: the actual velocity may be
+        # the command's own array (no lag), which command_joint_velocities replaces too.
+        if self.velocity_lag_s == 0.0:
+            # Without a lag the velocity is constant over dt: sub-steps would change nothing.
+            self._dq = self._dq_cmd
+            self._q += dt * self._dq
+        else:
             n = max(1, math.ceil(dt / self.control_period_s - 1e-9))
             h = dt / n
             # Exact discretisation of the first-order lag over one sub-step.
             alpha = -math.expm1(-h / self.velocity_lag_s)
-        else:
-            # Without a lag the velocity is constant over dt: sub-steps would change nothing.
-            n, h, alpha = 1, dt, 1.0
-        # The velocity arrays are replaced, never written in place: the actual velocity may be
-        # the command's own array (no lag), which command_joint_velocities replaces too.
-        if alpha == 1.0:
-            self._dq = self._dq_cmd
-            self._q += h * self._dq
-        else:
             for _ in range(n):
                 self._dq = self._dq + alpha * (self._dq_cmd - self._dq)
                 self._q += h * self._dq

@@ -123,3 +123,13 @@ def test_command_is_kept_as_given_even_if_the_caller_changes_its_array(robot) ->
     sim.step(0.5)
     np.testing.assert_allclose(sim.read_state().q, 0.2, atol=1e-12)
     np.testing.assert_array_equal(sim.read_state().dq, 0.2)
+
+
+def test_a_lag_far_shorter_than_the_period_still_integrates_every_sub_step(robot) -> None:
+    # The lag is then complete within each sub-step (its factor rounds to 1): the arm moves at
+    # the commanded speed for the whole step, not for one control period of it.
+    sim = SimulatedArm(robot, q0=np.zeros(7), velocity_lag_s=1e-6)
+    sim.command_joint_velocities(np.full(7, 0.3))
+    sim.step(0.1)
+    np.testing.assert_allclose(sim.read_state().q, 0.03, rtol=1e-9)
+    np.testing.assert_array_equal(sim.read_state().dq, 0.3)
