@@ -133,7 +133,7 @@ class ResolvedRateServo:
 
     Holds its own Pinocchio data (one servo per thread) and preallocated buffers.
 
-    The algebra on J (J J^T, its condition number, the damped least squares) runs in numpy
+    The algebra on J (J J^T, its condition number, the damped least squares) runs in BLAS
     and LAPACK (:meth:`_damped_least_squares`); the joint limits in plain Python on the seven
     floats (:meth:`_joint_limits`), which costs less than a dozen numpy calls on 2 x 7 arrays.
 
@@ -379,11 +379,14 @@ class ResolvedRateServo:
         """sigma_max / sigma_min of J from the eigenvalues of J J^T (inf if rank deficient).
 
         Exact (to rounding) every tick, as reported in ServoCommand. Measured alternatives that
-        did not pay: Eigen's SelfAdjointEigenSolver through eigenpy (same cost within noise), and
-        skipping the eigenvalues when the bound cond^2 <= trace(JJ^T) trace((JJ^T)^-1) is below
-        the lower threshold (true in ~90 % of the workspace near home, but the bound needs a
-        triangular inverse and two norms, timed at about half of dsyev, and the reported value
-        would then be a bound, not the condition number).
+        did not pay: Eigen's SelfAdjointEigenSolver through eigenpy (same cost within noise, also
+        with one solver kept across ticks), LAPACK's dsyevd and dsyevx (no faster than dsyev at
+        6 x 6), one eigendecomposition with vectors doing the solve as well (its vectors and the
+        four numpy calls of the solve cost more than dposv), and skipping the eigenvalues when
+        the bound cond^2 <= trace(JJ^T) trace((JJ^T)^-1) is below the lower threshold (true in
+        ~90 % of the workspace near home, but the bound needs a triangular inverse and two
+        norms, timed at about half of dsyev, and the reported value would then be a bound, not
+        the condition number).
         """
         # compute_v=0, positional (f2py parses keywords slowly); reads the upper triangle only.
         w, _, info = lapack.dsyev(JJt, 0)
