@@ -43,7 +43,7 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 
 from robot.errors import InvalidServoConfig
 from robot.model import RobotModel
@@ -133,7 +133,7 @@ class ResolvedRateServo:
 
     Holds its own Pinocchio data (one servo per thread) and preallocated buffers.
 
-    The algebra on J (J J^T, its condition number, the damped least squares) runs in numpy
+    The algebra on J (J J^T, its condition number, the damped least squares) runs in BLAS
     and LAPACK (:meth:`_damped_least_squares`); the joint limits in plain Python on the seven
     floats (:meth:`_joint_limits`), which costs less than a dozen numpy calls on 2 x 7 arrays.
 
@@ -155,8 +155,12 @@ class ResolvedRateServo:
         self._probe_data = robot.new_data()
         self._fid = robot.ee_frame_id
         self._nv = robot.model.nv
-        self._damping_sq = float(cfg.damping) ** 2
-        self._damping_diag = np.eye(6) * self._damping_sq
+        self._inv_gain = 1.0 / float(cfg.gain)
+        # lambda^2 I of the damped least squares, divided by the gain as J J^T is.
+        # (Fortran order, as dsyrk returns J J^T: an add across orders costs three times more.)
+        self._damping_diag = np.asfortranarray(
+            np.eye(6) * (float(cfg.damping) ** 2 * self._inv_gain)
+        )
         # Joint speed and position limits as one-sided constraints per joint, checked in plain
         # Python on the 7 floats (a dozen numpy calls on 2 x 7 arrays cost more than the math):
         # moving in +q the speed is at most room = min(v_max, limit_gain * (upper - margin - q)),
@@ -165,37 +169,39 @@ class ResolvedRateServo:
         hi = np.asarray(robot.q_upper, dtype=np.float64) - cfg.joint_margin_rad
         lo = np.asarray(robot.q_lower, dtype=np.float64) + cfg.joint_margin_rad
         gain = float(cfg.limit_gain)
-        # Per joint: (limit_gain * (upper - margin), limit_gain * (lower + margin), v_max).
-        self._limit_rows: tuple[tuple[float, float, float], ...] = tuple(
-            zip(
-                (gain * hi).tolist(),
-                (gain * lo).tolist(),
-                np.asarray(robot.v_max, dtype=np.float64).tolist(),
-                strict=True,
-            )
-        )
+        # Per joint, as floats: limit_gain * (upper - margin), limit_gain * (lower + margin) and
+        # v_max (three flat tuples zipped with q and dq: cheaper than unpacking nested rows).
+        self._upper_g: tuple[float, ...] = tuple((gain * hi).tolist())
+        self._lower_g: tuple[float, ...] = tuple((gain * lo).tolist())
+        self._v_max: tuple[float, ...] = tuple(np.asarray(robot.v_max, dtype=np.float64).tolist())
         self._limit_gain = gain
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
-        self._A = np.empty((6, 6))
 
-    def compute(self, q: Vector, T_base_desired: pin.SE3) -> ServoCommand:
+    def compute(
+        self, q: Vector, T_base_desired: pin.SE3, T_base_ee: pin.SE3 | None = None
+    ) -> ServoCommand:
         """Joint velocities that move the effector towards ``T_base_desired``.
 
         Args:
             q: current joint positions, rad, length nv (trusted: validated by the caller).
             T_base_desired: desired effector pose in the base frame.
+            T_base_ee: the effector pose at ``q`` in the base frame, if the caller has it: the
+                backend's :class:`robot.backends.base.RobotState` reports it (the simulated arm
+                from the same forward kinematics), so the controller passes it on rather than
+                have the servo redo that pass. Computed from ``q`` when None.
 
         Returns:
             The command; ``dq`` respects every limit listed in the module docstring.
         """
         cfg = self.config
         model, data, fid = self._model, self._data, self._fid
-        # One pass over the chain: joint placements and joint Jacobians together; the frame
-        # placement and its LOCAL Jacobian are then read off without a second pass.
-        pin.computeJointJacobians(model, data, q)
-        T_base_ee = pin.updateFramePlacement(model, data, fid)
-        J = pin.getFrameJacobian(model, data, fid, pin.LOCAL)
+        if T_base_ee is None:
+            pin.forwardKinematics(model, data, q)
+            T_base_ee = pin.updateFramePlacement(model, data, fid)
+        # The LOCAL Jacobian of the effector frame in one pass over its chain (it leaves the
+        # data's placements as they were: the pose above does not come from it).
+        J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
         T_ee_desired = T_base_ee.actInv(T_base_desired)
         err_motion = pin.log6(T_ee_desired)  # keep it alive: .vector is a view into it
         err = err_motion.vector
@@ -232,18 +238,22 @@ class ResolvedRateServo:
         )
 
     def _damped_least_squares(self, J: Vector, err: Vector) -> tuple[bool, float, Vector]:
-        """The 6x6 algebra in numpy and LAPACK: (solved, cond(J), dq).
+        """The 6x6 algebra in BLAS and LAPACK: (solved, cond(J), dq).
 
-        dq = J^T y with (J J^T + lambda^2 I) y = gain * err; cond(J) from the eigenvalues of
-        J J^T (:meth:`_condition_number`).
+        dq = J^T y with (J J^T + lambda^2 I) y = gain * err, solved as the same system divided
+        by the gain, (J J^T / gain + lambda^2 / gain I) y = err: BLAS's dsyrk forms J J^T / gain
+        in one call (its upper triangle, which is all dsyev and dposv read), so neither the
+        twist nor the matrix needs a scaling of its own. cond(J) from the eigenvalues of that
+        matrix (:meth:`_condition_number`; a positive factor does not change their ratio).
+
+        ``err`` is overwritten (with y).
         """
-        rhs = err * self.config.gain  # the commanded twist (dposv overwrites it with y)
-        A = self._A
-        np.dot(J, J.T, out=A)
+        A = blas.dsyrk(self._inv_gain, J)  # Fortran order, upper triangle
         condition_number = self._condition_number(A)
         A += self._damping_diag
-        # A is symmetric: its transpose is the Fortran-ordered view LAPACK takes as is.
-        _, y, info = lapack.dposv(A.T, rhs, overwrite_a=1, overwrite_b=1)
+        # Positional (lower=0, overwrite_a=1, overwrite_b=1): f2py's keyword parsing alone
+        # costs a third of this call.
+        _, y, info = lapack.dposv(A, err, 0, 1, 1)
         return info == 0, condition_number, y.dot(J)  # y J = J^T y
 
     def _joint_limits(self, q: Vector, dq: Vector) -> tuple[Vector, float]:
@@ -260,31 +270,31 @@ class ResolvedRateServo:
             that keeps every |dq_i| <= v_max_i).
         """
         gain = self._limit_gain
-        values = dq.tolist()
+        out = []
         clamped = False
         worst = 0.0  # largest |dq_i| / v_max_i
-        rows = zip(q.tolist(), values, self._limit_rows, strict=True)
-        for i, (qi, di, (hi_g, lo_g, v_max)) in enumerate(rows):
+        for qi, di, hi_g, lo_g, v_max in zip(
+            q.tolist(), dq.tolist(), self._upper_g, self._lower_g, self._v_max, strict=True
+        ):
             if di > 0.0:
                 room = hi_g - gain * qi  # inf for a continuous joint
                 if di > room:
                     di = room if room > 0.0 else 0.0
-                    values[i] = di
                     clamped = True
                 ratio = di / v_max
             elif di < 0.0:
                 room = gain * qi - lo_g
                 if -di > room:
                     di = -room if room > 0.0 else 0.0
-                    values[i] = di
                     clamped = True
                 ratio = -di / v_max
             else:
                 ratio = 0.0
             if ratio > worst:
                 worst = ratio
+            out.append(di)
         if clamped:
-            dq = np.array(values)
+            dq = np.array(out)
         return dq, (1.0 / worst if worst > 1.0 else 1.0)
 
     def limit_scale(self, q: Vector, dq: Vector) -> float:
@@ -299,8 +309,8 @@ class ResolvedRateServo:
         """
         gain = self._limit_gain
         worst = 0.0  # largest speed / room over the binding directions; <= 1 is feasible
-        for qi, di, (hi_g, lo_g, v_max) in zip(
-            q.tolist(), dq.tolist(), self._limit_rows, strict=True
+        for qi, di, hi_g, lo_g, v_max in zip(
+            q.tolist(), dq.tolist(), self._upper_g, self._lower_g, self._v_max, strict=True
         ):
             if di > 0.0:
                 room = hi_g - gain * qi
@@ -362,20 +372,24 @@ class ResolvedRateServo:
 
     def _jacobian_condition_number(self, J: Vector) -> float:
         """cond(J), by the same code as the tick's (:meth:`_condition_number`)."""
-        return self._condition_number(J.dot(J.T))
+        return self._condition_number(blas.dsyrk(self._inv_gain, J))
 
     @staticmethod
     def _condition_number(JJt: npt.NDArray[np.float64]) -> float:
         """sigma_max / sigma_min of J from the eigenvalues of J J^T (inf if rank deficient).
 
         Exact (to rounding) every tick, as reported in ServoCommand. Measured alternatives that
-        did not pay: Eigen's SelfAdjointEigenSolver through eigenpy (same cost within noise), and
-        skipping the eigenvalues when the bound cond^2 <= trace(JJ^T) trace((JJ^T)^-1) is below
-        the lower threshold (true in ~90 % of the workspace near home, but the bound needs a
-        triangular inverse and two norms, timed at about half of dsyev, and the reported value
-        would then be a bound, not the condition number).
+        did not pay: Eigen's SelfAdjointEigenSolver through eigenpy (same cost within noise, also
+        with one solver kept across ticks), LAPACK's dsyevd and dsyevx (no faster than dsyev at
+        6 x 6), one eigendecomposition with vectors doing the solve as well (its vectors and the
+        four numpy calls of the solve cost more than dposv), and skipping the eigenvalues when
+        the bound cond^2 <= trace(JJ^T) trace((JJ^T)^-1) is below the lower threshold (true in
+        ~90 % of the workspace near home, but the bound needs a triangular inverse and two
+        norms, timed at about half of dsyev, and the reported value would then be a bound, not
+        the condition number).
         """
-        w, _, info = lapack.dsyev(JJt, compute_v=0)  # symmetric: C order is fine
+        # compute_v=0, positional (f2py parses keywords slowly); reads the upper triangle only.
+        w, _, info = lapack.dsyev(JJt, 0)
         if info != 0:
             return math.inf
         ev = w.tolist()  # ascending
