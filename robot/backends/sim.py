@@ -7,6 +7,7 @@ and Cartesian caps are the servo's job, and the tests check the servo through th
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import numpy.typing as npt
@@ -59,6 +60,9 @@ class SimulatedArm:
         self._dq = np.zeros(robot.nq)
         self._dq_cmd = np.zeros(robot.nq)
         self._t = 0.0
+        # stop() comes from other threads (an e-stop from the API) while the control thread
+        # steps: serialised, so no step can integrate a velocity that a stop has zeroed.
+        self._lock = threading.Lock()
 
     @property
     def t(self) -> float:
@@ -67,10 +71,12 @@ class SimulatedArm:
 
     def read_state(self) -> RobotState:
         """Return the current state; ``T_base_ee`` from the model's forward kinematics."""
-        pin.forwardKinematics(self._model, self._data, self._q)
+        with self._lock:
+            q, dq, t = self._q.copy(), self._dq.copy(), self._t
+        pin.forwardKinematics(self._model, self._data, q)
         # updateFramePlacement returns a new SE3 (a copy of data.oMf[fid]): no copy needed.
         T_base_ee = pin.updateFramePlacement(self._model, self._data, self._fid)
-        return RobotState(self._t, self._q.copy(), self._dq.copy(), T_base_ee)
+        return RobotState(t, q, dq, T_base_ee)
 
     def command_joint_velocities(self, dq: Vector) -> None:
         """Set the commanded joint velocities, rad/s (held until the next command).
@@ -87,7 +93,9 @@ class SimulatedArm:
         ):
             # A copy of its own (the caller may change its array afterwards), never written
             # in place: step() may then share it as the actual velocity.
-            self._dq_cmd = arr.copy()
+            command = arr.copy()
+            with self._lock:
+                self._dq_cmd = command
             return
         raise InvalidConfiguration(
             f"{self.robot.name}: expected {self.robot.nq} finite joint velocities (rad/s), "
@@ -95,9 +103,12 @@ class SimulatedArm:
         )
 
     def stop(self) -> None:
-        """Zero the commanded and the actual joint velocities at once."""
-        self._dq_cmd = np.zeros(self.robot.nq)
-        self._dq = np.zeros(self.robot.nq)
+        """Zero the commanded and the actual joint velocities at once (waits for a step that
+        is under way, so nothing moves after this returns)."""
+        zero = np.zeros(self.robot.nq)
+        with self._lock:
+            self._dq_cmd = zero
+            self._dq = zero
 
     def step(self, dt: float) -> None:
         """Advance the simulation by ``dt`` seconds.
@@ -113,16 +124,17 @@ class SimulatedArm:
             return
         # The velocity arrays are replaced, never written in place: the actual velocity may be
         # the command's own array (no lag), which command_joint_velocities replaces too.
-        if self.velocity_lag_s == 0.0:
-            # Without a lag the velocity is constant over dt: sub-steps would change nothing.
-            self._dq = self._dq_cmd
-            self._q += dt * self._dq
-        else:
-            n = max(1, math.ceil(dt / self.control_period_s - 1e-9))
-            h = dt / n
-            # Exact discretisation of the first-order lag over one sub-step.
-            alpha = -math.expm1(-h / self.velocity_lag_s)
-            for _ in range(n):
-                self._dq = self._dq + alpha * (self._dq_cmd - self._dq)
-                self._q += h * self._dq
-        self._t += dt
+        with self._lock:
+            if self.velocity_lag_s == 0.0:
+                # Without a lag the velocity is constant over dt: sub-steps would change nothing.
+                self._dq = self._dq_cmd
+                self._q += dt * self._dq
+            else:
+                n = max(1, math.ceil(dt / self.control_period_s - 1e-9))
+                h = dt / n
+                # Exact discretisation of the first-order lag over one sub-step.
+                alpha = -math.expm1(-h / self.velocity_lag_s)
+                for _ in range(n):
+                    self._dq = self._dq + alpha * (self._dq_cmd - self._dq)
+                    self._q += h * self._dq
+            self._t += dt

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -133,3 +135,34 @@ def test_a_lag_far_shorter_than_the_period_still_integrates_every_sub_step(robot
     sim.step(0.1)
     np.testing.assert_allclose(sim.read_state().q, 0.03, rtol=1e-9)
     np.testing.assert_array_equal(sim.read_state().dq, 0.3)
+
+
+def test_nothing_moves_once_a_stop_from_another_thread_has_returned(robot) -> None:
+    # The control thread steps a lagged arm in long steps (many sub-steps each) while an e-stop
+    # arrives from another thread: once stop() has returned, no step may integrate anything.
+    arm = SimulatedArm(robot, velocity_lag_s=0.002, control_period_s=0.0001)
+    arm.command_joint_velocities(np.full(robot.nq, 0.5))
+    stepping = threading.Event()
+    done = threading.Event()
+
+    def control_thread() -> None:
+        while not done.is_set():
+            arm.step(0.05)  # 500 sub-steps
+            stepping.set()
+
+    thread = threading.Thread(target=control_thread)
+    thread.start()
+    try:
+        assert stepping.wait(5.0)
+        for _ in range(20):
+            arm.stop()
+            q_at_stop = arm.read_state().q
+            time.sleep(0.002)
+            state = arm.read_state()
+            np.testing.assert_array_equal(state.q, q_at_stop)
+            assert not state.dq.any()
+            arm.command_joint_velocities(np.full(robot.nq, 0.5))
+            time.sleep(0.002)
+    finally:
+        done.set()
+        thread.join(5.0)
