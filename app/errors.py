@@ -71,3 +71,7 @@ class NotFound(WandError, LookupError):
 
 class StorageError(WandError):
     """The database file cannot be opened or has an unexpected schema."""
+
+
+class InvalidLabel(WandError, ValueError):
+    """A participant label that breaks the label rule (:mod:`app.data.text`)."""

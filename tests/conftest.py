@@ -39,9 +39,22 @@ class ServeProcess:
 
     process: subprocess.Popen[bytes]
     api_port: int
-    viser_port: int
     db_path: Path
     log_path: Path
+    #: The URLs serve printed: the console's (with its token when one is needed), the tablet's.
+    console_url: str = ""
+    tablet_url: str = ""
+
+    @property
+    def token(self) -> str | None:
+        """The console's access token (None when serve needs none)."""
+        found = re.search(r"[?&]token=([^&\s]+)", self.console_url)
+        return found.group(1) if found else None
+
+    @property
+    def auth(self) -> dict[str, str]:
+        """Headers that carry the console's token (none when serve needs none)."""
+        return {"Authorization": f"Bearer {self.token}"} if self.token else {}
 
     @property
     def api_url(self) -> str:
@@ -53,7 +66,8 @@ class ServeProcess:
 
     @property
     def viser_url(self) -> str:
-        return f"http://127.0.0.1:{self.viser_port}"
+        """The view: viser's page, served and relayed on the console's one port."""
+        return f"http://127.0.0.1:{self.api_port}/"
 
     def output(self) -> str:
         return self.log_path.read_text(encoding="utf-8", errors="replace")
@@ -73,9 +87,7 @@ class ServeProcess:
 
 def start_serve(tmp_dir: Path, *extra: str) -> ServeProcess:
     """Start ``wand-teleop serve`` on free ports with a database in ``tmp_dir``; wait for it."""
-    api_port, viser_port = free_port(), free_port()
-    while viser_port == api_port:
-        viser_port = free_port()
+    api_port = free_port()
     db_path = tmp_dir / "study.sqlite"
     log_path = tmp_dir / "serve.log"
     cmd = [
@@ -85,10 +97,8 @@ def start_serve(tmp_dir: Path, *extra: str) -> ServeProcess:
         "serve",
         "--host",
         "127.0.0.1",
-        "--api-port",
+        "--port",
         str(api_port),
-        "--viser-port",
-        str(viser_port),
         "--db",
         str(db_path),
         *extra,
@@ -96,18 +106,19 @@ def start_serve(tmp_dir: Path, *extra: str) -> ServeProcess:
     log = log_path.open("wb")
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     process = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=env)
-    serve = ServeProcess(process, api_port, viser_port, db_path, log_path)
+    serve = ServeProcess(process, api_port, db_path, log_path)
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     while time.monotonic() < deadline:
         if process.poll() is not None:
             raise AssertionError(f"serve exited with {process.returncode}:\n{serve.output()}")
-        # viser moves to the next port when the one asked for was taken meanwhile: use the one
-        # serve printed.
-        printed = re.search(r"viser view:\s+http://127\.0\.0\.1:(\d+)", serve.output())
-        if printed and _port_open(api_port):
-            serve.viser_port = int(printed.group(1))
+        output = serve.output()
+        console = re.search(r"^console:\s+(\S+)", output, re.MULTILINE)
+        tablet = re.search(r"^tablet:\s+(\S+)", output, re.MULTILINE)
+        if console and tablet and _port_open(api_port):
+            serve.console_url, serve.tablet_url = console.group(1), tablet.group(1)
             try:
-                if httpx.get(f"{serve.api_url}/api/state", timeout=2.0).status_code == 200:
+                state = httpx.get(f"{serve.api_url}/api/state", headers=serve.auth, timeout=2.0)
+                if state.status_code == 200:
                     return serve
             except httpx.HTTPError:
                 pass

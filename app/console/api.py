@@ -5,8 +5,10 @@ contract), the core (:class:`app.console.runtime.Runtime`) takes plain typed val
 module is the only place where :mod:`app.errors` become HTTP status codes. A request that fails
 validation changes nothing: a malformed pose never reaches the session, so it never moves the robot.
 
-Every ``/api`` route hangs off one router created with ``dependencies``, so an access-token
-check can be added later in one place (``create_app(host, dependencies=[Depends(check)])``).
+Every ``/api`` route hangs off one router whose documented error responses (one
+:class:`ErrorOut` body for every 4xx) match what the routes and
+:mod:`app.console.security` (Host, Origin, token and content-type checks, in front of the whole
+application under ``serve``) return; ``tests/app/console/test_schema.py`` holds them to it.
 """
 
 from __future__ import annotations
@@ -22,12 +24,14 @@ from fastapi import APIRouter, FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.params import Depends
 from fastapi.responses import HTMLResponse, JSONResponse
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
 
 from app.console.runtime import Runtime
+from app.data.text import LABEL_MAX_LENGTH, LABEL_PATTERN
 from app.errors import (
     DuplicateAnswer,
     InvalidAnswer,
+    InvalidLabel,
     InvalidPose,
     NotFound,
     SessionStateError,
@@ -49,8 +53,9 @@ Matrix4 = Annotated[list[MatrixRow], Field(min_length=4, max_length=4)]
 
 
 class _Edge(BaseModel):
-    # NaN and infinity are refused at the edge (pydantic accepts them by default).
-    model_config = ConfigDict(allow_inf_nan=False, extra="forbid")
+    # NaN and infinity are refused at the edge (pydantic accepts them by default), and so is
+    # anything the schema does not say: strict types, so 0 is not a boolean and "1" no number.
+    model_config = ConfigDict(allow_inf_nan=False, extra="forbid", strict=True)
 
 
 class PoseIn(_Edge):
@@ -139,8 +144,10 @@ class TrialStartIn(_Edge):
     """Start a trial; mode and feedback default to the protocol's next step."""
 
     mode: ModeName | None = None
-    feedback: bool | None = Field(default=None, description="Whether the blue cube is shown.")
-    force: bool = Field(
+    feedback: StrictBool | None = Field(
+        default=None, description="Whether the blue cube is shown."
+    )
+    force: StrictBool = Field(
         default=False,
         description="Begin at once instead of waiting for the hand and robot at the start point.",
     )
@@ -151,11 +158,24 @@ class ModeIn(_Edge):
 
 
 class FeedbackIn(_Edge):
-    visible: bool = Field(description="Show (true) or remove (false) the blue desired effector.")
+    visible: StrictBool = Field(description="Show (true) or remove (false) the blue desired effector.")
+
+
+#: A participant label: the one rule of app.data.text, stated in the schema.
+Label = Annotated[
+    str,
+    Field(
+        min_length=1,
+        max_length=LABEL_MAX_LENGTH,
+        pattern=LABEL_PATTERN,
+        description="Participant label: letters, digits, '_', '.', '-', starting with a letter "
+        "or a digit (e.g. P07).",
+    ),
+]
 
 
 class ParticipantIn(_Edge):
-    label: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
+    label: Label
 
 
 Likert = Annotated[int, Field(ge=-3, le=3)]
@@ -164,9 +184,11 @@ Likert = Annotated[int, Field(ge=-3, le=3)]
 class QuestionnaireIn(_Edge):
     """One questionnaire: six answers from -3 (very little) to 3 (very much)."""
 
-    participant: str = Field(min_length=1, max_length=64)
+    participant: Label
     mode: ModeName
-    feedback: bool = Field(description="Whether the blue feedback was shown in this condition.")
+    feedback: StrictBool = Field(
+        description="Whether the blue feedback was shown in this condition."
+    )
     answers: Annotated[list[Likert], Field(min_length=6, max_length=6)] = Field(
         description="Answers to questions 1..6 (physical effort, cognitive effort, control, "
         "intuitiveness, extension of oneself, global score), integers in [-3, 3]."
@@ -181,8 +203,44 @@ class QuestionnaireOut(BaseModel):
     submitted_wall: float
 
 
+class QuestionnaireDue(BaseModel):
+    """What the tablet pre-fills: the due questionnaire's condition, else the current one."""
+
+    participant: str
+    mode: str
+    feedback: bool
+    due: bool = Field(description="Whether a questionnaire is due for this condition.")
+
+
+class FieldError(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ErrorOut(BaseModel):
+    """Every error: a message a person can act on (and, for a refused body, each field's)."""
+
+    detail: str
+    errors: list[FieldError] | None = None
+
+
+_ERROR = {"model": ErrorOut}
+#: Every error a route under /api can answer with (the security checks' included).
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {**_ERROR, "description": "Refused (unknown Host, or an error of no other kind)."},
+    401: {**_ERROR, "description": "Access token missing or wrong."},
+    403: {**_ERROR, "description": "Cross-origin request, or a token without this right."},
+    404: {**_ERROR, "description": "No such participant."},
+    409: {**_ERROR, "description": "Not possible in the session's state, or a duplicate."},
+    413: {**_ERROR, "description": "Request body too large."},
+    415: {**_ERROR, "description": "The body is not application/json."},
+    422: {**_ERROR, "description": "Invalid input: a field, a pose or an answer."},
+}
+
+
 def _status_of(exc: WandError) -> int:
-    if isinstance(exc, InvalidPose | UnknownFrame | InvalidAnswer):
+    if isinstance(exc, InvalidPose | UnknownFrame | InvalidAnswer | InvalidLabel):
         return 422
     if isinstance(exc, DuplicateAnswer | SessionStateError):
         return 409
@@ -206,19 +264,23 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         description="Hand poses in, session control, questionnaires. Quaternions are wxyz.",
         version="1",
     )
-    api = APIRouter(prefix="/api", dependencies=list(dependencies))
+    api = APIRouter(prefix="/api", dependencies=list(dependencies), responses=ERROR_RESPONSES)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid_request(_: Request, exc: RequestValidationError) -> JSONResponse:
         # The default handler echoes the input, which fails to encode for NaN or infinity.
         errors = [
-            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
+            {
+                "loc": [x if isinstance(x, int) else str(x) for x in e.get("loc", ())],
+                "msg": str(e.get("msg", "")),
+                "type": str(e.get("type", "")),
+            }
             for e in exc.errors()
         ]
         message = "; ".join(
             f"{'.'.join(str(x) for x in e['loc'][1:]) or 'body'}: {e['msg']}" for e in errors
         )
-        return JSONResponse(status_code=422, content={"detail": errors, "message": message})
+        return JSONResponse(status_code=422, content={"detail": message, "errors": errors})
 
     @app.exception_handler(WandError)
     async def _wand_error(_: Request, exc: WandError) -> JSONResponse:
@@ -313,6 +375,25 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         row = host.add_questionnaire(body.participant, body.mode, body.feedback, body.answers)
         return QuestionnaireOut(**row)
 
+    @api.get("/questionnaires/due", response_model=QuestionnaireDue)
+    def get_due_questionnaire() -> QuestionnaireDue:
+        """The condition the tablet asks about: the due questionnaire's, else the current one."""
+        state = host.state()
+        due = state.get("questionnaire_due")
+        if due:
+            return QuestionnaireDue(
+                participant=state["participant"],
+                mode=due["mode"],
+                feedback=due["feedback"],
+                due=True,
+            )
+        return QuestionnaireDue(
+            participant=state["participant"],
+            mode=state["mode"],
+            feedback=state["feedback"],
+            due=False,
+        )
+
     @api.get("/questionnaires", response_model=list[QuestionnaireOut])
     def get_questionnaires(participant: str | None = None) -> list[QuestionnaireOut]:
         """The stored questionnaires, of one participant or of everyone."""
@@ -323,12 +404,6 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     @app.get("/questionnaire", response_class=HTMLResponse, include_in_schema=False)
     def questionnaire_page() -> HTMLResponse:
         return HTMLResponse((WEB_ASSETS / "questionnaire.html").read_text(encoding="utf-8"))
-
-    @app.get("/", include_in_schema=False)
-    def index() -> HTMLResponse:
-        return HTMLResponse(
-            '<a href="/questionnaire">questionnaire</a> · <a href="/docs">API docs</a>'
-        )
 
     return app
 
@@ -358,4 +433,4 @@ def _stream_error(text: str, status: int, message: str) -> str:
     return json.dumps({"seq": seq, "ok": False, "status": status, "error": message})
 
 
-__all__ = ["WEB_ASSETS", "create_app"]
+__all__ = ["ERROR_RESPONSES", "WEB_ASSETS", "ErrorOut", "create_app"]

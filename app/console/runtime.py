@@ -22,6 +22,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from app.data.storage import Recorder, Store
+from app.data.text import check_label
 from app.errors import NotFound, SessionStateError
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
@@ -167,8 +168,8 @@ class Runtime:
         return self.session.participant_label
 
     def _new_session(self, label: str | None) -> Session:
-        if label is None:
-            label = self._next_label()
+        # The one label rule, wherever the label came from (API, console box, --participant).
+        label = self._next_label() if label is None else check_label(label)
         index = self._participant_index_for(label)
         participant_id = self.recorder.ensure_participant(label, index)
         session_id = self.recorder.create_session(
@@ -203,8 +204,10 @@ class Runtime:
         """Continue with participant ``label`` (created if new) in a new session row.
 
         Raises:
+            InvalidLabel: ``label`` breaks the label rule (:mod:`app.data.text`).
             SessionStateError: a trial is waiting or running (stop it first).
         """
+        check_label(label)
         with self._lock:
             snap = self.session.snapshot()
             if snap.state is SessionState.WAITING_FOR_START or snap.state in RUNNING_STATES:

@@ -1,5 +1,9 @@
 """``wand-teleop serve``: the viser view, the FastAPI app and the control loop on one session.
 
+One port, one origin: uvicorn serves the API, the questionnaire page and viser's client page,
+and relays the view's WebSocket to viser, which listens only on a private Unix socket
+(:mod:`app.console.relay`); :mod:`app.console.security` checks every request and handshake.
+
 The control loop runs in its own thread (real-time paced, 1 kHz by default), the viewer redraws
 from snapshots in another, viser serves its page from its own thread, and uvicorn runs in the
 main thread; it turns Ctrl-C and SIGTERM into a graceful exit, after which the viewer, the
@@ -15,28 +19,20 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
-import ipaddress
 import os
 import signal
+import socket
 import sys
 from pathlib import Path
 from types import FrameType
 
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
+from app.console.security import TOKEN_ENV, Access, host_names, is_loopback, new_token
+from app.data.text import check_label
+from app.errors import InvalidLabel
 
-LOOPBACK_NAMES = {"localhost"}
 #: Python thread switch interval under serve, s (see the measurement in run()).
 SWITCH_INTERVAL_S = 0.0002
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` only accepts connections from this machine."""
-    if host in LOOPBACK_NAMES:
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def pin_to_one_cpu(cpu: int | None) -> int | None:
@@ -95,13 +91,59 @@ def _positive_length(text: str) -> float:
     return value
 
 
+def _label(text: str) -> str:
+    try:
+        return check_label(text)
+    except InvalidLabel as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def access_for(args: argparse.Namespace) -> Access:
+    """Host names and tokens for ``args``: tokens whenever serve binds beyond loopback or
+    ``--token``/``--token-file`` asks for them (the console token from ``--token-file``, the
+    environment's ``WAND_TELEOP_TOKEN`` or a fresh one; the tablet's always fresh)."""
+    given = os.environ.get(TOKEN_ENV) or None
+    if args.token_file is not None:
+        given = args.token_file.read_text(encoding="utf-8").strip()
+        if not given:
+            raise SystemExit(f"serve: the token file {args.token_file} is empty")
+    required = args.token or args.token_file is not None or not is_loopback(args.host)
+    console = (given or new_token()) if required else None
+    tablet = new_token() if required else None
+    return Access(host_names(args.host, args.server_name), args.port, console, tablet)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``serve`` flags; every one has a default, so ``wand-teleop serve`` alone works."""
     from robot.model import ROBOT_NAMES
 
-    parser.add_argument("--host", default="127.0.0.1", help="address both servers bind to")
-    parser.add_argument("--viser-port", type=int, default=8080, help="port of the 3-D view")
-    parser.add_argument("--api-port", type=int, default=8000, help="port of the HTTP API")
+    parser.add_argument("--host", default="127.0.0.1", help="address the console binds to")
+    parser.add_argument(
+        "--port",
+        "--api-port",
+        dest="port",
+        type=int,
+        default=8000,
+        help="port of the console: the view, the API and the questionnaire page",
+    )
+    parser.add_argument(
+        "--token",
+        action="store_true",
+        help="require the access token on loopback too (always required on other addresses)",
+    )
+    parser.add_argument(
+        "--token-file",
+        type=Path,
+        default=None,
+        help=f"read the console's access token from this file (implies --token; default: "
+        f"${TOKEN_ENV}, else a new one per run)",
+    )
+    parser.add_argument(
+        "--server-name",
+        action="append",
+        default=[],
+        help="another name the console is reached by, e.g. lab-pc.local (repeatable)",
+    )
     parser.add_argument("--db", type=Path, default=DEFAULT_DB, help="SQLite study database")
     parser.add_argument("--robot", choices=ROBOT_NAMES, default="gen3", help="simulated arm")
     parser.add_argument(
@@ -114,7 +156,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--wand-length", type=_positive_length, default=0.45, help="wand length, metres"
     )
     parser.add_argument(
-        "--participant", default=None, help="participant label (created if new; default: next P<n>)"
+        "--participant",
+        type=_label,
+        default=None,
+        help="participant label (created if new; default: next P<n>)"
     )
     parser.add_argument(
         "--cpu",
@@ -128,18 +173,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run until Ctrl-C or SIGTERM; returns the exit status."""
     import uvicorn
-    import viser
 
     from app.console.api import create_app
+    from app.console.relay import PrivateViser, ViserRelay
+    from app.console.security import SecurityMiddleware
     from app.console.viewer import ConsoleViewer
 
-    if not is_loopback(args.host):
-        print(
-            f"WARNING: binding to {args.host}: the API and the view are reachable from the "
-            "network and have no access control yet. Use only on a trusted network.",
-            file=sys.stderr,
-            flush=True,
-        )
+    access = access_for(args)
     # The control thread must get the GIL back within its 1 ms period when it wakes: a thread
     # that waits for the GIL asks the holder to drop it only after the switch interval, so with
     # 1 ms every collision with the viewer's drawing (or viser's sending) cost a deadline.
@@ -166,25 +206,42 @@ def run(args: argparse.Namespace) -> int:
             participant=args.participant,
         )
     )
-    server: viser.ViserServer | None = None
+    view: PrivateViser | None = None
     viewer: ConsoleViewer | None = None
     try:
         runtime.start()
-        server = viser.ViserServer(host=args.host, port=args.viser_port, verbose=False)
-        shown_host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
-        api_url = f"http://{shown_host}:{args.api_port}"
-        viewer = ConsoleViewer(server, runtime, questionnaire_url=f"{api_url}/questionnaire")
+        view = PrivateViser()
+        here = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+        # The tablet is another device: on a wildcard address, this machine's name.
+        there = socket.gethostname() if args.host in ("0.0.0.0", "::") else args.host
+        console_url = access.link(here, "/")
+        tablet_url = access.link(there, "/questionnaire", tablet=True)
+        viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_url)
         viewer.start()
         app = create_app(runtime)
+        ViserRelay(view.socket_path).install(app)
         config = uvicorn.Config(
-            app,
+            SecurityMiddleware(app, access),
             host=args.host,
-            port=args.api_port,
+            port=args.port,
             log_level="warning",
+            server_header=False,
+            proxy_headers=False,
+            # viser's scene updates are sent as they are, as viser itself does (compressing
+            # them costs the interpreter the control loop shares).
+            ws_per_message_deflate=False,
         )
         api_server = uvicorn.Server(config)
-        print(f"viser view:  http://{shown_host}:{server.get_port()}", flush=True)
-        print(f"API:         {api_url}  (docs at {api_url}/docs)", flush=True)
+        print(f"console:     {console_url}", flush=True)
+        print(f"tablet:      {tablet_url}  (the questionnaire only)", flush=True)
+        api_url = f"http://{here}:{args.port}"
+        print(f"API:         {api_url}/api  (docs at {api_url}/docs)", flush=True)
+        if access.tokens_required:
+            print(
+                "access token required: the console link carries it; programs send "
+                "'Authorization: Bearer <token>' (the token is the link's token= value)",
+                flush=True,
+            )
         print(
             f"participant {runtime.participant_label}, database {args.db}; Ctrl-C to stop",
             flush=True,
@@ -213,6 +270,6 @@ def run(args: argparse.Namespace) -> int:
         if viewer is not None:
             viewer.stop()
         runtime.close()
-        if server is not None:
-            server.stop()
+        if view is not None:
+            view.stop()
         print("stopped; database closed", flush=True)

@@ -23,6 +23,7 @@ import pinocchio as pin
 import viser
 import viser.uplot
 
+from app.data.text import markdown_literal
 from app.errors import WandError
 from app.experiment.frames import (
     angle_deg,
@@ -260,7 +261,8 @@ class ConsoleViewer:
             fn(*args)
             self.message.content = ""
         except WandError as exc:
-            self.message.content = f"**Refused:** {exc}"
+            # The message may quote what was typed (a label): shown as text, never as markup.
+            self.message.content = f"**Refused:** {markdown_literal(str(exc))}"
 
     # --- display thread -----------------------------------------------------------------------
     def start(self) -> None:
@@ -375,7 +377,7 @@ class ConsoleViewer:
         ang_err = "-" if view.angle_error_rad is None else f"{angle_deg(view.angle_error_rad):.1f}°"
         lines = [
             f"**{view.state}**{'  ·  **E-STOP**' if view.estopped else ''}",
-            f"Participant **{view.participant}** · mode **{view.mode}** · feedback "
+            f"Participant **{markdown_literal(view.participant)}** · mode **{view.mode}** · feedback "
             f"**{'shown' if view.feedback else 'removed'}**",
             f"Trial **{view.trial_number or '-'}** of {view.trials_per_mode} · target "
             f"**{'-' if view.target_index is None else view.target_index + 1}** of "

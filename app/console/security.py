@@ -1,0 +1,369 @@
+"""Who may use the console: Host, Origin, fetch-site, content-type and access-token checks.
+
+One ASGI middleware (:class:`SecurityMiddleware`) in front of the whole console application
+(the API, the questionnaire page and the relayed viser view), for HTTP requests and WebSocket
+handshakes alike, so no route can forget a check. In order:
+
+1. ``Host`` must name the server (:attr:`Access.hosts` at :attr:`Access.port`): a DNS-rebinding
+   page, whose requests carry the attacker's host name, gets 400 and no content.
+2. ``Origin``, when present, must be one of the console's own origins (403). Browsers send it
+   with every state-changing request and every WebSocket handshake; programs (trackers,
+   scripts) usually send none, and are held by the token instead. ``Sec-Fetch-Site:
+   cross-site`` or ``same-site`` (a page on another port of the same host) outside a top-level
+   navigation is refused the same way.
+3. The access token, when :attr:`Access.console_token` is set: ``Authorization: Bearer``, the
+   ``token`` query parameter or the cookie set by the console's link. Missing or wrong: 401 and
+   nothing runs. The tablet token (:attr:`Access.tablet_token`) opens only
+   :data:`TABLET_ROUTES` (403 elsewhere).
+4. State-changing methods take ``application/json`` only (415): an HTML form or a ``text/plain``
+   "simple" request, which a foreign page can send without a CORS preflight, never reaches a
+   route. A request without a body and without a content type is let through.
+
+Every HTTP response also gets headers that forbid framing the console in another page (so a
+foreign page cannot trick a click on a button) and sniffing content types.
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+import json
+import secrets
+import socket
+from collections.abc import Awaitable, Callable, Iterable, MutableMapping
+from dataclasses import dataclass, field
+from http.cookies import SimpleCookie
+from typing import Any
+from urllib.parse import parse_qsl, urlencode
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+#: Environment variable that gives the console's access token instead of a generated one.
+TOKEN_ENV = "WAND_TELEOP_TOKEN"
+LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+#: (method, path) pairs the questionnaire tablet's token opens.
+TABLET_ROUTES = frozenset(
+    {
+        ("GET", "/questionnaire"),
+        ("GET", "/api/questionnaires/due"),
+        ("POST", "/api/questionnaires"),
+    }
+)
+#: Pages that a link with ``?token=`` opens: the token moves into a cookie and out of the URL.
+LINK_PAGES = frozenset({"/", "/questionnaire"})
+SECURITY_HEADERS = (
+    (b"x-frame-options", b"DENY"),
+    (b"content-security-policy", b"frame-ancestors 'none'"),
+    (b"x-content-type-options", b"nosniff"),
+    (b"referrer-policy", b"no-referrer"),
+)
+
+
+def new_token() -> str:
+    """A fresh random token (256 bits, URL-safe)."""
+    return secrets.token_urlsafe(32)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether binding to ``host`` only accepts connections from this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def host_names(bind: str, extra: Iterable[str] = ()) -> frozenset[str]:
+    """The names a client may use in ``Host`` for a server bound to ``bind``.
+
+    Loopback: the loopback names. A wildcard (``0.0.0.0``, ``::``): the loopback names, this
+    machine's host name and the addresses it resolves to. Any other address: that address.
+    ``extra`` (``serve --server-name``) adds names such as a lab PC's DNS name.
+    """
+    names = {bind.lower()}
+    if is_loopback(bind):
+        names |= LOOPBACK_NAMES
+    elif bind in ("0.0.0.0", "::", ""):
+        names |= LOOPBACK_NAMES
+        hostname = socket.gethostname()
+        names |= {hostname.lower(), socket.getfqdn().lower()}
+        try:
+            names |= {str(info[4][0]) for info in socket.getaddrinfo(hostname, None)}
+        except OSError:
+            pass
+    names |= {n.lower() for n in extra}
+    names.discard("")
+    return frozenset(names)
+
+
+def _url_host(name: str) -> str:
+    return f"[{name}]" if ":" in name else name
+
+
+@dataclass(frozen=True)
+class Access:
+    """What the console accepts.
+
+    Attributes:
+        hosts: host names (lower case, no port) that name this server.
+        port: the port it listens on.
+        console_token: the experimenter's token; None: no token needed (loopback default).
+        tablet_token: the questionnaire tablet's token (only :data:`TABLET_ROUTES`); None
+            when no token is needed.
+    """
+
+    hosts: frozenset[str]
+    port: int
+    console_token: str | None = None
+    tablet_token: str | None = None
+    origins: frozenset[str] = field(init=False)
+
+    def __post_init__(self) -> None:
+        origins = {f"http://{_url_host(h)}:{self.port}" for h in self.hosts}
+        if self.port == 80:
+            origins |= {f"http://{_url_host(h)}" for h in self.hosts}
+        object.__setattr__(self, "origins", frozenset(origins))
+
+    @property
+    def tokens_required(self) -> bool:
+        return self.console_token is not None
+
+    @property
+    def console_cookie(self) -> str:
+        # Cookies are shared by every port of a host: one name per console port.
+        return f"wand_console_{self.port}"
+
+    @property
+    def tablet_cookie(self) -> str:
+        return f"wand_tablet_{self.port}"
+
+    def link(self, host: str, path: str = "/", tablet: bool = False) -> str:
+        """The URL to open (with its token when one is needed)."""
+        url = f"http://{_url_host(host)}:{self.port}{path}"
+        token = self.tablet_token if tablet else self.console_token
+        return f"{url}?{urlencode({'token': token})}" if token else url
+
+    def host_allowed(self, header: str | None) -> bool:
+        if not header:
+            return False
+        name, port = _split_host(header)
+        return name is not None and name in self.hosts and port == self.port
+
+    def role(self, token: str | None) -> str | None:
+        """``"console"``, ``"tablet"`` or None for ``token`` (constant-time comparisons)."""
+        if not self.tokens_required:
+            return "console"
+        if not token:
+            return None
+        given = token.encode()
+        if self.console_token and hmac.compare_digest(given, self.console_token.encode()):
+            return "console"
+        if self.tablet_token and hmac.compare_digest(given, self.tablet_token.encode()):
+            return "tablet"
+        return None
+
+
+def _split_host(header: str) -> tuple[str | None, int]:
+    """(lower-case name, port) of a ``Host`` header value; port 80 when absent."""
+    value = header.strip().lower()
+    if value.startswith("["):
+        end = value.find("]")
+        if end < 0:
+            return None, 0
+        name, rest = value[1:end], value[end + 1 :]
+    else:
+        name, _, port_text = value.partition(":")
+        rest = f":{port_text}" if port_text else ""
+    if not rest:
+        return name, 80
+    if not rest.startswith(":") or not rest[1:].isdigit():
+        return None, 0
+    return name, int(rest[1:])
+
+
+def _headers(scope: Scope) -> dict[str, str]:
+    """The request's headers by lower-case name; repeated ones joined (cookies with ``;``)."""
+    out: dict[str, str] = {}
+    for key, value in scope.get("headers", ()):
+        name, text = key.decode("latin-1").lower(), value.decode("latin-1")
+        if name in out:
+            text = f"{out[name]}{'; ' if name == 'cookie' else ', '}{text}"
+        out[name] = text
+    return out
+
+
+class SecurityMiddleware:
+    """The checks of this module in front of ``app`` (HTTP and WebSocket)."""
+
+    def __init__(self, app: ASGIApp, access: Access) -> None:
+        self.app = app
+        self.access = access
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        headers = _headers(scope)
+        refusal = self._refusal(scope, headers)
+        if refusal is not None:
+            status, message, extra = refusal
+            if scope["type"] == "websocket":
+                await receive()  # the handshake's websocket.connect
+                await _deny_websocket(scope, send, status, message)
+            else:
+                await _respond(send, status, message, extra)
+            return
+        if scope["type"] == "http":
+            link = self._link_redirect(scope)
+            if link is not None:
+                await _redirect(send, *link)
+                return
+            await self.app(scope, receive, _with_security_headers(send))
+            return
+        await self.app(scope, receive, send)
+
+    def _refusal(
+        self, scope: Scope, headers: dict[str, str]
+    ) -> tuple[int, str, list[tuple[bytes, bytes]]] | None:
+        access = self.access
+        if not access.host_allowed(headers.get("host")):
+            return 400, "unknown Host: this server answers only to its own names", []
+        origin = headers.get("origin")
+        if origin is not None and origin.lower().rstrip("/") not in access.origins:
+            return 403, "cross-origin request refused", []
+        site = headers.get("sec-fetch-site", "").lower()
+        if site in ("cross-site", "same-site") and headers.get("sec-fetch-mode") != "navigate":
+            return 403, "cross-site request refused", []
+        role = access.role(self._token(scope, headers))
+        if role is None:
+            return (
+                401,
+                "an access token is required: open the console through the URL serve printed, "
+                "or send 'Authorization: Bearer <token>'",
+                [(b"www-authenticate", b"Bearer")],
+            )
+        method = "GET" if scope["type"] == "websocket" else scope["method"]
+        if role == "tablet" and (method, scope["path"]) not in TABLET_ROUTES:
+            return 403, "the questionnaire tablet's token opens only the questionnaire", []
+        if scope["type"] == "http" and method in STATE_CHANGING:
+            content_type = headers.get("content-type")
+            if content_type is not None:
+                media = content_type.split(";", 1)[0].strip().lower()
+                if media != "application/json":
+                    return 415, "this route takes application/json only", []
+            elif headers.get("content-length", "0") not in ("", "0") or (
+                "transfer-encoding" in headers
+            ):
+                return 415, "this route takes application/json only", []
+        return None
+
+    def _token(self, scope: Scope, headers: dict[str, str]) -> str | None:
+        auth = headers.get("authorization", "")
+        if auth[:7].lower() == "bearer ":
+            return auth[7:].strip()
+        query = dict(parse_qsl(scope.get("query_string", b"").decode("latin-1")))
+        if "token" in query:
+            return query["token"]
+        if "cookie" in headers:
+            cookie: SimpleCookie = SimpleCookie()
+            try:
+                cookie.load(headers["cookie"])
+            except Exception:  # a malformed cookie header is no token
+                return None
+            # The console's cookie wins over the tablet's when a browser holds both.
+            for name in (self.access.console_cookie, self.access.tablet_cookie):
+                if name in cookie and self.access.role(cookie[name].value) is not None:
+                    return cookie[name].value
+        return None
+
+    def _link_redirect(self, scope: Scope) -> tuple[str, str, str] | None:
+        """(location, cookie name, token) when a link's ``?token=`` should become a cookie."""
+        if not self.access.tokens_required or scope["method"] != "GET":
+            return None
+        if scope["path"] not in LINK_PAGES:
+            return None
+        pairs = parse_qsl(scope.get("query_string", b"").decode("latin-1"))
+        token = dict(pairs).get("token")
+        role = self.access.role(token)
+        if token is None or role is None:
+            return None
+        rest = urlencode([(k, v) for k, v in pairs if k != "token"])
+        location = scope["path"] + (f"?{rest}" if rest else "")
+        name = self.access.console_cookie if role == "console" else self.access.tablet_cookie
+        return location, name, token
+
+
+def _with_security_headers(send: Send) -> Send:
+    async def wrapped(message: Message) -> None:
+        if message["type"] == "http.response.start":
+            present = {k.lower() for k, _ in message.get("headers", ())}
+            extra = [(k, v) for k, v in SECURITY_HEADERS if k not in present]
+            message["headers"] = [*message.get("headers", ()), *extra]
+        await send(message)
+
+    return wrapped
+
+
+async def _respond(
+    send: Send, status: int, message: str, extra: list[tuple[bytes, bytes]] | None = None
+) -> None:
+    body = json.dumps({"detail": message}).encode()
+    headers = [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body)).encode()),
+        *SECURITY_HEADERS,
+        *(extra or []),
+    ]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+async def _redirect(send: Send, location: str, cookie_name: str, token: str) -> None:
+    cookie = f"{cookie_name}={token}; Path=/; HttpOnly; SameSite=Strict"
+    headers = [
+        (b"location", location.encode("latin-1")),
+        (b"set-cookie", cookie.encode("latin-1")),
+        (b"content-length", b"0"),
+        (b"cache-control", b"no-store"),
+        *SECURITY_HEADERS,
+    ]
+    await send({"type": "http.response.start", "status": 303, "headers": headers})
+    await send({"type": "http.response.body", "body": b""})
+
+
+async def _deny_websocket(scope: Scope, send: Send, status: int, message: str) -> None:
+    """Refuse a handshake before it is accepted: ``status`` where the server can say it
+    (the ASGI denial-response extension), otherwise a close, which servers answer with 403."""
+    if "websocket.http.response" in scope.get("extensions", {}):
+        body = json.dumps({"detail": message}).encode()
+        await send(
+            {
+                "type": "websocket.http.response.start",
+                "status": status,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                ],
+            }
+        )
+        await send({"type": "websocket.http.response.body", "body": body})
+        return
+    await send({"type": "websocket.close", "code": 1008})
+
+
+__all__ = [
+    "LOOPBACK_NAMES",
+    "TABLET_ROUTES",
+    "TOKEN_ENV",
+    "Access",
+    "SecurityMiddleware",
+    "host_names",
+    "is_loopback",
+    "new_token",
+]
