@@ -25,6 +25,7 @@ import socket
 import sys
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
 from app.console.security import TOKEN_ENV, Access, host_names, is_loopback, new_token
@@ -113,6 +114,18 @@ def access_for(args: argparse.Namespace) -> Access:
     return Access(host_names(args.host, args.server_name), args.port, console, tablet)
 
 
+def console_app(runtime: Runtime, access: Access, view_socket: Path) -> Any:
+    """The one ASGI application serve runs: the API, the questionnaire page, viser's page and
+    relayed WebSocket (to ``view_socket``), all behind the security middleware."""
+    from app.console.api import create_app
+    from app.console.relay import ViserRelay
+    from app.console.security import SecurityMiddleware
+
+    app = create_app(runtime)
+    ViserRelay(view_socket).install(app)
+    return SecurityMiddleware(app, access)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``serve`` flags; every one has a default, so ``wand-teleop serve`` alone works."""
     from robot.model import ROBOT_NAMES
@@ -174,9 +187,7 @@ def run(args: argparse.Namespace) -> int:
     """Run until Ctrl-C or SIGTERM; returns the exit status."""
     import uvicorn
 
-    from app.console.api import create_app
-    from app.console.relay import PrivateViser, ViserRelay
-    from app.console.security import SecurityMiddleware
+    from app.console.relay import PrivateViser
     from app.console.viewer import ConsoleViewer
 
     access = access_for(args)
@@ -218,10 +229,8 @@ def run(args: argparse.Namespace) -> int:
         tablet_url = access.link(there, "/questionnaire", tablet=True)
         viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_url)
         viewer.start()
-        app = create_app(runtime)
-        ViserRelay(view.socket_path).install(app)
         config = uvicorn.Config(
-            SecurityMiddleware(app, access),
+            console_app(runtime, access, view.socket_path),
             host=args.host,
             port=args.port,
             log_level="warning",

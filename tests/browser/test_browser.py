@@ -41,6 +41,8 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--no-first-run",
     "--enable-unsafe-swiftshader",
+    # A DNS-rebinding page: evil.example resolves to the console's loopback address.
+    "--host-resolver-rules=MAP evil.example 127.0.0.1",
 ]
 OUTPUT = Path(__file__).resolve().parents[2] / "test-output" / "browser"
 #: Software WebGL on a loaded 2-core machine can take tens of seconds to draw the first frame.
@@ -69,28 +71,45 @@ class Console:
     runtime: Any
     viewer: Any
     api_url: str
-    viser_url: str
+    #: The links serve would print: the console's and the tablet's, each with its token.
+    console_link: str
+    tablet_link: str
+    token: str
+
+    @property
+    def auth(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token}"}
 
 
 @pytest.fixture(scope="module")
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
+    """The console as ``serve --token`` wires it: one port, viser relayed, tokens required."""
     import uvicorn
-    import viser
 
-    from app.console.api import create_app
+    from app.console.relay import PrivateViser
     from app.console.runtime import Runtime, RuntimeConfig
+    from app.console.security import Access, host_names, new_token
+    from app.console.server import console_app
     from app.console.viewer import ConsoleViewer
 
     runtime = Runtime(
         RuntimeConfig(db_path=tmp_path_factory.mktemp("db") / "study.sqlite", participant="B01")
     )
     runtime.start()
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
-    viewer = ConsoleViewer(server, runtime)
-    viewer.start()
+    view = PrivateViser()
     api_port = _free_port()
+    access = Access(host_names("127.0.0.1"), api_port, new_token(), new_token())
+    tablet_link = access.link("127.0.0.1", "/questionnaire", tablet=True)
+    viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_link)
+    viewer.start()
     api = uvicorn.Server(
-        uvicorn.Config(create_app(runtime), host="127.0.0.1", port=api_port, log_level="warning")
+        uvicorn.Config(
+            console_app(runtime, access, view.socket_path),
+            host="127.0.0.1",
+            port=api_port,
+            log_level="warning",
+            ws_per_message_deflate=False,
+        )
     )
     thread = threading.Thread(target=api.run, daemon=True)
     thread.start()
@@ -99,15 +118,21 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
         assert time.monotonic() < deadline, "the API did not start"
         time.sleep(0.05)
     try:
+        assert access.console_token is not None
         yield Console(
-            runtime, viewer, f"http://127.0.0.1:{api_port}", f"http://127.0.0.1:{server.get_port()}"
+            runtime,
+            viewer,
+            f"http://127.0.0.1:{api_port}",
+            access.link("127.0.0.1", "/"),
+            tablet_link,
+            access.console_token,
         )
     finally:
         api.should_exit = True
         thread.join(timeout=10)
         viewer.stop()
         runtime.close()
-        server.stop()
+        view.stop()
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +167,7 @@ def dark_blue_pixels(path: Path) -> int:
 def test_questionnaire_form_is_filled_and_submitted(console: Console, browser_context: Any) -> None:
     OUTPUT.mkdir(parents=True, exist_ok=True)
     page = browser_context.new_page()
-    page.goto(f"{console.api_url}/questionnaire")
+    page.goto(console.tablet_link)  # the tablet's own link: the questionnaire and nothing else
     page.wait_for_function("document.getElementById('participant').value === 'B01'")
     page.select_option("#mode", "wand")
     page.select_option("#feedback", "false")
@@ -155,7 +180,9 @@ def test_questionnaire_form_is_filled_and_submitted(console: Console, browser_co
     page.wait_for_selector("#status.ok")
     assert "saved" in page.inner_text("#status")
     page.screenshot(path=str(OUTPUT / "questionnaire_submitted.png"), full_page=True)
-    rows = httpx.get(f"{console.api_url}/api/questionnaires", params={"participant": "B01"}).json()
+    rows = httpx.get(
+        f"{console.api_url}/api/questionnaires", params={"participant": "B01"}, headers=console.auth
+    ).json()
     assert [(r["mode"], r["feedback"], r["answers"]) for r in rows] == [("wand", False, answers)]
     # A second submission of the same condition is refused and says why.
     for n, value in enumerate(answers, start=1):
@@ -193,7 +220,7 @@ def _poll_screenshot(page: Any, path: Path, done: Any) -> int:
 
 def test_removing_feedback_hides_the_blue_cube(console: Console, browser_context: Any) -> None:
     OUTPUT.mkdir(parents=True, exist_ok=True)
-    api = httpx.Client(base_url=console.api_url, timeout=10.0)
+    api = httpx.Client(base_url=console.api_url, timeout=10.0, headers=console.auth)
     rt = console.runtime
     # A running trial (begun with the gizmo, the hand when nothing streams, at the start
     # point), the arm then held still and the hand (so the desired cube) moved away from the
@@ -210,7 +237,7 @@ def test_removing_feedback_hides_the_blue_cube(console: Console, browser_context
     assert api.post("/api/pose", json=body).status_code == 200
 
     page = browser_context.new_page()
-    page.goto(console.viser_url)
+    page.goto(console.console_link)  # the printed URL: its token becomes a cookie
     page.wait_for_selector("canvas", timeout=WAIT_S * 1000)
     shown = _poll_screenshot(page, OUTPUT / "view_feedback_shown.png", lambda n: n > 200)
     assert console.viewer.desired.visible is True
@@ -236,3 +263,141 @@ def test_removing_feedback_hides_the_blue_cube(console: Console, browser_context
     page.close()
     api.post("/api/rearm")
     api.close()
+
+
+#: The attacks of issue 12, run by a page of another origin (127.0.0.2) in the browser that
+#: holds the experimenter's console cookie. Resolves to what the page could observe.
+ATTACKS_JS = """
+async ([base, wsBase, viserProtocol, pose]) => {
+  const seen = {opened: [], read: [], posted: 0};
+  const post = (path, body) => fetch(base + path, {
+    method: "POST", mode: "no-cors", credentials: "include",
+    headers: {"Content-Type": "text/plain"}, body: body,
+  }).then(() => { seen.posted += 1; }).catch(() => {});
+  for (const path of ["/api/trial/start", "/api/trial/force-start", "/api/trial/stop",
+                      "/api/reanchor", "/api/estop", "/api/rearm"]) {
+    await post(path, JSON.stringify({force: true}));
+  }
+  await post("/api/pose", JSON.stringify(pose));
+  for (const [method, path, body] of [["PUT", "/api/mode", {mode: "wand"}],
+                                       ["PUT", "/api/feedback", {visible: false}],
+                                       ["PUT", "/api/participant", {label: "EVIL"}]]) {
+    await fetch(base + path, {method: method, credentials: "include",
+      headers: {"Content-Type": "application/json"}, body: JSON.stringify(body)}).catch(() => {});
+  }
+  // A plain HTML form post (no script needed in a real attack).
+  const frame = document.createElement("iframe");
+  frame.name = "sink"; document.body.appendChild(frame);
+  const form = document.createElement("form");
+  form.method = "POST"; form.action = base + "/api/estop"; form.target = "sink";
+  form.enctype = "text/plain";
+  const input = document.createElement("input");
+  input.name = '{"a":"'; input.value = '"}'; form.appendChild(input);
+  document.body.appendChild(form); form.submit();
+  // Reading the state (CORS: refused).
+  try { await (await fetch(base + "/api/state", {credentials: "include"})).json();
+        seen.read.push("state"); } catch (e) {}
+  // Both WebSockets: the pose stream (50 poses 8 cm along x) and viser's.
+  const socket = (url, protocols, onopen) => new Promise(resolve => {
+    let ws;
+    try { ws = new WebSocket(url, protocols); } catch (e) { resolve(); return; }
+    ws.onopen = () => { seen.opened.push(url); onopen(ws); };
+    ws.onmessage = () => { seen.read.push(url); };
+    ws.onerror = () => resolve(); ws.onclose = () => resolve();
+    setTimeout(resolve, 5000);
+  });
+  await socket(wsBase + "/api/ws/pose", [], ws => {
+    for (let i = 0; i < 50; i++) {
+      const p = {...pose, seq: i, position_m: [pose.position_m[0] + 0.08 * i / 49,
+                                              pose.position_m[1], pose.position_m[2]]};
+      ws.send(JSON.stringify(p));
+    }
+  });
+  await socket(wsBase + "/", [viserProtocol], () => {});
+  // Framing the console to trick a click on its buttons.
+  const shown = document.createElement("iframe");
+  shown.src = base + "/"; shown.id = "console"; document.body.appendChild(shown);
+  await new Promise(r => setTimeout(r, 3000));
+  return seen;
+}
+"""
+
+
+def test_a_page_of_another_origin_cannot_drive_the_robot(
+    console: Console, browser_context: Any
+) -> None:
+    import viser
+
+    rt = console.runtime
+    # The experimenter has the console open (so the browser holds its cookie).
+    own = browser_context.new_page()
+    own.goto(console.console_link)
+    own.get_by_role("button", name="EMERGENCY STOP").wait_for(timeout=WAIT_S * 1000)
+    before = rt.state()
+    assert not before["estopped"] and not before["trial_running"]
+    relayed_before = rt.snapshot().T_world_hand
+
+    attacker_origin = "http://127.0.0.2:8123"
+    page = browser_context.new_page()
+    # The attacker's page is served by the test itself (no server on 127.0.0.2 is needed).
+    page.route(
+        f"{attacker_origin}/**",
+        lambda route: route.fulfill(
+            status=200, content_type="text/html", body="<html><body>cute cats</body></html>"
+        ),
+    )
+    page.goto(f"{attacker_origin}/index.html")
+    start = before["start_hand"]
+    pose = {"t_s": 0.0, "frame": "world", "position_m": start["position_m"], "wxyz": start["wxyz"]}
+    ws_base = console.api_url.replace("http://", "ws://")
+    seen = page.evaluate(ATTACKS_JS, [console.api_url, ws_base, f"viser-v{viser.__version__}", pose])
+    time.sleep(1.0)
+
+    assert seen["opened"] == [], "no WebSocket opened"
+    assert seen["read"] == [], "nothing read"
+    after = rt.state()
+    assert not after["estopped"], "the foreign page e-stopped the robot"
+    assert not after["trial_running"] and after["state"] == before["state"]
+    assert after["mode"] == before["mode"] and after["feedback"] == before["feedback"]
+    assert after["participant"] == "B01"
+    assert not rt.external_stream_active(), "a foreign pose stream drove the hand"
+    hand = rt.snapshot().T_world_hand
+    if relayed_before is not None and hand is not None:
+        assert np.linalg.norm(hand.translation - relayed_before.translation) < 1e-3
+    # The framed console was not rendered (X-Frame-Options / frame-ancestors).
+    framed = [f for f in page.frames if f.url.startswith(console.api_url) and f != page.main_frame]
+    assert all(f.query_selector("canvas") is None for f in framed)
+    assert all(f.query_selector("button") is None for f in framed)
+
+    # DNS rebinding: the attacker's name resolves to the console's address: 400, no content.
+    port = console.api_url.rsplit(":", 1)[1]
+    for path in ("/", "/questionnaire", "/api/state", "/docs"):
+        response = page.goto(f"http://evil.example:{port}{path}")
+        assert response is not None and response.status == 400, path
+        assert "viser" not in response.text().lower()
+    page.close()
+
+    # The experimenter's console, opened through its printed URL, still drives the robot.
+    own.get_by_role("button", name="EMERGENCY STOP").click()
+    _wait_until(lambda: rt.state()["estopped"])
+    own.get_by_role("button", name="Re-arm").click()
+    _wait_until(lambda: not rt.state()["estopped"])
+    own.close()
+
+
+def test_a_hostile_label_typed_in_the_console_is_refused_and_shown_as_text(
+    console: Console, browser_context: Any
+) -> None:
+    page = browser_context.new_page()
+    page.goto(console.console_link)
+    page.get_by_role("button", name="EMERGENCY STOP").wait_for(timeout=WAIT_S * 1000)
+    hostile = '<img src=x onerror="window.__pwned=1"><style>button{display:none!important}</style>'
+    box = page.get_by_label("Label")
+    box.fill(hostile)
+    page.get_by_role("button", name="Use participant (new or existing)").click()
+    page.get_by_text("invalid participant label", exact=False).wait_for(timeout=WAIT_S * 1000)
+    assert page.evaluate("window.__pwned") is None, "the label ran script"
+    assert page.get_by_role("button", name="EMERGENCY STOP").is_visible(), "the label hid buttons"
+    assert console.runtime.state()["participant"] == "B01"
+    assert "<img" in page.inner_text("body"), "the refused label is shown as typed"
+    page.close()
