@@ -60,6 +60,7 @@ from app.analysis.stats import (
     condition_label,
     questionnaire_stats,
 )
+from app.data.text import neutralise_cell, neutralise_frame
 from app.errors import StorageError
 
 MODES = ("direct", "wand")
@@ -354,9 +355,9 @@ def _fmt(value: object) -> str:
 
 
 def _html_table(frame: pd.DataFrame) -> str:
-    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in frame.columns)
+    head = "".join(f"<th>{html.escape(str(neutralise_cell(c)))}</th>" for c in frame.columns)
     body = "".join(
-        "<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in row) + "</tr>"
+        "<tr>" + "".join(f"<td>{_fmt(neutralise_cell(v))}</td>" for v in row) + "</tr>"
         for row in frame.itertuples(index=False)
     )
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
@@ -438,7 +439,8 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         "questionnaire_pvalues.csv": pvalue_table(analysis),
     }
     for name, frame in tables.items():
-        frame.to_csv(out / name, index=False)
+        # A label a spreadsheet would run as a formula is prefixed (app.data.text).
+        neutralise_frame(frame).to_csv(out / name, index=False)
 
     parts: list[str] = [
         "<!DOCTYPE html><html><head><meta charset='utf-8'>",

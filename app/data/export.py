@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from app.errors import StorageError
 from app.data.storage import EFF_COLUMNS, HAND_COLUMNS, SAMPLE_COLUMNS, Store
+from app.data.text import neutralise_frame
 
 QUESTION_NAMES = (
     "physical_effort",
@@ -139,7 +140,8 @@ def export(store: Store, out: Path, fmt: str, chunk_rows: int = 200_000) -> dict
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, int] = {}
     for name, df in tables(store).items():
-        _write(df, out / f"{name}.{fmt}", fmt)
+        # Labels (and any text) that a spreadsheet would run as a formula are prefixed.
+        _write(neutralise_frame(df), out / f"{name}.{fmt}", fmt)
         written[name] = len(df)
     written["samples"] = _write_samples(store, out / f"samples.{fmt}", fmt, chunk_rows)
     return written
@@ -230,6 +232,7 @@ class _ChunkWriter:
 def _write_samples(store: Store, path: Path, fmt: str, chunk_rows: int) -> int:
     """Stream samples into ``path`` chunk by chunk; returns the number of rows."""
     context = pd.read_sql_query(_TRIAL_CONTEXT, store.connection).set_index("trial_id")
+    context = neutralise_frame(context)  # the samples' only free text: the participant label
     total = store.sample_count()
     nq: int | None = None
     rows = 0

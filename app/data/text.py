@@ -36,7 +36,7 @@ def check_label(label: str) -> str:
 
 
 _MARKDOWN_SPECIAL = re.compile(r"([\\`*_{}\[\]()#+\-.!|~])")
-_HTML = {"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;"}
+_HTML = {"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;"}
 
 
 def markdown_literal(text: str) -> str:
@@ -66,17 +66,22 @@ def neutralise_frame(frame: pd.DataFrame) -> pd.DataFrame:
     Column names are text too and are neutralised the same way. Returns a new frame when
     anything changed, ``frame`` itself otherwise.
     """
-    changed = False
     out = frame
     for column in frame.columns:
         series = frame[column]
-        if series.dtype == object or pd.api.types.is_string_dtype(series.dtype):
-            mask = series.map(lambda v: isinstance(v, str) and v.startswith(FORMULA_STARTS))
-            if bool(mask.any()):
-                if not changed:
-                    out = frame.copy()
-                    changed = True
-                out[column] = series.map(neutralise_cell).astype(series.dtype)
+        if not (series.dtype == object or pd.api.types.is_string_dtype(series.dtype)):
+            continue
+        is_text = series.map(type).eq(str) if series.dtype == object else series.notna()
+        if not bool(is_text.any()):
+            continue
+        text = series[is_text].astype(str)
+        formula = text.str.startswith(FORMULA_STARTS)
+        if bool(formula.any()):
+            if out is frame:
+                out = frame.copy()
+            fixed = series.copy()
+            fixed.loc[formula[formula].index] = "'" + text[formula]
+            out[column] = fixed
     renamed = {c: neutralise_cell(c) for c in out.columns if isinstance(c, str)}
     if any(k != v for k, v in renamed.items()):
         out = out.rename(columns=renamed)

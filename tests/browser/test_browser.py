@@ -329,6 +329,10 @@ def test_a_page_of_another_origin_cannot_drive_the_robot(
     import viser
 
     rt = console.runtime
+    if rt.state()["trial_running"]:  # left by an earlier test
+        rt.stop_trial()
+    if rt.state()["estopped"]:
+        rt.rearm()
     # The experimenter has the console open (so the browser holds its cookie).
     own = browser_context.new_page()
     own.goto(console.console_link)

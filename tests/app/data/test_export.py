@@ -203,3 +203,26 @@ def test_foreign_database_is_a_clear_error(tmp_path: Path, capsys: pytest.Captur
     code = main(["export", "--db", str(other), "--format", "parquet", "--out", str(tmp_path / "o")])
     assert code == 2
     assert "not a wand-teleop study database" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_labels_that_are_spreadsheet_formulas_are_neutralised(tmp_path: Path, fmt: str) -> None:
+    """A label stored by an older version (no label rule then) exports as text, not formula."""
+    db = tmp_path / "old.db"
+    labels = ["=HYPERLINK(\"http://x\")", "+1", "-2+3", "@SUM(A1)", "P01"]
+    with Recorder(db) as rec:
+        for k, label in enumerate(labels):
+            pid = rec.ensure_participant(label, k)
+            sid = rec.create_session(pid, "gen3", 0.45, 0.002, 100.0)
+            trial = rec.start_trial(sid, "direct", 1, True, 0.0)
+            rec.sample(trial, 0.5, 0, True, "direct", *np.zeros((3, 7)), np.zeros(7))
+            rec.end_trial(trial, 1.0, completed=False)
+    out = tmp_path / "out"
+    assert main(["export", "--db", str(db), "--format", fmt, "--out", str(out)]) == 0
+    expected = ["'" + x for x in labels[:4]] + ["P01"]
+    for table in ("participants", "sessions", "samples"):
+        got = _read(out / f"{table}.{fmt}")
+        assert sorted(set(got["participant_label"])) == sorted(expected), table
+    # Numbers keep their sign: only text cells are touched.
+    samples = _read(out / f"samples.{fmt}")
+    assert samples["t"].tolist() == [0.5] * len(labels)
