@@ -24,7 +24,16 @@ from fastapi import APIRouter, FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.params import Depends
 from fastapi.responses import HTMLResponse, JSONResponse
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationError,
+    model_validator,
+)
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.console.runtime import Runtime
 from app.data.text import LABEL_MAX_LENGTH, LABEL_PATTERN
@@ -178,7 +187,14 @@ class ParticipantIn(_Edge):
     label: Label
 
 
-Likert = Annotated[int, Field(ge=-3, le=3)]
+def _integral(value: Any) -> Any:
+    # JSON Schema counts 2.0 as an integer; strict pydantic would not.
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+Likert = Annotated[int, Field(ge=-3, le=3), BeforeValidator(_integral)]
 
 
 class QuestionnaireIn(_Edge):
@@ -281,6 +297,21 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
             f"{'.'.join(str(x) for x in e['loc'][1:]) or 'body'}: {e['msg']}" for e in errors
         )
         return JSONResponse(status_code=422, content={"detail": message, "errors": errors})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            # Starlette names the methods of the first route on the path only; a path can
+            # have several (GET and POST /api/questionnaires).
+            methods = {
+                m
+                for route in app.routes
+                if getattr(route, "path", None) == request.url.path
+                for m in getattr(route, "methods", None) or ()
+            }
+            headers["Allow"] = ", ".join(sorted(methods))
+        return JSONResponse({"detail": str(exc.detail)}, exc.status_code, headers=headers)
 
     @app.exception_handler(WandError)
     async def _wand_error(_: Request, exc: WandError) -> JSONResponse:

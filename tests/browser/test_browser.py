@@ -396,8 +396,12 @@ def test_a_hostile_label_typed_in_the_console_is_refused_and_shown_as_text(
     page.goto(console.console_link)
     page.get_by_role("button", name="EMERGENCY STOP").wait_for(timeout=WAIT_S * 1000)
     hostile = '<img src=x onerror="window.__pwned=1"><style>button{display:none!important}</style>'
-    box = page.get_by_label("Label")
+    box = page.evaluate_handle(
+        "() => [...document.querySelectorAll('input')].find(i => i.value === 'B01')"
+    ).as_element()
+    assert box is not None, "the participant box shows the current label"
     box.fill(hostile)
+    _wait_until(lambda: console.viewer.participant_text.value == hostile)
     page.get_by_role("button", name="Use participant (new or existing)").click()
     page.get_by_text("invalid participant label", exact=False).wait_for(timeout=WAIT_S * 1000)
     assert page.evaluate("window.__pwned") is None, "the label ran script"
