@@ -225,7 +225,7 @@ def main() -> int:
 
     n = int(args.rate * args.duration)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    echo_port, api_port, viser_port = free_port(), free_port(), free_port()
+    echo_port, api_port = free_port(), free_port()
     results: dict[str, StreamResult] = {}
     loop: dict[str, float] = {}
     viewer: ViewerLoad | None = None
@@ -241,10 +241,8 @@ def main() -> int:
                 "-m",
                 "app.cli",
                 "serve",
-                "--api-port",
+                "--port",
                 str(api_port),
-                "--viser-port",
-                str(viser_port),
                 "--db",
                 str(Path(tmp) / "bench.sqlite"),
                 *args.serve_arg,
@@ -267,7 +265,8 @@ def main() -> int:
             r.raise_for_status()
             time.sleep(0.5)
             before = httpx.get(f"{api}/api/state").json()["loop"]
-            view_url = f"ws://127.0.0.1:{viser_port}" if args.viewer else None
+            # The view is relayed through serve's one port (app.console.relay).
+            view_url = f"ws://127.0.0.1:{api_port}/" if args.viewer else None
             results["serve /api/ws/pose"], viewer = asyncio.run(
                 stream_watched(
                     f"ws://127.0.0.1:{api_port}/api/ws/pose", messages, args.rate, view_url

@@ -153,9 +153,7 @@ class TrialStartIn(_Edge):
     """Start a trial; mode and feedback default to the protocol's next step."""
 
     mode: ModeName | None = None
-    feedback: StrictBool | None = Field(
-        default=None, description="Whether the blue cube is shown."
-    )
+    feedback: StrictBool | None = Field(default=None, description="Whether the blue cube is shown.")
     force: StrictBool = Field(
         default=False,
         description="Begin at once instead of waiting for the hand and robot at the start point.",
@@ -167,7 +165,9 @@ class ModeIn(_Edge):
 
 
 class FeedbackIn(_Edge):
-    visible: StrictBool = Field(description="Show (true) or remove (false) the blue desired effector.")
+    visible: StrictBool = Field(
+        description="Show (true) or remove (false) the blue desired effector."
+    )
 
 
 #: A participant label: the one rule of app.data.text, stated in the schema.

@@ -25,6 +25,7 @@ foreign page cannot trick a click on a button) and sniffing content types.
 
 from __future__ import annotations
 
+import contextlib
 import hmac
 import ipaddress
 import json
@@ -93,10 +94,8 @@ def host_names(bind: str, extra: Iterable[str] = ()) -> frozenset[str]:
         names |= LOOPBACK_NAMES
         hostname = socket.gethostname()
         names |= {hostname.lower(), socket.getfqdn().lower()}
-        try:
+        with contextlib.suppress(OSError):
             names |= {str(info[4][0]) for info in socket.getaddrinfo(hostname, None)}
-        except OSError:
-            pass
     names |= {n.lower() for n in extra}
     names.discard("")
     return frozenset(names)
@@ -367,3 +366,16 @@ __all__ = [
     "is_loopback",
     "new_token",
 ]
+
+
+def qr_pixels(text: str, scale: int = 5, border: int = 4) -> Any:
+    """``text`` as a QR code: an RGB image (uint8, black on white) for the console to show,
+    so the tablet opens its link by pointing its camera at the screen."""
+    import numpy as np
+    import segno
+
+    modules = np.array(segno.make(text, error="m").matrix, dtype=bool)
+    modules = np.pad(modules, border, constant_values=False)
+    pixels = np.where(modules, 0, 255).astype(np.uint8)
+    pixels = np.kron(pixels, np.ones((scale, scale), dtype=np.uint8))
+    return np.repeat(pixels[:, :, None], 3, axis=2)

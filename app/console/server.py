@@ -172,7 +172,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--participant",
         type=_label,
         default=None,
-        help="participant label (created if new; default: next P<n>)"
+        help="participant label (created if new; default: next P<n>)",
     )
     parser.add_argument(
         "--cpu",

@@ -212,7 +212,14 @@ class ConsoleViewer:
             self.feedback_checkbox = gui.add_checkbox("Feedback shown", initial_value=True)
             self.next_step = gui.add_markdown("")
             if self.questionnaire_url:
-                gui.add_markdown(f"[Questionnaire page]({self.questionnaire_url})")
+                from app.console.security import qr_pixels
+
+                # The tablet's own link (its token opens the questionnaire only), and as a QR
+                # code for the tablet's camera.
+                gui.add_markdown(f"[Questionnaire page (tablet)]({self.questionnaire_url})")
+                self.tablet_qr = gui.add_image(
+                    qr_pixels(self.questionnaire_url), label="Tablet", format="png"
+                )
         with gui.add_folder("Trial"):
             self.start_button = gui.add_button("Start trial (next step)", color="green")
             self.force_button = gui.add_button("Begin now (hand not at the start)")
@@ -377,8 +384,9 @@ class ConsoleViewer:
         ang_err = "-" if view.angle_error_rad is None else f"{angle_deg(view.angle_error_rad):.1f}°"
         lines = [
             f"**{view.state}**{'  ·  **E-STOP**' if view.estopped else ''}",
-            f"Participant **{markdown_literal(view.participant)}** · mode **{view.mode}** · feedback "
-            f"**{'shown' if view.feedback else 'removed'}**",
+            # A label from an older database may hold markup: shown as text.
+            f"Participant **{markdown_literal(view.participant)}** · mode **{view.mode}** · "
+            f"feedback **{'shown' if view.feedback else 'removed'}**",
             f"Trial **{view.trial_number or '-'}** of {view.trials_per_mode} · target "
             f"**{'-' if view.target_index is None else view.target_index + 1}** of "
             f"{view.targets_per_trial}",

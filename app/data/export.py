@@ -30,9 +30,9 @@ import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from app.errors import StorageError
 from app.data.storage import EFF_COLUMNS, HAND_COLUMNS, SAMPLE_COLUMNS, Store
 from app.data.text import neutralise_frame
+from app.errors import StorageError
 
 QUESTION_NAMES = (
     "physical_effort",

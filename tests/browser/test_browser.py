@@ -354,7 +354,9 @@ def test_a_page_of_another_origin_cannot_drive_the_robot(
     start = before["start_hand"]
     pose = {"t_s": 0.0, "frame": "world", "position_m": start["position_m"], "wxyz": start["wxyz"]}
     ws_base = console.api_url.replace("http://", "ws://")
-    seen = page.evaluate(ATTACKS_JS, [console.api_url, ws_base, f"viser-v{viser.__version__}", pose])
+    seen = page.evaluate(
+        ATTACKS_JS, [console.api_url, ws_base, f"viser-v{viser.__version__}", pose]
+    )
     time.sleep(1.0)
 
     assert seen["opened"] == [], "no WebSocket opened"

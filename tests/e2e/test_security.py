@@ -126,7 +126,7 @@ def test_the_console_link_opens_the_view_and_the_api(guarded: ServeProcess) -> N
         first = browser.get(path)
         assert first.status_code == 303 and first.headers["location"] == "/"
         view = browser.get("/")
-        assert view.status_code == 200 and "<div id=\"root\">" in view.text
+        assert view.status_code == 200 and '<div id="root">' in view.text
         assert view.headers["x-frame-options"] == "DENY"
         assert browser.get("/api/state").status_code == 200
 
@@ -142,7 +142,9 @@ def test_every_route_refuses_a_foreign_host_origin_or_non_json_body(
         r = _request(target, method, path, {**target.auth, "Host": FOREIGN_HOST}, body)
         assert r.status_code == 400, (method, path, r.status_code)
         assert r.content == b'{"detail": "unknown Host: this server answers only to its own names"}'
-        r = _request(target, method, path, {**target.auth, "Host": f"127.0.0.1:{target.api_port + 1}"})
+        r = _request(
+            target, method, path, {**target.auth, "Host": f"127.0.0.1:{target.api_port + 1}"}
+        )
         assert r.status_code == 400, (method, path, "port")
         r = _request(target, method, path, {**target.auth, "Origin": FOREIGN_ORIGIN}, body)
         assert r.status_code == 403, (method, path, r.status_code)

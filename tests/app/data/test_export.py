@@ -209,7 +209,7 @@ def test_foreign_database_is_a_clear_error(tmp_path: Path, capsys: pytest.Captur
 def test_labels_that_are_spreadsheet_formulas_are_neutralised(tmp_path: Path, fmt: str) -> None:
     """A label stored by an older version (no label rule then) exports as text, not formula."""
     db = tmp_path / "old.db"
-    labels = ["=HYPERLINK(\"http://x\")", "+1", "-2+3", "@SUM(A1)", "P01"]
+    labels = ['=HYPERLINK("http://x")', "+1", "-2+3", "@SUM(A1)", "P01"]
     with Recorder(db) as rec:
         for k, label in enumerate(labels):
             pid = rec.ensure_participant(label, k)
