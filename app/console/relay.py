@@ -110,7 +110,6 @@ class ViserRelay:
     def __init__(self, socket_path: Path) -> None:
         self.socket_path = socket_path
         self._page = VISER_CLIENT.read_bytes()
-        self.open_relays = 0
 
     def install(self, app: Starlette) -> None:
         """Add the page (``GET /``) and the WebSocket (``/``) to ``app``."""
@@ -136,11 +135,9 @@ class ViserRelay:
             await ws.close(code=1011)
             return
         await ws.accept(subprotocol=upstream.subprotocol)
-        self.open_relays += 1
         try:
             await _pump(ws, upstream)
         finally:
-            self.open_relays -= 1
             await upstream.close()
 
 
