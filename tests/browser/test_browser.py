@@ -10,6 +10,7 @@ Chromium missing: the test is skipped, except under ``CI=true`` where it fails.
 from __future__ import annotations
 
 import base64
+import contextlib
 import os
 import shutil
 import socket
@@ -74,16 +75,16 @@ class Console:
     #: The links serve would print: the console's and the tablet's, each with its token.
     console_link: str
     tablet_link: str
-    token: str
+    token: str | None
 
     @property
     def auth(self) -> dict[str, str]:
-        return {"Authorization": f"Bearer {self.token}"}
+        return {"Authorization": f"Bearer {self.token}"} if self.token else {}
 
 
-@pytest.fixture(scope="module")
-def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
-    """The console as ``serve --token`` wires it: one port, viser relayed, tokens required."""
+@contextlib.contextmanager
+def _console(db_dir: Path, tokens: bool) -> Iterator[Console]:
+    """The console as ``serve`` wires it (one port, viser relayed; with tokens: ``--token``)."""
     import uvicorn
 
     from app.console.relay import PrivateViser
@@ -92,13 +93,12 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     from app.console.server import console_app
     from app.console.viewer import ConsoleViewer
 
-    runtime = Runtime(
-        RuntimeConfig(db_path=tmp_path_factory.mktemp("db") / "study.sqlite", participant="B01")
-    )
+    runtime = Runtime(RuntimeConfig(db_path=db_dir / "study.sqlite", participant="B01"))
     runtime.start()
     view = PrivateViser()
     api_port = _free_port()
-    access = Access(host_names("127.0.0.1"), api_port, new_token(), new_token())
+    token, tablet = (new_token(), new_token()) if tokens else (None, None)
+    access = Access(host_names("127.0.0.1"), api_port, token, tablet)
     tablet_link = access.link("127.0.0.1", "/questionnaire", tablet=True)
     viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_link)
     viewer.start()
@@ -118,14 +118,13 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
         assert time.monotonic() < deadline, "the API did not start"
         time.sleep(0.05)
     try:
-        assert access.console_token is not None
         yield Console(
             runtime,
             viewer,
             f"http://127.0.0.1:{api_port}",
             access.link("127.0.0.1", "/"),
             tablet_link,
-            access.console_token,
+            token,
         )
     finally:
         api.should_exit = True
@@ -133,6 +132,20 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
         viewer.stop()
         runtime.close()
         view.stop()
+
+
+@pytest.fixture(scope="module")
+def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
+    """``serve --token``: the tokens and the Origin checks."""
+    with _console(tmp_path_factory.mktemp("db"), tokens=True) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def open_console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
+    """``serve`` on loopback without ``--token``: the Host and Origin checks alone."""
+    with _console(tmp_path_factory.mktemp("db-open"), tokens=False) as c:
+        yield c
 
 
 @pytest.fixture(scope="module")
@@ -265,6 +278,39 @@ def test_removing_feedback_hides_the_blue_cube(console: Console, browser_context
     api.close()
 
 
+class _AttackerSite:
+    """A web server on 127.0.0.2 serving one harmless-looking page (another origin)."""
+
+    def __init__(self) -> None:
+        import http.server
+        import socketserver
+
+        requests: list[str] = []
+        self.requests = requests
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_GET(self) -> None:
+                requests.append(f"GET {self.path}")
+                body = b"<!doctype html><html><body>cute cats</body></html>"
+                self.send_response(200)
+                self.send_header("Content-Type", "text/html")
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+        self.server = socketserver.TCPServer(("127.0.0.2", 0), Handler)
+        self.origin = f"http://127.0.0.2:{self.server.server_address[1]}"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+
 #: The attacks of issue 12, run by a page of another origin (127.0.0.2) in the browser that
 #: holds the experimenter's console cookie. Resolves to what the page could observe.
 ATTACKS_JS = """
@@ -323,11 +369,13 @@ async ([base, wsBase, viserProtocol, pose]) => {
 """
 
 
+@pytest.mark.parametrize("guarded", [False, True], ids=["loopback-no-token", "token"])
 def test_a_page_of_another_origin_cannot_drive_the_robot(
-    console: Console, browser_context: Any
+    guarded: bool, request: pytest.FixtureRequest, browser_context: Any
 ) -> None:
     import viser
 
+    console: Console = request.getfixturevalue("console" if guarded else "open_console")
     rt = console.runtime
     if rt.state()["trial_running"]:  # left by an earlier test
         rt.stop_trial()
@@ -341,15 +389,12 @@ def test_a_page_of_another_origin_cannot_drive_the_robot(
     assert not before["estopped"] and not before["trial_running"]
     relayed_before = rt.snapshot().T_world_hand
 
-    attacker_origin = "http://127.0.0.2:8123"
+    # The attacker's page comes from a real server on 127.0.0.2 (a page served by Playwright
+    # itself would have no address, and Chromium would refuse its requests to loopback for
+    # that reason alone, so the test would prove nothing about the console).
+    attacker = _AttackerSite()
+    attacker_origin = attacker.origin
     page = browser_context.new_page()
-    # The attacker's page is served by the test itself (no server on 127.0.0.2 is needed).
-    page.route(
-        f"{attacker_origin}/**",
-        lambda route: route.fulfill(
-            status=200, content_type="text/html", body="<html><body>cute cats</body></html>"
-        ),
-    )
     page.goto(f"{attacker_origin}/index.html")
     start = before["start_hand"]
     pose = {"t_s": 0.0, "frame": "world", "position_m": start["position_m"], "wxyz": start["wxyz"]}
@@ -382,6 +427,8 @@ def test_a_page_of_another_origin_cannot_drive_the_robot(
         assert response is not None and response.status == 400, path
         assert "viser" not in response.text().lower()
     page.close()
+    attacker.close()
+    assert "GET /index.html" in attacker.requests, "the page came from the attacker's site"
 
     # The experimenter's console, opened through its printed URL, still drives the robot.
     own.get_by_role("button", name="EMERGENCY STOP").click()

@@ -46,7 +46,10 @@ def test_a_bounded_schemathesis_run_finds_no_server_error_and_no_mismatch(
         "--report-dir",
         str(tmp_path / "report"),
     ]
-    run = subprocess.run(command, capture_output=True, text=True, timeout=540, check=False)
+    # In tmp_path: schemathesis keeps a cache in its working directory.
+    run = subprocess.run(
+        command, capture_output=True, text=True, timeout=540, check=False, cwd=tmp_path
+    )
     output = run.stdout + run.stderr
     assert run.returncode == 0, output[-6000:]
     selected = re.search(r"Selected: (\d+)/(\d+)", output)
