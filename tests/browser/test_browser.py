@@ -416,9 +416,12 @@ def test_a_page_of_another_origin_cannot_drive_the_robot(
     if relayed_before is not None and hand is not None:
         assert np.linalg.norm(hand.translation - relayed_before.translation) < 1e-3
     # The framed console was not rendered (X-Frame-Options / frame-ancestors).
-    framed = [f for f in page.frames if f.url.startswith(console.api_url) and f != page.main_frame]
-    assert all(f.query_selector("canvas") is None for f in framed)
-    assert all(f.query_selector("button") is None for f in framed)
+    element = page.query_selector("#console")
+    framed = element.content_frame() if element is not None else None
+    assert framed is not None, "the page framed the console"
+    # Chromium shows its error page in place of a console that refuses to be framed.
+    assert framed.url.startswith("chrome-error://"), framed.url
+    assert framed.query_selector("canvas") is None and framed.query_selector("button") is None
 
     # DNS rebinding: the attacker's name resolves to the console's address: 400, no content.
     port = console.api_url.rsplit(":", 1)[1]
