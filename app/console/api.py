@@ -301,16 +301,11 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         headers = dict(exc.headers or {})
-        if exc.status_code == 405:
-            # Starlette names the methods of the first route on the path only; a path can
-            # have several (GET and POST /api/questionnaires).
-            methods = {
-                m
-                for route in app.routes
-                if getattr(route, "path", None) == request.url.path
-                for m in getattr(route, "methods", None) or ()
-            }
-            headers["Allow"] = ", ".join(sorted(methods))
+        documented = app.openapi().get("paths", {}).get(request.url.path)
+        if exc.status_code == 405 and documented:
+            # Starlette names the methods of the first route on the path only; a path can have
+            # several (GET and POST /api/questionnaires): the schema lists them all.
+            headers["Allow"] = ", ".join(sorted(m.upper() for m in documented))
         return JSONResponse({"detail": str(exc.detail)}, exc.status_code, headers=headers)
 
     @app.exception_handler(WandError)

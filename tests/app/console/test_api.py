@@ -211,3 +211,51 @@ def test_selecting_a_participant_creates_it_and_a_new_session(
     assert [p.label for p in runtime.store.participants()] == ["P01", "P07"]
     running(runtime, client)
     assert client.put("/api/participant", json={"label": "P08"}).status_code == 409
+
+
+def test_booleans_are_json_booleans_only_and_errors_have_one_shape(
+    runtime: Runtime, client: TestClient
+) -> None:
+    for body in ({"force": 0}, {"force": "true"}, {"feedback": 1}):
+        r = client.post("/api/trial/start", json=body)
+        assert r.status_code == 422, body
+        assert isinstance(r.json()["detail"], str) and r.json()["errors"][0]["loc"][0] == "body"
+    assert client.put("/api/feedback", json={"visible": 0}).status_code == 422
+    assert runtime.state()["feedback"] is True and not runtime.state()["trial_running"]
+    # A refusal of the session (not of the body) has the same shape, and is documented.
+    r = client.post("/api/trial/stop")
+    assert r.status_code == 409 and isinstance(r.json()["detail"], str)
+    schema = client.get("/openapi.json").json()
+    responses = schema["paths"]["/api/trial/stop"]["post"]["responses"]
+    assert {"400", "401", "403", "409", "415", "422"} <= set(responses)
+
+
+def test_answers_may_be_integral_json_numbers_and_labels_follow_the_rule(
+    client: TestClient,
+) -> None:
+    body = {
+        "participant": "P01",
+        "mode": "wand",
+        "feedback": True,
+        "answers": [1.0, 2, 3, 0, -1, -3],
+    }
+    assert client.post("/api/questionnaires", json=body).json()["answers"] == [1, 2, 3, 0, -1, -3]
+    assert (
+        client.post("/api/questionnaires", json={**body, "answers": [1.5] * 6}).status_code == 422
+    )
+    hostile = {**body, "feedback": False, "participant": "<b>x</b>"}
+    assert client.post("/api/questionnaires", json=hostile).status_code == 422
+    assert client.put("/api/participant", json={"label": "=1+1"}).status_code == 422
+    assert client.get("/api/state").json()["participant"] == "P01"
+
+
+def test_a_wrong_method_names_every_method_of_the_path(client: TestClient) -> None:
+    r = client.request("OPTIONS", "/api/questionnaires")
+    assert r.status_code == 405
+    assert set(r.headers["allow"].split(", ")) == {"GET", "POST"}
+    assert client.delete("/api/state").headers["allow"] == "GET"
+
+
+def test_the_due_questionnaire_names_the_condition(client: TestClient) -> None:
+    due = client.get("/api/questionnaires/due").json()
+    assert due == {"participant": "P01", "mode": "direct", "feedback": True, "due": False}

@@ -1,4 +1,4 @@
-"""The security middleware's rules, in process (the real serve is in tests/e2e/test_serve_security.py)."""
+"""The security middleware's rules in process (a real serve: tests/e2e/test_serve_security.py)."""
 
 from __future__ import annotations
 
