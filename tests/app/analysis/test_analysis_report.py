@@ -204,3 +204,22 @@ def test_report_of_a_simulated_study_end_to_end(simulated_study: Path, tmp_path:
     assert len(answers) == n_answers == 2 * 4
     # Two participants are too few for the tests: the report says so instead of failing.
     assert "only 2 participant(s) answered" in (out / "index.html").read_text(encoding="utf-8")
+
+
+def test_a_label_from_an_old_database_is_neither_markup_nor_formula_in_the_report(
+    study_without_questionnaires: SyntheticStudy, tmp_path: Path
+):
+    """Older versions stored any label: the report's CSV tables prefix formulas, the HTML
+    escapes markup."""
+    hostile = '=HYPERLINK("http://x","<script>alert(1)</script>")'
+    with sqlite3.connect(study_without_questionnaires.path) as conn:
+        conn.execute("UPDATE participants SET label = ?", (hostile,))
+    out = tmp_path / "out"
+    assert _report(study_without_questionnaires.path, out) == 0
+    coordination = pd.read_csv(out / "coordination.csv")
+    labels = set(coordination["participant"]) - {"median"}
+    assert labels == {"'" + hostile}
+    for csv in out.glob("*.csv"):
+        for line in csv.read_text(encoding="utf-8").splitlines():
+            assert not any(cell.startswith("=") for cell in line.split(",")), (csv.name, line)
+    assert "<script>" not in (out / "index.html").read_text(encoding="utf-8")
