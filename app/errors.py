@@ -75,3 +75,7 @@ class StorageError(WandError):
 
 class InputError(WandError, RuntimeError):
     """A pose source (tracker, stream) could not start or sent something unusable."""
+
+
+class InvalidLabel(WandError, ValueError):
+    """A participant label that breaks the label rule (:mod:`app.data.text`)."""

@@ -238,9 +238,7 @@ def test_a_second_serve_on_the_same_database_is_refused(tmp_path: Path) -> None:
         result = _serve_once(
             "--db",
             str(first.db_path),
-            "--api-port",
-            str(free_port()),
-            "--viser-port",
+            "--port",
             str(free_port()),
         )
         assert result.returncode == 2, result.stdout + result.stderr
@@ -251,23 +249,20 @@ def test_a_second_serve_on_the_same_database_is_refused(tmp_path: Path) -> None:
         assert first.stop() == 0
 
 
-@pytest.mark.parametrize("flag", ["--api-port", "--viser-port"])
-def test_a_port_in_use_is_named_in_one_line(tmp_path: Path, flag: str) -> None:
+def test_a_port_in_use_is_named_in_one_line(tmp_path: Path) -> None:
+    # serve opens one TCP port (the view is relayed through it): taken, serve says so and stops.
     taken = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     taken.bind(("127.0.0.1", 0))
     taken.listen(1)
     port = taken.getsockname()[1]
-    other = "--viser-port" if flag == "--api-port" else "--api-port"
     try:
-        result = _serve_once(
-            "--db", str(tmp_path / "s.sqlite"), flag, str(port), other, str(free_port())
-        )
+        result = _serve_once("--db", str(tmp_path / "s.sqlite"), "--port", str(port))
     finally:
         taken.close()
     assert result.returncode == 2, result.stdout + result.stderr
     line = _one_line(result.stderr)
-    assert f"port {port} ({flag})" in line and "in use" in line
-    assert "viser view" not in result.stdout  # viser did not move to port + 1
+    assert f"port {port} (--port)" in line and "in use" in line
+    assert "console:" not in result.stdout
 
 
 def test_a_read_only_database_at_start_is_one_line_and_exit_2(tmpfs: Path) -> None:
@@ -275,9 +270,7 @@ def test_a_read_only_database_at_start_is_one_line_and_exit_2(tmpfs: Path) -> No
     with Store(db) as store:
         store.ensure_participant("P01", 0)
     subprocess.run(["mount", "-o", "remount,ro", str(tmpfs)], check=True)
-    result = _serve_once(
-        "--db", str(db), "--api-port", str(free_port()), "--viser-port", str(free_port())
-    )
+    result = _serve_once("--db", str(db), "--port", str(free_port()))
     assert result.returncode == 2, result.stdout + result.stderr
     line = _one_line(result.stderr)
     assert "read-only" in line and str(db) in line

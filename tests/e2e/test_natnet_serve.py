@@ -81,8 +81,8 @@ def test_serve_without_motive_says_so_and_exits_2(tmp_path: Path) -> None:
     port = silent.address[1]
     silent.close()  # nothing answers on that port any more
     cmd = [
-        sys.executable, "-m", "app.cli", "serve", "--api-port", str(free_port()),
-        "--viser-port", str(free_port()), "--db", str(tmp_path / "s.sqlite"),
+        sys.executable, "-m", "app.cli", "serve", "--port", str(free_port()),
+        "--db", str(tmp_path / "s.sqlite"),
         "--input", "natnet", "--natnet-server", "127.0.0.1", "--natnet-port", str(port),
         "--rigid-body", "hand",
     ]  # fmt: skip
@@ -94,8 +94,8 @@ def test_serve_without_motive_says_so_and_exits_2(tmp_path: Path) -> None:
 
 def test_natnet_needs_its_server_and_rigid_body(tmp_path: Path) -> None:
     cmd = [
-        sys.executable, "-m", "app.cli", "serve", "--api-port", str(free_port()),
-        "--viser-port", str(free_port()), "--db", str(tmp_path / "s.sqlite"), "--input", "natnet",
+        sys.executable, "-m", "app.cli", "serve", "--port", str(free_port()),
+        "--db", str(tmp_path / "s.sqlite"), "--input", "natnet",
     ]  # fmt: skip
     out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
