@@ -113,7 +113,8 @@ def test_the_status_says_when_the_database_cannot_be_written(
         assert view is not None and view.storage_problem is not None
         viewer.draw(view)
         assert "STORAGE: database writes failing: database is locked" in viewer.status.content
-        assert "rows held in memory (at most 120000)" in viewer.status.content
+        # The message is shown as text (escaped markdown: it holds a file's error and path).
+        assert r"rows held in memory \(at most 120000\)" in viewer.status.content
         other.execute("ROLLBACK")
         assert _wait_for(lambda: runtime.recorder.health().ok)
     finally:
