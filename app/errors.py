@@ -71,3 +71,39 @@ class NotFound(WandError, LookupError):
 
 class StorageError(WandError):
     """The database file cannot be opened or has an unexpected schema."""
+
+
+class Faulted(WandError):
+    """The control loop is in its fault state: the arm is stopped and refuses poses and trials
+    until the experimenter clears the fault (``POST /api/fault/clear``).
+
+    Attributes:
+        reason: what made the tick fail (exception type and message).
+        t: session time of the fault, s.
+    """
+
+    def __init__(self, reason: str, t: float) -> None:
+        self.reason = reason
+        self.t = t
+        super().__init__(f"the control loop is in its fault state since t={t:.3f} s: {reason}")
+
+
+class SourceConflict(WandError):
+    """A hand pose from a source other than the active one (one hand source at a time).
+
+    Attributes:
+        source: the source that sent the pose.
+        active: the source that drives the hand.
+    """
+
+    def __init__(self, source: str, active: str) -> None:
+        self.source = source
+        self.active = active
+        super().__init__(
+            f"hand source {source!r} refused: {active!r} is the active hand source; the "
+            "experimenter switches it (PUT /api/hand-source)"
+        )
+
+
+class RequestTooLarge(WandError):
+    """A request body or a batch above the API's limits (refused before it is parsed)."""

@@ -24,13 +24,17 @@ from fastapi.params import Depends
 from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from app.console.limits import MAX_BATCH_POSES, BodyLimit, check_stream_message
 from app.console.runtime import Runtime
 from app.errors import (
     DuplicateAnswer,
+    Faulted,
     InvalidAnswer,
     InvalidPose,
     NotFound,
+    RequestTooLarge,
     SessionStateError,
+    SourceConflict,
     UnknownFrame,
     WandError,
 )
@@ -73,6 +77,13 @@ class PoseIn(_Edge):
         description="Orientation of the hand in `frame` as a unit quaternion in **w, x, y, z** "
         "order (scalar first); refused when its norm is further than 0.01 from 1.",
     )
+    source: str = Field(
+        default="api",
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_.:\-]+$",
+        description="Name of the hand source (one drives at a time; see PUT /api/hand-source).",
+    )
     matrix: Matrix4 | None = Field(
         default=None,
         description="Alternative to position_m + wxyz: the 4x4 homogeneous transform T_frame_hand "
@@ -98,7 +109,7 @@ class PoseIn(_Edge):
 class PoseBatchIn(_Edge):
     """Several hand poses, applied in order (timestamps must not decrease)."""
 
-    poses: list[PoseIn] = Field(min_length=1, max_length=10_000)
+    poses: list[PoseIn] = Field(min_length=1, max_length=MAX_BATCH_POSES)
 
     @model_validator(mode="after")
     def _ordered(self) -> PoseBatchIn:
@@ -117,8 +128,14 @@ class StreamPoseIn(PoseIn):
 class PoseAck(BaseModel):
     """The session accepted the pose(s) and updated the desired effector."""
 
-    accepted: int = Field(description="Number of poses applied.")
+    accepted: int = Field(description="Number of poses taken (followed or held).")
     t_session_s: float = Field(description="Session clock time at which the last one applied.")
+    held: int = Field(
+        default=0, description="Poses held by the jump guard (too far from the previous one)."
+    )
+    estopped: bool = Field(
+        default=False, description="The robot is emergency-stopped: the poses moved nothing."
+    )
 
 
 class Pose(BaseModel):
@@ -154,6 +171,15 @@ class FeedbackIn(_Edge):
     visible: bool = Field(description="Show (true) or remove (false) the blue desired effector.")
 
 
+class HandSourceIn(_Edge):
+    source: str | None = Field(
+        default=None,
+        max_length=80,
+        description="The source that drives the hand from now on (`api`, a stream's name, "
+        "`gizmo:<client id>`); null: whichever sends next.",
+    )
+
+
 class ParticipantIn(_Edge):
     label: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
 
@@ -184,7 +210,11 @@ class QuestionnaireOut(BaseModel):
 def _status_of(exc: WandError) -> int:
     if isinstance(exc, InvalidPose | UnknownFrame | InvalidAnswer):
         return 422
-    if isinstance(exc, DuplicateAnswer | SessionStateError):
+    if isinstance(exc, Faulted):
+        return 503
+    if isinstance(exc, RequestTooLarge):
+        return 413
+    if isinstance(exc, DuplicateAnswer | SessionStateError | SourceConflict):
         return 409
     if isinstance(exc, NotFound):
         return 404
@@ -226,26 +256,40 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
 
     @api.post("/pose", response_model=PoseAck)
     def post_pose(pose: PoseIn) -> PoseAck:
-        """Submit one hand pose."""
-        t = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)])
-        return PoseAck(accepted=1, t_session_s=t)
+        """Submit one hand pose (503 while the loop is in its fault state)."""
+        ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], pose.source)
+        return PoseAck(accepted=1, t_session_s=ack.t, held=ack.held, estopped=ack.estopped)
 
     @api.post("/poses", response_model=PoseAck)
     def post_poses(batch: PoseBatchIn) -> PoseAck:
-        """Submit a batch of hand poses (all validated before any is applied)."""
-        t = host.submit_hand_poses([(p.frame, p.to_se3(), p.t_s) for p in batch.poses])
-        return PoseAck(accepted=len(batch.poses), t_session_s=t)
+        """Submit a batch of hand poses (at most 1 000, all checked before any is applied)."""
+        sources = {p.source for p in batch.poses}
+        if len(sources) > 1:
+            raise InvalidPose(f"a batch comes from one source, got {sorted(sources)}")
+        ack = host.submit_hand_poses(
+            [(p.frame, p.to_se3(), p.t_s) for p in batch.poses], sources.pop()
+        )
+        return PoseAck(
+            accepted=len(batch.poses), t_session_s=ack.t, held=ack.held, estopped=ack.estopped
+        )
 
     @api.websocket("/ws/pose")
     async def pose_stream(ws: WebSocket) -> None:
         """Stream of StreamPoseIn JSON messages; each gets ``{"seq", "ok"}`` or an error."""
         await ws.accept()
-        try:
-            while True:
-                text = await ws.receive_text()
-                await ws.send_text(_stream_one(host, text))
-        except WebSocketDisconnect:
-            return
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            text, status, error = check_stream_message(message)
+            if text is None:
+                reply = json.dumps({"seq": None, "ok": False, "status": status, "error": error})
+            else:
+                reply = _stream_one(host, text)
+            try:
+                await ws.send_text(reply)
+            except (WebSocketDisconnect, RuntimeError):
+                return
 
     @api.get("/state")
     def get_state() -> dict[str, Any]:
@@ -301,6 +345,18 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         host.rearm()
         return host.state()
 
+    @api.post("/fault/clear")
+    def clear_fault() -> dict[str, Any]:
+        """Leave the fault state (the arm holds where it stopped); 409 if there is none."""
+        host.clear_fault()
+        return host.state()
+
+    @api.put("/hand-source")
+    def set_hand_source(body: HandSourceIn) -> dict[str, Any]:
+        """Choose the source that drives the hand (null: whichever sends next)."""
+        host.set_hand_source(body.source)
+        return host.state()
+
     @api.put("/participant")
     def set_participant(body: ParticipantIn) -> dict[str, Any]:
         """Select the participant (created on demand) for the following trials."""
@@ -319,6 +375,8 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         return [QuestionnaireOut(**row) for row in host.questionnaires(participant)]
 
     app.include_router(api)
+    # Outermost: a body over the limit is refused before routing, parsing or validation.
+    app.add_middleware(BodyLimit)
 
     @app.get("/questionnaire", response_class=HTMLResponse, include_in_schema=False)
     def questionnaire_page() -> HTMLResponse:
@@ -338,22 +396,25 @@ def _stream_one(host: Runtime, text: str) -> str:
     try:
         # pydantic parses the JSON itself: faster than json.loads + validate at tracker rates.
         pose = StreamPoseIn.model_validate_json(text)
-        host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)])
+        ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], pose.source)
     except ValidationError as exc:
         return _stream_error(text, 422, _pydantic_message(exc))
     except WandError as exc:
         return _stream_error(text, _status_of(exc), str(exc))
-    return '{"seq": %s, "ok": true}' % ("null" if pose.seq is None else pose.seq)
+    seq = "null" if pose.seq is None else str(pose.seq)
+    held = "true" if ack.held else "false"
+    estopped = "true" if ack.estopped else "false"
+    return f'{{"seq": {seq}, "ok": true, "held": {held}, "estopped": {estopped}}}'
 
 
 def _stream_error(text: str, status: int, message: str) -> str:
     """The error acknowledgement, echoing ``seq`` when the message had a usable one."""
     seq: int | None = None
-    try:
+    try:  # the message passed the size and depth checks: a bounded parse
         raw = json.loads(text)
         if isinstance(raw, dict) and isinstance(raw.get("seq"), int):
             seq = raw["seq"]
-    except json.JSONDecodeError:
+    except (ValueError, RecursionError):
         pass
     return json.dumps({"seq": seq, "ok": False, "status": status, "error": message})
 

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +37,7 @@ from app.experiment.session import (
     SessionSnapshot,
     SessionState,
 )
-from app.inputs.hand import HandInput
+from app.inputs.hand import GIZMO_PREFIX, HandInput, StreamAck
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -95,6 +97,10 @@ class ViewState:
     show_start_marker: bool
     external_stream: bool
     next_step: str
+    fault: str | None = None
+    hand_source: str | None = None
+    input_lost: bool = False
+    awaiting_hand: bool = False
 
 
 def _ask_realtime(priority: int | None) -> bool:
@@ -155,11 +161,18 @@ class Runtime:
         self.session.set_mode(config.mode)
         # Every hand pose, streamed or dragged, reaches whichever session is current.
         self.hand = HandInput(
-            self.registry, lambda T, t: self.session.submit_hand_pose(T, t), self.clock
+            self.registry,
+            lambda T, t, reanchor: self.session.submit_hand_pose(T, t, reanchor),
+            self.clock,
+            T_world_start_hand=self.layout.T_world_hand_start,
         )
+        self.fault_wall: float | None = None  # Unix time of the current fault
         # The loop ticks the runtime, which forwards to the current session, so that selecting
-        # another participant swaps the session without stopping the loop or the arm.
-        self.loop = ControlLoop(self, self.backend, config.control_period_s)
+        # another participant swaps the session without stopping the loop or the arm. A tick
+        # that raises puts the session in its fault state (see _on_fault): the loop lives on.
+        self.loop = ControlLoop(
+            self, self.backend, config.control_period_s, on_fault=self._on_fault
+        )
 
     # --- sessions and participants ----------------------------------------------------------------
     @property
@@ -225,6 +238,29 @@ class Runtime:
         """One control tick of the current session (called by the control loop)."""
         self.session.tick(t)
 
+    def _on_fault(self, exc: Exception, t: float) -> None:
+        """A tick raised: stop the arm first, then latch the session's fault state (reported
+        by /api/state, the view's banner and a ``fault`` event). Never raises."""
+        try:
+            self.backend.stop()
+        except Exception:  # the session's e-stop below commands zero again
+            traceback.print_exc(file=sys.stderr)
+        reason = f"{type(exc).__name__}: {exc}"[:500]
+        try:
+            new = self.session.enter_fault(reason, t)
+        except Exception:
+            traceback.print_exc(file=sys.stderr)
+            new = True
+        if new:
+            self.fault_wall = time.time()
+            print(f"FAULT at t={t:.3f} s, the arm is stopped: {reason}", file=sys.stderr)
+            traceback.print_exception(exc, file=sys.stderr)
+
+    def clear_fault(self) -> None:
+        """The experimenter clears the fault: poses and trials are accepted again."""
+        self.session.clear_fault()
+        self.fault_wall = None
+
     # --- commands (the viewer's buttons and the API's routes) ----------------------------------
     def start_trial(
         self, mode: str | None = None, feedback: bool | None = None, force: bool = False
@@ -263,8 +299,12 @@ class Runtime:
 
     def state(self) -> dict[str, Any]:
         """What GET /api/state returns: the snapshot, the loop counters, the hand source."""
-        out = state_json(self.snapshot())
+        snap = self.snapshot()
+        out = state_json(snap)
+        if snap.fault is not None:
+            out["fault"] = {**out["fault"], "wall": self.fault_wall}
         out["external_stream"] = self.external_stream_active()
+        out["hand_source"] = self.hand.active_source
         out["loop"] = self.loop_stats()
         return out
 
@@ -313,12 +353,22 @@ class Runtime:
             show_start_marker=snap.state is SessionState.WAITING_FOR_START,
             external_stream=self.external_stream_active(),
             next_step=next_step,
+            fault=None if snap.fault is None else snap.fault.reason,
+            hand_source=self.hand.active_source,
+            input_lost=snap.input_lost,
+            awaiting_hand=snap.awaiting_hand,
         )
 
     # --- pose sources (app.inputs.hand) ----------------------------------------------------------
-    def submit_hand_poses(self, poses: Sequence[tuple[str, pin.SE3, float]]) -> float:
+    def submit_hand_poses(
+        self, poses: Sequence[tuple[str, pin.SE3, float]], source: str = "api"
+    ) -> StreamAck:
         """An external stream's poses (frame, T_frame_hand, t_sent_s): see HandInput."""
-        return self.hand.submit_stream(poses)
+        return self.hand.submit_stream(poses, source)
+
+    def set_hand_source(self, source: str | None) -> None:
+        """The experimenter's switch of the hand source (None: the next one to send)."""
+        self.hand.set_active_source(source)
 
     def external_stream_active(self) -> bool:
         """Whether an API client sent a hand pose recently (the gizmo then only follows)."""
@@ -328,9 +378,16 @@ class Runtime:
         """The last hand pose an API client submitted, in W (None before the first)."""
         return self.hand.streamed_hand()
 
-    def submit_gizmo_pose(self, T_world_hand: pin.SE3) -> None:
-        """The viewer's drag gizmo as the hand; ignored while an external stream is active."""
-        self.hand.submit_gizmo(T_world_hand)
+    def submit_gizmo_pose(self, T_world_hand: pin.SE3, client: str | int = "") -> StreamAck:
+        """One tab's drag gizmo as the hand; SourceConflict while another source drives."""
+        return self.hand.submit_gizmo(T_world_hand, client)
+
+    def gizmo_client(self) -> str | None:
+        """The viser client id whose gizmo drives the hand (None: no gizmo does)."""
+        active = self.hand.active_source
+        if active is None or not active.startswith(GIZMO_PREFIX):
+            return None
+        return active[len(GIZMO_PREFIX) :]
 
     # --- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -375,6 +432,7 @@ class Runtime:
             "ticks": float(self.loop.ticks),
             "missed_ticks": float(self.loop.missed_ticks),
             "missed_tick_fraction": float(self.loop.missed_tick_fraction),
+            "faulted_ticks": float(self.loop.faulted_ticks),
             "control_period_s": float(self.loop.control_period_s),
             "realtime_scheduling": float(self.realtime_scheduling),
         }
@@ -477,6 +535,9 @@ def state_json(snap: SessionSnapshot) -> dict[str, Any]:
         },
         "watchdog_tripped": snap.watchdog_tripped,
         "estopped": snap.estopped,
+        "fault": None if snap.fault is None else {"reason": snap.fault.reason, "t_s": snap.fault.t},
+        "input_lost": snap.input_lost,
+        "awaiting_hand": snap.awaiting_hand,
         "hand_at_start": snap.hand_at_start,
         "start_hand": pose_json(snap.T_world_start_hand),
         "start_effector": pose_json(snap.T_world_start_effector),

@@ -12,10 +12,12 @@ the blue cube and the wand, nothing else.
 
 from __future__ import annotations
 
+import contextlib
+import html
 import threading
 import time
 from collections import deque
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -48,6 +50,11 @@ TARGET_RGB = (220, 30, 30)
 TARGET_OK_RGB = (30, 190, 60)
 HAND_RGB = (200, 170, 120)
 START_RGB = (250, 200, 0)
+
+TABLE_RGB = (150, 120, 90)
+WORKSPACE_RGB = (90, 160, 230)
+#: The emergency stop's key in the console (viser hotkey; also in the command palette).
+ESTOP_HOTKEY: Final = "space"
 
 #: How many points the live error plot keeps.
 PLOT_POINTS = 300
@@ -137,7 +144,6 @@ class ConsoleViewer:
         self._errors: deque[tuple[float, float, float]] = deque(maxlen=PLOT_POINTS)
         self._last_plot_t = 0.0
         self._gizmo_dragging = False
-        self._following_stream = False
         self.frames_drawn = 0
         self.questionnaire_url = questionnaire_url
         self._build_scene()
@@ -147,7 +153,35 @@ class ConsoleViewer:
     def _build_scene(self) -> None:
         scene = self.server.scene
         scene.set_up_direction("+z")
-        scene.add_grid("/floor", width=3.0, height=3.0, cell_size=0.1, position=(0.0, 0.0, 0.0))
+        box = self.layout.box
+        lo, hi = np.array(box.lower_m), np.array(box.upper_m)
+        # The table the arm stands over, where the targets are: all of them lie above it.
+        scene.add_grid(
+            "/table", width=3.0, height=3.0, cell_size=0.1, position=(0.0, 0.0, box.table_z_m)
+        )
+        scene.add_box(
+            "/table/top",
+            color=TABLE_RGB,
+            dimensions=(3.0, 3.0, 0.01),
+            position=(0.0, 0.0, box.table_z_m - 0.006),
+            opacity=0.35,
+        )
+        # The workspace box the desired effector is kept in (drawn as its 12 edges).
+        corners = np.array(
+            [
+                [x, y, z]
+                for x in (lo[0], hi[0])
+                for y in (lo[1], hi[1])
+                for z in (max(lo[2], box.floor_z_m), hi[2])
+            ]
+        )
+        edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+        scene.add_line_segments(
+            "/workspace",
+            points=np.array([[corners[a], corners[b]] for a, b in edges], dtype=np.float32),
+            colors=WORKSPACE_RGB,
+            thickness=2.0,
+        )
         cam = self.server.initial_camera
         cam.position = self.layout.eye_position_world
         cam.look_at = self.layout.look_at_world
@@ -197,12 +231,16 @@ class ConsoleViewer:
         def _(event: viser.TransformControlsEvent) -> None:
             self._gizmo_dragging = event.phase != "end"
             T = se3_from_position_wxyz(event.target.position, event.target.wxyz)
-            self.runtime.submit_gizmo_pose(T)
+            # A drag claims the hand for this tab when no source drives it; another tab's drag
+            # (or any drag while a stream drives) is refused and the refusal shown.
+            self._command(self.runtime.submit_gizmo_pose, T, event.client_id)
 
     # --- GUI ----------------------------------------------------------------------------------
     def _build_gui(self) -> None:
         gui = self.server.gui
         rt = self.runtime
+        # Red while the control loop is in its fault state (hidden otherwise).
+        self.fault_banner = gui.add_html("", visible=False)
         with gui.add_folder("Participant"):
             self.participant_text = gui.add_text("Label", initial_value=rt.participant_label)
             self.participant_button = gui.add_button("Use participant (new or existing)")
@@ -219,6 +257,8 @@ class ConsoleViewer:
             self.reanchor_button = gui.add_button("Re-anchor")
             self.estop_button = gui.add_button("EMERGENCY STOP", color="red")
             self.rearm_button = gui.add_button("Re-arm")
+            self.clear_fault_button = gui.add_button("Clear fault", visible=False)
+            self.release_source_button = gui.add_button("Release hand source")
         with gui.add_folder("Status"):
             self.status = gui.add_markdown("")
             self.dwell = gui.add_progress_bar(0.0, color="green")
@@ -253,6 +293,15 @@ class ConsoleViewer:
         self.reanchor_button.on_click(lambda _: self._command(rt.reanchor))
         self.estop_button.on_click(lambda _: self._command(rt.emergency_stop))
         self.rearm_button.on_click(lambda _: self._command(rt.rearm))
+        self.clear_fault_button.on_click(lambda _: self._command(rt.clear_fault))
+        self.release_source_button.on_click(lambda _: self._command(rt.set_hand_source, None))
+        # The keyboard e-stop: the space bar anywhere in the console (and the command palette).
+        self.estop_command = gui.add_command(
+            "Emergency stop",
+            description="Stop the arm now (re-arm with the button)",
+            hotkey=ESTOP_HOTKEY,
+        )
+        self.estop_command.on_trigger(lambda _: self._command(rt.emergency_stop))
 
     def _command(self, fn: Any, *args: Any) -> None:
         """Run a session command; a refusal is shown to the experimenter, not raised."""
@@ -289,24 +338,33 @@ class ConsoleViewer:
                 next_t = time.monotonic()
 
     def _gizmo_as_hand(self) -> None:
-        """The gizmo follows a streamed hand, and is the hand when nothing streams.
+        """The gizmo follows a streamed hand, and is the hand once a tab's drag claimed it.
 
-        When a stream stops, the gizmo takes over from the last streamed pose, so the hand
-        (and the robot) does not jump to wherever the gizmo was left.
+        Nothing takes over by itself: when a stream stops, the gizmo stays where the stream
+        left it and submits nothing (the arm rests) until the experimenter switches the hand
+        source and a tab drags it. While its tab is connected, the claiming gizmo is submitted
+        every frame, like a tracker; when the tab goes, the poses stop and the watchdog rests
+        the arm.
         """
-        if self.runtime.external_stream_active():
-            self._following_stream = True
+        client = self.runtime.gizmo_client()
+        if client is None:
+            streamed = self.runtime.streamed_hand()
             # Followed only while someone looks (a client that connects gets the next frame),
             # from the runtime's copy of the streamed pose: no snapshot, no message per frame.
-            if not self._gizmo_dragging and self.server.get_clients():
-                self._move_gizmo(self.runtime.streamed_hand())
+            if (
+                self.runtime.external_stream_active()
+                and not self._gizmo_dragging
+                and streamed is not None
+                and self.server.get_clients()
+            ):
+                self._move_gizmo(streamed)
             return
-        if self._following_stream:
-            self._following_stream = False
-            self._move_gizmo(self.runtime.snapshot().T_world_hand)
-        # Submitted every frame, like a tracker would: the controller's watchdog stops the arm
-        # when poses stop arriving.
-        self.runtime.submit_gizmo_pose(se3_from_position_wxyz(self.gizmo.position, self.gizmo.wxyz))
+        if not client.isdigit() or int(client) not in self.server.get_clients():
+            return
+        with contextlib.suppress(WandError):  # refused while faulted, or the source switched
+            self.runtime.submit_gizmo_pose(
+                se3_from_position_wxyz(self.gizmo.position, self.gizmo.wxyz), client
+            )
 
     def _move_gizmo(self, T_world_hand: pin.SE3 | None) -> None:
         if T_world_hand is not None:
@@ -369,6 +427,25 @@ class ConsoleViewer:
         self.held_cube.visible = cube
         self.held_stick_grip.visible = stick
 
+    def _draw_fault(self, view: ViewState) -> None:
+        """The red banner while the loop is in its fault state, and its clear button."""
+        if view.fault is None:
+            if self.fault_banner.visible:
+                self.fault_banner.visible = False
+                self.clear_fault_button.visible = False
+            return
+        content = (
+            '<div id="wand-fault" style="background:#c0141c;color:#fff;padding:10px;'
+            'border-radius:6px;font-weight:600">FAULT: the arm is stopped. '
+            f"{html.escape(view.fault)}<br>Poses and trials are refused until the fault is "
+            "cleared.</div>"
+        )
+        if self.fault_banner.content != content:
+            self.fault_banner.content = content
+        if not self.fault_banner.visible:
+            self.fault_banner.visible = True
+            self.clear_fault_button.visible = True
+
     def _draw_status(self, view: ViewState) -> None:
         recent = ", ".join(f"{x:.1f}" for x in view.recent_target_times_s) or "none yet"
         pos_err = "-" if view.position_error_m is None else f"{view.position_error_m * 100:.1f} cm"
@@ -382,8 +459,14 @@ class ConsoleViewer:
             f"{view.targets_per_trial}",
             f"Time on target: {view.time_on_target_s:.1f} s · error {pos_err}, {ang_err}",
             f"Last target times (s): {recent}",
-            f"Hand source: {'stream' if view.external_stream else 'gizmo (drag it)'}",
+            f"Hand source: **{view.hand_source or 'none yet (the first to send claims it)'}**"
+            f"{' (streaming)' if view.external_stream else ''}",
         ]
+        if view.input_lost:
+            lines.append("**Input lost**: the arm rests until the hand source sends again")
+        elif view.awaiting_hand:
+            lines.append("Waiting for a fresh hand pose (the mapping re-anchors on it)")
+        self._draw_fault(view)
         # Only changed widgets are sent: the GUI is redrawn at the display rate.
         status = "  \n".join(lines)
         if self.status.content != status:

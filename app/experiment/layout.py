@@ -59,6 +59,81 @@ def wand_rotation(pitch_deg: float, roll_deg: float) -> FloatArray:
     return np.asarray(R_pitch @ R_tool_down @ R_roll, dtype=np.float64)
 
 
+#: The Gen3's workspace box in W (metres): in front of the base (x >= 0.2, clear of its column),
+#: around the start; it holds every effector target of both modes (seeds 0..5 span x 0.31..0.75,
+#: y -0.21..0.58, z -0.19..0.53) with at least 5 cm to spare.
+GEN3_WORKSPACE_LOWER_M: Vec3 = (0.2, -0.35, -0.25)
+GEN3_WORKSPACE_UPPER_M: Vec3 = (0.9, 0.7, 0.7)
+#: The table under the Gen3's workspace, world z in metres: the base is mounted on a pedestal
+#: with the table 30 cm below its plane.
+GEN3_TABLE_Z_M = -0.30
+#: How far above the table the effector's desired position is kept, metres.
+TABLE_CLEARANCE_M = 0.05
+#: Default bound on a hand pose's distance from the hand start, metres (farther: refused).
+DEFAULT_MAX_HAND_DISTANCE_M = 1.5
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Where the desired effector may be, in W: an axis-aligned box above a table plane.
+
+    Attributes:
+        lower_m: the box's lower corner (x, y, z), metres.
+        upper_m: the box's upper corner, metres.
+        table_z_m: the table plane's height (z in W), metres.
+        clearance_m: the desired effector stays this far above the table.
+    """
+
+    lower_m: Vec3
+    upper_m: Vec3
+    table_z_m: float
+    clearance_m: float = TABLE_CLEARANCE_M
+
+    def __post_init__(self) -> None:
+        values = (*self.lower_m, *self.upper_m, self.table_z_m, self.clearance_m)
+        if len(self.lower_m) != 3 or len(self.upper_m) != 3:
+            raise InvalidPose("a workspace box needs 3-D corners")
+        if not all(math.isfinite(v) for v in values) or self.clearance_m < 0:
+            raise InvalidPose(f"workspace values must be finite, got {values}")
+        if not all(lo < hi for lo, hi in zip(self.lower_m, self.upper_m, strict=True)):
+            raise InvalidPose(f"workspace lower corner {self.lower_m} not below {self.upper_m}")
+        if self.floor_z_m >= self.upper_m[2]:
+            raise InvalidPose("the table clearance leaves no room in the workspace box")
+
+    @property
+    def floor_z_m(self) -> float:
+        """The lowest z the desired effector may take: the box's or the table's, metres."""
+        return max(self.lower_m[2], self.table_z_m + self.clearance_m)
+
+    def contains(self, position_m: FloatArray | Vec3) -> bool:
+        """Whether a position in W (metres) lies in the box and above the table's clearance."""
+        x, y, z = (float(v) for v in position_m)
+        lo, hi = self.lower_m, self.upper_m
+        return lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and self.floor_z_m <= z <= hi[2]
+
+    def clamp(self, T_world: pin.SE3) -> pin.SE3:
+        """``T_world`` with its position moved to the nearest point of the allowed region
+        (orientation kept); the same object when it is already inside."""
+        p = T_world.translation
+        lo = np.array((self.lower_m[0], self.lower_m[1], self.floor_z_m))
+        clamped = np.minimum(np.maximum(p, lo), np.asarray(self.upper_m))
+        if np.array_equal(clamped, p):
+            return T_world
+        return pin.SE3(T_world.rotation, clamped)
+
+
+def workspace_around(T_world_effector_start: pin.SE3, half_size_m: float = 0.7) -> Workspace:
+    """A box of ``half_size_m`` around the effector start, the table ``half_size_m`` below it."""
+    c = T_world_effector_start.translation
+    lower = tuple(float(v - half_size_m) for v in c)
+    upper = tuple(float(v + half_size_m) for v in c)
+    return Workspace(
+        (lower[0], lower[1], lower[2]),
+        (upper[0], upper[1], upper[2]),
+        table_z_m=float(c[2] - half_size_m) - TABLE_CLEARANCE_M,
+    )
+
+
 #: The viewer's eye relative to the hand start: behind it (away from the robot) and at head height.
 EYE_BEHIND_HAND_M = 0.35
 EYE_ABOVE_HAND_M = 0.45
@@ -75,6 +150,9 @@ class Layout:
         eye_position_world: the viewer camera's initial position, metres.
         look_at_world: the point the viewer camera initially looks at, metres.
         robot_name: the arm the layout was made for.
+        workspace: the box and table the desired effector is kept in (None: a 0.7 m box
+            around the effector start, see :func:`workspace_around`).
+        max_hand_distance_m: a hand pose farther than this from the hand start is refused.
     """
 
     T_world_effector_start: pin.SE3
@@ -83,14 +161,30 @@ class Layout:
     eye_position_world: Vec3 = (1.3, 0.0, 0.8)
     look_at_world: Vec3 = (0.5, 0.0, 0.35)
     robot_name: str = "gen3"
+    workspace: Workspace | None = None
+    max_hand_distance_m: float = DEFAULT_MAX_HAND_DISTANCE_M
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_hand_distance_m) and self.max_hand_distance_m > 0):
+            raise InvalidPose(
+                f"max_hand_distance_m must be a positive length, got {self.max_hand_distance_m}"
+            )
         if not (math.isfinite(self.wand_length_m) and self.wand_length_m > 0):
             raise InvalidPose(f"wand_length_m must be a positive length, got {self.wand_length_m}")
         for name in ("T_world_effector_start", "T_world_base"):
             T = getattr(self, name)
             if not (np.all(np.isfinite(T.rotation)) and np.all(np.isfinite(T.translation))):
                 raise InvalidPose(f"layout {name} contains NaN or infinity")
+        if self.workspace is None:
+            object.__setattr__(self, "workspace", workspace_around(self.T_world_effector_start))
+        if not self.box.contains(self.T_world_effector_start.translation):
+            raise InvalidPose("the effector start lies outside the layout's workspace")
+
+    @property
+    def box(self) -> Workspace:
+        """The workspace (never None once the layout is built)."""
+        assert self.workspace is not None
+        return self.workspace
 
     @property
     def T_hand_tip(self) -> pin.SE3:
@@ -127,6 +221,7 @@ def layout_for_effector_start(
     wand_length_m: float = DEFAULT_WAND_LENGTH_M,
     T_world_base: pin.SE3 | None = None,
     robot_name: str = "gen3",
+    workspace: Workspace | None = None,
 ) -> Layout:
     """A layout around a given effector start pose, with the camera derived from it."""
     T_world_base = pin.SE3.Identity() if T_world_base is None else T_world_base
@@ -139,6 +234,7 @@ def layout_for_effector_start(
         eye_position_world=eye,
         look_at_world=look,
         robot_name=robot_name,
+        workspace=workspace,
     )
 
 
@@ -178,6 +274,10 @@ def default_layout(
     if robot_name == "gen3":
         T_base_effector = pin.SE3(
             wand_rotation(GEN3_WAND_PITCH_DEG, GEN3_TOOL_ROLL_DEG), np.array(GEN3_EFFECTOR_START_M)
+        )
+        box = Workspace(GEN3_WORKSPACE_LOWER_M, GEN3_WORKSPACE_UPPER_M, GEN3_TABLE_Z_M)
+        return layout_for_effector_start(
+            T_base_effector, wand_length_m, robot_name=robot_name, workspace=box
         )
     else:
         from robot.model import load_robot  # only needed for the other arms

@@ -7,12 +7,21 @@ the backend integrates its own motion (the simulated arm; a real arm moves by it
 ``run_realtime`` paces ticks with ``time.monotonic`` and counts the deadlines it missed;
 ``step_n`` / ``run_for`` / ``run_until`` advance simulated time as fast as the machine allows,
 with tick ``k`` at exactly ``t_start + k * control_period_s`` (no accumulated rounding).
+
+The real-time loop never dies of an exception in a tick (a pose source, the session, the
+backend's step): the exception goes to ``on_fault(exc, t)`` (by default: the backend is stopped
+and the traceback printed) and the loop keeps its period, so the owner can report the fault and
+the arm is commanded at every tick (the session's fault state commands zero). The simulated
+methods let exceptions through unless an ``on_fault`` was given: a study run or a test should
+stop at its first error.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from typing import Protocol
 
@@ -24,6 +33,8 @@ class Tickable(Protocol):
 
 
 OnTick = Callable[[float], None]
+#: Called with the exception a tick raised and the tick's time (s); must not raise.
+OnFault = Callable[[Exception, float], None]
 
 
 class ControlLoop:
@@ -36,6 +47,8 @@ class ControlLoop:
         control_period_s: seconds between ticks (0.001 under ``serve``, 0.01 by default under
             ``simulate``).
         t_start: the session time of the first simulated tick.
+        on_fault: what to do with an exception raised in a tick (see the module docstring);
+            None: under ``run_realtime``, stop the backend and print the traceback.
     """
 
     def __init__(
@@ -44,6 +57,7 @@ class ControlLoop:
         backend: object,
         control_period_s: float,
         t_start: float = 0.0,
+        on_fault: OnFault | None = None,
     ) -> None:
         if not control_period_s > 0.0:
             raise ValueError(f"control_period_s must be > 0, got {control_period_s}")
@@ -55,6 +69,9 @@ class ControlLoop:
         self._k = 0  # simulated ticks done
         self.ticks = 0  # ticks run in real time
         self.missed_ticks = 0  # deadlines skipped in real time because a tick ran late
+        self.on_fault = on_fault
+        self.faulted_ticks = 0  # ticks that raised (each handed to on_fault)
+        self.last_tick_wall: float | None = None  # clock reading of the last real-time tick
 
     # --- simulated time -------------------------------------------------------------------
     @property
@@ -64,6 +81,8 @@ class ControlLoop:
 
     def step_n(self, n: int, on_tick: OnTick | None = None) -> float:
         """Run ``n`` simulated ticks; returns the session time of the next tick."""
+        if self.on_fault is not None:
+            return self._step_n_guarded(n, on_tick)
         dt = self.control_period_s
         tick = self.session.tick
         step = self._step
@@ -79,6 +98,51 @@ class ControlLoop:
             k += 1
         self._k = k
         return self.t
+
+    def _step_n_guarded(self, n: int, on_tick: OnTick | None) -> float:
+        dt = self.control_period_s
+        for _ in range(n):
+            t = self.t
+            self._guarded(t, dt, on_tick)
+            self._k += 1
+        return self.t
+
+    def _guarded(self, t: float, dt: float, on_tick: OnTick | None) -> None:
+        """One tick (source, session, then the backend's integration over ``dt``); an
+        exception goes to the fault handler instead of ending the loop."""
+        try:
+            if on_tick is not None:
+                on_tick(t)
+            self.session.tick(t)
+        except Exception as exc:  # the loop must outlive any tick
+            self._fault(exc, t)
+        if self._step is not None and dt > 0.0:
+            try:
+                self._step(dt)
+            except Exception as exc:
+                self._fault(exc, t)
+
+    def _fault(self, exc: Exception, t: float) -> None:
+        self.faulted_ticks += 1
+        handler = self.on_fault
+        try:
+            if handler is None:
+                self._default_fault(exc, t)
+            else:
+                handler(exc, t)
+        except Exception:  # a failing handler must not end the loop either
+            self._default_fault(exc, t)
+
+    def _default_fault(self, exc: Exception, t: float) -> None:
+        stop = getattr(self.backend, "stop", None)
+        if stop is not None:
+            try:
+                stop()
+            except Exception:
+                traceback.print_exc(file=sys.stderr)
+        if self.faulted_ticks == 1 or self.faulted_ticks % 1000 == 0:
+            print(f"control tick at t={t:.3f} s failed:", file=sys.stderr)
+            traceback.print_exception(exc, file=sys.stderr)
 
     def run_for(self, duration_s: float, on_tick: OnTick | None = None) -> float:
         """Run simulated ticks covering ``duration_s`` seconds; returns the next tick's time."""
@@ -142,11 +206,16 @@ class ControlLoop:
                 deadline += skipped * period
             # Integrate the last command over the time that really passed, then tick at `now`
             # (the simulated order, tick-then-step, is the same sequence shifted by one call).
-            if step is not None and now > t_last:
-                step(now - t_last)
-            t_last = now
-            if on_tick is not None:
-                on_tick(now)
-            self.session.tick(now)
+            try:
+                if step is not None and now > t_last:
+                    step(now - t_last)
+                t_last = now
+                if on_tick is not None:
+                    on_tick(now)
+                self.session.tick(now)
+            except Exception as exc:  # the loop must outlive any tick
+                t_last = now
+                self._fault(exc, now)
             self.ticks += 1
+            self.last_tick_wall = now
             deadline += period

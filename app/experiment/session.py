@@ -31,6 +31,7 @@ stamped with the time of the last tick (the session clock is the tick clock).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 from collections import deque
@@ -43,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from app.errors import SessionStateError
+from app.errors import Faulted, SessionStateError
 from app.experiment.frames import PoseError, pose_error, pose_row, pose_values
 from app.experiment.layout import Layout
 from app.experiment.mapping import Mapping, Mode, make_mapping, parse_mode
@@ -142,6 +143,14 @@ class SessionConfig:
 
 
 @dataclass(frozen=True)
+class SessionFault:
+    """Why the session is in its fault state: the failed tick's exception and its time (s)."""
+
+    reason: str
+    t: float
+
+
+@dataclass(frozen=True)
 class SessionSnapshot:
     """Everything the viewer and the API show, copied under the lock. Poses in W, metres.
 
@@ -190,6 +199,9 @@ class SessionSnapshot:
     start_angle_tolerance_rad: float
     T_world_wand_tip: pin.SE3 | None
     mapping: Mapping | None = field(default=None, compare=False)
+    fault: SessionFault | None = None
+    awaiting_hand: bool = False
+    input_lost: bool = False
 
     # The errors are computed when read (the simulated participant looks 30 times a second
     # and reads none of them).
@@ -392,6 +404,15 @@ class Session:
         self._cs: ControllerState | None = None
         self._watchdog = False
         self._estopped = False
+        self._fault: SessionFault | None = None
+        # During a trial after a lost input or a re-arm: the arm rests until a fresh hand pose
+        # re-anchors the mapping on that hand and the current desired pose (after a loss: the
+        # desired does not jump) or the robot's effector (after a re-arm: the stop cleared the
+        # desired, so nothing moves).
+        self._await_hand = False
+        self._resume_on_effector = False
+        self._lost_since: float | None = None  # session time the running trial's input was lost
+        self._workspace = layout.box
         # --- target bookkeeping ---
         self._k = 0
         self._t_shown = 0.0
@@ -407,17 +428,58 @@ class Session:
 
     # ------------------------------------------------------------------ pose input
 
-    def submit_hand_pose(self, T_world_hand: pin.SE3, t: float) -> None:
-        """The hand's pose in W (already converted and validated at the edge), at time ``t``."""
+    def submit_hand_pose(self, T_world_hand: pin.SE3, t: float, reanchor: bool = False) -> bool:
+        """The hand's pose in W (already converted and validated at the edge), at time ``t``.
+
+        ``reanchor``: the edge held inconsistent poses before this one (the jump guard), so the
+        mapping is re-anchored on this hand and the current desired pose instead of followed.
+        The desired effector is kept inside the layout's workspace. Returns whether the robot
+        is emergency-stopped (the pose is then recorded as the hand but moves nothing).
+
+        Raises:
+            Faulted: the session is in its fault state.
+        """
         with self._lock:
+            if self._fault is not None:
+                raise Faulted(self._fault.reason, self._fault.t)
             hand = T_world_hand.copy()  # the caller may reuse its object
             self._hand = hand
             self._hand_new = True
             self._hand_poses += 1
-            # The desired pose follows the hand at once (one SE3 product), so a snapshot never
-            # shows a new hand with the previous desired pose; the tick servoes towards it.
-            if self._mapping is not None and self._state in RUNNING_STATES:
-                self._T_world_desired = self._mapping.desired(hand)
+            if self._mapping is None or self._state not in RUNNING_STATES or self._estopped:
+                return self._estopped
+            if self._await_hand:
+                self._resume_on_hand()
+            elif reanchor and self._T_world_desired is not None:
+                self._anchor(self._mode, self._T_world_desired)
+                self._event(self._t, "reanchored", detail={"why": "jump_guard"})
+            else:
+                # The desired pose follows the hand at once (one SE3 product), so a snapshot
+                # never shows a new hand with the previous desired pose; the tick servoes
+                # towards it.
+                self._T_world_desired = self._workspace.clamp(self._mapping.desired(hand))
+            return False
+
+    def _resume_on_hand(self) -> None:
+        """A fresh hand after a loss or a re-arm: re-anchor on it (see ``_await_hand``) and
+        close the lost-input interval (the dwell resumes)."""
+        self._await_hand = False
+        T_world_ee = self._T_world_effector()
+        if self._resume_on_effector or self._T_world_desired is None:
+            if T_world_ee is not None:
+                self._anchor(self._mode, self._workspace.clamp(T_world_ee))
+        else:
+            self._anchor(self._mode, self._T_world_desired)
+        self._resume_on_effector = False
+        self._event(self._t, "reanchored", detail={"why": "fresh_hand"})
+        if self._lost_since is not None:
+            lost_s = max(0.0, self._t - self._lost_since)
+            if self._in_tol:
+                # Dwell counted before the loss is kept; the lost interval is not counted.
+                counted = max(0.0, self._lost_since - self._t_enter)
+                self._t_enter = self._t - counted
+            self._event(self._t, "input_restored", self._k, {"lost_s": lost_s})
+            self._lost_since = None
 
     # ------------------------------------------------------------------ the control tick
 
@@ -425,6 +487,9 @@ class Session:
         """Advance the session to time ``t`` (s): servo the robot, check the target, log."""
         with self._lock:
             self._t = t
+            if self._fault is not None:
+                self._read_robot(t)  # the controller is stopped: zero command, state refreshed
+                return
             state = self._state
             if state is SessionState.TARGET_ACTIVE or state is SessionState.IN_TOLERANCE:
                 self._tick_running(t)
@@ -445,6 +510,12 @@ class Session:
         if cs.watchdog_tripped != self._watchdog:
             self._watchdog = cs.watchdog_tripped
             self._event(t, "watchdog_tripped" if cs.watchdog_tripped else "watchdog_cleared")
+            if cs.watchdog_tripped and self._state in RUNNING_STATES and self._lost_since is None:
+                # The hand stream stopped: the arm comes to rest and stays there until a fresh
+                # pose re-anchors the mapping (nothing else takes over).
+                self._lost_since = t
+                self._await_hand = True
+                self._event(t, "input_lost", self._k)
         return cs
 
     def _tick_running(self, t: float) -> None:
@@ -476,7 +547,12 @@ class Session:
             self._next_sample += self._sample_period * (
                 1 + math.floor((t + _TIME_EPS - self._next_sample) / self._sample_period)
             )
-        if self._in_tol and t - self._t_enter + _TIME_EPS >= self._dwell:
+        if (
+            self._in_tol
+            and not self._await_hand
+            and not self._estopped
+            and t - self._t_enter + _TIME_EPS >= self._dwell
+        ):
             self._target_reached(t)
 
     def _at_start(self) -> bool:
@@ -666,6 +742,13 @@ class Session:
     def _refuse(self, message: str) -> SessionStateError:
         return SessionStateError(message, self._state.value)
 
+    def _refuse_when_stopped(self) -> None:
+        """Trial commands wait for a cleared fault and a re-armed robot."""
+        if self._fault is not None:
+            raise Faulted(self._fault.reason, self._fault.t)
+        if self._estopped:
+            raise self._refuse("the robot is emergency-stopped: re-arm it first")
+
     def start_trial(
         self, mode: Mode | str | None = None, feedback: bool | None = None, force: bool = False
     ) -> TrialSpec | None:
@@ -683,6 +766,7 @@ class Session:
             UnknownMode: an unknown mode name.
         """
         with self._lock:
+            self._refuse_when_stopped()
             if self._state not in (SessionState.IDLE, SessionState.TRIAL_DONE):
                 if self._state is SessionState.QUESTIONNAIRE_DUE:
                     raise self._refuse(
@@ -734,6 +818,7 @@ class Session:
             SessionStateError: no trial is waiting for its start.
         """
         with self._lock:
+            self._refuse_when_stopped()
             if self._state is not SessionState.WAITING_FOR_START:
                 raise self._refuse("no trial is waiting for its start")
             self._force_start = True
@@ -794,13 +879,15 @@ class Session:
         """Stop the robot now (never refused); ``rearm`` resumes."""
         with self._lock:
             self._controller.emergency_stop()
+            self._force_start = False  # a force-start never fires at the re-arm
             if not self._estopped:
                 self._estopped = True
                 self._event(self._t, "estop")
 
     def rearm(self) -> None:
-        """Resume after an emergency stop; during a trial the mapping is re-anchored on the
-        robot's current effector pose so it does not jump to where the hand went meanwhile.
+        """Resume after an emergency stop; during a trial the arm rests until the next hand
+        pose, on which (and the robot's effector) the mapping is re-anchored, so it neither
+        jumps to where the hand went meanwhile nor follows a stale pose.
 
         Raises:
             SessionStateError: the robot is not emergency-stopped.
@@ -808,15 +895,81 @@ class Session:
         with self._lock:
             if not self._estopped:
                 raise self._refuse("the robot is not emergency-stopped")
-            self._controller.rearm()
+            if self._fault is None:  # the fault keeps the controller stopped until cleared
+                self._controller.rearm()
             self._estopped = False
             self._event(self._t, "rearmed")
             T_world_ee = self._T_world_effector()
-            if self._state in RUNNING_STATES and T_world_ee is not None:
-                self._anchor(self._mode, T_world_ee)
-                self._event(self._t, "reanchored")
+            if self._state in RUNNING_STATES:
+                # Re-anchored on the next (fresh) hand pose, not on the one from before the
+                # stop, and on the robot where it stopped (shown as the desired meanwhile).
+                self._await_hand = True
+                self._resume_on_effector = True
+                if T_world_ee is not None:
+                    self._T_world_desired = self._workspace.clamp(T_world_ee)
             elif T_world_ee is not None and self._state is not SessionState.WAITING_FOR_START:
                 self._T_base_hold = self._T_base_world * T_world_ee
+
+    def enter_fault(self, reason: str, t: float) -> bool:
+        """A tick failed: stop the arm and refuse poses and trial commands until cleared.
+
+        The controller is stopped as by an emergency stop (zero velocity, ``backend.stop()``);
+        a running or waiting trial is stopped (kept, not completed; the protocol keeps its
+        place) and a ``fault`` event is recorded. Never raises; returns False when the session
+        was already in its fault state (nothing changes then).
+        """
+        with self._lock:
+            if self._fault is not None:
+                return False
+            self._fault = SessionFault(reason, float(t))
+            self._controller.emergency_stop()
+            self._force_start = False
+            self._await_hand = False
+            self._lost_since = None
+            state = self._state
+            try:
+                if state in RUNNING_STATES:
+                    self._end_trial(t, completed=False)
+                elif state is SessionState.WAITING_FOR_START:
+                    self._trial = None
+                    self._state = SessionState.IDLE
+            except Exception:  # the fault is already latched; storage may be the cause
+                pass
+            if self._state in RUNNING_STATES or self._state is SessionState.WAITING_FOR_START:
+                self._state = SessionState.IDLE  # the trial could not be closed cleanly
+                self._trial = None
+                self._mapping = None
+                self._trial_id = None
+            with contextlib.suppress(Exception):  # see above
+                self._event(t, "fault", detail={"reason": reason})
+            return True
+
+    def clear_fault(self) -> SessionFault:
+        """Leave the fault state (the experimenter's decision): the arm holds where it is.
+
+        An emergency stop engaged by the experimenter stays engaged.
+
+        Raises:
+            SessionStateError: the session is not in its fault state.
+        """
+        with self._lock:
+            fault = self._fault
+            if fault is None:
+                raise self._refuse("there is no fault to clear")
+            self._fault = None
+            if not self._estopped:
+                self._controller.rearm()
+            T_world_ee = self._T_world_effector()
+            if T_world_ee is not None:
+                self._T_base_hold = self._T_base_world * self._workspace.clamp(T_world_ee)
+            detail = {"reason": fault.reason, "t_fault": fault.t}
+            self._event(self._t, "fault_cleared", detail=detail)
+            return fault
+
+    @property
+    def fault(self) -> SessionFault | None:
+        """The fault the session is in (None: none)."""
+        return self._fault
 
     def acknowledge_questionnaire(
         self, mode: Mode | str | None = None, feedback: bool | None = None
@@ -958,6 +1111,9 @@ class Session:
             start_angle_tolerance_rad=math.radians(self.config.start_angle_tolerance_deg),
             T_world_wand_tip=_copy(desired) if self._mode is Mode.WAND else None,
             mapping=self._mapping if running else None,
+            fault=self._fault,
+            awaiting_hand=running and self._await_hand,
+            input_lost=running and self._lost_since is not None,
         )
 
 

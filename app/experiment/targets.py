@@ -557,6 +557,7 @@ class _Checker:
         self.robot = robot
         self.criteria = ReachabilityCriteria() if criteria is None else criteria
         self.T_base_world = layout.T_world_base.inverse()
+        self.workspace = layout.box
         self.data = robot.model.createData()
         centre = solve_ik(robot, self.T_base_world * layout.T_world_effector_start, robot.q_home)
         if not centre.converged:
@@ -580,6 +581,12 @@ class _Checker:
             math.radians(criteria.angle_tol_deg)
         )
         problems = []
+        if not self.workspace.contains(target.T_world_effector.translation):
+            p = target.T_world_effector.translation
+            problems.append(
+                f"effector target at ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m lies outside the "
+                "workspace box or below the table's clearance"
+            )
         if not converged:
             problems.append(
                 f"IK did not converge ({error.position_m * 1e3:.1f} mm, "

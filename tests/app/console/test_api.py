@@ -69,7 +69,8 @@ def test_a_pose_reaches_the_session_in_world_coordinates(
 def test_a_matrix_pose_and_a_registered_frame_are_converted_to_world(
     runtime: Runtime, client: TestClient
 ) -> None:
-    T_world_tracker = pin.SE3(pin.exp3(np.array([0.0, 0.0, math.pi / 2])), np.array([1, 2, 0.5]))
+    R = pin.exp3(np.array([0.0, 0.0, math.pi / 2]))
+    T_world_tracker = pin.SE3(R, np.array([1.0, 0.5, 0.1]))
     runtime.registry.set(Registration.from_transform("tracker", T_world_tracker))
     T_tracker_hand = pin.SE3(pin.exp3(np.array([0.2, 0.0, 0.0])), np.array([0.3, -0.1, 0.2]))
     body = {"t_s": 2.0, "frame": "tracker", "matrix": T_tracker_hand.homogeneous.tolist()}

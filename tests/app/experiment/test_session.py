@@ -418,8 +418,13 @@ def test_emergency_stop_freezes_the_robot_and_rearm_does_not_jump(
     s.rearm()
     snap = snap_of(s)
     assert not snap.estopped and snap.T_world_desired.isApprox(snap.T_world_effector, 1e-12)
-    loop.step_n(50)  # the hand has not moved since: the robot stays
+    assert snap.awaiting_hand  # re-anchored on the next (fresh) hand pose, not a stale one
+    loop.step_n(50)  # no pose yet: the robot stays
     assert np.allclose(arm.read_state().q, q0, atol=1e-9)
+    s.submit_hand_pose(target_hand, loop.t)  # fresh: anchored on it and where the robot stopped
+    loop.step_n(50)
+    assert np.allclose(arm.read_state().q, q0, atol=1e-9)
+    assert not snap_of(s).awaiting_hand
     assert [e[1] for e in rec.events() if e[1] in ("estop", "rearmed", "reanchored")] == [
         "estop",
         "rearmed",
@@ -531,7 +536,13 @@ def test_config_is_validated() -> None:
 def test_no_trial_starts_while_emergency_stopped(rig: Rig) -> None:
     s = rig.session
     s.emergency_stop()
+    with pytest.raises(SessionStateError, match="emergency-stopped"):
+        s.start_trial()
+    s.rearm()
     s.start_trial()
+    s.emergency_stop()  # stopped while the trial waits for its start
+    with pytest.raises(SessionStateError, match="emergency-stopped"):
+        s.force_start()
     rig.tick(20)  # the hand is at the start point, but the robot is stopped
     assert s.state is SessionState.WAITING_FOR_START
     s.rearm()
