@@ -54,6 +54,10 @@ EVENT_KINDS = (
     "rearmed",
     "watchdog_tripped",
     "watchdog_cleared",
+    "fault",
+    "fault_cleared",
+    "input_lost",
+    "input_restored",
 )
 N_QUESTIONS = 6
 LIKERT_MIN, LIKERT_MAX = -3, 3

@@ -212,3 +212,114 @@ def test_selecting_a_participant_creates_it_and_a_new_session(
     assert [p.label for p in runtime.store.participants()] == ["P01", "P07"]
     running(runtime, client)
     assert client.put("/api/participant", json={"label": "P08"}).status_code == 409
+
+
+# --- issue 11: faults, request limits, e-stop, plausibility, one source ---------------------
+
+
+def test_a_fault_refuses_poses_and_trials_with_503_until_cleared(
+    runtime: Runtime, client: TestClient
+) -> None:
+    running(runtime, client)
+    runtime._on_fault(OSError("disk full"), runtime.session.snapshot().t)  # as the loop does
+    state = client.get("/api/state").json()
+    assert state["fault"]["reason"] == "OSError: disk full"
+    assert state["fault"]["wall"] is not None and state["state"] == "idle"
+    start = pose_body(runtime.layout.T_world_hand_start)
+    for method, url, body in (
+        ("post", "/api/pose", start),
+        ("post", "/api/poses", {"poses": [start]}),
+        ("post", "/api/trial/start", {}),
+    ):
+        r = client.request(method, url, json=body)
+        assert r.status_code == 503 and "disk full" in r.json()["detail"], url
+    with client.websocket_connect("/api/ws/pose") as ws:
+        ws.send_text(json.dumps({**start, "seq": 4}))
+        ack = json.loads(ws.receive_text())
+        assert ack == {"seq": 4, "ok": False, "status": 503, "error": ack["error"]}
+    assert client.post("/api/estop").status_code == 200  # the e-stop is never refused
+    assert client.post("/api/fault/clear").status_code == 200
+    assert client.post("/api/fault/clear").status_code == 409
+    assert client.get("/api/state").json()["fault"] is None
+    assert client.post("/api/rearm").status_code == 200
+    assert client.post("/api/pose", json=start).status_code == 200
+
+
+def test_bodies_over_1_mb_and_batches_over_1000_poses_get_413_before_parsing(
+    runtime: Runtime, client: TestClient
+) -> None:
+    start = pose_body(runtime.layout.T_world_hand_start)
+    hand_before = client.get("/api/state").json()["hand"]
+    batch = {"poses": [start] * 1001}
+    r = client.post("/api/poses", json=batch)
+    assert r.status_code == 413 and "1000 poses" in r.json()["detail"]
+    r = client.post(
+        "/api/poses", content=b"x" * 1_000_001, headers={"content-type": "application/json"}
+    )
+    assert r.status_code == 413
+    # Chunked (no Content-Length): counted as it arrives.
+    r = client.post("/api/pose", content=iter([b"{" * 600_000, b"}" * 600_000]))
+    assert r.status_code == 413
+    r = client.post(
+        "/api/pose", content=b"[" * 50_000, headers={"content-type": "application/json"}
+    )
+    assert r.status_code == 422 and "nested" in r.json()["detail"]
+    assert client.get("/api/state").json()["hand"] == hand_before  # nothing applied
+    assert client.post("/api/poses", json={"poses": [start] * 1000}).status_code == 200
+
+
+def test_the_stream_acks_binary_oversized_and_nested_messages_and_stays_open(
+    runtime: Runtime, client: TestClient
+) -> None:
+    start = pose_body(runtime.layout.T_world_hand_start)
+    with client.websocket_connect("/api/ws/pose") as ws:
+        ws.send_bytes(b"\x00\x01binary")
+        ack = json.loads(ws.receive_text())
+        assert not ack["ok"] and ack["status"] == 415 and "binary" in ack["error"]
+        ws.send_text("[" * 100_000)
+        assert json.loads(ws.receive_text())["status"] == 413
+        ws.send_text("[" * 5_000 + "]" * 5_000)
+        assert json.loads(ws.receive_text())["status"] == 422
+        ws.send_text(json.dumps({**start, "seq": 9}))  # the stream is still open
+        assert json.loads(ws.receive_text()) == {
+            "seq": 9,
+            "ok": True,
+            "held": False,
+            "estopped": False,
+        }
+
+
+def test_while_estopped_acks_say_so_and_trial_starts_are_409(
+    runtime: Runtime, client: TestClient
+) -> None:
+    start = pose_body(runtime.layout.T_world_hand_start)
+    assert client.post("/api/estop").status_code == 200
+    r = client.post("/api/pose", json=start)
+    assert r.status_code == 200 and r.json()["estopped"] is True
+    with client.websocket_connect("/api/ws/pose") as ws:
+        ws.send_text(json.dumps({**start, "seq": 1}))
+        assert json.loads(ws.receive_text())["estopped"] is True
+    assert client.post("/api/trial/start", json={"force": True}).status_code == 409
+    assert client.post("/api/rearm").status_code == 200
+    assert client.post("/api/pose", json=start).json()["estopped"] is False
+
+
+def test_a_hand_100_m_away_is_a_422(runtime: Runtime, client: TestClient) -> None:
+    body = {"t_s": 1.0, "position_m": [100.0, 0.0, 0.0], "wxyz": [1.0, 0.0, 0.0, 0.0]}
+    for x in (100.0, 1e308, 5e307):
+        body["position_m"] = [x, 0.0, 0.0]
+        r = client.post("/api/pose", json=body)
+        assert r.status_code == 422 and "farther than 1.5 m" in r.json()["detail"]
+    assert client.get("/api/state").json()["hand"] is None
+
+
+def test_one_hand_source_at_a_time(runtime: Runtime, client: TestClient) -> None:
+    start = pose_body(runtime.layout.T_world_hand_start)
+    assert client.post("/api/pose", json={**start, "source": "tracker-a"}).status_code == 200
+    r = client.post("/api/pose", json={**start, "source": "tracker-b"})
+    assert r.status_code == 409 and "tracker-a" in r.json()["detail"]
+    assert client.get("/api/state").json()["hand_source"] == "tracker-a"
+    r = client.put("/api/hand-source", json={"source": "tracker-b"})
+    assert r.status_code == 200 and r.json()["hand_source"] == "tracker-b"
+    assert client.post("/api/pose", json={**start, "source": "tracker-b"}).status_code == 200
+    assert client.post("/api/pose", json={**start, "source": "tracker-a"}).status_code == 409

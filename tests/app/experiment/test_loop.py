@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from typing import Any
 
 import pytest
 
@@ -111,3 +112,74 @@ def test_realtime_paces_ticks_and_counts_missed_deadlines() -> None:
 def test_control_period_must_be_positive() -> None:
     with pytest.raises(ValueError, match="control_period_s"):
         ControlLoop(FakeSession(Log()), object(), 0.0)
+
+
+class RaisingSession:
+    """Raises on the chosen ticks."""
+
+    def __init__(self, failing: set[int]) -> None:
+        self.failing = failing
+        self.n = 0
+
+    def tick(self, t: float) -> None:
+        self.n += 1
+        if self.n in self.failing:
+            raise FloatingPointError(f"tick {self.n}")
+
+
+class StoppableArm:
+    def __init__(self) -> None:
+        self.stops = 0
+
+    def step(self, dt: float) -> None:
+        pass
+
+    def stop(self) -> None:
+        self.stops += 1
+
+
+def test_a_real_time_tick_that_raises_goes_to_the_fault_handler_and_the_loop_lives_on() -> None:
+    clock = FakeClock()
+    session = RaisingSession({3, 5})
+    faults: list[tuple[str, float]] = []
+    loop = ControlLoop(
+        session, StoppableArm(), 0.001, on_fault=lambda e, t: faults.append((str(e), t))
+    )
+    stop = threading.Event()
+
+    def sleep(dt: float) -> None:
+        clock.now += dt
+        if session.n >= 10:
+            stop.set()
+
+    loop.run_realtime(stop, clock=clock, sleep=sleep)
+    assert session.n >= 10 and loop.ticks >= 10
+    assert [f[0] for f in faults] == ["tick 3", "tick 5"] and loop.faulted_ticks == 2
+
+
+def test_without_a_handler_the_real_time_loop_stops_the_backend_and_goes_on(capsys: Any) -> None:
+    clock = FakeClock()
+    session = RaisingSession({2})
+    arm = StoppableArm()
+    loop = ControlLoop(session, arm, 0.001)
+    stop = threading.Event()
+
+    def sleep(dt: float) -> None:
+        clock.now += dt
+        if session.n >= 5:
+            stop.set()
+
+    loop.run_realtime(stop, clock=clock, sleep=sleep)
+    assert session.n >= 5 and arm.stops == 1
+    assert "FloatingPointError: tick 2" in capsys.readouterr().err
+
+
+def test_simulated_ticks_raise_unless_a_handler_is_given() -> None:
+    with pytest.raises(FloatingPointError):
+        ControlLoop(RaisingSession({2}), StoppableArm(), 0.01).step_n(5)
+    faults: list[float] = []
+    loop = ControlLoop(
+        RaisingSession({2}), StoppableArm(), 0.01, on_fault=lambda e, t: faults.append(t)
+    )
+    assert loop.step_n(5) == pytest.approx(0.05)
+    assert faults == [pytest.approx(0.01)]

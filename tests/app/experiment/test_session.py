@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from app.errors import SessionStateError
+from app.errors import Faulted, SessionStateError
 from app.experiment.loop import ControlLoop
 from app.experiment.mapping import Mode
 from app.experiment.protocol import Protocol
@@ -568,3 +568,106 @@ def test_a_target_result_survives_pickling_between_processes() -> None:
     # simulate --jobs sends these from worker processes.
     result = TargetResult(Mode.WAND, 3, False, 7, 4.25, 812.5)
     assert pickle.loads(pickle.dumps(result)) == result
+
+
+def test_lost_input_rests_the_arm_pauses_the_dwell_and_re_anchors_without_a_jump(
+    robot: Any, layout: Any, q_start: Any
+) -> None:
+    arm = SimulatedArm(robot, q0=q_start, control_period_s=DT)
+    rec = FakeRecorder()
+    s = Session(robot, arm, layout, Protocol.for_participant(0), SessionConfig(), rec, 1)
+    loop = ControlLoop(s, arm, DT)
+    hand = layout.T_world_hand_start
+    s.submit_hand_pose(hand, 0.0)
+    s.start_trial()
+    loop.step_n(1)
+    moved = hand * pin.SE3(np.eye(3), np.array([0.0, 0.05, 0.0]))
+    s.submit_hand_pose(moved, loop.t)
+    loop.step_n(20)
+    desired_before = snap_of(s).T_world_desired
+    loop.step_n(300)  # the stream stops: the watchdog trips after 0.1 s, the arm comes to rest
+    snap = snap_of(s)
+    assert snap.input_lost and snap.awaiting_hand and snap.watchdog_tripped
+    q_rest = arm.read_state().q.copy()
+    loop.step_n(500)  # and stays at rest: nothing takes over by itself
+    assert np.array_equal(arm.read_state().q, q_rest)
+    assert [e[1] for e in rec.events() if e[1].startswith("input")] == ["input_lost"]
+    # The hand is back somewhere else: the mapping re-anchors, the desired does not jump.
+    back = moved * pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.08]))
+    s.submit_hand_pose(back, loop.t)
+    snap = snap_of(s)
+    assert not snap.input_lost and not snap.awaiting_hand
+    assert snap.T_world_desired.isApprox(desired_before, 1e-12)
+    restored = rec.events("input_restored")
+    assert len(restored) == 1 and restored[0][3]["lost_s"] == pytest.approx(0.82 - 0.102, abs=0.002)
+    # Following again from the new anchor: a 1 cm hand move moves the desired 1 cm.
+    s.submit_hand_pose(back * pin.SE3(np.eye(3), np.array([0.0, 0.01, 0.0])), loop.t)
+    moved_by = snap_of(s).T_world_desired.translation - desired_before.translation
+    assert np.linalg.norm(moved_by) == pytest.approx(0.01, rel=1e-6)
+
+
+def test_the_dwell_does_not_count_a_lost_input_interval(rig: Rig) -> None:
+    rig.start()
+    s = rig.session
+    rig.put_robot_on_target()
+    rig.tick(400)  # 0.4 s of the 1 s dwell
+    assert s.state is SessionState.IN_TOLERANCE
+    for _ in range(2000):  # 2 s without a hand pose: lost after 0.1 s; the dwell is paused
+        s.tick(rig.t)
+        rig.k += 1
+    assert snap_of(s).input_lost and snap_of(s).targets_reached == 0
+    rig.tick(450)  # back: 0.4 + 0.1 (before the trip) + 0.45 s < 1 s
+    assert snap_of(s).targets_reached == 0
+    rig.tick(100)
+    assert snap_of(s).targets_reached == 1
+
+
+def test_the_desired_effector_is_kept_in_the_workspace(rig: Rig, layout: Any) -> None:
+    rig.start()
+    s = rig.session
+    box = layout.box
+    for offset in ([0.0, 0.0, -2.0], [3.0, 0.0, 0.0], [0.0, -5.0, 5.0]):
+        far = layout.T_world_hand_start * pin.SE3(np.eye(3), np.array(offset))
+        s.submit_hand_pose(far, rig.t)
+        desired = snap_of(s).T_world_desired
+        assert box.contains(desired.translation)
+        assert desired.translation[2] >= box.table_z_m + box.clearance_m - 1e-12
+
+
+def test_a_fault_stops_the_trial_keeps_the_protocol_place_and_is_cleared_by_the_experimenter(
+    rig: Rig,
+) -> None:
+    rig.start()
+    s = rig.session
+    assert s.enter_fault("OSError: disk full", rig.t)
+    assert not s.enter_fault("a second failure", rig.t)  # latched: the first reason is kept
+    snap = snap_of(s)
+    assert snap.state is SessionState.IDLE and snap.estopped is False
+    assert snap.fault is not None and snap.fault.reason == "OSError: disk full"
+    assert snap.step_index == 0  # the protocol's place is kept
+    with pytest.raises(Faulted):
+        s.submit_hand_pose(rig.layout.T_world_hand_start, rig.t)
+    with pytest.raises(Faulted):
+        s.start_trial()
+    commands = rig.arm.commands
+    for _ in range(20):
+        s.tick(rig.t)
+        rig.k += 1
+    assert rig.arm.commands == commands  # nothing commanded in the fault state
+    s.clear_fault()
+    with pytest.raises(SessionStateError, match="no fault"):
+        s.clear_fault()
+    kinds = [e[1] for e in rig.rec.events()]
+    assert kinds[-3:] == ["trial_stopped", "fault", "fault_cleared"]
+    rig.start()
+    assert snap_of(s).trial_number == 1
+
+
+def test_an_experimenter_estop_stays_latched_when_a_fault_is_cleared(rig: Rig) -> None:
+    s = rig.session
+    s.emergency_stop()
+    s.enter_fault("RuntimeError: x", rig.t)
+    s.clear_fault()
+    assert snap_of(s).estopped and s.controller.last_command is None
+    with pytest.raises(SessionStateError, match="emergency-stopped"):
+        s.start_trial()
