@@ -305,6 +305,14 @@ class Runtime:
             out["fault"] = {**out["fault"], "wall": self.fault_wall}
         out["external_stream"] = self.external_stream_active()
         out["hand_source"] = self.hand.active_source
+        box = self.layout.box
+        out["workspace"] = {
+            "lower_m": list(box.lower_m),
+            "upper_m": list(box.upper_m),
+            "table_z_m": box.table_z_m,
+            "floor_z_m": box.floor_z_m,
+            "max_hand_distance_m": self.hand.limits.max_distance_m,
+        }
         out["loop"] = self.loop_stats()
         return out
 

@@ -180,7 +180,7 @@ class ConsoleViewer:
             "/workspace",
             points=np.array([[corners[a], corners[b]] for a, b in edges], dtype=np.float32),
             colors=WORKSPACE_RGB,
-            thickness=2.0,
+            thickness=0.006,  # metres
         )
         cam = self.server.initial_camera
         cam.position = self.layout.eye_position_world

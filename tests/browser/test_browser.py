@@ -195,19 +195,25 @@ def test_removing_feedback_hides_the_blue_cube(console: Console, browser_context
     OUTPUT.mkdir(parents=True, exist_ok=True)
     api = httpx.Client(base_url=console.api_url, timeout=10.0)
     rt = console.runtime
-    # A running trial (begun with the gizmo, the hand when nothing streams, at the start
-    # point), the arm then held still and the hand (so the desired cube) moved away from the
-    # effector, so that the blue cube is not inside the magenta one.
+    # A running trial (the hand streamed at the start point), the hand then moved 12 cm in
+    # 1 cm steps (a continuous motion: the jump guard holds jumps) so that the desired cube is
+    # not inside the magenta effector, and the arm stopped at once so that it stays apart.
+    start = rt.snapshot().T_world_start_hand
+
+    def body(T: pin.SE3) -> dict[str, Any]:
+        p, q = position_wxyz_from_se3(T)
+        return {"t_s": 0.0, "frame": "world", "position_m": p.tolist(), "wxyz": q.tolist()}
+
+    assert api.post("/api/pose", json=body(start)).status_code == 200
     assert api.post("/api/trial/start", json={}).status_code == 200
     deadline = time.monotonic() + WAIT_S
     while rt.snapshot().state.value != "target_active":
         assert time.monotonic() < deadline, rt.state()
         time.sleep(0.05)
+    steps = [start * pin.SE3(np.eye(3), np.array([0.0, 0.01 * k, 0.0])) for k in range(13)]
+    moved = api.post("/api/poses", json={"poses": [body(T) for T in steps]})
+    assert moved.status_code == 200 and moved.json()["held"] == 0, moved.text
     assert api.post("/api/estop").status_code == 200
-    offset = pin.SE3(np.eye(3), np.array([0.0, 0.12, 0.0]))
-    p, q = position_wxyz_from_se3(rt.snapshot().T_world_start_hand * offset)
-    body = {"t_s": 0.0, "frame": "world", "position_m": p.tolist(), "wxyz": q.tolist()}
-    assert api.post("/api/pose", json=body).status_code == 200
 
     page = browser_context.new_page()
     page.goto(console.viser_url)
@@ -235,4 +241,52 @@ def test_removing_feedback_hides_the_blue_cube(console: Console, browser_context
     assert console.viewer.held_stick_grip.visible, "the held stick stays"
     page.close()
     api.post("/api/rearm")
+    api.close()
+
+
+def _pixels_near(path: Path, rgb: tuple[int, int, int], tol: int, scene_only: bool) -> int:
+    image: npt.NDArray[np.int32] = np.asarray(Image.open(path).convert("RGB"), dtype=np.int32)
+    if scene_only:
+        image = image[:SCENE_BOTTOM_PX, SCENE_LEFT_PX:SCENE_RIGHT_PX]
+    close = np.all(np.abs(image - np.array(rgb)) <= tol, axis=-1)
+    return int(close.sum())
+
+
+def test_space_stops_the_arm_and_a_fault_shows_a_red_banner_until_cleared(
+    console: Console, browser_context: Any
+) -> None:
+    from app.console.viewer import WORKSPACE_RGB
+
+    OUTPUT.mkdir(parents=True, exist_ok=True)
+    api = httpx.Client(base_url=console.api_url, timeout=10.0)
+    rt = console.runtime
+    if rt.snapshot().estopped:
+        api.post("/api/rearm")
+    page = browser_context.new_page()
+    page.goto(console.viser_url)
+    page.wait_for_selector("canvas", timeout=WAIT_S * 1000)
+    # The keyboard e-stop: the space bar, anywhere in the console.
+    page.mouse.move(500, 400)
+    deadline = time.monotonic() + WAIT_S
+    while not rt.snapshot().estopped:
+        page.keyboard.press("Space")
+        assert time.monotonic() < deadline, "the space bar did not stop the arm"
+        time.sleep(0.5)
+    assert api.get("/api/state").json()["estopped"] is True
+    assert api.post("/api/rearm").status_code == 200
+
+    # A tick failure, reported as the control loop reports it: a red banner with the reason.
+    rt._on_fault(OSError("disk full (browser test)"), rt.snapshot().t)
+    page.wait_for_selector("#wand-fault", state="visible", timeout=WAIT_S * 1000)
+    assert "disk full (browser test)" in page.inner_text("#wand-fault")
+    shot = OUTPUT / "view_fault_banner.png"
+    _poll_screenshot(page, shot, lambda n: True)
+    red = _pixels_near(shot, (192, 20, 28), 12, scene_only=False)
+    assert red > 2000, f"the red banner is drawn ({red} red pixels)"
+    # The workspace box's edges are drawn in the scene (light blue lines).
+    edges = _pixels_near(shot, WORKSPACE_RGB, 40, scene_only=True)
+    assert edges > 100, f"the workspace box is drawn ({edges} pixels)"
+    assert api.post("/api/fault/clear").status_code == 200
+    page.wait_for_selector("#wand-fault", state="detached", timeout=WAIT_S * 1000)
+    page.close()
     api.close()

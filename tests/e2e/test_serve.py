@@ -44,11 +44,30 @@ def wire(T: pin.SE3, seq: int | None = None, frame: str = "world") -> dict[str, 
     return msg
 
 
+#: The streamed hand moves towards the pose it is set to by at most this much per message
+#: (a real hand moves continuously; a jump would be held by the server's jump guard).
+STEP_M = 0.01
+STEP_RAD = 0.05
+
+
+def step_towards(T: pin.SE3, goal: pin.SE3) -> pin.SE3:
+    """One message's worth of motion from ``T`` towards ``goal`` (``goal`` once close)."""
+    twist = pin.log6(T.actInv(goal)).vector
+    fraction = min(
+        1.0,
+        STEP_M / max(float(np.linalg.norm(twist[:3])), 1e-12),
+        STEP_RAD / max(float(np.linalg.norm(twist[3:])), 1e-12),
+    )
+    return goal.copy() if fraction >= 1.0 else T * pin.exp6(fraction * twist)
+
+
 class HandStreamer:
-    """Streams a settable hand pose over /api/ws/pose at ~200 Hz, like a tracker."""
+    """Streams a settable hand pose over /api/ws/pose at ~200 Hz, like a tracker; the hand
+    moves to a new pose continuously (1 cm, 3 deg per message at most)."""
 
     def __init__(self, url: str, T_world_hand: pin.SE3) -> None:
         self._T = T_world_hand
+        self._sent = T_world_hand.copy()
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.acks = 0
@@ -69,7 +88,8 @@ class HandStreamer:
     def _run(self) -> None:
         seq = 0
         while not self._stop.is_set():
-            self._ws.send(json.dumps(wire(self.pose, seq)))
+            self._sent = step_towards(self._sent, self.pose)
+            self._ws.send(json.dumps(wire(self._sent, seq)))
             ack = json.loads(self._ws.recv(timeout=10))
             if ack.get("ok") and ack.get("seq") == seq:
                 self.acks += 1
@@ -248,7 +268,12 @@ def test_malformed_poses_are_refused_and_the_robot_does_not_move(
         assert moved < 1e-3
         # The stream is still open and a valid pose is still accepted.
         ws.send(json.dumps(dict(valid, seq=99)))
-        assert json.loads(ws.recv(timeout=10)) == {"seq": 99, "ok": True}
+        assert json.loads(ws.recv(timeout=10)) == {
+            "seq": 99,
+            "ok": True,
+            "held": False,
+            "estopped": False,
+        }
 
 
 ANSWERS = [1, 2, 3, -1, 0, 2]
