@@ -410,7 +410,7 @@ def _stream_one(host: Runtime, text: str) -> str:
 def _stream_error(text: str, status: int, message: str) -> str:
     """The error acknowledgement, echoing ``seq`` when the message had a usable one."""
     seq: int | None = None
-    try:  # the message passed the size and depth checks: a bounded parse
+    try:  # the message passed the size check; the parser stops at its recursion limit
         raw = json.loads(text)
         if isinstance(raw, dict) and isinstance(raw.get("seq"), int):
             seq = raw["seq"]

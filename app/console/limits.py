@@ -5,6 +5,11 @@ one that announces more than ``max_body_bytes`` in ``Content-Length``, or sends 
 answered 413 at once, so a 100 MB body costs the server one chunk, not a parse. A batch of
 poses is counted in its raw bytes (:func:`count_poses`) before the JSON parser sees it. The
 WebSocket stream's per-message checks are in :func:`check_stream_message`.
+
+Deeply nested JSON needs no scan of ours: the parsers stop at their recursion limits within a
+millisecond (``json``: a 400 from FastAPI; pydantic's parser on the stream: an error ack). A
+Python scan of a 1 MB body cost the control loop 20 % of its deadlines under a flood of them
+(benchmarks/bad_input.py).
 """
 
 from __future__ import annotations
@@ -19,10 +24,6 @@ MAX_BODY_BYTES = 1_000_000
 MAX_BATCH_POSES = 1_000
 #: Largest WebSocket message, bytes (a pose is about 150 bytes).
 MAX_STREAM_MESSAGE_BYTES = 16_384
-#: Deepest JSON nesting accepted in a request body (a batch nests 5 deep with matrices).
-MAX_BODY_DEPTH = 16
-#: Deepest JSON nesting accepted on the stream (a pose message nests 3 deep: a matrix).
-MAX_STREAM_DEPTH = 8
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -44,13 +45,11 @@ class BodyLimit:
         max_bytes: int = MAX_BODY_BYTES,
         batch_paths: tuple[str, ...] = ("/api/poses",),
         max_batch: int = MAX_BATCH_POSES,
-        max_depth: int = MAX_BODY_DEPTH,
     ) -> None:
         self.app = app
         self.max_bytes = int(max_bytes)
         self.batch_paths = batch_paths
         self.max_batch = int(max_batch)
-        self.max_depth = int(max_depth)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope.get("method") in ("GET", "HEAD", "OPTIONS"):
@@ -83,9 +82,6 @@ class BodyLimit:
         body = b"".join(chunks)
         if scope.get("path") in self.batch_paths and count_poses(body) > self.max_batch:
             await _reply(send, 413, f"a batch holds at most {self.max_batch} poses")
-            return
-        if json_depth_exceeds(body, self.max_depth):
-            await _reply(send, 422, f"JSON nested deeper than {self.max_depth} levels refused")
             return
         replayed = False
 
@@ -128,32 +124,11 @@ def count_poses(body: bytes) -> int:
     return body.count(b'"t_s"')
 
 
-def json_depth_exceeds(text: str | bytes, max_depth: int) -> bool:
-    """Whether the JSON text nests arrays/objects deeper than ``max_depth`` (brackets inside
-    strings are counted too: a pose has no strings with brackets, so this only errs towards
-    refusing)."""
-    data = text.encode() if isinstance(text, str) else text
-    if data.count(b"[") + data.count(b"{") <= max_depth:
-        return False  # too few brackets to nest that deep: no scan
-    depth = 0
-    for byte in data.translate(None, _NOT_BRACKETS):
-        if byte in (0x5B, 0x7B):  # [ {
-            depth += 1
-            if depth > max_depth:
-                return True
-        else:
-            depth -= 1
-    return False
-
-
-_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
-
-
 def check_stream_message(message: Message) -> tuple[str | None, int, str]:
     """A WebSocket receive event -> (text to parse, or None, and the status and error to ack).
 
-    Binary frames, oversized messages and deeply nested ones are refused here, before any
-    parse, with an error the stream acknowledges (the socket stays open).
+    Binary frames and oversized messages are refused here, before any parse, with an error the
+    stream acknowledges (the socket stays open); a deeply nested one fails in the parser.
     """
     text = message.get("text")
     if text is None:
@@ -169,6 +144,4 @@ def check_stream_message(message: Message) -> tuple[str | None, int, str]:
             413,
             (f"message of {len(text)} characters refused (limit {MAX_STREAM_MESSAGE_BYTES})"),
         )
-    if json_depth_exceeds(text, MAX_STREAM_DEPTH):
-        return None, 422, f"message nested deeper than {MAX_STREAM_DEPTH} levels refused"
     return text, 0, ""

@@ -37,7 +37,7 @@ from app.experiment.session import (
     SessionSnapshot,
     SessionState,
 )
-from app.inputs.hand import GIZMO_PREFIX, HandInput, StreamAck
+from app.inputs.hand import GIZMO_PREFIX, HandInput, HandLimits, StreamAck
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -58,6 +58,8 @@ class RuntimeConfig:
         sample_rate_hz: rate at which the session records samples.
         realtime_priority: SCHED_FIFO priority asked for the control thread (Linux, needs
             CAP_SYS_NICE; without it the thread keeps the normal scheduler); None: never ask.
+        hand_limits: the hand poses' plausibility bound and jump guard (None: the layout's
+            distance bound and :class:`app.inputs.hand.HandLimits`' defaults).
     """
 
     db_path: Path = DEFAULT_DB
@@ -68,6 +70,7 @@ class RuntimeConfig:
     control_period_s: float = 0.001
     sample_rate_hz: float = 100.0
     realtime_priority: int | None = 10
+    hand_limits: HandLimits | None = None
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,8 @@ class Runtime:
             lambda T, t, reanchor: self.session.submit_hand_pose(T, t, reanchor),
             self.clock,
             T_world_start_hand=self.layout.T_world_hand_start,
+            limits=config.hand_limits
+            or HandLimits(max_distance_m=self.layout.max_hand_distance_m),
         )
         self.fault_wall: float | None = None  # Unix time of the current fault
         # The loop ticks the runtime, which forwards to the current session, so that selecting

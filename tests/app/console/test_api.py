@@ -263,7 +263,7 @@ def test_bodies_over_1_mb_and_batches_over_1000_poses_get_413_before_parsing(
     r = client.post(
         "/api/pose", content=b"[" * 50_000, headers={"content-type": "application/json"}
     )
-    assert r.status_code == 422 and "nested" in r.json()["detail"]
+    assert r.status_code == 400 and "parsing the body" in r.json()["detail"]  # json: recursion
     assert client.get("/api/state").json()["hand"] == hand_before  # nothing applied
     assert client.post("/api/poses", json={"poses": [start] * 1000}).status_code == 200
 

@@ -194,8 +194,9 @@ def test_a_tick_that_raises_latches_the_fault_and_the_loop_lives_on(
     rig = Rig(robot, layout, q_start)
 
     class FailingRecorder:
-        fail = False
-        events: list[str] = []
+        def __init__(self) -> None:
+            self.fail = False
+            self.events: list[str] = []
 
         def __getattr__(self, name: str) -> Any:
             def call(*args: Any) -> int:

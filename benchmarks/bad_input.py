@@ -1,0 +1,151 @@
+"""What hostile input costs the control loop: missed ticks of ``serve`` while it refuses it.
+
+One ``wand-teleop serve`` on loopback; for a fixed window each, a client sends one kind of
+input at ``--rate`` requests per second (20 by default, a tracker's worst case in the issue;
+0: as fast as each is answered, a flood), bounded by the window and a count, and the loop's
+tick and missed-deadline counters are read from ``/api/state`` before and after. The baseline
+window sends good single poses over REST at the same pace, in the same run; the table gives
+each window's missed fraction and its difference from the baseline's, in percentage points.
+Goal (issue 11): every kind of bad input costs under 1 % missed ticks, and is refused (413 /
+400 / 422 / an error ack).
+
+    .venv/bin/python benchmarks/bad_input.py [--window 5] [--rate 20] [--max-requests 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import socket
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+from websockets.sync.client import ClientConnection, connect
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from tests.conftest import ServeProcess, start_serve  # noqa: E402 (after the path)
+
+
+def raw_post(port: int, path: str, announced: int, send_bytes: int) -> str:
+    """A POST announcing ``announced`` bytes that sends ``send_bytes``; the status line."""
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as sock:
+        head = (
+            f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {announced}\r\n\r\n"
+        )
+        sock.sendall(head.encode())
+        with contextlib.suppress(OSError):
+            sock.sendall(b"[" * send_bytes)
+        return sock.recv(4096).decode(errors="replace").split("\r\n", 1)[0]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--window", type=float, default=5.0, help="seconds per kind of input")
+    parser.add_argument("--rate", type=float, default=20.0, help="requests/s (0: a flood)")
+    parser.add_argument("--max-requests", type=int, default=2000, help="bound per window")
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        serve = start_serve(Path(tmp))
+        try:
+            return run(serve, args.window, args.rate, args.max_requests)
+        finally:
+            serve.stop()
+
+
+def run(serve: ServeProcess, window: float, rate: float, max_requests: int) -> int:
+    api = httpx.Client(base_url=serve.api_url, timeout=60.0)
+    ws: ClientConnection = connect(serve.ws_url, max_size=2**22)
+    s = api.get("/api/state").json()
+    pose = {"t_s": 0.0, **s["start_hand"]}
+    batch_100k = json.dumps({"poses": [pose] * 100_000}).encode()
+    batch_1001 = json.dumps({"poses": [pose] * 1001}).encode()
+    nested = b"[" * 500_000
+    json_headers = {"content-type": "application/json"}
+
+    def post(body: bytes, url: str = "/api/poses") -> int:
+        return api.post(url, content=body, headers=json_headers).status_code
+
+    def ws_ack(message: str | bytes) -> int:
+        ws.send(message)
+        ack = json.loads(ws.recv(timeout=30))
+        return 200 if ack.get("ok") else int(ack["status"])
+
+    kinds: list[tuple[str, Callable[[], Any]]] = [
+        ("baseline: good pose (REST)", lambda: api.post("/api/pose", json=pose).status_code),
+        ("100 000-pose batch, 4.9 MB", lambda: post(batch_100k)),
+        ("1 001-pose batch", lambda: post(batch_1001)),
+        ("100 MB body (announced)", lambda: raw_post(serve.api_port, "/api/poses", 10**8, 10**6)),
+        ("500 kB nested JSON (REST)", lambda: post(nested, "/api/pose")),
+        (
+            "hand 100 m away (REST)",
+            lambda: (
+                api.post("/api/pose", json={**pose, "position_m": [100.0, 0.0, 0.0]}).status_code
+            ),
+        ),
+        ("WS binary frame, 10 kB", lambda: ws_ack(b"\x00" * 10_000)),
+        ("WS text message, 1 MB", lambda: ws_ack("[" * 1_000_000)),
+        ("WS nested message", lambda: ws_ack("{" * 2000 + "}" * 2000)),
+        ("WS good pose (after all)", lambda: ws_ack(json.dumps(pose))),
+    ]
+    rows = []
+    for name, send in kinds:
+        before = api.get("/api/state").json()["loop"]
+        t0 = time.monotonic()
+        n = 0
+        statuses: set[str] = set()
+        while time.monotonic() - t0 < window and n < max_requests:
+            answer = str(send())
+            statuses.add(answer.split(" ")[1] if answer.startswith("HTTP") else answer)
+            n += 1
+            if rate > 0:
+                delay = t0 + n / rate - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+        elapsed = time.monotonic() - t0
+        after = api.get("/api/state").json()["loop"]
+        ticks = after["ticks"] - before["ticks"]
+        missed = after["missed_ticks"] - before["missed_ticks"]
+        rows.append((name, n, elapsed, ticks, missed, sorted(statuses)))
+    ws.close()
+    final = api.get("/api/state").json()
+    api.close()
+
+    base = rows[0]
+    base_fraction = base[4] / max(1.0, base[3] + base[4])
+    pace = f"{rate:.0f} requests/s" if rate > 0 else "as fast as answered (flood)"
+    print(f"\nBad input against serve's 1 kHz loop, {window:.0f} s per kind at {pace}\n")
+    header = (
+        f"{'input':<30} {'sent':>5} {'s':>5} {'ticks':>7} {'missed':>7} {'missed %':>9} "
+        f"{'pp vs base':>10}  answers"
+    )
+    print(header)
+    print("-" * len(header))
+    worst = 0.0
+    for name, n, elapsed, ticks, missed, statuses in rows:
+        fraction = missed / max(1.0, ticks + missed)
+        worst = max(worst, fraction) if name != base[0] else worst
+        diff_pp = (fraction - base_fraction) * 100
+        print(
+            f"{name:<30} {n:>5} {elapsed:>5.1f} {ticks:>7.0f} {missed:>7.0f} "
+            f"{fraction * 100:>8.2f}% {diff_pp:>+10.2f}  {', '.join(statuses)}"
+        )
+    print(
+        f"\nloop faulted ticks: {final['loop']['faulted_ticks']:.0f}, fault: {final['fault']}; "
+        f"worst bad-input window {worst * 100:.2f} % missed (goal < 1 %: "
+        f"{'yes' if worst < 0.01 else 'NO'})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
