@@ -24,7 +24,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from app.data.storage import Recorder, Store
-from app.errors import NotFound, SessionStateError
+from app.errors import Faulted, NotFound, SessionStateError
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
@@ -222,9 +222,12 @@ class Runtime:
 
         Raises:
             SessionStateError: a trial is waiting or running (stop it first).
+            Faulted: the loop is in its fault state (clear it first).
         """
         with self._lock:
             snap = self.session.snapshot()
+            if snap.fault is not None:  # a new session must not leave the fault state unseen
+                raise Faulted(snap.fault.reason, snap.fault.t)
             if snap.state is SessionState.WAITING_FOR_START or snap.state in RUNNING_STATES:
                 raise SessionStateError("stop the trial before changing participant", snap.state)
             if label == snap.participant_label:

@@ -280,11 +280,19 @@ def test_space_stops_the_arm_and_a_fault_shows_a_red_banner_until_cleared(
     page.wait_for_selector("#wand-fault", state="visible", timeout=WAIT_S * 1000)
     assert "disk full (browser test)" in page.inner_text("#wand-fault")
     shot = OUTPUT / "view_fault_banner.png"
-    _poll_screenshot(page, shot, lambda n: True)
-    red = _pixels_near(shot, (192, 20, 28), 12, scene_only=False)
+    # Software WebGL on a loaded machine may draw the scene seconds after the panel: poll.
+    cdp = page.context.new_cdp_session(page)
+    deadline = time.monotonic() + WAIT_S
+    while True:
+        data = cdp.send("Page.captureScreenshot", {"format": "png"})["data"]
+        shot.write_bytes(base64.b64decode(data))
+        red = _pixels_near(shot, (192, 20, 28), 12, scene_only=False)
+        # The workspace box's edges are drawn in the scene (light blue lines).
+        edges = _pixels_near(shot, WORKSPACE_RGB, 40, scene_only=True)
+        if (red > 2000 and edges > 100) or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
     assert red > 2000, f"the red banner is drawn ({red} red pixels)"
-    # The workspace box's edges are drawn in the scene (light blue lines).
-    edges = _pixels_near(shot, WORKSPACE_RGB, 40, scene_only=True)
     assert edges > 100, f"the workspace box is drawn ({edges} pixels)"
     assert api.post("/api/fault/clear").status_code == 200
     page.wait_for_selector("#wand-fault", state="detached", timeout=WAIT_S * 1000)
