@@ -5,11 +5,12 @@ input at ``--rate`` requests per second (20 by default, a tracker's worst case i
 0: as fast as each is answered, a flood), bounded by the window and a count, and the loop's
 tick and missed-deadline counters are read from ``/api/state`` before and after. The baseline
 window sends good single poses over REST at the same pace, in the same run; the table gives
-each window's missed fraction and its difference from the baseline's, in percentage points.
+each window's missed fraction, its difference from the baseline's in percentage points, and
+the missed ticks per request (the issue measured one 100 000-pose batch at 1 222).
 Goal (issue 11): every kind of bad input costs under 1 % missed ticks, and is refused (413 /
 400 / 422 / an error ack).
 
-    .venv/bin/python benchmarks/bad_input.py [--window 5] [--rate 20] [--max-requests 2000]
+    .venv/bin/python benchmarks/bad_input.py [--window 3] [--rate 20] [--max-requests 2000]
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 REPO = Path(__file__).resolve().parent.parent
@@ -49,7 +51,7 @@ def raw_post(port: int, path: str, announced: int, send_bytes: int) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--window", type=float, default=5.0, help="seconds per kind of input")
+    parser.add_argument("--window", type=float, default=3.0, help="seconds per window")
     parser.add_argument("--rate", type=float, default=20.0, help="requests/s (0: a flood)")
     parser.add_argument("--max-requests", type=int, default=2000, help="bound per window")
     args = parser.parse_args()
@@ -80,6 +82,15 @@ def run(serve: ServeProcess, window: float, rate: float, max_requests: int) -> i
         ack = json.loads(ws.recv(timeout=30))
         return 200 if ack.get("ok") else int(ack["status"])
 
+    def ws_closed(message: str) -> int:
+        with connect(serve.ws_url, max_size=2**22) as other:
+            other.send(message)
+            try:
+                other.recv(timeout=30)
+            except ConnectionClosed as closed:
+                return closed.rcvd.code if closed.rcvd is not None else 0
+        return 200
+
     kinds: list[tuple[str, Callable[[], Any]]] = [
         ("baseline: good pose (REST)", lambda: api.post("/api/pose", json=pose).status_code),
         ("100 000-pose batch, 4.9 MB", lambda: post(batch_100k)),
@@ -93,12 +104,13 @@ def run(serve: ServeProcess, window: float, rate: float, max_requests: int) -> i
             ),
         ),
         ("WS binary frame, 10 kB", lambda: ws_ack(b"\x00" * 10_000)),
-        ("WS text message, 1 MB", lambda: ws_ack("[" * 1_000_000)),
+        ("WS text message, 50 kB", lambda: ws_ack("[" * 50_000)),
+        ("WS text message, 1 MB (1009)", lambda: ws_closed("[" * 1_000_000)),
         ("WS nested message", lambda: ws_ack("{" * 2000 + "}" * 2000)),
         ("WS good pose (after all)", lambda: ws_ack(json.dumps(pose))),
     ]
-    rows = []
-    for name, send in kinds:
+
+    def measure(send: Callable[[], Any]) -> tuple[int, float, float, float, list[str]]:
         before = api.get("/api/state").json()["loop"]
         t0 = time.monotonic()
         n = 0
@@ -115,29 +127,36 @@ def run(serve: ServeProcess, window: float, rate: float, max_requests: int) -> i
         after = api.get("/api/state").json()["loop"]
         ticks = after["ticks"] - before["ticks"]
         missed = after["missed_ticks"] - before["missed_ticks"]
-        rows.append((name, n, elapsed, ticks, missed, sorted(statuses)))
+        return n, elapsed, ticks, missed, sorted(statuses)
+
+    # Each kind right after a baseline window of its own: the machine's load drifts (other
+    # processes share its two CPUs), so each is compared with its neighbour in time.
+    baseline = kinds[0][1]
+    rows = []
+    for name, send in kinds[1:]:
+        base = measure(baseline)
+        rows.append((name, *measure(send), base[3] / max(1.0, base[2] + base[3])))
     ws.close()
     final = api.get("/api/state").json()
     api.close()
 
-    base = rows[0]
-    base_fraction = base[4] / max(1.0, base[3] + base[4])
     pace = f"{rate:.0f} requests/s" if rate > 0 else "as fast as answered (flood)"
-    print(f"\nBad input against serve's 1 kHz loop, {window:.0f} s per kind at {pace}\n")
+    print(f"\nBad input against serve's 1 kHz loop, {window:.0f} s per kind at {pace}")
+    print("(each after a baseline window of good REST poses at the same pace)\n")
     header = (
-        f"{'input':<30} {'sent':>5} {'s':>5} {'ticks':>7} {'missed':>7} {'missed %':>9} "
-        f"{'pp vs base':>10}  answers"
+        f"{'input':<30} {'sent':>5} {'ticks':>7} {'missed':>7} {'missed %':>9} "
+        f"{'base %':>7} {'pp vs base':>10} {'per req':>8}  answers"
     )
     print(header)
     print("-" * len(header))
     worst = 0.0
-    for name, n, elapsed, ticks, missed, statuses in rows:
+    for name, n, _elapsed, ticks, missed, statuses, base_fraction in rows:
         fraction = missed / max(1.0, ticks + missed)
-        worst = max(worst, fraction) if name != base[0] else worst
-        diff_pp = (fraction - base_fraction) * 100
+        worst = max(worst, fraction)
         print(
-            f"{name:<30} {n:>5} {elapsed:>5.1f} {ticks:>7.0f} {missed:>7.0f} "
-            f"{fraction * 100:>8.2f}% {diff_pp:>+10.2f}  {', '.join(statuses)}"
+            f"{name:<30} {n:>5} {ticks:>7.0f} {missed:>7.0f} {fraction * 100:>8.2f}% "
+            f"{base_fraction * 100:>6.2f}% {(fraction - base_fraction) * 100:>+10.2f} "
+            f"{missed / max(1, n):>8.3f}  {', '.join(statuses)}"
         )
     print(
         f"\nloop faulted ticks: {final['loop']['faulted_ticks']:.0f}, fault: {final['fault']}; "

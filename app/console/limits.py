@@ -22,8 +22,13 @@ from typing import Any
 MAX_BODY_BYTES = 1_000_000
 #: Most poses in one POST /api/poses batch.
 MAX_BATCH_POSES = 1_000
-#: Largest WebSocket message, bytes (a pose is about 150 bytes).
+#: Largest WebSocket message acknowledged, bytes (a pose is about 150 bytes); larger ones up to
+#: :data:`WS_MAX_MESSAGE_BYTES` get a 413 ack.
 MAX_STREAM_MESSAGE_BYTES = 16_384
+#: uvicorn's WebSocket limit: a larger message is refused from its frame header, before its
+#: payload is read, by closing the socket with 1009 ("message too big"). A 1 MB message read
+#: whole cost the loop 1.4 missed ticks each (benchmarks/bad_input.py).
+WS_MAX_MESSAGE_BYTES = 65_536
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]

@@ -168,8 +168,7 @@ class Runtime:
             lambda T, t, reanchor: self.session.submit_hand_pose(T, t, reanchor),
             self.clock,
             T_world_start_hand=self.layout.T_world_hand_start,
-            limits=config.hand_limits
-            or HandLimits(max_distance_m=self.layout.max_hand_distance_m),
+            limits=config.hand_limits or HandLimits(max_distance_m=self.layout.max_hand_distance_m),
         )
         self.fault_wall: float | None = None  # Unix time of the current fault
         # The loop ticks the runtime, which forwards to the current session, so that selecting

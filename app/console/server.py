@@ -131,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     import viser
 
     from app.console.api import create_app
-    from app.console.limits import MAX_BODY_BYTES
+    from app.console.limits import WS_MAX_MESSAGE_BYTES
     from app.console.viewer import ConsoleViewer
 
     if not is_loopback(args.host):
@@ -182,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
             host=args.host,
             port=args.api_port,
             log_level="warning",
-            ws_max_size=MAX_BODY_BYTES,  # a larger WebSocket message closes the socket (1009)
+            ws_max_size=WS_MAX_MESSAGE_BYTES,  # larger: closed (1009) before it is read
         )
         api_server = uvicorn.Server(config)
         print(f"viser view:  http://{shown_host}:{server.get_port()}", flush=True)

@@ -17,6 +17,7 @@ import httpx
 import numpy as np
 import pinocchio as pin
 import pytest
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from app.data.storage import Store
@@ -112,13 +113,19 @@ def test_oversized_and_hostile_requests_are_refused_and_the_loop_keeps_ticking(
     with connect(serve.ws_url, max_size=2**22) as ws:
         ws.send(b"\x00" * 10_000)
         assert json.loads(ws.recv(timeout=10))["status"] == 415
-        ws.send("[" * 1_000_000)
+        ws.send("[" * 50_000)
         assert json.loads(ws.recv(timeout=10))["status"] == 413
         ws.send("{" * 1000 + "}" * 1000)
         assert json.loads(ws.recv(timeout=10))["status"] == 422
         ws.send(json.dumps({**pose, "seq": 5}))
         ack = json.loads(ws.recv(timeout=10))
         assert ack["ok"] is True and ack["seq"] == 5
+    # A 1 MB message is refused from its header: the socket is closed with 1009, cleanly.
+    with connect(serve.ws_url, max_size=2**22) as ws:
+        ws.send("[" * 1_000_000)
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009
     after = state(api)
     # Nothing was applied but the last good pose, and the loop ticked all along, faultless.
     assert after["loop"]["ticks"] > before["loop"]["ticks"]
