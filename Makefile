@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/study.py
 	$(BIN)/python benchmarks/ingest.py
 	$(BIN)/python benchmarks/ingest.py --viewer
+	$(BIN)/python benchmarks/bad_input.py
 	$(BIN)/python benchmarks/report.py
 
 simulate: $(STAMP)

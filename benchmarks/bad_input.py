@@ -6,11 +6,13 @@ input at ``--rate`` requests per second (20 by default, a tracker's worst case i
 tick and missed-deadline counters are read from ``/api/state`` before and after. The baseline
 window sends good single poses over REST at the same pace, in the same run; the table gives
 each window's missed fraction, its difference from the baseline's in percentage points, and
-the missed ticks per request (the issue measured one 100 000-pose batch at 1 222).
+the missed ticks per request (the issue measured one 100 000-pose batch at 1 222). Each kind
+runs ``--repeats`` windows, each right after a baseline window (the load of a shared machine
+drifts); the medians are compared.
 Goal (issue 11): every kind of bad input costs under 1 % missed ticks, and is refused (413 /
 400 / 422 / an error ack).
 
-    .venv/bin/python benchmarks/bad_input.py [--window 3] [--rate 20] [--max-requests 2000]
+    .venv/bin/python benchmarks/bad_input.py [--window 2] [--rate 20] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
@@ -51,20 +54,21 @@ def raw_post(port: int, path: str, announced: int, send_bytes: int) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--window", type=float, default=3.0, help="seconds per window")
+    parser.add_argument("--window", type=float, default=2.0, help="seconds per window")
     parser.add_argument("--rate", type=float, default=20.0, help="requests/s (0: a flood)")
     parser.add_argument("--max-requests", type=int, default=2000, help="bound per window")
+    parser.add_argument("--repeats", type=int, default=3, help="windows per kind")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         serve = start_serve(Path(tmp))
         try:
-            return run(serve, args.window, args.rate, args.max_requests)
+            return run(serve, args.window, args.rate, args.max_requests, args.repeats)
         finally:
             serve.stop()
 
 
-def run(serve: ServeProcess, window: float, rate: float, max_requests: int) -> int:
+def run(serve: ServeProcess, window: float, rate: float, max_requests: int, repeats: int) -> int:
     api = httpx.Client(base_url=serve.api_url, timeout=60.0)
     ws: ClientConnection = connect(serve.ws_url, max_size=2**22)
     s = api.get("/api/state").json()
@@ -82,14 +86,15 @@ def run(serve: ServeProcess, window: float, rate: float, max_requests: int) -> i
         ack = json.loads(ws.recv(timeout=30))
         return 200 if ack.get("ok") else int(ack["status"])
 
-    def ws_closed(message: str) -> int:
+    def ws_once(message: str) -> int:
+        """A new connection for one message: its ack's status, or the close code."""
         with connect(serve.ws_url, max_size=2**22) as other:
             other.send(message)
             try:
-                other.recv(timeout=30)
+                ack = json.loads(other.recv(timeout=30))
             except ConnectionClosed as closed:
                 return closed.rcvd.code if closed.rcvd is not None else 0
-        return 200
+        return 200 if ack.get("ok") else int(ack["status"])
 
     kinds: list[tuple[str, Callable[[], Any]]] = [
         ("baseline: good pose (REST)", lambda: api.post("/api/pose", json=pose).status_code),
@@ -105,7 +110,8 @@ def run(serve: ServeProcess, window: float, rate: float, max_requests: int) -> i
         ),
         ("WS binary frame, 10 kB", lambda: ws_ack(b"\x00" * 10_000)),
         ("WS text message, 50 kB", lambda: ws_ack("[" * 50_000)),
-        ("WS text message, 1 MB (1009)", lambda: ws_closed("[" * 1_000_000)),
+        ("WS text message, 1 MB (1009)", lambda: ws_once("[" * 1_000_000)),
+        ("(ref) WS connect, 1 good pose", lambda: ws_once(json.dumps(pose))),
         ("WS nested message", lambda: ws_ack("{" * 2000 + "}" * 2000)),
         ("WS good pose (after all)", lambda: ws_ack(json.dumps(pose))),
     ]
@@ -131,36 +137,49 @@ def run(serve: ServeProcess, window: float, rate: float, max_requests: int) -> i
 
     # Each kind right after a baseline window of its own: the machine's load drifts (other
     # processes share its two CPUs), so each is compared with its neighbour in time.
+    def fraction(m: tuple[int, float, float, float, list[str]]) -> float:
+        return m[3] / max(1.0, m[2] + m[3])
+
     baseline = kinds[0][1]
     rows = []
     for name, send in kinds[1:]:
-        base = measure(baseline)
-        rows.append((name, *measure(send), base[3] / max(1.0, base[2] + base[3])))
+        bases, runs = [], []
+        for _ in range(repeats):
+            bases.append(fraction(measure(baseline)))
+            runs.append(measure(send))
+        n = sum(r[0] for r in runs)
+        ticks = sum(r[2] for r in runs)
+        missed = sum(r[3] for r in runs)
+        statuses = sorted({st for r in runs for st in r[4]})
+        median = float(np.median([fraction(r) for r in runs]))
+        rows.append((name, n, ticks, missed, statuses, median, float(np.median(bases))))
     ws.close()
     final = api.get("/api/state").json()
     api.close()
 
     pace = f"{rate:.0f} requests/s" if rate > 0 else "as fast as answered (flood)"
     print(f"\nBad input against serve's 1 kHz loop, {window:.0f} s per kind at {pace}")
-    print("(each after a baseline window of good REST poses at the same pace)\n")
+    print(
+        f"({repeats} windows of each, each after a baseline window of good REST poses at the "
+        "same pace; medians over the windows)\n"
+    )
     header = (
-        f"{'input':<30} {'sent':>5} {'ticks':>7} {'missed':>7} {'missed %':>9} "
+        f"{'input':<30} {'sent':>5} {'ticks':>7} {'missed':>7} {'median %':>9} "
         f"{'base %':>7} {'pp vs base':>10} {'per req':>8}  answers"
     )
     print(header)
     print("-" * len(header))
     worst = 0.0
-    for name, n, _elapsed, ticks, missed, statuses, base_fraction in rows:
-        fraction = missed / max(1.0, ticks + missed)
-        worst = max(worst, fraction)
+    for name, n, ticks, missed, statuses, median, base_median in rows:
+        worst = max(worst, median - base_median)
         print(
-            f"{name:<30} {n:>5} {ticks:>7.0f} {missed:>7.0f} {fraction * 100:>8.2f}% "
-            f"{base_fraction * 100:>6.2f}% {(fraction - base_fraction) * 100:>+10.2f} "
+            f"{name:<30} {n:>5} {ticks:>7.0f} {missed:>7.0f} {median * 100:>8.2f}% "
+            f"{base_median * 100:>6.2f}% {(median - base_median) * 100:>+10.2f} "
             f"{missed / max(1, n):>8.3f}  {', '.join(statuses)}"
         )
     print(
         f"\nloop faulted ticks: {final['loop']['faulted_ticks']:.0f}, fault: {final['fault']}; "
-        f"worst bad-input window {worst * 100:.2f} % missed (goal < 1 %: "
+        f"worst median excess over the baseline {worst * 100:+.2f} pp (goal < 1 %: "
         f"{'yes' if worst < 0.01 else 'NO'})"
     )
     return 0
