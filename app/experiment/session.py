@@ -17,9 +17,14 @@ States::
 
 While waiting for the start the desired effector is held at the layout's start effector pose,
 so the robot returns there. At t0 the mapping is anchored on the current hand pose and the
-robot's *current* effector pose, so nothing moves when a trial starts. A mode switch, a
-re-anchor and a re-arm after an emergency stop all anchor on the current poses too, so the
-desired pose never jumps. Outside a trial the desired pose is held where the last trial left it
+robot's *current* effector pose, so nothing moves when a trial starts. A mode switch and a
+re-anchor anchor on the current poses too, so the desired pose never jumps; after a re-arm or a
+lost input (the watchdog tripped during a trial) the arm rests until the next hand pose, which
+re-anchors the mapping (on the robot's effector after a re-arm, on the current desired pose
+after a loss). The desired effector is kept inside the layout's workspace box, above its table.
+A tick that raised puts the session in its fault state (:meth:`Session.enter_fault`, called by
+the loop's owner): the arm is stopped and poses and trial commands raise ``Faulted`` until the
+experimenter clears it. Outside a trial the desired pose is held where the last trial left it
 (re-sent every tick). During a trial it is sent only when a new hand pose has arrived, so if the
 pose stream stops for ``watchdog_timeout_s`` the controller brings the arm to rest
 (``watchdog_tripped`` / ``watchdog_cleared`` events).

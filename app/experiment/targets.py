@@ -18,7 +18,8 @@ Conventions (chosen here, relied on by the analysis):
 - Indices: outer target k is at index 2k, the centre after it at 2k + 1.
 
 Reachability (:func:`reachable_targets`, what a session uses): the draws above are kept for every
-outer target that a robot reaches with margins in *both* modes (:class:`ReachabilityCriteria`).
+outer target that a robot reaches with margins in *both* modes (:class:`ReachabilityCriteria`)
+and whose effector targets lie inside the layout's workspace box, above its table.
 Only a target that fails is changed, and only its rotation, its direction is kept: first up to
 ``max_redraws`` new (axis, angle) pairs, drawn in the same way from that target's own stream
 ``numpy.random.default_rng([seed, REDRAW_STREAM, k])``, then, if every one fails, the first
