@@ -88,6 +88,11 @@ class Faulted(WandError):
         super().__init__(f"the control loop is in its fault state since t={t:.3f} s: {reason}")
 
 
+class FaultDrill(WandError, RuntimeError):
+    """Raised inside a control tick on the experimenter's request (``POST /api/fault/drill``),
+    to check before a session that a failing tick stops the arm and is reported."""
+
+
 class SourceConflict(WandError):
     """A hand pose from a source other than the active one (one hand source at a time).
 

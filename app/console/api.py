@@ -351,6 +351,12 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         host.clear_fault()
         return host.state()
 
+    @api.post("/fault/drill")
+    def fault_drill() -> dict[str, Any]:
+        """Make the next control tick fail (a drill of the fault state); poll the state."""
+        host.fault_drill()
+        return {"requested": True}
+
     @api.put("/hand-source")
     def set_hand_source(body: HandSourceIn) -> dict[str, Any]:
         """Choose the source that drives the hand (null: whichever sends next)."""

@@ -24,7 +24,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from app.data.storage import Recorder, Store
-from app.errors import Faulted, NotFound, SessionStateError
+from app.errors import FaultDrill, Faulted, NotFound, SessionStateError
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
@@ -171,6 +171,7 @@ class Runtime:
             limits=config.hand_limits or HandLimits(max_distance_m=self.layout.max_hand_distance_m),
         )
         self.fault_wall: float | None = None  # Unix time of the current fault
+        self._drill_requested = False
         # The loop ticks the runtime, which forwards to the current session, so that selecting
         # another participant swaps the session without stopping the loop or the arm. A tick
         # that raises puts the session in its fault state (see _on_fault): the loop lives on.
@@ -243,7 +244,15 @@ class Runtime:
 
     def tick(self, t: float) -> None:
         """One control tick of the current session (called by the control loop)."""
+        if self._drill_requested:
+            self._drill_requested = False
+            raise FaultDrill("fault drill requested by the experimenter")
         self.session.tick(t)
+
+    def fault_drill(self) -> None:
+        """Make the next control tick raise, as a real failure would: the arm stops and the
+        fault is reported and recorded (a check of the safety chain before a session)."""
+        self._drill_requested = True
 
     def _on_fault(self, exc: Exception, t: float) -> None:
         """A tick raised: stop the arm first, then latch the session's fault state (reported
@@ -378,8 +387,18 @@ class Runtime:
     def submit_hand_poses(
         self, poses: Sequence[tuple[str, pin.SE3, float]], source: str = "api"
     ) -> StreamAck:
-        """An external stream's poses (frame, T_frame_hand, t_sent_s): see HandInput."""
+        """An external stream's poses (frame, T_frame_hand, t_sent_s): see HandInput.
+
+        Raises:
+            Faulted: the loop is in its fault state (even for a pose the jump guard holds).
+        """
+        self._refuse_in_fault()
         return self.hand.submit_stream(poses, source)
+
+    def _refuse_in_fault(self) -> None:
+        fault = self.session.fault
+        if fault is not None:
+            raise Faulted(fault.reason, fault.t)
 
     def set_hand_source(self, source: str | None) -> None:
         """The experimenter's switch of the hand source (None: the next one to send)."""
@@ -395,6 +414,7 @@ class Runtime:
 
     def submit_gizmo_pose(self, T_world_hand: pin.SE3, client: str | int = "") -> StreamAck:
         """One tab's drag gizmo as the hand; SourceConflict while another source drives."""
+        self._refuse_in_fault()
         return self.hand.submit_gizmo(T_world_hand, client)
 
     def gizmo_client(self) -> str | None:

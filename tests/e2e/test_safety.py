@@ -222,51 +222,49 @@ def test_a_trial_with_jumps_a_second_source_and_lost_input(serve: Any, api: http
 
 
 def test_a_failing_tick_latches_a_fault_that_the_loop_survives_and_the_experimenter_clears(
-    serve_factory: Callable[..., Any],
+    serve: Any, api: httpx.Client
 ) -> None:
-    """Two serves on one database: their trial rows collide and the second write fails inside
-    a tick. The failing serve stops its arm and keeps ticking in the fault state."""
-    first = serve_factory()
-    second = serve_factory("--db", str(first.db_path))
-    clients = [httpx.Client(base_url=s.api_url, timeout=10.0) for s in (first, second)]
+    """The fault drill makes a real control tick raise during a trial: the arm stops, the loop
+    keeps ticking in the fault state, poses and trials get 503 until the fault is cleared, and
+    the fault and its clearing are events in the database."""
+    start = pose_of(state(api)["start_hand"])
+    hand = HandStreamer(serve.ws_url, start)
     try:
-        pose = start_pose(clients[0])
-        for c in clients:
-            assert c.post("/api/pose", json=pose).status_code == 200
-            assert c.post("/api/trial/start", json={"force": True}).status_code == 200
-        deadline = time.monotonic() + WAIT_S
-        faulted: list[int] = []
-        while not faulted:
-            assert time.monotonic() < deadline, [state(c) for c in clients]
-            for i, c in enumerate(clients):
-                c.post("/api/pose", json=pose)
-                if state(c)["fault"] is not None:
-                    faulted.append(i)
-            time.sleep(0.05)
-        i = faulted[0]
-        c, proc = clients[i], (first, second)[i]
-        s = state(c)
-        assert "StorageError" in s["fault"]["reason"] and s["fault"]["wall"] > 0
-        assert s["state"] == "idle" and s["trial_running"] is False
-        ticks = s["loop"]["ticks"]
+        wait_for(api, "the hand at the start", lambda s: s["hand_at_start"])
+        assert api.post("/api/trial/start", json={}).status_code == 200
+        wait_for(api, "the trial", lambda s: s["state"] == "target_active")
+        # The hand moves, so the arm is moving when the tick fails.
+        hand.set(start * pin.SE3(np.eye(3), np.array([0.0, 0.08, 0.0])))
+        time.sleep(0.3)
+        assert api.post("/api/fault/drill").json() == {"requested": True}
+        s = wait_for(api, "the fault", lambda s: s["fault"] is not None)
+        assert "FaultDrill" in s["fault"]["reason"] and s["fault"]["wall"] > 0
+        assert s["state"] == "idle" and not s["trial_running"]  # trial stopped, not completed
+        assert s["step_index"] == 0  # the protocol keeps its place
+        time.sleep(0.3)
+        s = state(api)
+        ticks, q = s["loop"]["ticks"], q_of(s)
         time.sleep(0.5)
-        s = state(c)
+        s = state(api)
         assert s["loop"]["ticks"] > ticks + 100, "the loop ticks on in the fault state"
-        assert s["loop"]["faulted_ticks"] >= 1
+        assert np.array_equal(q_of(s), q), "the arm is stopped"
+        assert s["loop"]["faulted_ticks"] == 1
+        pose = {"t_s": 0.0, **s["start_hand"]}
         for url, body in (("/api/pose", pose), ("/api/trial/start", {})):
-            r = c.post(url, json=body)
-            assert r.status_code == 503 and "StorageError" in r.json()["detail"]
-        assert c.post("/api/estop").status_code == 200  # the e-stop still answers
-        assert c.post("/api/rearm").status_code == 200
-        assert "FAULT at" in proc.output()
-        r = c.post("/api/fault/clear")
+            r = api.post(url, json=body)
+            assert r.status_code == 503 and "FaultDrill" in r.json()["detail"], r.text
+        assert hand.errors and hand.errors[-1]["status"] == 503  # the stream is refused too
+        assert api.post("/api/estop").status_code == 200  # the e-stop still answers
+        assert api.post("/api/rearm").status_code == 200
+        assert "FAULT at" in serve.output()
+        r = api.post("/api/fault/clear")
         assert r.status_code == 200 and r.json()["fault"] is None
-        assert c.post("/api/fault/clear").status_code == 409
-        assert c.post("/api/pose", json=pose).status_code == 200
-        for p in (first, second):
-            p.stop()
-        kinds = events(first.db_path)
-        assert "fault" in kinds and "fault_cleared" in kinds, kinds
+        assert api.post("/api/fault/clear").status_code == 409
     finally:
-        for c in clients:
-            c.close()
+        hand.close()
+    hand.errors.clear()
+    assert api.post("/api/pose", json=pose).status_code == 200
+    s = state(api)
+    assert np.allclose(q_of(s), q, atol=1e-6)  # it holds where it stopped
+    kinds = events(serve.db_path)
+    assert "fault" in kinds and "fault_cleared" in kinds and "trial_stopped" in kinds
