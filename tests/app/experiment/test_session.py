@@ -671,3 +671,28 @@ def test_an_experimenter_estop_stays_latched_when_a_fault_is_cleared(rig: Rig) -
     assert snap_of(s).estopped and s.controller.last_command is None
     with pytest.raises(SessionStateError, match="emergency-stopped"):
         s.start_trial()
+
+
+def test_the_arm_stops_at_the_table_clearance_when_the_hand_goes_down_through_it(
+    robot: Any, layout: Any, q_start: Any
+) -> None:
+    arm = SimulatedArm(robot, q0=q_start, control_period_s=DT)
+    s = Session(robot, arm, layout, Protocol.for_participant(0), SessionConfig(), None)
+    loop = ControlLoop(s, arm, DT)
+    hand = layout.T_world_hand_start
+    s.submit_hand_pose(hand, 0.0)
+    s.start_trial(force=True)
+    loop.step_n(2)
+    floor = layout.box.floor_z_m
+    lowest = math.inf
+    for k in range(1, 1101):  # down 50 cm in 5 mm steps, one every 10 ms, then held 10 s
+        down = hand * pin.SE3(np.eye(3), np.zeros(3))
+        down.translation = hand.translation - np.array([0.0, 0.0, 0.005 * min(k, 100)])
+        s.submit_hand_pose(down, loop.t)
+        for _ in range(10):
+            loop.step_n(1)
+            T_world_ee = layout.T_world_base * arm.read_state().T_base_ee
+            lowest = min(lowest, float(T_world_ee.translation[2]))
+    assert snap_of(s).T_world_desired.translation[2] == pytest.approx(floor)
+    assert lowest >= floor - 1e-3, (lowest, floor)  # it went down to the clearance, not through
+    assert lowest < floor + 0.05
