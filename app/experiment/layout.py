@@ -114,12 +114,18 @@ class Workspace:
     def clamp(self, T_world: pin.SE3) -> pin.SE3:
         """``T_world`` with its position moved to the nearest point of the allowed region
         (orientation kept); the same object when it is already inside."""
-        p = T_world.translation
-        lo = np.array((self.lower_m[0], self.lower_m[1], self.floor_z_m))
-        clamped = np.minimum(np.maximum(p, lo), np.asarray(self.upper_m))
-        if np.array_equal(clamped, p):
+        # Plain floats: it runs for every hand pose (1 us inside, against 5 us through numpy).
+        x, y, z = T_world.translation.tolist()
+        lo, hi = self.lower_m, self.upper_m
+        floor = self.floor_z_m
+        if lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and floor <= z <= hi[2]:
             return T_world
-        return pin.SE3(T_world.rotation, clamped)
+        clamped = (
+            min(max(x, lo[0]), hi[0]),
+            min(max(y, lo[1]), hi[1]),
+            min(max(z, floor), hi[2]),
+        )
+        return pin.SE3(T_world.rotation, np.array(clamped))
 
 
 def workspace_around(T_world_effector_start: pin.SE3, half_size_m: float = 0.7) -> Workspace:
