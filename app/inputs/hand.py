@@ -27,10 +27,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
+import numpy as np
 import pinocchio as pin
 
 from app.errors import InvalidPose, SourceConflict
-from app.experiment.frames import pose_error
 from app.experiment.layout import DEFAULT_MAX_HAND_DISTANCE_M
 from app.experiment.registration import FrameRegistry
 
@@ -100,6 +100,8 @@ class HandInput:
         self._submit = submit
         self._clock = clock
         self.limits = limits if limits is not None else HandLimits()
+        self._jump_m2 = self.limits.jump_m**2
+        self._cos_jump = math.cos(math.radians(self.limits.jump_deg))
         self._start: list[float] | None = (
             None if T_world_start_hand is None else T_world_start_hand.translation.tolist()
         )
@@ -214,10 +216,14 @@ class HandInput:
         return False, False
 
     def _near(self, a: pin.SE3, b: pin.SE3) -> bool:
-        e = pose_error(a, b)
-        return e.position_m <= self.limits.jump_m and math.degrees(e.angle_rad) <= (
-            self.limits.jump_deg
-        )
+        """Within the jump bound: distance (plain floats) and geodesic angle, compared through
+        cos(angle) = (trace(R_a^T R_b) - 1) / 2 (2 us a pose instead of 7 us through log3)."""
+        ax, ay, az = a.translation.tolist()
+        bx, by, bz = b.translation.tolist()
+        dx, dy, dz = ax - bx, ay - by, az - bz
+        if dx * dx + dy * dy + dz * dz > self._jump_m2:
+            return False
+        return (float(np.vdot(a.rotation, b.rotation)) - 1.0) * 0.5 >= self._cos_jump
 
     # --- what the viewer shows -------------------------------------------------------------
     def external_stream_active(self) -> bool:
