@@ -87,7 +87,9 @@ def stream(rate_hz: float, seconds: float, bodies: int) -> dict[str, float]:
         def to_session(frame: TrackerFrame) -> None:
             if frame.T_tracker_body is None:
                 return
-            runtime.hand.submit_stream([("tracker", frame.T_tracker_body, frame.t_arrival_s)])
+            runtime.hand.submit_stream(
+                [("tracker", frame.T_tracker_body, frame.t_arrival_s)], source="natnet"
+            )
             latencies.append(runtime.clock() - frame.t_arrival_s)
 
         host, port = address.get(timeout=30.0)

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +25,7 @@ import pinocchio as pin
 
 from app.data.storage import CLOCK_AT_START_KEY, Recorder, Store
 from app.data.text import check_label
-from app.errors import NotFound, SessionStateError
+from app.errors import FaultDrill, Faulted, NotFound, SessionStateError
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
@@ -37,7 +39,7 @@ from app.experiment.session import (
     SessionSnapshot,
     SessionState,
 )
-from app.inputs.hand import HandInput
+from app.inputs.hand import GIZMO_PREFIX, HandInput, HandLimits, StreamAck
 from app.inputs.natnet import TrackerFrame
 
 FloatArray = npt.NDArray[np.float64]
@@ -59,6 +61,8 @@ class RuntimeConfig:
         sample_rate_hz: rate at which the session records samples.
         realtime_priority: SCHED_FIFO priority asked for the control thread (Linux, needs
             CAP_SYS_NICE; without it the thread keeps the normal scheduler); None: never ask.
+        hand_limits: the hand poses' plausibility bound and jump guard (None: the layout's
+            distance bound and :class:`app.inputs.hand.HandLimits`' defaults).
     """
 
     db_path: Path = DEFAULT_DB
@@ -69,6 +73,7 @@ class RuntimeConfig:
     control_period_s: float = 0.001
     sample_rate_hz: float = 100.0
     realtime_priority: int | None = 10
+    hand_limits: HandLimits | None = None
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,10 @@ class ViewState:
     external_stream: bool
     next_step: str
     storage_problem: str | None = None
+    fault: str | None = None
+    hand_source: str | None = None
+    input_lost: bool = False
+    awaiting_hand: bool = False
 
 
 def _ask_realtime(priority: int | None) -> bool:
@@ -165,11 +174,20 @@ class Runtime:
         _keep_mode(self.session, config.mode)
         # Every hand pose, streamed or dragged, reaches whichever session is current.
         self.hand = HandInput(
-            self.registry, lambda T, t: self.session.submit_hand_pose(T, t), self.clock
+            self.registry,
+            lambda T, t, reanchor: self.session.submit_hand_pose(T, t, reanchor),
+            self.clock,
+            T_world_start_hand=self.layout.T_world_hand_start,
+            limits=config.hand_limits or HandLimits(max_distance_m=self.layout.max_hand_distance_m),
         )
+        self.fault_wall: float | None = None  # Unix time of the current fault
+        self._drill_requested = False
         # The loop ticks the runtime, which forwards to the current session, so that selecting
-        # another participant swaps the session without stopping the loop or the arm.
-        self.loop = ControlLoop(self, self.backend, config.control_period_s)
+        # another participant swaps the session without stopping the loop or the arm. A tick
+        # that raises puts the session in its fault state (see _on_fault): the loop lives on.
+        self.loop = ControlLoop(
+            self, self.backend, config.control_period_s, on_fault=self._on_fault
+        )
 
     # --- sessions and participants ----------------------------------------------------------------
     @property
@@ -249,10 +267,13 @@ class Runtime:
         Raises:
             InvalidLabel: ``label`` breaks the label rule (:mod:`app.data.text`).
             SessionStateError: a trial is waiting or running (stop it first).
+            Faulted: the loop is in its fault state (clear it first).
         """
         check_label(label)
         with self._lock:
             snap = self.session.snapshot()
+            if snap.fault is not None:  # a new session must not leave the fault state unseen
+                raise Faulted(snap.fault.reason, snap.fault.t)
             if snap.state is SessionState.WAITING_FOR_START or snap.state in RUNNING_STATES:
                 raise SessionStateError("stop the trial before changing participant", snap.state)
             if label == snap.participant_label:
@@ -269,7 +290,38 @@ class Runtime:
 
     def tick(self, t: float) -> None:
         """One control tick of the current session (called by the control loop)."""
+        if self._drill_requested:
+            self._drill_requested = False
+            raise FaultDrill("fault drill requested by the experimenter")
         self.session.tick(t)
+
+    def fault_drill(self) -> None:
+        """Make the next control tick raise, as a real failure would: the arm stops and the
+        fault is reported and recorded (a check of the safety chain before a session)."""
+        self._drill_requested = True
+
+    def _on_fault(self, exc: Exception, t: float) -> None:
+        """A tick raised: stop the arm first, then latch the session's fault state (reported
+        by /api/state, the view's banner and a ``fault`` event). Never raises."""
+        try:
+            self.backend.stop()
+        except Exception:  # the session's e-stop below commands zero again
+            traceback.print_exc(file=sys.stderr)
+        reason = f"{type(exc).__name__}: {exc}"[:500]
+        try:
+            new = self.session.enter_fault(reason, t)
+        except Exception:
+            traceback.print_exc(file=sys.stderr)
+            new = True
+        if new:
+            self.fault_wall = time.time()
+            print(f"FAULT at t={t:.3f} s, the arm is stopped: {reason}", file=sys.stderr)
+            traceback.print_exception(exc, file=sys.stderr)
+
+    def clear_fault(self) -> None:
+        """The experimenter clears the fault: poses and trials are accepted again."""
+        self.session.clear_fault()
+        self.fault_wall = None
 
     # --- commands (the viewer's buttons and the API's routes) ----------------------------------
     def start_trial(
@@ -309,9 +361,21 @@ class Runtime:
 
     def state(self) -> dict[str, Any]:
         """What GET /api/state returns: the snapshot, the loop counters, the hand source."""
-        out = state_json(self.snapshot())
+        snap = self.snapshot()
+        out = state_json(snap)
+        if snap.fault is not None:
+            out["fault"] = {**out["fault"], "wall": self.fault_wall}
         out["external_stream"] = self.external_stream_active()
         out["inputs"] = {name: status() for name, status in self._input_status.items()}
+        out["hand_source"] = self.hand.active_source
+        box = self.layout.box
+        out["workspace"] = {
+            "lower_m": list(box.lower_m),
+            "upper_m": list(box.upper_m),
+            "table_z_m": box.table_z_m,
+            "floor_z_m": box.floor_z_m,
+            "max_hand_distance_m": self.hand.limits.max_distance_m,
+        }
         out["loop"] = self.loop_stats()
         out["storage"] = self.storage_state()
         return out
@@ -372,6 +436,10 @@ class Runtime:
             show_start_marker=snap.state is SessionState.WAITING_FOR_START,
             external_stream=self.external_stream_active(),
             next_step=next_step,
+            fault=None if snap.fault is None else snap.fault.reason,
+            hand_source=self.hand.active_source,
+            input_lost=snap.input_lost,
+            awaiting_hand=snap.awaiting_hand,
             storage_problem=self._storage_problem(),
         )
 
@@ -387,9 +455,25 @@ class Runtime:
         )
 
     # --- pose sources (app.inputs.hand) ----------------------------------------------------------
-    def submit_hand_poses(self, poses: Sequence[tuple[str, pin.SE3, float]]) -> float:
-        """An external stream's poses (frame, T_frame_hand, t_sent_s): see HandInput."""
-        return self.hand.submit_stream(poses)
+    def submit_hand_poses(
+        self, poses: Sequence[tuple[str, pin.SE3, float]], source: str = "api"
+    ) -> StreamAck:
+        """An external stream's poses (frame, T_frame_hand, t_sent_s): see HandInput.
+
+        Raises:
+            Faulted: the loop is in its fault state (even for a pose the jump guard holds).
+        """
+        self._refuse_in_fault()
+        return self.hand.submit_stream(poses, source)
+
+    def _refuse_in_fault(self) -> None:
+        fault = self.session.fault
+        if fault is not None:
+            raise Faulted(fault.reason, fault.t)
+
+    def set_hand_source(self, source: str | None) -> None:
+        """The experimenter's switch of the hand source (None: the next one to send)."""
+        self.hand.set_active_source(source)
 
     def external_stream_active(self) -> bool:
         """Whether an API client sent a hand pose recently (the gizmo then only follows)."""
@@ -419,9 +503,17 @@ class Runtime:
         """Show a pose source's status (a tracker's connection and counters) in the state."""
         self._input_status[name] = status
 
-    def submit_gizmo_pose(self, T_world_hand: pin.SE3) -> None:
-        """The viewer's drag gizmo as the hand; ignored while an external stream is active."""
-        self.hand.submit_gizmo(T_world_hand)
+    def submit_gizmo_pose(self, T_world_hand: pin.SE3, client: str | int = "") -> StreamAck:
+        """One tab's drag gizmo as the hand; SourceConflict while another source drives."""
+        self._refuse_in_fault()
+        return self.hand.submit_gizmo(T_world_hand, client)
+
+    def gizmo_client(self) -> str | None:
+        """The viser client id whose gizmo drives the hand (None: no gizmo does)."""
+        active = self.hand.active_source
+        if active is None or not active.startswith(GIZMO_PREFIX):
+            return None
+        return active[len(GIZMO_PREFIX) :]
 
     # --- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -468,6 +560,7 @@ class Runtime:
             "ticks": float(self.loop.ticks),
             "missed_ticks": float(self.loop.missed_ticks),
             "missed_tick_fraction": float(self.loop.missed_tick_fraction),
+            "faulted_ticks": float(self.loop.faulted_ticks),
             "control_period_s": float(self.loop.control_period_s),
             "realtime_scheduling": float(self.realtime_scheduling),
         }
@@ -577,6 +670,9 @@ def state_json(snap: SessionSnapshot) -> dict[str, Any]:
         },
         "watchdog_tripped": snap.watchdog_tripped,
         "estopped": snap.estopped,
+        "fault": None if snap.fault is None else {"reason": snap.fault.reason, "t_s": snap.fault.t},
+        "input_lost": snap.input_lost,
+        "awaiting_hand": snap.awaiting_hand,
         "hand_at_start": snap.hand_at_start,
         "start_hand": pose_json(snap.T_world_start_hand),
         "start_effector": pose_json(snap.T_world_start_effector),

@@ -243,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from app.console.limits import WS_MAX_MESSAGE_BYTES
     from app.console.relay import PrivateViser
     from app.console.viewer import ConsoleViewer
 
@@ -308,6 +309,7 @@ def _run(args: argparse.Namespace) -> int:
             # viser's scene updates are sent as they are, as viser itself does (compressing
             # them costs the interpreter the control loop shares).
             ws_per_message_deflate=False,
+            ws_max_size=WS_MAX_MESSAGE_BYTES,  # larger: closed (1009) before it is read
         )
         api_server = uvicorn.Server(config)
         print(f"console:     {console_url}", flush=True)

@@ -69,6 +69,10 @@ EVENT_KINDS = (
     "watchdog_cleared",
     "trial_interrupted",
     "session_interrupted",
+    "fault",
+    "fault_cleared",
+    "input_lost",
+    "input_restored",
 )
 #: Key of ``sessions.config_json`` that holds the session clock (s) when the row was made, so
 #: that an interrupted session's ``ended_wall`` can be put at its last sample.

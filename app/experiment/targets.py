@@ -18,7 +18,8 @@ Conventions (chosen here, relied on by the analysis):
 - Indices: outer target k is at index 2k, the centre after it at 2k + 1.
 
 Reachability (:func:`reachable_targets`, what a session uses): the draws above are kept for every
-outer target that a robot reaches with margins in *both* modes (:class:`ReachabilityCriteria`).
+outer target that a robot reaches with margins in *both* modes (:class:`ReachabilityCriteria`)
+and whose effector targets lie inside the layout's workspace box, above its table.
 Only a target that fails is changed, and only its rotation, its direction is kept: first up to
 ``max_redraws`` new (axis, angle) pairs, drawn in the same way from that target's own stream
 ``numpy.random.default_rng([seed, REDRAW_STREAM, k])``, then, if every one fails, the first
@@ -557,6 +558,7 @@ class _Checker:
         self.robot = robot
         self.criteria = ReachabilityCriteria() if criteria is None else criteria
         self.T_base_world = layout.T_world_base.inverse()
+        self.workspace = layout.box
         self.data = robot.model.createData()
         centre = solve_ik(robot, self.T_base_world * layout.T_world_effector_start, robot.q_home)
         if not centre.converged:
@@ -580,6 +582,12 @@ class _Checker:
             math.radians(criteria.angle_tol_deg)
         )
         problems = []
+        if not self.workspace.contains(target.T_world_effector.translation):
+            p = target.T_world_effector.translation
+            problems.append(
+                f"effector target at ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m lies outside the "
+                "workspace box or below the table's clearance"
+            )
         if not converged:
             problems.append(
                 f"IK did not converge ({error.position_m * 1e3:.1f} mm, "

@@ -400,6 +400,10 @@ class NatNetSource:
         )
 
 
+#: The hand source name of the NatNet input (one hand source at a time: app.inputs.hand).
+NATNET_SOURCE = "natnet"
+
+
 class NatNetHand:
     """The NatNet rigid body as the operator's hand: tracker frames into a :class:`HandInput`.
 
@@ -436,7 +440,9 @@ class NatNetHand:
         if frame.T_tracker_body is None:
             return
         try:
-            self.hand.submit_stream([("tracker", frame.T_tracker_body, frame.t_arrival_s)])
+            self.hand.submit_stream(
+                [("tracker", frame.T_tracker_body, frame.t_arrival_s)], source=NATNET_SOURCE
+            )
         except WandError as exc:
             self.poses_refused += 1
             self.last_refusal = str(exc)

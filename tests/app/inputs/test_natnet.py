@@ -284,11 +284,13 @@ def test_natnet_frames_reach_the_session_through_the_hand_input(motive: ms.Motiv
     T_world_tracker = pin.SE3(pin.utils.rotate("z", 0.3), np.array([1.0, -0.5, 0.2]))
     registry = FrameRegistry([Registration.from_transform("tracker", T_world_tracker)])
     got: list[tuple[pin.SE3, float]] = []
-    hand = HandInput(registry, lambda T, t: got.append((T, t)), time.monotonic)
+    hand = HandInput(registry, lambda T, t, reanchor: got.append((T, t)) or False, time.monotonic)
 
     def to_hand(frame: TrackerFrame) -> None:
         if frame.T_tracker_body is not None:
-            hand.submit_stream([("tracker", frame.T_tracker_body, frame.t_arrival_s)])
+            hand.submit_stream(
+                [("tracker", frame.T_tracker_body, frame.t_arrival_s)], source="natnet"
+            )
 
     source = connect(motive, to_hand, rigid_body="hand")
     try:
