@@ -279,6 +279,11 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     413: {**_ERROR, "description": "Request body too large."},
     415: {**_ERROR, "description": "The body is not application/json."},
     422: {**_ERROR, "description": "Invalid input: a field, a pose or an answer."},
+    503: {
+        **_ERROR,
+        "description": "The control loop is in its fault state (the arm is stopped until the "
+        "experimenter clears it), or the database cannot be written now.",
+    },
 }
 
 

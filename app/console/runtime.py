@@ -23,9 +23,9 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from app.data.storage import CLOCK_AT_START_KEY, Recorder, Store
+from app.data.storage import CLOCK_AT_START_KEY, Recorder, StorageHealth, Store
 from app.data.text import check_label
-from app.errors import FaultDrill, Faulted, NotFound, SessionStateError
+from app.errors import FaultDrill, Faulted, NotFound, SessionStateError, StorageError
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
@@ -146,7 +146,9 @@ class Runtime:
         )
         # The recorder first: it takes the file's writer lock (a second serve stops here) and
         # closes what a killed serve left open, before anything reads the protocol position.
-        self.recorder = Recorder(config.db_path)
+        # A database that stops taking rows stops the arm (the fault state) until it is back
+        # and the experimenter clears the fault; the rows are held meanwhile (Recorder).
+        self.recorder = Recorder(config.db_path, on_health=self._on_storage_health)
         try:
             self.store = Store(config.db_path)
         except BaseException:
@@ -318,8 +320,30 @@ class Runtime:
             print(f"FAULT at t={t:.3f} s, the arm is stopped: {reason}", file=sys.stderr)
             traceback.print_exception(exc, file=sys.stderr)
 
+    def _on_storage_health(self, health: StorageHealth) -> None:
+        """The Recorder's writer thread: the file stopped (or resumed) taking rows."""
+        session = getattr(self, "session", None)  # None while the runtime is being built
+        if health.ok or session is None:
+            return
+        reason = StorageError(
+            f"database writes failing ({health.error}); rows held in memory (at most "
+            f"{health.max_held_rows} samples) and written when the file takes them again"
+        )
+        self._on_fault(reason, session.snapshot().t)
+
     def clear_fault(self) -> None:
-        """The experimenter clears the fault: poses and trials are accepted again."""
+        """The experimenter clears the fault: poses and trials are accepted again.
+
+        Raises:
+            SessionStateError: the database still cannot be written (the fault stays).
+        """
+        health = self.recorder.health()
+        if not health.ok:
+            raise SessionStateError(
+                f"the database still cannot be written ({health.error}): the fault stays until "
+                "it can",
+                self.session.snapshot().state,
+            )
         self.session.clear_fault()
         self.fault_wall = None
 

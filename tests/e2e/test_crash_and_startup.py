@@ -196,6 +196,7 @@ def test_a_full_disk_mid_trial_is_reported_and_no_sample_is_lost(tmpfs: Path) ->
         started = httpx.post(f"{serve.api_url}/api/trial/start", json={"force": True}, timeout=10)
         assert started.status_code == 200
         assert _wait_for(lambda: _state(serve)["trial_running"])
+        time.sleep(0.5)  # samples of the running trial, before the disk fills
         filler = tmpfs / "filler"
         with filler.open("wb", buffering=0) as f, pytest.raises(OSError):
             while True:
@@ -205,9 +206,20 @@ def test_a_full_disk_mid_trial_is_reported_and_no_sample_is_lost(tmpfs: Path) ->
         state = _state(serve)
         assert "full" in state["storage"]["error"]
         assert state["storage"]["held_rows"] > 0
-        assert state["trial_running"]  # the loop goes on; the lead wires this to the fault state
-        time.sleep(0.5)
-        assert httpx.post(f"{serve.api_url}/api/trial/stop", timeout=10).status_code == 200
+        # The arm is stopped in the fault state, which says why; the trial stopped with it.
+        assert _wait_for(lambda: _state(serve)["fault"] is not None)
+        state = _state(serve)
+        assert "database writes failing" in state["fault"]["reason"]
+        assert not state["trial_running"]
+        time.sleep(0.3)
+        np.testing.assert_array_equal(_state(serve)["q_rad"], state["q_rad"])  # the arm is still
+        hand = state["start_hand"]
+        body = {"t_s": 0.0, "position_m": hand["position_m"], "wxyz": hand["wxyz"]}
+        pose = httpx.post(f"{serve.api_url}/api/pose", json=body, timeout=10)
+        assert pose.status_code == 503 and "database writes failing" in pose.json()["detail"]
+        # Clearing while the file still refuses rows keeps the fault.
+        refused = httpx.post(f"{serve.api_url}/api/fault/clear", timeout=10)
+        assert refused.status_code == 409 and "still cannot be written" in refused.json()["detail"]
         # What needs the file at once is refused with a message, and changes nothing.
         switched = httpx.put(f"{serve.api_url}/api/participant", json={"label": "P02"}, timeout=10)
         assert switched.status_code == 503 and "full" in switched.json()["detail"]
@@ -219,6 +231,9 @@ def test_a_full_disk_mid_trial_is_reported_and_no_sample_is_lost(tmpfs: Path) ->
         storage = _state(serve)["storage"]
         assert storage["ok"] and storage["held_rows"] == 0 and storage["dropped_rows"] == 0
         recorded = storage["recorded_rows"]
+        # Back: the experimenter clears the fault and the console takes poses again.
+        assert httpx.post(f"{serve.api_url}/api/fault/clear", timeout=10).status_code == 200
+        assert _state(serve)["fault"] is None
     finally:
         assert serve.stop() == 0, serve.output()
     with Store(db) as store:

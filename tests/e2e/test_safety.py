@@ -80,7 +80,7 @@ def _raw_post(port: int, path: str, announced: int, send_bytes: int) -> str:
     """POST announcing ``announced`` body bytes, send ``send_bytes`` of them, read the reply."""
     with socket.create_connection(("127.0.0.1", port), timeout=30) as sock:
         head = (
-            f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
             f"Content-Length: {announced}\r\n\r\n"
         )
         sock.sendall(head.encode())

@@ -56,7 +56,8 @@ def test_a_bounded_schemathesis_run_finds_no_server_error_and_no_mismatch(
     tested = re.search(r"Tested: (\d+)", output)
     cases = re.search(r"(\d+) generated, (\d+) passed", output)
     assert selected and tested and cases, output[-3000:]
-    assert int(tested.group(1)) == int(selected.group(2)) >= 15, "every operation was tried"
+    # Every operation but the fault drill (disabled in schemathesis.toml) was tried.
+    assert int(tested.group(1)) == int(selected.group(1)) == int(selected.group(2)) - 1 >= 15
     assert int(cases.group(1)) == int(cases.group(2)) >= 15 * 10, cases.group(0)
     # The run went through the checks as a client with the token, and left serve running.
     assert httpx.get(f"{serve.api_url}/api/state", headers=serve.auth).status_code == 200
