@@ -283,6 +283,11 @@ class ConsoleViewer:
         self.stale_overlay = gui.add_html(stale_overlay_html(0), order=-1000.0)
         # Red while the control loop is in its fault state (hidden otherwise).
         self.fault_banner = gui.add_html("", visible=False)
+        # The stop first, above everything that can grow: always in sight at 1280x800.
+        with gui.add_folder("Safety"):
+            self.estop_button = gui.add_button("EMERGENCY STOP (space)", color="red")
+            self.rearm_button = gui.add_button("Re-arm")
+            self.clear_fault_button = gui.add_button("Clear fault", visible=False)
         with gui.add_folder("Participant"):
             self.participant_text = gui.add_text("Label", initial_value=rt.participant_label)
             self.participant_button = gui.add_button("Use participant (new or existing)")
@@ -290,23 +295,11 @@ class ConsoleViewer:
             self.mode_control = gui.add_button_group("Mode", options=("Direct", "Wand"))
             self.feedback_checkbox = gui.add_checkbox("Feedback shown", initial_value=True)
             self.next_step = gui.add_markdown("")
-            if self.questionnaire_url:
-                from app.console.security import qr_pixels
-
-                # The tablet's own link (its token opens the questionnaire only), and as a QR
-                # code for the tablet's camera.
-                gui.add_markdown(f"[Questionnaire page (tablet)]({self.questionnaire_url})")
-                self.tablet_qr = gui.add_image(
-                    qr_pixels(self.questionnaire_url), label="Tablet", format="png"
-                )
         with gui.add_folder("Trial"):
             self.start_button = gui.add_button("Start trial (next step)", color="green")
             self.force_button = gui.add_button("Begin now (hand not at the start)")
             self.stop_button = gui.add_button("Stop trial")
             self.reanchor_button = gui.add_button("Re-anchor")
-            self.estop_button = gui.add_button("EMERGENCY STOP", color="red")
-            self.rearm_button = gui.add_button("Re-arm")
-            self.clear_fault_button = gui.add_button("Clear fault", visible=False)
             self.release_source_button = gui.add_button("Release hand source")
         with gui.add_folder("Status"):
             self.status = gui.add_markdown("")
@@ -323,6 +316,16 @@ class ConsoleViewer:
                 title="Effector to target error",
                 aspect=1.6,
             )
+        if self.questionnaire_url:
+            from app.console.security import qr_pixels
+
+            # The tablet's own link (its token opens the questionnaire only), and as a QR code
+            # for the tablet's camera; folded, so it does not push the controls down.
+            with gui.add_folder("Tablet (questionnaire)", expand_by_default=False):
+                gui.add_markdown(f"[Questionnaire page (tablet)]({self.questionnaire_url})")
+                self.tablet_qr = gui.add_image(
+                    qr_pixels(self.questionnaire_url), label="Tablet", format="png"
+                )
 
         self.participant_button.on_click(
             lambda _: self._command(rt.set_participant, self.participant_text.value.strip())
