@@ -138,6 +138,14 @@ class StreamPoseIn(PoseIn):
     """A pose on the WebSocket stream; ``seq`` is echoed in the acknowledgement."""
 
     seq: int | None = Field(default=None, ge=0, description="Sequence number, echoed in the ack.")
+    source: str | None = Field(  # type: ignore[assignment]
+        default=None,
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_.:\-]+$",
+        description="Name of the hand source; without one, each WebSocket connection is a "
+        "source of its own (`ws:<n>`), so two unnamed streams never share the hand.",
+    )
 
 
 class PoseAck(BaseModel):
@@ -319,6 +327,7 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         version="1",
     )
     api = APIRouter(prefix="/api", dependencies=list(dependencies), responses=ERROR_RESPONSES)
+    stream_numbers = itertools.count(1)  # names of the WebSocket streams that give no source
 
     @app.exception_handler(RequestValidationError)
     async def _invalid_request(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -373,6 +382,8 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     async def pose_stream(ws: WebSocket) -> None:
         """Stream of StreamPoseIn JSON messages; each gets ``{"seq", "ok"}`` or an error."""
         await ws.accept()
+        # An unnamed stream is this connection: another connection is another source.
+        connection_source = f"ws:{next(stream_numbers)}"
         while True:
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
@@ -381,7 +392,7 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
             if text is None:
                 reply = json.dumps({"seq": None, "ok": False, "status": status, "error": error})
             else:
-                reply = _stream_one(host, text)
+                reply = _stream_one(host, text, connection_source)
             try:
                 await ws.send_text(reply)
             except (WebSocketDisconnect, RuntimeError):
@@ -506,12 +517,14 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     return app
 
 
-def _stream_one(host: Runtime, text: str) -> str:
-    """Handle one stream message; errors are reported, the stream stays open."""
+def _stream_one(host: Runtime, text: str, connection_source: str) -> str:
+    """Handle one stream message; errors are reported, the stream stays open. A message
+    without a ``source`` counts as the connection's own source."""
     try:
         # pydantic parses the JSON itself: faster than json.loads + validate at tracker rates.
         pose = StreamPoseIn.model_validate_json(text)
-        ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], pose.source)
+        source = pose.source or connection_source
+        ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], source)
     except ValidationError as exc:
         return _stream_error(text, 422, _pydantic_message(exc))
     except WandError as exc:

@@ -117,7 +117,7 @@ def test_oversized_and_hostile_requests_are_refused_and_the_loop_keeps_ticking(
         assert json.loads(ws.recv(timeout=10))["status"] == 413
         ws.send("{" * 1000 + "}" * 1000)
         assert json.loads(ws.recv(timeout=10))["status"] == 422
-        ws.send(json.dumps({**pose, "seq": 5}))
+        ws.send(json.dumps({**pose, "seq": 5, "source": "api"}))
         ack = json.loads(ws.recv(timeout=10))
         assert ack["ok"] is True and ack["seq"] == 5
     # A 1 MB message is refused from its header: the socket is closed with 1009, cleanly.
@@ -142,7 +142,7 @@ def test_while_estopped_acks_say_so_and_no_trial_starts(serve: Any, api: httpx.C
     r = api.post("/api/pose", json=pose)
     assert r.status_code == 200 and r.json()["estopped"] is True
     with connect(serve.ws_url) as ws:
-        ws.send(json.dumps({**pose, "seq": 1}))
+        ws.send(json.dumps({**pose, "seq": 1, "source": "api"}))
         assert json.loads(ws.recv(timeout=10))["estopped"] is True
     assert api.post("/api/trial/start", json={"force": True}).status_code == 409
     assert api.post("/api/trial/start", json={}).status_code == 409
@@ -189,7 +189,7 @@ def test_a_trial_with_jumps_a_second_source_and_lost_input(serve: Any, api: http
         desired = pose_of(wait_for(api, "a desired pose", lambda s: s["desired"])["desired"])
         with connect(serve.ws_url) as ws:
             jumped = hand.pose * pin.SE3(np.eye(3), np.array([0.0, 0.10, 0.0]))
-            ws.send(json.dumps(wire(jumped, 1)))
+            ws.send(json.dumps({**wire(jumped, 1), "source": "api"}))
             ack = json.loads(ws.recv(timeout=10))
             assert ack["ok"] and ack["held"] is True, ack
         now = pose_of(state(api)["desired"])

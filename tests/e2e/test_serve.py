@@ -89,7 +89,8 @@ class HandStreamer:
         seq = 0
         while not self._stop.is_set():
             self._sent = step_towards(self._sent, self.pose)
-            self._ws.send(json.dumps(wire(self._sent, seq)))
+            # A named source ("api", as REST poses default to): it may reconnect and go on.
+            self._ws.send(json.dumps({**wire(self._sent, seq), "source": "api"}))
             ack = json.loads(self._ws.recv(timeout=10))
             if ack.get("ok") and ack.get("seq") == seq:
                 self.acks += 1
@@ -267,7 +268,7 @@ def test_malformed_poses_are_refused_and_the_robot_does_not_move(
         )
         assert moved < 1e-3
         # The stream is still open and a valid pose is still accepted.
-        ws.send(json.dumps(dict(valid, seq=99)))
+        ws.send(json.dumps(dict(valid, seq=99, source="api")))
         assert json.loads(ws.recv(timeout=10)) == {
             "seq": 99,
             "ok": True,

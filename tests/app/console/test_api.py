@@ -345,7 +345,8 @@ def test_while_estopped_acks_say_so_and_trial_starts_are_409(
     r = client.post("/api/pose", json=start)
     assert r.status_code == 200 and r.json()["estopped"] is True
     with client.websocket_connect("/api/ws/pose") as ws:
-        ws.send_text(json.dumps({**start, "seq": 1}))
+        # The same source as the REST poses above (an unnamed stream would be another one).
+        ws.send_text(json.dumps({**start, "seq": 1, "source": "api"}))
         assert json.loads(ws.receive_text())["estopped"] is True
     assert client.post("/api/trial/start", json={"force": True}).status_code == 409
     assert client.post("/api/rearm").status_code == 200
@@ -359,6 +360,24 @@ def test_a_hand_100_m_away_is_a_422(runtime: Runtime, client: TestClient) -> Non
         r = client.post("/api/pose", json=body)
         assert r.status_code == 422 and "farther than 1.5 m" in r.json()["detail"]
     assert client.get("/api/state").json()["hand"] is None
+
+
+def test_two_unnamed_streams_never_share_the_hand(runtime: Runtime, client: TestClient) -> None:
+    start = pose_body(runtime.layout.T_world_hand_start)
+    with (
+        client.websocket_connect("/api/ws/pose") as first,
+        client.websocket_connect("/api/ws/pose") as second,
+    ):
+        first.send_text(json.dumps({**start, "seq": 1}))
+        assert json.loads(first.receive_text())["ok"] is True
+        claimed = client.get("/api/state").json()["hand_source"]
+        assert claimed.startswith("ws:")
+        second.send_text(json.dumps({**start, "seq": 1}))
+        ack = json.loads(second.receive_text())
+        assert ack["ok"] is False and ack["status"] == 409 and claimed in ack["error"]
+        first.send_text(json.dumps({**start, "seq": 2}))  # the first goes on driving
+        assert json.loads(first.receive_text())["ok"] is True
+    assert client.get("/api/state").json()["hand_source"] == claimed
 
 
 def test_one_hand_source_at_a_time(runtime: Runtime, client: TestClient) -> None:
