@@ -109,6 +109,11 @@ def participant_labels(conn: sqlite3.Connection) -> list[str]:
     return [str(r[0]) for r in rows]
 
 
+def simulated_participants(conn: sqlite3.Connection) -> int:
+    """How many participants are stored as simulated (``participants.simulated``)."""
+    return int(conn.execute("SELECT count(*) FROM participants WHERE simulated").fetchone()[0])
+
+
 def _floats(values: list[object]) -> np.ndarray:
     return np.array([math.nan if v is None else v for v in values], dtype=np.float64)
 

@@ -23,7 +23,7 @@ import numpy.typing as npt
 import pandas as pd
 from matplotlib.patches import Patch
 
-from app.analysis.metrics import CoordinationCurve, PhaseSplit, ProfileSummary
+from app.analysis.metrics import BallisticProfile, CoordinationCurve, PhaseSplit, ProfileSummary
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -166,6 +166,46 @@ def profile_figure(
     fig.suptitle(
         f"{mode.capitalize()} mapping: desired effector, trials with feedback — median motion and "
         "speed profiles",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def ballistic_figure(profiles: Mapping[str, Mapping[str, BallisticProfile]], path: Path) -> Path:
+    """The hand in the ballistic phase (trials with feedback), normalised in time and amplitude:
+    median trajectories (left) and velocities (right), translation solid and rotation dashed,
+    one colour per mode, sd bands."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharex=True)
+    drawn = False
+    for mode in MODES:
+        colour = MODE_COLOURS[mode]
+        for component, style in (("position", "-"), ("angle", "--")):
+            p = profiles.get(mode, {}).get(component)
+            if p is None or p.n_targets == 0:
+                continue
+            drawn = True
+            label = (
+                f"{mode.capitalize()} {'translation' if component == 'position' else 'rotation'}"
+            )
+            for ax, median, sd in (
+                (axes[0], p.error_median, p.error_sd),
+                (axes[1], p.speed_median, p.speed_sd),
+            ):
+                ax.plot(p.grid, median, color=colour, linestyle=style, linewidth=2, label=label)
+                ax.fill_between(p.grid, median - sd, median + sd, color=colour, alpha=0.12)
+    for ax in axes:
+        if not drawn:
+            _no_data(ax)
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("normalised ballistic time (0 → 1)")
+    axes[0].set_ylabel("normalised error (1 → 0)")
+    axes[1].set_ylabel("normalised velocity")
+    if drawn:
+        axes[0].legend(fontsize=7, loc="upper right")
+    fig.suptitle(
+        "Hand during the ballistic phase (trials with feedback): median trajectories (left) and "
+        "velocities (right), ± sd",
         fontsize=10,
     )
     fig.tight_layout()

@@ -18,10 +18,12 @@ Definitions (the report repeats them):
   ``w* = log(R0^T R*)``, ``theta0 = |w*|``, ``a = w* / theta0``, ``s(t) = log(R0^T R(t)) . a``,
   excursion ``max_t s(t) - theta0``, tolerance 10 deg. The window is ``[t_shown, t_reached]``.
   NaN when the initial distance is within the tolerance (nothing to overshoot).
-* **80 % response time** of the *robot* effector: the first time after ``t_shown`` at which its
-  position error to the target is at most 20 % of the error at ``t_shown`` (linear interpolation
-  between samples); the same for the angle error. NaN when never reached in the window or when
-  the initial error is within the tolerance.
+* **80 % response time** of the *desired* effector (``response80_des_*``, what the paper uses to
+  time the ballistic motion): the first time after ``t_shown`` at which its position error to
+  the target is at most 20 % of the error at ``t_shown`` (linear interpolation between samples);
+  the same for the angle error. NaN when never reached in the window or when the initial error
+  is within the tolerance. The *robot* effector's (``response80_robot_*``), shown beside it, is
+  bounded by the servo (k = 0.5 1/s: ln 5 / k = 3.2 s), not by the participant.
 * **Normalised profiles**: for each target, the error ``e(t)`` between a pose stream and the
   target over ``[t_shown, t_reached]`` is mapped to time ``(t - t_shown)/(t_reached - t_shown)``
   in [0, 1] and amplitude ``(e - e_end)/(e_0 - e_end)`` (1 at appearance, 0 at success), and
@@ -288,8 +290,10 @@ class TargetMetrics(NamedTuple):
     time_s: float
     overshoot_position_pct: float
     overshoot_angle_pct: float
-    response80_position_s: float
-    response80_angle_s: float
+    response80_des_position_s: float
+    response80_des_angle_s: float
+    response80_robot_position_s: float
+    response80_robot_angle_s: float
     initial_distance_m: float
     initial_angle_rad: float
 
@@ -333,8 +337,8 @@ def reduce_trial(
 ) -> TrialReduction:
     """Per-target metrics and normalised profiles of one trial (pure; see the module docstring).
 
-    Overshoot uses the desired effector against the effector target, the response time the
-    robot effector against the effector target, the profiles the desired effector (against the
+    Overshoot uses the desired effector against the effector target, the response times the
+    desired and the robot effector against the effector target, the profiles the desired effector (against the
     effector target) and the hand (against the hand target).
     """
     k = len(targets.target_index)
@@ -374,7 +378,7 @@ def reduce_trial(
         eff = targets.eff[row]
         if len(window) < 2:
             metrics.append(
-                TargetMetrics(index, targets.kind[row], reached, time_s, *([math.nan] * 6))
+                TargetMetrics(index, targets.kind[row], reached, time_s, *([math.nan] * 8))
             )
             continue
         t = samples.t[window]
@@ -391,10 +395,16 @@ def reduce_trial(
                 time_s=time_s,
                 overshoot_position_pct=overshoot_position_pct(des[:, :3], eff[:3], tolerance_m),
                 overshoot_angle_pct=overshoot_angle_pct(des[:, 3:], eff[3:], tolerance_rad),
-                response80_position_s=response_time(
+                response80_des_position_s=response_time(
+                    t, errors["des_position"][window], fraction, min_initial=tolerance_m
+                ),
+                response80_des_angle_s=response_time(
+                    t, errors["des_angle"][window], fraction, min_initial=tolerance_rad
+                ),
+                response80_robot_position_s=response_time(
                     t, rob_position_error[window], fraction, min_initial=tolerance_m
                 ),
-                response80_angle_s=response_time(
+                response80_robot_angle_s=response_time(
                     t, rob_angle_error[window], fraction, min_initial=tolerance_rad
                 ),
                 initial_distance_m=float(errors["des_position"][window[0]]),
@@ -443,12 +453,16 @@ def summarise_profiles(errors: FloatArray, speeds: FloatArray) -> ProfileSummary
 class PhaseSplit(NamedTuple):
     """The end of the ballistic phase on normalised time, and the amplitude covered by then.
 
-    ``method`` names the rule that found it: ``"speed-sd minimum"`` or ``"speed below 10 %"``.
+    ``method`` names the rule that found it: ``"speed-sd minimum"`` or ``"speed below 10 %"``,
+    or says why there is none (``"refused: ..."`` when the rule would place it after the median
+    motion has ended; both fractions are then NaN). ``motion_end_fraction`` is the normalised
+    time at which the median motion ends (its error first within ``MOTION_END_ERROR``).
     """
 
     time_fraction: float
     amplitude_fraction: float
     method: str
+    motion_end_fraction: float = math.nan
 
 
 #: Moving-average width (grid points) applied to the speed sd before looking for its minimum.
@@ -459,6 +473,10 @@ SPLIT_PLATEAU_SHARE = 0.02
 SPLIT_MAX_SPEED_SHARE = 0.25
 #: Fallback rule: the ballistic phase ends when the median speed falls below this share of its peak.
 SPLIT_FALLBACK_SPEED_SHARE = 0.1
+#: The median motion has ended once its normalised error is within this share of the amplitude:
+#: a split found at or after that point is refused (there is no adjustment phase left to split
+#: off; the effector is at rest while the robot catches up).
+MOTION_END_ERROR = 0.02
 
 
 def phase_split(summary: ProfileSummary) -> PhaseSplit:
@@ -476,11 +494,12 @@ def phase_split(summary: ProfileSummary) -> PhaseSplit:
     When the search reaches 95 % without finding one, the split falls back to the first time
     after the peak at which the median speed drops below ``SPLIT_FALLBACK_SPEED_SHARE`` of its
     peak. The amplitude fraction is ``1 - median error`` at
-    the split.
+    the split. A split at or after the end of the median motion (its error first within
+    ``MOTION_END_ERROR``) is refused: both fractions NaN, ``method`` says where each lay.
     """
     grid = summary.grid
     if summary.n_targets == 0 or not np.all(np.isfinite(summary.speed_median)):
-        return PhaseSplit(math.nan, math.nan, "no profiles")
+        return PhaseSplit(math.nan, math.nan, "no profiles", math.nan)
     n = len(grid)
     i_peak = int(np.argmax(summary.speed_median))
     i_end = int(np.searchsorted(grid, 0.95))
@@ -509,7 +528,21 @@ def phase_split(summary: ProfileSummary) -> PhaseSplit:
         peak = summary.speed_median[i_peak]
         after = np.flatnonzero(summary.speed_median[i_peak:] < SPLIT_FALLBACK_SPEED_SHARE * peak)
         i_split = i_peak + int(after[0]) if len(after) else n - 1
-    return PhaseSplit(float(grid[i_split]), float(1.0 - summary.error_median[i_split]), method)
+    ended = np.flatnonzero(summary.error_median[i_peak:] <= MOTION_END_ERROR)
+    i_motion_end = i_peak + int(ended[0]) if len(ended) else n - 1
+    motion_end = float(grid[i_motion_end])
+    if i_split >= i_motion_end:
+        return PhaseSplit(
+            math.nan,
+            math.nan,
+            f"refused: the {method} rule lands at {grid[i_split]:.0%} of the time, at or after "
+            f"the end of the median motion ({motion_end:.0%}, within "
+            f"{MOTION_END_ERROR:.0%} of the target): no adjustment phase to split off",
+            motion_end,
+        )
+    return PhaseSplit(
+        float(grid[i_split]), float(1.0 - summary.error_median[i_split]), method, motion_end
+    )
 
 
 class CoordinationCurve(NamedTuple):
@@ -518,6 +551,68 @@ class CoordinationCurve(NamedTuple):
     position: FloatArray
     rotation: FloatArray
     n_targets: int
+
+
+def ballistic_cut(rows: FloatArray, split_time: float, n_points: int) -> FloatArray:
+    """Profile rows (on the full-movement grid) cut at ``split_time``, resampled on ``n_points``
+    points of ``[0, split_time]`` and renormalised 1 -> 0 on that phase (NaN rows: no motion)."""
+    rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
+    grid = profile_grid(rows.shape[1])
+    ballistic = np.linspace(0.0, split_time, n_points)
+    # Linear interpolation of every row at once: the grid is shared.
+    idx = np.clip(np.searchsorted(grid, ballistic, side="right") - 1, 0, len(grid) - 2)
+    w = (ballistic - grid[idx]) / (grid[idx + 1] - grid[idx])
+    values = rows[:, idx] * (1.0 - w) + rows[:, idx + 1] * w
+    start, end = values[:, :1], values[:, -1:]
+    span = start - end
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = (values - end) / span
+    out[np.abs(span[:, 0]) < 1e-9] = math.nan
+    return out
+
+
+class BallisticProfile(NamedTuple):
+    """Median and sd across targets of the ballistic phase renormalised in time and amplitude:
+    error 1 -> 0 and speed ``-d e / d s`` on ``grid`` (ballistic time 0 -> 1)."""
+
+    grid: FloatArray
+    error_median: FloatArray
+    error_sd: FloatArray
+    speed_median: FloatArray
+    speed_sd: FloatArray
+    n_targets: int
+
+
+def ballistic_profile(
+    profiles: FloatArray, split_time: float, n_points: int = COORDINATION_POINTS
+) -> BallisticProfile:
+    """The ballistic phase of ``profiles`` (rows on the full grid) as :class:`BallisticProfile`."""
+    grid = np.linspace(0.0, 1.0, n_points)
+    nan = np.full(n_points, math.nan)
+    profiles = np.atleast_2d(np.asarray(profiles, dtype=np.float64))
+    if not (np.isfinite(split_time) and split_time > 0) or profiles.shape[0] == 0:
+        return BallisticProfile(grid, nan, nan, nan, nan, 0)
+    rows = ballistic_cut(profiles[np.all(np.isfinite(profiles), axis=1)], split_time, n_points)
+    rows = rows[np.all(np.isfinite(rows), axis=1)]
+    if len(rows) == 0:
+        return BallisticProfile(grid, nan, nan, nan, nan, 0)
+    speeds = -np.gradient(rows, grid, axis=1)
+    return BallisticProfile(
+        grid,
+        np.median(rows, axis=0),
+        rows.std(axis=0),
+        np.median(speeds, axis=0),
+        speeds.std(axis=0),
+        len(rows),
+    )
+
+
+def coordination_side(curve: CoordinationCurve) -> float:
+    """Mean of ``rotation - position`` along a coordination curve: > 0 above ``y = x`` (the
+    rotation error lags the position error), < 0 below; NaN for an empty curve."""
+    if curve.n_targets == 0:
+        return math.nan
+    return float(np.mean(curve.rotation - curve.position))
 
 
 def coordination_curve(
@@ -544,23 +639,8 @@ def coordination_curve(
     )
     if not keep.any():
         return CoordinationCurve(nan, nan.copy(), 0)
-    grid = profile_grid(position_profiles.shape[1])
-    ballistic = np.linspace(0.0, split_time, n_points)
-
-    def cut(rows: FloatArray) -> FloatArray:
-        # Linear interpolation of every row at once: the grid is shared.
-        idx = np.clip(np.searchsorted(grid, ballistic, side="right") - 1, 0, len(grid) - 2)
-        w = (ballistic - grid[idx]) / (grid[idx + 1] - grid[idx])
-        values = rows[:, idx] * (1.0 - w) + rows[:, idx + 1] * w
-        start, end = values[:, :1], values[:, -1:]
-        span = start - end
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out = (values - end) / span
-        out[np.abs(span[:, 0]) < 1e-9] = math.nan
-        return out
-
-    pos = cut(position_profiles[keep])
-    rot = cut(rotation_profiles[keep])
+    pos = ballistic_cut(position_profiles[keep], split_time, n_points)
+    rot = ballistic_cut(rotation_profiles[keep], split_time, n_points)
     valid = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(rot), axis=1)
     if not valid.any():
         return CoordinationCurve(nan, nan.copy(), 0)

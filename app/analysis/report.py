@@ -31,6 +31,7 @@ from app.analysis.data import (
     load_trials,
     open_study,
     participant_labels,
+    simulated_participants,
 )
 from app.analysis.metrics import (
     PROFILE_KEYS,
@@ -42,11 +43,14 @@ from app.analysis.metrics import (
     SPLIT_SMOOTHING,
     TOLERANCE_ANGLE_RAD,
     TOLERANCE_POSITION_M,
+    BallisticProfile,
     CoordinationCurve,
     FloatArray,
     PhaseSplit,
     ProfileSummary,
+    ballistic_profile,
     coordination_curve,
+    coordination_side,
     median_curve,
     phase_split,
     reduce_trial,
@@ -96,6 +100,12 @@ class StudyAnalysis:
     answers: pd.DataFrame
     questionnaire: QuestionnaireStats
     notes: list[str] = field(default_factory=list)
+    #: mode -> component -> the hand's ballistic phase, renormalised (trials with feedback).
+    hand_ballistic: dict[str, dict[str, BallisticProfile]] = field(default_factory=dict)
+    #: mode -> the end of the ballistic phase used for the coordination curves (normalised time).
+    ballistic_end: dict[str, float] = field(default_factory=dict)
+    #: participants stored as simulated, out of ``participants``.
+    n_simulated: int = 0
 
 
 TARGET_COLUMNS = (
@@ -110,8 +120,10 @@ TARGET_COLUMNS = (
     "time_s",
     "overshoot_position_pct",
     "overshoot_angle_pct",
-    "response80_position_s",
-    "response80_angle_s",
+    "response80_des_position_s",
+    "response80_des_angle_s",
+    "response80_robot_position_s",
+    "response80_robot_angle_s",
     "initial_distance_m",
     "initial_angle_rad",
 )
@@ -185,13 +197,35 @@ def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> S
             profiles[mode][component] = summary
             splits[mode][component] = phase_split(summary)
 
+    # The ballistic phase ends at the position split; when that is refused (the median motion
+    # has no adjustment phase), the whole median motion is taken as ballistic, and said so.
+    ballistic_end: dict[str, float] = {}
+    for mode in MODES:
+        split = splits[mode]["position"]
+        ballistic_end[mode] = split.time_fraction
+        if not np.isfinite(split.time_fraction) and np.isfinite(split.motion_end_fraction):
+            ballistic_end[mode] = split.motion_end_fraction
+            notes.append(
+                f"{mode.capitalize()}: no ballistic/adjustment split ({split.method}); the "
+                f"coordination curves and the hand ballistic figure use the whole median motion "
+                f"(to {split.motion_end_fraction:.0%} of the time)."
+            )
+    hand_ballistic = {
+        mode: {
+            component: ballistic_profile(
+                all_of(profile_parts, mode, f"hand_{component}"), ballistic_end[mode]
+            )
+            for component in COMPONENTS
+        }
+        for mode in MODES
+    }
     coordination: dict[str, dict[str, dict[str, CoordinationCurve]]] = {}
     coordination_median: dict[str, dict[str, CoordinationCurve]] = {}
     for stream in STREAMS:
         coordination[stream] = {}
         coordination_median[stream] = {}
         for mode in MODES:
-            split_time = splits[mode]["position"].time_fraction
+            split_time = ballistic_end[mode]
             curves = {
                 label: coordination_curve(
                     stacked(profile_parts, (label, mode), f"{stream}_position"),
@@ -222,6 +256,9 @@ def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> S
         answers=answers,
         questionnaire=qstats,
         notes=notes,
+        hand_ballistic=hand_ballistic,
+        ballistic_end=ballistic_end,
+        n_simulated=simulated_participants(conn),
     )
 
 
@@ -276,6 +313,7 @@ def split_table(analysis: StudyAnalysis) -> pd.DataFrame:
                 "targets": analysis.profiles[mode][component].n_targets,
                 "ballistic time share": split.time_fraction,
                 "ballistic amplitude share": split.amplitude_fraction,
+                "median motion ends at": split.motion_end_fraction,
                 "method": split.method,
             }
             for mode in MODES
@@ -329,6 +367,29 @@ def coordination_table(analysis: StudyAnalysis) -> pd.DataFrame:
                 )
     columns = ["stream", "mode", "participant", "point", "position_error", "rotation_error"]
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=columns)
+
+
+def coordination_side_table(analysis: StudyAnalysis) -> pd.DataFrame:
+    """Per stream and mode: the median curve's side of ``y = x`` and the participants above and
+    below it (the side is the mean of rotation - position error along the curve)."""
+    rows = []
+    for stream in STREAMS:
+        for mode in MODES:
+            sides = [coordination_side(c) for c in analysis.coordination[stream][mode].values()]
+            sides = [v for v in sides if np.isfinite(v)]
+            rows.append(
+                {
+                    "stream": STREAM_TEXT[stream],
+                    "mode": mode,
+                    "median curve: mean(rotation - position)": coordination_side(
+                        analysis.coordination_median[stream][mode]
+                    ),
+                    "participants above y = x": sum(v > 0 for v in sides),
+                    "participants below y = x": sum(v < 0 for v in sides),
+                    "participants": len(sides),
+                }
+            )
+    return pd.DataFrame(rows)
 
 
 def pvalue_table(analysis: StudyAnalysis) -> pd.DataFrame:
@@ -390,9 +451,11 @@ max(0, max<sub>t</sub> <i>s</i>(t) − <i>d</i><sub>0</sub> − tolerance) / <i>
 log(R<sub>0</sub><sup>T</sup>R(t)) projected on the axis of log(R<sub>0</sub><sup>T</sup>R*),
 tolerance {math.degrees(TOLERANCE_ANGLE_RAD):.0f}°. Targets whose initial distance is within the
 tolerance have no overshoot (n/a).</li>
-<li><b>{RESPONSE_FRACTION:.0%} response time</b> of the robot effector: the first time after
-<code>t_shown</code> at which its position error (resp. angle error) to the target is at most
-{1 - RESPONSE_FRACTION:.0%} of its initial value (linear interpolation between samples).</li>
+<li><b>{RESPONSE_FRACTION:.0%} response time</b> of the desired effector (the paper's timing of
+the ballistic motion) and, beside it, of the robot effector (bounded by the servo): the first
+time after <code>t_shown</code> at which its position error (resp. angle error) to the target is
+at most {1 - RESPONSE_FRACTION:.0%} of its initial value (linear interpolation between
+samples).</li>
 <li><b>Normalised profiles</b> (desired effector, trials with feedback): each target's error is
 mapped to time 0 (shown) … 1 (reached) and amplitude 1 … 0, resampled on {PROFILE_POINTS} points;
 the speed is −d(error)/d(time) in these units. Median and standard deviation across targets.</li>
@@ -421,6 +484,35 @@ zero give n/a with a note.</li>
 """
 
 
+SIMULATED_MODEL = """The simulated participant (app/experiment/participant.py) models: a
+reaction time; a visual delay; a ballistic primary movement (minimum jerk, Fitts duration, the
+rotation finishing a little before the translation) with end-point variability that sometimes
+over-reaches; corrective sub-movements after a delay, from the blue desired effector, or without
+it from the lagging robot extrapolated ahead; per-participant parameters; learning across trials
+(faster and over-reaching at trial 2 when told the targets repeat, more careful at trial 3,
+better lag prediction and ballistic precision on the second trial without feedback). It does
+not model: fatigue, attention lapses, tremor, the headset's own latency and tracking noise,
+depth misperception, real learning curves (the trial effects are scheduled), or questionnaire
+answers from experience (they follow a fixed rule, see the questionnaire section). Its results
+show what the analysis gives on such data; how close they are to the paper's is
+benchmarks/fidelity.py's table, not a reproduction of the paper's results."""
+
+
+def simulated_notice(analysis: StudyAnalysis) -> list[str]:
+    """The first-screen warning when some or all participants are simulated (else nothing)."""
+    if analysis.n_simulated == 0:
+        return []
+    who = (
+        "All participants"
+        if analysis.n_simulated == len(analysis.participants)
+        else f"{analysis.n_simulated} of {len(analysis.participants)} participants"
+    )
+    return [
+        f"<p class='note'><b>Simulated data.</b> {who} in this database are simulated, not "
+        f"people. {html.escape(SIMULATED_MODEL)}</p>"
+    ]
+
+
 def write_report(analysis: StudyAnalysis, out: Path) -> Path:
     """Write index.html, the PNG figures and the CSV tables into ``out``; the HTML's path."""
     out.mkdir(parents=True, exist_ok=True)
@@ -432,6 +524,7 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         "phase_split.csv": split_table(analysis),
         "profiles.csv": profile_table(analysis),
         "coordination.csv": coordination_table(analysis),
+        "coordination_sides.csv": coordination_side_table(analysis),
         "questionnaire_answers.csv": analysis.answers,
         "questionnaire_normality.csv": analysis.questionnaire.normality,
         "questionnaire_wilcoxon.csv": analysis.questionnaire.pairs,
@@ -445,6 +538,7 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         "<title>wand-teleop report</title>",
         f"<style>{_CSS}</style></head><body>",
         "<h1>wand-teleop study report</h1>",
+        *simulated_notice(analysis),
         f"<p>Database: <code>{html.escape(str(analysis.db_path))}</code>; "
         f"{len(analysis.participants)} participant(s), {len(analysis.trials)} trial(s), "
         f"{analysis.n_samples} samples logged at "
@@ -476,16 +570,28 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
                 "Desired-effector overshoot beyond the tolerance, rotation",
             ),
             (
-                "response80_position.png",
-                "response80_position_s",
+                "response80_des_position.png",
+                "response80_des_position_s",
                 "80 % response time (s)",
-                "Robot effector 80 % response time, position",
+                "Desired effector 80 % response time, position (times the ballistic motion)",
+            ),
+            (
+                "response80_des_angle.png",
+                "response80_des_angle_s",
+                "80 % response time (s)",
+                "Desired effector 80 % response time, angle (times the ballistic motion)",
+            ),
+            (
+                "response80_position.png",
+                "response80_robot_position_s",
+                "80 % response time (s)",
+                "Robot effector 80 % response time, position (bounded by the servo)",
             ),
             (
                 "response80_angle.png",
-                "response80_angle_s",
+                "response80_robot_angle_s",
                 "80 % response time (s)",
-                "Robot effector 80 % response time, angle",
+                "Robot effector 80 % response time, angle (bounded by the servo)",
             ),
         ]
         for name, column, ylabel, title in boxes:
@@ -513,6 +619,10 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
                 out / name,
             )
             parts += [f"<h3>{STREAM_TEXT[stream].capitalize()}</h3>", _img(name, name)]
+        parts.append(_html_table(coordination_side_table(analysis)))
+        parts.append("<h2>Hand motion in the ballistic phase</h2>")
+        figures.ballistic_figure(analysis.hand_ballistic, out / "hand_ballistic.png")
+        parts.append(_img("hand_ballistic.png", "hand ballistic trajectories and velocities"))
     else:
         parts.append("<p class='note'>No samples: no profiles and no coordination curves.</p>")
 

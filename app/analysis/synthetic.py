@@ -101,10 +101,10 @@ class TargetMotion:
             "time_s": self.t_reached - self.t_shown,
             "overshoot_position_pct": pct(self.ratio_position, d0, TOLERANCE_POSITION_M),
             "overshoot_angle_pct": pct(self.ratio_angle, th0, TOLERANCE_ANGLE_RAD),
-            "response80_position_s": (
+            "response80_robot_position_s": (
                 math.log(5.0) / self.robot_gain if d0 > TOLERANCE_POSITION_M else math.nan
             ),
-            "response80_angle_s": (
+            "response80_robot_angle_s": (
                 math.log(5.0) / self.robot_gain if th0 > TOLERANCE_ANGLE_RAD else math.nan
             ),
         }

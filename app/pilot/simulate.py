@@ -340,12 +340,13 @@ _ID_COLUMNS: dict[str, dict[str, str]] = {
     "events": {"id": "events", "session_id": "sessions", "trial_id": "trials"},
     "samples": {"trial_id": "trials"},
     "questionnaires": {"id": "questionnaires", "participant_id": "participants"},
+    "tracker_frames": {"session_id": "sessions"},
 }
 _WITH_ID = [t for t, cols in _ID_COLUMNS.items() if "id" in cols]
 
 
 def merge_database(source: Path, target: Path) -> None:
-    """Append every row of study database ``source`` to ``target`` (both of schema version 1),
+    """Append every row of study database ``source`` to ``target`` (both of the current schema version),
     shifting ids past ``target``'s so that nothing collides; one transaction."""
     from app.data.storage import Store
 

@@ -181,18 +181,27 @@ def test_phase_split_finds_the_pause_between_primary_and_corrective_movements():
     assert split.amplitude_fraction == pytest.approx(np.median(shares), abs=0.02)
 
 
-def test_phase_split_falls_back_to_the_speed_threshold_for_a_single_movement():
+def test_phase_split_refuses_a_split_after_a_single_movement_has_ended():
+    # One movement per target, ending at 50-90 % of the window, then rest: there is no
+    # adjustment phase; a split in the rest would be a ballistic phase of 100 % of the amplitude.
     grid = profile_grid()
     durations = np.random.default_rng(2).uniform(0.5, 0.9, 100)
-    errors = 1.0 - min_jerk(grid[None] / durations[:, None])
+    errors = 1.0 - min_jerk(np.clip(grid[None] / durations[:, None], 0.0, 1.0))
     speeds = -np.gradient(errors, grid, axis=1)
     summary = summarise_profiles(errors, speeds)
     split = phase_split(summary)
-    assert split.method in ("speed-sd minimum", "speed below 10 %")
-    # Wherever it lands, the ballistic phase has done most of the motion.
-    assert split.amplitude_fraction > 0.8
+    assert math.isnan(split.time_fraction) and math.isnan(split.amplitude_fraction)
+    assert split.method.startswith("refused:") and "end of the median motion" in split.method
+    # The median motion ends (within 2 %) a little before the median duration.
+    assert 0.5 < split.motion_end_fraction <= np.median(durations) + 0.02
     no_profiles = phase_split(summarise_profiles(np.full((2, 101), np.nan), np.zeros((2, 101))))
     assert math.isnan(no_profiles.time_fraction)
+
+
+def test_phase_split_keeps_the_split_before_the_corrective_movement():
+    shares = np.random.default_rng(3).uniform(0.8, 0.95, 200)
+    split = phase_split(summarise_profiles(*_two_submovements(shares)))
+    assert split.time_fraction < split.motion_end_fraction
 
 
 def test_summarise_profiles_takes_median_and_sd_and_drops_nan_rows():
@@ -281,8 +290,8 @@ def test_reduce_trial_recovers_every_known_metric(rate_hz: float):
         for name in (
             "overshoot_position_pct",
             "overshoot_angle_pct",
-            "response80_position_s",
-            "response80_angle_s",
+            "response80_robot_position_s",
+            "response80_robot_angle_s",
         ):
             value, expected = getattr(m, name), known[name]
             if math.isnan(expected):

@@ -20,12 +20,15 @@ EXPECTED_FIGURES = {
     "time_per_target.png",
     "overshoot_translation.png",
     "overshoot_rotation.png",
+    "response80_des_position.png",
+    "response80_des_angle.png",
     "response80_position.png",
     "response80_angle.png",
     "profiles_direct.png",
     "profiles_wand.png",
     "coordination_hand.png",
     "coordination_des.png",
+    "hand_ballistic.png",
     "questionnaire.png",
     "pvalues.png",
 }
@@ -35,6 +38,7 @@ EXPECTED_TABLES = {
     "phase_split.csv",
     "profiles.csv",
     "coordination.csv",
+    "coordination_sides.csv",
     "questionnaire_answers.csv",
     "questionnaire_normality.csv",
     "questionnaire_wilcoxon.csv",
@@ -79,7 +83,7 @@ def test_report_tables_hold_the_known_metrics(small_report: Path, small_study: S
         known, on=["participant", "mode", "trial_number", "target_index"], suffixes=("", "_known")
     )
     assert len(merged) == len(known) == 3 * 2 * 3 * 8
-    for column in ("time_s", "overshoot_position_pct", "response80_position_s"):
+    for column in ("time_s", "overshoot_position_pct", "response80_robot_position_s"):
         got, want = merged[column].to_numpy(), merged[f"{column}_known"].to_numpy()
         assert np.array_equal(np.isnan(got), np.isnan(want)), column
         ok = ~np.isnan(want)
@@ -196,7 +200,18 @@ def test_report_of_a_simulated_study_end_to_end(simulated_study: Path, tmp_path:
     # The simulated robot starts every target away from it: response times exist and precede
     # success, and the desired effector's ballistic phase covers most of the amplitude.
     reached = targets[targets["reached"]]
-    assert (reached["response80_position_s"] < reached["time_s"]).all()
+    assert (reached["response80_robot_position_s"] < reached["time_s"]).all()
+    # The desired effector (the participant's ballistic motion) gets there before the robot.
+    both = reached.dropna(subset=["response80_des_position_s", "response80_robot_position_s"])
+    assert len(both) > 0
+    assert (both["response80_des_position_s"] < both["response80_robot_position_s"]).all()
+    page = (out / "index.html").read_text(encoding="utf-8")
+    # Simulated data are said so before the first table.
+    assert page.index("Simulated data.") < page.index("<table")
+    assert "does\nnot model" in page or "does not model" in page.replace("\n", " ")
+    sides = pd.read_csv(out / "coordination_sides.csv")
+    counted = sides["participants above y = x"] + sides["participants below y = x"]
+    assert (counted <= sides["participants"]).all() and (sides["participants"] == 2).all()
     split = pd.read_csv(out / "phase_split.csv")
     assert ((split["ballistic time share"] > 0) & (split["ballistic time share"] < 1)).all()
     assert (split["ballistic amplitude share"] > 0.5).all()
