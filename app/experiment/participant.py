@@ -1,6 +1,13 @@
 """A simulated participant: a person doing the task from what the view shows.
 
-The model (all poses in W, metres; rotations about the palm, expressed in W):
+The model (all poses in W, metres; rotations about the palm, expressed in W), after the
+motor-control literature: a reach is a ballistic primary movement followed by corrective
+sub-movements (Woodworth 1899; Meyer et al. 1988, the optimised sub-movement model), each a
+minimum-jerk profile (Flash & Hogan 1985) whose duration follows Fitts' law (Fitts 1954), with
+end-point variability proportional to the amplitude (Schmidt et al. 1979); translation and
+rotation are planned together but each with its own time course (Torres & Zipser 2004, the
+paper's reference for the coordination analysis). The paper itself cites only Torres & Zipser
+for motor control; the rest is the standard account its "ballistic / adjust" reading rests on.
 
 - Perception: the participant looks at the headset view
   (:meth:`app.experiment.session.Session.view`) ``perception_rate_hz`` times a second and acts
@@ -9,9 +16,13 @@ The model (all poses in W, metres; rotations about the palm, expressed in W):
   the view shows (the last tick's).
 - Internal model: the hand pose that would put the desired effector on the target is
   ``mapping.hand_for(target)``, misjudged by a per-target bias (``model_error_*``).
-- Ballistic movement: ``reaction_time_s`` after a new target appears, a minimum-jerk movement
-  covering ``ballistic_fraction`` (85-95 %) of the way to the (misjudged) hand goal, lasting
-  ``a + b log2(1 + D / W)`` (Fitts), with signal-dependent endpoint noise.
+- Ballistic (primary) movement: ``reaction_time_s`` after a new target appears, a minimum-jerk
+  movement towards the (misjudged) hand goal with an amplitude gain drawn per target and per
+  component around ``ballistic_fraction`` (sd ``reach_gain_sd``, twice that for the rotation,
+  :data:`ROTATION_GAIN_SD`): mostly short of the goal, sometimes past it. Its translation lasts
+  ``pacing * (a + b log2(1 + D / W))`` (Fitts, slowed to the slow robot: operators of a
+  sluggish or delayed manipulator slow down and "move and wait", Sheridan & Ferrell 1963), its
+  rotation ``rotation_timing`` times that (it ends a little earlier), with end-point noise.
 - Corrections: ``correction_delay_s`` after a movement ends, if the error it sees is above its
   satisfaction threshold, a smaller minimum-jerk movement by ``gain`` times that error (mapped
   into hand space through the mapping). With the feedback the error is the blue cube's; without
@@ -19,6 +30,13 @@ The model (all poses in W, metres; rotations about the palm, expressed in W):
   ``settle_speed_*``, then extrapolates it ``lag_prediction_s`` ahead from its visible speed --
   far shorter than the robot's real 2 s time constant (k = 0.5 1/s), so it over-corrects, the
   robot overshoots and the target takes longer.
+- Learning across trials (:class:`TrialPlan`, from what the participant is told and sees: it
+  counts the trials of each mode and those without feedback): trial 1 as above; trial 2, told
+  the targets repeat, over-reaches (``repeat_overreach`` added to the gain) with
+  :data:`REPEAT_NOISE` times the end-point noise; from trial 3 careful again
+  (:data:`PRACTISED_NOISE`); without feedback the primary movement has no online guidance
+  (:data:`NO_FEEDBACK_NOISE`, less on the second such trial) and, on the second trial without
+  feedback of a mode, the robot's lag is predicted ``lag_learning`` times further ahead.
 - No deadlock: while a target is not reached the participant keeps checking; after
   ``patience_s`` without success it corrects anyway and tightens its threshold. A correction
   that would take the hand beyond ``TRUST_RADIUS_M`` / ``TRUST_ANGLE_RAD`` of where it believes
@@ -26,6 +44,46 @@ The model (all poses in W, metres; rotations about the palm, expressed in W):
   without feedback the corrections would otherwise wind up without bound), or twice that far
   in any case, is replaced by a retreat: the hand goes back to the start point, waits
   ``RETREAT_WAIT_S`` and makes a new ballistic movement.
+
+Sources of the parameters (ranges drawn per participant in :meth:`ParticipantParams.from_seed`;
+"paper" = /work/shared/paper.tex, "fidelity" = the row of ``benchmarks/fidelity.py`` it is
+calibrated to):
+
+======================== ================ ====================================================
+parameter                range            source
+======================== ================ ====================================================
+reaction_time_s          0.22-0.32 s      simple visual reaction times (Luce 1986)
+correction_delay_s       0.15-0.25 s      visual feedback loop time (Keele & Posner 1968;
+                                          Elliott et al. 2010: 100-200 ms)
+visual_delay_s           0.08-0.12 s      retina-to-cortex latency (~100 ms)
+ballistic_fraction       0.85-0.95        paper: ballistic 80-95 % of the amplitude; primary
+                                          movements undershoot (Elliott et al. 2010)
+fitts_a_s, fitts_b_s     0.15-0.25, 0.12- Fitts' law constants of arm reaches (MacKenzie 1992)
+                         0.18 s/bit
+endpoint_noise           4-8 % of D       Schmidt et al. 1979 (sd proportional to amplitude)
+endpoint_noise_floor_*   0.5-1.5 mm,      hand tremor / tracking floor
+                         0.3-0.8 deg
+model_error_*            5-12 mm,         misjudging the mapping's hand goal; calibrated to
+                         1.5-4 deg        the need for corrections (paper: adjust phase)
+gain_feedback/robot      0.75-0.95        corrections undershoot like primaries
+lag_prediction_s         0.1-0.35 s       calibrated: overshoot without feedback (paper:
+                                          higher without, fig. overshoots)
+satisfied_fraction       0.35-0.55        aims inside the tolerance
+patience_s               2-3 s            no deadlock (not in the paper)
+settle_speed_*           6-12 cm/s,       waits for the robot to slow before judging it
+                         12-24 deg/s
+pacing                   3.8-4.6          calibrated: ballistic ~50 % of the time (paper,
+                                          Results "End effector Motion"; fidelity "ballistic
+                                          phase"); Sheridan & Ferrell 1963
+rotation_timing          0.85-0.95        calibrated: hand coordination slightly below y = x
+                                          (paper, Discussion); Torres & Zipser 2004
+reach_gain_sd            0.05-0.08        calibrated: overshoot present with feedback, within
+                                          ~10 % (paper, Discussion)
+repeat_overreach         0.10-0.18        calibrated: overshoot spike at trial 2, drop at 3
+                                          (paper, Results "Overshoot", Discussion)
+lag_learning             1.3-1.8          calibrated: trial 6 overshoot below trial 4 (paper)
+REPEAT_NOISE etc.        constants        see their comments below
+======================== ================ ====================================================
 
 It drives the session only through :meth:`app.experiment.session.Session.submit_hand_pose` (at
 ``submit_rate_hz``, like a tracker) and reads only :meth:`app.experiment.session.Session.view`.
@@ -44,6 +102,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from app.experiment.mapping import Mode
 from app.experiment.session import RUNNING_STATES, HeadsetView, Session, SessionState
 
 FloatArray = npt.NDArray[np.float64]
@@ -82,6 +141,11 @@ class ParticipantParams:
     patience_s: float
     settle_speed_mps: float
     settle_speed_rps: float
+    pacing: float = 1.0
+    rotation_timing: float = 1.0
+    reach_gain_sd: float = 0.0
+    repeat_overreach: float = 0.0
+    lag_learning: float = 1.0
     perception_rate_hz: float = 30.0
     submit_rate_hz: float = 240.0
 
@@ -112,6 +176,12 @@ class ParticipantParams:
             patience_s=u(2.0, 3.0),
             settle_speed_mps=u(0.06, 0.12),
             settle_speed_rps=math.radians(u(12.0, 24.0)),
+            # Drawn after the older parameters so that those keep their values per seed.
+            pacing=u(3.8, 4.6),
+            rotation_timing=u(0.85, 0.95),
+            reach_gain_sd=u(0.05, 0.08),
+            repeat_overreach=u(0.10, 0.18),
+            lag_learning=u(1.3, 1.8),
         )
 
     def as_dict(self) -> dict[str, float]:
@@ -120,14 +190,49 @@ class ParticipantParams:
 
 
 class _Movement(NamedTuple):
-    """A minimum-jerk movement of the hand from (p0, R0) by (dp, dtheta) in W."""
+    """A minimum-jerk movement of the hand from (p0, R0) by (dp, dtheta) in W; the translation
+    takes ``duration`` s, the rotation ``duration_rot`` s, both from ``t0``."""
 
     t0: float
     duration: float
+    duration_rot: float
     p0: FloatArray
     R0: FloatArray
     dp: FloatArray
     dtheta: FloatArray
+
+
+class TrialPlan(NamedTuple):
+    """How the participant moves in the current trial, from what it knows of the protocol.
+
+    ``speed``: divides the primary movement's duration; ``overreach``: added to its amplitude
+    gain; ``noise``: multiplies its end-point noise; ``lag_prediction_s``: how far ahead it
+    extrapolates the robot when the feedback is hidden.
+    """
+
+    speed: float
+    overreach: float
+    noise: float
+    lag_prediction_s: float
+
+
+#: Learning across trials (see the module docstring): the factors per trial of a mode.
+#: Trial 2, told the targets repeat: faster and over-reaching, less precise (paper, Discussion:
+#: "attempted to expedite their movements, inadvertently resulting in higher overshoot").
+REPEAT_SPEED = 1.0
+REPEAT_NOISE = 3.5
+#: The rotation's amplitude gain varies this much more than the translation's (calibrated to the
+#: paper's rotation overshoot, present with feedback but "not exceeding 10 %": with the 10 deg
+#: tolerance on 0-45 deg rotations a gain as precise as the translation's never shows one).
+ROTATION_GAIN_SD = 2.0
+#: Trial 3 on: "an awareness that the overshoot strategy was sub-optimal": back to a careful
+#: amplitude, the end-point noise a little lower with practice.
+PRACTISED_NOISE = 0.9
+#: Without the blue feedback the primary movement has no online visual guidance of the desired
+#: effector (Woodworth 1899; Elliott et al. 2010: end-point variability grows without vision of
+#: the controlled point): more end-point noise, less on the second such trial ("better
+#: integration of the mapping, leading to more accurate ballistic motions", paper, Discussion).
+NO_FEEDBACK_NOISE = (2.2, 1.2)
 
 
 def _next_slot(slot: float, period: float, t: float) -> float:
@@ -187,6 +292,9 @@ class SimulatedParticipant:
         self._going_to_start = False
         self._ballistic_pending = False
         self._extra_wait_s = 0.0
+        self._trials_in_mode: dict[Mode, int] = {}
+        self._no_feedback_in_mode: dict[Mode, int] = {}
+        self._plan = TrialPlan(1.0, 0.0, 1.0, params.lag_prediction_s)
         self.corrections = 0  # corrective sub-movements made (all targets)
         self.retreats = 0  # back-off-and-retry moves (the robot stuck at a limit)
 
@@ -209,6 +317,11 @@ class SimulatedParticipant:
             self.session.submit_hand_pose(self._hand, t)
 
     @property
+    def plan(self) -> TrialPlan:
+        """How it moves in the current trial (what it has learnt so far)."""
+        return self._plan
+
+    @property
     def T_world_hand(self) -> pin.SE3:
         """The hand's current pose in W (what the participant feels)."""
         return self._hand
@@ -218,32 +331,54 @@ class SimulatedParticipant:
     def _advance(self, t: float) -> None:
         move = self._move
         assert move is not None
-        s = (t - move.t0) / move.duration
-        if s <= 0.0:
+        elapsed = t - move.t0
+        if elapsed <= 0.0:
             return
-        if s >= 1.0:
-            s = 1.0
+        s = elapsed / move.duration
+        s_rot = elapsed / move.duration_rot
+        if s >= 1.0 and s_rot >= 1.0:
             self._move = None
             self._t_last_action = t
             self._t_decide = t + self.params.correction_delay_s + self._extra_wait_s
             self._extra_wait_s = 0.0
-        f = _min_jerk(s)
-        self._hand = pin.SE3(pin.exp3(f * move.dtheta).dot(move.R0), move.p0 + f * move.dp)
+        f = _min_jerk(min(s, 1.0))
+        f_rot = _min_jerk(min(s_rot, 1.0))
+        self._hand = pin.SE3(pin.exp3(f_rot * move.dtheta).dot(move.R0), move.p0 + f * move.dp)
 
-    def _start_move(self, t: float, dp: FloatArray, dtheta: FloatArray, noisy: bool) -> None:
+    def _start_move(
+        self,
+        t: float,
+        dp: FloatArray,
+        dtheta: FloatArray,
+        noisy: bool,
+        primary: bool = False,
+    ) -> None:
         p = self.params
         size = _norm(dp) + RADIUS_FOR_ANGLE_M * _norm(dtheta)
         width = self.session.config.position_tolerance_m
         duration = p.fitts_a_s + p.fitts_b_s * math.log2(1.0 + size / width)
+        noise = p.endpoint_noise
+        duration_rot = duration
+        if primary:
+            # The primary movement is paced to the slow robot and timed per component.
+            duration *= p.pacing / self._plan.speed
+            duration_rot = duration * p.rotation_timing
+            noise *= self._plan.noise
         if noisy:
             rng = self._rng
-            sd_p = p.endpoint_noise * _norm(dp) + p.endpoint_noise_floor_m
-            sd_r = p.endpoint_noise * _norm(dtheta) + p.endpoint_noise_floor_rad
+            sd_p = noise * _norm(dp) + p.endpoint_noise_floor_m
+            sd_r = noise * _norm(dtheta) + p.endpoint_noise_floor_rad
             dp = dp + rng.normal(0.0, sd_p / math.sqrt(3.0), 3)
             dtheta = dtheta + rng.normal(0.0, sd_r / math.sqrt(3.0), 3)
         hand = self._hand
         self._move = _Movement(
-            t, duration, np.array(hand.translation), np.array(hand.rotation), dp, dtheta
+            t,
+            duration,
+            duration_rot,
+            np.array(hand.translation),
+            np.array(hand.rotation),
+            dp,
+            dtheta,
         )
         self._t_decide = None
         self._t_last_action = t
@@ -263,7 +398,7 @@ class SimulatedParticipant:
         if seen.state not in RUNNING_STATES or snap.mapping is None:
             return
         if seen.trials_started != self._trial_key or seen.target_index != self._target:
-            self._new_target(t, seen)
+            self._new_target(t, seen, snap.mapping.mode)
             return
         if self._move is not None or self._t_decide is None or t < self._t_decide:
             return
@@ -289,7 +424,25 @@ class SimulatedParticipant:
             return
         self._start_move(t + self.params.reaction_time_s, dp, dtheta, noisy=False)
 
-    def _new_target(self, t: float, seen: HeadsetView) -> None:
+    def _new_trial(self, seen: HeadsetView, mode: Mode) -> None:
+        """Count the trial (the participant knows the protocol) and plan how it will move."""
+        p = self.params
+        n = self._trials_in_mode[mode] = self._trials_in_mode.get(mode, 0) + 1
+        if not seen.feedback_visible:
+            k = self._no_feedback_in_mode[mode] = self._no_feedback_in_mode.get(mode, 0) + 1
+            lag = p.lag_prediction_s * (1.0 if k == 1 else p.lag_learning)
+            noise = NO_FEEDBACK_NOISE[min(k, len(NO_FEEDBACK_NOISE)) - 1]
+            self._plan = TrialPlan(1.0, 0.0, noise, lag)
+        elif n == 2:
+            self._plan = TrialPlan(
+                REPEAT_SPEED, p.repeat_overreach, REPEAT_NOISE, p.lag_prediction_s
+            )
+        else:
+            self._plan = TrialPlan(1.0, 0.0, 1.0 if n == 1 else PRACTISED_NOISE, p.lag_prediction_s)
+
+    def _new_target(self, t: float, seen: HeadsetView, mode: Mode) -> None:
+        if seen.trials_started != self._trial_key:
+            self._new_trial(seen, mode)
         self._trial_key = seen.trials_started
         self._target = seen.target_index
         self._rng = np.random.default_rng([self.seed, seen.trials_started, seen.target_index or 0])
@@ -311,7 +464,13 @@ class SimulatedParticipant:
             # Misjudged goal: a bias of the internal model, drawn once per target.
             dp = dp + rng.normal(0.0, p.model_error_m / math.sqrt(3.0), 3)
             dtheta = dtheta + rng.normal(0.0, p.model_error_rad / math.sqrt(3.0), 3)
-            self._start_move(t, p.ballistic_fraction * dp, p.ballistic_fraction * dtheta, True)
+            # Amplitude gains, drawn per target and per component: mostly short of the goal,
+            # sometimes past it (more so when over-reaching on purpose).
+            mean_gain = p.ballistic_fraction + self._plan.overreach
+            sd_gain = p.reach_gain_sd * self._plan.noise
+            gain_p = mean_gain + sd_gain * float(rng.standard_normal())
+            gain_r = mean_gain + ROTATION_GAIN_SD * sd_gain * float(rng.standard_normal())
+            self._start_move(t, gain_p * dp, gain_r * dtheta, True, primary=True)
             return
         if seen.in_tolerance:
             # Green: hold still; look again later (it may turn red again).
@@ -403,6 +562,6 @@ class SimulatedParticipant:
             return seen.T_world_effector
         dt = seen.t - before.t
         dp, dtheta = _difference(before.T_world_effector, seen.T_world_effector)
-        k = self.params.lag_prediction_s / dt
+        k = self._plan.lag_prediction_s / dt
         T = seen.T_world_effector
         return pin.SE3(pin.exp3(k * dtheta) @ T.rotation, T.translation + k * dp)

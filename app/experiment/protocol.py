@@ -4,10 +4,11 @@ Each participant does both modes, 7 trials per mode; trials 4 and 6 of each mode
 without the desired-effector feedback (the blue cube and the wand hidden). The mode order is
 counterbalanced by the participant index: even indices start with Direct, odd ones with Wand.
 
-There is one questionnaire per (mode, feedback) condition, 4 per participant. Both
-questionnaires of a mode become due after that mode's last trial (trial 7), when the
-participant has experienced the mode with and without feedback; they are answered before the
-next mode starts.
+There is one questionnaire per (mode, feedback) condition, 4 per participant. By default
+(``questionnaires="session"``, as in the paper) all four are due after the whole session, the
+last trial of the second mode, in the order the modes were used, with feedback first. With
+``questionnaires="mode"`` both questionnaires of a mode are due after that mode's last trial
+(trial 7), answered before the next mode starts.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ from app.experiment.mapping import Mode, parse_mode
 TRIALS_PER_MODE = 7
 #: Trial numbers (1-based, within a mode) run without the desired-effector feedback.
 NO_FEEDBACK_TRIALS: tuple[int, ...] = (4, 6)
+#: When questionnaires are due: after the whole session (the paper's), or after each mode.
+QuestionnaireTiming = Literal["session", "mode"]
+QUESTIONNAIRE_TIMINGS: tuple[str, ...] = ("session", "mode")
 
 
 class ProtocolError(WandError, ValueError):
@@ -88,23 +92,32 @@ class Protocol:
 
     participant_index: int
     trials: tuple[TrialSpec, ...]
+    questionnaire_timing: QuestionnaireTiming = "session"
 
     @classmethod
-    def for_participant(cls, index: int) -> Protocol:
-        """The protocol of participant ``index`` (>= 0): even starts with Direct, odd with Wand.
+    def for_participant(
+        cls, index: int, questionnaires: QuestionnaireTiming = "session"
+    ) -> Protocol:
+        """The protocol of participant ``index`` (>= 0): even starts with Direct, odd with Wand;
+        questionnaires due after the whole ``"session"`` (default) or after each ``"mode"``.
 
         Raises:
-            ProtocolError: a negative index.
+            ProtocolError: a negative index, or an unknown questionnaire timing.
         """
         if isinstance(index, bool) or not isinstance(index, int) or index < 0:
             raise ProtocolError(f"participant index must be an integer >= 0, got {index!r}")
+        if questionnaires not in QUESTIONNAIRE_TIMINGS:
+            raise ProtocolError(
+                f"questionnaire timing must be one of {', '.join(QUESTIONNAIRE_TIMINGS)}, "
+                f"got {questionnaires!r}"
+            )
         order = (Mode.DIRECT, Mode.WAND) if index % 2 == 0 else (Mode.WAND, Mode.DIRECT)
         trials = tuple(
             TrialSpec(mode, number, number not in NO_FEEDBACK_TRIALS)
             for mode in order
             for number in range(1, TRIALS_PER_MODE + 1)
         )
-        return cls(index, trials)
+        return cls(index, trials, questionnaires)
 
     @property
     def mode_order(self) -> tuple[Mode, Mode]:
@@ -115,11 +128,14 @@ class Protocol:
     def questionnaires_due(self) -> tuple[QuestionnaireDue, ...]:
         """The 4 questionnaires, each with the trial after which it is due, in order.
 
-        Both conditions of a mode are due after that mode's trial 7; with feedback first.
+        Modes in the order used, with feedback first; all after the session's last trial
+        (``"session"``), or both conditions of a mode after that mode's trial 7 (``"mode"``).
         """
         due = []
         for mode in self.mode_order:
             last = next(t for t in self.trials if t.mode is mode and t.number == TRIALS_PER_MODE)
+            if self.questionnaire_timing == "session":
+                last = self.trials[-1]
             due += [QuestionnaireDue(Condition(mode, fb), last) for fb in (True, False)]
         return tuple(due)
 

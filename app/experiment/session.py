@@ -987,16 +987,23 @@ class Session:
         )
 
 
-def default_questionnaires(steps: Sequence[TrialSpec]) -> dict[int, tuple[Condition, ...]]:
-    """The protocol's rule for a bare list of steps: after the last trial of each mode, the
-    questionnaires of that mode's conditions (with feedback first), as
-    :attr:`app.experiment.protocol.Protocol.questionnaires_due` does."""
+def default_questionnaires(
+    steps: Sequence[TrialSpec], timing: str = "session"
+) -> dict[int, tuple[Condition, ...]]:
+    """The protocol's rule for a bare list of steps, as
+    :attr:`app.experiment.protocol.Protocol.questionnaires_due` does: the questionnaires of
+    every mode's conditions (modes in the order used, with feedback first) after the last step
+    (``"session"``), or each mode's after that mode's last step (``"mode"``)."""
     last: dict[Mode, int] = {}
     conditions: dict[Mode, set[bool]] = {}
     for i, spec in enumerate(steps):
         last[spec.mode] = i
         conditions.setdefault(spec.mode, set()).add(bool(spec.feedback))
-    return {
-        i: tuple(Condition(mode, fb) for fb in (True, False) if fb in conditions[mode])
-        for mode, i in last.items()
-    }
+    due: dict[int, tuple[Condition, ...]] = {}
+    for mode, i in last.items():
+        after = len(steps) - 1 if timing == "session" else i
+        due[after] = (
+            *due.get(after, ()),
+            *(Condition(mode, fb) for fb in (True, False) if fb in conditions[mode]),
+        )
+    return due

@@ -12,8 +12,9 @@ id offsets, in one transaction per participant. The result is the same file cont
 ``--jobs 1`` except for the wall-clock columns.
 
 Simulated questionnaires (so that the report has answers to analyse) follow a simple,
-documented rule, see :func:`simulated_answers`; the participant's ``params_json`` says so
-(``"questionnaires": "simulated"``).
+documented rule that reads nothing measured, see :data:`QUESTIONNAIRE_RULE`; the participant's
+``params_json`` says so (``"questionnaires": "simulated"``). They are answered after the whole
+session (the protocol's default timing, as in the paper).
 """
 
 from __future__ import annotations
@@ -57,10 +58,12 @@ DEFAULT_CONTROL_PERIOD_S = 0.01
 MAX_TRIAL_S_PER_TARGET = 120.0
 
 QUESTIONNAIRE_RULE = (
-    "simulated: p = clip(round(4 * log2(m_all / m_cond)), -3, 3) from the participant's median "
-    "time per target in the condition (m_cond) and overall (m_all); q1 = q2 = -p (effort, high "
-    "is bad; q2 one point worse without feedback), q3..q6 = p; then each answer +-1 with "
-    "probability 1/4 each from the participant's seed, clipped to [-3, 3]"
+    "simulated, independent of anything measured: each participant has an attitude a drawn "
+    "once from its seed (uniform integer in [0, 2]: generally positive, as the paper's "
+    "answers); q1 = q2 = -a (effort, high is bad), q3..q6 = a; then each answer of each "
+    "condition +-1 with probability 1/4 each, drawn from the participant's seed and the "
+    "condition, clipped to [-3, 3]. No condition (mode, feedback) changes the rule: any "
+    "difference between conditions in the report is noise, not an effect"
 )
 
 
@@ -131,16 +134,12 @@ def participant_seed(study_seed: int, index: int) -> int:
     return int(np.random.SeedSequence([study_seed, index]).generate_state(1)[0])
 
 
-def simulated_answers(
-    results: Sequence[TargetResult], mode: Mode, feedback: bool, seed: int
-) -> tuple[int, ...]:
+def simulated_answers(mode: Mode, feedback: bool, seed: int) -> tuple[int, ...]:
     """The six Likert answers of a simulated participant for one condition (see
-    :data:`QUESTIONNAIRE_RULE`): faster than its own overall median -> better answers."""
-    m_all = statistics.median(r.time_s for r in results)
-    cond = [r.time_s for r in results if r.mode is mode and r.feedback == feedback]
-    m_cond = statistics.median(cond) if cond else m_all
-    p = int(np.clip(round(4.0 * math.log2(m_all / m_cond)), -3, 3))
-    base = [-p, -p + (0 if feedback else 1), p, p, p, p]
+    :data:`QUESTIONNAIRE_RULE`): from its seed and the condition's noise only, never from its
+    measured times (a rule that read them would build the feedback effect in)."""
+    attitude = int(np.random.default_rng([seed, 7]).integers(0, 3))
+    base = [-attitude, -attitude, attitude, attitude, attitude, attitude]
     rng = np.random.default_rng([seed, 7, int(mode is Mode.WAND), int(feedback)])
     noise = rng.choice([-1, 0, 0, 1], size=6)
     return tuple(int(np.clip(b + n, -3, 3)) for b, n in zip(base, noise, strict=True))
@@ -263,7 +262,7 @@ def simulate_participant(
     with Store(db) as store:
         for mode, feedback in answers:
             store.add_questionnaire(
-                participant_id, mode, feedback, simulated_answers(results, mode, feedback, seed)
+                participant_id, mode, feedback, simulated_answers(mode, feedback, seed)
             )
     return ParticipantRun(
         index,
@@ -346,8 +345,8 @@ _WITH_ID = [t for t, cols in _ID_COLUMNS.items() if "id" in cols]
 
 
 def merge_database(source: Path, target: Path) -> None:
-    """Append every row of study database ``source`` to ``target`` (both of the current schema version),
-    shifting ids past ``target``'s so that nothing collides; one transaction."""
+    """Append every row of study database ``source`` to ``target`` (both of the current schema
+    version), shifting ids past ``target``'s so that nothing collides; one transaction."""
     from app.data.storage import Store
 
     Store(target).close()  # creates the schema if the file is new, checks it otherwise

@@ -86,6 +86,8 @@ def test_params_stay_in_their_documented_ranges() -> None:
     for seed in range(20):
         p = ParticipantParams.from_seed(seed)
         assert 0.85 <= p.ballistic_fraction <= 0.95
+        assert 0.85 <= p.rotation_timing < 1.0  # the rotation ends a little before the translation
+        assert p.pacing > 1.0 and p.lag_learning > 1.0 and p.repeat_overreach > 0.0
         # Predicting less than the robot's 2 s lag is what makes it overshoot without feedback.
         assert p.lag_prediction_s < 2.0
         assert p.satisfied_fraction < 1.0  # it aims inside the tolerance, never at its edge
@@ -103,3 +105,39 @@ def test_poses_go_through_submit_hand_pose_at_tracker_rate(robot: Any, layout: A
         loop.step_n(1, person.on_tick)
         calls.extend([loop.t] * (session.hand_poses_received - before))
     assert 235 <= len(calls) <= 241  # 240 Hz, quantised to 1 ms ticks
+
+
+def test_learns_across_the_trials_of_a_mode(robot: Any, layout: Any) -> None:
+    """Trial 2 (told the targets repeat) over-reaches, trial 3 is careful again; the second
+    trial without feedback predicts the robot's lag further ahead than the first."""
+    n_targets = 2
+    config = SessionConfig(control_period_s=DT, n_targets=n_targets, seed=1)
+    q0 = solve_ik(robot, layout.T_base_effector_start, robot.q_home).q
+    arm = SimulatedArm(robot, q0=q0, control_period_s=DT)
+    session = Session(robot, arm, layout, Protocol.for_participant(0), config)
+    params = ParticipantParams.from_seed(4)
+    person = SimulatedParticipant(session, params, 4)
+    loop = ControlLoop(session, arm, DT)
+    plans = []
+    for feedback in (True, True, True, False, True, False):
+        session.start_trial(mode=Mode.DIRECT, feedback=feedback)
+        assert loop.run_until(
+            lambda: session.state is SessionState.TRIAL_DONE,
+            max_duration_s=60.0 * n_targets,
+            on_tick=person.on_tick,
+        )
+        plans.append(person.plan)
+    first, repeat, careful, no_fb_1, _, no_fb_2 = plans
+    assert first.overreach == 0.0 and careful.overreach == 0.0
+    assert repeat.overreach == params.repeat_overreach > 0.0
+    assert repeat.noise > first.noise > careful.noise
+    assert no_fb_1.noise > no_fb_2.noise > first.noise
+    assert no_fb_1.lag_prediction_s == params.lag_prediction_s
+    assert no_fb_2.lag_prediction_s == pytest.approx(params.lag_prediction_s * params.lag_learning)
+    # The other mode starts from scratch: its own trial count.
+    session.start_trial(mode=Mode.WAND, feedback=True)
+    loop.run_until(
+        lambda: session.view().target_index is not None, max_duration_s=20.0, on_tick=person.on_tick
+    )
+    loop.step_n(20, person.on_tick)
+    assert person.plan.overreach == 0.0 and person.plan.noise == 1.0

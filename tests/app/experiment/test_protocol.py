@@ -42,8 +42,27 @@ def test_trial_spec_validates_its_number_and_mode() -> None:
         TrialSpec("joystick", 1, True)  # type: ignore[arg-type]
 
 
-def test_four_questionnaires_due_after_each_modes_last_trial() -> None:
+def test_four_questionnaires_due_after_the_whole_session_by_default() -> None:
     protocol = Protocol.for_participant(1)  # Wand first
+    due = protocol.questionnaires_due
+    assert [q.condition for q in due] == [
+        Condition(Mode.WAND, True),
+        Condition(Mode.WAND, False),
+        Condition(Mode.DIRECT, True),
+        Condition(Mode.DIRECT, False),
+    ]
+    assert [q.after for q in due] == [protocol.trials[13]] * 4
+    # No questionnaire between the modes: the second mode follows the first directly.
+    step = protocol.next_step(protocol.trials[:7])
+    assert step.kind == "trial" and step.trial == protocol.trials[7]
+    step = protocol.next_step(protocol.trials)
+    assert step.kind == "questionnaire" and len(step.questionnaires) == 4
+    with pytest.raises(ProtocolError, match="questionnaire timing"):
+        Protocol.for_participant(0, "trial")  # type: ignore[arg-type]
+
+
+def test_four_questionnaires_due_after_each_modes_last_trial() -> None:
+    protocol = Protocol.for_participant(1, questionnaires="mode")  # Wand first
     due = protocol.questionnaires_due
     assert [q.condition for q in due] == [
         Condition(Mode.WAND, True),
@@ -55,8 +74,9 @@ def test_four_questionnaires_due_after_each_modes_last_trial() -> None:
     assert all(q.after.number == 7 for q in due)
 
 
-def test_next_step_walks_the_whole_protocol() -> None:
-    protocol = Protocol.for_participant(0)
+@pytest.mark.parametrize("timing", ["session", "mode"])
+def test_next_step_walks_the_whole_protocol(timing: str) -> None:
+    protocol = Protocol.for_participant(0, questionnaires=timing)  # type: ignore[arg-type]
     completed: list[TrialSpec] = []
     answered: list[Condition] = []
     seen = []
@@ -71,12 +91,16 @@ def test_next_step_walks_the_whole_protocol() -> None:
         else:
             answered.extend(step.questionnaires)
     assert completed == list(protocol.trials)
-    assert seen == ["trial"] * 7 + ["questionnaire"] + ["trial"] * 7 + ["questionnaire", "finished"]
+    if timing == "mode":
+        middle = ["questionnaire"]
+    else:
+        middle = []
+    assert seen == ["trial"] * 7 + middle + ["trial"] * 7 + ["questionnaire", "finished"]
     assert set(answered) == {q.condition for q in protocol.questionnaires_due}
 
 
 def test_questionnaires_block_the_next_mode_until_answered() -> None:
-    protocol = Protocol.for_participant(0)
+    protocol = Protocol.for_participant(0, questionnaires="mode")
     first_mode = list(protocol.trials[:7])
     step = protocol.next_step(first_mode)
     assert step.kind == "questionnaire"

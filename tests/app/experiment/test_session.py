@@ -90,7 +90,13 @@ class Rig:
     """A session on a teleport arm, ticked at the config's period (1 ms by default); the test
     moves the 'robot' itself."""
 
-    def __init__(self, robot: Any, layout: Any, config: SessionConfig | None = None) -> None:
+    def __init__(
+        self,
+        robot: Any,
+        layout: Any,
+        config: SessionConfig | None = None,
+        protocol: Protocol | None = None,
+    ) -> None:
         self.layout = layout
         self.arm = TeleportArm(robot, layout.T_base_effector_start)
         self.rec = FakeRecorder()
@@ -99,7 +105,7 @@ class Rig:
             robot,
             self.arm,
             layout,
-            Protocol.for_participant(0),
+            protocol or Protocol.for_participant(0),
             config=self.config,
             recorder=self.rec,
             session_id=7,
@@ -315,11 +321,14 @@ def test_practice_trial_does_not_advance_the_protocol(rig: Rig) -> None:
     assert snap.state is SessionState.TRIAL_DONE and snap.step_index == 0
 
 
-def test_protocol_runs_to_the_end_with_its_questionnaires(robot: Any, layout: Any) -> None:
+@pytest.mark.parametrize("timing", ["session", "mode"])
+def test_protocol_runs_to_the_end_with_its_questionnaires(
+    robot: Any, layout: Any, timing: str
+) -> None:
     config = SessionConfig(control_period_s=DT, n_targets=2, dwell_s=0.0)
-    rig = Rig(robot, layout, config)
+    protocol = Protocol.for_participant(0, questionnaires=timing)  # type: ignore[arg-type]
+    rig = Rig(robot, layout, config, protocol=protocol)
     s = rig.session
-    protocol = Protocol.for_participant(0)
     seen_due = []
     for i, spec in enumerate(protocol.trials):
         assert s.start_trial() == spec
@@ -327,14 +336,15 @@ def test_protocol_runs_to_the_end_with_its_questionnaires(robot: Any, layout: An
         for _ in range(2):
             rig.put_robot_on_target()
             rig.tick()
-        if spec.number == 7:
+        if spec.number == 7 and (timing == "mode" or i == 13):
             assert s.state is SessionState.QUESTIONNAIRE_DUE
             with pytest.raises(SessionStateError, match="questionnaire"):
                 s.start_trial()
-            with pytest.raises(SessionStateError, match="not due"):
-                s.acknowledge_questionnaire(
-                    mode=Mode.WAND if spec.mode is Mode.DIRECT else "direct"
-                )
+            if timing == "mode":  # the other mode's questionnaires are not due yet
+                with pytest.raises(SessionStateError, match="not due"):
+                    s.acknowledge_questionnaire(
+                        mode=Mode.WAND if spec.mode is Mode.DIRECT else "direct"
+                    )
             while s.state is SessionState.QUESTIONNAIRE_DUE:
                 seen_due.append(s.acknowledge_questionnaire())
         expected = SessionState.FINISHED if i == 13 else SessionState.TRIAL_DONE
@@ -346,10 +356,15 @@ def test_protocol_runs_to_the_end_with_its_questionnaires(robot: Any, layout: An
         (Mode.WAND, False),
     ]
     # A bare list of steps gives the same questionnaires as the Protocol.
-    assert default_questionnaires(protocol.trials) == {
-        6: tuple(q.condition for q in protocol.questionnaires_due[:2]),
-        13: tuple(q.condition for q in protocol.questionnaires_due[2:]),
-    }
+    expected_due = (
+        {13: tuple(q.condition for q in protocol.questionnaires_due)}
+        if timing == "session"
+        else {
+            6: tuple(q.condition for q in protocol.questionnaires_due[:2]),
+            13: tuple(q.condition for q in protocol.questionnaires_due[2:]),
+        }
+    )
+    assert default_questionnaires(protocol.trials, timing) == expected_due
     with pytest.raises(SessionStateError, match="finished"):
         s.start_trial()
 
@@ -565,7 +580,7 @@ def _resumed(robot: Any, layout: Any, completed: Any, answered: Any = ()) -> Ses
         robot,
         arm,
         layout,
-        Protocol.for_participant(0),
+        Protocol.for_participant(0, questionnaires="mode"),
         config=SessionConfig(control_period_s=DT, n_targets=2, dwell_s=0.0),
         recorder=FakeRecorder(),
         session_id=7,

@@ -14,7 +14,6 @@ from app.cli import main
 from app.data.storage import Store
 from app.errors import StorageError
 from app.experiment.mapping import Mode
-from app.experiment.session import TargetResult
 from app.pilot.simulate import (
     DEFAULT_CONTROL_PERIOD_S,
     merge_database,
@@ -164,17 +163,26 @@ def test_existing_participants_are_not_overwritten(
     assert "already has participants S01" in err and "--first-index 1" in err
 
 
-def test_simulated_answers_follow_the_documented_rule() -> None:
-    def result(mode: Mode, feedback: bool, time_s: float) -> TargetResult:
-        return TargetResult(mode, 1, feedback, 0, time_s, 0.0)
+def test_simulated_answers_follow_the_documented_rule_and_read_no_times() -> None:
+    import inspect
 
-    results = [result(Mode.DIRECT, True, 4.0)] * 5 + [result(Mode.WAND, False, 8.0)] * 5
-    fast = simulated_answers(results, Mode.DIRECT, True, seed=3)
-    slow = simulated_answers(results, Mode.WAND, False, seed=3)
-    assert all(-3 <= a <= 3 for a in fast + slow)
-    # Faster than its own median: less effort (q1, q2), more control and a better score (q3-q6).
-    assert sum(fast[2:]) - sum(fast[:2]) > sum(slow[2:]) - sum(slow[:2])
-    assert simulated_answers(results, Mode.DIRECT, True, seed=3) == fast
+    # The rule takes no measured result at all: it cannot build a feedback effect in.
+    assert list(inspect.signature(simulated_answers).parameters) == ["mode", "feedback", "seed"]
+    for seed in range(30):
+        answers = {
+            (mode, fb): simulated_answers(mode, fb, seed)
+            for mode in (Mode.DIRECT, Mode.WAND)
+            for fb in (True, False)
+        }
+        assert all(-3 <= a <= 3 for values in answers.values() for a in values)
+        # Every condition is the participant's attitude +-1: effort answers (q1, q2) mirror the
+        # positive ones (q3-q6), and no two conditions differ by more than the noise.
+        for values in answers.values():
+            assert max(values[2:]) - min(values[2:]) <= 2
+            assert abs(values[0] + values[2]) <= 2
+        q3 = [values[2] for values in answers.values()]
+        assert max(q3) - min(q3) <= 2
+    assert simulated_answers(Mode.DIRECT, True, 3) == simulated_answers(Mode.DIRECT, True, 3)
     assert participant_label(0) == "S01" and participant_label(19) == "S20"
 
 
