@@ -217,8 +217,11 @@ class TrialPlan(NamedTuple):
 
 
 #: Learning across trials (see the module docstring): the factors per trial of a mode.
-#: Trial 2, told the targets repeat: faster and over-reaching, less precise (paper, Discussion:
-#: "attempted to expedite their movements, inadvertently resulting in higher overshoot").
+#: Trial 2, told the targets repeat: over-reaching and less precise (paper, Discussion:
+#: "attempted to expedite their movements, inadvertently resulting in higher overshoot"). The
+#: expediting is the over-reach (the 80 % point comes sooner); a shorter primary movement as
+#: well (1.1-1.15 tried) made the 80 % response time fall at trial 2, where the paper has it
+#: rise, so the duration is kept (speed 1.0).
 REPEAT_SPEED = 1.0
 REPEAT_NOISE = 3.5
 #: The rotation's amplitude gain varies this much more than the translation's (calibrated to the

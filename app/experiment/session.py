@@ -569,10 +569,20 @@ class Session:
             self._trial_id = self.recorder.start_trial(
                 self.session_id, trial.mode, trial.number, self._feedback, t
             )
+            # The hand targets stored are those of this trial's actual anchor: the hand pose that
+            # puts the desired effector on each target under the mapping just anchored (a trial
+            # starts anywhere within 3 cm / 15 deg of the start, so the nominal ones are off).
+            assert self._mapping is not None
+            hand_for = self._mapping.hand_for
             self.recorder.add_targets(
                 self._trial_id,
                 [
-                    (tg.index, tg.kind, pose_row(tg.T_world_hand), pose_row(tg.T_world_effector))
+                    (
+                        tg.index,
+                        tg.kind,
+                        pose_row(hand_for(tg.T_world_effector)),
+                        pose_row(tg.T_world_effector),
+                    )
                     for tg in targets
                 ],
             )

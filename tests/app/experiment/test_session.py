@@ -13,7 +13,8 @@ import pytest
 
 from app.errors import SessionStateError
 from app.experiment.loop import ControlLoop
-from app.experiment.mapping import Mode
+from app.experiment.frames import se3_from_row
+from app.experiment.mapping import Mode, make_mapping
 from app.experiment.protocol import Protocol
 from app.experiment.session import (
     Session,
@@ -164,6 +165,38 @@ def test_trial_waits_for_the_hand_at_the_start_point(robot: Any, layout: Any) ->
     assert len(started) == 1 and started[0][0] == pytest.approx(0.05)
     assert rig.rec.events("target_shown")[0][:3] == (0.05, "target_shown", 0)
     assert ("start_trial", (7, Mode.DIRECT, 1, True, 0.05)) in rig.rec.calls
+
+
+@pytest.mark.parametrize("mode", [Mode.DIRECT, Mode.WAND])
+def test_stored_hand_targets_are_those_of_the_trials_actual_anchor(
+    robot: Any, layout: Any, mode: Mode
+) -> None:
+    rig = Rig(robot, layout)
+    s = rig.session
+    s.start_trial(mode=mode, feedback=True)
+    # The hand starts 2 cm and 10 deg off the nominal start: within the start tolerance.
+    off = pin.SE3(pin.exp3(np.array([0.0, 0.0, np.radians(10.0)])), np.array([0.0, 0.02, 0.0]))
+    hand0 = layout.T_world_hand_start * off
+    s.submit_hand_pose(hand0, 0.0)
+    s.tick(0.0)
+    assert s.state is SessionState.TARGET_ACTIVE
+    stored = next(a for n, a in rig.rec.calls if n == "add_targets")[1]
+    mapping = s.view().mapping
+    assert mapping is not None
+    shifts = []
+    for _, _, hand_row, eff_row in stored:
+        T_hand, T_eff = se3_from_row(hand_row), se3_from_row(eff_row)
+        # The stored hand target is the one that puts this trial's desired effector on target,
+        assert mapping.desired(T_hand).isApprox(T_eff, 1e-9)
+        shifts.append(np.linalg.norm(T_hand.translation - hand_for_nominal(layout, mode, T_eff)))
+    # ... which is not the nominal one (that belongs to the nominal start).
+    assert min(shifts) > 0.01
+
+
+def hand_for_nominal(layout: Any, mode: Mode, T_world_eff: pin.SE3) -> np.ndarray:
+    mapping = make_mapping(mode)
+    mapping.anchor(layout.T_world_hand_start, layout.T_world_effector_start)
+    return np.asarray(mapping.hand_for(T_world_eff).translation)
 
 
 def test_force_start_begins_wherever_the_hand_is(rig: Rig) -> None:
