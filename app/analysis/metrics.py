@@ -338,8 +338,8 @@ def reduce_trial(
     """Per-target metrics and normalised profiles of one trial (pure; see the module docstring).
 
     Overshoot uses the desired effector against the effector target, the response times the
-    desired and the robot effector against the effector target, the profiles the desired effector (against the
-    effector target) and the hand (against the hand target).
+    desired and the robot effector against the effector target, the profiles the desired
+    effector (against the effector target) and the hand (against the hand target).
     """
     k = len(targets.target_index)
     profiles = {key: np.full((k, n_points), math.nan) for key in PROFILE_KEYS}

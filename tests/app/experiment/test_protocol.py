@@ -91,10 +91,7 @@ def test_next_step_walks_the_whole_protocol(timing: str) -> None:
         else:
             answered.extend(step.questionnaires)
     assert completed == list(protocol.trials)
-    if timing == "mode":
-        middle = ["questionnaire"]
-    else:
-        middle = []
+    middle = ["questionnaire"] if timing == "mode" else []
     assert seen == ["trial"] * 7 + middle + ["trial"] * 7 + ["questionnaire", "finished"]
     assert set(answered) == {q.condition for q in protocol.questionnaires_due}
 

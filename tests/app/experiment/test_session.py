@@ -12,8 +12,8 @@ import pinocchio as pin
 import pytest
 
 from app.errors import SessionStateError
-from app.experiment.loop import ControlLoop
 from app.experiment.frames import se3_from_row
+from app.experiment.loop import ControlLoop
 from app.experiment.mapping import Mode, make_mapping
 from app.experiment.protocol import Protocol
 from app.experiment.session import (
