@@ -175,7 +175,7 @@ def profile_figure(
 def ballistic_figure(profiles: Mapping[str, Mapping[str, BallisticProfile]], path: Path) -> Path:
     """The hand in the ballistic phase (trials with feedback), normalised in time and amplitude:
     median trajectories (left) and velocities (right), translation solid and rotation dashed,
-    one colour per mode, sd bands."""
+    one colour per mode, interquartile bands."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharex=True)
     drawn = False
     for mode in MODES:
@@ -188,12 +188,12 @@ def ballistic_figure(profiles: Mapping[str, Mapping[str, BallisticProfile]], pat
             label = (
                 f"{mode.capitalize()} {'translation' if component == 'position' else 'rotation'}"
             )
-            for ax, median, sd in (
-                (axes[0], p.error_median, p.error_sd),
-                (axes[1], p.speed_median, p.speed_sd),
+            for ax, median, low, high in (
+                (axes[0], p.error_median, p.error_q25, p.error_q75),
+                (axes[1], p.speed_median, p.speed_q25, p.speed_q75),
             ):
                 ax.plot(p.grid, median, color=colour, linestyle=style, linewidth=2, label=label)
-                ax.fill_between(p.grid, median - sd, median + sd, color=colour, alpha=0.12)
+                ax.fill_between(p.grid, low, high, color=colour, alpha=0.12)
     for ax in axes:
         if not drawn:
             _no_data(ax)
@@ -205,7 +205,7 @@ def ballistic_figure(profiles: Mapping[str, Mapping[str, BallisticProfile]], pat
         axes[0].legend(fontsize=7, loc="upper right")
     fig.suptitle(
         "Hand during the ballistic phase (trials with feedback): median trajectories (left) and "
-        "velocities (right), ± sd",
+        "velocities (right), bands: quartiles",
         fontsize=10,
     )
     fig.tight_layout()

@@ -572,14 +572,18 @@ def ballistic_cut(rows: FloatArray, split_time: float, n_points: int) -> FloatAr
 
 
 class BallisticProfile(NamedTuple):
-    """Median and sd across targets of the ballistic phase renormalised in time and amplitude:
-    error 1 -> 0 and speed ``-d e / d s`` on ``grid`` (ballistic time 0 -> 1)."""
+    """Median and quartiles across targets of the ballistic phase renormalised in time and
+    amplitude: error 1 -> 0 and speed ``-d e / d s`` on ``grid`` (ballistic time 0 -> 1).
+    Quartiles, not sd: a target whose error barely changes in the phase is renormalised by a
+    tiny span, and one such target would dominate an sd."""
 
     grid: FloatArray
     error_median: FloatArray
-    error_sd: FloatArray
+    error_q25: FloatArray
+    error_q75: FloatArray
     speed_median: FloatArray
-    speed_sd: FloatArray
+    speed_q25: FloatArray
+    speed_q75: FloatArray
     n_targets: int
 
 
@@ -591,20 +595,15 @@ def ballistic_profile(
     nan = np.full(n_points, math.nan)
     profiles = np.atleast_2d(np.asarray(profiles, dtype=np.float64))
     if not (np.isfinite(split_time) and split_time > 0) or profiles.shape[0] == 0:
-        return BallisticProfile(grid, nan, nan, nan, nan, 0)
+        return BallisticProfile(grid, nan, nan, nan, nan, nan, nan, 0)
     rows = ballistic_cut(profiles[np.all(np.isfinite(profiles), axis=1)], split_time, n_points)
     rows = rows[np.all(np.isfinite(rows), axis=1)]
     if len(rows) == 0:
-        return BallisticProfile(grid, nan, nan, nan, nan, 0)
+        return BallisticProfile(grid, nan, nan, nan, nan, nan, nan, 0)
     speeds = -np.gradient(rows, grid, axis=1)
-    return BallisticProfile(
-        grid,
-        np.median(rows, axis=0),
-        rows.std(axis=0),
-        np.median(speeds, axis=0),
-        speeds.std(axis=0),
-        len(rows),
-    )
+    e25, e50, e75 = np.percentile(rows, [25, 50, 75], axis=0)
+    s25, s50, s75 = np.percentile(speeds, [25, 50, 75], axis=0)
+    return BallisticProfile(grid, e50, e25, e75, s50, s25, s75, len(rows))
 
 
 def coordination_side(curve: CoordinationCurve) -> float:
