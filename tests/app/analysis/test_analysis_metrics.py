@@ -14,7 +14,9 @@ from app.analysis import metrics
 from app.analysis.metrics import (
     TOLERANCE_ANGLE_RAD,
     ProfileSummary,
+    ballistic_profile,
     coordination_curve,
+    coordination_side,
     median_curve,
     normalised_profile,
     overshoot_angle_pct,
@@ -321,3 +323,29 @@ def test_reduce_trial_marks_unreached_targets_and_targets_without_samples():
     assert math.isfinite(reduction.metrics[1].overshoot_position_pct)
     assert math.isnan(reduction.metrics[3].overshoot_position_pct)
     assert np.all(np.isnan(reduction.profiles["des_position"][3]))
+
+
+def test_coordination_side_is_positive_above_y_equals_x_and_negative_below():
+    grid = profile_grid()
+    translation = 1.0 - min_jerk(np.clip(grid / 0.5, 0.0, 1.0))[None].repeat(10, axis=0)
+    leading = 1.0 - min_jerk(np.clip(grid / 0.4, 0.0, 1.0))[None].repeat(10, axis=0)
+    lagging = 1.0 - min_jerk(np.clip(grid / 0.5 * 0.8, 0.0, 1.0))[None].repeat(10, axis=0)
+    below = coordination_curve(translation, leading, 0.5)  # the rotation ends first
+    above = coordination_curve(translation, lagging, 0.5)  # the rotation lags
+    same = coordination_curve(translation, translation, 0.5)
+    assert coordination_side(below) < -0.01 < 0.01 < coordination_side(above)
+    assert coordination_side(same) == pytest.approx(0.0, abs=1e-12)
+    assert math.isnan(coordination_side(coordination_curve(translation, leading, math.nan)))
+
+
+def test_ballistic_profile_renormalises_the_primary_movement():
+    shares = np.random.default_rng(4).uniform(0.8, 0.95, 50)
+    errors, _ = _two_submovements(shares)
+    p = ballistic_profile(errors, 0.5)
+    assert p.n_targets == 50
+    assert p.error_median[0] == pytest.approx(1.0) and p.error_median[-1] == pytest.approx(0.0)
+    assert np.all(p.error_q25 <= p.error_median + 1e-12)
+    assert np.all(p.error_median <= p.error_q75 + 1e-12)
+    # One bell-shaped velocity, peaking mid-phase (a minimum-jerk primary movement).
+    assert abs(p.grid[np.argmax(p.speed_median)] - 0.5) < 0.05
+    assert ballistic_profile(errors, math.nan).n_targets == 0
