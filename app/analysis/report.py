@@ -34,6 +34,7 @@ from app.analysis.data import (
     simulated_participants,
 )
 from app.analysis.metrics import (
+    MOTION_END_ERROR,
     PROFILE_KEYS,
     PROFILE_POINTS,
     RESPONSE_FRACTION,
@@ -467,7 +468,9 @@ where it first flattens out within {SPLIT_PLATEAU_SHARE:.0%} of its range above 
 value), once the median speed is below {SPLIT_MAX_SPEED_SHARE:.0%} of its peak, searched up to
 95 % of the time; failing that, the first time after the peak at which the
 median speed falls below {SPLIT_FALLBACK_SPEED_SHARE:.0%} of its peak. The amplitude share is
-1 − median error at the split.</li>
+1 − median error at the split. A split at or after the end of the median motion (its error
+within {MOTION_END_ERROR:.0%} of the target) is refused and the table says so: the effector is
+then at rest while the robot catches up, and there is no adjustment phase to split off.</li>
 <li><b>Spatial coordination</b> (ballistic phase): each target's position and rotation error
 profiles are cut at the mode's position split, renormalised 1 … 0 on that phase, and the median
 across a participant's targets of the rotation error is drawn against that of the position error
