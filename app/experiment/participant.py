@@ -18,7 +18,7 @@ for motor control; the rest is the standard account its "ballistic / adjust" rea
   ``mapping.hand_for(target)``, misjudged by a per-target bias (``model_error_*``).
 - Ballistic (primary) movement: ``reaction_time_s`` after a new target appears, a minimum-jerk
   movement towards the (misjudged) hand goal with an amplitude gain drawn per target and per
-  component around ``ballistic_fraction`` (sd ``reach_gain_sd``, twice that for the rotation,
+  component around ``ballistic_fraction`` (sd ``reach_gain_sd``, 2.5 times that for the rotation,
   :data:`ROTATION_GAIN_SD`): mostly short of the goal, sometimes past it. Its translation lasts
   ``pacing * (a + b log2(1 + D / W))`` (Fitts, slowed to the slow robot: operators of a
   sluggish or delayed manipulator slow down and "move and wait", Sheridan & Ferrell 1963), its
@@ -226,8 +226,9 @@ REPEAT_SPEED = 1.0
 REPEAT_NOISE = 3.5
 #: The rotation's amplitude gain varies this much more than the translation's (calibrated to the
 #: paper's rotation overshoot, present with feedback but "not exceeding 10 %": with the 10 deg
-#: tolerance on 0-45 deg rotations a gain as precise as the translation's never shows one).
-ROTATION_GAIN_SD = 2.0
+#: tolerance on 0-45 deg rotations a gain as precise as the translation's never shows one; 2.0
+#: gave it on 4 % of the targets, 2.5 on 5 %).
+ROTATION_GAIN_SD = 2.5
 #: Trial 3 on: "an awareness that the overshoot strategy was sub-optimal": back to a careful
 #: amplitude, the end-point noise a little lower with practice.
 PRACTISED_NOISE = 0.9
