@@ -650,10 +650,20 @@ class Session:
             self._trial_id = self.recorder.start_trial(
                 self.session_id, trial.mode, trial.number, self._feedback, t
             )
+            # The hand targets stored are those of this trial's actual anchor: the hand pose that
+            # puts the desired effector on each target under the mapping just anchored (a trial
+            # starts anywhere within 3 cm / 15 deg of the start, so the nominal ones are off).
+            assert self._mapping is not None
+            hand_for = self._mapping.hand_for
             self.recorder.add_targets(
                 self._trial_id,
                 [
-                    (tg.index, tg.kind, pose_row(tg.T_world_hand), pose_row(tg.T_world_effector))
+                    (
+                        tg.index,
+                        tg.kind,
+                        pose_row(hand_for(tg.T_world_effector)),
+                        pose_row(tg.T_world_effector),
+                    )
                     for tg in targets
                 ],
             )
@@ -1148,16 +1158,23 @@ class Session:
         )
 
 
-def default_questionnaires(steps: Sequence[TrialSpec]) -> dict[int, tuple[Condition, ...]]:
-    """The protocol's rule for a bare list of steps: after the last trial of each mode, the
-    questionnaires of that mode's conditions (with feedback first), as
-    :attr:`app.experiment.protocol.Protocol.questionnaires_due` does."""
+def default_questionnaires(
+    steps: Sequence[TrialSpec], timing: str = "session"
+) -> dict[int, tuple[Condition, ...]]:
+    """The protocol's rule for a bare list of steps, as
+    :attr:`app.experiment.protocol.Protocol.questionnaires_due` does: the questionnaires of
+    every mode's conditions (modes in the order used, with feedback first) after the last step
+    (``"session"``), or each mode's after that mode's last step (``"mode"``)."""
     last: dict[Mode, int] = {}
     conditions: dict[Mode, set[bool]] = {}
     for i, spec in enumerate(steps):
         last[spec.mode] = i
         conditions.setdefault(spec.mode, set()).add(bool(spec.feedback))
-    return {
-        i: tuple(Condition(mode, fb) for fb in (True, False) if fb in conditions[mode])
-        for mode, i in last.items()
-    }
+    due: dict[int, tuple[Condition, ...]] = {}
+    for mode, i in last.items():
+        after = len(steps) - 1 if timing == "session" else i
+        due[after] = (
+            *due.get(after, ()),
+            *(Condition(mode, fb) for fb in (True, False) if fb in conditions[mode]),
+        )
+    return due

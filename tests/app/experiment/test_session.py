@@ -12,8 +12,9 @@ import pinocchio as pin
 import pytest
 
 from app.errors import Faulted, SessionStateError
+from app.experiment.frames import se3_from_row
 from app.experiment.loop import ControlLoop
-from app.experiment.mapping import Mode
+from app.experiment.mapping import Mode, make_mapping
 from app.experiment.protocol import Protocol
 from app.experiment.session import (
     Session,
@@ -90,7 +91,13 @@ class Rig:
     """A session on a teleport arm, ticked at the config's period (1 ms by default); the test
     moves the 'robot' itself."""
 
-    def __init__(self, robot: Any, layout: Any, config: SessionConfig | None = None) -> None:
+    def __init__(
+        self,
+        robot: Any,
+        layout: Any,
+        config: SessionConfig | None = None,
+        protocol: Protocol | None = None,
+    ) -> None:
         self.layout = layout
         self.arm = TeleportArm(robot, layout.T_base_effector_start)
         self.rec = FakeRecorder()
@@ -99,7 +106,7 @@ class Rig:
             robot,
             self.arm,
             layout,
-            Protocol.for_participant(0),
+            protocol or Protocol.for_participant(0),
             config=self.config,
             recorder=self.rec,
             session_id=7,
@@ -158,6 +165,38 @@ def test_trial_waits_for_the_hand_at_the_start_point(robot: Any, layout: Any) ->
     assert len(started) == 1 and started[0][0] == pytest.approx(0.05)
     assert rig.rec.events("target_shown")[0][:3] == (0.05, "target_shown", 0)
     assert ("start_trial", (7, Mode.DIRECT, 1, True, 0.05)) in rig.rec.calls
+
+
+@pytest.mark.parametrize("mode", [Mode.DIRECT, Mode.WAND])
+def test_stored_hand_targets_are_those_of_the_trials_actual_anchor(
+    robot: Any, layout: Any, mode: Mode
+) -> None:
+    rig = Rig(robot, layout)
+    s = rig.session
+    s.start_trial(mode=mode, feedback=True)
+    # The hand starts 2 cm and 10 deg off the nominal start: within the start tolerance.
+    off = pin.SE3(pin.exp3(np.array([0.0, 0.0, np.radians(10.0)])), np.array([0.0, 0.02, 0.0]))
+    hand0 = layout.T_world_hand_start * off
+    s.submit_hand_pose(hand0, 0.0)
+    s.tick(0.0)
+    assert s.state is SessionState.TARGET_ACTIVE
+    stored = next(a for n, a in rig.rec.calls if n == "add_targets")[1]
+    mapping = s.view().mapping
+    assert mapping is not None
+    shifts = []
+    for _, _, hand_row, eff_row in stored:
+        T_hand, T_eff = se3_from_row(hand_row), se3_from_row(eff_row)
+        # The stored hand target is the one that puts this trial's desired effector on target,
+        assert mapping.desired(T_hand).isApprox(T_eff, 1e-9)
+        shifts.append(np.linalg.norm(T_hand.translation - hand_for_nominal(layout, mode, T_eff)))
+    # ... which is not the nominal one (that belongs to the nominal start).
+    assert min(shifts) > 0.01
+
+
+def hand_for_nominal(layout: Any, mode: Mode, T_world_eff: pin.SE3) -> np.ndarray:
+    mapping = make_mapping(mode)
+    mapping.anchor(layout.T_world_hand_start, layout.T_world_effector_start)
+    return np.asarray(mapping.hand_for(T_world_eff).translation)
 
 
 def test_force_start_begins_wherever_the_hand_is(rig: Rig) -> None:
@@ -315,11 +354,14 @@ def test_practice_trial_does_not_advance_the_protocol(rig: Rig) -> None:
     assert snap.state is SessionState.TRIAL_DONE and snap.step_index == 0
 
 
-def test_protocol_runs_to_the_end_with_its_questionnaires(robot: Any, layout: Any) -> None:
+@pytest.mark.parametrize("timing", ["session", "mode"])
+def test_protocol_runs_to_the_end_with_its_questionnaires(
+    robot: Any, layout: Any, timing: str
+) -> None:
     config = SessionConfig(control_period_s=DT, n_targets=2, dwell_s=0.0)
-    rig = Rig(robot, layout, config)
+    protocol = Protocol.for_participant(0, questionnaires=timing)  # type: ignore[arg-type]
+    rig = Rig(robot, layout, config, protocol=protocol)
     s = rig.session
-    protocol = Protocol.for_participant(0)
     seen_due = []
     for i, spec in enumerate(protocol.trials):
         assert s.start_trial() == spec
@@ -327,14 +369,15 @@ def test_protocol_runs_to_the_end_with_its_questionnaires(robot: Any, layout: An
         for _ in range(2):
             rig.put_robot_on_target()
             rig.tick()
-        if spec.number == 7:
+        if spec.number == 7 and (timing == "mode" or i == 13):
             assert s.state is SessionState.QUESTIONNAIRE_DUE
             with pytest.raises(SessionStateError, match="questionnaire"):
                 s.start_trial()
-            with pytest.raises(SessionStateError, match="not due"):
-                s.acknowledge_questionnaire(
-                    mode=Mode.WAND if spec.mode is Mode.DIRECT else "direct"
-                )
+            if timing == "mode":  # the other mode's questionnaires are not due yet
+                with pytest.raises(SessionStateError, match="not due"):
+                    s.acknowledge_questionnaire(
+                        mode=Mode.WAND if spec.mode is Mode.DIRECT else "direct"
+                    )
             while s.state is SessionState.QUESTIONNAIRE_DUE:
                 seen_due.append(s.acknowledge_questionnaire())
         expected = SessionState.FINISHED if i == 13 else SessionState.TRIAL_DONE
@@ -346,10 +389,15 @@ def test_protocol_runs_to_the_end_with_its_questionnaires(robot: Any, layout: An
         (Mode.WAND, False),
     ]
     # A bare list of steps gives the same questionnaires as the Protocol.
-    assert default_questionnaires(protocol.trials) == {
-        6: tuple(q.condition for q in protocol.questionnaires_due[:2]),
-        13: tuple(q.condition for q in protocol.questionnaires_due[2:]),
-    }
+    expected_due = (
+        {13: tuple(q.condition for q in protocol.questionnaires_due)}
+        if timing == "session"
+        else {
+            6: tuple(q.condition for q in protocol.questionnaires_due[:2]),
+            13: tuple(q.condition for q in protocol.questionnaires_due[2:]),
+        }
+    )
+    assert default_questionnaires(protocol.trials, timing) == expected_due
     with pytest.raises(SessionStateError, match="finished"):
         s.start_trial()
 
@@ -576,7 +624,7 @@ def _resumed(robot: Any, layout: Any, completed: Any, answered: Any = ()) -> Ses
         robot,
         arm,
         layout,
-        Protocol.for_participant(0),
+        Protocol.for_participant(0, questionnaires="mode"),
         config=SessionConfig(control_period_s=DT, n_targets=2, dwell_s=0.0),
         recorder=FakeRecorder(),
         session_id=7,
