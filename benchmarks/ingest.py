@@ -143,8 +143,12 @@ async def stream_watched(
     return result, await watcher
 
 
-async def stream(url: str, messages: list[str], rate: float) -> StreamResult:
-    """Send ``messages`` at ``rate`` per second (paced on a schedule), timing each ack."""
+async def stream(
+    url: str, messages: list[str], rate: float, time_refusals: bool = False
+) -> StreamResult:
+    """Send ``messages`` at ``rate`` per second (paced on a schedule), timing each ack (the
+    refusals' too with ``time_refusals``: a stream that is not the hand source is answered
+    409, and how fast matters as much); ``errors`` counts the acks that were not ok."""
     n = len(messages)
     sent_at = np.full(n, np.nan)
     acked_at = np.full(n, np.nan)
@@ -156,10 +160,11 @@ async def stream(url: str, messages: list[str], rate: float) -> StreamResult:
             for _ in range(n):
                 ack = json.loads(await ws.recv())
                 t = time.perf_counter()
-                if ack.get("ok") and ack.get("seq") is not None:
-                    acked_at[ack["seq"]] = t
-                else:
+                ok = bool(ack.get("ok"))
+                if not ok:
                     errors += 1
+                if (ok or time_refusals) and ack.get("seq") is not None:
+                    acked_at[ack["seq"]] = t
 
         receiver = asyncio.create_task(receive())
         t0 = time.perf_counter()

@@ -4,7 +4,9 @@ One ``wand-teleop serve`` on loopback, two phases of a bounded time each, both d
 trial:
 
 1. baseline: one clean stream of hand poses at 500 Hz over ``/api/ws/pose``, alone;
-2. load: three such streams at once, five viser clients receiving the scene (five browsers
+2. load: three such streams at once (one hand source at a time: the first to send drives the
+   hand, the other two are answered 409, and their answers are timed too), five viser clients
+   receiving the scene (five browsers
    with the view open, without drawing), and one client sending bad input: malformed JSON,
    NaN, an unknown frame and a non-unit quaternion over the WebSocket and REST, and the largest
    refused batch (one pose more than ``POST /api/poses`` takes, read from the API's OpenAPI
@@ -88,7 +90,7 @@ def _sleep_until(wall: float) -> None:
 
 def stream_worker(url: str, messages: list[str], rate: float, start_wall: float) -> StreamResult:
     _sleep_until(start_wall)
-    return asyncio.run(stream(url, messages, rate))
+    return asyncio.run(stream(url, messages, rate, time_refusals=True))
 
 
 def viewers_worker(url: str, n: int, duration_s: float, start_wall: float) -> list[ViewerLoad]:
@@ -228,10 +230,10 @@ def main() -> int:
 
     n = int(args.rate * args.duration)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    api_port, viser_port = free_port(), free_port()
+    api_port = free_port()
     api = f"http://127.0.0.1:{api_port}"
     ws_url = f"ws://127.0.0.1:{api_port}/api/ws/pose"
-    view_url = f"ws://127.0.0.1:{viser_port}"
+    view_url = f"ws://127.0.0.1:{api_port}/"  # viser's socket, relayed on the console's port
     context = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "load.sqlite"
@@ -241,10 +243,8 @@ def main() -> int:
                 "-m",
                 "app.cli",
                 "serve",
-                "--api-port",
+                "--port",
                 str(api_port),
-                "--viser-port",
-                str(viser_port),
                 "--db",
                 str(db),
                 *args.serve_arg,
@@ -346,6 +346,9 @@ def run_phase(api: str, submit: Any) -> tuple[list[dict[str, float]], Any]:
         if time.monotonic() > deadline:
             raise RuntimeError("the trial did not start")
         time.sleep(0.05)
+    # Whoever sends next drives the hand (one source at a time): under load the first of the
+    # streams, the others are refused (409), as a second tracker would be.
+    httpx.put(f"{api}/api/hand-source", json={"source": None}, timeout=10).raise_for_status()
     start_wall = time.time() + 3.0  # the workers are spawned and connected by then
     futures = submit(start_wall)
     _sleep_until(start_wall)
@@ -377,7 +380,7 @@ def print_report(
         f"{args.viewers} viewers, 1 bad-input client, {args.duration:.0f} s per phase\n"
     )
     header = (
-        f"{'stream':<22} {'sent':>6} {'acked':>6} {'err':>4} "
+        f"{'stream':<22} {'sent':>6} {'acked':>6} {'refused':>7} "
         f"{'p50 ms':>7} {'p99 ms':>7} {'p50 x':>6} {'p99 x':>6}"
     )
     print(header)
@@ -387,9 +390,10 @@ def print_report(
     for name, r in rows:
         p50, p99 = _p(r.latencies_s, 50), _p(r.latencies_s, 99)
         if name.startswith("load"):
-            worst_p99 = max(worst_p99, p99 / b99)
+            # A stream with no answer timed at all fails the goal (NaN would compare false).
+            worst_p99 = max(worst_p99, p99 / b99 if math.isfinite(p99) else math.inf)
         print(
-            f"{name:<22} {r.sent:>6} {r.acked:>6} {r.errors:>4} "
+            f"{name:<22} {r.sent:>6} {r.acked:>6} {r.errors:>7} "
             f"{p50 * 1e3:>7.3f} {p99 * 1e3:>7.3f} {p50 / b50:>6.2f} {p99 / b99:>6.2f}"
         )
     print()
