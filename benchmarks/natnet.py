@@ -153,10 +153,12 @@ def main() -> None:
         f"{args.bodies} rigid bodies per frame, {args.seconds:g} s per rate"
     )
     print(
-        "| rate Hz | sent  | received | applied | lost | arrival->session p50 ms | p99 ms | goals"
+        "| rate Hz | sent  | received | applied | lost | sender late, worst ms | "
+        "arrival->session p50 ms | p99 ms | goals"
     )
     print(
-        "|---------|-------|----------|---------|------|-------------------------|--------|------"
+        "|---------|-------|----------|---------|------|-----------------------|"
+        "-------------------------|--------|------"
     )
     for rate in (240.0, 1000.0):
         r = stream(rate, args.seconds, args.bodies)
