@@ -33,13 +33,15 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-NAT_CONNECT = 0
-NAT_SERVERINFO = 1
-NAT_REQUEST_MODELDEF = 4
-NAT_MODELDEF = 5
-NAT_FRAMEOFDATA = 7
-NAT_DISCONNECT = 9
-NAT_KEEPALIVE = 10
+from app.inputs.natnet import (
+    NAT_CONNECT,
+    NAT_DISCONNECT,
+    NAT_FRAMEOFDATA,
+    NAT_KEEPALIVE,
+    NAT_MODELDEF,
+    NAT_REQUEST_MODELDEF,
+    NAT_SERVERINFO,
+)
 
 #: Motive's high-resolution clock, ticks per second (what SERVERINFO advertises here).
 CLOCK_FREQUENCY_HZ = 10_000_000

@@ -22,7 +22,7 @@ import pytest
 
 from app.data.storage import Recorder, Store
 from app.experiment.protocol import Protocol
-from tests.conftest import REPO, ServeProcess, free_port, start_serve
+from tests.conftest import REPO, ServeProcess, free_port, mounted_tmpfs, start_serve
 
 pytestmark = pytest.mark.e2e
 
@@ -75,19 +75,9 @@ def _seed(db: Path, label: str, index: int, steps: int, questionnaires: int = 0)
 
 @pytest.fixture
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
-    mount_point = tmp_path / "mnt"
-    mount_point.mkdir()
-    result = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mount_point)],
-        capture_output=True,
-        text=True,
-    )
-    if result.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root): {result.stderr.strip()}")
-    try:
+    """A 4 MiB tmpfs mounted for this test (unmounted after)."""
+    with mounted_tmpfs(tmp_path, "4m") as mount_point:
         yield mount_point
-    finally:
-        subprocess.run(["umount", "-l", str(mount_point)], check=False)
 
 
 # -- a crash -----------------------------------------------------------------------------------

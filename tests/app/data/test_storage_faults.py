@@ -19,6 +19,7 @@ import pytest
 
 from app.data.storage import CLOCK_AT_START_KEY, Recorder, StorageHealth, Store
 from app.errors import StorageError
+from tests.conftest import mounted_tmpfs
 
 POSE = np.array([0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0])
 REPO = Path(__file__).resolve().parents[3]
@@ -40,19 +41,8 @@ def _sample(rec: Recorder, trial: int, i: int) -> None:
 @pytest.fixture
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
     """A 1 MiB tmpfs mounted for this test (unmounted after)."""
-    mount_point = tmp_path / "mnt"
-    mount_point.mkdir()
-    result = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount_point)],
-        capture_output=True,
-        text=True,
-    )
-    if result.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root): {result.stderr.strip()}")
-    try:
+    with mounted_tmpfs(tmp_path, "1m") as mount_point:
         yield mount_point
-    finally:
-        subprocess.run(["umount", "-l", str(mount_point)], check=False)
 
 
 def _remount(mount_point: Path, options: str) -> None:
