@@ -21,6 +21,26 @@ REPO = Path(__file__).resolve().parent.parent
 STARTUP_TIMEOUT_S = 90.0
 
 
+def require(available: bool, message: str) -> None:
+    """Skip the test when ``available`` is false, except under ``CI=true``, where a missing
+    requirement (Chromium, root for a tmpfs) fails it: CI never passes a test it did not run."""
+    if available:
+        return
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"{message}; required under CI")
+    pytest.skip(message)
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float = 30.0) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout_s`` passes; its last value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return bool(predicate())
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -165,8 +185,7 @@ def mounted_tmpfs(parent: Path, size: str) -> Iterator[Path]:
         capture_output=True,
         text=True,
     )
-    if result.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root): {result.stderr.strip()}")
+    require(result.returncode == 0, f"cannot mount a tmpfs (needs root): {result.stderr.strip()}")
     try:
         yield mount_point
     finally:

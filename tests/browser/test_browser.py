@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import os
 import shutil
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -29,6 +27,7 @@ import pytest
 from PIL import Image
 
 from app.experiment.frames import position_wxyz_from_se3
+from tests.conftest import free_port, require
 
 pytestmark = pytest.mark.browser
 
@@ -53,18 +52,28 @@ SCENE_LEFT_PX, SCENE_RIGHT_PX, SCENE_BOTTOM_PX = 80, 920, 720
 
 
 def _require_chromium() -> None:
-    if Path(CHROMIUM).exists() or shutil.which("chromium"):
-        return
-    message = f"Debian's chromium is not installed at {CHROMIUM} (make chromium)"
-    if os.environ.get("CI", "").lower() == "true":
-        pytest.fail(message + "; the browser tests are required under CI")
-    pytest.skip(message)
+    available = Path(CHROMIUM).exists() or shutil.which("chromium") is not None
+    require(available, f"Debian's chromium is not installed at {CHROMIUM} (make chromium)")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+@contextlib.contextmanager
+def chromium_context(profile: Path) -> Iterator[Any]:
+    """Debian's Chromium, headless, with a fresh profile, at 1280x800 (the browser tests')."""
+    _require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            str(profile),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=CHROMIUM_ARGS,
+            viewport={"width": 1280, "height": 800},
+        )
+        try:
+            yield context
+        finally:
+            context.close()
 
 
 @dataclass
@@ -96,7 +105,7 @@ def _console(db_dir: Path, tokens: bool) -> Iterator[Console]:
     runtime = Runtime(RuntimeConfig(db_path=db_dir / "study.sqlite", participant="B01"))
     runtime.start()
     view = PrivateViser()
-    api_port = _free_port()
+    api_port = free_port()
     token, tablet = (new_token(), new_token()) if tokens else (None, None)
     access = Access(host_names("127.0.0.1"), api_port, token, tablet)
     tablet_link = access.link("127.0.0.1", "/questionnaire", tablet=True)
@@ -150,21 +159,8 @@ def open_console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
 
 @pytest.fixture(scope="module")
 def browser_context(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
-    _require_chromium()
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path_factory.mktemp("chromium-profile")),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=CHROMIUM_ARGS,
-            viewport={"width": 1280, "height": 800},
-        )
-        try:
-            yield context
-        finally:
-            context.close()
+    with chromium_context(tmp_path_factory.mktemp("chromium-profile")) as context:
+        yield context
 
 
 def dark_blue_pixels(path: Path) -> int:

@@ -5,7 +5,7 @@ the panel shows the next step.
 
 from __future__ import annotations
 
-import time
+import functools
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -15,19 +15,14 @@ import pytest
 
 from app.data.storage import Recorder, Store
 from app.experiment.protocol import Protocol
-from tests.browser.test_browser import CHROMIUM, CHROMIUM_ARGS, OUTPUT, WAIT_S, _require_chromium
+from tests.browser.test_browser import OUTPUT, WAIT_S, chromium_context
 from tests.conftest import ServeProcess, start_serve
+from tests.conftest import wait_for as shared_wait_for
 
 pytestmark = pytest.mark.browser
 
 
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.1)
-    return predicate()
+_wait_for = functools.partial(shared_wait_for, timeout_s=WAIT_S)
 
 
 @pytest.fixture
@@ -63,9 +58,6 @@ def _use_participant(page: Any, label: str, current: str) -> None:
 def test_the_panel_continues_a_participant_where_the_database_says(
     served: tuple[ServeProcess, Path], tmp_path: Path
 ) -> None:
-    _require_chromium()
-    from playwright.sync_api import sync_playwright
-
     serve, db = served
     state: Callable[[], dict[str, Any]] = lambda: httpx.get(  # noqa: E731
         f"{serve.api_url}/api/state", timeout=10
@@ -73,34 +65,24 @@ def test_the_panel_continues_a_participant_where_the_database_says(
     spec = Protocol.for_participant(4).trials[3]
     shown = f"Next step: {spec.mode.value} trial {spec.number} of 7"
     OUTPUT.mkdir(parents=True, exist_ok=True)
-    with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=CHROMIUM_ARGS,
-            viewport={"width": 1280, "height": 800},
+    with chromium_context(tmp_path / "chromium-profile") as context:
+        page = context.new_page()
+        page.goto(serve.viser_url)
+        page.get_by_role("button", name="Use participant (new or existing)").wait_for(
+            timeout=WAIT_S * 1000
         )
-        try:
-            page = context.new_page()
-            page.goto(serve.viser_url)
-            page.get_by_role("button", name="Use participant (new or existing)").wait_for(
-                timeout=WAIT_S * 1000
-            )
-            _use_participant(page, "P05", "P01")
-            assert _wait_for(lambda: state()["participant"] == "P05"), state()
-            assert state()["step_index"] == 3
-            page.get_by_text(shown).wait_for(timeout=WAIT_S * 1000)
-            page.screenshot(path=str(OUTPUT / "panel_participant_resumed.png"))
+        _use_participant(page, "P05", "P01")
+        assert _wait_for(lambda: state()["participant"] == "P05"), state()
+        assert state()["step_index"] == 3
+        page.get_by_text(shown).wait_for(timeout=WAIT_S * 1000)
+        page.screenshot(path=str(OUTPUT / "panel_participant_resumed.png"))
 
-            _use_participant(page, "P01", "P05")
-            assert _wait_for(lambda: state()["participant"] == "P01")
-            assert state()["step_index"] == 0
-            _use_participant(page, "P05", "P01")
-            assert _wait_for(lambda: state()["participant"] == "P05")
-            assert state()["step_index"] == 3
-        finally:
-            context.close()
+        _use_participant(page, "P01", "P05")
+        assert _wait_for(lambda: state()["participant"] == "P01")
+        assert state()["step_index"] == 0
+        _use_participant(page, "P05", "P01")
+        assert _wait_for(lambda: state()["participant"] == "P05")
+        assert state()["step_index"] == 3
     serve.stop()
     with Store(db) as store:
         assert sorted(p.label for p in store.participants()) == ["P01", "P05"]

@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from tests.browser.test_browser import CHROMIUM, CHROMIUM_ARGS, OUTPUT, WAIT_S, _require_chromium
+from tests.browser.test_browser import OUTPUT, WAIT_S, chromium_context
 from tests.conftest import ServeProcess, start_serve
 
 pytestmark = pytest.mark.browser
@@ -55,46 +55,33 @@ def _wait_visibility(page: Any, wanted: str, timeout_s: float) -> bool:
 def test_a_frozen_view_says_view_stale_over_the_scene(
     serve_proc: ServeProcess, tmp_path: Path
 ) -> None:
-    _require_chromium()
-    from playwright.sync_api import sync_playwright
-
     OUTPUT.mkdir(parents=True, exist_ok=True)
-    with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=CHROMIUM_ARGS,
-            viewport={"width": 1280, "height": 800},
-        )
+    with chromium_context(tmp_path / "chromium-profile") as context:
+        page = context.new_page()
+        page.goto(serve_proc.viser_url)
+        page.wait_for_selector(STALE, state="attached", timeout=WAIT_S * 1000)
+        # Updated: the heartbeat keeps the words hidden (they may show for a moment while
+        # the page loads, before the first heartbeat arrives).
+        assert _wait_visibility(page, "hidden", WAIT_S), _visibility(page)
+        page.screenshot(path=str(OUTPUT / "view_live.png"))
+        time.sleep(1.0)
+        # Stays hidden while updates come (on a loaded machine serve may really stall for
+        # half a second, which the overlay then rightly shows, for that moment only).
+        assert _wait_visibility(page, "hidden", 2.0), _visibility(page)
+
+        serve_proc.process.send_signal(signal.SIGSTOP)
         try:
-            page = context.new_page()
-            page.goto(serve_proc.viser_url)
-            page.wait_for_selector(STALE, state="attached", timeout=WAIT_S * 1000)
-            # Updated: the heartbeat keeps the words hidden (they may show for a moment while
-            # the page loads, before the first heartbeat arrives).
-            assert _wait_visibility(page, "hidden", WAIT_S), _visibility(page)
-            page.screenshot(path=str(OUTPUT / "view_live.png"))
-            time.sleep(1.0)
-            # Stays hidden while updates come (on a loaded machine serve may really stall for
-            # half a second, which the overlay then rightly shows, for that moment only).
-            assert _wait_visibility(page, "hidden", 2.0), _visibility(page)
-
-            serve_proc.process.send_signal(signal.SIGSTOP)
-            try:
-                frozen_at = time.monotonic()
-                assert _wait_visibility(page, "visible", 10.0)
-                shown_after_s = time.monotonic() - frozen_at
-                page.screenshot(path=str(OUTPUT / "view_stale.png"))
-                box = page.locator(f"{STALE} span").bounding_box()
-                text = page.locator(f"{STALE} span").inner_text()
-            finally:
-                serve_proc.process.send_signal(signal.SIGCONT)
-            assert "view stale" in text
-            # Over the scene (left of the panel), not inside the panel.
-            assert box is not None and box["x"] < 900, box
-            assert shown_after_s >= 0.3, shown_after_s  # not before ~0.5 s without updates
-
-            assert _wait_visibility(page, "hidden", WAIT_S), "updates came back"
+            frozen_at = time.monotonic()
+            assert _wait_visibility(page, "visible", 10.0)
+            shown_after_s = time.monotonic() - frozen_at
+            page.screenshot(path=str(OUTPUT / "view_stale.png"))
+            box = page.locator(f"{STALE} span").bounding_box()
+            text = page.locator(f"{STALE} span").inner_text()
         finally:
-            context.close()
+            serve_proc.process.send_signal(signal.SIGCONT)
+        assert "view stale" in text
+        # Over the scene (left of the panel), not inside the panel.
+        assert box is not None and box["x"] < 900, box
+        assert shown_after_s >= 0.3, shown_after_s  # not before ~0.5 s without updates
+
+        assert _wait_visibility(page, "hidden", WAIT_S), "updates came back"

@@ -6,13 +6,14 @@ Loopback only; the tmpfs cases mount a small tmpfs (root) and unmount it after."
 
 from __future__ import annotations
 
+import functools
 import signal
 import socket
 import sqlite3
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,19 +24,14 @@ import pytest
 from app.data.storage import Recorder, Store
 from app.experiment.protocol import Protocol
 from tests.conftest import REPO, ServeProcess, free_port, mounted_tmpfs, start_serve
+from tests.conftest import wait_for as shared_wait_for
 
 pytestmark = pytest.mark.e2e
 
 WAIT_S = 30.0
 
 
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return predicate()
+_wait_for = functools.partial(shared_wait_for, timeout_s=WAIT_S)
 
 
 def _state(serve: ServeProcess) -> dict[str, Any]:

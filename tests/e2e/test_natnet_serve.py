@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import itertools
-import socket
 import subprocess
 import sys
 import time
@@ -17,16 +16,9 @@ import pytest
 
 from app.data.storage import Store
 from app.inputs import motive_sim as ms
+from tests.conftest import REPO, free_port
 
 pytestmark = pytest.mark.e2e
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _natnet_flags(sim: ms.MotiveSim, *extra: str) -> tuple[str, ...]:

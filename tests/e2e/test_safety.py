@@ -10,7 +10,7 @@ import contextlib
 import json
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import httpx
@@ -21,28 +21,9 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from app.data.storage import Store
-from tests.e2e.test_serve import HandStreamer, pose_of, wire
+from tests.e2e.test_serve import HandStreamer, pose_of, state, wait_for, wire
 
 pytestmark = pytest.mark.e2e
-
-WAIT_S = 60.0
-
-
-def state(api: httpx.Client) -> dict[str, Any]:
-    response = api.get("/api/state")
-    assert response.status_code == 200
-    return dict(response.json())
-
-
-def wait_for(api: httpx.Client, what: str, done: Callable[[dict[str, Any]], bool]) -> dict:
-    deadline = time.monotonic() + WAIT_S
-    s = state(api)
-    while not done(s):
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}; last state: {s}")
-        time.sleep(0.05)
-        s = state(api)
-    return s
 
 
 def q_of(s: dict[str, Any]) -> np.ndarray:

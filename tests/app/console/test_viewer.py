@@ -4,11 +4,10 @@ heartbeat that keeps "view stale" away is renewed only by frames drawn whole. A 
 
 from __future__ import annotations
 
+import functools
 import logging
-import socket
 import sqlite3
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,28 +16,17 @@ import viser
 
 from app.console.runtime import Runtime, RuntimeConfig
 from app.console.viewer import STALE_AFTER_S, ConsoleViewer, stale_overlay_html
+from tests.conftest import free_port
+from tests.conftest import wait_for as shared_wait_for
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = 30.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
+_wait_for = functools.partial(shared_wait_for, timeout_s=30.0)
 
 
 @pytest.fixture
 def viewer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[ConsoleViewer]:
     runtime = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="V01"))
     runtime.tick(0.0)  # one control tick: there is a robot state to draw
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     # As if a browser were connected: the thread draws only for someone looking.
     monkeypatch.setattr(server, "get_clients", lambda: {0: object()})
     view = ConsoleViewer(server, runtime)

@@ -3,7 +3,6 @@ takes over by itself, and only a connected tab that claimed the hand drives it."
 
 from __future__ import annotations
 
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,19 +13,14 @@ import viser
 
 from app.console.runtime import Runtime, RuntimeConfig
 from app.console.viewer import ConsoleViewer
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.conftest import free_port
 
 
 @pytest.fixture
 def rig(tmp_path: Path) -> Iterator[tuple[Runtime, ConsoleViewer]]:
     runtime = Runtime(RuntimeConfig(db_path=tmp_path / "study.sqlite", participant="V01"))
     runtime.loop.step_n(3)
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     viewer = ConsoleViewer(server, runtime)
     try:
         yield runtime, viewer

@@ -4,6 +4,7 @@ read-only cases on a small tmpfs this test mounts (root, loopback nothing: no ne
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sqlite3
@@ -11,7 +12,7 @@ import subprocess
 import sys
 import textwrap
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -20,18 +21,13 @@ import pytest
 from app.data.storage import CLOCK_AT_START_KEY, Recorder, StorageHealth, Store
 from app.errors import StorageError
 from tests.conftest import mounted_tmpfs
+from tests.conftest import wait_for as shared_wait_for
 
 POSE = np.array([0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0])
 REPO = Path(__file__).resolve().parents[3]
 
 
-def _wait_for(predicate: Callable[[], bool], timeout_s: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
+_wait_for = functools.partial(shared_wait_for, timeout_s=20.0)
 
 
 def _sample(rec: Recorder, trial: int, i: int) -> None:

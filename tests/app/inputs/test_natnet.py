@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 import threading
@@ -20,19 +21,14 @@ from app.experiment.registration import FrameRegistry, Registration
 from app.inputs import motive_sim as ms
 from app.inputs.hand import HandInput
 from app.inputs.natnet import NatNetConfig, NatNetSource, TrackerFrame, suffix_params
+from tests.conftest import wait_for as shared_wait_for
 
 HAND = ms.RigidBodyModel("hand", 3)
 OTHER = ms.RigidBodyModel("cup", 5)
 Q45Z = (0.0, 0.0, math.sin(math.pi / 8), math.cos(math.pi / 8))  # xyzw, 45 deg about Motive's z
 
 
-def wait_for(condition: Callable[[], bool], timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.005)
-    return condition()
+wait_for = functools.partial(shared_wait_for, timeout_s=3.0)
 
 
 class Received:
