@@ -25,7 +25,14 @@ import pinocchio as pin
 
 from app.data.storage import CLOCK_AT_START_KEY, Recorder, StorageHealth, Store
 from app.data.text import check_label
-from app.errors import FaultDrill, Faulted, NotFound, SessionStateError, StorageError
+from app.errors import (
+    FaultDrill,
+    Faulted,
+    InputError,
+    NotFound,
+    SessionStateError,
+    StorageError,
+)
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
@@ -319,6 +326,13 @@ class Runtime:
             self.fault_wall = time.time()
             print(f"FAULT at t={t:.3f} s, the arm is stopped: {reason}", file=sys.stderr)
             traceback.print_exception(exc, file=sys.stderr)
+
+    def input_fault(self, source: str, exc: Exception) -> None:
+        """A pose source's thread failed (not a refused pose): the fault state, as for a tick
+        that raised (the arm stops; /api/state, the view's banner and a ``fault`` event)."""
+        session = getattr(self, "session", None)
+        reason = InputError(f"{source} input: {type(exc).__name__}: {exc}")
+        self._on_fault(reason, session.snapshot().t if session is not None else 0.0)
 
     def _on_storage_health(self, health: StorageHealth) -> None:
         """The Recorder's writer thread: the file stopped (or resumed) taking rows."""

@@ -284,6 +284,7 @@ def _run(args: argparse.Namespace) -> int:
                     runtime.hand,
                     runtime.clock,
                     log=lambda frame: runtime.log_tracker_frame("natnet", frame),
+                    on_error=lambda exc: runtime.input_fault("natnet", exc),
                 )
                 tracker.start()
             except InputError as exc:

@@ -26,6 +26,7 @@ broadcast addresses.
 
 from __future__ import annotations
 
+import logging
 import socket
 import struct
 import threading
@@ -44,6 +45,8 @@ from app.inputs.natnet import (
 )
 
 #: Motive's high-resolution clock, ticks per second (what SERVERINFO advertises here).
+log = logging.getLogger(__name__)
+
 CLOCK_FREQUENCY_HZ = 10_000_000
 
 _I32 = struct.Struct("<i")
@@ -153,6 +156,7 @@ class MotiveSim:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="motive-sim", daemon=True)
         self.keepalives = 0
+        self.errors = 0  # requests it failed to answer (logged)
         self.connected = threading.Event()
 
     def __enter__(self) -> MotiveSim:
@@ -171,26 +175,34 @@ class MotiveSim:
     def _serve(self) -> None:
         while not self._stop.is_set():
             try:
-                data, client = self._sock.recvfrom(65536)
-            except (TimeoutError, OSError):
-                continue
-            if len(data) < 4:
-                continue
-            (message_id,) = struct.unpack_from("<H", data)
-            if message_id == NAT_CONNECT:
-                with self._lock:
-                    if client not in self._clients:
-                        self._clients.append(client)
-                self._sock.sendto(server_info(), client)
-                self.connected.set()
-            elif message_id == NAT_REQUEST_MODELDEF:
-                self._sock.sendto(model_definitions(self.bodies), client)
-            elif message_id == NAT_KEEPALIVE:
-                self.keepalives += 1
-            elif message_id == NAT_DISCONNECT:
-                with self._lock:
-                    if client in self._clients:
-                        self._clients.remove(client)
+                self._answer_once()
+            except Exception:  # a simulator too never ends silently: logged, and it goes on
+                log.exception("simulated Motive")
+                self.errors += 1
+
+    def _answer_once(self) -> None:
+        """Answer one request (CONNECT, REQUEST_MODELDEF, KEEPALIVE, DISCONNECT), if any."""
+        try:
+            data, client = self._sock.recvfrom(65536)
+        except (TimeoutError, OSError):
+            return
+        if len(data) < 4:
+            return
+        (message_id,) = struct.unpack_from("<H", data)
+        if message_id == NAT_CONNECT:
+            with self._lock:
+                if client not in self._clients:
+                    self._clients.append(client)
+            self._sock.sendto(server_info(), client)
+            self.connected.set()
+        elif message_id == NAT_REQUEST_MODELDEF:
+            self._sock.sendto(model_definitions(self.bodies), client)
+        elif message_id == NAT_KEEPALIVE:
+            self.keepalives += 1
+        elif message_id == NAT_DISCONNECT:
+            with self._lock:
+                if client in self._clients:
+                    self._clients.remove(client)
 
     def send(self, datagram: bytes) -> int:
         """Send one datagram to every connected client; how many received it."""

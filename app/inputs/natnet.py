@@ -165,10 +165,12 @@ class NatNetSource:
         config: NatNetConfig,
         on_frame: Callable[[TrackerFrame], None],
         clock: Callable[[], float] = time.monotonic,
+        on_error: Callable[[Exception], None] | None = None,
     ) -> None:
         self.config = config
         self._on_frame = on_frame
         self._clock = clock
+        self._on_error = on_error
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -261,10 +263,21 @@ class NatNetSource:
         while not self._stop.is_set():
             try:
                 self._read_once()
-            except Exception as exc:  # never end silently: log, count, go on reading
+            except Exception as exc:  # never end silently: log, report, go on reading
                 log.exception("NatNet reader")
                 self._problem(f"reader: {type(exc).__name__}: {exc}")
+                self._report(exc)
                 time.sleep(0.01)
+
+    def _report(self, exc: Exception) -> None:
+        """A failure that is not bad input (a bug on the way to the session, the socket):
+        ``on_error`` (serve: the fault state, which stops the arm and shows and records it)."""
+        if self._on_error is None:
+            return
+        try:
+            self._on_error(exc)
+        except Exception:  # the reporter failing must not end the reader either
+            log.exception("NatNet: reporting a failure")
 
     def _read_once(self) -> None:
         sock = self._sock
@@ -327,6 +340,7 @@ class NatNetSource:
                 self.callback_errors += 1
                 self.last_error = f"applying a frame: {type(exc).__name__}: {exc}"
             log.warning("NatNet: %s", self.last_error)
+            self._report(exc)
             return frame
         with self._lock:
             self.frames_applied += 1
@@ -407,6 +421,8 @@ NATNET_SOURCE = "natnet"
 class NatNetHand:
     """The NatNet rigid body as the operator's hand: tracker frames into a :class:`HandInput`.
 
+    A failure on the reader thread that is not bad input (the session raising something other
+    than a refusal, the socket) goes to ``on_error``: ``serve`` makes it the fault state.
     Every frame also goes to ``log`` when given (``serve`` logs them in the study database's
     ``tracker_frames`` table with Motive's stamps, so the lab can read its tracking latency).
 
@@ -422,9 +438,10 @@ class NatNetHand:
         hand: HandInput,
         clock: Callable[[], float] = time.monotonic,
         log: Callable[[TrackerFrame], None] | None = None,
+        on_error: Callable[[Exception], None] | None = None,
     ) -> None:
         self.hand = hand
-        self.source = NatNetSource(config, self._on_frame, clock=clock)
+        self.source = NatNetSource(config, self._on_frame, clock=clock, on_error=on_error)
         self._log = log
         self.poses_refused = 0
         self.last_refusal = ""

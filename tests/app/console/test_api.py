@@ -293,6 +293,20 @@ def test_a_fault_refuses_poses_and_trials_with_503_until_cleared(
     assert client.post("/api/pose", json=start).status_code == 200
 
 
+def test_a_failing_input_thread_is_the_fault_state(runtime: Runtime, client: TestClient) -> None:
+    # What serve's NatNet reader reports when applying a frame fails on our side.
+    running(runtime, client)
+    runtime.input_fault("natnet", RuntimeError("boom"))
+    state = client.get("/api/state").json()
+    assert state["fault"]["reason"] == "InputError: natnet input: RuntimeError: boom"
+    assert not state["trial_running"]
+    r = client.post("/api/pose", json=pose_body(runtime.layout.T_world_hand_start))
+    assert r.status_code == 503 and "natnet input" in r.json()["detail"]
+    runtime.recorder.flush()
+    assert "fault" in [e.kind for e in runtime.store.events()]
+    assert client.post("/api/fault/clear").status_code == 200
+
+
 def test_bodies_over_1_mb_and_batches_over_1000_poses_get_413_before_parsing(
     runtime: Runtime, client: TestClient
 ) -> None:

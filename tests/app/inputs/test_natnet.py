@@ -219,9 +219,10 @@ def test_an_exception_in_the_consumer_never_ends_the_reader(motive: ms.MotiveSim
         if frame.frame_number == 1:
             raise RuntimeError("session refused it")
 
+    reported: list[Exception] = []
     host, port = motive.address
     cfg = NatNetConfig(server=host, command_port=port, local_address="127.0.0.1", rigid_body="3")
-    source = NatNetSource(cfg, flaky)
+    source = NatNetSource(cfg, flaky, on_error=reported.append)
     source.start()
     try:
         motive.send(ms.frame_of_data(1, [ms.RigidBodySample(3, (0.0, 0.0, 0.0))]))
@@ -230,6 +231,8 @@ def test_an_exception_in_the_consumer_never_ends_the_reader(motive: ms.MotiveSim
         status = source.status()
         assert status["callback_errors"] == 1 and status["frames_applied"] == 1
         assert "session refused it" in status["last_error"]
+        # Not bad input: reported (serve turns it into the fault state), once.
+        assert [str(e) for e in reported] == ["session refused it"]
     finally:
         source.close()
 
@@ -295,5 +298,20 @@ def test_natnet_frames_reach_the_session_through_the_hand_input(motive: ms.Motiv
         T_tracker_hand = pin.SE3(np.eye(3), np.array([0.1, 0.2, 0.3]))
         T_tracker_hand = pin.SE3(pin.utils.rotate("x", math.pi / 2), np.zeros(3)) * T_tracker_hand
         assert got[0][0].isApprox(T_world_tracker * T_tracker_hand, 1e-6)
+    finally:
+        source.close()
+
+
+def test_a_malformed_datagram_is_no_failure_to_report(motive: ms.MotiveSim) -> None:
+    # Bad input is refused and counted; only failures on our side reach on_error.
+    reported: list[Exception] = []
+    host, port = motive.address
+    cfg = NatNetConfig(server=host, command_port=port, local_address="127.0.0.1", rigid_body="3")
+    source = NatNetSource(cfg, Received(), on_error=reported.append)
+    source.start()
+    try:
+        motive.send(struct.pack("<HH", 7, 6) + b"\xff" * 6)
+        assert wait_for(lambda: source.status()["malformed"] == 1)
+        assert reported == []
     finally:
         source.close()
