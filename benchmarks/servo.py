@@ -204,7 +204,7 @@ def print_parts(
         ticks.append(clock())
         servo._damped_least_squares(J, err)
         ticks.append(clock())
-        servo._condition_number(JJt)
+        servo._condition_number(JJt, 0.0)
         ticks.append(clock())
         servo._joint_limits(q, command.dq)
         ticks.append(clock())

@@ -156,11 +156,11 @@ class ResolvedRateServo:
         self._fid = robot.ee_frame_id
         self._nv = robot.model.nv
         self._inv_gain = 1.0 / float(cfg.gain)
-        # lambda^2 I of the damped least squares, divided by the gain as J J^T is.
-        # (Fortran order, as dsyrk returns J J^T: an add across orders costs three times more.)
-        self._damping_diag = np.asfortranarray(
-            np.eye(6) * (float(cfg.damping) ** 2 * self._inv_gain)
-        )
+        # lambda^2 / gain, the damping term of the system divided by the gain as J J^T is, and
+        # that term times I (Fortran order, as dsyrk takes and returns it; dsyrk adds it to
+        # J J^T / gain in the same call and leaves this array as it is).
+        self._damping_shift = float(cfg.damping) ** 2 * self._inv_gain
+        self._damping_diag = np.asfortranarray(np.eye(6) * self._damping_shift)
         # Joint speed and position limits as one-sided constraints per joint, checked in plain
         # Python on the 7 floats (a dozen numpy calls on 2 x 7 arrays cost more than the math):
         # moving in +q the speed is at most room = min(v_max, limit_gain * (upper - margin - q)),
@@ -241,18 +241,20 @@ class ResolvedRateServo:
         """The 6x6 algebra in BLAS and LAPACK: (solved, cond(J), dq).
 
         dq = J^T y with (J J^T + lambda^2 I) y = gain * err, solved as the same system divided
-        by the gain, (J J^T / gain + lambda^2 / gain I) y = err: BLAS's dsyrk forms J J^T / gain
-        in one call (its upper triangle, which is all dsyev and dposv read), so neither the
-        twist nor the matrix needs a scaling of its own. cond(J) from the eigenvalues of that
-        matrix (:meth:`_condition_number`; a positive factor does not change their ratio).
+        by the gain, A y = err with A = J J^T / gain + lambda^2 / gain I: BLAS's dsyrk forms A
+        in one call (J J^T / gain plus the damping term given as its C, beta = 1; the upper
+        triangle, which is all dsyev and dposv read), so neither the twist nor the matrix needs
+        a scaling or an addition of its own. cond(J) from the eigenvalues of A
+        (:meth:`_condition_number`: the damping term shifts every eigenvalue of J J^T / gain by
+        the same lambda^2 / gain, which it subtracts; a positive factor does not change their
+        ratio).
 
         ``err`` is overwritten (with y).
         """
-        A = blas.dsyrk(self._inv_gain, J)  # Fortran order, upper triangle
-        condition_number = self._condition_number(A)
-        A += self._damping_diag
-        # Positional (lower=0, overwrite_a=1, overwrite_b=1): f2py's keyword parsing alone
-        # costs a third of this call.
+        # Positional arguments throughout: f2py's keyword parsing alone costs a third of a call.
+        A = blas.dsyrk(self._inv_gain, J, 1.0, self._damping_diag)  # Fortran, upper triangle
+        condition_number = self._condition_number(A, self._damping_shift)
+        # (lower=0, overwrite_a=1, overwrite_b=1): A is ours, dsyrk returned a new array.
         _, y, info = lapack.dposv(A, err, 0, 1, 1)
         return info == 0, condition_number, y.dot(J)  # y J = J^T y
 
@@ -371,12 +373,18 @@ class ResolvedRateServo:
         return max(0.0, s), dq + (s - 1.0) * dq_up
 
     def _jacobian_condition_number(self, J: Vector) -> float:
-        """cond(J), by the same code as the tick's (:meth:`_condition_number`)."""
-        return self._condition_number(blas.dsyrk(self._inv_gain, J))
+        """cond(J), by the same code as the tick's (:meth:`_damped_least_squares`)."""
+        A = blas.dsyrk(self._inv_gain, J, 1.0, self._damping_diag)
+        return self._condition_number(A, self._damping_shift)
 
     @staticmethod
-    def _condition_number(JJt: npt.NDArray[np.float64]) -> float:
-        """sigma_max / sigma_min of J from the eigenvalues of J J^T (inf if rank deficient).
+    def _condition_number(A: npt.NDArray[np.float64], shift: float) -> float:
+        """sigma_max / sigma_min of J from the eigenvalues of A = c J J^T + shift I, c > 0.
+
+        (inf if J is rank deficient.) The eigenvalues of c J J^T are those of A minus
+        ``shift``: LAPACK's error on each is about eps ||A||, the same whether the shift (tiny
+        beside ||A||: lambda^2 / gain = 2e-4 by default) is in A or not, so the result is as
+        exact as from J J^T itself.
 
         Exact (to rounding) every tick, as reported in ServoCommand. Measured alternatives that
         did not pay: Eigen's SelfAdjointEigenSolver through eigenpy (same cost within noise, also
@@ -389,11 +397,11 @@ class ResolvedRateServo:
         the condition number).
         """
         # compute_v=0, positional (f2py parses keywords slowly); reads the upper triangle only.
-        w, _, info = lapack.dsyev(JJt, 0)
+        w, _, info = lapack.dsyev(A, 0)
         if info != 0:
             return math.inf
         ev = w.tolist()  # ascending
-        lo, hi = ev[0], ev[-1]
+        lo, hi = ev[0] - shift, ev[-1] - shift
         if not lo > 0.0:
             return math.inf
         return math.sqrt(hi / lo)

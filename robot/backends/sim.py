@@ -12,6 +12,7 @@ import threading
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
+from scipy.linalg import blas
 
 from robot.backends.base import RobotState
 from robot.errors import InvalidConfiguration, InvalidServoConfig
@@ -56,10 +57,13 @@ class SimulatedArm:
         self._model = robot.model
         self._data = robot.new_data()
         self._fid = robot.ee_frame_id
-        self._q = robot.check_q(robot.q_home if q0 is None else q0).copy()
-        self._dq = np.zeros(robot.nq)
-        self._dq_cmd = np.zeros(robot.nq)
-        self._t = 0.0
+        # The state is published as one (t, q, dq) tuple whose arrays are never written after
+        # publication (step and stop make new ones): read_state takes it in one attribute load,
+        # which is atomic, so it needs no lock and never sees a half-written step.
+        q = robot.check_q(robot.q_home if q0 is None else q0).copy()
+        self._state: tuple[float, Vector, Vector] = (0.0, q, np.zeros(robot.nq))
+        self._dq_cmd = np.zeros(robot.nq)  # replaced as a whole, never written in place
+        self._nq = robot.nq
         # stop() comes from other threads (an e-stop from the API) while the control thread
         # steps: serialised, so no step can integrate a velocity that a stop has zeroed.
         self._lock = threading.Lock()
@@ -67,16 +71,15 @@ class SimulatedArm:
     @property
     def t(self) -> float:
         """Simulated time, s (advanced by :meth:`step`)."""
-        return self._t
+        return self._state[0]
 
     def read_state(self) -> RobotState:
         """Return the current state; ``T_base_ee`` from the model's forward kinematics."""
-        with self._lock:
-            q, dq, t = self._q.copy(), self._dq.copy(), self._t
+        t, q, dq = self._state  # one load: a consistent snapshot, never written afterwards
         pin.forwardKinematics(self._model, self._data, q)
         # updateFramePlacement returns a new SE3 (a copy of data.oMf[fid]): no copy needed.
         T_base_ee = pin.updateFramePlacement(self._model, self._data, self._fid)
-        return RobotState(t, q, dq, T_base_ee)
+        return RobotState(t, q.copy(), dq.copy(), T_base_ee)
 
     def command_joint_velocities(self, dq: Vector) -> None:
         """Set the commanded joint velocities, rad/s (held until the next command).
@@ -85,17 +88,18 @@ class SimulatedArm:
             InvalidConfiguration: wrong length or a non-finite entry; the command is refused
                 and the previous one stays.
         """
-        arr = np.asarray(dq, dtype=np.float64)
-        # dq . dq is finite if every entry is and none is huge (> 1e154): one cheap check for
-        # NaN and inf, entry by entry only when it fails (huge but finite passes).
-        if arr.shape == self._dq_cmd.shape and (
-            math.isfinite(arr.dot(arr)) or bool(np.isfinite(arr).all())
+        # A copy of its own (the caller may change its array afterwards), never written in
+        # place: step() may then share it as the actual velocity.
+        command = np.array(dq, dtype=np.float64)
+        # The sum is finite if every entry is and none is huge (~1e308): one cheap check for
+        # NaN and inf (Python's float sum on the list: cheaper than a numpy call), entry by
+        # entry only when it fails (huge but finite passes).
+        if command.shape == (self._nq,) and (
+            math.isfinite(sum(command.tolist())) or bool(np.isfinite(command).all())
         ):
-            # A copy of its own (the caller may change its array afterwards), never written
-            # in place: step() may then share it as the actual velocity.
-            command = arr.copy()
-            with self._lock:
-                self._dq_cmd = command
+            # One attribute store, atomic: no lock needed (a stop under way is ordered before
+            # or after it either way; the controller's own lock keeps commands after its stop).
+            self._dq_cmd = command
             return
         raise InvalidConfiguration(
             f"{self.robot.name}: expected {self.robot.nq} finite joint velocities (rad/s), "
@@ -105,10 +109,11 @@ class SimulatedArm:
     def stop(self) -> None:
         """Zero the commanded and the actual joint velocities at once (waits for a step that
         is under way, so nothing moves after this returns)."""
-        zero = np.zeros(self.robot.nq)
+        zero = np.zeros(self._nq)
         with self._lock:
             self._dq_cmd = zero
-            self._dq = zero
+            t, q, _ = self._state
+            self._state = (t, q, zero)
 
     def step(self, dt: float) -> None:
         """Advance the simulation by ``dt`` seconds.
@@ -122,19 +127,21 @@ class SimulatedArm:
             raise InvalidServoConfig(f"step dt must be finite and >= 0, got {dt}")
         if dt == 0.0:
             return
-        # The velocity arrays are replaced, never written in place: the actual velocity may be
-        # the command's own array (no lag), which command_joint_velocities replaces too.
         with self._lock:
+            t, q, dq = self._state
             if self.velocity_lag_s == 0.0:
-                # Without a lag the velocity is constant over dt: sub-steps would change nothing.
-                self._dq = self._dq_cmd
-                self._q += dt * self._dq
+                # Without a lag the velocity is constant over dt: sub-steps would change
+                # nothing. q + dt dq by BLAS's daxpy on a copy (one call; numpy needs two).
+                dq = self._dq_cmd
+                q = blas.daxpy(dq, q.copy(), self._nq, dt)
             else:
                 n = max(1, math.ceil(dt / self.control_period_s - 1e-9))
                 h = dt / n
                 # Exact discretisation of the first-order lag over one sub-step.
                 alpha = -math.expm1(-h / self.velocity_lag_s)
+                q = q.copy()
+                dq_cmd = self._dq_cmd
                 for _ in range(n):
-                    self._dq = self._dq + alpha * (self._dq_cmd - self._dq)
-                    self._q += h * self._dq
-            self._t += dt
+                    dq = dq + alpha * (dq_cmd - dq)
+                    q += h * dq
+            self._state = (t + dt, q, dq)

@@ -354,3 +354,20 @@ def test_the_backends_pose_gives_the_command_the_servos_own_kinematics_give(name
         assert given_pose.angle_error_rad == own.angle_error_rad
         assert given_pose.scale == pytest.approx(own.scale, rel=1e-9)
         assert given_pose.condition_number == pytest.approx(own.condition_number, rel=1e-12)
+
+
+@pytest.mark.parametrize("elbow_rad", [0.5, 0.1, 1e-2, 1e-3, 1e-4])
+def test_condition_number_is_exact_up_to_the_singularity(elbow_rad) -> None:
+    # The servo takes cond(J) from the eigenvalues of J J^T / gain + lambda^2 / gain I minus
+    # the shift: as exact as numpy's SVD of J itself, towards the Gen3's elbow singularity
+    # (joint_4 -> 0, the arm stretched), where cond(J) grows like 1 / joint_4.
+    robot = ROBOTS["gen3"]
+    servo = ResolvedRateServo(robot)
+    q = robot.q_home.copy()
+    q[3] = elbow_rad
+    J = pin.computeFrameJacobian(robot.model, robot.new_data(), q, robot.ee_frame_id, pin.LOCAL)
+    expected = float(np.linalg.cond(J))
+    cmd = servo.compute(q, robot.forward(q + 0.01))
+    # An eigenvalue solver is exact to about eps cond^2 relative on sigma_min^2.
+    assert cmd.condition_number == pytest.approx(expected, rel=1e-12 + 1e-15 * expected**2)
+    assert expected > 1.0 / elbow_rad  # the configurations do approach the singularity

@@ -166,3 +166,40 @@ def test_nothing_moves_once_a_stop_from_another_thread_has_returned(robot) -> No
     finally:
         done.set()
         thread.join(5.0)
+
+
+def test_a_state_read_while_another_thread_steps_is_one_consistent_snapshot(robot) -> None:
+    # read_state takes no lock: its time, positions and velocities must still come from the
+    # same step (q = t * dq at a constant velocity from zero), whatever the stepping thread does.
+    arm = SimulatedArm(robot, q0=np.zeros(robot.nq))
+    speed = np.linspace(0.1, 0.7, robot.nq)
+    arm.command_joint_velocities(speed)
+    done = threading.Event()
+
+    def control_thread() -> None:
+        while not done.is_set():
+            arm.step(0.001)
+
+    thread = threading.Thread(target=control_thread)
+    thread.start()
+    try:
+        times = set()
+        for _ in range(3000):
+            state = arm.read_state()
+            times.add(state.t)
+            np.testing.assert_allclose(state.q, state.t * speed, rtol=1e-9, atol=1e-15)
+            np.testing.assert_array_equal(state.dq, speed if state.t else 0.0 * speed)
+    finally:
+        done.set()
+        thread.join(5.0)
+    assert len(times) > 10  # the reads did overlap the steps
+
+
+def test_integration_matches_positions_plus_dt_times_velocity(robot) -> None:
+    q0 = robot.q_home.copy()
+    arm = SimulatedArm(robot, q0=q0)
+    dq = np.array([0.3, -0.2, 0.1, 0.5, -0.4, 0.2, 0.05])
+    arm.command_joint_velocities(dq)
+    arm.step(0.004)
+    np.testing.assert_allclose(arm.read_state().q, q0 + 0.004 * dq, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(q0, robot.q_home)  # the initial array was not written
