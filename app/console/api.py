@@ -362,6 +362,7 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     @api.post("/pose", response_model=PoseAck)
     def post_pose(pose: PoseIn) -> PoseAck:
         """Submit one hand pose (503 while the loop is in its fault state)."""
+        host.check_hand_source(pose.source)  # 409 before the pose is converted
         ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], pose.source)
         return PoseAck(accepted=1, t_session_s=ack.t, held=ack.held, estopped=ack.estopped)
 
@@ -371,9 +372,9 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         sources = {p.source for p in batch.poses}
         if len(sources) > 1:
             raise InvalidPose(f"a batch comes from one source, got {sorted(sources)}")
-        ack = host.submit_hand_poses(
-            [(p.frame, p.to_se3(), p.t_s) for p in batch.poses], sources.pop()
-        )
+        source = sources.pop()
+        host.check_hand_source(source)  # 409 before the poses are converted
+        ack = host.submit_hand_poses([(p.frame, p.to_se3(), p.t_s) for p in batch.poses], source)
         return PoseAck(
             accepted=len(batch.poses), t_session_s=ack.t, held=ack.held, estopped=ack.estopped
         )
@@ -519,24 +520,37 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
 
 def _stream_one(host: Runtime, text: str, connection_source: str) -> str:
     """Handle one stream message; errors are reported, the stream stays open. A message
-    without a ``source`` counts as the connection's own source."""
+    without a ``source`` counts as the connection's own source.
+
+    A source other than the active one is answered 409 right after the parse, before its
+    pose is converted: at tracker rates a second stream would otherwise cost the server as
+    much as the one that drives, and delay its answers."""
     try:
         # pydantic parses the JSON itself: faster than json.loads + validate at tracker rates.
         pose = StreamPoseIn.model_validate_json(text)
-        source = pose.source or connection_source
-        ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], source)
     except ValidationError as exc:
         return _stream_error(text, 422, _pydantic_message(exc))
+    try:
+        source = pose.source or connection_source
+        host.check_hand_source(source)
+        ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], source)
     except WandError as exc:
-        return _stream_error(text, _status_of(exc), str(exc))
+        return _stream_refusal(pose.seq, _status_of(exc), str(exc))
     seq = "null" if pose.seq is None else str(pose.seq)
     held = "true" if ack.held else "false"
     estopped = "true" if ack.estopped else "false"
     return f'{{"seq": {seq}, "ok": true, "held": {held}, "estopped": {estopped}}}'
 
 
+def _stream_refusal(seq: int | None, status: int, message: str) -> str:
+    """The error acknowledgement of a parsed message (its ``seq`` is known)."""
+    seq_text = "null" if seq is None else str(seq)
+    return f'{{"seq": {seq_text}, "ok": false, "status": {status}, "error": {json.dumps(message)}}}'
+
+
 def _stream_error(text: str, status: int, message: str) -> str:
-    """The error acknowledgement, echoing ``seq`` when the message had a usable one."""
+    """The error acknowledgement of a message that did not parse, echoing ``seq`` when the
+    message had a usable one."""
     seq: int | None = None
     try:  # the message passed the size check; the parser stops at its recursion limit
         raw = json.loads(text)

@@ -504,6 +504,17 @@ class Runtime:
         self._refuse_in_fault()
         return self.hand.submit_stream(poses, source)
 
+    def check_hand_source(self, source: str) -> None:
+        """Refuse a pose of ``source`` before it is parsed into a transform: 503 in the fault
+        state, 409 when another source drives the hand (see HandInput.check_source).
+
+        Raises:
+            Faulted: the loop is in its fault state.
+            SourceConflict: another source drives the hand.
+        """
+        self._refuse_in_fault()
+        self.hand.check_source(source)
+
     def _refuse_in_fault(self) -> None:
         fault = self.session.fault
         if fault is not None:

@@ -129,6 +129,23 @@ class HandInput:
             self._last = None
             self._held = None
 
+    def check_source(self, source: str) -> None:
+        """Refuse ``source`` at once if another source drives the hand.
+
+        Called before a pose is parsed into a transform, converted or checked, so a refused
+        stream costs the server (and the control loop that shares its interpreter) next to
+        nothing: a second tracker streaming at full rate must not slow the active one's
+        answers. The claim itself is made under the lock when a pose is applied.
+
+        Raises:
+            SourceConflict: another source is the active one.
+        """
+        active = self._active  # one load: the switch replaces it as a whole
+        if active is not None and active != source:
+            with self._lock:
+                self.refused_sources += 1
+            raise SourceConflict(source, active)
+
     def _claim(self, source: str) -> None:
         if self._active is None:
             self._active, self._last, self._held = source, None, None
@@ -143,6 +160,7 @@ class HandInput:
         """Convert every (frame, T_frame_hand, t_sent_s) to W and check it, then apply them in
         order (the jump guard may hold some).
 
+        A source other than the active one is refused first, before its poses are looked at.
         All poses are converted and checked before the first is applied, so a bad one in a
         batch changes nothing.
 
@@ -151,6 +169,7 @@ class HandInput:
             UnknownFrame: a frame without a meaning here.
             InvalidPose: a pose the session refuses, or one implausibly far from the start.
         """
+        self.check_source(source)  # a refused source's poses are not even converted
         if source.startswith(GIZMO_PREFIX):
             raise InvalidPose(f"stream source names may not start with {GIZMO_PREFIX!r}")
         converted = [self._checked(self.registry.to_world(frame, T)) for frame, T, _ in poses]

@@ -162,3 +162,24 @@ def test_no_pose_within_the_window_is_followed_past_the_jump_bound(stream) -> No
                 assert e.position_m <= limits.jump_m + 1e-12
                 assert math.degrees(e.angle_rad) <= limits.jump_deg + 1e-9
             followed.append(T)
+
+
+def test_another_source_is_refused_before_its_poses_are_looked_at(rig) -> None:
+    # A second tracker streaming at full rate is refused at once (409), whatever it sends:
+    # its poses are not converted or checked, so it costs the server next to nothing, and an
+    # implausible pose from it is a conflict, not a pose error.
+    hand, sink, _, _ = rig
+    hand.submit_stream([("world", START, 0.0)], source="tracker-a")
+    for poses in ([("world", at(100.0), 0.0)], [("moon", START, 0.0)], [("world", START, 0.0)]):
+        with pytest.raises(SourceConflict, match="tracker-a"):
+            hand.submit_stream(poses, source="tracker-b")
+    with pytest.raises(SourceConflict):
+        hand.check_source("tracker-b")
+    hand.check_source("tracker-a")  # the active one passes
+    assert len(sink.received) == 1 and hand.refused_sources == 4
+    # Nobody active: nothing is refused, and an implausible first pose claims nothing.
+    hand.set_active_source(None)
+    hand.check_source("tracker-b")
+    with pytest.raises(InvalidPose):
+        hand.submit_stream([("world", at(100.0), 0.0)], source="tracker-b")
+    assert hand.active_source is None
