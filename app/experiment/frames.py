@@ -66,15 +66,19 @@ def wxyz_from_rotation(rotation: FloatArray) -> FloatArray:
     return -q if w < 0 else q
 
 
+_PLAIN_NUMBERS = frozenset((float, int))  # not bool, not numpy scalars: those go the general way
+
+
 def _finite_floats(values: object, n: int, what: str) -> list[float]:
-    """``values`` as ``n`` finite floats; a list or tuple of plain numbers skips numpy."""
+    """``values`` as ``n`` finite floats; a list or tuple of plain numbers skips numpy (and is
+    checked by C-level maps rather than generator expressions: this runs twice per pose)."""
     if (
         isinstance(values, list | tuple)
         and len(values) == n
-        and all(type(v) is float or type(v) is int for v in values)
+        and _PLAIN_NUMBERS.issuperset(map(type, values))
     ):
-        out = [float(v) for v in values]
-        if all(math.isfinite(v) for v in out):
+        out = list(map(float, values))
+        if all(map(math.isfinite, out)):
             return out
     # Anything else (arrays, bad input) goes the general way, which names what is wrong.
     return [float(v) for v in _as_finite(values, (n,), what)]

@@ -269,7 +269,10 @@ class FrameRegistry:
         Raises:
             UnknownFrame: ``frame`` is not one of :data:`KNOWN_FRAMES`.
         """
-        return self.T_world_frame(frame) * T_frame_x
+        registration = self.registration(frame)
+        if registration is None:  # W itself: a copy, not a product with the identity
+            return T_frame_x.copy()
+        return registration.T_world_frame * T_frame_x
 
     def to_dicts(self) -> list[dict[str, Any]]:
         """The registrations as JSON-ready dicts (see :meth:`Registration.to_dict`)."""
