@@ -67,6 +67,30 @@ def pin_to_one_cpu(cpu: int | None) -> int | None:
     return cpu
 
 
+def raise_priority(nice: int) -> int | None:
+    """Give this thread, and every thread it starts from now on, the CPU priority ``nice``
+    (Linux's nice value, -20..19; lower runs first). Returns the nice value now in force, or
+    None when the system refuses a higher priority (it needs CAP_SYS_NICE) or has none.
+
+    Why: serve's threads share one CPU (:func:`pin_to_one_cpu`) with whatever else the OS
+    places there: on the lab's PC the browser drawing the view, a tracker's software, or (in
+    benchmarks/load.py) the streaming clients. At the default nice they take turns with those
+    programs, so a pose arriving while another program runs on serve's CPU waits for its time
+    slice, which is what made the tail of three streams' acknowledgements (the numbers are in
+    _run()). The control thread asks for SCHED_FIFO on its own; this covers the event loop
+    that answers the poses, the viewer and the recorder, which stay under the normal scheduler
+    (so a flood of requests cannot starve the rest of the machine).
+    """
+    if not hasattr(os, "setpriority"):
+        return None
+    try:
+        # 0: the calling thread (Linux's nice is per thread); threads started later inherit it.
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError:
+        return None
+    return os.getpriority(os.PRIO_PROCESS, 0)
+
+
 #: ``--cpu any``: do not pin the threads.
 ANY_CPU = -1
 
@@ -77,6 +101,22 @@ def _cpu(text: str) -> int:
     if not text.isdigit():
         raise argparse.ArgumentTypeError(f"--cpu takes a CPU number or 'any', got {text}")
     return int(text)
+
+
+#: serve's nice value by default (see :func:`raise_priority`).
+DEFAULT_NICE = -10
+
+
+def _nice(text: str) -> int | None:
+    if text == "none":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--nice takes -20..19 or 'none', got {text}") from None
+    if not -20 <= value <= 19:
+        raise argparse.ArgumentTypeError(f"--nice takes -20..19 or 'none', got {text}")
+    return value
 
 
 class StartupError(Exception):
@@ -220,6 +260,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     natnet.add_arguments(parser)
     parser.add_argument(
+        "--nice",
+        type=_nice,
+        default=DEFAULT_NICE,
+        help=f"CPU priority of serve's threads other than the control loop (Linux nice value, "
+        f"default {DEFAULT_NICE}; needs CAP_SYS_NICE, else the default priority stays; 'none': "
+        "never ask)",
+    )
+    parser.add_argument(
         "--cpu",
         type=_cpu,
         default=None,
@@ -264,6 +312,13 @@ def _run(args: argparse.Namespace) -> int:
     # runs; in one, while other benchmarks ran on the machine, 5.2x and 1.7 % missed ticks
     # (threads that cannot move away share their CPU with whatever lands on it: --cpu any).
     cpu = None if args.cpu == ANY_CPU else pin_to_one_cpu(args.cpu)
+    # The same moment, for the same reason: the threads started later inherit the priority.
+    # Measured with benchmarks/load.py (3 streams, 5 viewers, bad input; 8 s phases) while
+    # other engineers' test suites kept the 2-CPU machine at load average 13-32: at the default
+    # priority 13-16 % missed ticks with one stream and 39-65 % under load (p99 17-114x the
+    # single stream's), and two of four runs could not read /api/state within 5 s; at nice -10
+    # 1.8-3.5 % and 8-11 % (p99 3.0-17x), every run completed.
+    nice = None if args.nice is None else raise_priority(args.nice)
     # The console's port before anything else: the socket is the one uvicorn serves on (no
     # race), and a port in use is one line, not a traceback (viser itself has no TCP port).
     api_socket = _bind(args.host, args.port, "--port")
@@ -337,6 +392,12 @@ def _run(args: argparse.Namespace) -> int:
         print(runtime.session.reachability.summary(), flush=True)
         if cpu is not None:
             print(f"threads on CPU {cpu} (--cpu any to spread them)", flush=True)
+        if args.nice is not None and nice is None:
+            print(
+                f"note: serve keeps the default CPU priority (--nice {args.nice} needs "
+                "CAP_SYS_NICE); other programs on its CPU may delay its answers",
+                flush=True,
+            )
         if not runtime.realtime_scheduling:
             print(
                 "note: no real-time priority for the control loop (needs CAP_SYS_NICE); "

@@ -1,5 +1,5 @@
-"""serve's process setup: the one-CPU pinning of its threads (in a child process, so that the
-test process itself is not pinned)."""
+"""serve's process setup: the one-CPU pinning of its threads and their CPU priority (in a child
+process, so that the test process itself is neither pinned nor reprioritised)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import textwrap
 
 import pytest
 
-from app.console.server import ANY_CPU, _cpu
+from app.console.server import ANY_CPU, _cpu, _nice
 
 pytestmark = pytest.mark.skipif(
     not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
@@ -61,3 +61,33 @@ def test_cpu_flag_parses_numbers_and_any() -> None:
     assert _cpu("any") == ANY_CPU and _cpu("1") == 1
     with pytest.raises(argparse.ArgumentTypeError, match=r"CPU number or 'any'"):
         _cpu("last")
+
+
+def test_priority_is_raised_for_this_thread_and_later_threads_or_left_alone() -> None:
+    # Raising the priority needs CAP_SYS_NICE: with it, the thread and those it starts later
+    # run at the new nice value; without it, the call says so (None) and nothing changes.
+    out = _run(
+        """
+        import os, threading
+        from app.console.server import raise_priority
+        before = os.getpriority(os.PRIO_PROCESS, 0)
+        got = raise_priority(-5)
+        seen = []
+        t = threading.Thread(target=lambda: seen.append(os.getpriority(os.PRIO_PROCESS, 0)))
+        t.start(); t.join()
+        print(before, got, os.getpriority(os.PRIO_PROCESS, 0), seen[0])
+        """
+    )
+    assert out.returncode == 0, out.stderr
+    before, got, now, thread = out.stdout.split()
+    if got == "None":
+        assert now == thread == before
+    else:
+        assert got == now == thread == "-5"
+
+
+def test_nice_flag_parses_the_range_and_none() -> None:
+    assert _nice("none") is None and _nice("-10") == -10 and _nice("19") == 19
+    for bad in ("-21", "20", "high"):
+        with pytest.raises(argparse.ArgumentTypeError, match=r"-20\.\.19 or 'none'"):
+            _nice(bad)
