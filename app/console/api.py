@@ -362,8 +362,9 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     @api.post("/pose", response_model=PoseAck)
     def post_pose(pose: PoseIn) -> PoseAck:
         """Submit one hand pose (503 while the loop is in its fault state)."""
-        host.check_hand_source(pose.source)  # 409 before the pose is converted
-        ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], pose.source)
+        T_frame_hand = pose.to_se3()  # a malformed pose is a 422, whoever sends it
+        host.check_hand_source(pose.source)  # 409 before the pose is converted to W
+        ack = host.submit_hand_poses([(pose.frame, T_frame_hand, pose.t_s)], pose.source)
         return PoseAck(accepted=1, t_session_s=ack.t, held=ack.held, estopped=ack.estopped)
 
     @api.post("/poses", response_model=PoseAck)
@@ -373,8 +374,9 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         if len(sources) > 1:
             raise InvalidPose(f"a batch comes from one source, got {sorted(sources)}")
         source = sources.pop()
-        host.check_hand_source(source)  # 409 before the poses are converted
-        ack = host.submit_hand_poses([(p.frame, p.to_se3(), p.t_s) for p in batch.poses], source)
+        poses = [(p.frame, p.to_se3(), p.t_s) for p in batch.poses]  # 422 if malformed
+        host.check_hand_source(source)  # 409 before the poses are converted to W
+        ack = host.submit_hand_poses(poses, source)
         return PoseAck(
             accepted=len(batch.poses), t_session_s=ack.t, held=ack.held, estopped=ack.estopped
         )
@@ -522,9 +524,10 @@ def _stream_one(host: Runtime, text: str, connection_source: str) -> str:
     """Handle one stream message; errors are reported, the stream stays open. A message
     without a ``source`` counts as the connection's own source.
 
-    A source other than the active one is answered 409 right after the parse, before its
-    pose is converted: at tracker rates a second stream would otherwise cost the server as
-    much as the one that drives, and delay its answers."""
+    A source other than the active one is answered 409 once its message is parsed into a
+    pose (a malformed one is a 422 from anyone), before the pose is converted to W and checked:
+    at tracker rates a second stream would otherwise cost the server as much as the one that
+    drives, and delay its answers."""
     try:
         # pydantic parses the JSON itself: faster than json.loads + validate at tracker rates.
         pose = StreamPoseIn.model_validate_json(text)
@@ -532,8 +535,9 @@ def _stream_one(host: Runtime, text: str, connection_source: str) -> str:
         return _stream_error(text, 422, _pydantic_message(exc))
     try:
         source = pose.source or connection_source
+        T_frame_hand = pose.to_se3()  # a malformed pose is a 422, whoever sends it
         host.check_hand_source(source)
-        ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], source)
+        ack = host.submit_hand_poses([(pose.frame, T_frame_hand, pose.t_s)], source)
     except WandError as exc:
         return _stream_refusal(pose.seq, _status_of(exc), str(exc))
     seq = "null" if pose.seq is None else str(pose.seq)

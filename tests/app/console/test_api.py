@@ -389,12 +389,15 @@ def test_two_unnamed_streams_never_share_the_hand(runtime: Runtime, client: Test
         second.send_text(json.dumps({**start, "seq": 1}))
         ack = json.loads(second.receive_text())
         assert ack["ok"] is False and ack["status"] == 409 and claimed in ack["error"]
-        # Refused before its pose is looked at: a bad quaternion from the second is a 409 too,
-        # and the answer echoes its sequence number.
-        second.send_text(json.dumps({**start, "seq": 7, "wxyz": [2.0, 0.0, 0.0, 0.0]}))
+        # Refused before its pose is converted and checked: a hand 100 m away from the second
+        # is a 409 too, and the answer echoes its sequence number.
+        second.send_text(json.dumps({**start, "seq": 7, "position_m": [100.0, 0.0, 0.0]}))
         ack = json.loads(second.receive_text())
         assert ack == {"seq": 7, "ok": False, "status": 409, "error": ack["error"]}
         assert claimed in ack["error"]
+        second.send_text(json.dumps({**start, "seq": 8, "wxyz": [2.0, 0.0, 0.0, 0.0]}))
+        ack = json.loads(second.receive_text())  # a malformed pose is a 422 from anyone
+        assert ack["seq"] == 8 and ack["status"] == 422
         first.send_text(json.dumps({**start, "seq": 2}))  # the first goes on driving
         assert json.loads(first.receive_text())["ok"] is True
         first.send_text(json.dumps({**start, "seq": 3, "wxyz": [2.0, 0.0, 0.0, 0.0]}))
