@@ -32,7 +32,7 @@ from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
 from app.console.security import TOKEN_ENV, Access, host_names, is_loopback, new_token
 from app.data.text import check_label
 from app.errors import InputError, InvalidLabel
-from app.inputs import natnet
+from app.inputs import natnet, replay
 
 #: Python thread switch interval under serve, s (see the measurement in run()).
 SWITCH_INTERVAL_S = 0.0002
@@ -213,12 +213,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--input",
-        choices=("api", "natnet"),
+        choices=("api", "natnet", "replay"),
         default="api",
-        help="the hand's source: the API's stream and the view's gizmo (default), or OptiTrack "
-        "Motive over NatNet",
+        help="the hand's source: the API's stream and the view's gizmo (default), OptiTrack "
+        "Motive over NatNet, or the replay of a recorded session",
     )
     natnet.add_arguments(parser)
+    replay.add_arguments(parser)
     parser.add_argument(
         "--cpu",
         type=_cpu,
@@ -275,7 +276,7 @@ def _run(args: argparse.Namespace) -> int:
         raise
     view: PrivateViser | None = None
     viewer: ConsoleViewer | None = None
-    tracker: natnet.NatNetHand | None = None
+    tracker: natnet.NatNetHand | replay.ReplayHand | None = None
     try:
         if args.input == "natnet":
             try:
@@ -291,7 +292,23 @@ def _run(args: argparse.Namespace) -> int:
                 print(f"error: {exc}", file=sys.stderr, flush=True)
                 return 2
             runtime.add_input_status("natnet", tracker.status)
+        elif args.input == "replay":
+            try:
+                replay_config = replay.config_from_args(args)
+                track = replay.load_track(replay_config)
+            except InputError as exc:
+                print(f"error: {exc}", file=sys.stderr, flush=True)
+                return 2
+            tracker = replay.ReplayHand(
+                track,
+                runtime.hand,
+                replay_config.speed,
+                on_error=lambda exc: runtime.input_fault("replay", exc),
+            )
+            runtime.add_input_status("replay", tracker.status)
         runtime.start()
+        if isinstance(tracker, replay.ReplayHand):
+            tracker.start()  # after the loop: the first poses meet a running session
         view = PrivateViser()
         here = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
         # The tablet is another device: on a wildcard address, this machine's name.
