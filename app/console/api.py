@@ -45,6 +45,7 @@ from app.errors import (
     InvalidLabel,
     InvalidPose,
     NotFound,
+    RegistrationError,
     RequestTooLarge,
     SessionStateError,
     SourceConflict,
@@ -222,6 +223,36 @@ class ParticipantIn(_Edge):
     label: Label
 
 
+class RegistrationStartIn(_Edge):
+    frame: Literal["tracker", "headset"] = Field(
+        default="tracker", description="The frame registered to the world frame W."
+    )
+    points: int = Field(
+        default=6, ge=3, le=6, description="Poses the console moves the arm to (6 recommended)."
+    )
+    tip_m: Vector3 | None = Field(
+        default=None,
+        description="The tool's tip in its rigid body's frame, m (null: the body's origin).",
+    )
+
+
+class RegistrationPointIn(_Edge):
+    tracker_m: Vector3 | None = Field(
+        default=None,
+        description="The tip in the registered frame, m (null: the mean of the tracker's "
+        "frames of the last 0.3 s).",
+    )
+    world_m: Vector3 | None = Field(
+        default=None,
+        description="A marked point's world coordinates, m (null: the robot's effector, which "
+        "must be at its registration pose).",
+    )
+
+
+class RegistrationFrameIn(_Edge):
+    frame: Literal["tracker", "headset"] = "tracker"
+
+
 def _integral(value: Any) -> Any:
     # JSON Schema counts 2.0 as an integer; strict pydantic would not.
     if isinstance(value, float) and value.is_integer():
@@ -296,7 +327,9 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 
 def _status_of(exc: WandError) -> int:
-    if isinstance(exc, InvalidPose | UnknownFrame | InvalidAnswer | InvalidLabel):
+    if isinstance(
+        exc, InvalidPose | UnknownFrame | InvalidAnswer | InvalidLabel | RegistrationError
+    ):
         return 422
     if isinstance(exc, Faulted):
         return 503
@@ -469,6 +502,50 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         """Choose the source that drives the hand (null: whichever sends next)."""
         host.set_hand_source(body.source)
         return host.state()
+
+    registration = host.registration
+
+    @api.get("/registration")
+    def get_registration() -> dict[str, Any]:
+        """The registration in force per frame (date, residuals, flag) and the procedure's."""
+        return registration.status()
+
+    @api.post("/registration/start")
+    def start_registration(body: RegistrationStartIn | None = None) -> dict[str, Any]:
+        """Begin a registration: the arm moves to the first of its poses (outside a trial)."""
+        body = body or RegistrationStartIn()
+        return registration.start(body.frame, body.points, body.tip_m)
+
+    @api.post("/registration/point")
+    def record_registration_point(body: RegistrationPointIn | None = None) -> dict[str, Any]:
+        """Record one point pair (the tool's tip held on the effector); the arm moves on."""
+        body = body or RegistrationPointIn()
+        return registration.record(body.tracker_m, body.world_m)
+
+    @api.post("/registration/fit")
+    def fit_registration() -> dict[str, Any]:
+        """Fit the points recorded so far (at least 3): RMS and worst residual."""
+        return registration.fit()
+
+    @api.post("/registration/accept")
+    def accept_registration() -> dict[str, Any]:
+        """Use the fit from now on; stored with the session and reused at the next serve."""
+        return registration.accept()
+
+    @api.post("/registration/redo")
+    def redo_registration() -> dict[str, Any]:
+        """Drop the recorded points and start again at the first pose."""
+        return registration.redo()
+
+    @api.post("/registration/cancel")
+    def cancel_registration() -> dict[str, Any]:
+        """Leave the procedure; the registration in force stays."""
+        return registration.cancel()
+
+    @api.post("/registration/acknowledge")
+    def acknowledge_registration(body: RegistrationFrameIn | None = None) -> dict[str, Any]:
+        """Accept a flagged registration (worst residual over the threshold) for this run."""
+        return registration.acknowledge((body or RegistrationFrameIn()).frame)
 
     @api.put("/participant")
     def set_participant(body: ParticipantIn) -> dict[str, Any]:

@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from app.console.registration_step import RegistrationStep
 from app.data.storage import CLOCK_AT_START_KEY, Recorder, StorageHealth, Store
 from app.data.text import check_label
 from app.errors import (
@@ -70,6 +71,8 @@ class RuntimeConfig:
             CAP_SYS_NICE; without it the thread keeps the normal scheduler); None: never ask.
         hand_limits: the hand poses' plausibility bound and jump guard (None: the layout's
             distance bound and :class:`app.inputs.hand.HandLimits`' defaults).
+        registration_threshold_m: a registration whose worst residual is larger is flagged
+            and trials are refused until it is redone or acknowledged (m).
     """
 
     db_path: Path = DEFAULT_DB
@@ -81,6 +84,7 @@ class RuntimeConfig:
     sample_rate_hz: float = 100.0
     realtime_priority: int | None = 10
     hand_limits: HandLimits | None = None
+    registration_threshold_m: float = 0.005
 
 
 @dataclass(frozen=True)
@@ -189,6 +193,10 @@ class Runtime:
             T_world_start_hand=self.layout.T_world_hand_start,
             limits=config.hand_limits or HandLimits(max_distance_m=self.layout.max_hand_distance_m),
         )
+        # The console's registration (app.console.registration_step): the newest accepted one
+        # in this database is in force from the start.
+        self.registration = RegistrationStep(self, config.registration_threshold_m)
+        self.registration.reuse_stored()
         self.fault_wall: float | None = None  # Unix time of the current fault
         self._drill_requested = False
         # The loop ticks the runtime, which forwards to the current session, so that selecting
@@ -294,6 +302,7 @@ class Runtime:
             if snap.estopped:
                 new.emergency_stop()
             self.session = new
+            self.registration.store_with_session()
             if old_id is not None:
                 self.recorder.end_session(old_id)
 
@@ -370,6 +379,7 @@ class Runtime:
         It begins when the hand and the robot are at the start point, or at the next tick with
         ``force``.
         """
+        self.registration.check_can_start()
         self.session.start_trial(mode=mode, feedback=feedback, force=force)
 
     def force_start(self) -> None:
@@ -416,6 +426,7 @@ class Runtime:
         }
         out["loop"] = self.loop_stats()
         out["storage"] = self.storage_state()
+        out["registration"] = self.registration.status()
         return out
 
     def storage_state(self) -> dict[str, Any]:
@@ -524,6 +535,7 @@ class Runtime:
     def log_tracker_frame(self, source: str, frame: TrackerFrame) -> None:
         """Log one tracker frame (arrival time on the session clock, Motive's stamps) in the
         current session's ``tracker_frames``."""
+        self.registration.observe(frame.T_tracker_body, frame.t_arrival_s)
         if self.session_id is None:
             return
         stamps = (frame.stamp_mid_exposure, frame.stamp_data_received, frame.stamp_transmit)

@@ -20,6 +20,7 @@ import argparse
 import contextlib
 import errno
 import gc
+import math
 import os
 import signal
 import socket
@@ -129,6 +130,15 @@ def _positive_length(text: str) -> float:
     return value
 
 
+def _positive_mm(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(
+            f"the threshold must be a positive number of mm, got {text}"
+        )
+    return value
+
+
 def _label(text: str) -> str:
     try:
         return check_label(text)
@@ -218,6 +228,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the hand's source: the API's stream and the view's gizmo (default), OptiTrack "
         "Motive over NatNet, or the replay of a recorded session",
     )
+    parser.add_argument(
+        "--registration-threshold-mm",
+        type=_positive_mm,
+        default=5.0,
+        help="a registration whose worst residual is larger is flagged, and trials are refused "
+        "until it is redone or accepted anyway (mm; default 5)",
+    )
     natnet.add_arguments(parser)
     replay.add_arguments(parser)
     parser.add_argument(
@@ -245,6 +262,7 @@ def _run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.console.limits import WS_MAX_MESSAGE_BYTES
+    from app.console.registration_panel import RegistrationPanel
     from app.console.relay import PrivateViser
     from app.console.viewer import ConsoleViewer
 
@@ -276,6 +294,7 @@ def _run(args: argparse.Namespace) -> int:
         raise
     view: PrivateViser | None = None
     viewer: ConsoleViewer | None = None
+    registration_panel: RegistrationPanel | None = None
     tracker: natnet.NatNetHand | replay.ReplayHand | None = None
     try:
         if args.input == "natnet":
@@ -317,6 +336,8 @@ def _run(args: argparse.Namespace) -> int:
         tablet_url = access.link(there, "/questionnaire", tablet=True)
         viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_url)
         viewer.start()
+        registration_panel = RegistrationPanel(view.server, runtime.registration)
+        registration_panel.start()
         config = uvicorn.Config(
             console_app(runtime, access, view.socket_path),
             host=args.host,
@@ -373,6 +394,8 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     finally:
         api_socket.close()
+        if registration_panel is not None:
+            registration_panel.stop()
         if viewer is not None:
             viewer.stop()
         if tracker is not None:
@@ -393,5 +416,6 @@ def _runtime(args: argparse.Namespace) -> Runtime:
             mode=args.mode,
             wand_length_m=args.wand_length,
             participant=args.participant,
+            registration_threshold_m=args.registration_threshold_mm / 1000.0,
         )
     )

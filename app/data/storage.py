@@ -73,6 +73,8 @@ EVENT_KINDS = (
     "fault_cleared",
     "input_lost",
     "input_restored",
+    "registration_accepted",
+    "registration_acknowledged",
 )
 #: Key of ``sessions.config_json`` that holds the session clock (s) when the row was made, so
 #: that an interrupted session's ``ended_wall`` can be put at its last sample.

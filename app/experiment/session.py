@@ -916,6 +916,23 @@ class Session:
             self._anchor(self._mode, self._T_world_desired)
             self._event(self._t, "reanchored")
 
+    def hold_at(self, T_world_effector: pin.SE3) -> pin.SE3:
+        """Move the arm to ``T_world_effector`` and hold it there, outside a trial (the
+        registration's poses). The pose is kept inside the layout's workspace; the servo's
+        speed limits apply. Returns the pose held, in W.
+
+        Raises:
+            Faulted: the session is in its fault state.
+            SessionStateError: emergency-stopped, or a trial is waiting or running.
+        """
+        with self._lock:
+            self._refuse_when_stopped()
+            if self._state in RUNNING_STATES or self._state is SessionState.WAITING_FOR_START:
+                raise self._refuse("the arm follows the trial now: stop the trial first")
+            T_held = self._workspace.clamp(T_world_effector)
+            self._T_base_hold = self._T_base_world * T_held
+            return T_held
+
     def emergency_stop(self) -> None:
         """Stop the robot now (never refused); ``rearm`` resumes."""
         with self._lock:

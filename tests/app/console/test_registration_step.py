@@ -1,0 +1,117 @@
+"""The console's registration step on a real Runtime (its loop stepped by hand)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from app.console.registration_panel import status_markdown
+from app.console.registration_step import POSE_OFFSETS_M, SETTLED_M
+from app.console.runtime import Runtime, RuntimeConfig
+from app.data.storage import Store
+from app.errors import RegistrationError, SessionStateError
+
+T_WORLD_TRACKER = pin.SE3(pin.utils.rpyToMatrix(0.0, 0.2, -0.3), np.array([0.2, 0.5, 0.1]))
+WORLD = np.array([[0.4, 0.0, 0.1], [0.6, 0.1, 0.1], [0.5, 0.3, 0.2], [0.4, 0.2, 0.35]])
+
+
+@pytest.fixture
+def runtime(tmp_path: Path) -> Iterator[Runtime]:
+    rt = Runtime(RuntimeConfig(db_path=tmp_path / "study.sqlite", participant="P01"))
+    rt.loop.step_n(5)
+    try:
+        yield rt
+    finally:
+        rt.close()
+
+
+def _tracker(world: np.ndarray) -> np.ndarray:
+    return np.array([T_WORLD_TRACKER.inverse().act(w) for w in world])
+
+
+def test_the_arm_goes_to_each_pose_and_the_tool_is_read_there(runtime: Runtime) -> None:
+    step = runtime.registration
+    status = step.start(points=3)
+    centre = runtime.layout.T_world_effector_start.translation
+    np.testing.assert_allclose(status["procedure"]["pose_m"], centre + POSE_OFFSETS_M[0])
+    with pytest.raises(SessionStateError, match="not at the registration pose"):
+        step.record()
+    for k in range(3):
+        for _ in range(40):
+            runtime.loop.step_n(500)
+            if step.status()["procedure"]["arm_settled"]:
+                break
+        procedure = step.status()["procedure"]
+        assert procedure["arm_settled"] and procedure["arm_error_m"] <= SETTLED_M
+        eff = runtime.snapshot().T_world_effector
+        assert eff is not None
+        tip = T_WORLD_TRACKER.inverse().act(eff.translation)
+        # No tracked frame yet (or too old): refused, nothing recorded.
+        if k == 0:
+            with pytest.raises(RegistrationError, match="no tracked frame"):
+                step.record()
+            # A tool that moves 5 mm while the point is read (2.5 mm from the mean) is refused.
+            step.observe(pin.SE3(np.eye(3), tip), runtime.clock())
+            step.observe(pin.SE3(np.eye(3), tip + [0.005, 0, 0]), runtime.clock())
+            with pytest.raises(RegistrationError, match="moved 2.5 mm"):
+                step.record()
+            step._frames.clear()
+        step.observe(pin.SE3(np.eye(3), tip), runtime.clock())
+        status = step.record()
+        assert status["procedure"]["points"] == k + 1
+    fit = status["procedure"]["fit"]
+    np.testing.assert_allclose(fit["matrix"], T_WORLD_TRACKER.homogeneous, atol=1e-6)
+    # A trial waits for the accept (or a cancel).
+    with pytest.raises(SessionStateError, match="in progress"):
+        runtime.start_trial(force=True)
+    step.accept()
+    assert runtime.registry.registration("tracker") is not None
+    runtime.start_trial(force=True)
+    # No procedure during a trial: the arm follows the trial.
+    with pytest.raises(SessionStateError, match="stop the trial first"):
+        step.start()
+
+
+def test_bad_points_are_refused_with_a_reason(runtime: Runtime) -> None:
+    step = runtime.registration
+    with pytest.raises(SessionStateError, match="no registration in progress"):
+        step.record(world_m=[0, 0, 0], tracker_m=[0, 0, 0])
+    with pytest.raises(RegistrationError, match="3 to 6 poses"):
+        step.start(points=2)
+    with pytest.raises(RegistrationError, match="tracker or headset"):
+        step.start(frame="robot_base")
+    step.start()
+    with pytest.raises(RegistrationError, match="3 finite numbers"):
+        step.record(world_m=[0.0, float("nan"), 0.0], tracker_m=[0, 0, 0])
+    line = np.array([[0.4, 0.0, 0.1], [0.5, 0.0, 0.1], [0.6, 0.0, 0.1]])
+    for w in line:
+        step.record(world_m=w, tracker_m=w)
+    with pytest.raises(RegistrationError, match="collinear"):
+        step.fit()
+    with pytest.raises(SessionStateError, match="nothing to accept"):
+        step.accept()
+    assert step.redo()["procedure"]["points"] == 0
+    assert runtime.registry.registration("tracker") is None  # nothing changed
+
+
+def test_the_registration_is_stored_with_every_session(runtime: Runtime, tmp_path: Path) -> None:
+    step = runtime.registration
+    step.start()
+    for w, p in zip(WORLD, _tracker(WORLD), strict=True):
+        step.record(world_m=w, tracker_m=p)
+    step.fit()
+    status = step.accept()
+    tracker = status["in_force"]["tracker"]
+    assert tracker["n_points"] == 4 and not tracker["flagged"]
+    # The panel shows its date, point count and residuals.
+    text = status_markdown(status)
+    assert "**tracker:**" in text and "4 points, RMS 0.00 mm, worst 0.00 mm" in text
+    runtime.set_participant("P02")
+    runtime.recorder.flush()
+    with Store(tmp_path / "study.sqlite") as store:
+        sessions = sorted(r.session_id for r in store.registrations() if r.frame == "tracker")
+    assert sessions == [1, 2]
