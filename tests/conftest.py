@@ -78,17 +78,22 @@ class ServeProcess:
         return {"Authorization": f"Bearer {self.token}"} if self.token else {}
 
     @property
+    def tls(self) -> bool:
+        """Whether serve runs with ``--tls`` (its URLs are https)."""
+        return self.console_url.startswith("https:")
+
+    @property
     def api_url(self) -> str:
-        return f"http://127.0.0.1:{self.api_port}"
+        return f"{'https' if self.tls else 'http'}://127.0.0.1:{self.api_port}"
 
     @property
     def ws_url(self) -> str:
-        return f"ws://127.0.0.1:{self.api_port}/api/ws/pose"
+        return f"{'wss' if self.tls else 'ws'}://127.0.0.1:{self.api_port}/api/ws/pose"
 
     @property
     def viser_url(self) -> str:
         """The view: viser's page, served and relayed on the console's one port."""
-        return f"http://127.0.0.1:{self.api_port}/"
+        return f"{self.api_url}/"
 
     def output(self) -> str:
         return self.log_path.read_text(encoding="utf-8", errors="replace")
@@ -138,7 +143,10 @@ def start_serve(tmp_dir: Path, *extra: str) -> ServeProcess:
         if console and tablet and _port_open(api_port):
             serve.console_url, serve.tablet_url = console.group(1), tablet.group(1)
             try:
-                state = httpx.get(f"{serve.api_url}/api/state", headers=serve.auth, timeout=2.0)
+                # --tls: a self-signed certificate made at start (its tests check it).
+                state = httpx.get(
+                    f"{serve.api_url}/api/state", headers=serve.auth, timeout=2.0, verify=False
+                )
                 if state.status_code == 200:
                     return serve
             except httpx.HTTPError:

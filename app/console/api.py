@@ -37,6 +37,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.console.limits import MAX_BATCH_POSES, BodyLimit, check_stream_message
 from app.console.runtime import Runtime
+from app.console.security import ROLE_KEY
 from app.data.text import LABEL_MAX_LENGTH, LABEL_PATTERN
 from app.errors import (
     DuplicateAnswer,
@@ -221,6 +222,23 @@ class HandSourceIn(_Edge):
 
 class ParticipantIn(_Edge):
     label: Label
+
+
+#: The hand source name of the phone or headset pointer page.
+POINTER_SOURCE = "pointer"
+#: How often the pointer page sends its pose while the hold button is pressed.
+POINTER_RATE_HZ = 30.0
+#: The pointer page runs only its own inline script and talks only to its own origin.
+POINTER_CSP = (
+    "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
+    "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
+)
+
+
+class PointerOut(BaseModel):
+    source: str
+    start_hand: Pose | None
+    rate_hz: float
 
 
 class RegistrationStartIn(_Edge):
@@ -417,6 +435,9 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         await ws.accept()
         # An unnamed stream is this connection: another connection is another source.
         connection_source = f"ws:{next(stream_numbers)}"
+        # A pointer's token streams as the source "pointer" only: it can never pose as
+        # another source (a tracker's name) to take the hand.
+        pointer = ws.scope.get(ROLE_KEY) == "pointer"
         while True:
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
@@ -425,11 +446,21 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
             if text is None:
                 reply = json.dumps({"seq": None, "ok": False, "status": status, "error": error})
             else:
-                reply = _stream_one(host, text, connection_source)
+                reply = _stream_one(host, text, connection_source, pointer)
             try:
                 await ws.send_text(reply)
             except (WebSocketDisconnect, RuntimeError):
                 return
+
+    @api.get("/pointer")
+    def get_pointer() -> PointerOut:
+        """What the pointer page needs: the hand pose it starts from (W) and its stream's name."""
+        T = host.layout.T_world_hand_start
+        return PointerOut(
+            source=POINTER_SOURCE,
+            start_hand=Pose.of(T),
+            rate_hz=POINTER_RATE_HZ,
+        )
 
     @api.get("/state")
     def get_state() -> dict[str, Any]:
@@ -591,16 +622,29 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     def questionnaire_page() -> HTMLResponse:
         return HTMLResponse((WEB_ASSETS / "questionnaire.html").read_text(encoding="utf-8"))
 
+    @app.get("/pointer", response_class=HTMLResponse, include_in_schema=False)
+    def pointer_page() -> HTMLResponse:
+        return HTMLResponse(
+            (WEB_ASSETS / "pointer.html").read_text(encoding="utf-8"),
+            headers={"Content-Security-Policy": POINTER_CSP, "Cache-Control": "no-store"},
+        )
+
     return app
 
 
-def _stream_one(host: Runtime, text: str, connection_source: str) -> str:
+def _stream_one(host: Runtime, text: str, connection_source: str, pointer: bool = False) -> str:
     """Handle one stream message; errors are reported, the stream stays open. A message
-    without a ``source`` counts as the connection's own source."""
+    without a ``source`` counts as the connection's own source; a pointer's is ``pointer``."""
     try:
         # pydantic parses the JSON itself: faster than json.loads + validate at tracker rates.
         pose = StreamPoseIn.model_validate_json(text)
         source = pose.source or connection_source
+        if pointer:
+            if pose.source not in (None, POINTER_SOURCE):
+                return _stream_error(
+                    text, 403, f"the pointer's token streams as {POINTER_SOURCE!r} only"
+                )
+            source = POINTER_SOURCE
         ack = host.submit_hand_poses([(pose.frame, pose.to_se3(), pose.t_s)], source)
     except ValidationError as exc:
         return _stream_error(text, 422, _pydantic_message(exc))

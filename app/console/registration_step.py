@@ -82,10 +82,22 @@ def registration_poses(T_world_centre: pin.SE3, n: int) -> list[pin.SE3]:
     ]
 
 
+#: Registration coordinates farther than this from their frame's origin are refused, m.
+MAX_COORDINATE_M = 20.0
+
+
 def _vector(values: object, what: str) -> FloatArray:
-    array = np.asarray(values, dtype=np.float64)
+    try:
+        array = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise RegistrationError(f"{what} must be 3 finite numbers (m)") from exc
     if array.shape != (3,) or not np.all(np.isfinite(array)):
         raise RegistrationError(f"{what} must be 3 finite numbers (m)")
+    if float(np.max(np.abs(array))) > MAX_COORDINATE_M:
+        raise RegistrationError(
+            f"{what} is more than {MAX_COORDINATE_M:g} m from its frame's origin: not a point "
+            "of this lab"
+        )
     return array
 
 

@@ -14,7 +14,9 @@ handshakes alike, so no route can forget a check. In order:
 3. The access token, when :attr:`Access.console_token` is set: ``Authorization: Bearer``, the
    ``token`` query parameter or the cookie set by the console's link. Missing or wrong: 401 and
    nothing runs. The tablet token (:attr:`Access.tablet_token`) opens only
-   :data:`TABLET_ROUTES` (403 elsewhere).
+   :data:`TABLET_ROUTES`, the pointer's (:attr:`Access.pointer_token`, a phone or headset as
+   the hand) only :data:`POINTER_ROUTES` (403 elsewhere). The role is left in the scope
+   (``scope["wand_role"]``) for the pose stream, which names a pointer's source itself.
 4. State-changing methods take ``application/json`` only (415): an HTML form or a ``text/plain``
    "simple" request, which a foreign page can send without a CORS preflight, never reaches a
    route. A request without a body and without a content type is let through.
@@ -55,8 +57,18 @@ TABLET_ROUTES = frozenset(
         ("POST", "/api/questionnaires"),
     }
 )
+#: (method, path) pairs the pointer's token opens (the page, its settings, the pose stream).
+POINTER_ROUTES = frozenset(
+    {
+        ("GET", "/pointer"),
+        ("GET", "/api/pointer"),
+        ("GET", "/api/ws/pose"),
+    }
+)
 #: Pages that a link with ``?token=`` opens: the token moves into a cookie and out of the URL.
-LINK_PAGES = frozenset({"/", "/questionnaire"})
+LINK_PAGES = frozenset({"/", "/questionnaire", "/pointer"})
+#: Where the middleware leaves the request's role ("console", "tablet", "pointer").
+ROLE_KEY = "wand_role"
 SECURITY_HEADERS = (
     (b"x-frame-options", b"DENY"),
     (b"content-security-policy", b"frame-ancestors 'none'"),
@@ -115,18 +127,25 @@ class Access:
         console_token: the experimenter's token; None: no token needed (loopback default).
         tablet_token: the questionnaire tablet's token (only :data:`TABLET_ROUTES`); None
             when no token is needed.
+        pointer_token: the phone or headset pointer's token (only :data:`POINTER_ROUTES`);
+            None when no token is needed.
+        scheme: ``"https"`` under ``serve --tls``, else ``"http"`` (the origins and links).
     """
 
     hosts: frozenset[str]
     port: int
     console_token: str | None = None
     tablet_token: str | None = None
+    pointer_token: str | None = None
+    scheme: str = "http"
     origins: frozenset[str] = field(init=False)
 
     def __post_init__(self) -> None:
-        origins = {f"http://{_url_host(h)}:{self.port}" for h in self.hosts}
-        if self.port == 80:
-            origins |= {f"http://{_url_host(h)}" for h in self.hosts}
+        if self.scheme not in ("http", "https"):
+            raise ValueError(f"scheme must be http or https, got {self.scheme!r}")
+        origins = {f"{self.scheme}://{_url_host(h)}:{self.port}" for h in self.hosts}
+        if self.port == (443 if self.scheme == "https" else 80):
+            origins |= {f"{self.scheme}://{_url_host(h)}" for h in self.hosts}
         object.__setattr__(self, "origins", frozenset(origins))
 
     @property
@@ -142,10 +161,21 @@ class Access:
     def tablet_cookie(self) -> str:
         return f"wand_tablet_{self.port}"
 
-    def link(self, host: str, path: str = "/", tablet: bool = False) -> str:
+    @property
+    def pointer_cookie(self) -> str:
+        return f"wand_pointer_{self.port}"
+
+    def cookie_for(self, role: str) -> str:
+        return {"tablet": self.tablet_cookie, "pointer": self.pointer_cookie}.get(
+            role, self.console_cookie
+        )
+
+    def link(self, host: str, path: str = "/", tablet: bool = False, pointer: bool = False) -> str:
         """The URL to open (with its token when one is needed)."""
-        url = f"http://{_url_host(host)}:{self.port}{path}"
-        token = self.tablet_token if tablet else self.console_token
+        url = f"{self.scheme}://{_url_host(host)}:{self.port}{path}"
+        token = (
+            self.tablet_token if tablet else self.pointer_token if pointer else self.console_token
+        )
         return f"{url}?{urlencode({'token': token})}" if token else url
 
     def host_allowed(self, header: str | None) -> bool:
@@ -155,7 +185,8 @@ class Access:
         return name is not None and name in self.hosts and port == self.port
 
     def role(self, token: str | None) -> str | None:
-        """``"console"``, ``"tablet"`` or None for ``token`` (constant-time comparisons)."""
+        """``"console"``, ``"tablet"``, ``"pointer"`` or None for ``token`` (constant-time
+        comparisons)."""
         if not self.tokens_required:
             return "console"
         if not token:
@@ -165,6 +196,8 @@ class Access:
             return "console"
         if self.tablet_token and hmac.compare_digest(given, self.tablet_token.encode()):
             return "tablet"
+        if self.pointer_token and hmac.compare_digest(given, self.pointer_token.encode()):
+            return "pointer"
         return None
 
 
@@ -250,6 +283,9 @@ class SecurityMiddleware:
         method = "GET" if scope["type"] == "websocket" else scope["method"]
         if role == "tablet" and (method, scope["path"]) not in TABLET_ROUTES:
             return 403, "the questionnaire tablet's token opens only the questionnaire", []
+        if role == "pointer" and (method, scope["path"]) not in POINTER_ROUTES:
+            return 403, "the pointer's token opens only the pointer page and its pose stream", []
+        scope[ROLE_KEY] = role
         if scope["type"] == "http" and method in STATE_CHANGING:
             content_type = headers.get("content-type")
             if content_type is not None:
@@ -275,8 +311,9 @@ class SecurityMiddleware:
                 cookie.load(headers["cookie"])
             except Exception:  # a malformed cookie header is no token
                 return None
-            # The console's cookie wins over the tablet's when a browser holds both.
-            for name in (self.access.console_cookie, self.access.tablet_cookie):
+            # The console's cookie wins over the others when a browser holds several.
+            access = self.access
+            for name in (access.console_cookie, access.tablet_cookie, access.pointer_cookie):
                 if name in cookie and self.access.role(cookie[name].value) is not None:
                     return cookie[name].value
         return None
@@ -294,8 +331,7 @@ class SecurityMiddleware:
             return None
         rest = urlencode([(k, v) for k, v in pairs if k != "token"])
         location = scope["path"] + (f"?{rest}" if rest else "")
-        name = self.access.console_cookie if role == "console" else self.access.tablet_cookie
-        return location, name, token
+        return location, self.access.cookie_for(role), token
 
 
 def _with_security_headers(send: Send) -> Send:
@@ -358,6 +394,8 @@ async def _deny_websocket(scope: Scope, send: Send, status: int, message: str) -
 
 __all__ = [
     "LOOPBACK_NAMES",
+    "POINTER_ROUTES",
+    "ROLE_KEY",
     "TABLET_ROUTES",
     "TOKEN_ENV",
     "Access",

@@ -158,7 +158,10 @@ def access_for(args: argparse.Namespace) -> Access:
     required = args.token or args.token_file is not None or not is_loopback(args.host)
     console = (given or new_token()) if required else None
     tablet = new_token() if required else None
-    return Access(host_names(args.host, args.server_name), args.port, console, tablet)
+    pointer = new_token() if required else None
+    scheme = "https" if getattr(args, "tls", False) else "http"
+    hosts = host_names(args.host, args.server_name)
+    return Access(hosts, args.port, console, tablet, pointer, scheme)
 
 
 def console_app(runtime: Runtime, access: Access, view_socket: Path) -> Any:
@@ -203,6 +206,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         help="another name the console is reached by, e.g. lab-pc.local (repeatable)",
+    )
+    parser.add_argument(
+        "--tls",
+        action="store_true",
+        help="serve HTTPS with a self-signed certificate made at start (a phone's or "
+        "headset's browser gives the pointer page the device's orientation only on a secure "
+        "origin)",
     )
     parser.add_argument("--db", type=Path, default=DEFAULT_DB, help="SQLite study database")
     parser.add_argument("--robot", choices=ROBOT_NAMES, default="gen3", help="simulated arm")
@@ -264,6 +274,7 @@ def _run(args: argparse.Namespace) -> int:
     from app.console.limits import WS_MAX_MESSAGE_BYTES
     from app.console.registration_panel import RegistrationPanel
     from app.console.relay import PrivateViser
+    from app.console.tls import TlsFiles, self_signed
     from app.console.viewer import ConsoleViewer
 
     access = access_for(args)
@@ -296,6 +307,7 @@ def _run(args: argparse.Namespace) -> int:
     viewer: ConsoleViewer | None = None
     registration_panel: RegistrationPanel | None = None
     tracker: natnet.NatNetHand | replay.ReplayHand | None = None
+    tls: TlsFiles | None = None
     try:
         if args.input == "natnet":
             try:
@@ -334,6 +346,9 @@ def _run(args: argparse.Namespace) -> int:
         there = socket.gethostname() if args.host in ("0.0.0.0", "::") else args.host
         console_url = access.link(here, "/")
         tablet_url = access.link(there, "/questionnaire", tablet=True)
+        pointer_url = access.link(there, "/pointer", pointer=True)
+        if args.tls:
+            tls = self_signed(access.hosts)
         viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_url)
         viewer.start()
         registration_panel = RegistrationPanel(view.server, runtime.registration)
@@ -349,11 +364,16 @@ def _run(args: argparse.Namespace) -> int:
             # them costs the interpreter the control loop shares).
             ws_per_message_deflate=False,
             ws_max_size=WS_MAX_MESSAGE_BYTES,  # larger: closed (1009) before it is read
+            ssl_certfile=None if tls is None else str(tls.cert_path),
+            ssl_keyfile=None if tls is None else str(tls.key_path),
         )
         api_server = uvicorn.Server(config)
         print(f"console:     {console_url}", flush=True)
         print(f"tablet:      {tablet_url}  (the questionnaire only)", flush=True)
-        api_url = f"http://{here}:{args.port}"
+        print(f"pointer:     {pointer_url}  (a phone or headset as the hand)", flush=True)
+        if tls is not None:
+            print(f"TLS certificate (self-signed) SHA-256 {tls.fingerprint_sha256}", flush=True)
+        api_url = f"{access.scheme}://{here}:{args.port}"
         print(f"API:         {api_url}/api  (docs at {api_url}/docs)", flush=True)
         if access.tokens_required:
             print(
@@ -405,6 +425,8 @@ def _run(args: argparse.Namespace) -> int:
         finally:
             if view is not None:
                 view.stop()
+            if tls is not None:
+                tls.remove()
             print("stopped; database closed", flush=True)
 
 

@@ -57,8 +57,9 @@ def _require_chromium() -> None:
 
 
 @contextlib.contextmanager
-def chromium_context(profile: Path) -> Iterator[Any]:
-    """Debian's Chromium, headless, with a fresh profile, at 1280x800 (the browser tests')."""
+def chromium_context(profile: Path, **options: Any) -> Iterator[Any]:
+    """Debian's Chromium, headless, with a fresh profile, at 1280x800 (the browser tests');
+    ``options`` go to Playwright's ``launch_persistent_context``."""
     _require_chromium()
     from playwright.sync_api import sync_playwright
 
@@ -69,6 +70,7 @@ def chromium_context(profile: Path) -> Iterator[Any]:
             headless=True,
             args=CHROMIUM_ARGS,
             viewport={"width": 1280, "height": 800},
+            **options,
         )
         try:
             yield context

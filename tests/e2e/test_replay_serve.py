@@ -68,10 +68,12 @@ def test_a_recorded_trial_drives_the_live_session(
     # The trial runs on the replayed hand: the desired effector moves.
     desired0 = state["desired"]["position_m"]
     assert wait_for(
-        lambda: np.linalg.norm(
-            np.subtract(httpx.get(f"{api}/api/state").json()["desired"]["position_m"], desired0)
-        )
-        > 0.01,
+        lambda: (
+            np.linalg.norm(
+                np.subtract(httpx.get(f"{api}/api/state").json()["desired"]["position_m"], desired0)
+            )
+            > 0.01
+        ),
         timeout_s=10,
     )
     # At the end of the recording the stream is stale: lost input, the arm rests.

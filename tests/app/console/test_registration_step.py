@@ -56,8 +56,8 @@ def test_the_arm_goes_to_each_pose_and_the_tool_is_read_there(runtime: Runtime) 
                 step.record()
             # A tool that moves 5 mm while the point is read (2.5 mm from the mean) is refused.
             step.observe(pin.SE3(np.eye(3), tip), runtime.clock())
-            step.observe(pin.SE3(np.eye(3), tip + [0.005, 0, 0]), runtime.clock())
-            with pytest.raises(RegistrationError, match="moved 2.5 mm"):
+            step.observe(pin.SE3(np.eye(3), tip + np.array([0.005, 0, 0])), runtime.clock())
+            with pytest.raises(RegistrationError, match=r"moved 2\.5 mm"):
                 step.record()
             step._frames.clear()
         step.observe(pin.SE3(np.eye(3), tip), runtime.clock())

@@ -1,0 +1,146 @@
+"""The phone or headset pointer page in Chromium against a real ``serve --tls --token``.
+
+Chromium's device orientation comes from the DevTools protocol's override
+(``DeviceOrientation.setDeviceOrientationOverride``), as a phone's sensors would give it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import ssl
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pinocchio as pin
+import pytest
+from websockets.sync.client import connect
+
+from app.experiment.frames import se3_from_position_wxyz
+from tests.browser.test_browser import WAIT_S, chromium_context
+from tests.conftest import wait_for
+
+pytestmark = pytest.mark.browser
+
+
+def _pose(state_pose: dict[str, list[float]]) -> pin.SE3:
+    return se3_from_position_wxyz(state_pose["position_m"], state_pose["wxyz"])
+
+
+def _angle_deg(a: pin.SE3, b: pin.SE3) -> float:
+    return math.degrees(float(np.linalg.norm(pin.log3(a.rotation.T @ b.rotation))))
+
+
+def test_the_pointer_page_streams_the_device_orientation_as_the_hand(
+    serve_factory: Callable[..., Any], tmp_path: Path
+) -> None:
+    serve = serve_factory("--tls", "--token")
+    pointer_url = re.search(r"^pointer:\s+(\S+)", serve.output(), re.MULTILINE).group(1)  # type: ignore[union-attr]
+    assert pointer_url.startswith(f"https://127.0.0.1:{serve.api_port}/pointer?token=")
+    pointer_token = pointer_url.split("token=", 1)[1]
+    api = serve.api_url
+    # The certificate served is the one whose fingerprint serve printed.
+    printed = re.search(r"SHA-256 ([0-9A-F:]+)", serve.output()).group(1)  # type: ignore[union-attr]
+    der = ssl.PEM_cert_to_DER_cert(ssl.get_server_certificate(("127.0.0.1", serve.api_port)))
+    assert hashlib.sha256(der).digest().hex(":").upper() == printed
+    # The pointer's token opens the page, its settings and the pose stream, nothing else.
+    pointer = {"Authorization": f"Bearer {pointer_token}"}
+    with httpx.Client(base_url=api, verify=False, timeout=5) as client:
+        assert client.get("/api/pointer", headers=pointer).status_code == 200
+        assert client.get("/api/pointer").status_code == 401
+        assert client.get("/api/state", headers=pointer).status_code == 403
+        assert client.post("/api/trial/start", json={}, headers=pointer).status_code == 403
+        assert client.get("/", headers=pointer).status_code == 403
+        state = client.get("/api/state", headers=serve.auth).json()
+        start = _pose(state["start_hand"])
+        r = client.post(
+            "/api/trial/start", json={"force": True, "mode": "wand"}, headers=serve.auth
+        )
+        assert r.status_code == 200, r.text
+
+        def state_now() -> dict[str, Any]:
+            return client.get("/api/state", headers=serve.auth).json()
+
+        with chromium_context(tmp_path / "profile", ignore_https_errors=True) as context:
+            page = context.new_page()
+            cdp = context.new_cdp_session(page)
+
+            def orient(alpha: float, beta: float = 0.0, gamma: float = 0.0) -> None:
+                cdp.send(
+                    "DeviceOrientation.setDeviceOrientationOverride",
+                    {"alpha": alpha, "beta": beta, "gamma": gamma},
+                )
+
+            orient(0.0)
+            page.goto(pointer_url)
+            assert "token=" not in page.url  # moved into the cookie
+            page.wait_for_function(
+                "document.getElementById('connection').textContent === 'connected'",
+                timeout=WAIT_S * 1000,
+            )
+            assert page.evaluate("window.isSecureContext") is True
+            page.wait_for_function(
+                "document.getElementById('orientation').textContent.startsWith('0.0, 0.0, 0.0')",
+                timeout=WAIT_S * 1000,
+            )
+            # Nothing is sent before the hold button is pressed.
+            assert state_now()["hand_source"] is None
+            box = page.locator("#hold").bounding_box()
+            assert box is not None
+            page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            page.mouse.down()
+            assert wait_for(lambda: state_now()["hand_source"] == "pointer", WAIT_S)
+            hand = _pose(state_now()["hand"])
+            assert _angle_deg(hand, start) < 0.01
+            np.testing.assert_allclose(hand.translation, start.translation, atol=1e-9)
+            desired0 = np.array(state_now()["desired"]["position_m"])
+            # Turning the device 20 deg about its screen's normal turns the hand 20 deg about
+            # its z axis; in Wand mode the effector swings on the stick.
+            orient(20.0)
+            expected = start * pin.SE3(pin.utils.rotate("z", math.radians(20)), np.zeros(3))
+            assert wait_for(lambda: _angle_deg(_pose(state_now()["hand"]), expected) < 0.05, 10)
+            assert _angle_deg(_pose(state_now()["hand"]), start) == pytest.approx(20, abs=0.05)
+            assert wait_for(
+                lambda: (
+                    np.linalg.norm(np.array(state_now()["desired"]["position_m"]) - desired0) > 0.05
+                ),
+                10,
+            )
+            # The round-trip time is shown on the page.
+            page.wait_for_function(
+                "/^[0-9]+\\.[0-9] ms/.test(document.getElementById('rtt').textContent)",
+                timeout=WAIT_S * 1000,
+            )
+            # One source at a time: another stream is refused while the pointer drives.
+            pose = {"t_s": 0.0, "position_m": start.translation.tolist(), "wxyz": [1, 0, 0, 0]}
+            refused = client.post("/api/pose", json=pose, headers=serve.auth)
+            assert refused.status_code == 409 and "pointer" in refused.json()["detail"]
+            # A 90 deg jump of the device is held by the jump guard, then followed with a
+            # re-anchor: the desired effector does not jump with it.
+            desired1 = np.array(state_now()["desired"]["position_m"])
+            orient(110.0)
+            turned = start * pin.SE3(pin.utils.rotate("z", math.radians(110)), np.zeros(3))
+            assert wait_for(lambda: _angle_deg(_pose(state_now()["hand"]), turned) < 0.05, 10)
+            desired2 = np.array(state_now()["desired"]["position_m"])
+            assert np.linalg.norm(desired2 - desired1) < 0.01
+            # Release: nothing is sent any more, the input is lost and the arm rests.
+            page.mouse.up()
+            assert wait_for(lambda: state_now()["input_lost"], WAIT_S)
+            assert state_now()["watchdog_tripped"] is True
+
+    # The pointer's token streams as "pointer" only: it cannot pose as another source.
+    ctx = ssl.create_default_context()
+    ctx.check_hostname = False
+    ctx.verify_mode = ssl.CERT_NONE
+    with connect(
+        serve.ws_url, ssl=ctx, additional_headers={"Authorization": f"Bearer {pointer_token}"}
+    ) as ws:
+        message = {"seq": 1, "t_s": 0.0, "source": "natnet", **pose}
+        ws.send(json.dumps(message))
+        ack = json.loads(ws.recv(timeout=5))
+        assert ack["ok"] is False and ack["status"] == 403
