@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: chromium serve test lint typecheck bench simulate clean
+.PHONY: chromium xr-emulator serve test lint typecheck bench simulate clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,7 +21,13 @@ chromium:
 	  echo "installing Debian's chromium for the browser tests"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; }
 
-test: $(STAMP) chromium
+# The pointer page's WebXR test loads an emulated XR runtime (npm's iwer, pinned by its lock).
+XR_EMULATOR := tests/browser/xr/node_modules/iwer/build/iwer.min.js
+$(XR_EMULATOR): tests/browser/xr/package-lock.json
+	npm ci --prefix tests/browser/xr --no-audit --no-fund
+xr-emulator: $(XR_EMULATOR)
+
+test: $(STAMP) chromium $(XR_EMULATOR)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy

@@ -23,7 +23,7 @@ from websockets.sync.client import connect
 
 from app.experiment.frames import se3_from_position_wxyz
 from tests.browser.test_browser import WAIT_S, chromium_context
-from tests.conftest import wait_for
+from tests.conftest import require, wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -144,3 +144,80 @@ def test_the_pointer_page_streams_the_device_orientation_as_the_hand(
         ws.send(json.dumps(message))
         ack = json.loads(ws.recv(timeout=5))
         assert ack["ok"] is False and ack["status"] == 403
+
+
+#: Meta's Immersive Web Emulation Runtime from npm (tests/browser/xr; `make xr-emulator`).
+XR_RUNTIME = Path(__file__).parent / "xr" / "node_modules" / "iwer" / "build" / "iwer.min.js"
+
+
+def test_a_webxr_controller_drives_the_hand_while_its_trigger_is_held(
+    serve_factory: Callable[..., Any], tmp_path: Path
+) -> None:
+    require(XR_RUNTIME.is_file(), "the emulated WebXR runtime is not installed (make xr-emulator)")
+    serve = serve_factory()  # loopback HTTP is a secure context too
+    api = serve.api_url
+    with httpx.Client(base_url=api, timeout=5) as client:
+
+        def state_now() -> dict[str, Any]:
+            return client.get("/api/state").json()
+
+        start = _pose(state_now()["start_hand"])
+        r = client.post("/api/trial/start", json={"force": True, "mode": "wand"})
+        assert r.status_code == 200, r.text
+        with chromium_context(tmp_path / "profile") as context:
+            context.add_init_script(path=str(XR_RUNTIME))
+            context.add_init_script(
+                script="window.__xr = new IWER.XRDevice(IWER.metaQuest3);"
+                "window.__xr.installRuntime({ forceInstall: true });"
+            )
+            page = context.new_page()
+            page.goto(f"{api}/pointer")
+            page.locator("#xr").wait_for(state="visible", timeout=WAIT_S * 1000)
+            page.click("#xr")
+            page.get_by_text("in VR: hold the trigger to move").wait_for(timeout=WAIT_S * 1000)
+
+            def controller(position: tuple[float, float, float], xyzw: Any, trigger: float) -> None:
+                page.evaluate(
+                    """([p, q, trigger]) => {
+                        const c = window.__xr.controllers.right;
+                        c.position.set(p[0], p[1], p[2]);
+                        c.quaternion.set(q[0], q[1], q[2], q[3]);
+                        c.updateButtonValue("trigger", trigger);
+                    }""",
+                    [list(position), list(xyzw), trigger],
+                )
+
+            # Nothing is sent until the trigger is pressed.
+            controller((0.1, 1.2, -0.3), (0, 0, 0, 1), 0.0)
+            page.wait_for_timeout(300)
+            assert state_now()["hand_source"] is None
+            controller((0.1, 1.2, -0.3), (0, 0, 0, 1), 1.0)
+            assert wait_for(lambda: state_now()["hand_source"] == "pointer", WAIT_S)
+            hand = _pose(state_now()["hand"])
+            np.testing.assert_allclose(hand.translation, start.translation, atol=1e-6)
+            assert _angle_deg(hand, start) < 0.01
+            # 2 cm right, 3 cm up, 4 cm away from the user (WebXR's right-up-back) is 4 cm
+            # forward, 2 cm right (-y) and 3 cm up in W.
+            controller((0.12, 1.23, -0.34), (0, 0, 0, 1), 1.0)
+            moved = start.translation + np.array([0.04, -0.02, 0.03])
+
+            def hand_now() -> pin.SE3:
+                return _pose(state_now()["hand"])
+
+            assert wait_for(lambda: np.linalg.norm(hand_now().translation - moved) < 1e-4, 10), (
+                hand_now(),
+                moved,
+            )
+            assert _angle_deg(hand_now(), start) < 0.05
+            # 20 deg about WebXR's up is 20 deg about W's z (the grip point, off the
+            # controller's origin, swings with it).
+            half = math.radians(20) / 2
+            controller((0.12, 1.23, -0.34), (0, math.sin(half), 0, math.cos(half)), 1.0)
+            turned = pin.utils.rotate("z", math.radians(20)) @ start.rotation
+            assert wait_for(
+                lambda: _angle_deg(hand_now(), pin.SE3(turned, np.zeros(3))) < 0.05, 10
+            ), hand_now()
+            # Release the trigger: the stream stops, the input is lost and the arm rests.
+            controller((0.12, 1.23, -0.34), (0, math.sin(half), 0, math.cos(half)), 0.0)
+            assert wait_for(lambda: state_now()["input_lost"], WAIT_S)
+            page.get_by_text("in VR: hold the trigger to move").wait_for(timeout=WAIT_S * 1000)
