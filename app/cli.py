@@ -20,6 +20,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "app.pilot.simulate",
         "run the whole protocol with simulated participants, headless",
     ),
+    "replay": (
+        "app.pilot.replay",
+        "re-run a recorded hand stream through a mapping on the simulated arm, into a new study "
+        "database",
+    ),
     "report": ("app.analysis.report", "write the paper's metrics, statistics and figures as HTML"),
     "export": ("app.data.export", "write the study database as tidy CSV or Parquet tables"),
 }

@@ -1,0 +1,99 @@
+"""``wand-teleop replay``: a simulated study's hand re-run through a mapping on the simulated
+arm."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.data.storage import DES_COLUMNS, HAND_COLUMNS, ROB_COLUMNS, Store
+from app.pilot.replay import ReplayError, replay_participant
+from tests.conftest import REPO
+
+COLUMNS = ("t", *HAND_COLUMNS, *DES_COLUMNS, *ROB_COLUMNS)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    db = tmp_path_factory.mktemp("study") / "study.sqlite"
+    cmd = [
+        sys.executable, "-m", "app.cli", "simulate", "--participants", "1", "--seed", "5",
+        "--targets", "2", "--db", str(db), "--no-progress",
+    ]  # fmt: skip
+    subprocess.run(cmd, cwd=REPO, check=True, capture_output=True, timeout=120)
+    return db
+
+
+def _trials(db: Path) -> dict[tuple[str, int], tuple[dict[str, np.ndarray], bool, float | None]]:
+    with Store(db) as store:
+        out = {}
+        for tr in store.trials():
+            chunks = list(store.iter_samples([tr.id]))
+            columns = {k: np.concatenate([c[k] for c in chunks]) for k in COLUMNS}
+            out[(tr.mode, tr.trial_number)] = (columns, tr.completed, tr.t_end)
+    return out
+
+
+def test_the_recorded_mapping_reproduces_the_study(study: Path, tmp_path: Path) -> None:
+    out = tmp_path / "replay.sqlite"
+    done = replay_participant(study, "S01", out)
+    assert len(done) == 14
+    recorded, replayed = _trials(study), _trials(out)
+    assert recorded.keys() == replayed.keys()
+    for key, (rec, completed, t_end) in recorded.items():
+        rep, rep_completed, rep_t_end = replayed[key]
+        assert rep_completed == completed and rep_t_end == pytest.approx(t_end, abs=1e-12)
+        assert len(rep["t"]) == len(rec["t"]), key
+        np.testing.assert_array_equal(rep["t"], rec["t"])
+        for c in HAND_COLUMNS:  # through an SE3 and back: the last bit may differ
+            np.testing.assert_allclose(rep[c], rec[c], rtol=0, atol=1e-12)
+        for c in DES_COLUMNS:
+            np.testing.assert_allclose(rep[c], rec[c], rtol=0, atol=1e-9, err_msg=f"{key} {c}")
+        for c in ROB_COLUMNS:
+            np.testing.assert_allclose(rep[c], rec[c], rtol=0, atol=1e-6, err_msg=f"{key} {c}")
+
+
+def test_another_mode_and_wand_length_is_a_study_the_report_reads(
+    study: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "wand30.sqlite"
+    with pytest.raises(ReplayError, match="--from-mode"):
+        replay_participant(study, "S01", out, mode="wand", trial_number=1)
+    assert not out.exists()  # nothing half-written is left
+    cmd = [
+        sys.executable, "-m", "app.cli", "replay", "--db", str(study), "--participant", "S01",
+        "--mode", "wand", "--from-mode", "direct", "--wand-length", "0.3", "--out", str(out),
+    ]  # fmt: skip
+    run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "replayed 7 trial(s) of S01" in run.stdout
+    with Store(out) as store:
+        (session,) = store.sessions()
+        trials = store.trials()
+    assert session.wand_length_m == 0.3 and session.config["source"] == "replay"
+    assert sorted((t.mode, t.trial_number) for t in trials) == [("wand", n) for n in range(1, 8)]
+    # The same hand as the direct trials, through another mapping: other desired poses.
+    recorded, replayed = _trials(study), _trials(out)
+    rec, rep = recorded[("direct", 2)][0], replayed[("wand", 2)][0]
+    n = min(len(rec["t"]), len(rep["t"]))
+    np.testing.assert_allclose(rep["hand_px"][:n], rec["hand_px"][:n], rtol=0, atol=1e-12)
+    assert np.max(np.abs(rep["des_px"][:n] - rec["des_px"][:n])) > 0.005
+    report = subprocess.run(
+        [sys.executable, "-m", "app.cli", "report", "--db", str(out), "--out", str(tmp_path / "r")],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert report.returncode == 0, report.stderr
+    assert (tmp_path / "r" / "index.html").is_file()
+
+
+def test_unknown_participants_and_existing_outputs_are_refused(study: Path, tmp_path: Path) -> None:
+    with pytest.raises(ReplayError, match="no participant with label 'P99'"):
+        replay_participant(study, "P99", tmp_path / "a.sqlite")
+    with pytest.raises(ReplayError, match="exists"):
+        replay_participant(study, "S01", study)
+    with pytest.raises(ReplayError, match="no recorded protocol trial numbered 9"):
+        replay_participant(study, "S01", tmp_path / "b.sqlite", trial_number=9)
