@@ -224,6 +224,17 @@ class ParticipantIn(_Edge):
     label: Label
 
 
+def _integral(value: Any) -> Any:
+    # JSON Schema counts 2.0 as an integer; strict pydantic would not.
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+#: A registration coordinate, m (farther from its frame's origin is no point of this lab).
+Coordinate = Annotated[float, Field(ge=-20.0, le=20.0)]
+Point3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+
 #: The hand source name of the phone or headset pointer page.
 POINTER_SOURCE = "pointer"
 #: How often the pointer page sends its pose while the hold button is pressed.
@@ -245,22 +256,22 @@ class RegistrationStartIn(_Edge):
     frame: Literal["tracker", "headset"] = Field(
         default="tracker", description="The frame registered to the world frame W."
     )
-    points: int = Field(
+    points: Annotated[int, BeforeValidator(_integral)] = Field(
         default=6, ge=3, le=6, description="Poses the console moves the arm to (6 recommended)."
     )
-    tip_m: Vector3 | None = Field(
+    tip_m: Point3 | None = Field(
         default=None,
         description="The tool's tip in its rigid body's frame, m (null: the body's origin).",
     )
 
 
 class RegistrationPointIn(_Edge):
-    tracker_m: Vector3 | None = Field(
+    tracker_m: Point3 | None = Field(
         default=None,
         description="The tip in the registered frame, m (null: the mean of the tracker's "
         "frames of the last 0.3 s).",
     )
-    world_m: Vector3 | None = Field(
+    world_m: Point3 | None = Field(
         default=None,
         description="A marked point's world coordinates, m (null: the robot's effector, which "
         "must be at its registration pose).",
@@ -269,13 +280,6 @@ class RegistrationPointIn(_Edge):
 
 class RegistrationFrameIn(_Edge):
     frame: Literal["tracker", "headset"] = "tracker"
-
-
-def _integral(value: Any) -> Any:
-    # JSON Schema counts 2.0 as an integer; strict pydantic would not.
-    if isinstance(value, float) and value.is_integer():
-        return int(value)
-    return value
 
 
 Likert = Annotated[int, Field(ge=-3, le=3), BeforeValidator(_integral)]
