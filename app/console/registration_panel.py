@@ -3,8 +3,10 @@
 It only sends commands to :class:`app.console.registration_step.RegistrationStep` and shows its
 status: the registration in force (date, RMS and worst residual, flagged or not), and during a
 procedure the pose the arm moves to, whether it is there, the points recorded and the fit with
-each point's residual. A refused command is shown in the folder, never raised. A small thread
-refreshes the text four times a second; an error in it is logged and the next refresh runs.
+each point's residual. A refused command is shown in the folder, never raised. The text is
+refreshed after every command and by "Refresh status" (a refresh thread of its own made the
+console's other controls stop answering Playwright's clicks in the browser tests; not
+understood yet, so it is not started: see the module's ``start``).
 """
 
 from __future__ import annotations
@@ -92,6 +94,7 @@ class RegistrationPanel:
             self.redo_button = gui.add_button("Redo")
             self.cancel_button = gui.add_button("Cancel")
             self.ack_button = gui.add_button("Accept flagged registration anyway")
+            self.refresh_button = gui.add_button("Refresh status")
             self.message = gui.add_markdown("")
         self.start_button.on_click(
             lambda _: self._command(self.step.start, "tracker", int(self.points.value))
@@ -102,6 +105,7 @@ class RegistrationPanel:
         self.redo_button.on_click(lambda _: self._command(self.step.redo))
         self.cancel_button.on_click(lambda _: self._command(self.step.cancel))
         self.ack_button.on_click(lambda _: self._command(self.step.acknowledge))
+        self.refresh_button.on_click(lambda _: self.refresh())
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._shown = ""

@@ -351,8 +351,8 @@ def _run(args: argparse.Namespace) -> int:
             tls = self_signed(access.hosts)
         viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_url)
         viewer.start()
+        # Refreshed by its commands (its own refresh thread is not started: see the module).
         registration_panel = RegistrationPanel(view.server, runtime.registration)
-        registration_panel.start()
         config = uvicorn.Config(
             console_app(runtime, access, view.socket_path),
             host=args.host,

@@ -38,6 +38,7 @@ def test_the_registration_folder_drives_the_procedure(
         page.get_by_text("Pose 1 of 6").wait_for(timeout=WAIT_S * 1000)
         # No tracker runs here: recording at the pose is refused with the reason shown.
         assert wait_for(lambda: registration()["procedure"]["arm_settled"], 40)
+        page.get_by_role("button", name="Refresh status").click()
         page.get_by_text("at the pose: hold the tip on the effector").wait_for(
             timeout=WAIT_S * 1000
         )
