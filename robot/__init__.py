@@ -8,6 +8,8 @@ from __future__ import annotations
 from robot.backends import RobotBackend, RobotState, SimulatedArm
 from robot.controller import ArmController, ControllerState
 from robot.errors import (
+    BackendFault,
+    BackendUnavailable,
     FrameNotFound,
     InvalidConfiguration,
     InvalidServoConfig,
@@ -22,6 +24,8 @@ from robot.servo import ResolvedRateServo, ServoCommand, ServoConfig
 __all__ = [
     "ROBOT_NAMES",
     "ArmController",
+    "BackendFault",
+    "BackendUnavailable",
     "ControllerState",
     "FrameNotFound",
     "InvalidConfiguration",

@@ -60,3 +60,13 @@ class InvalidTarget(RobotError, ValueError):
 
 class InvalidServoConfig(RobotError, ValueError):
     """A servo or controller parameter out of its valid range."""
+
+
+class BackendUnavailable(RobotError):
+    """A robot backend cannot be used: its optional package is missing, or the arm (or the
+    bridge to it) cannot be reached or refused to start. The message says what to do."""
+
+
+class BackendFault(RobotError):
+    """A running backend failed: the arm refused a command, the connection was lost, or the
+    arm reports a fault. Raised in the control thread, where it becomes the fault state."""

@@ -70,6 +70,9 @@ class RuntimeConfig:
             CAP_SYS_NICE; without it the thread keeps the normal scheduler); None: never ask.
         hand_limits: the hand poses' plausibility bound and jump guard (None: the layout's
             distance bound and :class:`app.inputs.hand.HandLimits`' defaults).
+        backend_factory: builds the arm's backend from the model (``serve --robot-backend``,
+            :mod:`app.console.arms`); None: the simulated arm.
+        servo_config: the servo's parameters (None: ``ServoConfig()``).
     """
 
     db_path: Path = DEFAULT_DB
@@ -81,6 +84,8 @@ class RuntimeConfig:
     sample_rate_hz: float = 100.0
     realtime_priority: int | None = 10
     hand_limits: HandLimits | None = None
+    backend_factory: Callable[[Any], Any] | None = None
+    servo_config: Any = None
 
 
 @dataclass(frozen=True)
@@ -172,7 +177,12 @@ class Runtime:
         from robot.model import load_robot
 
         self.robot = load_robot(config.robot)
-        self.backend = SimulatedArm(self.robot)
+        try:  # a real arm connects here; a refusal is serve's one-line start-up error
+            self.backend = (config.backend_factory or SimulatedArm)(self.robot)
+        except BaseException:
+            self.store.close()
+            self.recorder.close()
+            raise
         self.session_config = SessionConfig(
             control_period_s=config.control_period_s,
             wand_length_m=config.wand_length_m,
@@ -236,6 +246,7 @@ class Runtime:
             participant_index=index,
             completed=completed,
             answered=answered,
+            servo_config=self.config.servo_config,
         )
 
     def _progress(
@@ -416,6 +427,8 @@ class Runtime:
         }
         out["loop"] = self.loop_stats()
         out["storage"] = self.storage_state()
+        backend_status = getattr(self.backend, "status", None)
+        out["backend"] = backend_status() if backend_status is not None else {"backend": "sim"}
         return out
 
     def storage_state(self) -> dict[str, Any]:
@@ -579,6 +592,9 @@ class Runtime:
         if self._loop_thread is not None:
             self._loop_thread.join(timeout=5.0)
         self.backend.stop()
+        close_backend = getattr(self.backend, "close", None)  # a real arm: Stop, disconnect
+        if close_backend is not None:
+            close_backend()
         try:
             self._close_session()
             self.recorder.close()

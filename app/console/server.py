@@ -28,6 +28,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from app.console import arms
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
 from app.console.security import TOKEN_ENV, Access, host_names, is_loopback, new_token
 from app.data.text import check_label
@@ -219,6 +220,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "Motive over NatNet",
     )
     natnet.add_arguments(parser)
+    arms.add_arguments(parser)
     parser.add_argument(
         "--cpu",
         type=_cpu,
@@ -232,10 +234,11 @@ def run(args: argparse.Namespace) -> int:
     """Run until Ctrl-C or SIGTERM; returns the exit status (2: could not start, one line on
     stderr saying why)."""
     from app.errors import StorageError
+    from robot.errors import BackendUnavailable, InvalidServoConfig
 
     try:
         return _run(args)
-    except (StartupError, StorageError) as exc:
+    except (StartupError, StorageError, BackendUnavailable, InvalidServoConfig) as exc:
         print(f"wand-teleop serve: {exc}".replace("\n", " "), file=sys.stderr, flush=True)
         return EXIT_CANNOT_START
 
@@ -376,5 +379,7 @@ def _runtime(args: argparse.Namespace) -> Runtime:
             mode=args.mode,
             wand_length_m=args.wand_length,
             participant=args.participant,
+            backend_factory=arms.backend_factory(args),
+            servo_config=arms.servo_config(args),
         )
     )

@@ -1,0 +1,465 @@
+"""A Kinova Gen3 through Kinova's Kortex API (``kortex_api``), as a :class:`RobotBackend`.
+
+The controller runs at 1 kHz; the arm's high-level API takes commands at about 40 Hz. So the
+controller's calls only store and read (no network in them), and a thread of this backend
+streams at ``rate_hz``: each cycle it refreshes the cyclic feedback (UDP 10001: joint positions
+and velocities, the arm's state), then sends the latest command over TCP 10000, either as
+``Base_pb2.JointSpeeds`` (deg/s, all seven joints) or as a tool-frame ``Base_pb2.TwistCommand``
+(m/s and deg/s; the twist the joints would give, ``J(q) dq`` in the effector frame, which is
+Kortex's tool frame with no tool offset).
+
+Before sending, Kinova's limits are enforced (uniformly, so the direction is kept): joints 80
+deg/s on the four large actuators and 70 deg/s on the three small ones (firmware 2.2 and
+later), twist 0.5 m/s and 100 deg/s. ``Base.Stop()`` is called on the watchdog (no command from
+the controller for ``command_timeout_s``), on :meth:`KortexArm.stop` (the controller's e-stop,
+the console's fault state), on a failure of the stream and on :meth:`KortexArm.close`. A call
+the arm refuses (``KServerException``), a lost connection or the arm reporting
+``ARMSTATE_IN_FAULT`` is raised from the next :meth:`KortexArm.read_state`, in the control
+thread, where the control loop's fault handler makes it the console's fault state.
+
+``kortex_api`` is not on PyPI (Kinova ships the wheel, which pins protobuf 3.x): it is imported
+only when this backend is built (:func:`load_kortex_api`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from robot.backends.base import RobotState
+from robot.errors import BackendFault, BackendUnavailable, InvalidConfiguration, InvalidServoConfig
+from robot.model import RobotModel
+
+Vector = npt.NDArray[np.float64]
+
+#: What to do when ``kortex_api`` is missing (one line, printed by serve).
+INSTALL_HINT = (
+    "the Kortex backend needs Kinova's kortex_api, which is not on PyPI: download the wheel "
+    "from https://github.com/Kinovarobotics/kortex (Download links) and "
+    "`pip install kortex_api-<version>-py3-none-any.whl` into this environment"
+)
+
+TCP_PORT = 10000  # BaseClient (commands, configuration)
+UDP_PORT = 10001  # BaseCyclicClient (feedback, 1 kHz capable)
+
+#: Kinova's joint speed limits since firmware 2.2, deg/s: large actuators (joints 1-4), small (5-7).
+JOINT_SPEED_LIMITS_DEG_S: tuple[float, ...] = (80.0, 80.0, 80.0, 80.0, 70.0, 70.0, 70.0)
+#: Kinova's twist limits in high-level control.
+TWIST_LINEAR_LIMIT_MPS = 0.5
+TWIST_ANGULAR_LIMIT_DEG_S = 100.0
+
+COMMAND_MODES = ("joint", "twist")
+
+
+@dataclass(frozen=True)
+class KortexConfig:
+    """How to reach the arm and how to command it.
+
+    Attributes:
+        address: the arm's IP address (Kinova's default 192.168.1.10).
+        username: Kortex user.
+        password: its password.
+        session_timeout_s: the session's inactivity timeout, s (the arm closes it after that).
+        connection_timeout_s: the connection's inactivity timeout, s (the arm stops and drops
+            a connection silent for that long: the last line of defence if this process dies).
+        command: ``"joint"`` (JointSpeeds) or ``"twist"`` (tool-frame TwistCommand).
+        rate_hz: cycles per second of the stream (feedback + command); about 40 Hz is what
+            the high-level API sustains.
+        command_timeout_s: the backend's watchdog: no command from the controller for this
+            long and the arm is sent ``Stop``.
+    """
+
+    address: str = "192.168.1.10"
+    username: str = "admin"
+    password: str = "admin"
+    session_timeout_s: float = 10.0
+    connection_timeout_s: float = 2.0
+    command: str = "joint"
+    rate_hz: float = 40.0
+    command_timeout_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.command not in COMMAND_MODES:
+            raise InvalidServoConfig(f"Kortex command must be one of {COMMAND_MODES}")
+        for name in ("session_timeout_s", "connection_timeout_s", "rate_hz", "command_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise InvalidServoConfig(f"KortexConfig.{name} must be > 0, got {value}")
+        if self.rate_hz > 1000.0:
+            raise InvalidServoConfig(f"KortexConfig.rate_hz at most 1000, got {self.rate_hz}")
+        if not self.address:
+            raise InvalidServoConfig("KortexConfig.address is empty")
+
+
+def load_kortex_api() -> SimpleNamespace:
+    """Import the parts of ``kortex_api`` this backend uses.
+
+    Raises:
+        BackendUnavailable: ``kortex_api`` is not installed (the message says how to install it).
+    """
+    try:
+        from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
+        from kortex_api.autogen.client_stubs.BaseCyclicClientRpc import BaseCyclicClient
+        from kortex_api.autogen.messages import Base_pb2, Common_pb2, Session_pb2
+        from kortex_api.Exceptions.KServerException import KServerException
+        from kortex_api.RouterClient import RouterClient, RouterClientSendOptions
+        from kortex_api.SessionManager import SessionManager
+        from kortex_api.TCPTransport import TCPTransport
+        from kortex_api.UDPTransport import UDPTransport
+    except ImportError as exc:
+        raise BackendUnavailable(f"{INSTALL_HINT} ({exc})") from None
+    return SimpleNamespace(
+        BaseClient=BaseClient,
+        BaseCyclicClient=BaseCyclicClient,
+        Base_pb2=Base_pb2,
+        Common_pb2=Common_pb2,
+        Session_pb2=Session_pb2,
+        KServerException=KServerException,
+        RouterClient=RouterClient,
+        RouterClientSendOptions=RouterClientSendOptions,
+        SessionManager=SessionManager,
+        TCPTransport=TCPTransport,
+        UDPTransport=UDPTransport,
+    )
+
+
+def limit_joint_speeds(speeds_deg_s: Vector) -> tuple[Vector, bool]:
+    """Scale joint speeds (deg/s) uniformly into Kinova's limits; (speeds, whether scaled)."""
+    ratio = float(np.max(np.abs(speeds_deg_s) / np.asarray(JOINT_SPEED_LIMITS_DEG_S)))
+    if ratio > 1.0:
+        return speeds_deg_s / ratio, True
+    return speeds_deg_s, False
+
+
+def limit_twist(linear_mps: Vector, angular_deg_s: Vector) -> tuple[Vector, Vector, bool]:
+    """Scale a twist uniformly into Kinova's limits; (linear, angular, whether scaled)."""
+    ratio = max(
+        float(np.linalg.norm(linear_mps)) / TWIST_LINEAR_LIMIT_MPS,
+        float(np.linalg.norm(angular_deg_s)) / TWIST_ANGULAR_LIMIT_DEG_S,
+    )
+    if ratio > 1.0:
+        return linear_mps / ratio, angular_deg_s / ratio, True
+    return linear_mps, angular_deg_s, False
+
+
+def _wrap_deg(angle: float) -> float:
+    """An angle in degrees into (-180, 180] (Kortex reports actuator positions in [0, 360))."""
+    wrapped = math.fmod(angle + 180.0, 360.0)
+    if wrapped <= 0.0:
+        wrapped += 360.0
+    return wrapped - 180.0
+
+
+class KortexArm:
+    """The Gen3 behind Kortex: implements :class:`robot.backends.base.RobotBackend`.
+
+    Connects at construction (TCP and UDP transports, a session on each, single-level
+    servoing, a first feedback) and starts the stream thread; :meth:`close` ends both.
+
+    Args:
+        robot: the Gen3 model (its effector frame is the arm's tool frame with no tool).
+        config: address, credentials, timeouts, command mode and rate.
+        api: the ``kortex_api`` namespace (:func:`load_kortex_api`), for tests a fake of it.
+        clock: monotonic seconds (the feedback's time stamps and the watchdog).
+
+    Raises:
+        BackendUnavailable: ``kortex_api`` missing, or the arm cannot be reached, refuses the
+            session, is in fault or is not a 7-actuator arm (whatever was opened is closed).
+        InvalidConfiguration: the model is not a 7-joint arm.
+    """
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        config: KortexConfig | None = None,
+        api: SimpleNamespace | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if robot.nq != 7:
+            raise InvalidConfiguration(
+                f"the Kortex backend drives a 7-joint Gen3, not {robot.name}"
+            )
+        self.robot = robot
+        self.config = config if config is not None else KortexConfig()
+        self.api = api if api is not None else load_kortex_api()
+        self._clock = clock
+        self._data = robot.new_data()
+        self._fid = robot.ee_frame_id
+        self._nq = robot.nq
+        # Held around every call to the arm: stop() (any thread) and the stream never interleave.
+        self._lock = threading.Lock()
+        self._command = np.zeros(self._nq)
+        self._t_command = -math.inf
+        self._stopped = True  # nothing to send until the controller commands
+        self._error: BaseException | None = None
+        self._closed = False
+        self._wake = threading.Event()
+        self._state: RobotState | None = None
+        self._q_prev: Vector | None = None
+        # Counters, for /api/state and the tests.
+        self.cycles = 0
+        self.commands_sent = 0
+        self.limited_commands = 0
+        self.stops = 0
+        self.watchdog_stops = 0
+        self.faults = 0
+        self._tcp: Any = None
+        self._udp: Any = None
+        self._sessions: list[Any] = []
+        self._base: Any = None
+        try:
+            self._connect()
+        except BaseException as exc:
+            self._disconnect()
+            if isinstance(exc, BackendUnavailable):
+                raise
+            raise BackendUnavailable(
+                f"cannot drive the Gen3 at {self.config.address}: {type(exc).__name__}: {exc}"
+            ) from exc
+        self._thread = threading.Thread(target=self._run, name="kortex-stream", daemon=True)
+        self._thread.start()
+
+    # --- connection ---------------------------------------------------------------------------
+    def _connect(self) -> None:
+        api, cfg = self.api, self.config
+        self._tcp = api.TCPTransport()
+        router = api.RouterClient(self._tcp, self._router_error)
+        self._tcp.connect(cfg.address, TCP_PORT)
+        self._udp = api.UDPTransport()
+        router_rt = api.RouterClient(self._udp, self._router_error)
+        self._udp.connect(cfg.address, UDP_PORT)
+        for r in (router, router_rt):
+            info = api.Session_pb2.CreateSessionInfo()
+            info.username = cfg.username
+            info.password = cfg.password
+            info.session_inactivity_timeout = round(cfg.session_timeout_s * 1000)  # ms
+            info.connection_inactivity_timeout = round(cfg.connection_timeout_s * 1000)  # ms
+            manager = api.SessionManager(r)
+            manager.CreateSession(info)
+            self._sessions.append(manager)
+        self._base = api.BaseClient(router)
+        self._cyclic = api.BaseCyclicClient(router_rt)
+        count = int(self._base.GetActuatorCount().count)
+        if count != self._nq:
+            raise BackendUnavailable(f"the arm at {cfg.address} has {count} actuators, not 7")
+        if self._base.GetArmState().active_state == api.Common_pb2.ARMSTATE_IN_FAULT:
+            raise BackendUnavailable(
+                f"the arm at {cfg.address} is in fault: clear it (Kinova's web app) first"
+            )
+        mode = api.Base_pb2.ServoingModeInformation()
+        mode.servoing_mode = api.Base_pb2.SINGLE_LEVEL_SERVOING
+        self._base.SetServoingMode(mode)
+        self._refresh()
+
+    def _router_error(self, exc: BaseException) -> None:
+        """The router's callback for an error outside a call (e.g. the connection dropped)."""
+        self._latch(BackendFault(f"Kortex router: {exc}"))
+
+    def _disconnect(self) -> None:
+        """Stop the arm, close the sessions, disconnect (each step tried, whatever fails)."""
+        if self._base is not None:
+            with contextlib.suppress(Exception):
+                self._base.Stop()
+                self.stops += 1
+        options = None
+        with contextlib.suppress(Exception):
+            options = self.api.RouterClientSendOptions()
+            options.timeout_ms = 1000
+        for manager in self._sessions:
+            with contextlib.suppress(Exception):
+                manager.CloseSession(options)
+        self._sessions = []
+        for transport in (self._udp, self._tcp):
+            if transport is not None:
+                with contextlib.suppress(Exception):
+                    transport.disconnect()
+        self._tcp = self._udp = None
+
+    # --- RobotBackend -------------------------------------------------------------------------
+    def read_state(self) -> RobotState:
+        """The last feedback (joint positions and velocities, rad and rad/s) and the model's
+        effector pose at those positions.
+
+        Raises:
+            BackendFault: the stream failed (a refused command, a lost connection, the arm in
+                fault) since the last call: raised once, here, in the control thread.
+        """
+        error, self._error = self._error, None
+        if error is not None:
+            raise error
+        state = self._state
+        assert state is not None  # set by _connect
+        return state
+
+    def command_joint_velocities(self, dq: Vector) -> None:
+        """Store the joint velocities (rad/s) for the stream's next cycle.
+
+        Raises:
+            InvalidConfiguration: wrong length or a non-finite entry (refused, nothing stored).
+        """
+        arr = np.asarray(dq, dtype=np.float64)
+        if arr.shape != (self._nq,) or not bool(np.isfinite(arr).all()):
+            raise InvalidConfiguration(
+                f"gen3: expected {self._nq} finite joint velocities (rad/s), got {arr.tolist()}"
+            )
+        command = arr.copy()
+        with self._lock:
+            self._command = command
+            self._t_command = self._clock()
+            self._stopped = False
+
+    def stop(self) -> None:
+        """``Base.Stop()`` now (waits for a call under way); nothing is sent until the next
+        command. A failure is not raised here: it becomes the fault (next read_state)."""
+        with self._lock:
+            self._command = np.zeros(self._nq)
+            self._stopped = True
+            self._send_stop()
+
+    def close(self) -> None:
+        """Stop the stream and the arm, close the sessions, disconnect. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._wake.set()
+        self._thread.join(timeout=5.0)
+        with self._lock:
+            self._disconnect()
+
+    def status(self) -> dict[str, Any]:
+        """Counters of the stream (for the console's state)."""
+        return {
+            "backend": "kortex",
+            "address": self.config.address,
+            "command": self.config.command,
+            "rate_hz": self.config.rate_hz,
+            "cycles": self.cycles,
+            "commands_sent": self.commands_sent,
+            "limited_commands": self.limited_commands,
+            "stops": self.stops,
+            "watchdog_stops": self.watchdog_stops,
+            "faults": self.faults,
+        }
+
+    # --- the stream ---------------------------------------------------------------------------
+    def _run(self) -> None:
+        period = 1.0 / self.config.rate_hz
+        deadline = time.monotonic()
+        while not self._closed:
+            try:
+                self._cycle()
+            except Exception as exc:  # the thread must outlive any cycle; the arm stops
+                self._latch(exc)
+                with self._lock:
+                    self._stopped = True
+                    self._send_stop()
+            self.cycles += 1
+            deadline += period
+            now = time.monotonic()
+            if deadline < now:  # late (a slow call): no burst of catch-up cycles
+                deadline = now
+            self._wake.wait(deadline - now)
+
+    def _cycle(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            feedback = self._refresh()
+            if feedback.base.active_state == self.api.Common_pb2.ARMSTATE_IN_FAULT:
+                raise BackendFault(
+                    f"the Gen3 reports a fault (fault_bank_a={feedback.base.fault_bank_a:#x}, "
+                    f"fault_bank_b={feedback.base.fault_bank_b:#x}); clear it in Kinova's web app"
+                )
+            if self._stopped:
+                return
+            if self._clock() - self._t_command > self.config.command_timeout_s:
+                # The controller went quiet (a stalled loop): stop, send nothing until it is back.
+                self._stopped = True
+                self.watchdog_stops += 1
+                self._send_stop()
+                return
+            self._send(self._command)
+
+    def _refresh(self) -> Any:
+        """One cyclic feedback -> the state (degrees -> radians; continuous joints unwrapped)."""
+        feedback = self._cyclic.RefreshFeedback()
+        t = self._clock()
+        pos = [math.radians(_wrap_deg(a.position)) for a in feedback.actuators]
+        vel = [math.radians(a.velocity) for a in feedback.actuators]
+        if len(pos) != self._nq:
+            raise BackendFault(f"feedback has {len(pos)} actuators, expected {self._nq}")
+        q = np.array(pos)
+        if self._q_prev is not None:
+            # Continuous joints: the nearest turn to the last reading, so q never jumps 2 pi.
+            unbounded = ~np.isfinite(self.robot.q_upper)
+            turns = np.round((self._q_prev - q) / (2.0 * math.pi))
+            q = np.where(unbounded, q + 2.0 * math.pi * turns, q)
+        self._q_prev = q
+        pin.forwardKinematics(self.robot.model, self._data, q)
+        T_base_ee = pin.updateFramePlacement(self.robot.model, self._data, self._fid)
+        self._state = RobotState(t, q.copy(), np.array(vel), T_base_ee)
+        return feedback
+
+    def _send(self, dq: Vector) -> None:
+        base_pb2 = self.api.Base_pb2
+        if self.config.command == "joint":
+            speeds, limited = limit_joint_speeds(np.degrees(dq))
+            message = base_pb2.JointSpeeds()
+            for i, value in enumerate(speeds.tolist()):
+                js = message.joint_speeds.add()
+                js.joint_identifier = i
+                js.value = value  # deg/s
+                js.duration = 0
+            self._call(self._base.SendJointSpeedsCommand, message)
+        else:
+            state = self._state
+            assert state is not None
+            J = pin.computeFrameJacobian(
+                self.robot.model, self._data, state.q, self._fid, pin.LOCAL
+            )
+            twist = J.dot(dq)  # [v; w] in the effector (tool) frame, m/s and rad/s
+            lin, ang, limited = limit_twist(twist[:3], np.degrees(twist[3:]))
+            message = base_pb2.TwistCommand()
+            message.reference_frame = base_pb2.CARTESIAN_REFERENCE_FRAME_TOOL
+            message.duration = 0
+            tw = message.twist
+            tw.linear_x, tw.linear_y, tw.linear_z = lin.tolist()  # m/s
+            tw.angular_x, tw.angular_y, tw.angular_z = ang.tolist()  # deg/s
+            self._call(self._base.SendTwistCommand, message)
+        self.commands_sent += 1
+        if limited:
+            self.limited_commands += 1
+
+    def _call(self, method: Callable[[Any], Any], message: Any) -> None:
+        try:
+            method(message)
+        except self.api.KServerException as exc:
+            raise BackendFault(f"the Gen3 refused the command: {exc}") from exc
+
+    def _send_stop(self) -> None:
+        """Base.Stop(), with the lock held; a failure is latched as the fault."""
+        if self._base is None:
+            return
+        try:
+            self._base.Stop()
+            self.stops += 1
+        except Exception as exc:
+            self._latch(BackendFault(f"Base.Stop() failed: {type(exc).__name__}: {exc}"))
+
+    def _latch(self, exc: BaseException) -> None:
+        """Keep the failure for the control thread's next read_state (the first one wins)."""
+        self.faults += 1
+        if not isinstance(exc, BackendFault):
+            exc = BackendFault(f"Kortex stream: {type(exc).__name__}: {exc}")
+        if self._error is None:
+            self._error = exc

@@ -1,0 +1,455 @@
+"""Any ROS 2 arm through MoveIt Servo, over rosbridge (``roslibpy``), as a :class:`RobotBackend`.
+
+No ROS install is needed on this machine: ``roslibpy`` speaks rosbridge's v2 JSON protocol over a
+WebSocket to a ``rosbridge_server`` next to the arm's MoveIt Servo node. The servo of this project
+(limits, singularity and collision handling, the watchdog) computes the joint velocities; this
+backend turns them into MoveIt Servo's input and streams it at ``rate_hz``, faster than Servo's
+``incoming_command_timeout`` (0.1 s by default), each message with a fresh stamp:
+
+- ``"twist"``: ``geometry_msgs/TwistStamped`` on the delta-twist topic, the twist the joints
+  would give (``J(q) dq``, m/s and rad/s), expressed in the base frame (header ``frame_id`` the
+  base's) or in the effector frame (the effector's id); Servo must take ``speed_units``.
+- ``"pose"``: ``geometry_msgs/PoseStamped`` on the pose topic, in the base frame: the effector
+  pose that ``pose_lead_s`` of that twist would reach from where the arm is, so Servo's pose
+  tracking follows the motion this project's servo chose.
+
+The arm's joint positions come back from ``sensor_msgs/JointState`` (by joint name; a message
+without the model's joints is ignored). Stopping (the controller's e-stop, the console's fault
+state, the backend's watchdog when the controller goes quiet for ``command_timeout_s``, and
+:meth:`RosServoArm.close`) publishes a zero twist (or the arm's current pose) a few times and then
+nothing, so Servo halts at once and its own timeout holds it. A lost connection or missing joint
+states are raised from the next :meth:`RosServoArm.read_state` (in the control thread, where the
+control loop makes them the console's fault state).
+
+``roslibpy`` is an optional dependency (``pip install 'wand-teleop[ros]'``), imported only when
+this backend is built.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from robot.backends.base import RobotState
+from robot.errors import BackendFault, BackendUnavailable, InvalidConfiguration, InvalidServoConfig
+from robot.model import RobotModel
+
+Vector = npt.NDArray[np.float64]
+
+INSTALL_HINT = (
+    "the ROS backend needs roslibpy: `pip install 'wand-teleop[ros]'` (or `pip install "
+    "roslibpy==2.1.0`), and a rosbridge_server running next to MoveIt Servo"
+)
+
+COMMAND_MODES = ("twist", "pose")
+TWIST_FRAMES = ("base", "effector")
+#: MoveIt Servo's default incoming_command_timeout, s: the stream must be faster than this.
+SERVO_INCOMING_TIMEOUT_S = 0.1
+#: Messages published when stopping (Servo halts on a zero twist; then its timeout holds it).
+STOP_MESSAGES = 3
+
+
+@dataclass(frozen=True)
+class RosConfig:
+    """Where rosbridge is, which topics and frames MoveIt Servo uses, and the stream's rate.
+
+    Attributes:
+        host: rosbridge's address.
+        port: rosbridge's port (9090 by default).
+        command: ``"twist"`` (TwistStamped) or ``"pose"`` (PoseStamped).
+        twist_topic: Servo's delta-twist input (``~/delta_twist_cmds`` of the servo node).
+        pose_topic: Servo's pose input (``~/pose_target_cmds``; older setups differ).
+        joint_state_topic: where the arm's joint states are published.
+        base_frame_id: the frame id of the arm's base (the model's base frame).
+        effector_frame_id: the frame id of the effector (the model's effector frame).
+        twist_frame: ``"base"`` or ``"effector"``: which frame the twist is expressed in
+            (and whose id its header carries).
+        rate_hz: messages per second; above 1 / Servo's incoming timeout (10 Hz), 50 by default.
+        pose_lead_s: pose mode: how far ahead of the arm, in time, the published pose is, s.
+        command_timeout_s: the backend's watchdog: no command for this long and it stops.
+        connect_timeout_s: how long to wait for rosbridge and the first joint state, s.
+        joint_prefix: prefix of the joint names on the ROS side (e.g. ``"left_"``).
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 9090
+    command: str = "twist"
+    twist_topic: str = "/servo_node/delta_twist_cmds"
+    pose_topic: str = "/servo_node/pose_target_cmds"
+    joint_state_topic: str = "/joint_states"
+    base_frame_id: str = "base_link"
+    effector_frame_id: str = "end_effector_link"
+    twist_frame: str = "base"
+    rate_hz: float = 50.0
+    pose_lead_s: float = 0.1
+    command_timeout_s: float = 0.1
+    connect_timeout_s: float = 5.0
+    joint_prefix: str = ""
+
+    def __post_init__(self) -> None:
+        if self.command not in COMMAND_MODES:
+            raise InvalidServoConfig(f"ROS command must be one of {COMMAND_MODES}")
+        if self.twist_frame not in TWIST_FRAMES:
+            raise InvalidServoConfig(f"ROS twist frame must be one of {TWIST_FRAMES}")
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 1.0 / SERVO_INCOMING_TIMEOUT_S):
+            raise InvalidServoConfig(
+                f"ROS rate_hz must be above {1.0 / SERVO_INCOMING_TIMEOUT_S:g} (MoveIt Servo's "
+                f"incoming command timeout is {SERVO_INCOMING_TIMEOUT_S} s), got {self.rate_hz}"
+            )
+        if self.rate_hz > 1000.0:
+            raise InvalidServoConfig(f"ROS rate_hz at most 1000, got {self.rate_hz}")
+        for name in ("pose_lead_s", "command_timeout_s", "connect_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise InvalidServoConfig(f"RosConfig.{name} must be > 0, got {value}")
+        for name in ("twist_topic", "pose_topic", "joint_state_topic"):
+            if not getattr(self, name).startswith("/"):
+                raise InvalidServoConfig(f"RosConfig.{name} must be an absolute topic name")
+        if not (self.base_frame_id and self.effector_frame_id):
+            raise InvalidServoConfig("the ROS frame ids must not be empty")
+
+
+def load_roslibpy() -> Any:
+    """Import ``roslibpy``.
+
+    Raises:
+        BackendUnavailable: it is not installed (the message says how to install it).
+    """
+    try:
+        import roslibpy
+    except ImportError as exc:
+        raise BackendUnavailable(f"{INSTALL_HINT} ({exc})") from None
+    return roslibpy
+
+
+def stamp(t_unix: float) -> dict[str, int]:
+    """A ROS 2 ``builtin_interfaces/Time`` for Unix time ``t_unix`` (s)."""
+    ns = round(t_unix * 1e9)
+    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
+class RosServoArm:
+    """A ROS 2 arm behind MoveIt Servo: implements :class:`robot.backends.base.RobotBackend`.
+
+    Connects at construction (rosbridge, the command topic advertised, the joint states
+    subscribed, the first joint state received) and starts the stream thread.
+
+    Args:
+        robot: the arm's model (joint names as on the ROS side, after ``joint_prefix``).
+        config: rosbridge, topics, frames, rate.
+        roslibpy: the module (:func:`load_roslibpy`).
+        clock: monotonic seconds (the watchdog and the state's time).
+        wall: Unix seconds (the messages' stamps).
+
+    Raises:
+        BackendUnavailable: roslibpy missing, rosbridge unreachable, or no joint state naming
+            the model's joints within ``connect_timeout_s``.
+    """
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        config: RosConfig | None = None,
+        roslibpy: Any = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall: Callable[[], float] = time.time,
+    ) -> None:
+        self.robot = robot
+        self.config = cfg = config if config is not None else RosConfig()
+        self._rl = roslibpy if roslibpy is not None else load_roslibpy()
+        self._clock, self._wall = clock, wall
+        self._data = robot.new_data()  # the stream thread's
+        self._data_js = robot.new_data()  # rosbridge's thread's (joint states)
+        self._fid = robot.ee_frame_id
+        self._nq = robot.nq
+        model = robot.model
+        self.joint_names = [cfg.joint_prefix + model.names[j] for j in range(1, model.njoints)]
+        self._lock = threading.Lock()
+        self._command = np.zeros(self._nq)
+        self._t_command = -math.inf
+        self._stopping = 0  # stop messages still to publish
+        self._stopped = True
+        self._error: BaseException | None = None
+        self._closed = False
+        self._wake = threading.Event()
+        self._first_state = threading.Event()
+        self._state: RobotState | None = None
+        self.published = 0
+        self.stops = 0
+        self.watchdog_stops = 0
+        self.joint_states = 0
+        self.faults = 0
+        self._ros: Any = None
+        try:
+            self._connect()
+        except BaseException as exc:
+            self._disconnect()
+            if isinstance(exc, BackendUnavailable):
+                raise
+            raise BackendUnavailable(
+                f"cannot reach rosbridge at ws://{cfg.host}:{cfg.port}: {type(exc).__name__}: {exc}"
+            ) from exc
+        self._thread = threading.Thread(target=self._run, name="ros-servo-stream", daemon=True)
+        self._thread.start()
+
+    # --- connection ---------------------------------------------------------------------------
+    def _connect(self) -> None:
+        rl, cfg = self._rl, self.config
+        # asyncio transport: one background loop shared by every connection in the process
+        # (twisted's reactor cannot be restarted once stopped).
+        self._ros = rl.Ros(cfg.host, cfg.port, transport="asyncio")
+        self._ros.run(timeout=cfg.connect_timeout_s)
+        self._ros.on("close", self._on_close)
+        if cfg.command == "twist":
+            self._topic = rl.Topic(self._ros, cfg.twist_topic, "geometry_msgs/msg/TwistStamped")
+        else:
+            self._topic = rl.Topic(self._ros, cfg.pose_topic, "geometry_msgs/msg/PoseStamped")
+        self._topic.advertise()
+        self._joints = rl.Topic(self._ros, cfg.joint_state_topic, "sensor_msgs/msg/JointState")
+        self._joints.subscribe(self._on_joint_state)
+        if not self._first_state.wait(cfg.connect_timeout_s):
+            raise BackendUnavailable(
+                f"no {cfg.joint_state_topic} naming {', '.join(self.joint_names)} from rosbridge "
+                f"at ws://{cfg.host}:{cfg.port} within {cfg.connect_timeout_s:g} s"
+            )
+
+    def _disconnect(self) -> None:
+        ros = self._ros
+        if ros is None:
+            return
+        self._ros = None
+        for name in ("_joints", "_topic"):
+            topic = getattr(self, name, None)
+            if topic is None:
+                continue
+            try:
+                if name == "_joints":
+                    topic.unsubscribe()
+                else:
+                    topic.unadvertise()
+            except Exception:
+                pass
+        try:
+            ros.off("close", self._on_close)
+            ros.close(timeout=2.0)
+        except Exception:
+            pass
+
+    def _on_close(self, *args: Any) -> None:
+        if not self._closed:
+            self._latch(BackendFault("the rosbridge connection was closed"))
+
+    def _on_joint_state(self, message: dict[str, Any]) -> None:
+        """rosbridge's thread: one JointState -> the state (by name; others ignored)."""
+        try:
+            names = message.get("name") or []
+            positions = message.get("position") or []
+            velocities = message.get("velocity") or []
+            index = {n: i for i, n in enumerate(names)}
+            if not all(n in index for n in self.joint_names):
+                return
+            q = np.array([float(positions[index[n]]) for n in self.joint_names])
+            dq = np.array(
+                [
+                    float(velocities[index[n]]) if index[n] < len(velocities) else 0.0
+                    for n in self.joint_names
+                ]
+            )
+            if not (np.isfinite(q).all() and np.isfinite(dq).all()):
+                raise BackendFault(f"non-finite joint state: {q.tolist()}")
+            pin.forwardKinematics(self.robot.model, self._data_js, q)
+            T = pin.updateFramePlacement(self.robot.model, self._data_js, self._fid)
+            self._state = RobotState(self._clock(), q, dq, T)
+            self.joint_states += 1
+            self._first_state.set()
+        except Exception as exc:  # never into rosbridge's loop: the fault state takes it
+            self._latch(exc)
+
+    # --- RobotBackend -------------------------------------------------------------------------
+    def read_state(self) -> RobotState:
+        """The last joint state and the model's effector pose at it.
+
+        Raises:
+            BackendFault: the connection was lost or the stream failed since the last call
+                (raised once, in the control thread).
+        """
+        error, self._error = self._error, None
+        if error is not None:
+            raise error
+        state = self._state
+        assert state is not None  # set before _connect returns
+        return state
+
+    def command_joint_velocities(self, dq: Vector) -> None:
+        """Store the joint velocities (rad/s) for the stream's next message.
+
+        Raises:
+            InvalidConfiguration: wrong length or a non-finite entry (refused).
+        """
+        arr = np.asarray(dq, dtype=np.float64)
+        if arr.shape != (self._nq,) or not bool(np.isfinite(arr).all()):
+            raise InvalidConfiguration(
+                f"{self.robot.name}: expected {self._nq} finite joint velocities (rad/s), "
+                f"got {arr.tolist()}"
+            )
+        command = arr.copy()
+        with self._lock:
+            self._command = command
+            self._t_command = self._clock()
+            self._stopped = False
+            self._stopping = 0
+
+    def stop(self) -> None:
+        """Publish the stop now (zero twist, or the current pose) and nothing after a few of
+        them until the next command."""
+        with self._lock:
+            self._command = np.zeros(self._nq)
+            self._stopped = True
+            self._stopping = STOP_MESSAGES
+            self.stops += 1
+            self._publish_stop()
+
+    def close(self) -> None:
+        """Stop, end the stream, leave rosbridge. Idempotent."""
+        if self._closed:
+            return
+        with self._lock:
+            self._stopped = True
+            self._stopping = 0
+            try:
+                for _ in range(STOP_MESSAGES):
+                    self._publish_stop()
+            except Exception:
+                pass
+        self._closed = True
+        self._wake.set()
+        self._thread.join(timeout=5.0)
+        self._disconnect()
+
+    def status(self) -> dict[str, Any]:
+        """Counters of the stream (for the console's state)."""
+        return {
+            "backend": "ros",
+            "rosbridge": f"ws://{self.config.host}:{self.config.port}",
+            "command": self.config.command,
+            "rate_hz": self.config.rate_hz,
+            "published": self.published,
+            "joint_states": self.joint_states,
+            "stops": self.stops,
+            "watchdog_stops": self.watchdog_stops,
+            "faults": self.faults,
+        }
+
+    # --- the stream ---------------------------------------------------------------------------
+    def _run(self) -> None:
+        period = 1.0 / self.config.rate_hz
+        deadline = time.monotonic()
+        while not self._closed:
+            try:
+                with self._lock:
+                    self._cycle()
+            except Exception as exc:  # the thread outlives any cycle
+                self._latch(exc)
+            deadline += period
+            now = time.monotonic()
+            if deadline < now:
+                deadline = now
+            self._wake.wait(deadline - now)
+
+    def _cycle(self) -> None:
+        if self._closed:
+            return
+        if self._ros is None or not self._ros.is_connected:
+            raise BackendFault(f"rosbridge at ws://{self.config.host}:{self.config.port} is gone")
+        if self._stopped:
+            if self._stopping > 0:
+                self._stopping -= 1
+                self._publish_stop()
+            return
+        if self._clock() - self._t_command > self.config.command_timeout_s:
+            self._stopped = True
+            self._stopping = STOP_MESSAGES - 1
+            self.watchdog_stops += 1
+            self._publish_stop()
+            return
+        self._publish(self._command)
+
+    def _twist(self, dq: Vector) -> tuple[Vector, pin.SE3]:
+        """(twist of the effector, LOCAL [v; w] in m/s and rad/s, for ``dq``; the pose at q)."""
+        state = self._state
+        assert state is not None
+        J = pin.computeFrameJacobian(self.robot.model, self._data, state.q, self._fid, pin.LOCAL)
+        return J.dot(dq), state.T_base_ee
+
+    def _header(self, frame_id: str) -> dict[str, Any]:
+        return {"stamp": stamp(self._wall()), "frame_id": frame_id}
+
+    def _publish(self, dq: Vector) -> None:
+        cfg = self.config
+        twist, T_base_ee = self._twist(dq)
+        if cfg.command == "twist":
+            if cfg.twist_frame == "base":
+                R = T_base_ee.rotation  # LOCAL -> base orientation (same point, the effector)
+                v, w = R.dot(twist[:3]), R.dot(twist[3:])
+                frame = cfg.base_frame_id
+            else:
+                v, w = twist[:3], twist[3:]
+                frame = cfg.effector_frame_id
+            message = {
+                "header": self._header(frame),
+                "twist": {
+                    "linear": dict(zip("xyz", map(float, v), strict=True)),
+                    "angular": dict(zip("xyz", map(float, w), strict=True)),
+                },
+            }
+        else:
+            T_target = T_base_ee * pin.exp6(pin.Motion(twist * cfg.pose_lead_s))
+            message = self._pose_message(T_target)
+        self._topic.publish(self._rl.Message(message))
+        self.published += 1
+
+    def _pose_message(self, T: pin.SE3) -> dict[str, Any]:
+        x, y, z, w = pin.Quaternion(T.rotation).coeffs().tolist()  # Pinocchio's xyzw
+        p = T.translation.tolist()
+        return {
+            "header": self._header(self.config.base_frame_id),
+            "pose": {
+                "position": {"x": p[0], "y": p[1], "z": p[2]},
+                "orientation": {"x": x, "y": y, "z": z, "w": w},
+            },
+        }
+
+    def _publish_stop(self) -> None:
+        """Zero twist (Servo halts), or the pose the arm is at; the lock is held."""
+        if self._ros is None or self._state is None:
+            return
+        if self.config.command == "twist":
+            frame = (
+                self.config.base_frame_id
+                if self.config.twist_frame == "base"
+                else self.config.effector_frame_id
+            )
+            zero = {"x": 0.0, "y": 0.0, "z": 0.0}
+            message = {"header": self._header(frame), "twist": {"linear": zero, "angular": zero}}
+        else:
+            message = self._pose_message(self._state.T_base_ee)
+        try:
+            self._topic.publish(self._rl.Message(message))
+            self.published += 1
+        except Exception as exc:
+            self._latch(BackendFault(f"stop not published: {type(exc).__name__}: {exc}"))
+
+    def _latch(self, exc: BaseException) -> None:
+        self.faults += 1
+        if not isinstance(exc, BackendFault):
+            exc = BackendFault(f"ROS stream: {type(exc).__name__}: {exc}")
+        if self._error is None:
+            self._error = exc

@@ -1,0 +1,98 @@
+"""The console's arm backends (app/console/arms.py) in a Runtime: the flags build the backend,
+and a command the arm refuses becomes the fault state (the arm stopped, the reason shown)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app.console import arms
+from app.console.runtime import Runtime, RuntimeConfig
+from robot.backends.kortex import KortexArm
+from robot.errors import BackendUnavailable
+from tests.conftest import wait_for
+
+FAKES = Path(__file__).resolve().parents[2] / "fakes"
+
+
+@pytest.fixture
+def fake_kortex(monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
+    monkeypatch.syspath_prepend(str(FAKES))
+    for name in [m for m in sys.modules if m == "kortex_api" or m.startswith("kortex_api.")]:
+        monkeypatch.delitem(sys.modules, name)
+    from kortex_api import _fake
+
+    _fake.ARMS.clear()
+    yield _fake
+    _fake.ARMS.clear()
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    arms.add_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_sim_is_the_default() -> None:
+    assert arms.backend_factory(_args()) is None
+
+
+def test_the_kortex_flags_reach_the_backend(fake_kortex: Any) -> None:
+    factory = arms.backend_factory(
+        _args(
+            "--robot-backend", "kortex", "--kortex-address", "127.0.0.1",
+            "--kortex-session-timeout", "30", "--kortex-connection-timeout", "1",
+            "--kortex-command", "twist", "--kortex-rate", "25",
+        )
+    )  # fmt: skip
+    assert factory is not None
+    from robot import load_robot
+
+    arm = factory(load_robot("gen3"))
+    try:
+        assert isinstance(arm, KortexArm)
+        assert arm.config.command == "twist" and arm.config.rate_hz == 25.0
+        sessions = fake_kortex.ARMS["127.0.0.1"].calls("CreateSession")
+        assert all(c[3:] == (30000, 1000) for c in sessions) and len(sessions) == 2
+    finally:
+        arm.close()
+
+
+def test_a_refused_command_is_the_fault_state(fake_kortex: Any, tmp_path: Path) -> None:
+    factory = arms.backend_factory(
+        _args("--robot-backend", "kortex", "--kortex-address", "127.0.0.1")
+    )
+    runtime = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", backend_factory=factory))
+    fake_arm = fake_kortex.ARMS["127.0.0.1"]
+    try:
+        runtime.start()
+        assert runtime.state()["backend"]["backend"] == "kortex"
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) >= 1, 10.0)
+        fake_arm.refuse_next = 1
+        assert wait_for(lambda: runtime.state()["fault"] is not None, 10.0)
+        assert "refused" in runtime.state()["fault"]["reason"]
+        names = [c[0] for c in fake_arm.calls()]
+        refused = max(i for i, n in enumerate(names) if n == "SendJointSpeedsCommand")
+        assert "Stop" in names[refused:]
+        np.testing.assert_array_equal(fake_arm.speeds_deg, 0.0)
+    finally:
+        runtime.close()
+    assert [c[0] for c in fake_arm.calls()][-5:] == [
+        "Stop", "CloseSession", "CloseSession", "disconnect", "disconnect",
+    ]  # fmt: skip
+
+
+def test_an_unreachable_arm_closes_the_database_again(fake_kortex: Any, tmp_path: Path) -> None:
+    factory = arms.backend_factory(
+        _args("--robot-backend", "kortex", "--kortex-address", "192.0.2.7")
+    )
+    with pytest.raises(BackendUnavailable, match=r"192\.0\.2\.7"):
+        Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", backend_factory=factory))
+    # The writer lock is released: another runtime opens the same file.
+    Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite")).close()

@@ -1,0 +1,1 @@
+"""Fake: see kortex_api._fake."""

@@ -1,0 +1,268 @@
+"""The Kortex backend against a fake of Kinova's API (tests/fakes/kortex_api, written from
+Kinova's published Python API): call order, units, limits, Stop on every exit path."""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from robot import BackendFault, BackendUnavailable, RobotBackend, load_robot
+from robot.backends.kortex import (
+    INSTALL_HINT,
+    JOINT_SPEED_LIMITS_DEG_S,
+    KortexArm,
+    KortexConfig,
+    load_kortex_api,
+)
+from tests.conftest import wait_for
+
+FAKES = Path(__file__).resolve().parents[2] / "fakes"
+ADDRESS = "127.0.0.1"
+
+
+@pytest.fixture
+def fake(monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
+    """The fake kortex_api on the path, with a fresh arm at 127.0.0.1."""
+    monkeypatch.syspath_prepend(str(FAKES))
+    for name in [m for m in sys.modules if m == "kortex_api" or m.startswith("kortex_api.")]:
+        monkeypatch.delitem(sys.modules, name)
+    from kortex_api import _fake
+
+    _fake.ARMS.clear()
+    yield _fake
+    _fake.ARMS.clear()
+
+
+@pytest.fixture
+def gen3() -> Any:
+    return load_robot("gen3")
+
+
+def _arm(gen3: Any, **kw: Any) -> KortexArm:
+    return KortexArm(gen3, KortexConfig(address=ADDRESS, **kw))
+
+
+def _names(arm: Any) -> list[str]:
+    return [c[0] for c in arm.calls()]
+
+
+def test_missing_kortex_api_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "kortex_api", None)  # an import of it then fails
+    with pytest.raises(BackendUnavailable) as info:
+        load_kortex_api()
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(INSTALL_HINT)
+    assert "pip install" in message and "github.com/Kinovarobotics/kortex" in message
+
+
+def test_connects_in_kinovas_order_and_reads_joint_positions(fake: Any, gen3: Any) -> None:
+    arm = _arm(gen3, session_timeout_s=12.0, connection_timeout_s=1.5)
+    try:
+        assert isinstance(arm, RobotBackend)
+        fake_arm = fake.ARMS[ADDRESS]
+        names = _names(fake_arm)
+        assert names[:8] == [
+            "connect", "connect", "CreateSession", "CreateSession",
+            "GetActuatorCount", "GetArmState", "SetServoingMode", "RefreshFeedback",
+        ]  # fmt: skip
+        assert fake_arm.calls("connect") == [("connect", "tcp", 10000), ("connect", "udp", 10001)]
+        # Timeouts in milliseconds, on both sessions.
+        assert fake_arm.calls("CreateSession") == [
+            ("CreateSession", "tcp", "admin", 12000, 1500),
+            ("CreateSession", "udp", "admin", 12000, 1500),
+        ]
+        assert fake_arm.calls("SetServoingMode") == [("SetServoingMode", 2)]  # single level
+        state = arm.read_state()
+        # Kortex reports [0, 360) degrees: joint 4 at -130 deg comes as 230 and is -130 here.
+        np.testing.assert_allclose(state.q, gen3.q_home, atol=1e-9)
+        assert state.T_base_ee.isApprox(gen3.forward(gen3.q_home), 1e-9)
+        assert not any(n.startswith("Send") for n in names)  # nothing moves before a command
+    finally:
+        arm.close()
+
+
+def test_joint_speeds_in_deg_per_s_within_kinovas_limits(fake: Any, gen3: Any) -> None:
+    arm = _arm(gen3)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        dq = np.array([0.1, -0.2, 0.05, 0.0, 0.3, -0.1, 0.2])  # rad/s, inside the limits
+        arm.command_joint_velocities(dq)
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) >= 2, 5.0)
+        _, values = fake_arm.calls("SendJointSpeedsCommand")[-1]
+        assert [i for i, _, _ in values] == list(range(7))
+        assert all(d == 0 for _, _, d in values)
+        np.testing.assert_allclose([v for _, v, _ in values], np.degrees(dq), rtol=1e-12)
+        # Far too fast: scaled uniformly into 80/70 deg/s (the direction kept), never refused.
+        fast = np.array([2.0, 1.0, -2.0, 0.5, 3.0, -1.0, 0.0])
+        arm.command_joint_velocities(fast)
+        n = len(fake_arm.calls("SendJointSpeedsCommand"))
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) > n + 1, 5.0)
+        _, values = fake_arm.calls("SendJointSpeedsCommand")[-1]
+        sent = np.array([v for _, v, _ in values])
+        assert np.all(np.abs(sent) <= np.array(JOINT_SPEED_LIMITS_DEG_S) + 1e-9)
+        assert math.isclose(float(np.max(np.abs(sent) / JOINT_SPEED_LIMITS_DEG_S)), 1.0)
+        np.testing.assert_allclose(sent / np.linalg.norm(sent), fast / np.linalg.norm(fast))
+        assert fake_arm.violations == []
+        assert arm.status()["limited_commands"] >= 1
+    finally:
+        arm.close()
+
+
+def test_streams_at_its_rate_not_at_the_controllers(fake: Any, gen3: Any) -> None:
+    """The controller commands at 1 kHz; the arm gets at most rate_hz commands a second."""
+    import time
+
+    arm = _arm(gen3, rate_hz=40.0)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        t0 = time.monotonic()
+        n0 = len(fake_arm.calls("SendJointSpeedsCommand"))
+        while time.monotonic() - t0 < 0.5:
+            arm.command_joint_velocities(np.full(7, 0.01))
+            time.sleep(0.001)
+        elapsed = time.monotonic() - t0
+        sent = len(fake_arm.calls("SendJointSpeedsCommand")) - n0
+        assert 1 <= sent <= 40.0 * elapsed + 2
+    finally:
+        arm.close()
+
+
+def test_twist_command_in_the_tool_frame_m_per_s_and_deg_per_s(fake: Any, gen3: Any) -> None:
+    arm = _arm(gen3, command="twist")
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        q = arm.read_state().q
+        dq = np.array([0.05, 0.1, 0.0, -0.1, 0.0, 0.05, 0.0])
+        arm.command_joint_velocities(dq)
+        assert wait_for(lambda: len(fake_arm.calls("SendTwistCommand")) >= 1, 5.0)
+        _, frame, lin, ang = fake_arm.calls("SendTwistCommand")[0]
+        assert frame == fake.CARTESIAN_REFERENCE_FRAME_TOOL
+        J = pin.computeFrameJacobian(gen3.model, gen3.new_data(), q, gen3.ee_frame_id, pin.LOCAL)
+        twist = J.dot(dq)
+        np.testing.assert_allclose(lin, twist[:3], atol=1e-6)
+        np.testing.assert_allclose(ang, np.degrees(twist[3:]), atol=1e-4)
+        # A joint motion whose twist is beyond 0.5 m/s is scaled to it.
+        arm.command_joint_velocities(np.array([1.3, 1.3, 0.0, 1.3, 0.0, 0.0, 0.0]))
+        n = len(fake_arm.calls("SendTwistCommand"))
+        assert wait_for(lambda: len(fake_arm.calls("SendTwistCommand")) > n + 1, 5.0)
+        _, _, lin, ang = fake_arm.calls("SendTwistCommand")[-1]
+        assert np.linalg.norm(lin) <= 0.5 + 1e-9 and np.linalg.norm(ang) <= 100.0 + 1e-9
+        assert fake_arm.violations == []
+    finally:
+        arm.close()
+
+
+def test_watchdog_stops_the_arm_when_commands_stop(fake: Any, gen3: Any) -> None:
+    arm = _arm(gen3, command_timeout_s=0.1)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: arm.status()["watchdog_stops"] == 1, 5.0)
+        names = _names(fake_arm)
+        last_send = max(i for i, n in enumerate(names) if n == "SendJointSpeedsCommand")
+        assert "Stop" in names[last_send:]
+        n = len(fake_arm.calls("SendJointSpeedsCommand"))
+        assert not wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) > n, 0.3)
+        np.testing.assert_array_equal(fake_arm.speeds_deg, 0.0)
+        # A fresh command moves again.
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) > n, 5.0)
+    finally:
+        arm.close()
+
+
+def test_stop_calls_stop_at_once_and_sends_nothing_after(fake: Any, gen3: Any) -> None:
+    arm = _arm(gen3, command_timeout_s=5.0)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) >= 1, 5.0)
+        arm.stop()
+        assert _names(fake_arm)[-1] == "Stop"  # before stop() returned
+        n = len(fake_arm.calls("SendJointSpeedsCommand"))
+        assert not wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) > n, 0.3)
+    finally:
+        arm.close()
+
+
+def test_a_refused_command_is_raised_in_the_control_thread_and_stops_the_arm(
+    fake: Any, gen3: Any
+) -> None:
+    arm = _arm(gen3)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        fake_arm.refuse_next = 1
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: fake_arm.violations != [], 5.0)
+        assert wait_for(lambda: "Stop" in _names(fake_arm), 5.0)
+        with pytest.raises(BackendFault, match="refused"):
+            arm.read_state()
+        arm.read_state()  # raised once: the fault state owns it from there
+    finally:
+        arm.close()
+
+
+def test_an_arm_in_fault_is_a_backend_fault(fake: Any, gen3: Any) -> None:
+    arm = _arm(gen3)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        fake_arm.active_state = fake.ARMSTATE_IN_FAULT
+        fake_arm.fault_bank_a = 0x10
+        assert wait_for(lambda: arm.status()["faults"] >= 1, 5.0)
+        with pytest.raises(BackendFault, match="fault_bank_a=0x10"):
+            arm.read_state()
+        assert "Stop" in _names(fake_arm)
+    finally:
+        arm.close()
+
+
+def test_close_stops_then_closes_both_sessions_and_disconnects(fake: Any, gen3: Any) -> None:
+    arm = _arm(gen3)
+    fake_arm = fake.ARMS[ADDRESS]
+    arm.command_joint_velocities(np.full(7, 0.05))
+    assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) >= 1, 5.0)
+    arm.close()
+    arm.close()  # idempotent
+    names = _names(fake_arm)
+    assert names[-5:] == ["Stop", "CloseSession", "CloseSession", "disconnect", "disconnect"]
+    assert fake_arm.connected == set()
+    n = len(names)
+    assert not wait_for(lambda: len(fake_arm.log) > n, 0.2)  # the stream has ended
+
+
+@pytest.mark.parametrize(
+    ("setup", "match"),
+    [
+        (lambda a: setattr(a, "password", "secret"), "wrong username or password"),
+        (lambda a: setattr(a, "active_state", 4), "in fault"),
+    ],
+)
+def test_a_refused_start_closes_what_it_opened(
+    fake: Any, gen3: Any, setup: Any, match: str
+) -> None:
+    setup(fake.arm_at(ADDRESS))
+    with pytest.raises(BackendUnavailable, match=match):
+        _arm(gen3)
+    fake_arm = fake.ARMS[ADDRESS]
+    assert fake_arm.connected == set()
+    assert not any(n.startswith("Send") for n in _names(fake_arm))
+
+
+def test_an_unreachable_arm_is_one_clear_error(fake: Any, gen3: Any) -> None:
+    with pytest.raises(BackendUnavailable, match=r"192\.0\.2\.1"):
+        KortexArm(gen3, KortexConfig(address="192.0.2.1"))
+
+
+def test_only_a_seven_joint_arm(fake: Any) -> None:
+    from robot import InvalidConfiguration
+
+    with pytest.raises(InvalidConfiguration):
+        KortexArm(load_robot("ur5"), KortexConfig(address=ADDRESS))

@@ -1,0 +1,211 @@
+"""The ROS 2 backend against a fake rosbridge server (tests/fakes/rosbridge.py: rosbridge v2 JSON
+over a WebSocket on 127.0.0.1) that checks MoveIt Servo's input and plays joint states back."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from robot import BackendFault, BackendUnavailable, InvalidServoConfig, RobotBackend, load_robot
+from robot.backends.ros import INSTALL_HINT, RosConfig, RosServoArm, load_roslibpy
+from tests.conftest import free_port, wait_for
+from tests.fakes.rosbridge import FakeRosbridge
+
+TWIST_TOPIC = "/servo_node/delta_twist_cmds"
+POSE_TOPIC = "/servo_node/pose_target_cmds"
+
+
+@pytest.fixture
+def gen3() -> Any:
+    return load_robot("gen3")
+
+
+@pytest.fixture
+def bridge(gen3: Any) -> Iterator[FakeRosbridge]:
+    server = FakeRosbridge(gen3).start()
+    yield server
+    server.stop()
+
+
+def _arm(gen3: Any, bridge: FakeRosbridge, **kw: Any) -> RosServoArm:
+    return RosServoArm(gen3, RosConfig(port=bridge.port, **kw))
+
+
+def _jacobian(gen3: Any, q: np.ndarray) -> np.ndarray:
+    return pin.computeFrameJacobian(gen3.model, gen3.new_data(), q, gen3.ee_frame_id, pin.LOCAL)
+
+
+def _vec(part: dict[str, float]) -> np.ndarray:
+    return np.array([part[a] for a in "xyz"])
+
+
+def test_missing_roslibpy_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "roslibpy", None)
+    with pytest.raises(BackendUnavailable) as info:
+        load_roslibpy()
+    assert str(info.value).startswith(INSTALL_HINT) and "\n" not in str(info.value)
+
+
+def test_twist_in_the_base_frame_streamed_with_fresh_stamps(
+    gen3: Any, bridge: FakeRosbridge
+) -> None:
+    arm = _arm(gen3, bridge, rate_hz=50.0)
+    try:
+        assert isinstance(arm, RobotBackend)
+        assert bridge.advertised == {TWIST_TOPIC: "geometry_msgs/msg/TwistStamped"}
+        assert bridge.subscribed == {"/joint_states": "sensor_msgs/msg/JointState"}
+        state = arm.read_state()
+        # The joint state names a gripper joint first: matched by name, not by position.
+        np.testing.assert_allclose(state.q, gen3.q_home, atol=1e-12)
+        dq = np.array([0.1, 0.05, 0.0, -0.1, 0.0, 0.1, 0.0])
+        expected = _jacobian(gen3, state.q).dot(dq)
+        R = state.T_base_ee.rotation
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.6:  # the controller's 1 kHz, roughly
+            arm.command_joint_velocities(dq)
+            time.sleep(0.001)
+        elapsed = time.monotonic() - t0
+        messages = bridge.command_messages(TWIST_TOPIC)
+        assert bridge.problems == []  # types, frame ids, stamps fresh and increasing, gaps
+        assert 10 <= len(messages) <= 50.0 * elapsed + 2
+        first = messages[0].msg
+        assert first["header"]["frame_id"] == "base_link"
+        np.testing.assert_allclose(_vec(first["twist"]["linear"]), R.dot(expected[:3]), atol=1e-3)
+        np.testing.assert_allclose(_vec(first["twist"]["angular"]), R.dot(expected[3:]), atol=1e-3)
+        # The arm behind the bridge followed: the effector moved along the commanded twist.
+        moved = arm.read_state().T_base_ee.translation - state.T_base_ee.translation
+        direction = R.dot(expected[:3])
+        assert np.dot(moved, direction) / np.linalg.norm(moved) / np.linalg.norm(direction) > 0.95
+    finally:
+        arm.close()
+
+
+def test_twist_in_the_effector_frame(gen3: Any, bridge: FakeRosbridge) -> None:
+    arm = _arm(gen3, bridge, twist_frame="effector", effector_frame_id="end_effector_link")
+    try:
+        q = arm.read_state().q
+        dq = np.array([0.0, 0.1, 0.0, 0.1, 0.0, 0.0, 0.2])
+        arm.command_joint_velocities(dq)
+        assert wait_for(lambda: len(bridge.command_messages(TWIST_TOPIC)) >= 1, 5.0)
+        msg = bridge.command_messages(TWIST_TOPIC)[0].msg
+        assert msg["header"]["frame_id"] == "end_effector_link"
+        expected = _jacobian(gen3, q).dot(dq)
+        np.testing.assert_allclose(_vec(msg["twist"]["linear"]), expected[:3], atol=1e-3)
+        np.testing.assert_allclose(_vec(msg["twist"]["angular"]), expected[3:], atol=1e-3)
+        assert bridge.problems == []
+    finally:
+        arm.close()
+
+
+def test_pose_target_leads_the_arm_along_the_servos_twist(gen3: Any, bridge: FakeRosbridge) -> None:
+    arm = _arm(gen3, bridge, command="pose", pose_lead_s=0.1)
+    try:
+        assert bridge.advertised == {POSE_TOPIC: "geometry_msgs/msg/PoseStamped"}
+        state = arm.read_state()
+        dq = np.array([0.0, 0.2, 0.0, 0.2, 0.0, 0.0, 0.0])
+        arm.command_joint_velocities(dq)
+        assert wait_for(lambda: len(bridge.command_messages(POSE_TOPIC)) >= 1, 5.0)
+        msg = bridge.command_messages(POSE_TOPIC)[0].msg
+        assert msg["header"]["frame_id"] == "base_link"
+        twist = _jacobian(gen3, state.q).dot(dq)
+        T_expected = state.T_base_ee * pin.exp6(pin.Motion(twist * 0.1))
+        p, o = msg["pose"]["position"], msg["pose"]["orientation"]
+        np.testing.assert_allclose(_vec(p), T_expected.translation, atol=2e-3)
+        quat = pin.Quaternion(o["w"], o["x"], o["y"], o["z"])
+        assert abs(abs(quat.dot(pin.Quaternion(T_expected.rotation))) - 1.0) < 1e-4
+        for _ in range(200):
+            arm.command_joint_velocities(dq)
+            time.sleep(0.002)
+        moved = arm.read_state().T_base_ee.translation - state.T_base_ee.translation
+        assert np.dot(moved, T_expected.translation - state.T_base_ee.translation) > 0.0
+        assert bridge.problems == []
+    finally:
+        arm.close()
+
+
+def test_watchdog_halts_servo_and_then_publishes_nothing(gen3: Any, bridge: FakeRosbridge) -> None:
+    arm = _arm(gen3, bridge, command_timeout_s=0.1)
+    try:
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: arm.status()["watchdog_stops"] == 1, 5.0)
+        assert wait_for(lambda: len(bridge.command_messages(TWIST_TOPIC)) >= 2, 5.0)
+        time.sleep(0.2)  # the few stop messages are out
+        messages = bridge.command_messages(TWIST_TOPIC)
+        last = messages[-1].msg["twist"]
+        assert np.all(_vec(last["linear"]) == 0.0) and np.all(_vec(last["angular"]) == 0.0)
+        n = len(messages)
+        assert not wait_for(lambda: len(bridge.command_messages(TWIST_TOPIC)) > n, 0.3)
+        assert bridge.problems == []
+    finally:
+        arm.close()
+
+
+def test_stop_publishes_a_zero_twist_before_returning(gen3: Any, bridge: FakeRosbridge) -> None:
+    arm = _arm(gen3, bridge, command_timeout_s=5.0)
+    try:
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: len(bridge.command_messages(TWIST_TOPIC)) >= 1, 5.0)
+        n = arm.status()["published"]
+        arm.stop()
+        assert arm.status()["published"] == n + 1
+        assert wait_for(
+            lambda: not FakeRosbridge._moving(bridge.command_messages(TWIST_TOPIC)[-1].msg), 5.0
+        )
+    finally:
+        arm.close()
+
+
+def test_no_joint_states_is_a_clear_start_error(gen3: Any) -> None:
+    server = FakeRosbridge(gen3, play_joint_states=False).start()
+    try:
+        with pytest.raises(BackendUnavailable, match="/joint_states"):
+            RosServoArm(gen3, RosConfig(port=server.port, connect_timeout_s=0.5))
+    finally:
+        server.stop()
+
+
+def test_joint_states_of_another_arm_are_not_taken(gen3: Any) -> None:
+    server = FakeRosbridge(gen3, joint_names=[f"j{i}" for i in range(7)]).start()
+    try:
+        with pytest.raises(BackendUnavailable, match="joint_1"):
+            RosServoArm(gen3, RosConfig(port=server.port, connect_timeout_s=0.5))
+        # With the prefix the setup uses, they are.
+        prefixed = FakeRosbridge(gen3, joint_names=[f"left_joint_{i}" for i in range(1, 8)])
+        prefixed.start()
+        try:
+            arm = RosServoArm(gen3, RosConfig(port=prefixed.port, joint_prefix="left_"))
+            arm.close()
+        finally:
+            prefixed.stop()
+    finally:
+        server.stop()
+
+
+def test_no_rosbridge_is_a_clear_start_error(gen3: Any) -> None:
+    port = free_port()
+    with pytest.raises(BackendUnavailable, match=f"ws://127.0.0.1:{port}"):
+        RosServoArm(gen3, RosConfig(port=port, connect_timeout_s=0.5))
+
+
+def test_a_lost_connection_is_a_backend_fault(gen3: Any, bridge: FakeRosbridge) -> None:
+    arm = _arm(gen3, bridge)
+    try:
+        bridge.drop_clients()
+        assert wait_for(lambda: arm.status()["faults"] >= 1, 5.0)
+        with pytest.raises(BackendFault, match="rosbridge"):
+            arm.read_state()
+    finally:
+        arm.close()
+
+
+def test_the_stream_must_beat_servos_incoming_timeout() -> None:
+    with pytest.raises(InvalidServoConfig, match=r"0\.1 s"):
+        RosConfig(rate_hz=10.0)
+    with pytest.raises(InvalidServoConfig):
+        RosConfig(twist_topic="relative/topic")
