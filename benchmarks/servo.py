@@ -8,13 +8,19 @@ Rows (times per step, microseconds; ratios against the baseline's median):
 - full step: ArmController.step (backend read, servo with every limit, watchdog bookkeeping,
   command) + SimulatedArm.step (1 ms);
 - servo only: ResolvedRateServo.compute at the same configurations;
+- full with envelope: the full step with the collision envelope (robot/collision.py: the
+  Gen3's self and table distances, the table 30 cm below the base) and the reduced speed on,
+  on an arm of its own driven to the same targets. The envelope runs its full distance check
+  only when a bound on how far any pair can have closed since the last one reaches the margin
+  left (robot/collision.py); "envelope check (forced)" is that check alone, every step, at the
+  same configurations: what a step near an obstacle adds;
 - set_desired: ArmController.set_desired (validation and copy of the pose), which the session
   calls once per tick too;
 - pink: pink.solve_ik with one FrameTask (Configuration.update + set_target + solve_ik) on the
   same configurations and targets, with the first installed QP solver.
 
 The three are interleaved sample by sample, so machine load affects them alike.
-Goal: the full step within 2x the baseline.
+Goals: the full step within 2x the baseline; the full step with the envelope within 3x.
 
 With ``--parts``, a second table (a second run of the same steps, so the first table's numbers
 are not disturbed) says where the full step's time goes: the baseline and each part of the full
@@ -39,7 +45,15 @@ import numpy as np
 import pinocchio as pin
 from baseline import make_bare_step
 
-from robot import ArmController, ResolvedRateServo, RobotModel, SimulatedArm, load_robot
+from robot import (
+    ArmController,
+    ResolvedRateServo,
+    RobotModel,
+    ServoConfig,
+    SimulatedArm,
+    load_robot,
+)
+from robot.collision import CollisionEnvelope, EnvelopeConfig
 
 
 def make_targets(n: int, seed: int) -> list[pin.SE3]:
@@ -60,6 +74,14 @@ def main() -> None:
     sim = SimulatedArm(robot)
     controller = ArmController(robot, sim)
     servo = ResolvedRateServo(robot)
+    sim_env = SimulatedArm(robot)
+    enveloped = ArmController(
+        robot,
+        sim_env,
+        ServoConfig(
+            envelope=EnvelopeConfig.with_table(pin.SE3.Identity(), -0.30), reduced_speed_mps=0.25
+        ),
+    )
     targets = make_targets(20, seed=0)
     dt = 0.001
 
@@ -100,6 +122,10 @@ def main() -> None:
     t_base = np.empty(n)
     t_servo = np.empty(n)
     t_set = np.empty(n)
+    t_env = np.empty(n)
+    t_check = np.empty(n)
+    assert enveloped.servo.envelope is not None
+    probe = CollisionEnvelope(robot, enveloped.servo.envelope.config)  # its own bookkeeping
     t_pink: list[float] = []
     clock = time.perf_counter_ns
     t = 0.0
@@ -119,6 +145,16 @@ def main() -> None:
         sim.step(dt)
         d = clock()
         t_base[i], t_servo[i], t_full[i] = b - a, c - b, d - c
+        enveloped.set_desired(T_des, t)
+        e = clock()
+        enveloped.step(t)
+        sim_env.step(dt)
+        t_env[i] = clock() - e
+        q_env = sim_env.read_state().q
+        q_list = q_env.tolist()
+        f = clock()
+        probe._check(q_env, q_list, q_env)
+        t_check[i] = clock() - f
         if pink_step is not None and i % args.pink_every == 0:
             e = clock()
             pink_step(q, T_des)
@@ -136,6 +172,8 @@ def main() -> None:
     print("|--------------------------------------|---------|-----------|-----------|--------|")
     print(row("baseline (FK+frame+log6+J+DLS)", t_base, ref))
     print(row("full (ArmController + SimulatedArm)", t_full, ref))
+    print(row("full with envelope + reduced speed", t_env, ref))
+    print(row("envelope check (forced)", t_check, ref))
     print(row("servo only (compute)", t_servo, ref))
     print(row("set_desired", t_set, ref))
     if t_pink:
@@ -143,6 +181,13 @@ def main() -> None:
     ratio = float(np.median(t_full)) / float(np.median(t_base))
     verdict = "met" if ratio <= 2.0 else "NOT met"
     print(f"full / baseline (median) = {ratio:.2f}; goal <= 2.0: {verdict}")
+    ratio_env = float(np.median(t_env)) / float(np.median(t_base))
+    verdict = "met" if ratio_env <= 3.0 else "NOT met"
+    checks = enveloped.servo.envelope.full_checks
+    print(
+        f"full with envelope / baseline (median) = {ratio_env:.2f}; goal <= 3.0: {verdict} "
+        f"({checks} full distance checks in {n} steps)"
+    )
     if args.parts:
         print()
         print_parts(robot, targets, n, baseline, row)

@@ -201,4 +201,6 @@ class ArmController:
         decrement = self.servo.config.stop_deceleration_rps2 * dt
         dq *= max(0.0, 1.0 - decrement / peak)
         dq *= self.servo.limit_scale(q, dq)
+        if self.servo.envelope is not None:  # the ramp keeps the collision envelope too
+            dq, _ = self.servo.envelope.limit(q, dq)
         return dq

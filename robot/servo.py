@@ -45,6 +45,7 @@ import numpy.typing as npt
 import pinocchio as pin
 from scipy.linalg import blas, lapack
 
+from robot.collision import CollisionEnvelope, EnvelopeConfig
 from robot.errors import InvalidServoConfig
 from robot.model import RobotModel
 
@@ -72,6 +73,10 @@ class ServoConfig:
             condition number's gradient, rad.
         stop_deceleration_rps2: deceleration of the fastest joint when the controller brings
             the arm to rest (watchdog), rad/s^2.
+        envelope: the collision envelope (:mod:`robot.collision`), an optional last step of
+            the servo; None: off.
+        reduced_speed_mps: the reduced-speed mode's cap on the effector's linear speed, m/s
+            (ISO 10218-1: 0.25), on top of the arm's Cartesian caps; None: off.
     """
 
     gain: float = 0.5
@@ -82,6 +87,8 @@ class ServoConfig:
     singularity_hard_threshold: float = 120.0
     singularity_probe_rad: float = 1e-3
     stop_deceleration_rps2: float = 3.0
+    envelope: EnvelopeConfig | None = None
+    reduced_speed_mps: float | None = None
 
     def __post_init__(self) -> None:
         positive = {
@@ -104,6 +111,9 @@ class ServoConfig:
                 "ServoConfig needs 1 <= singularity_lower_threshold < singularity_hard_threshold, "
                 f"got {lo} and {hi}"
             )
+        r = self.reduced_speed_mps
+        if r is not None and not (math.isfinite(r) and r > 0.0):
+            raise InvalidServoConfig(f"ServoConfig.reduced_speed_mps must be > 0, got {r}")
 
 
 class ServoCommand(NamedTuple):
@@ -177,6 +187,10 @@ class ResolvedRateServo:
         self._limit_gain = gain
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
+        # The optional steps (see _envelope_step): reduced speed, collision envelope.
+        if cfg.reduced_speed_mps is not None:
+            self._max_v = min(self._max_v, float(cfg.reduced_speed_mps))
+        self.envelope = None if cfg.envelope is None else CollisionEnvelope(robot, cfg.envelope)
 
     def compute(
         self, q: Vector, T_base_desired: pin.SE3, T_base_ee: pin.SE3 | None = None
@@ -233,6 +247,8 @@ class ResolvedRateServo:
         if scale < 1.0:
             dq *= scale
             twist *= scale
+        if self.envelope is not None:  # optional last step: the collision envelope
+            dq, twist, scale = self._envelope_step(q, J, dq, twist, scale)
         return ServoCommand(
             dq, twist, position_error, angle_error, scale * singular, condition_number
         )
@@ -397,3 +413,38 @@ class ResolvedRateServo:
         if not lo > 0.0:
             return math.inf
         return math.sqrt(hi / lo)
+
+    # --- the optional collision envelope (robot/collision.py) -----------------------------
+
+    def _envelope_step(
+        self, q: Vector, J: Vector, dq: Vector, twist: Vector, scale: float
+    ) -> tuple[Vector, Vector, float]:
+        """The envelope's correction of ``dq``, then the limits again, uniformly.
+
+        The correction removes (part of) the motion that closes a pair near contact; what is
+        left can be faster on some joint than ``dq`` was, so the speed and position limits and
+        the Cartesian caps scale it once more, by one positive factor, which keeps the
+        envelope's guarantee (a closing rate stays within its bound when scaled down).
+
+        Returns:
+            (dq, twist, scale), unchanged when no pair is near.
+        """
+        assert self.envelope is not None
+        out, changed = self.envelope.limit(q, dq)
+        if not changed:
+            return dq, twist, scale
+        factor = self.limit_scale(q, out)
+        twist = J.dot(out)
+        v = twist.tolist()
+        lin = math.hypot(v[0], v[1], v[2])
+        ang = math.hypot(v[3], v[4], v[5])
+        if lin * factor > self._max_v:
+            factor = self._max_v / lin
+        if ang * factor > self._max_w:
+            factor = self._max_w / ang
+        if factor < 1.0:
+            out *= factor
+            twist *= factor
+        before = math.sqrt(float(dq.dot(dq)))
+        ratio = math.sqrt(float(out.dot(out))) / before if before > 0.0 else 1.0
+        return out, twist, scale * min(1.0, ratio)
