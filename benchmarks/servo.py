@@ -10,10 +10,13 @@ Rows (times per step, microseconds; ratios against the baseline's median):
 - servo only: ResolvedRateServo.compute at the same configurations;
 - full with envelope: the full step with the collision envelope (robot/collision.py: the
   Gen3's self and table distances, the table 30 cm below the base) and the reduced speed on,
-  on an arm of its own driven to the same targets. The envelope runs its full distance check
-  only when a bound on how far any pair can have closed since the last one reaches the margin
-  left (robot/collision.py); "envelope check (forced)" is that check alone, every step, at the
-  same configurations: what a step near an obstacle adds;
+  on an arm of its own driven to the same targets. The envelope computes a pair's distance only
+  when a bound on how far it can have closed since it was last computed reaches the margin it
+  had (robot/collision.py); "envelope check (forced)" is every pair's distance (and the
+  correction) every step, at the same configurations: more than a step near an obstacle adds;
+  "full with envelope, on the table" is the full step with the envelope of an arm held at the
+  stop distance above the table by a target below it (its pairs near the table computed, and
+  the motion corrected, every step);
 - set_desired: ArmController.set_desired (validation and copy of the pose), which the session
   calls once per tick too;
 - pink: pink.solve_ik with one FrameTask (Configuration.update + set_target + solve_ik) on the
@@ -84,6 +87,15 @@ def main() -> None:
     )
     targets = make_targets(20, seed=0)
     dt = 0.001
+    # An arm pushed onto the table: brought into the envelope's band before timing starts.
+    sim_low = SimulatedArm(robot)
+    pressed = ArmController(robot, sim_low, enveloped.servo.config)
+    T_below = robot.forward(robot.q_home)
+    T_below.translation = np.array([0.5, 0.0, -0.4])
+    for k in range(4000):
+        pressed.set_desired(T_below, k * dt)
+        pressed.step(k * dt)
+        sim_low.step(dt)
 
     model = robot.model
     baseline = make_bare_step(robot, servo.config.damping, servo.config.gain)
@@ -124,6 +136,7 @@ def main() -> None:
     t_set = np.empty(n)
     t_env = np.empty(n)
     t_check = np.empty(n)
+    t_low = np.empty(n)
     assert enveloped.servo.envelope is not None
     probe = CollisionEnvelope(robot, enveloped.servo.envelope.config)  # its own bookkeeping
     t_pink: list[float] = []
@@ -151,10 +164,14 @@ def main() -> None:
         sim_env.step(dt)
         t_env[i] = clock() - e
         q_env = sim_env.read_state().q
-        q_list = q_env.tolist()
         f = clock()
-        probe._check(q_env, q_list, q_env)
+        probe._check(q_env, q_env, every=True)
         t_check[i] = clock() - f
+        pressed.set_desired(T_below, 4.0 + t)
+        g = clock()
+        pressed.step(4.0 + t)
+        sim_low.step(dt)
+        t_low[i] = clock() - g
         if pink_step is not None and i % args.pink_every == 0:
             e = clock()
             pink_step(q, T_des)
@@ -173,6 +190,7 @@ def main() -> None:
     print(row("baseline (FK+frame+log6+J+DLS)", t_base, ref))
     print(row("full (ArmController + SimulatedArm)", t_full, ref))
     print(row("full with envelope + reduced speed", t_env, ref))
+    print(row("full with envelope, on the table", t_low, ref))
     print(row("envelope check (forced)", t_check, ref))
     print(row("servo only (compute)", t_servo, ref))
     print(row("set_desired", t_set, ref))
@@ -183,10 +201,10 @@ def main() -> None:
     print(f"full / baseline (median) = {ratio:.2f}; goal <= 2.0: {verdict}")
     ratio_env = float(np.median(t_env)) / float(np.median(t_base))
     verdict = "met" if ratio_env <= 3.0 else "NOT met"
-    checks = enveloped.servo.envelope.full_checks
+    checks = enveloped.servo.envelope.checks
     print(
         f"full with envelope / baseline (median) = {ratio_env:.2f}; goal <= 3.0: {verdict} "
-        f"({checks} full distance checks in {n} steps)"
+        f"({checks} steps of {n} computed distances)"
     )
     if args.parts:
         print()

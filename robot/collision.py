@@ -21,10 +21,10 @@ slides along the table or past itself instead of locking up there. The gradient 
 ``n^T (J_b(p_b) - J_a(p_a))``: the contact normal and the point Jacobians of the two witness
 points.
 
-Cost: no pair's distance can shrink by more than ``R * sum |q - q_check|`` since the last full
-check at ``q_check`` (``R``: the largest distance from a joint axis to the geometry), so the full
-check runs only when that bound reaches the smallest margin left above ``slow_distance_m``;
-in between the step costs one sum over the joints.
+Cost: no pair's distance can change by more than ``R * |dq|_1 * dt`` in a step (``R``: a bound on
+the distance from any joint axis to the geometry), so each pair's distance is computed again
+only when the motion since its last computation could have brought it to ``slow_distance_m``;
+far from everything a step costs one sum over the joints, near something the pairs near it.
 """
 
 from __future__ import annotations
@@ -142,9 +142,15 @@ class CollisionEnvelope:
             (p.first, p.second, objects[p.first].parentJoint, objects[p.second].parentJoint)
             for p in self.geometry.collisionPairs
         ]
-        self._q_check: list[float] | None = None
-        self._margin = -math.inf  # smallest distance - slow at the last full check
-        self.full_checks = 0
+        # The bound's bookkeeping: ``_path`` is lever * (sum over steps of |q - q_prev|_1),
+        # an upper bound on how much any pair's distance can have changed; pair k is checked
+        # again when _path reaches _due[k] (its distance - slow, added at its last check).
+        self._q_prev: list[float] | None = None
+        self._path = 0.0
+        self._due = [0.0] * len(self._pairs)
+        self._next_due = 0.0
+        self.checks = 0  # steps that computed a distance
+        self.pair_checks = 0  # pair distances computed
 
     # --- geometry -------------------------------------------------------------------------
     def _add_pairs(self) -> None:
@@ -201,30 +207,30 @@ class CollisionEnvelope:
             (joint velocities, whether they were changed: if not, ``dq`` itself).
         """
         ql = q.tolist()
-        if self._q_check is not None:
-            moved = sum(map(abs, map(sub, ql, self._q_check)))
-            if self._lever * moved < self._margin:
-                return dq, False  # no pair can be within the slow distance yet
-        return self._check(q, ql, dq)
+        previous, self._q_prev = self._q_prev, ql
+        if previous is not None:
+            self._path += self._lever * sum(map(abs, map(sub, ql, previous)))
+        if self._path < self._next_due:
+            return dq, False  # no pair can be within the slow distance yet
+        return self._check(q, dq)
 
-    def _check(self, q: Vector, ql: list[float], dq: Vector) -> tuple[Vector, bool]:
+    def _check(self, q: Vector, dq: Vector, every: bool = False) -> tuple[Vector, bool]:
+        """Distances of the pairs due (``every``: all), then the correction of ``dq``."""
         model, data, gm, gd = self._model, self._data, self.geometry, self._geom_data
-        self.full_checks += 1
+        self.checks += 1
         pin.computeJointJacobians(model, data, q)
         pin.updateGeometryPlacements(model, data, gm, gd)
-        pin.computeDistances(gm, gd)
         results = gd.distanceResults
-        slow, stop = self._slow, self._stop
+        slow, stop, path, due = self._slow, self._stop, self._path, self._due
         near = []
-        smallest = math.inf
-        for k, result in enumerate(results):
-            d = result.min_distance
-            if d < smallest:
-                smallest = d
-            if d < slow:
-                near.append((d, k))
-        self._q_check = ql
-        self._margin = smallest - slow
+        for k in range(len(due)):
+            if every or due[k] <= path:
+                d = pin.computeDistance(gm, gd, k).min_distance
+                self.pair_checks += 1
+                due[k] = path + (d - slow if d > slow else 0.0)
+                if d < slow:
+                    near.append((d, k))
+        self._next_due = min(due, default=math.inf)
         if not near:
             return dq, False
         near.sort()
@@ -255,19 +261,23 @@ class CollisionEnvelope:
     def _gradient(self, k: int, result: coal.DistanceResult) -> Vector:
         """d(distance)/dq of pair ``k``: n^T (J_b(p_b) - J_a(p_a)), n from a to b."""
         _, _, ja, jb = self._pairs[k]
-        n = np.asarray(result.normal, dtype=float)
-        g = self._point_gradient(jb, np.asarray(result.getNearestPoint2()), n)
+        n = result.normal.tolist()
+        g = self._point_gradient(jb, result.getNearestPoint2().tolist(), n)
         if ja > 0:
-            g -= self._point_gradient(ja, np.asarray(result.getNearestPoint1()), n)
+            g -= self._point_gradient(ja, result.getNearestPoint1().tolist(), n)
         return g
 
-    def _point_gradient(self, joint: int, p: Vector, n: Vector) -> Vector:
-        """n . v_p per unit joint velocity for point ``p`` (base frame) on ``joint``'s body."""
+    def _point_gradient(self, joint: int, p: list[float], n: list[float]) -> Vector:
+        """n . v_p per unit joint velocity, for the point ``p`` (base frame) moving with
+        ``joint``'s body: v_p = v_O + w x p (WORLD Jacobian: the velocity of the body's point
+        at the origin), so n . v_p = [n; p x n] . (J dq)."""
         if joint == 0:
             return np.zeros(self._model.nv)
         J = pin.getJointJacobian(self._model, self._data, joint, pin.WORLD)
-        # v_p = v_O + w x p (WORLD: the velocity of the body point at the origin, then shifted)
-        result: Vector = n.dot(J[:3]) + np.cross(p, n).dot(J[3:])
+        px, py, pz = p
+        nx, ny, nz = n
+        w = np.array([nx, ny, nz, py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx])
+        result: Vector = w.dot(J)
         return result
 
 

@@ -1,4 +1,5 @@
-"""``serve --robot-backend sim|kortex|ros``: the arm's flags and the backend they build.
+"""``serve --robot-backend sim|kortex|ros``: the arm's flags, the backend they build, and the
+servo's safety options (the collision envelope, on by default, and the reduced speed).
 
 The simulated arm is the default. ``kortex`` drives a Kinova Gen3 through Kinova's Kortex API
 (:mod:`robot.backends.kortex`), ``ros`` any ROS 2 arm through MoveIt Servo over rosbridge
@@ -9,12 +10,15 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
-from typing import Any
 
 from robot.backends.base import RobotBackend
+from robot.collision import EnvelopeConfig
 from robot.model import RobotModel
+from robot.servo import ServoConfig
 
 BACKENDS = ("sim", "kortex", "ros")
+#: ISO 10218-1's reduced speed: the effector at most 250 mm/s.
+REDUCED_SPEED_MPS = 0.25
 
 BackendFactory = Callable[[RobotModel], RobotBackend]
 
@@ -83,6 +87,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--ros-rate", type=float, default=rd.rate_hz, help="messages per second (above 10)"
     )
     r.add_argument("--ros-joint-prefix", default=rd.joint_prefix, help="joint name prefix")
+    s = parser.add_argument_group("the servo's safety options (every backend)")
+    s.add_argument(
+        "--collision-envelope",
+        choices=("on", "off"),
+        default="on",
+        help="slow motion that closes a distance of the arm to itself or the table below 2 cm, "
+        "stop it at 1 cm (default on)",
+    )
+    s.add_argument(
+        "--reduced-speed",
+        action="store_true",
+        help=f"effector at most {REDUCED_SPEED_MPS * 1000:.0f} mm/s (ISO 10218-1's reduced "
+        "speed), for sessions with a person close to the arm",
+    )
 
 
 def backend_factory(args: argparse.Namespace) -> BackendFactory | None:
@@ -125,6 +143,14 @@ def backend_factory(args: argparse.Namespace) -> BackendFactory | None:
     return None
 
 
-def servo_config(args: argparse.Namespace) -> Any:
-    """The servo's parameters from the flags (None: the defaults)."""
-    return getattr(args, "servo_config", None)
+def servo_config(args: argparse.Namespace) -> ServoConfig:
+    """The servo's parameters from the flags: the collision envelope with the layout's table
+    (in the base frame), the reduced speed."""
+    from app.experiment.layout import default_layout
+
+    envelope = None
+    if getattr(args, "collision_envelope", "on") == "on":
+        layout = default_layout(args.robot, args.wand_length)
+        envelope = EnvelopeConfig.with_table(layout.T_world_base, layout.box.table_z_m)
+    reduced = REDUCED_SPEED_MPS if getattr(args, "reduced_speed", False) else None
+    return ServoConfig(envelope=envelope, reduced_speed_mps=reduced)

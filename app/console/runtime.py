@@ -48,6 +48,9 @@ from app.experiment.session import (
 )
 from app.inputs.hand import GIZMO_PREFIX, HandInput, HandLimits, StreamAck
 from app.inputs.natnet import TrackerFrame
+from robot.backends.base import RobotBackend
+from robot.model import RobotModel
+from robot.servo import ServoConfig
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -84,8 +87,8 @@ class RuntimeConfig:
     sample_rate_hz: float = 100.0
     realtime_priority: int | None = 10
     hand_limits: HandLimits | None = None
-    backend_factory: Callable[[Any], Any] | None = None
-    servo_config: Any = None
+    backend_factory: Callable[[RobotModel], RobotBackend] | None = None
+    servo_config: ServoConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -429,6 +432,11 @@ class Runtime:
         out["storage"] = self.storage_state()
         backend_status = getattr(self.backend, "status", None)
         out["backend"] = backend_status() if backend_status is not None else {"backend": "sim"}
+        servo = self.config.servo_config
+        out["servo"] = {
+            "collision_envelope": servo is not None and servo.envelope is not None,
+            "reduced_speed_mps": None if servo is None else servo.reduced_speed_mps,
+        }
         return out
 
     def storage_state(self) -> dict[str, Any]:

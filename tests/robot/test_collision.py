@@ -72,7 +72,7 @@ def test_the_gen3s_pairs_and_the_home_pose(gen3: Any, envelope: CollisionEnvelop
 def test_gradients_are_the_distances_derivatives(gen3: Any, offsets: list[float]) -> None:
     envelope = CollisionEnvelope(gen3, EnvelopeConfig.with_table(pin.SE3.Identity(), TABLE_Z))
     q = gen3.q_home + np.array(offsets)
-    envelope._check(q, q.tolist(), np.zeros(7))
+    envelope._check(q, np.zeros(7), every=True)
     results = envelope._geom_data.distanceResults
     d0 = [d.distance_m for d in envelope.distances(q)]
     # Central differences at 0.1 mrad: the cylinder and box distances come from GJK, whose
@@ -248,8 +248,8 @@ def test_reduced_speed_caps_the_effector_at_250_mm_per_s(gen3: Any) -> None:
 
 
 def test_a_far_configuration_costs_no_full_check(gen3: Any) -> None:
-    """Between full checks the bound on the distances' change decides; far away and slow,
-    most steps need none (and the result is the same as with a check every step)."""
+    """Between checks the bound on the distances' change decides: far away and slow, most
+    steps compute no distance."""
     envelope = CollisionEnvelope(gen3, EnvelopeConfig.with_table(pin.SE3.Identity(), TABLE_Z))
     q = gen3.q_home.copy()
     dq = np.full(7, 0.1)
@@ -257,7 +257,7 @@ def test_a_far_configuration_costs_no_full_check(gen3: Any) -> None:
         out, changed = envelope.limit(q, dq)
         assert out is dq and not changed
         q = q + dq * DT
-    assert envelope.full_checks < 20
+    assert envelope.checks < 20
 
 
 def test_config_is_validated() -> None:

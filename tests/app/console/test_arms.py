@@ -35,8 +35,32 @@ def fake_kortex(monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
 
 def _args(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
+    parser.add_argument("--robot", default="gen3")
+    parser.add_argument("--wand-length", type=float, default=0.45)
     arms.add_arguments(parser)
     return parser.parse_args(list(argv))
+
+
+def test_the_envelope_is_on_by_default_with_the_layouts_table() -> None:
+    config = arms.servo_config(_args())
+    assert config.envelope is not None and config.reduced_speed_mps is None
+    # The Gen3's table is 30 cm below its base plane (layout: GEN3_TABLE_Z_M, base at W's origin).
+    assert config.envelope.table_normal == (0.0, 0.0, 1.0)
+    assert config.envelope.table_offset_m == pytest.approx(-0.30)
+    assert (config.envelope.slow_distance_m, config.envelope.stop_distance_m) == (0.02, 0.01)
+    off = arms.servo_config(_args("--collision-envelope", "off", "--reduced-speed"))
+    assert off.envelope is None and off.reduced_speed_mps == 0.25
+
+
+def test_the_runtime_servoes_with_the_flags_options(tmp_path: Path) -> None:
+    config = arms.servo_config(_args("--reduced-speed"))
+    runtime = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", servo_config=config))
+    try:
+        servo = runtime.session._controller.servo
+        assert servo.envelope is not None and servo.config.reduced_speed_mps == 0.25
+        assert runtime.state()["servo"] == {"collision_envelope": True, "reduced_speed_mps": 0.25}
+    finally:
+        runtime.close()
 
 
 def test_sim_is_the_default() -> None:
