@@ -209,3 +209,19 @@ def test_the_stream_must_beat_servos_incoming_timeout() -> None:
         RosConfig(rate_hz=10.0)
     with pytest.raises(InvalidServoConfig):
         RosConfig(twist_topic="relative/topic")
+
+
+def test_close_halts_servo_and_leaves_the_topics(gen3: Any, bridge: FakeRosbridge) -> None:
+    arm = _arm(gen3, bridge, command_timeout_s=5.0)
+    for _ in range(10):
+        arm.command_joint_velocities(np.full(7, 0.1))
+        time.sleep(0.02)
+    n = len(bridge.command_messages(TWIST_TOPIC))
+    arm.close()
+    arm.close()  # idempotent
+    assert wait_for(lambda: "unadvertise" in bridge.ops, 5.0)
+    after = bridge.command_messages(TWIST_TOPIC)[n:]
+    assert after and not any(FakeRosbridge._moving(m.msg) for m in after)
+    assert "unsubscribe" in bridge.ops and bridge.problems == []
+    time.sleep(0.2)
+    assert len(bridge.command_messages(TWIST_TOPIC)) == n + len(after)  # nothing after it
