@@ -75,20 +75,20 @@ def test_gradients_are_the_distances_derivatives(gen3: Any, offsets: list[float]
     envelope._check(q, np.zeros(7), every=True)
     results = envelope._geom_data.distanceResults
     d0 = [d.distance_m for d in envelope.distances(q)]
-    # Central differences at 0.1 mrad: the cylinder and box distances come from GJK, whose
+    # Differences at 0.1 mrad: the cylinder and box distances come from GJK, whose
     # tolerance (~1e-7 m) a smaller step would amplify.
     h = 1e-4
     for k in np.argsort(d0)[:3]:
         grad = envelope._gradient(int(k), results[int(k)])
-        fd = [
-            (
-                envelope.distances(q + h * e)[k].distance_m
-                - envelope.distances(q - h * e)[k].distance_m
-            )
-            / (2 * h)
-            for e in np.eye(7)
-        ]
-        np.testing.assert_allclose(grad, fd, atol=2e-3)
+        plus = np.array([envelope.distances(q + h * e)[k].distance_m for e in np.eye(7)])
+        minus = np.array([envelope.distances(q - h * e)[k].distance_m for e in np.eye(7)])
+        # The distance has kinks (a box's lowest vertex changing): the gradient is then one
+        # of the one-sided derivatives.
+        forward, backward = (plus - d0[k]) / h, (d0[k] - minus) / h
+        ok = np.isclose(grad, forward, rtol=0, atol=2e-3) | np.isclose(
+            grad, backward, rtol=0, atol=2e-3
+        )
+        assert ok.all(), (grad, forward, backward)
 
 
 def test_closing_motion_is_slowed_from_2_cm_and_stopped_at_1_cm(gen3: Any) -> None:

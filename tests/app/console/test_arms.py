@@ -4,7 +4,6 @@ and a command the arm refuses becomes the fault state (the arm stopped, the reas
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ from app.console.runtime import Runtime, RuntimeConfig
 from robot.backends.kortex import KortexArm
 from robot.errors import BackendUnavailable
 from tests.conftest import wait_for
+from tests.robot.backends.test_kortex import forget_kortex_api
 
 FAKES = Path(__file__).resolve().parents[2] / "fakes"
 
@@ -24,13 +24,13 @@ FAKES = Path(__file__).resolve().parents[2] / "fakes"
 @pytest.fixture
 def fake_kortex(monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
     monkeypatch.syspath_prepend(str(FAKES))
-    for name in [m for m in sys.modules if m == "kortex_api" or m.startswith("kortex_api.")]:
-        monkeypatch.delitem(sys.modules, name)
+    forget_kortex_api()
     from kortex_api import _fake
 
     _fake.ARMS.clear()
     yield _fake
     _fake.ARMS.clear()
+    forget_kortex_api()
 
 
 def _args(*argv: str) -> argparse.Namespace:

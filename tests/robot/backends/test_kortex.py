@@ -27,17 +27,23 @@ FAKES = Path(__file__).resolve().parents[2] / "fakes"
 ADDRESS = "127.0.0.1"
 
 
+def forget_kortex_api() -> None:
+    """Drop every imported kortex_api module (the next import finds whatever is on the path)."""
+    for name in [m for m in sys.modules if m == "kortex_api" or m.startswith("kortex_api.")]:
+        del sys.modules[name]
+
+
 @pytest.fixture
 def fake(monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
     """The fake kortex_api on the path, with a fresh arm at 127.0.0.1."""
     monkeypatch.syspath_prepend(str(FAKES))
-    for name in [m for m in sys.modules if m == "kortex_api" or m.startswith("kortex_api.")]:
-        monkeypatch.delitem(sys.modules, name)
+    forget_kortex_api()
     from kortex_api import _fake
 
     _fake.ARMS.clear()
     yield _fake
     _fake.ARMS.clear()
+    forget_kortex_api()
 
 
 @pytest.fixture
@@ -54,6 +60,7 @@ def _names(arm: Any) -> list[str]:
 
 
 def test_missing_kortex_api_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    forget_kortex_api()
     monkeypatch.setitem(sys.modules, "kortex_api", None)  # an import of it then fails
     with pytest.raises(BackendUnavailable) as info:
         load_kortex_api()

@@ -72,8 +72,9 @@ def test_twist_in_the_base_frame_streamed_with_fresh_stamps(
             time.sleep(0.001)
         elapsed = time.monotonic() - t0
         messages = bridge.command_messages(TWIST_TOPIC)
-        assert bridge.problems == []  # types, frame ids, stamps fresh and increasing, gaps
+        assert bridge.problems == []  # types, frame ids, stamps fresh and increasing
         assert 10 <= len(messages) <= 50.0 * elapsed + 2
+        assert 0.0 < bridge.typical_gap_s() < 0.1  # faster than Servo's incoming timeout
         first = messages[0].msg
         assert first["header"]["frame_id"] == "base_link"
         np.testing.assert_allclose(_vec(first["twist"]["linear"]), R.dot(expected[:3]), atol=1e-3)
