@@ -4,6 +4,11 @@ The schema is the one in ``docs/architecture.md`` ("Storage schema", version 1).
 opened read-only; samples are streamed per trial (``WHERE trial_id = ?``, served by the
 ``samples_trial_t`` index) so memory stays bounded by the longest trial whatever the study size
 or logging rate. Poses come back as (N, 7) arrays: position (m) then wxyz quaternion, in W.
+
+A trial's samples are read with connectorx (:class:`SampleReader`), which decodes the rows in
+native code straight into Arrow columns: Python's ``sqlite3`` makes a Python float for every
+value (23 per sample), and that alone took most of a report's time. Only the columns the
+analysis uses are read (not the joint positions ``q``, nor ``mode`` or ``feedback``).
 """
 
 from __future__ import annotations
@@ -12,7 +17,9 @@ import math
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import quote
 
+import connectorx
 import numpy as np
 import pandas as pd
 
@@ -141,7 +148,8 @@ def load_targets(conn: sqlite3.Connection, trial_id: int) -> TrialTargets:
 
 
 def read_trial_array(conn: sqlite3.Connection, trial_id: int) -> np.ndarray:
-    """The raw (N, 23) float array of a trial's samples in ``SAMPLE_COLUMNS`` order (no ``q``)."""
+    """The raw (N, 23) float array of a trial's samples in ``SAMPLE_COLUMNS`` order (no ``q``),
+    through Python's ``sqlite3`` (the reference :class:`SampleReader` is checked against)."""
     # In chunks: a 1 kHz trial as Python tuples would take several times its numpy size.
     cursor = conn.execute(_SAMPLES_SQL, (trial_id,))
     chunks = []
@@ -152,9 +160,7 @@ def read_trial_array(conn: sqlite3.Connection, trial_id: int) -> np.ndarray:
     return chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
 
 
-def load_trial_samples(conn: sqlite3.Connection, trial_id: int) -> TrialSamples:
-    """The samples of one trial ordered by time (the joint positions ``q`` are not read)."""
-    a = read_trial_array(conn, trial_id)
+def _samples_of(a: np.ndarray) -> TrialSamples:
     return TrialSamples(
         t=np.ascontiguousarray(a[:, 0]),
         target_index=a[:, 1].astype(np.int64),
@@ -162,6 +168,39 @@ def load_trial_samples(conn: sqlite3.Connection, trial_id: int) -> TrialSamples:
         des=np.ascontiguousarray(a[:, 9:16]),
         rob=np.ascontiguousarray(a[:, 16:23]),
     )
+
+
+def load_trial_samples(conn: sqlite3.Connection, trial_id: int) -> TrialSamples:
+    """The samples of one trial ordered by time, through ``sqlite3`` (no ``q``)."""
+    return _samples_of(read_trial_array(conn, trial_id))
+
+
+class SampleReader:
+    """Reads one trial's samples at a time from the study file at ``path`` with connectorx.
+
+    Each call is one query (``WHERE trial_id = ? ORDER BY t`` on the ``samples_trial_t`` index)
+    whose rows land in Arrow columns without a Python object per value. The file is only read.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.uri = "sqlite://" + quote(str(Path(path).resolve()))
+
+    def array(self, trial_id: int) -> np.ndarray:
+        """The (N, 23) float array of a trial in ``SAMPLE_COLUMNS`` order (as
+        :func:`read_trial_array`)."""
+        sql = _SAMPLES_SQL.replace("?", str(int(trial_id)))
+        try:
+            table = connectorx.read_sql(self.uri, sql, return_type="arrow")
+        except Exception as exc:  # connectorx raises its own RuntimeError/PanicException types
+            raise StorageError(f"cannot read the samples of trial {trial_id}: {exc}") from exc
+        out = np.empty((table.num_rows, len(SAMPLE_COLUMNS)))
+        for i, column in enumerate(table.columns):
+            out[:, i] = column.to_numpy()
+        return out
+
+    def samples(self, trial_id: int) -> TrialSamples:
+        """The samples of one trial ordered by time (the joint positions ``q`` are not read)."""
+        return _samples_of(self.array(trial_id))
 
 
 def load_questionnaires(conn: sqlite3.Connection) -> pd.DataFrame:

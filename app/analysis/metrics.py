@@ -131,6 +131,49 @@ def quat_angle(q1: FloatArray, q2: FloatArray) -> FloatArray:
     )
 
 
+def row_norm(x: FloatArray) -> FloatArray:
+    """Euclidean norm of every row of an (N, d) array (``np.linalg.norm(x, axis=1)``, which
+    is several times slower on short rows)."""
+    return np.sqrt(np.einsum("ij,ij->i", x, x))
+
+
+def quat_angle_rows(q1: FloatArray, q2: FloatArray) -> FloatArray:
+    """:func:`quat_angle` of (N, 4) wxyz rows, from the chord between the unit quaternions:
+    with ``q2`` on the same hemisphere as ``q1``, ``|q1 - q2| = 2 sin(angle / 4)``, as precise
+    near 0 as the atan2 form and a few times cheaper on long arrays."""
+    q1 = q1 / row_norm(q1)[:, None]
+    q2 = q2 / row_norm(q2)[:, None]
+    sign = np.where(np.einsum("ij,ij->i", q1, q2) < 0.0, -1.0, 1.0)
+    chord = row_norm(q1 - sign[:, None] * q2)
+    return np.asarray(4.0 * np.arcsin(np.minimum(chord / 2.0, 1.0)), dtype=np.float64)
+
+
+def rotvec_between_rows(q_from: FloatArray, q_to: FloatArray) -> FloatArray:
+    """:func:`rotvec_between` of (N, 4) wxyz rows, column by column (no broadcasting)."""
+    q_from = q_from / row_norm(q_from)[:, None]
+    q_to = q_to / row_norm(q_to)[:, None]
+    aw, ax, ay, az = q_from[:, 0], -q_from[:, 1], -q_from[:, 2], -q_from[:, 3]
+    bw, bx, by, bz = q_to[:, 0], q_to[:, 1], q_to[:, 2], q_to[:, 3]
+    w = aw * bw - ax * bx - ay * by - az * bz
+    v = np.column_stack(
+        (
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        )
+    )
+    flip = np.where(w < 0.0, -1.0, 1.0)
+    w = w * flip
+    v *= flip[:, None]
+    sin_half = row_norm(v)
+    angle = 2.0 * np.arctan2(sin_half, w)
+    safe = np.where(sin_half > 1e-15, sin_half, 1.0)
+    return np.asarray(
+        np.where((sin_half > 1e-15)[:, None], v * (angle / safe)[:, None], 2.0 * v),
+        dtype=np.float64,
+    )
+
+
 # --------------------------------------------------------------------------------------------
 # Scalar metrics of one target window
 # --------------------------------------------------------------------------------------------
@@ -327,6 +370,52 @@ def target_window(
     return np.flatnonzero(mask)
 
 
+def _segments(samples: TrialSamples, targets: TrialTargets) -> tuple[IntArray, IntArray, IntArray]:
+    """Every target's window (:func:`target_window`) gathered into one index array.
+
+    Returns ``(sel, starts, lengths)``: ``samples[sel[starts[k]:starts[k] + lengths[k]]]`` is
+    target ``k``'s window. Windows are found with a binary search when a target's samples form
+    one run in time (as the session logs them), with a mask otherwise.
+    """
+    order = np.argsort(samples.target_index, kind="stable")
+    sorted_index = samples.target_index[order]
+    lo = np.searchsorted(sorted_index, targets.target_index, side="left")
+    hi = np.searchsorted(sorted_index, targets.target_index, side="right")
+    parts: list[npt.NDArray[np.intp]] = []
+    for k in range(len(targets.target_index)):
+        rows = order[lo[k] : hi[k]]  # this target's samples, in time order (stable sort)
+        if len(rows) == 0:
+            parts.append(rows)
+            continue
+        t = samples.t[rows]
+        a = 0
+        b = len(rows)
+        if np.isfinite(targets.t_shown[k]):
+            a = int(np.searchsorted(t, targets.t_shown[k] - 1e-9, side="left"))
+        if np.isfinite(targets.t_reached[k]):
+            b = int(np.searchsorted(t, targets.t_reached[k] + 1e-9, side="right"))
+        parts.append(rows[a : max(a, b)])
+    lengths = np.array([len(p) for p in parts], dtype=np.int64)
+    starts = np.concatenate(([0], np.cumsum(lengths)[:-1])).astype(np.int64)
+    sel = np.concatenate(parts).astype(np.intp) if parts else np.zeros(0, dtype=np.intp)
+    return sel, starts, lengths
+
+
+def _reduce_windows(
+    ufunc: np.ufunc,
+    values: npt.NDArray[np.generic],
+    starts: IntArray,
+    lengths: IntArray,
+    pad: float,
+) -> npt.NDArray[np.generic]:
+    """``ufunc`` reduced over each non-empty window ``values[start:start + length]`` (in the
+    order of the windows with ``lengths > 0``)."""
+    keep = lengths > 0
+    bounds = np.column_stack((starts[keep], starts[keep] + lengths[keep])).ravel()
+    padded = np.append(values, np.asarray(pad, dtype=values.dtype))
+    return ufunc.reduceat(padded, bounds)[::2]
+
+
 def reduce_trial(
     samples: TrialSamples,
     targets: TrialTargets,
@@ -336,6 +425,173 @@ def reduce_trial(
     fraction: float = RESPONSE_FRACTION,
 ) -> TrialReduction:
     """Per-target metrics and normalised profiles of one trial (pure; see the module docstring).
+
+    Overshoot uses the desired effector against the effector target, the response times the
+    desired and the robot effector against the effector target, the profiles the desired
+    effector (against the effector target) and the hand (against the hand target).
+
+    Every target of the trial at once: the targets' windows are gathered into one array and
+    each metric is a few array operations over it, with per-window reductions
+    (``np.maximum.reduceat``, a first-crossing search) instead of a Python loop per target;
+    the numbers are those of :func:`reduce_trial_by_target`.
+    """
+    k = len(targets.target_index)
+    profiles = {key: np.full((k, n_points), math.nan) for key in PROFILE_KEYS}
+    speeds = {key: np.full((k, n_points), math.nan) for key in PROFILE_KEYS}
+    if k == 0:
+        return TrialReduction([], profiles, speeds)
+    sel, starts, lengths = _segments(samples, targets)
+    usable = lengths >= 2
+    m = len(sel)
+    seg = np.repeat(np.arange(k), lengths)
+    ends = starts + lengths - 1  # last sample of each window (valid where lengths > 0)
+    t = samples.t[sel]
+    des = samples.des[sel]
+    hand = samples.hand[sel]
+    eff = targets.eff
+    eff_s = eff[seg]
+    hand_s = targets.hand[seg]
+    errors = {
+        "des_position": row_norm(des[:, :3] - eff_s[:, :3]),
+        "des_angle": quat_angle_rows(des[:, 3:], eff_s[:, 3:]),
+        "hand_position": row_norm(hand[:, :3] - hand_s[:, :3]),
+        "hand_angle": quat_angle_rows(hand[:, 3:], hand_s[:, 3:]),
+    }
+    rob = samples.rob[sel]
+    rob_position_error = row_norm(rob[:, :3] - eff_s[:, :3])
+    rob_angle_error = quat_angle_rows(rob[:, 3:], eff_s[:, 3:])
+    tolerances = {
+        "des_position": tolerance_m,
+        "des_angle": tolerance_rad,
+        "hand_position": tolerance_m,
+        "hand_angle": tolerance_rad,
+    }
+    nonempty = lengths > 0
+    first = np.where(nonempty, starts, 0)
+    last = np.where(nonempty, ends, 0)
+    nan_k = np.full(k, math.nan)
+
+    def seg_max(values: FloatArray) -> FloatArray:
+        out = nan_k.copy()
+        out[nonempty] = _reduce_windows(np.maximum, values, starts, lengths, -math.inf)
+        return out
+
+    # -- overshoot, translation
+    if m:
+        p0 = des[first, :3]
+        d = eff[:, :3] - p0
+        d0 = row_norm(d)
+        u = d / np.where(d0 > 0, d0, 1.0)[:, None]
+        progress = np.einsum("ij,ij->i", des[:, :3] - p0[seg], u[seg])
+        excursion = seg_max(progress) - d0
+        over_p = np.where(
+            usable & (d0 > tolerance_m),
+            np.maximum(0.0, excursion - tolerance_m) / np.where(d0 > 0, d0, 1.0) * 100.0,
+            math.nan,
+        )
+        # -- overshoot, rotation (in the tangent space at each window's first orientation)
+        q0 = des[first, 3:]
+        w_target = rotvec_between_rows(q0, eff[:, 3:])
+        theta0 = row_norm(w_target)
+        axis = w_target / np.where(theta0 > 0, theta0, 1.0)[:, None]
+        progress_r = np.einsum("ij,ij->i", rotvec_between_rows(q0[seg], des[:, 3:]), axis[seg])
+        excursion_r = seg_max(progress_r) - theta0
+        over_r = np.where(
+            usable & (theta0 > tolerance_rad),
+            np.maximum(0.0, excursion_r - tolerance_rad)
+            / np.where(theta0 > 0, theta0, 1.0)
+            * 100.0,
+            math.nan,
+        )
+    else:
+        over_p = over_r = nan_k.copy()
+
+    def response(error: FloatArray, min_initial: float) -> FloatArray:
+        """:func:`response_time` of every window at once."""
+        out = nan_k.copy()
+        if not m:
+            return out
+        e0 = error[first]
+        level = (1.0 - fraction) * e0
+        position = np.arange(m)
+        crossing = np.where(error <= level[seg], position, m)
+        i = np.full(k, m)
+        i[nonempty] = _reduce_windows(np.minimum, crossing, starts, lengths, m)
+        ok = usable & (e0 > min_initial) & (i <= ends) & (i < m)
+        at_start = ok & (i == starts)
+        out[at_start] = 0.0
+        inner = ok & ~at_start
+        j = i[inner]
+        e_a, e_b = error[j - 1], error[j]
+        lv = level[inner]
+        same = e_a == e_b
+        alpha = np.where(same, 1.0, (e_a - lv) / np.where(same, 1.0, e_a - e_b))
+        out[inner] = t[j - 1] + alpha * (t[j] - t[j - 1]) - t[starts[inner]]
+        return out
+
+    # -- normalised profiles: every window resampled on the grid by one binary search
+    grid = profile_grid(n_points)
+    if m:
+        t0, t1 = t[first], t[last]
+        span = np.where(usable & (t1 > t0), t1 - t0, 1.0)
+        tn = (t - t0[seg]) / span[seg]
+        key = 2.0 * seg + tn  # windows never overlap on this key: each spans [2k, 2k + 1]
+        query = 2.0 * np.arange(k)[:, None] + grid[None, :]
+        j = np.searchsorted(key, query.ravel(), side="right").reshape(k, n_points) - 1
+        j = np.clip(j, first[:, None], np.maximum(last - 1, first)[:, None])
+        j_next = np.minimum(j + 1, last[:, None])
+        dt = tn[j_next] - tn[j]
+        w = np.where(dt > 0, (grid[None, :] - tn[j]) / np.where(dt > 0, dt, 1.0), 0.0)
+        w = np.clip(w, 0.0, 1.0)
+        timed = usable & (t1 > t0)
+        for name, error in errors.items():
+            e_end = error[last]
+            amplitude = error[first] - e_end
+            ok = timed & (amplitude > max(tolerances[name], 1e-12))
+            if not ok.any():
+                continue
+            en = (error - e_end[seg]) / np.where(ok, amplitude, 1.0)[seg]
+            resampled = en[j] * (1.0 - w) + en[j_next] * w
+            profiles[name][ok] = resampled[ok]
+            speeds[name][ok] = -np.gradient(resampled[ok], grid, axis=1)
+
+    r_des_p = response(errors["des_position"], tolerance_m)
+    r_des_a = response(errors["des_angle"], tolerance_rad)
+    r_rob_p = response(rob_position_error, tolerance_m)
+    r_rob_a = response(rob_angle_error, tolerance_rad)
+    init_p = np.where(usable, errors["des_position"][first], math.nan) if m else nan_k
+    init_a = np.where(usable, errors["des_angle"][first], math.nan) if m else nan_k
+    reached = np.isfinite(targets.t_reached)
+    time_s = np.where(
+        reached & np.isfinite(targets.t_shown), targets.t_reached - targets.t_shown, math.nan
+    )
+    columns = (over_p, over_r, r_des_p, r_des_a, r_rob_p, r_rob_a, init_p, init_a)
+    values = np.column_stack(columns).tolist()
+    metrics = [
+        TargetMetrics(
+            int(targets.target_index[row]),
+            targets.kind[row],
+            bool(reached[row]),
+            float(time_s[row]),
+            *values[row],
+        )
+        for row in range(k)
+    ]
+    return TrialReduction(metrics, profiles, speeds)
+
+
+def reduce_trial_by_target(
+    samples: TrialSamples,
+    targets: TrialTargets,
+    n_points: int = PROFILE_POINTS,
+    tolerance_m: float = TOLERANCE_POSITION_M,
+    tolerance_rad: float = TOLERANCE_ANGLE_RAD,
+    fraction: float = RESPONSE_FRACTION,
+) -> TrialReduction:
+    """Per-target metrics and normalised profiles of one trial, one target at a time.
+
+    The readable definition, in terms of the scalar functions above; :func:`reduce_trial`
+    computes the same numbers for every target of the trial at once (the tests hold them equal).
 
     Overshoot uses the desired effector against the effector target, the response times the
     desired and the robot effector against the effector target, the profiles the desired

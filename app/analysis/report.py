@@ -1,9 +1,11 @@
 """``wand-teleop report --db study.sqlite --out report/``: the paper's analysis as HTML.
 
 Writes ``index.html`` with its figures as PNG files beside it and every table as CSV. The
-samples are streamed one trial at a time (``WHERE trial_id = ?``), each trial is reduced to
-per-target metrics and fixed-size resampled profiles (:func:`app.analysis.metrics.reduce_trial`),
-and only those reductions are aggregated, so memory does not grow with the logging rate.
+samples are streamed one trial at a time (``WHERE trial_id = ?``, read into Arrow columns by
+:class:`app.analysis.data.SampleReader`), each trial is reduced to per-target metrics and
+fixed-size resampled profiles in a few array operations over the whole trial
+(:func:`app.analysis.metrics.reduce_trial`), and only those reductions are aggregated, so memory
+does not grow with the logging rate.
 """
 
 from __future__ import annotations
@@ -24,10 +26,10 @@ from tqdm import tqdm
 from app.analysis import figures
 from app.analysis.data import (
     QUESTIONS,
+    SampleReader,
     TrialInfo,
     load_questionnaires,
     load_targets,
-    load_trial_samples,
     load_trials,
     open_study,
     participant_labels,
@@ -145,8 +147,9 @@ def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> S
         lambda: defaultdict(list)
     )
     n_samples = 0
+    reader = SampleReader(db_path)
     for trial in tqdm(trials, desc="trials", unit="trial", disable=not progress, file=sys.stderr):
-        samples = load_trial_samples(conn, trial.trial_id)
+        samples = reader.samples(trial.trial_id)
         targets = load_targets(conn, trial.trial_id)
         n_samples += len(samples.t)
         reduction = reduce_trial(samples, targets)

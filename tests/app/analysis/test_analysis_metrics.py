@@ -349,3 +349,45 @@ def test_ballistic_profile_renormalises_the_primary_movement():
     # One bell-shaped velocity, peaking mid-phase (a minimum-jerk primary movement).
     assert abs(p.grid[np.argmax(p.speed_median)] - 0.5) < 0.05
     assert ballistic_profile(errors, math.nan).n_targets == 0
+
+
+def _assert_reductions_equal(a: metrics.TrialReduction, b: metrics.TrialReduction) -> None:
+    assert len(a.metrics) == len(b.metrics)
+    for ma, mb in zip(a.metrics, b.metrics, strict=True):
+        assert ma[:4] == mb[:4] or (ma[:3] == mb[:3] and math.isnan(ma[3]) and math.isnan(mb[3]))
+        np.testing.assert_allclose(np.array(ma[4:]), np.array(mb[4:]), rtol=1e-9, atol=1e-12)
+    for key in metrics.PROFILE_KEYS:
+        np.testing.assert_allclose(a.profiles[key], b.profiles[key], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(a.speeds[key], b.speeds[key], rtol=1e-7, atol=1e-7)
+
+
+@pytest.mark.parametrize("rate_hz", [100.0, 1000.0])
+def test_vectorised_reduction_equals_the_per_target_definition(rate_hz: float):
+    samples, targets, _ = _trial(rate_hz)
+    _assert_reductions_equal(
+        reduce_trial(samples, targets), metrics.reduce_trial_by_target(samples, targets)
+    )
+
+
+def test_vectorised_reduction_equals_the_definition_on_unreached_empty_and_shuffled_windows():
+    samples, targets, _ = _trial(n_targets=6)
+    t_reached = targets.t_reached.copy()
+    t_reached[1] = np.nan  # unreached: keeps every sample after t_shown
+    t_shown = targets.t_shown.copy()
+    t_shown[3] = 1e6  # no samples in its window
+    t_shown[5] = targets.t_reached[5] - 0.5 * (1.0 / 100.0)  # one sample at most
+    # Targets listed out of order, and an index that has no samples at all.
+    order = np.array([4, 0, 2, 1, 5, 3])
+    index = targets.target_index.copy()
+    index[2] = 99
+    targets = metrics.TrialTargets(
+        index[order],
+        tuple(targets.kind[i] for i in order),
+        targets.hand[order],
+        targets.eff[order],
+        t_shown[order],
+        t_reached[order],
+    )
+    _assert_reductions_equal(
+        reduce_trial(samples, targets), metrics.reduce_trial_by_target(samples, targets)
+    )
