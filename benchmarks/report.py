@@ -1,19 +1,22 @@
-"""Benchmark: the report's metrics against merely reading the samples, same run, same file.
+"""Benchmark: ``report`` against reading the same samples table with connectorx, same run, file.
 
-Builds (once, cached under /tmp/wand_teleop_bench/) a synthetic study of realistic size:
-20 participants x 14 trials x 30 targets (about 5 s each) at 100 Hz, about 4 million samples;
-and a 1 kHz study of 2 participants (the same number of rows, ten times as dense) to show that
-memory follows the longest trial, not the study. Each phase runs in a fresh Python process so
-its peak resident memory (``resource.getrusage`` maxrss) is its own:
+Studies (cached under /tmp/wand_teleop_bench/): the 20-participant simulated study of
+``benchmarks/fidelity.py`` (``simulate --participants 20 --seed 1``, 100 Hz; used when it exists,
+or ``--db FILE``), a synthetic study of 20 participants x 14 trials x 30 targets at 100 Hz, and
+a 1 kHz synthetic study of 2 participants (as many rows, ten times as dense: memory follows the
+longest trial, not the study). Each phase runs in a fresh Python process so its peak resident
+memory (``resource.getrusage`` maxrss) is its own:
 
-* ``read``: every trial's samples read with the analysis's own query, into numpy arrays;
-* ``scan``: ``SELECT * FROM samples`` over the whole table, rows fetched and dropped;
+* ``cx``: ``SELECT * FROM samples`` into an Arrow table with connectorx (the baseline);
+* ``cx-cols``: the same for the columns the report reads, in one query;
+* ``sqlite3``: every trial's samples through Python's ``sqlite3`` (the reader before connectorx);
 * ``metrics``: :func:`app.analysis.report.analyse` (read + every metric + aggregation);
-* ``report``: the same plus the figures, CSV and HTML.
+* ``report``: the same plus the figures, CSV and HTML (what ``wand-teleop report`` does).
 
-``read`` and ``metrics`` alternate ``--repeat`` times (best time and its peak kept), since the
-machine may be shared. Goal: ``metrics`` within 3x of ``read``.
-Usage: ``python benchmarks/report.py [--rebuild] [--repeat N]``.
+``cx`` and ``report`` alternate ``--repeat`` times (best time and its peak kept), since the
+machine may be shared. Goal: ``report`` within 2x of ``cx``. The table also gives the study
+file's bytes per sample (file size / samples).
+Usage: ``python benchmarks/report.py [--rebuild] [--repeat N] [--db FILE] [--only LABEL]``.
 """
 
 from __future__ import annotations
@@ -27,12 +30,15 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 CACHE = Path("/tmp/wand_teleop_bench")
-PHASES = ("read", "scan", "metrics", "report")
+PHASES = ("cx", "cx-cols", "sqlite3", "metrics", "report")
+SIMULATED = "simulated, 20 participants"
 STUDIES = {
-    "100 Hz, 20 participants": ("study_100hz_20p.sqlite", 20, 100.0),
-    "1 kHz, 2 participants": ("study_1khz_2p.sqlite", 2, 1000.0),
+    SIMULATED: ("fidelity_20p_30t_seed1.sqlite", 20, 100.0),
+    "synthetic 100 Hz, 20 p.": ("study_100hz_20p.sqlite", 20, 100.0),
+    "synthetic 1 kHz, 2 p.": ("study_1khz_2p.sqlite", 2, 1000.0),
 }
 
 
@@ -65,19 +71,23 @@ def build(path: Path, participants: int, rate_hz: float) -> None:
 
 def phase(name: str, db: Path) -> dict[str, float]:
     """Run one phase in this process; its wall time and this process's peak RSS."""
-    from app.analysis.data import load_trials, open_study, read_trial_array
+    import connectorx
+
+    from app.analysis.data import SAMPLE_COLUMNS, load_trials, open_study, read_trial_array
     from app.analysis.report import analyse, write_report
 
     conn = open_study(db)
+    uri = "sqlite://" + quote(str(db.resolve()))
     start = time.perf_counter()
     rows = 0
-    if name == "read":
+    if name == "cx":
+        rows = connectorx.read_sql(uri, "SELECT * FROM samples", return_type="arrow").num_rows
+    elif name == "cx-cols":
+        sql = f"SELECT {', '.join(SAMPLE_COLUMNS)} FROM samples"
+        rows = connectorx.read_sql(uri, sql, return_type="arrow").num_rows
+    elif name == "sqlite3":
         for trial in load_trials(conn):
             rows += len(read_trial_array(conn, trial.trial_id))
-    elif name == "scan":
-        cursor = conn.execute("SELECT * FROM samples")
-        while chunk := cursor.fetchmany(20000):
-            rows += len(chunk)
     elif name == "metrics":
         rows = analyse(conn, db, progress=False).n_samples
     elif name == "report":
@@ -105,44 +115,55 @@ def run_phase(name: str, db: Path) -> dict[str, float]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rebuild", action="store_true", help="rebuild the cached databases")
+    parser.add_argument("--rebuild", action="store_true", help="rebuild the synthetic databases")
+    parser.add_argument("--repeat", type=int, default=2, help="runs of cx and report (best kept)")
+    parser.add_argument("--db", type=Path, help="the simulated 20-participant study to use")
+    parser.add_argument("--only", help="run only the study whose label starts with this")
     parser.add_argument(
-        "--repeat", type=int, default=2, help="runs of read and metrics (best kept)"
+        "--skip-sqlite3", action="store_true", help="leave out the slow sqlite3 phase"
     )
     parser.add_argument("--phase", help=argparse.SUPPRESS)
-    parser.add_argument("--db", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.phase:
         print(json.dumps(phase(args.phase, args.db)))
         return 0
     header = (
-        f"{'study':<24} {'phase':<8} {'rows':>10} {'time (s)':>9} {'peak RSS (MiB)':>15} "
-        f"{'x read':>7}"
+        f"{'study':<27} {'phase':<8} {'rows':>10} {'B/sample':>8} {'time (s)':>9} "
+        f"{'peak RSS (MiB)':>15} {'x cx':>6}"
     )
     lines = [header, "-" * len(header)]
     verdicts = []
     for label, (filename, participants, rate) in STUDIES.items():
+        if args.only and not label.startswith(args.only):
+            continue
         db = CACHE / filename
-        if args.rebuild or not db.is_file():
+        if label == SIMULATED:
+            db = args.db or db
+            if not db.is_file():
+                print(f"{label}: no study at {db} (run benchmarks/fidelity.py)", file=sys.stderr)
+                continue
+        elif args.rebuild or not db.is_file():
             build(db, participants, rate)
-        # The machine is shared: read and metrics alternate ``--repeat`` times, best of each.
+        per_sample = db.stat().st_size
+        # The machine is shared: cx and report alternate ``--repeat`` times, best of each.
         runs: dict[str, list[dict[str, float]]] = {name: [] for name in PHASES}
         for _ in range(args.repeat):
-            for name in ("read", "metrics"):
+            for name in ("cx", "report"):
                 runs[name].append(run_phase(name, db))
-        for name in ("scan", "report"):
+        for name in ("cx-cols", "metrics", *(() if args.skip_sqlite3 else ("sqlite3",))):
             runs[name].append(run_phase(name, db))
-        results = {name: min(runs[name], key=lambda r: r["seconds"]) for name in PHASES}
-        base = results["read"]["seconds"]
+        results = {name: min(r, key=lambda x: x["seconds"]) for name, r in runs.items() if r}
+        base = results["cx"]["seconds"]
         for name, r in results.items():
             lines.append(
-                f"{label:<24} {name:<8} {int(r['rows']):>10} {r['seconds']:>9.2f} "
-                f"{r['peak_mib']:>15.0f} {r['seconds'] / base:>7.2f}"
+                f"{label:<27} {name:<8} {int(r['rows']):>10} "
+                f"{per_sample / max(r['rows'], 1):>8.0f} {r['seconds']:>9.2f} "
+                f"{r['peak_mib']:>15.0f} {r['seconds'] / base:>6.2f}"
             )
-        ratio = results["metrics"]["seconds"] / base
-        verdicts.append(f"{label}: metrics / read = {ratio:.2f} ({'ok' if ratio <= 3 else 'SLOW'})")
+        ratio = results["report"]["seconds"] / base
+        verdicts.append(f"{label}: report / cx = {ratio:.2f} ({'ok' if ratio <= 2 else 'SLOW'})")
     print("\n".join(lines))
-    print("goal: metrics within 3x of read")
+    print("goal: report within 2x of the connectorx read (cx) of the same file, same run")
     print("\n".join(verdicts))
     return 0
 

@@ -17,6 +17,7 @@ import math
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote
 
 import connectorx
@@ -185,22 +186,33 @@ class SampleReader:
     def __init__(self, path: str | Path) -> None:
         self.uri = "sqlite://" + quote(str(Path(path).resolve()))
 
-    def array(self, trial_id: int) -> np.ndarray:
-        """The (N, 23) float array of a trial in ``SAMPLE_COLUMNS`` order (as
-        :func:`read_trial_array`)."""
+    def _table(self, trial_id: int) -> Any:
         sql = _SAMPLES_SQL.replace("?", str(int(trial_id)))
         try:
             table = connectorx.read_sql(self.uri, sql, return_type="arrow")
         except Exception as exc:  # connectorx raises its own RuntimeError/PanicException types
             raise StorageError(f"cannot read the samples of trial {trial_id}: {exc}") from exc
-        out = np.empty((table.num_rows, len(SAMPLE_COLUMNS)))
-        for i, column in enumerate(table.columns):
-            out[:, i] = column.to_numpy()
-        return out
+        return table
+
+    def array(self, trial_id: int) -> np.ndarray:
+        """The (N, 23) float array of a trial in ``SAMPLE_COLUMNS`` order (as
+        :func:`read_trial_array`)."""
+        table = self._table(trial_id)
+        return np.column_stack([c.to_numpy() for c in table.columns]).astype(np.float64)
 
     def samples(self, trial_id: int) -> TrialSamples:
         """The samples of one trial ordered by time (the joint positions ``q`` are not read)."""
-        return _samples_of(self.array(trial_id))
+        columns = [c.to_numpy() for c in self._table(trial_id).columns]
+        if not columns[0].size:
+            return _samples_of(np.zeros((0, len(SAMPLE_COLUMNS))))
+        # Each (N, 7) pose block straight from its seven columns: one copy, row-major.
+        return TrialSamples(
+            t=np.asarray(columns[0], dtype=np.float64),
+            target_index=np.asarray(columns[1]).astype(np.int64),
+            hand=np.column_stack(columns[2:9]),
+            des=np.column_stack(columns[9:16]),
+            rob=np.column_stack(columns[16:23]),
+        )
 
 
 def load_questionnaires(conn: sqlite3.Connection) -> pd.DataFrame:

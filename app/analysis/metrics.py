@@ -727,6 +727,9 @@ SPLIT_SMOOTHING = 5
 SPLIT_PLATEAU_SHARE = 0.02
 #: A speed-sd minimum only splits the phases once the median speed is below this share of its peak.
 SPLIT_MAX_SPEED_SHARE = 0.25
+#: An adjustment bump of the speed sd counts when it rises this share of the sd's range above
+#: the trough before it.
+SPLIT_BUMP_SHARE = 0.1
 #: Fallback rule: the ballistic phase ends when the median speed falls below this share of its peak.
 SPLIT_FALLBACK_SPEED_SHARE = 0.1
 #: The median motion has ended once its normalised error is within this share of the amplitude:
@@ -738,10 +741,15 @@ MOTION_END_ERROR = 0.02
 def phase_split(summary: ProfileSummary) -> PhaseSplit:
     """Split a normalised movement into its ballistic and adjustment phases.
 
-    Method (after the paper, which reads it from the sd of the velocity): the corrective
-    sub-movements are what makes the speed vary between targets, and between the primary and
-    the corrective sub-movements every target slows down, so the across-target sd of the
-    normalised speed dips there. On that sd (smoothed over ``SPLIT_SMOOTHING`` points), starting
+    Method (after the paper, which reads it from the sd of the velocity and takes "the lowest
+    value of the standard deviation curve ... at the end of the ballistic motion"): the
+    corrective sub-movements are what makes the speed vary between targets, and between the
+    primary and the corrective sub-movements every target slows down, so the across-target sd
+    of the normalised speed dips there. On that sd (smoothed over ``SPLIT_SMOOTHING`` points):
+    once the median speed has fallen to ``SPLIT_MAX_SPEED_SHARE`` of its peak (the primary
+    movement ending), the split is the sd's lowest value before the top of the adjustment
+    phase's bump (its maximum from there to 95 % of the time), provided that bump rises at
+    least ``SPLIT_BUMP_SHARE`` of the sd's range above it. Without such a bump, starting
     at the peak of the median speed: climb to the sd's next local maximum, then descend to its
     first local minimum, or to where it first comes within ``SPLIT_PLATEAU_SHARE`` of its range
     above its lowest value (a flat stretch: every target at rest); a minimum where the median
@@ -764,10 +772,21 @@ def phase_split(summary: ProfileSummary) -> PhaseSplit:
     sd = np.convolve(np.pad(summary.speed_sd, pad, mode="edge"), kernel, mode="valid")[:n]
     method = "speed-sd minimum"
     i_split = -1
-    if i_end - i_peak >= 3:
+    slow = SPLIT_MAX_SPEED_SHARE * summary.speed_median[i_peak]
+    # The paper's rule: the lowest value of the speed sd at the end of the ballistic motion,
+    # i.e. its minimum between the end of the primary movement (the median speed down to
+    # SPLIT_MAX_SPEED_SHARE of its peak) and the top of the adjustment sub-movements' bump.
+    slowed = np.flatnonzero(summary.speed_median[i_peak : i_end + 1] <= slow)
+    if len(slowed) and i_end - (i_peak + int(slowed[0])) >= 2:
+        i_slow = i_peak + int(slowed[0])
+        i_top = i_slow + int(np.argmax(sd[i_slow : i_end + 1]))
+        i_low = i_slow + int(np.argmin(sd[i_slow : i_top + 1]))
+        span = float(sd[i_peak : i_end + 1].max() - sd[i_peak : i_end + 1].min())
+        if i_low < i_top and sd[i_top] - sd[i_low] > SPLIT_BUMP_SHARE * span:
+            i_split = i_low
+    if i_split < 0 and i_end - i_peak >= 3:
         window = sd[i_peak : i_end + 1]
         floor = window.min() + SPLIT_PLATEAU_SHARE * (window.max() - window.min())
-        slow = SPLIT_MAX_SPEED_SHARE * summary.speed_median[i_peak]
         i = i_peak
         while i < i_end:
             while i < i_end and sd[i + 1] > sd[i]:  # the sd may peak a little after the speed

@@ -13,9 +13,13 @@ from __future__ import annotations
 import argparse
 import html
 import math
+import multiprocessing
+import os
 import sqlite3
 import sys
 from collections import defaultdict
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +44,7 @@ from app.analysis.metrics import (
     PROFILE_KEYS,
     PROFILE_POINTS,
     RESPONSE_FRACTION,
+    SPLIT_BUMP_SHARE,
     SPLIT_FALLBACK_SPEED_SHARE,
     SPLIT_MAX_SPEED_SHARE,
     SPLIT_PLATEAU_SHARE,
@@ -148,27 +153,39 @@ def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> S
     )
     n_samples = 0
     reader = SampleReader(db_path)
-    for trial in tqdm(trials, desc="trials", unit="trial", disable=not progress, file=sys.stderr):
-        samples = reader.samples(trial.trial_id)
-        targets = load_targets(conn, trial.trial_id)
-        n_samples += len(samples.t)
-        reduction = reduce_trial(samples, targets)
-        for m in reduction.metrics:
-            rows.append(
-                (
-                    trial.participant,
-                    trial.trial_id,
-                    trial.mode,
-                    trial.trial_number,
-                    trial.feedback,
-                    *m,
-                )
+    # The next trial is read while this one is reduced: connectorx releases the GIL, so the
+    # reading and the arithmetic share the two cores; at most two trials are in memory.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="samples") as prefetch:
+        pending = prefetch.submit(reader.samples, trials[0].trial_id) if trials else None
+        for i, trial in enumerate(
+            tqdm(trials, desc="trials", unit="trial", disable=not progress, file=sys.stderr)
+        ):
+            assert pending is not None
+            samples = pending.result()
+            pending = (
+                prefetch.submit(reader.samples, trials[i + 1].trial_id)
+                if i + 1 < len(trials)
+                else None
             )
-        if trial.feedback:
-            key = (trial.participant, trial.mode)
-            for name in PROFILE_KEYS:
-                profile_parts[key][name].append(reduction.profiles[name])
-                speed_parts[key][name].append(reduction.speeds[name])
+            targets = load_targets(conn, trial.trial_id)
+            n_samples += len(samples.t)
+            reduction = reduce_trial(samples, targets)
+            for m in reduction.metrics:
+                rows.append(
+                    (
+                        trial.participant,
+                        trial.trial_id,
+                        trial.mode,
+                        trial.trial_number,
+                        trial.feedback,
+                        *m,
+                    )
+                )
+            if trial.feedback:
+                key = (trial.participant, trial.mode)
+                for name in PROFILE_KEYS:
+                    profile_parts[key][name].append(reduction.profiles[name])
+                    speed_parts[key][name].append(reduction.speeds[name])
     targets_frame = pd.DataFrame(rows, columns=list(TARGET_COLUMNS))
     if not trials:
         notes.append("The database holds no trials: there are no motion metrics or figures.")
@@ -466,8 +483,13 @@ mapped to time 0 (shown) … 1 (reached) and amplitude 1 … 0, resampled on {PR
 the speed is −d(error)/d(time) in these units. Median and standard deviation across targets.</li>
 <li><b>Ballistic / adjustment split</b>: read from the across-target standard deviation of the
 normalised speed (moving average over {SPLIT_SMOOTHING} points), which dips where the primary
-sub-movement has ended for every target and the corrective ones have not yet spread the speeds:
-from the peak of the median speed, past the next maximum of the sd, to its first minimum (or to
+sub-movement has ended for every target and the corrective ones have not yet spread the speeds.
+As the paper takes it ("the lowest value of the standard deviation curve ... at the end of the
+ballistic motion"): once the median speed has fallen to {SPLIT_MAX_SPEED_SHARE:.0%} of its peak,
+the sd's lowest value before the top of the adjustment phase's bump (its maximum from there to
+95 % of the time, when it rises at least {SPLIT_BUMP_SHARE:.0%} of the sd's range above that
+low). Without such a bump: from the peak of the median speed, past the next maximum of the sd,
+to its first minimum (or to
 where it first flattens out within {SPLIT_PLATEAU_SHARE:.0%} of its range above its lowest
 value), once the median speed is below {SPLIT_MAX_SPEED_SHARE:.0%} of its peak, searched up to
 95 % of the time; failing that, the first time after the peak at which the
@@ -492,17 +514,19 @@ zero give n/a with a note.</li>
 
 
 SIMULATED_MODEL = """The simulated participant (app/experiment/participant.py) models: a
-reaction time; a visual delay; a ballistic primary movement (minimum jerk, Fitts duration, the
-rotation finishing a little before the translation) with end-point variability that sometimes
-over-reaches; corrective sub-movements after a delay, from the blue desired effector, or without
-it from the lagging robot extrapolated ahead; per-participant parameters; learning across trials
-(faster and over-reaching at trial 2 when told the targets repeat, more careful at trial 3,
-better lag prediction and ballistic precision on the second trial without feedback). It does
-not model: fatigue, attention lapses, tremor, the headset's own latency and tracking noise,
-depth misperception, real learning curves (the trial effects are scheduled), or questionnaire
-answers from experience (they follow a fixed rule, see the questionnaire section). Its results
-show what the analysis gives on such data; how close they are to the paper's is
-benchmarks/fidelity.py's table, not a reproduction of the paper's results."""
+reaction time; a visual delay; a ballistic primary movement (minimum jerk, a Fitts duration paced
+to the distance the slow robot has to travel, the rotation finishing a little before the
+translation) with end-point variability that sometimes over-reaches; corrective sub-movements,
+with the blue desired effector once the robot has caught up with it (move and wait), without it
+from the lagging robot extrapolated ahead; per-participant parameters; learning across trials
+(over-reaching with a less precise primary movement at trial 2 when told the targets repeat,
+more careful from trial 3, better lag prediction and ballistic precision on the second trial
+without feedback). It does not model: fatigue, attention lapses, tremor, the headset's own
+latency and tracking noise, depth misperception, real learning curves (the trial effects are
+scheduled), or questionnaire answers from experience (they follow a fixed rule that reads no
+measured time, see the questionnaire section). Its results show what the analysis gives on such
+data; how close they are to the paper's is benchmarks/fidelity.py's table, not a reproduction
+of the paper's results."""
 
 
 def simulated_notice(analysis: StudyAnalysis) -> list[str]:
@@ -520,9 +544,28 @@ def simulated_notice(analysis: StudyAnalysis) -> list[str]:
     ]
 
 
+FigureJob = tuple[Callable[..., Path], tuple[object, ...]]
+
+
+def draw_figures(jobs: list[FigureJob]) -> None:
+    """Draw every figure: in two worker processes when the machine has two cores (matplotlib
+    holds the GIL while it renders, so threads would not help), else one after the other."""
+    workers = min(2, len(jobs), os.cpu_count() or 1)
+    if workers < 2:
+        for function, args in jobs:
+            function(*args)
+        return
+    # fork: the workers start without importing anything again (matplotlib takes ~1 s).
+    context = multiprocessing.get_context("fork")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        for future in [pool.submit(function, *args) for function, args in jobs]:
+            future.result()
+
+
 def write_report(analysis: StudyAnalysis, out: Path) -> Path:
     """Write index.html, the PNG figures and the CSV tables into ``out``; the HTML's path."""
     out.mkdir(parents=True, exist_ok=True)
+    jobs: list[FigureJob] = []
     t = analysis.targets
     summary = summary_table(analysis)
     tables: dict[str, pd.DataFrame] = {
@@ -605,7 +648,7 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         for name, column, ylabel, title in boxes:
             if column != "time_s" and not have_targets:
                 continue
-            figures.trial_boxplots(t, column, ylabel, title, out / name)
+            jobs.append((figures.trial_boxplots, (t, column, ylabel, title, out / name)))
             parts += [f"<h3>{html.escape(title)}</h3>", _img(name, title)]
         if not have_targets:
             parts.append("<p class='note'>No samples: overshoot and response times need them.</p>")
@@ -615,21 +658,33 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         parts.append(_html_table(split_table(analysis)))
         for mode in MODES:
             name = f"profiles_{mode}.png"
-            figures.profile_figure(analysis.profiles[mode], analysis.splits[mode], mode, out / name)
+            jobs.append(
+                (
+                    figures.profile_figure,
+                    (analysis.profiles[mode], analysis.splits[mode], mode, out / name),
+                )
+            )
             parts.append(_img(name, f"{mode} profiles"))
         parts.append("<h2>Spatial coordination in the ballistic phase</h2>")
         for stream in STREAMS:
             name = f"coordination_{stream}.png"
-            figures.coordination_figure(
-                analysis.coordination[stream],
-                analysis.coordination_median[stream],
-                stream,
-                out / name,
+            jobs.append(
+                (
+                    figures.coordination_figure,
+                    (
+                        analysis.coordination[stream],
+                        analysis.coordination_median[stream],
+                        stream,
+                        out / name,
+                    ),
+                )
             )
             parts += [f"<h3>{STREAM_TEXT[stream].capitalize()}</h3>", _img(name, name)]
         parts.append(_html_table(coordination_side_table(analysis)))
         parts.append("<h2>Hand motion in the ballistic phase</h2>")
-        figures.ballistic_figure(analysis.hand_ballistic, out / "hand_ballistic.png")
+        jobs.append(
+            (figures.ballistic_figure, (analysis.hand_ballistic, out / "hand_ballistic.png"))
+        )
         parts.append(_img("hand_ballistic.png", "hand ballistic trajectories and velocities"))
     else:
         parts.append("<p class='note'>No samples: no profiles and no coordination curves.</p>")
@@ -639,11 +694,23 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
     if analysis.answers.empty:
         parts.append("<p class='note'>No questionnaires in the database: no statistics.</p>")
     else:
-        figures.questionnaire_figure(
-            analysis.answers, CONDITIONS, labels, QUESTION_TEXT, out / "questionnaire.png"
+        jobs.append(
+            (
+                figures.questionnaire_figure,
+                (analysis.answers, CONDITIONS, labels, QUESTION_TEXT, out / "questionnaire.png"),
+            )
         )
-        figures.pvalue_figure(
-            analysis.questionnaire.pvalues, labels, QUESTION_TEXT, TEST_NAME, out / "pvalues.png"
+        jobs.append(
+            (
+                figures.pvalue_figure,
+                (
+                    analysis.questionnaire.pvalues,
+                    labels,
+                    QUESTION_TEXT,
+                    TEST_NAME,
+                    out / "pvalues.png",
+                ),
+            )
         )
         parts += [
             _img("questionnaire.png", "questionnaire answers"),
@@ -660,6 +727,7 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
     parts.append("<h2>Tables (CSV)</h2><ul>")
     parts += [f"<li><a href='{name}'>{name}</a></li>" for name in tables]
     parts.append("</ul></body></html>")
+    draw_figures(jobs)
     index = out / "index.html"
     index.write_text("\n".join(parts), encoding="utf-8")
     return index
