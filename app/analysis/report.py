@@ -514,19 +514,18 @@ zero give n/a with a note.</li>
 
 
 SIMULATED_MODEL = """The simulated participant (app/experiment/participant.py) models: a
-reaction time; a visual delay; a ballistic primary movement (minimum jerk, a Fitts duration paced
-to the distance the slow robot has to travel, the rotation finishing a little before the
-translation) with end-point variability that sometimes over-reaches; corrective sub-movements,
-with the blue desired effector once the robot has caught up with it (move and wait), without it
-from the lagging robot extrapolated ahead; per-participant parameters; learning across trials
-(over-reaching with a less precise primary movement at trial 2 when told the targets repeat,
-more careful from trial 3, better lag prediction and ballistic precision on the second trial
-without feedback). It does not model: fatigue, attention lapses, tremor, the headset's own
-latency and tracking noise, depth misperception, real learning curves (the trial effects are
-scheduled), or questionnaire answers from experience (they follow a fixed rule that reads no
-measured time, see the questionnaire section). Its results show what the analysis gives on such
-data; how close they are to the paper's is benchmarks/fidelity.py's table, not a reproduction
-of the paper's results."""
+reaction time; a visual delay; a ballistic primary movement (minimum jerk, a Fitts duration
+paced to the slow robot, the rotation finishing a little before the translation) with end-point
+variability that sometimes over-reaches; corrective sub-movements after a delay, from the blue
+desired effector, or without it from the lagging robot extrapolated ahead; per-participant
+parameters; learning across trials (over-reaching with a less precise primary movement at trial
+2 when told the targets repeat, more careful from trial 3, better lag prediction and ballistic
+precision on the second trial without feedback). It does not model: fatigue, attention lapses,
+tremor, the headset's own latency and tracking noise, depth misperception, real learning curves
+(the trial effects are scheduled), or questionnaire answers from experience (they follow a fixed
+rule that reads no measured time, see the questionnaire section). Its results show what the
+analysis gives on such data; how close they are to the paper's is benchmarks/fidelity.py's
+table, not a reproduction of the paper's results."""
 
 
 def simulated_notice(analysis: StudyAnalysis) -> list[str]:

@@ -21,22 +21,15 @@ for motor control; the rest is the standard account its "ballistic / adjust" rea
   component around ``ballistic_fraction`` (sd ``reach_gain_sd``, 2.5 times that for the rotation,
   :data:`ROTATION_GAIN_SD`): mostly short of the goal, sometimes past it. Its translation lasts
   ``pacing * (a + b log2(1 + D / W))`` (Fitts, slowed to the slow robot: operators of a
-  sluggish or delayed manipulator slow down and "move and wait", Sheridan & Ferrell 1963), with
-  ``D`` the distance the robot's effector has to travel to the target (what the pacing waits
-  for; in Wand mode hand rotations become long effector translations), its
+  sluggish or delayed manipulator slow down and "move and wait", Sheridan & Ferrell 1963), its
   rotation ``rotation_timing`` times that (it ends a little earlier), with end-point noise.
 - Corrections: ``correction_delay_s`` after a movement ends, if the error it sees is above its
   satisfaction threshold, a smaller minimum-jerk movement by ``gain`` times that error (mapped
-  into hand space through the mapping). With the feedback the error is the blue cube's, judged
-  "move and wait" (Ferrell 1965; Sheridan & Ferrell 1963: operators of a lagging manipulator
-  make a move, wait for the arm to show its result, then correct): once the robot's visible
-  effector has caught up to within ``catch_up_m`` / ``catch_up_rad`` of the blue cube, since
-  success is judged on the robot (the target turns green from it), so the adjustment
-  sub-movements fall in the second half of a target's time, as the paper's speed-sd curve has
-  them. Without the feedback only the robot's delayed effector is visible: the participant waits
-  until it slows below ``settle_speed_*``, then extrapolates it ``lag_prediction_s`` ahead from
-  its visible speed -- far shorter than the robot's real 2 s time constant (k = 0.5 1/s), so it
-  over-corrects, the robot overshoots and the target takes longer.
+  into hand space through the mapping). With the feedback the error is the blue cube's; without
+  it only the robot's delayed effector is visible: the participant waits until it slows below
+  ``settle_speed_*``, then extrapolates it ``lag_prediction_s`` ahead from its visible speed --
+  far shorter than the robot's real 2 s time constant (k = 0.5 1/s), so it over-corrects, the
+  robot overshoots and the target takes longer.
 - Learning across trials (:class:`TrialPlan`, from what the participant is told and sees: it
   counts the trials of each mode and those without feedback): trial 1 as above; trial 2, told
   the targets repeat, over-reaches (``repeat_overreach`` added to the gain) with
@@ -79,17 +72,11 @@ satisfied_fraction       0.35-0.55        aims inside the tolerance
 patience_s               2-3 s            no deadlock (not in the paper)
 settle_speed_*           6-12 cm/s,       waits for the robot to slow before judging it
                          12-24 deg/s
-pacing                   4.8-5.8          calibrated: the primary movement ends near 50 % of
-                                          the time (paper, Results "End effector Motion";
-                                          fidelity "ballistic phase"); Sheridan & Ferrell 1963
-rotation_timing          0.94-0.99        calibrated: hand coordination slightly below y = x
-                                          in both modes, almost superimposed (paper,
-                                          Discussion; fidelity "hand coordination"); Torres &
-                                          Zipser 2004 (rotation and translation nearly
-                                          synchronous, a near-linear coordination)
-catch_up_m, catch_up_rad 2.5-4 cm,        calibrated: the adjustment phase after the split
-                         10-16 deg        (paper: ballistic 50 % of the time, fig. effector
-                                          speed sd); move and wait, Ferrell 1965
+pacing                   3.8-4.6          calibrated: ballistic ~50 % of the time (paper,
+                                          Results "End effector Motion"; fidelity "ballistic
+                                          phase"); Sheridan & Ferrell 1963
+rotation_timing          0.85-0.95        calibrated: hand coordination slightly below y = x
+                                          (paper, Discussion); Torres & Zipser 2004
 reach_gain_sd            0.05-0.08        calibrated: overshoot present with feedback, within
                                           ~10 % (paper, Discussion)
 repeat_overreach         0.10-0.18        calibrated: overshoot spike at trial 2, drop at 3
@@ -159,8 +146,6 @@ class ParticipantParams:
     reach_gain_sd: float = 0.0
     repeat_overreach: float = 0.0
     lag_learning: float = 1.0
-    catch_up_m: float = math.inf
-    catch_up_rad: float = math.inf
     perception_rate_hz: float = 30.0
     submit_rate_hz: float = 240.0
 
@@ -192,13 +177,11 @@ class ParticipantParams:
             settle_speed_mps=u(0.06, 0.12),
             settle_speed_rps=math.radians(u(12.0, 24.0)),
             # Drawn after the older parameters so that those keep their values per seed.
-            pacing=u(4.8, 5.8),
-            rotation_timing=u(0.94, 0.99),
+            pacing=u(3.8, 4.6),
+            rotation_timing=u(0.85, 0.95),
             reach_gain_sd=u(0.05, 0.08),
             repeat_overreach=u(0.10, 0.18),
             lag_learning=u(1.3, 1.8),
-            catch_up_m=u(0.025, 0.04),
-            catch_up_rad=math.radians(u(10.0, 16.0)),
         )
 
     def as_dict(self) -> dict[str, float]:
@@ -373,12 +356,9 @@ class SimulatedParticipant:
         dtheta: FloatArray,
         noisy: bool,
         primary: bool = False,
-        paced_size: float | None = None,
     ) -> None:
         p = self.params
         size = _norm(dp) + RADIUS_FOR_ANGLE_M * _norm(dtheta)
-        if paced_size is not None:
-            size = paced_size
         width = self.session.config.position_tolerance_m
         duration = p.fitts_a_s + p.fitts_b_s * math.log2(1.0 + size / width)
         noise = p.endpoint_noise
@@ -494,13 +474,7 @@ class SimulatedParticipant:
             sd_gain = p.reach_gain_sd * self._plan.noise
             gain_p = mean_gain + sd_gain * float(rng.standard_normal())
             gain_r = mean_gain + ROTATION_GAIN_SD * sd_gain * float(rng.standard_normal())
-            # Paced to the robot: the primary's duration follows the distance the robot's
-            # effector has to travel to the target (both visible), not the hand's.
-            paced = None
-            if seen.T_world_effector is not None:
-                dp_r, dth_r = _difference(seen.T_world_effector, seen.T_world_target)
-                paced = _norm(dp_r) + RADIUS_FOR_ANGLE_M * _norm(dth_r)
-            self._start_move(t, gain_p * dp, gain_r * dtheta, True, primary=True, paced_size=paced)
+            self._start_move(t, gain_p * dp, gain_r * dtheta, True, primary=True)
             return
         if seen.in_tolerance:
             # Green: hold still; look again later (it may turn red again).
@@ -508,14 +482,6 @@ class SimulatedParticipant:
             self._t_last_action = t
             return
         if seen.feedback_visible and seen.T_world_desired is not None:
-            # Move and wait: the blue cube's error is judged once the robot has caught up with
-            # it (or has stopped short of it for patience_s: a limit), not while it lags.
-            if not self._robot_caught_up(seen) and not (
-                t - self._t_last_action > p.patience_s
-                and self._robot_settled(t, seen, 0.005, math.radians(3.0))
-            ):
-                self._t_decide = t
-                return
             T_seen, gain = seen.T_world_desired, p.gain_feedback
         else:
             # Only the robot is visible: wait until it slows down to see where it is going.
@@ -577,14 +543,6 @@ class SimulatedParticipant:
         self._start_move(t, dp, dtheta, False)
         self._extra_wait_s = RETREAT_WAIT_S
         self._ballistic_pending = True
-
-    def _robot_caught_up(self, seen: HeadsetView) -> bool:
-        """Whether the robot's visible effector is within ``catch_up_*`` of the blue cube."""
-        if seen.T_world_effector is None or seen.T_world_desired is None:
-            return True
-        dp, dtheta = _difference(seen.T_world_effector, seen.T_world_desired)
-        p = self.params
-        return _norm(dp) <= p.catch_up_m and _norm(dtheta) <= p.catch_up_rad
 
     def _robot_settled(
         self, t: float, seen: HeadsetView, speed_mps: float, speed_rps: float

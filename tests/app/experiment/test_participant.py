@@ -5,7 +5,6 @@ from __future__ import annotations
 import statistics
 from typing import Any
 
-import numpy as np
 import pytest
 
 from app.experiment.loop import ControlLoop
@@ -87,51 +86,11 @@ def test_params_stay_in_their_documented_ranges() -> None:
     for seed in range(20):
         p = ParticipantParams.from_seed(seed)
         assert 0.85 <= p.ballistic_fraction <= 0.95
-        assert 0.94 <= p.rotation_timing < 1.0  # the rotation ends a little before the translation
-        assert 0.025 <= p.catch_up_m <= 0.04
+        assert 0.85 <= p.rotation_timing < 1.0  # the rotation ends a little before the translation
         assert p.pacing > 1.0 and p.lag_learning > 1.0 and p.repeat_overreach > 0.0
         # Predicting less than the robot's 2 s lag is what makes it overshoot without feedback.
         assert p.lag_prediction_s < 2.0
         assert p.satisfied_fraction < 1.0  # it aims inside the tolerance, never at its edge
-
-
-@pytest.mark.parametrize("mode", [Mode.DIRECT, Mode.WAND])
-def test_with_feedback_corrections_wait_for_the_robot_to_catch_up(
-    robot: Any, layout: Any, mode: Mode
-) -> None:
-    """Move and wait: a correction of the blue cube starts only once the robot's effector has
-    come within ``catch_up_m`` of it, never while the robot still lags far behind."""
-    n_targets = 6
-    config = SessionConfig(control_period_s=DT, n_targets=n_targets, seed=1)
-    q0 = solve_ik(robot, layout.T_base_effector_start, robot.q_home).q
-    arm = SimulatedArm(robot, q0=q0, control_period_s=DT)
-    session = Session(robot, arm, layout, Protocol.for_participant(0), config)
-    params = ParticipantParams.from_seed(2)
-    person = SimulatedParticipant(session, params, 2)
-    loop = ControlLoop(session, arm, DT)
-    gaps: list[float] = []  # robot-to-desired distance when each correction starts
-
-    def tick(t: float) -> None:
-        before = person.corrections
-        person.on_tick(t)
-        if person.corrections > before:
-            view = session.view()
-            assert view.T_world_effector is not None and view.T_world_desired is not None
-            gaps.append(
-                float(
-                    np.linalg.norm(
-                        view.T_world_effector.translation - view.T_world_desired.translation
-                    )
-                )
-            )
-
-    session.start_trial(mode=mode, feedback=True)
-    assert loop.run_until(
-        lambda: session.state is SessionState.TRIAL_DONE, 30.0 * n_targets, on_tick=tick
-    )
-    assert gaps, "no correction at all: nothing was tested"
-    # What it saw (visual_delay_s ago) was within catch_up_m; the robot only got closer since.
-    assert max(gaps) <= params.catch_up_m + 1e-3
 
 
 def test_poses_go_through_submit_hand_pose_at_tracker_rate(robot: Any, layout: Any) -> None:
