@@ -53,7 +53,7 @@ from app.errors import Faulted, SessionStateError
 from app.experiment.frames import PoseError, pose_error, pose_row, pose_values
 from app.experiment.layout import Layout
 from app.experiment.mapping import Mapping, Mode, make_mapping, parse_mode
-from app.experiment.protocol import Condition, Protocol, TrialSpec
+from app.experiment.protocol import TRIALS_PER_MODE, Condition, Protocol, TrialSpec
 from app.experiment.targets import ReachabilityReport, ReachableTargets, Target, reachable_targets
 from robot.controller import ArmController, ControllerState
 
@@ -156,6 +156,32 @@ class SessionFault:
 
 
 @dataclass(frozen=True)
+class TrialSummary:
+    """How the last trial of the session ended: what the console shows when a trial ends.
+
+    ``number`` is 1..7 for a protocol step, 0 for a practice trial; ``target_times_s`` the
+    times (shown -> reached, s) of the targets it reached, in order.
+    """
+
+    mode: Mode
+    number: int
+    feedback: bool
+    practice: bool
+    completed: bool
+    targets_reached: int
+    n_targets: int
+    target_times_s: tuple[float, ...]
+    duration_s: float
+
+    @property
+    def median_time_s(self) -> float | None:
+        """Median time per reached target (s); None when none was reached."""
+        if not self.target_times_s:
+            return None
+        return float(np.median(self.target_times_s))
+
+
+@dataclass(frozen=True)
 class SessionSnapshot:
     """Everything the viewer and the API show, copied under the lock. Poses in W, metres.
 
@@ -164,6 +190,12 @@ class SessionSnapshot:
     from 0 (the trial running, or the next one); ``trial_number`` is 1..7 within a mode (0 for a
     practice trial outside the protocol). ``mapping`` is the anchored mapping object of the
     running trial (read-only: the session replaces it at every anchor, it never changes it).
+    ``T_world_hand_target`` is the hand pose that puts the desired effector on the target under
+    that mapping as anchored now (a hand that goes there brings the desired effector onto the
+    target); ``T_world_hand_target_nominal`` the target's hand pose for the nominal start.
+    ``after_step`` is the protocol step that follows the protocol trial waiting or running
+    (None otherwise); ``trial_elapsed_s`` the time since the running trial began;
+    ``last_trial`` the summary of the last trial that ended in this session.
     """
 
     t: float
@@ -207,6 +239,12 @@ class SessionSnapshot:
     fault: SessionFault | None = None
     awaiting_hand: bool = False
     input_lost: bool = False
+    T_world_hand_target_nominal: pin.SE3 | None = None
+    after_step: TrialSpec | None = None
+    trial_elapsed_s: float | None = None
+    dwell_s: float = 0.0
+    dwell_required_s: float = 0.0
+    last_trial: TrialSummary | None = None
 
     # The errors are computed when read (the simulated participant looks 30 times a second
     # and reads none of them).
@@ -447,6 +485,9 @@ class Session:
         self._results: list[TargetResult] = []
         self._trials_started = 0
         self._next_sample = 0.0
+        self._t0 = 0.0  # when the running trial began
+        self._trial_times: list[float] = []  # the running trial's target times (s)
+        self._last_trial: TrialSummary | None = None
         # The active target's (position, rotation) in the base frame, for the per-tick check.
         self._target_base: _BaseTarget = ((0.0, 0.0, 0.0), np.eye(3))
 
@@ -676,6 +717,8 @@ class Session:
         }
         self._event(t, "trial_started", detail=detail)
         self._reached = 0
+        self._t0 = t
+        self._trial_times = []
         self._trials_started += 1
         self._recent.clear()
         self._show_target(0, t)
@@ -700,6 +743,7 @@ class Session:
             self.recorder.target_reached(self._trial_id, k, t)
         self._event(t, "target_reached", k, {"time_s": duration})
         self._recent.append(duration)
+        self._trial_times.append(duration)
         trial = self._trial
         assert trial is not None
         self._results.append(TargetResult(trial.mode, trial.number, trial.feedback, k, duration, t))
@@ -717,6 +761,17 @@ class Session:
         if self._state in RUNNING_STATES:
             kind = "trial_ended" if completed else "trial_stopped"
             self._event(t, kind, detail={"targets_reached": self._reached})
+            self._last_trial = TrialSummary(
+                trial.mode,
+                trial.number,
+                trial.feedback,
+                trial.step is None,
+                completed,
+                self._reached,
+                self.config.n_targets,
+                tuple(self._trial_times),
+                max(0.0, t - self._t0),
+            )
         # Hold the desired pose where the trial left it, so the robot settles and stays.
         if self._T_world_desired is not None:
             self._T_base_hold = self._T_base_world * self._T_world_desired
@@ -783,6 +838,28 @@ class Session:
     def _refuse(self, message: str) -> SessionStateError:
         return SessionStateError(message, self._state.value)
 
+    def protocol_lock(self) -> str | None:
+        """Why the mode and feedback cannot be changed now (a protocol trial is waiting or
+        running), or None when they can."""
+        with self._lock:
+            return self._protocol_lock()
+
+    def _protocol_lock(self) -> str | None:
+        trial = self._trial
+        if trial is None or trial.step is None:
+            return None
+        if self._state is not SessionState.WAITING_FOR_START and self._state not in RUNNING_STATES:
+            return None
+        return (
+            f"fixed by the protocol during {describe_step(trial.step)}: stop the trial to "
+            "change it, or run a practice trial"
+        )
+
+    def _refuse_in_protocol_trial(self, what: str) -> None:
+        reason = self._protocol_lock()
+        if reason is not None:
+            raise self._refuse(f"the {what} is {reason}")
+
     def _refuse_when_stopped(self) -> None:
         """Trial commands wait for a cleared fault and a re-armed robot."""
         if self._fault is not None:
@@ -791,19 +868,26 @@ class Session:
             raise self._refuse("the robot is emergency-stopped: re-arm it first")
 
     def start_trial(
-        self, mode: Mode | str | None = None, feedback: bool | None = None, force: bool = False
+        self,
+        mode: Mode | str | None = None,
+        feedback: bool | None = None,
+        force: bool = False,
+        practice: bool = False,
     ) -> TrialSpec | None:
-        """Start a trial: the protocol's next step when ``mode`` and ``feedback`` are None.
+        """Start a trial: the protocol's next step, or with ``practice`` a practice trial.
 
         Returns the protocol step started, or None for a practice trial.
 
         The session waits for the hand (and the robot) to be at the start point; ``force``
-        starts at the next tick wherever they are. A mode/feedback pair other than the next
-        step's is a practice trial (recorded with trial number 0; the protocol does not move).
+        starts at the next tick wherever they are. A practice trial (recorded with trial
+        number 0; the protocol does not move) runs ``mode`` and ``feedback``, by default the
+        current ones, even when they are the next step's. Without ``practice``, a ``mode`` or
+        ``feedback`` given must be the next step's.
 
         Raises:
-            SessionStateError: a trial is already running or waiting, a questionnaire is due, or
-                the protocol is finished and no mode was given.
+            SessionStateError: a trial is already running or waiting, a questionnaire is due,
+                the protocol is finished (a practice trial is still allowed), or ``mode`` /
+                ``feedback`` are not the next step's without ``practice``.
             UnknownMode: an unknown mode name.
         """
         with self._lock:
@@ -813,20 +897,25 @@ class Session:
                     raise self._refuse(
                         "a questionnaire is due: acknowledge it before starting the next trial"
                     )
-                if self._state is not SessionState.FINISHED or mode is None:
+                if self._state is not SessionState.FINISHED or not practice:
                     raise self._refuse("cannot start a trial now; stop the current one first")
             nxt = self.steps[self._step] if self._step < len(self.steps) else None
-            if mode is None and feedback is None:
-                if nxt is None:
-                    raise self._refuse("the protocol is finished; give a mode for a practice trial")
-                trial = _Trial(nxt.mode, nxt.number, nxt.feedback, nxt)
+            if practice:
+                m = parse_mode(mode) if mode is not None else self._mode
+                fb = bool(feedback) if feedback is not None else self._feedback
+                trial = _Trial(m, 0, fb, None)
             else:
-                m = parse_mode(mode) if mode is not None else (nxt.mode if nxt else self._mode)
-                fb = bool(feedback) if feedback is not None else True
-                if nxt is not None and (m, fb) == (nxt.mode, nxt.feedback):
-                    trial = _Trial(nxt.mode, nxt.number, nxt.feedback, nxt)
-                else:
-                    trial = _Trial(m, 0, fb, None)
+                if nxt is None:
+                    raise self._refuse("the protocol is finished; only practice trials remain")
+                wrong = (mode is not None and parse_mode(mode) is not nxt.mode) or (
+                    feedback is not None and bool(feedback) is not nxt.feedback
+                )
+                if wrong:
+                    raise self._refuse(
+                        f"the protocol's next step is {describe_step(nxt)}; start a practice "
+                        "trial to run another condition"
+                    )
+                trial = _Trial(nxt.mode, nxt.number, nxt.feedback, nxt)
             self._targets_for(trial.mode)
             self._trial = trial
             self._feedback = trial.feedback
@@ -868,12 +957,15 @@ class Session:
         """Switch the mapping; during a trial it is re-anchored on the current poses (no jump).
 
         Raises:
-            SessionStateError: while waiting for the start (stop and restart the trial instead)
-                or when the protocol is finished.
+            SessionStateError: during a protocol trial (waiting or running: the protocol fixes
+                the condition), while waiting for the start (stop and restart the trial
+                instead) or when the protocol is finished.
             UnknownMode: an unknown mode name.
         """
         new = parse_mode(mode)
         with self._lock:
+            if new is not self._mode:
+                self._refuse_in_protocol_trial("mode")
             if self._state is SessionState.WAITING_FOR_START:
                 raise self._refuse(
                     "the trial's mode is fixed while waiting for its start; stop it and start "
@@ -893,7 +985,8 @@ class Session:
         """Show or hide the desired effector (blue cube) and the wand; the robot is unaffected.
 
         Raises:
-            SessionStateError: the session is finished.
+            SessionStateError: the session is finished, or a protocol trial is waiting or
+                running (the protocol fixes the condition).
         """
         with self._lock:
             if self._state is SessionState.FINISHED:
@@ -901,6 +994,7 @@ class Session:
             visible = bool(visible)
             if visible == self._feedback:
                 return
+            self._refuse_in_protocol_trial("feedback")
             self._feedback = visible
             self._event(self._t, "feedback_changed", detail={"visible": visible})
 
@@ -1113,6 +1207,18 @@ class Session:
         hand = self._hand
         nxt = self.steps[self._step] if self._step < len(self.steps) else None
         trial_number = trial.number if trial is not None else (nxt.number if nxt else 0)
+        mapping = self._mapping if running else None
+        hand_target = nominal = None
+        if target is not None:
+            nominal = target.T_world_hand.copy()
+            # Where the hand must go for the mapping as anchored now (the trial's anchor, a
+            # mode switch or a re-anchor moved it off the nominal one).
+            hand_target = mapping.hand_for(target.T_world_effector) if mapping else nominal
+        after: TrialSpec | None = None
+        if trial is not None and trial.step is not None:
+            after = next(
+                (s for s in self.steps if s not in self._done and s != trial.step), None
+            )
         return SessionSnapshot(
             t=self._t,
             state=state,
@@ -1134,7 +1240,7 @@ class Session:
             n_targets=self.config.n_targets,
             target_kind=target.kind if target is not None else None,
             T_world_target=_copy(target.T_world_effector) if target is not None else None,
-            T_world_hand_target=_copy(target.T_world_hand) if target is not None else None,
+            T_world_hand_target=_copy(hand_target),
             in_tolerance=running and self._in_tol,
             dwell_progress=progress,
             time_on_target_s=self._t - self._t_shown if running else 0.0,
@@ -1151,11 +1257,23 @@ class Session:
             start_position_tolerance_m=self.config.start_position_tolerance_m,
             start_angle_tolerance_rad=math.radians(self.config.start_angle_tolerance_deg),
             T_world_wand_tip=_copy(desired) if self._mode is Mode.WAND else None,
-            mapping=self._mapping if running else None,
+            mapping=mapping,
             fault=self._fault,
             awaiting_hand=running and self._await_hand,
             input_lost=running and self._lost_since is not None,
+            T_world_hand_target_nominal=nominal,
+            after_step=after,
+            trial_elapsed_s=self._t - self._t0 if running else None,
+            dwell_s=min(dwell_s, self._dwell),
+            dwell_required_s=self._dwell,
+            last_trial=self._last_trial,
         )
+
+
+def describe_step(spec: TrialSpec) -> str:
+    """A protocol step in words: "direct trial 2 of 7, feedback shown"."""
+    shown = "feedback shown" if spec.feedback else "feedback removed"
+    return f"{spec.mode.value} trial {spec.number} of {TRIALS_PER_MODE}, {shown}"
 
 
 def default_questionnaires(

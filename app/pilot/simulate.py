@@ -313,7 +313,16 @@ def protocol_trials(
     modes = [t.mode for t in Protocol.for_participant(index).trials]
     for mode in dict.fromkeys(modes):  # the participant's order of the modes
         for number in trial_numbers:
-            session.start_trial(mode=mode, feedback=number not in (4, 6))
+            feedback = number not in (4, 6)
+            # The protocol's step when it is the next one, otherwise the same condition as a
+            # practice trial (a subset of the trial numbers skips steps).
+            nxt = session.snapshot().next_step
+            step = nxt is not None and (nxt.mode, nxt.number, nxt.feedback) == (
+                mode,
+                number,
+                feedback,
+            )
+            session.start_trial(mode=mode, feedback=feedback, practice=not step)
             done = loop.run_until(
                 lambda: session.state is SessionState.TRIAL_DONE,
                 MAX_TRIAL_S_PER_TARGET * n_targets,

@@ -39,7 +39,7 @@ def run_trial(
     session = Session(robot, arm, layout, Protocol.for_participant(0), config)
     person = SimulatedParticipant(session, ParticipantParams.from_seed(seed), seed)
     loop = ControlLoop(session, arm, DT)
-    session.start_trial(mode=mode, feedback=feedback)
+    session.start_trial(mode=mode, feedback=feedback, practice=True)
     finished = loop.run_until(
         lambda: session.state is SessionState.TRIAL_DONE,
         max_duration_s=30.0 * n_targets,
@@ -120,7 +120,7 @@ def test_learns_across_the_trials_of_a_mode(robot: Any, layout: Any) -> None:
     loop = ControlLoop(session, arm, DT)
     plans = []
     for feedback in (True, True, True, False, True, False):
-        session.start_trial(mode=Mode.DIRECT, feedback=feedback)
+        session.start_trial(mode=Mode.DIRECT, feedback=feedback, practice=True)
         assert loop.run_until(
             lambda: session.state is SessionState.TRIAL_DONE,
             max_duration_s=60.0 * n_targets,
@@ -135,7 +135,7 @@ def test_learns_across_the_trials_of_a_mode(robot: Any, layout: Any) -> None:
     assert no_fb_1.lag_prediction_s == params.lag_prediction_s
     assert no_fb_2.lag_prediction_s == pytest.approx(params.lag_prediction_s * params.lag_learning)
     # The other mode starts from scratch: its own trial count.
-    session.start_trial(mode=Mode.WAND, feedback=True)
+    session.start_trial(mode=Mode.WAND, feedback=True, practice=True)
     loop.run_until(
         lambda: session.view().target_index is not None, max_duration_s=20.0, on_tick=person.on_tick
     )

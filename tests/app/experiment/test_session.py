@@ -125,8 +125,8 @@ class Rig:
             self.session.tick(self.t)
             self.k += 1
 
-    def start(self) -> None:
-        self.session.start_trial()
+    def start(self, practice: bool = False) -> None:
+        self.session.start_trial(practice=practice)
         self.tick()
         assert self.session.state is SessionState.TARGET_ACTIVE
 
@@ -173,7 +173,7 @@ def test_stored_hand_targets_are_those_of_the_trials_actual_anchor(
 ) -> None:
     rig = Rig(robot, layout)
     s = rig.session
-    s.start_trial(mode=mode, feedback=True)
+    s.start_trial(mode=mode, feedback=True, practice=True)
     # The hand starts 2 cm and 10 deg off the nominal start: within the start tolerance.
     off = pin.SE3(pin.exp3(np.array([0.0, 0.0, np.radians(10.0)])), np.array([0.0, 0.02, 0.0]))
     hand0 = layout.T_world_hand_start * off
@@ -343,7 +343,7 @@ def test_stop_trial_records_an_incomplete_trial_and_repeats_the_step(rig: Rig) -
 
 
 def test_practice_trial_does_not_advance_the_protocol(rig: Rig) -> None:
-    assert rig.session.start_trial(mode="wand", feedback=False) is None
+    assert rig.session.start_trial(mode="wand", feedback=False, practice=True) is None
     rig.tick()
     snap = snap_of(rig.session)
     assert snap.practice and snap.trial_number == 0 and snap.mode is Mode.WAND
@@ -409,7 +409,7 @@ def test_mode_switch_and_reanchor_never_jump(robot: Any, layout: Any, q_start: A
     loop = ControlLoop(s, arm, DT)
     hand = layout.T_world_hand_start
     s.submit_hand_pose(hand, 0.0)
-    s.start_trial()
+    s.start_trial(practice=True)  # a protocol trial's mode is fixed
     loop.step_n(1)
     # Move the hand: a rotation of 20 deg about the palm (Direct: the desired rotates in place).
     moved = hand * pin.SE3(pin.exp3(np.array([0.0, 0.0, math.radians(20)])), np.zeros(3))
@@ -533,7 +533,7 @@ def test_snapshot_has_every_field_and_is_frozen(rig: Rig) -> None:
 
 
 def test_feedback_switch_is_recorded_and_shown(rig: Rig) -> None:
-    rig.start()
+    rig.start(practice=True)
     rig.session.set_feedback(False)
     rig.session.set_feedback(False)
     snap = snap_of(rig.session)
@@ -548,7 +548,7 @@ def test_headset_view_shows_what_the_snapshot_shows_and_hides_the_blue_cube(rig:
     idle = s.view()
     assert idle.state is SessionState.IDLE and idle.target_index is None
     assert idle.T_world_target is None and idle.T_world_desired is None and idle.mapping is None
-    rig.start()
+    rig.start(practice=True)
     rig.tick(5)
     view, snap = s.view(), snap_of(s)
     assert (view.t, view.state, view.target_index, view.in_tolerance) == (
@@ -665,7 +665,7 @@ def test_a_participant_who_completed_everything_is_finished(robot: Any, layout: 
     assert snap.state is SessionState.FINISHED and snap.next_step is None
     with pytest.raises(SessionStateError, match="finished"):
         s.start_trial()
-    assert s.start_trial(mode="wand", feedback=True) is None  # practice is still allowed
+    assert s.start_trial(mode="wand", feedback=True, practice=True) is None  # practice is still allowed
 
 
 def test_lost_input_rests_the_arm_pauses_the_dwell_and_re_anchors_without_a_jump(
@@ -794,3 +794,125 @@ def test_the_arm_stops_at_the_table_clearance_when_the_hand_goes_down_through_it
     assert snap_of(s).T_world_desired.translation[2] == pytest.approx(floor)
     assert lowest >= floor - 1e-3, (lowest, floor)  # it went down to the clearance, not through
     assert lowest < floor + 0.05
+
+
+def test_a_practice_trial_of_the_next_steps_condition_is_stored_as_practice(
+    robot: Any, layout: Any, tmp_path: Any
+) -> None:
+    from app.data.storage import Recorder, Store
+
+    db = tmp_path / "study.sqlite"
+    steps = Protocol.for_participant(0).trials
+    with Recorder(db) as recorder:
+        pid = recorder.ensure_participant("T01", 0)
+        sid = recorder.create_session(pid, "gen3", 0.45, DT, 100.0)
+        arm = TeleportArm(robot, layout.T_base_effector_start)
+        config = SessionConfig(control_period_s=DT, n_targets=2)
+        s = Session(robot, arm, layout, steps, config, recorder, sid, "T01")
+        k = 0
+
+        def run(n: int) -> None:
+            nonlocal k
+            for _ in range(n):
+                s.submit_hand_pose(layout.T_world_hand_start, k * DT)
+                s.tick(k * DT)
+                k += 1
+
+        def finish_trial() -> None:
+            run(1)
+            while s.state in (SessionState.TARGET_ACTIVE, SessionState.IN_TOLERANCE):
+                target = snap_of(s).T_world_target
+                arm.T_base_ee = layout.T_world_base.inverse() * target
+                run(1100)
+
+        # The next step is direct trial 1 with feedback; a practice of that very condition
+        # stays practice, and the protocol does not move.
+        assert (steps[0].mode, steps[0].feedback) == (Mode.DIRECT, True)
+        assert s.start_trial(mode="direct", feedback=True, practice=True) is None
+        finish_trial()
+        snap = snap_of(s)
+        assert snap.step_index == 0 and snap.next_step == steps[0]
+        assert snap.last_trial.practice and snap.last_trial.completed
+        assert snap.last_trial.targets_reached == 2
+        # The protocol's step: trial 1, then its following step is the next one.
+        assert s.start_trial() == steps[0]
+        run(1)
+        assert snap_of(s).after_step == steps[1]
+        finish_trial()
+        assert snap_of(s).step_index == 1
+        # Without practice, another condition than the next step's is refused, saying why.
+        with pytest.raises(SessionStateError, match="next step is direct trial 2 of 7"):
+            s.start_trial(mode="wand")
+    with Store(db) as store:
+        rows = [(t.mode, t.trial_number, t.feedback, t.completed) for t in store.trials()]
+    assert rows == [("direct", 0, True, True), ("direct", 1, True, True)]
+
+
+def test_the_condition_is_fixed_during_a_protocol_trial_and_free_in_practice(rig: Rig) -> None:
+    s = rig.session
+    s.start_trial()
+    for change in (lambda: s.set_mode("wand"), lambda: s.set_feedback(False)):
+        with pytest.raises(SessionStateError, match="fixed by the protocol during direct trial 1"):
+            change()
+    assert s.protocol_lock() is not None
+    rig.tick()
+    assert s.state is SessionState.TARGET_ACTIVE
+    with pytest.raises(SessionStateError, match="fixed by the protocol"):
+        s.set_feedback(False)
+    s.set_feedback(True)  # no change: not refused
+    snap = snap_of(s)
+    assert snap.mode is Mode.DIRECT and snap.feedback_visible
+    assert not [e for e in rig.rec.events() if e[1] in ("mode_changed", "feedback_changed")]
+    s.stop_trial()
+    assert s.protocol_lock() is None
+    s.set_feedback(False)
+    s.set_mode("wand")
+    s.start_trial(practice=True)
+    rig.tick()
+    snap = snap_of(s)
+    assert snap.practice and snap.mode is Mode.WAND and not snap.feedback_visible
+    s.set_feedback(True)
+    s.set_mode("direct")
+    assert snap_of(s).mode is Mode.DIRECT
+
+
+def test_the_hand_target_is_where_the_hand_must_go_for_the_mapping_as_anchored(
+    rig: Rig, layout: Any
+) -> None:
+    s = rig.session
+    # The trial starts with the hand 2 cm off the nominal start (within the start tolerance).
+    off = layout.T_world_hand_start * pin.SE3(np.eye(3), np.array([0.0, 0.02, 0.0]))
+    s.start_trial()
+    s.submit_hand_pose(off, 0.0)
+    s.tick(0.0)
+    snap = snap_of(s)
+    assert snap.state is SessionState.TARGET_ACTIVE
+    hand_target = snap.T_world_hand_target
+    nominal = snap.T_world_hand_target_nominal
+    assert np.linalg.norm(hand_target.translation - nominal.translation) == pytest.approx(
+        0.02, abs=1e-9
+    )
+    # A hand at the hand target puts the desired effector on the target.
+    s.submit_hand_pose(hand_target, 0.001)
+    assert snap_of(s).T_world_desired.isApprox(snap.T_world_target, 1e-9)
+
+
+def test_a_trial_that_ends_leaves_its_summary(rig: Rig) -> None:
+    rig.start()
+    rig.put_robot_on_target()
+    rig.tick(1001)
+    rig.tick(500)
+    rig.put_robot_on_target()
+    rig.tick(1001)
+    rig.tick(300)
+    rig.session.stop_trial()
+    summary = snap_of(rig.session).last_trial
+    assert (summary.mode, summary.number, summary.practice, summary.completed) == (
+        Mode.DIRECT,
+        1,
+        False,
+        False,
+    )
+    assert summary.targets_reached == 2 and summary.n_targets == 4
+    assert summary.target_times_s == pytest.approx((1.0, 1.5), abs=0.002)
+    assert summary.median_time_s == pytest.approx(1.25, abs=0.002)
