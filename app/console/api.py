@@ -21,6 +21,7 @@ from typing import Annotated, Any, Literal
 
 import pinocchio as pin
 from fastapi import APIRouter, FastAPI, Request, WebSocket, WebSocketDisconnect
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.params import Depends
 from fastapi.responses import HTMLResponse, JSONResponse
@@ -176,13 +177,26 @@ class Pose(BaseModel):
 
 
 class TrialStartIn(_Edge):
-    """Start a trial; mode and feedback default to the protocol's next step."""
+    """Start the protocol's next step, or (``practice``) a practice trial."""
 
-    mode: ModeName | None = None
-    feedback: StrictBool | None = Field(default=None, description="Whether the blue cube is shown.")
+    mode: ModeName | None = Field(
+        default=None,
+        description="Practice: the mode (default the current one). Otherwise, if given, it must "
+        "be the next step's (409 otherwise).",
+    )
+    feedback: StrictBool | None = Field(
+        default=None,
+        description="Whether the blue cube is shown. Practice: default the current setting; "
+        "otherwise, if given, it must be the next step's (409 otherwise).",
+    )
     force: StrictBool = Field(
         default=False,
         description="Begin at once instead of waiting for the hand and robot at the start point.",
+    )
+    practice: StrictBool = Field(
+        default=False,
+        description="A practice trial (stored with trial number 0; the protocol keeps its "
+        "place), even in the next step's condition.",
     )
 
 
@@ -220,6 +234,19 @@ class HandSourceIn(_Edge):
 
 class ParticipantIn(_Edge):
     label: Label
+
+
+class ProgressOut(BaseModel):
+    """A participant's place in the protocol, from the database."""
+
+    label: str
+    known: bool = Field(description="Whether the participant is in the database already.")
+    participant_index: int
+    trials_done: int
+    trials_total: int
+    next_step: dict[str, Any] | None = Field(description="{mode, number, feedback}; null: done.")
+    questionnaires_owed: int
+    summary: str = Field(description='In words: "P03: 1 of 14 trials done, next: ...".')
 
 
 def _integral(value: Any) -> Any:
@@ -407,7 +434,9 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     def start_trial(body: TrialStartIn | None = None) -> dict[str, Any]:
         """Start the next trial (mode and feedback default to the protocol's next step)."""
         body = body or TrialStartIn()
-        host.start_trial(mode=body.mode, feedback=body.feedback, force=body.force)
+        host.start_trial(
+            mode=body.mode, feedback=body.feedback, force=body.force, practice=body.practice
+        )
         return host.state()
 
     @api.post("/trial/force-start")
@@ -475,6 +504,13 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         """Select the participant (created on demand) for the following trials."""
         host.set_participant(body.label)
         return host.state()
+
+    @api.get("/participants/{label}/progress", response_model=ProgressOut)
+    def get_progress(
+        label: Annotated[str, PathParam(pattern=LABEL_PATTERN, max_length=LABEL_MAX_LENGTH)],
+    ) -> ProgressOut:
+        """Where a participant stands in their protocol (read from the database)."""
+        return ProgressOut(**host.participant_progress(label).as_json())
 
     @api.post("/questionnaires", status_code=201, response_model=QuestionnaireOut)
     def post_questionnaire(body: QuestionnaireIn) -> QuestionnaireOut:

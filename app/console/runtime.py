@@ -45,6 +45,8 @@ from app.experiment.session import (
     SessionConfig,
     SessionSnapshot,
     SessionState,
+    TrialSummary,
+    describe_step,
 )
 from app.inputs.hand import GIZMO_PREFIX, HandInput, HandLimits, StreamAck
 from app.inputs.natnet import TrackerFrame
@@ -115,6 +117,63 @@ class ViewState:
     hand_source: str | None = None
     input_lost: bool = False
     awaiting_hand: bool = False
+    # What the experimenter's panel shows besides (app.console.panel).
+    trial_running: bool = False
+    practice: bool = False
+    #: The protocol trial waiting or running, in words (None: none, or a practice trial).
+    current_step: str | None = None
+    #: The protocol step after the current one (in words), or None.
+    after_step: str | None = None
+    #: The protocol's next step as (mode, feedback), for the start button (None: finished).
+    next_condition: tuple[str, bool] | None = None
+    trial_elapsed_s: float | None = None
+    dwell_s: float = 0.0
+    dwell_required_s: float = 1.0
+    last_trial: TrialSummary | None = None
+    #: Why mode and feedback cannot be changed now (None: they can).
+    protocol_lock: str | None = None
+    hand_at_start: bool = False
+    questionnaire_due: str | None = None
+
+
+@dataclass(frozen=True)
+class ParticipantProgress:
+    """A participant's place in the protocol, read from the database."""
+
+    label: str
+    known: bool
+    participant_index: int
+    trials_done: int
+    trials_total: int
+    next_step: TrialSpec | None
+    questionnaires_owed: int
+
+    def describe(self) -> str:
+        """One line: "P03: 1 of 14 trials done, next: direct trial 2 of 7, feedback shown"."""
+        new = "" if self.known else " (new)"
+        if self.next_step is None:
+            rest = "protocol finished, practice trials only"
+        else:
+            rest = f"next: {describe_step(self.next_step)}"
+        owed = ""
+        if self.questionnaires_owed:
+            owed = f", {self.questionnaires_owed} questionnaire(s) owed"
+        return (
+            f"{self.label}{new}: {self.trials_done} of {self.trials_total} trials done{owed}, "
+            f"{rest}"
+        )
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "label": self.label,
+            "known": self.known,
+            "participant_index": self.participant_index,
+            "trials_done": self.trials_done,
+            "trials_total": self.trials_total,
+            "next_step": _spec_json(self.next_step),
+            "questionnaires_owed": self.questionnaires_owed,
+            "summary": self.describe(),
+        }
 
 
 def _ask_realtime(priority: int | None) -> bool:
@@ -297,6 +356,41 @@ class Runtime:
             if old_id is not None:
                 self.recorder.end_session(old_id)
 
+    def participant_progress(self, label: str) -> ParticipantProgress:
+        """Where participant ``label`` stands in their protocol, from the database (a new
+        label: the protocol they would get, nothing done).
+
+        Raises:
+            InvalidLabel: ``label`` breaks the label rule.
+        """
+        label = check_label(label)
+        index = self._participant_index_for(label)
+        protocol = Protocol.for_participant(index)
+        try:
+            participant_id: int | None = self.store.participant(label).id
+        except NotFound:
+            participant_id = None
+        completed: list[TrialSpec] = []
+        answered: list[Condition] = []
+        if participant_id is not None:
+            completed, answered = self._progress(participant_id, protocol)
+        done = set(completed)
+        next_step = next((spec for spec in protocol.trials if spec not in done), None)
+        owed = sum(
+            1
+            for due in protocol.questionnaires_due
+            if due.after in done and due.condition not in set(answered)
+        )
+        return ParticipantProgress(
+            label,
+            participant_id is not None,
+            index,
+            len(done),
+            len(protocol.trials),
+            next_step,
+            owed,
+        )
+
     def tick(self, t: float) -> None:
         """One control tick of the current session (called by the control loop)."""
         if self._drill_requested:
@@ -363,14 +457,23 @@ class Runtime:
 
     # --- commands (the viewer's buttons and the API's routes) ----------------------------------
     def start_trial(
-        self, mode: str | None = None, feedback: bool | None = None, force: bool = False
+        self,
+        mode: str | None = None,
+        feedback: bool | None = None,
+        force: bool = False,
+        practice: bool = False,
     ) -> None:
-        """Start the protocol's next trial (or a practice one with another mode/feedback).
+        """Start the protocol's next trial, or with ``practice`` a practice trial (of ``mode``
+        and ``feedback``, by default the current ones).
 
         It begins when the hand and the robot are at the start point, or at the next tick with
         ``force``.
         """
-        self.session.start_trial(mode=mode, feedback=feedback, force=force)
+        self.session.start_trial(mode=mode, feedback=feedback, force=force, practice=practice)
+
+    def protocol_lock(self) -> str | None:
+        """Why mode and feedback cannot change now (a protocol trial), or None."""
+        return self.session.protocol_lock()
 
     def force_start(self) -> None:
         """Begin the waiting trial now, wherever the hand is."""
@@ -414,6 +517,7 @@ class Runtime:
             "floor_z_m": box.floor_z_m,
             "max_hand_distance_m": self.hand.limits.max_distance_m,
         }
+        out["protocol_lock"] = self.session.protocol_lock()
         out["loop"] = self.loop_stats()
         out["storage"] = self.storage_state()
         return out
@@ -441,15 +545,18 @@ class Runtime:
             return None
         q = snap.q
         nxt = snap.next_step
+        questionnaire_due = None
         if snap.questionnaire_due is not None:
             due = snap.questionnaire_due
             fb = "with" if due.feedback else "without"
-            next_step = f"questionnaire ({due.mode.value}, {fb} feedback)"
+            questionnaire_due = f"{due.mode.value}, {fb} feedback"
+            next_step = f"questionnaire ({questionnaire_due})"
         elif nxt is None:
             next_step = "protocol finished"
         else:
-            fb = "feedback shown" if nxt.feedback else "feedback removed"
-            next_step = f"{nxt.mode.value} trial {nxt.number} of {TRIALS_PER_MODE}, {fb}"
+            next_step = describe_step(nxt)
+        waiting_or_running = snap.trial_running or snap.state is SessionState.WAITING_FOR_START
+        current = snap.trial if waiting_or_running and snap.trial is not None else None
         return ViewState(
             q=q,
             T_world_effector=T_eff,
@@ -479,6 +586,18 @@ class Runtime:
             input_lost=snap.input_lost,
             awaiting_hand=snap.awaiting_hand,
             storage_problem=self._storage_problem(),
+            trial_running=snap.trial_running,
+            practice=snap.practice,
+            current_step=None if current is None else describe_step(current),
+            after_step=None if snap.after_step is None else describe_step(snap.after_step),
+            next_condition=None if nxt is None else (nxt.mode.value, nxt.feedback),
+            trial_elapsed_s=snap.trial_elapsed_s,
+            dwell_s=snap.dwell_s,
+            dwell_required_s=snap.dwell_required_s,
+            last_trial=snap.last_trial,
+            protocol_lock=self.session.protocol_lock(),
+            hand_at_start=snap.hand_at_start,
+            questionnaire_due=questionnaire_due,
         )
 
     def _storage_problem(self) -> str | None:
@@ -661,6 +780,23 @@ def _spec_json(spec: TrialSpec | None) -> dict[str, Any] | None:
     return {"mode": spec.mode.value, "number": spec.number, "feedback": spec.feedback}
 
 
+def _summary_json(summary: TrialSummary | None) -> dict[str, Any] | None:
+    if summary is None:
+        return None
+    return {
+        "mode": summary.mode.value,
+        "number": summary.number,
+        "feedback": summary.feedback,
+        "practice": summary.practice,
+        "completed": summary.completed,
+        "targets_reached": summary.targets_reached,
+        "n_targets": summary.n_targets,
+        "target_times_s": list(summary.target_times_s),
+        "median_time_s": summary.median_time_s,
+        "duration_s": summary.duration_s,
+    }
+
+
 def _deg(angle_rad: float | None) -> float | None:
     return None if angle_rad is None else angle_deg(angle_rad)
 
@@ -683,6 +819,9 @@ def state_json(snap: SessionSnapshot) -> dict[str, Any]:
         "trials_per_mode": TRIALS_PER_MODE,
         "practice": snap.practice,
         "next_step": _spec_json(snap.next_step),
+        "after_step": _spec_json(snap.after_step),
+        "trial_elapsed_s": snap.trial_elapsed_s,
+        "last_trial": _summary_json(snap.last_trial),
         "questionnaire_due": None
         if due is None
         else {"mode": due.mode.value, "feedback": due.feedback},
@@ -691,8 +830,11 @@ def state_json(snap: SessionSnapshot) -> dict[str, Any]:
         "target_kind": snap.target_kind,
         "target": pose_json(snap.T_world_target),
         "hand_target": pose_json(snap.T_world_hand_target),
+        "hand_target_nominal": pose_json(snap.T_world_hand_target_nominal),
         "in_tolerance": snap.in_tolerance,
         "dwell_progress": snap.dwell_progress,
+        "dwell_s": snap.dwell_s,
+        "dwell_required_s": snap.dwell_required_s,
         "time_on_target_s": snap.time_on_target_s,
         "recent_target_times_s": list(snap.recent_target_times_s),
         "targets_reached": snap.targets_reached,

@@ -1216,9 +1216,7 @@ class Session:
             hand_target = mapping.hand_for(target.T_world_effector) if mapping else nominal
         after: TrialSpec | None = None
         if trial is not None and trial.step is not None:
-            after = next(
-                (s for s in self.steps if s not in self._done and s != trial.step), None
-            )
+            after = next((s for s in self.steps if s not in self._done and s != trial.step), None)
         return SessionSnapshot(
             t=self._t,
             state=state,

@@ -40,11 +40,13 @@ def pose_body(T: pin.SE3, frame: str = "world", t_s: float = 1.0) -> dict[str, A
     return {"t_s": t_s, "frame": frame, "position_m": p.tolist(), "wxyz": q.tolist()}
 
 
-def running(runtime: Runtime, client: TestClient) -> dict[str, Any]:
-    """A trial running with the hand at the start point."""
+def running(runtime: Runtime, client: TestClient, practice: bool = False) -> dict[str, Any]:
+    """A trial running (the protocol's next step, or a practice one) with the hand at the
+    start point."""
     start = runtime.layout.T_world_hand_start
     assert client.post("/api/pose", json=pose_body(start)).status_code == 200
-    assert client.post("/api/trial/start", json={"force": True}).status_code == 200
+    body = {"force": True, "practice": practice}
+    assert client.post("/api/trial/start", json=body).status_code == 200
     runtime.loop.step_n(3)
     state = client.get("/api/state").json()
     assert state["state"] == "target_active"
@@ -158,8 +160,54 @@ def test_session_errors_become_http_codes(runtime: Runtime, client: TestClient) 
     assert response.status_code == 404
 
 
+def test_the_protocol_fixes_the_condition_of_its_trials_and_says_so(
+    runtime: Runtime, client: TestClient
+) -> None:
+    state = running(runtime, client)
+    assert state["trial_number"] == 1 and not state["practice"]
+    assert state["protocol_lock"].startswith("fixed by the protocol during direct trial 1")
+    for path, body in (("/api/mode", {"mode": "wand"}), ("/api/feedback", {"visible": False})):
+        response = client.put(path, json=body)
+        assert response.status_code == 409, path
+        assert "fixed by the protocol during direct trial 1 of 7" in response.json()["detail"]
+    after = client.get("/api/state").json()
+    assert (after["mode"], after["feedback"], after["state"]) == ("direct", True, "target_active")
+    # Another condition than the next step's, without "practice": refused, saying why.
+    assert client.post("/api/trial/stop").status_code == 200
+    response = client.post("/api/trial/start", json={"mode": "wand"})
+    assert response.status_code == 409
+    assert "next step is direct trial 1 of 7" in response.json()["detail"]
+    assert client.get("/api/state").json()["state"] == "idle"
+    # A practice trial in the next step's very condition is practice.
+    state = client.post("/api/trial/start", json={"practice": True, "force": True}).json()
+    runtime.loop.step_n(3)
+    state = client.get("/api/state").json()
+    assert state["practice"] and state["trial_number"] == 0 and state["protocol_lock"] is None
+
+
+def test_the_progress_of_a_participant_is_read_from_the_database(
+    runtime: Runtime, client: TestClient
+) -> None:
+    from app.experiment.protocol import Protocol
+
+    rec = runtime.recorder  # P03 completed their first trial in an earlier session
+    pid = rec.ensure_participant("P03", 2)
+    sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
+    first = Protocol.for_participant(2).trials[0]
+    rec.end_trial(rec.start_trial(sid, first.mode, first.number, first.feedback, 0.0), 1.0, True)
+    rec.end_trial(rec.start_trial(sid, first.mode, 0, first.feedback, 2.0), 3.0, True)  # practice
+    progress = client.get("/api/participants/P03/progress").json()
+    assert progress["summary"] == (
+        "P03: 1 of 14 trials done, next: direct trial 2 of 7, feedback shown"
+    )
+    assert progress["next_step"] == {"mode": "direct", "number": 2, "feedback": True}
+    new = client.get("/api/participants/Q09/progress").json()
+    assert new["known"] is False and new["summary"].startswith("Q09 (new): 0 of 14")
+    assert client.get("/api/participants/%3Cimg%3E/progress").status_code == 422
+
+
 def test_mode_feedback_estop_and_rearm(runtime: Runtime, client: TestClient) -> None:
-    running(runtime, client)
+    running(runtime, client, practice=True)
     state = client.put("/api/mode", json={"mode": "wand"}).json()
     assert state["mode"] == "wand"
     state = client.put("/api/feedback", json={"visible": False}).json()

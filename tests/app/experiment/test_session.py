@@ -665,7 +665,9 @@ def test_a_participant_who_completed_everything_is_finished(robot: Any, layout: 
     assert snap.state is SessionState.FINISHED and snap.next_step is None
     with pytest.raises(SessionStateError, match="finished"):
         s.start_trial()
-    assert s.start_trial(mode="wand", feedback=True, practice=True) is None  # practice is still allowed
+    assert (
+        s.start_trial(mode="wand", feedback=True, practice=True) is None
+    )  # practice is still allowed
 
 
 def test_lost_input_rests_the_arm_pauses_the_dwell_and_re_anchors_without_a_jump(
