@@ -124,8 +124,10 @@ class ViewState:
     current_step: str | None = None
     #: The protocol step after the current one (in words), or None.
     after_step: str | None = None
-    #: The protocol's next step as (mode, feedback), for the start button (None: finished).
+    #: The protocol's next step as (mode, feedback) and its number, for the start button
+    #: (None: finished).
     next_condition: tuple[str, bool] | None = None
+    next_number: int | None = None
     trial_elapsed_s: float | None = None
     dwell_s: float = 0.0
     dwell_required_s: float = 1.0
@@ -591,6 +593,7 @@ class Runtime:
             current_step=None if current is None else describe_step(current),
             after_step=None if snap.after_step is None else describe_step(snap.after_step),
             next_condition=None if nxt is None else (nxt.mode.value, nxt.feedback),
+            next_number=None if nxt is None else nxt.number,
             trial_elapsed_s=snap.trial_elapsed_s,
             dwell_s=snap.dwell_s,
             dwell_required_s=snap.dwell_required_s,

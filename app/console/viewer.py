@@ -26,13 +26,11 @@ import pinocchio as pin
 import viser
 import viser.uplot
 
-from app.data.text import markdown_literal
+from app.console.gizmo import HandGizmo
 from app.errors import WandError
 from app.experiment.frames import (
-    angle_deg,
     pose_values,
     position_wxyz_from_se3,
-    se3_from_position_wxyz,
 )
 
 if TYPE_CHECKING:
@@ -263,106 +261,67 @@ class ConsoleViewer:
             "/start_marker", radius=0.02, color=START_RGB, opacity=0.7, visible=False
         )
         _place(self.start_marker, self.layout.T_world_hand_start, self._sent)
+        self._build_gizmo()
+
+    def _build_gizmo(self) -> None:
+        """The drag gizmo that can be the hand, its handles along the world axes by default
+        (app.console.gizmo)."""
         p, q = position_wxyz_from_se3(self.layout.T_world_hand_start)
-        self.gizmo = scene.add_transform_controls(
+        self.gizmo = self.server.scene.add_transform_controls(
             "/gizmo_hand", scale=0.15, position=p, wxyz=q, depth_test=False, opacity=0.8
         )
+        self.hand_gizmo = HandGizmo(self.gizmo, self.layout.T_world_hand_start)
 
         @self.gizmo.on_update
         def _(event: viser.TransformControlsEvent) -> None:
             self._gizmo_dragging = event.phase != "end"
-            T = se3_from_position_wxyz(event.target.position, event.target.wxyz)
+            T = self.hand_gizmo.hand_of(event.target.position, event.target.wxyz)
             # A drag claims the hand for this tab when no source drives it; another tab's drag
             # (or any drag while a stream drives) is refused and the refusal shown.
             self._command(self.runtime.submit_gizmo_pose, T, event.client_id)
+            if event.phase == "end":
+                self.hand_gizmo.drag_ended()
+
+    def hand_to_start(self, client_id: int | None = None) -> None:
+        """The panel's "Hand to start": the gizmo hand at the start pose, submitted as this
+        tab's gizmo (a trial waiting for the start then begins; during a trial the jump guard
+        holds the jump and re-anchors, so the arm does not jump).
+
+        Raises:
+            SourceConflict: another source (a stream, another tab) drives the hand.
+        """
+        T = self.layout.T_world_hand_start
+        self.runtime.submit_gizmo_pose(T, "" if client_id is None else client_id)
+        self.hand_gizmo.place(T)
+
+    def set_gizmo_world_axes(self, world_axes: bool) -> None:
+        """The gizmo's handles along the world axes (True) or the hand's."""
+        self.hand_gizmo.set_world_axes(world_axes)
 
     # --- GUI ----------------------------------------------------------------------------------
     def _build_gui(self) -> None:
-        gui = self.server.gui
-        rt = self.runtime
-        self.stale_overlay = gui.add_html(stale_overlay_html(0), order=-1000.0)
-        # Red while the control loop is in its fault state (hidden otherwise).
-        self.fault_banner = gui.add_html("", visible=False)
-        # The stop first, above everything that can grow: always in sight at 1280x800.
-        with gui.add_folder("Safety"):
-            self.estop_button = gui.add_button("EMERGENCY STOP (space)", color="red")
-            self.rearm_button = gui.add_button("Re-arm")
-            self.clear_fault_button = gui.add_button("Clear fault", visible=False)
-        with gui.add_folder("Participant"):
-            self.participant_text = gui.add_text("Label", initial_value=rt.participant_label)
-            self.participant_button = gui.add_button("Use participant (new or existing)")
-        with gui.add_folder("Condition"):
-            self.mode_control = gui.add_button_group("Mode", options=("Direct", "Wand"))
-            self.feedback_checkbox = gui.add_checkbox("Feedback shown", initial_value=True)
-            self.next_step = gui.add_markdown("")
-        with gui.add_folder("Trial"):
-            self.start_button = gui.add_button("Start trial (next step)", color="green")
-            self.force_button = gui.add_button("Begin now (hand not at the start)")
-            self.stop_button = gui.add_button("Stop trial")
-            self.reanchor_button = gui.add_button("Re-anchor")
-            self.release_source_button = gui.add_button("Release hand source")
-        with gui.add_folder("Status"):
-            self.status = gui.add_markdown("")
-            self.dwell = gui.add_progress_bar(0.0, color="green")
-            self.message = gui.add_markdown("")
-            x = np.zeros(2)
-            self.plot = gui.add_uplot(
-                data=(x, x, x),
-                series=(
-                    viser.uplot.Series(label="t (s)"),
-                    viser.uplot.Series(label="position error (cm)", stroke="blue", width=2),
-                    viser.uplot.Series(label="angle error (deg)", stroke="red", width=2),
-                ),
-                title="Effector to target error",
-                aspect=1.6,
-            )
-        if self.questionnaire_url:
-            from app.console.security import qr_pixels
+        """The experimenter's panel (app.console.panel); the viewer keeps the handles that
+        its drawing uses."""
+        from app.console.panel import Panel
 
-            # The tablet's own link (its token opens the questionnaire only), and as a QR code
-            # for the tablet's camera; folded, so it does not push the controls down.
-            with gui.add_folder("Tablet (questionnaire)", expand_by_default=False):
-                gui.add_markdown(f"[Questionnaire page (tablet)]({self.questionnaire_url})")
-                self.tablet_qr = gui.add_image(
-                    qr_pixels(self.questionnaire_url), label="Tablet", format="png"
-                )
-
-        self.participant_button.on_click(
-            lambda _: self._command(rt.set_participant, self.participant_text.value.strip())
+        self.panel = Panel(
+            self.server,
+            self.runtime,
+            questionnaire_url=self.questionnaire_url,
+            hand_to_start=self.hand_to_start,
+            gizmo_world_axes=self.set_gizmo_world_axes,
         )
-        self.mode_control.on_click(
-            lambda event: self._command(rt.set_mode, str(event.target.value).lower())
-        )
-
-        @self.feedback_checkbox.on_update
-        def _(event: Any) -> None:
-            if event.client is not None:  # a click, not the display thread mirroring the state
-                self._command(rt.set_feedback, bool(self.feedback_checkbox.value))
-
-        self.start_button.on_click(lambda _: self._command(rt.start_trial))
-        self.force_button.on_click(lambda _: self._command(rt.force_start))
-        self.stop_button.on_click(lambda _: self._command(rt.stop_trial))
-        self.reanchor_button.on_click(lambda _: self._command(rt.reanchor))
-        self.estop_button.on_click(lambda _: self._command(rt.emergency_stop))
-        self.rearm_button.on_click(lambda _: self._command(rt.rearm))
-        self.clear_fault_button.on_click(lambda _: self._command(rt.clear_fault))
-        self.release_source_button.on_click(lambda _: self._command(rt.set_hand_source, None))
-        # The keyboard e-stop: the space bar anywhere in the console (and the command palette).
-        self.estop_command = gui.add_command(
-            "Emergency stop",
-            description="Stop the arm now (re-arm with the button)",
-            hotkey=ESTOP_HOTKEY,
-        )
-        self.estop_command.on_trigger(lambda _: self._command(rt.emergency_stop))
+        self.stale_overlay = self.panel.stale_overlay
+        self.fault_banner = self.panel.fault_banner
+        self.clear_fault_button = self.panel.clear_fault_button
+        self.estop_button = self.panel.estop_button
+        self.participant_text = self.panel.participant_text
+        self.status = self.panel.status
+        self.message = self.panel.message
 
     def _command(self, fn: Any, *args: Any) -> None:
         """Run a session command; a refusal is shown to the experimenter, not raised."""
-        try:
-            fn(*args)
-            self.message.content = ""
-        except WandError as exc:
-            # The message may quote what was typed (a label): shown as text, never as markup.
-            self.message.content = f"**Refused:** {markdown_literal(str(exc))}"
+        self.panel.command(fn, *args)
 
     # --- display thread -----------------------------------------------------------------------
     def start(self) -> None:
@@ -445,13 +404,11 @@ class ConsoleViewer:
         if not client.isdigit() or int(client) not in self.server.get_clients():
             return
         with contextlib.suppress(WandError):  # refused while faulted, or the source switched
-            self.runtime.submit_gizmo_pose(
-                se3_from_position_wxyz(self.gizmo.position, self.gizmo.wxyz), client
-            )
+            self.runtime.submit_gizmo_pose(self.hand_gizmo.hand(), client)
 
     def _move_gizmo(self, T_world_hand: pin.SE3 | None) -> None:
         if T_world_hand is not None:
-            _place(self.gizmo, T_world_hand, None)
+            self.hand_gizmo.place(T_world_hand)
 
     def draw(self, view: ViewState) -> None:
         """Update every scene node and status widget from one view state."""
@@ -530,48 +487,5 @@ class ConsoleViewer:
             self.clear_fault_button.visible = True
 
     def _draw_status(self, view: ViewState) -> None:
-        recent = ", ".join(f"{x:.1f}" for x in view.recent_target_times_s) or "none yet"
-        pos_err = "-" if view.position_error_m is None else f"{view.position_error_m * 100:.1f} cm"
-        ang_err = "-" if view.angle_error_rad is None else f"{angle_deg(view.angle_error_rad):.1f}°"
-        lines = [
-            f"**{view.state}**{'  ·  **E-STOP**' if view.estopped else ''}",
-            *(
-                [f"**STORAGE: {markdown_literal(view.storage_problem)}**"]
-                if view.storage_problem
-                else []
-            ),
-            # A label from an older database may hold markup: shown as text.
-            f"Participant **{markdown_literal(view.participant)}** · mode **{view.mode}** · "
-            f"feedback **{'shown' if view.feedback else 'removed'}**",
-            f"Trial **{view.trial_number or '-'}** of {view.trials_per_mode} · target "
-            f"**{'-' if view.target_index is None else view.target_index + 1}** of "
-            f"{view.targets_per_trial}",
-            f"Time on target: {view.time_on_target_s:.1f} s · error {pos_err}, {ang_err}",
-            f"Last target times (s): {recent}",
-            f"Hand source: **{view.hand_source or 'none yet (the first to send claims it)'}**"
-            f"{' (streaming)' if view.external_stream else ''}",
-        ]
-        if view.input_lost:
-            lines.append("**Input lost**: the arm rests until the hand source sends again")
-        elif view.awaiting_hand:
-            lines.append("Waiting for a fresh hand pose (the mapping re-anchors on it)")
         self._draw_fault(view)
-        # Only changed widgets are sent: the GUI is redrawn at the display rate.
-        status = "  \n".join(lines)
-        if self.status.content != status:
-            self.status.content = status
-        dwell = round(float(np.clip(view.dwell_fraction * 100.0, 0.0, 100.0)), 0)
-        if self.dwell.value != dwell:
-            self.dwell.value = dwell  # type: ignore[misc]
-        next_step = f"Next step: {view.next_step}"
-        if self.next_step.content != next_step:
-            self.next_step.content = next_step
-        if view.feedback != self.feedback_checkbox.value:
-            self.feedback_checkbox.value = view.feedback  # type: ignore[misc]
-        if view.position_error_m is not None and view.angle_error_rad is not None:
-            t = time.monotonic()
-            self._errors.append((t, view.position_error_m * 100.0, angle_deg(view.angle_error_rad)))
-            if t - self._last_plot_t > 0.1 and len(self._errors) >= 2:  # 10 Hz is enough
-                arr = np.array(self._errors, dtype=np.float64)
-                self.plot.data = (arr[:, 0] - arr[-1, 0], arr[:, 1], arr[:, 2])
-                self._last_plot_t = t
+        self.panel.draw(view)

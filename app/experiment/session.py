@@ -851,8 +851,7 @@ class Session:
         if self._state is not SessionState.WAITING_FOR_START and self._state not in RUNNING_STATES:
             return None
         return (
-            f"fixed by the protocol during {describe_step(trial.step)}: stop the trial to "
-            "change it, or run a practice trial"
+            f"fixed by the protocol during {describe_step(trial.step)}; stop the trial to change it"
         )
 
     def _refuse_in_protocol_trial(self, what: str) -> None:

@@ -197,6 +197,16 @@ def test_the_arm_converges_and_reaches_targets(api: httpx.Client, hand: HandStre
 def test_switching_to_wand_mode_re_anchors_without_a_jump(
     api: httpx.Client, hand: HandStreamer
 ) -> None:
+    # The protocol's trial fixes its mode: refused, saying why, and nothing changes.
+    refused = api.put("/api/mode", json={"mode": "wand"})
+    assert refused.status_code == 409
+    assert "fixed by the protocol during direct trial 1 of 7" in refused.json()["detail"]
+    assert state(api)["mode"] == "direct" and state(api)["trial_number"] == 1
+    # A switch mid-trial is for a practice trial.
+    assert api.post("/api/trial/stop").status_code == 200
+    started = api.post("/api/trial/start", json={"practice": True, "force": True})
+    assert started.status_code == 200, started.text
+    wait_for(api, "the practice trial", lambda s: s["state"] == "target_active" and s["practice"])
     before = state(api)
     s = api.put("/api/mode", json={"mode": "wand"}).json()
     assert s["mode"] == "wand"
