@@ -151,6 +151,18 @@ def access_for(args: argparse.Namespace) -> Access:
     return Access(host_names(args.host, args.server_name), args.port, console, tablet)
 
 
+def tablet_host(bind: str, server_names: list[str] | tuple[str, ...] = ()) -> str:
+    """The host name the tablet's link uses: another device must reach it. A name given with
+    ``--server-name`` (the lab PC's DNS name) first; else the bound address, or on a wildcard
+    bind this machine's name; a loopback bind stays loopback (no tablet can reach it, and the
+    console's panel says so)."""
+    if server_names and not is_loopback(bind):
+        return server_names[0]
+    if bind in ("0.0.0.0", "::", ""):
+        return socket.gethostname()
+    return bind
+
+
 def console_app(runtime: Runtime, access: Access, view_socket: Path) -> Any:
     """The one ASGI application serve runs: the API, the questionnaire page, viser's page and
     relayed WebSocket (to ``view_socket``), all behind the security middleware."""
@@ -294,8 +306,8 @@ def _run(args: argparse.Namespace) -> int:
         runtime.start()
         view = PrivateViser()
         here = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
-        # The tablet is another device: on a wildcard address, this machine's name.
-        there = socket.gethostname() if args.host in ("0.0.0.0", "::") else args.host
+        # The tablet is another device: an address it can reach (see tablet_host).
+        there = tablet_host(args.host, args.server_name)
         console_url = access.link(here, "/")
         tablet_url = access.link(there, "/questionnaire", tablet=True)
         viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_url)

@@ -241,7 +241,8 @@ def test_removing_feedback_hides_the_blue_cube(console: Console, browser_context
         return {"t_s": 0.0, "frame": "world", "position_m": p.tolist(), "wxyz": q.tolist()}
 
     assert api.post("/api/pose", json=body(start)).status_code == 200
-    assert api.post("/api/trial/start", json={}).status_code == 200
+    # A practice trial: the protocol's own trials fix their mode and feedback.
+    assert api.post("/api/trial/start", json={"practice": True}).status_code == 200
     deadline = time.monotonic() + WAIT_S
     while rt.snapshot().state.value != "target_active":
         assert time.monotonic() < deadline, rt.state()
@@ -438,7 +439,7 @@ def test_a_page_of_another_origin_cannot_drive_the_robot(
     # The experimenter's console, opened through its printed URL, still drives the robot.
     own.get_by_role("button", name="EMERGENCY STOP").click()
     _wait_until(lambda: rt.state()["estopped"])
-    own.get_by_role("button", name="Re-arm").click()
+    own.get_by_role("button", name="Re-arm", exact=True).click()
     _wait_until(lambda: not rt.state()["estopped"])
     own.close()
 
@@ -449,6 +450,7 @@ def test_a_hostile_label_typed_in_the_console_is_refused_and_shown_as_text(
     page = browser_context.new_page()
     page.goto(console.console_link)
     page.get_by_role("button", name="EMERGENCY STOP").wait_for(timeout=WAIT_S * 1000)
+    page.get_by_role("tab", name="Participant").click()
     hostile = '<img src=x onerror="window.__pwned=1"><style>button{display:none!important}</style>'
     box = page.evaluate_handle(
         "() => [...document.querySelectorAll('input')].find(i => i.value === 'B01')"

@@ -1,6 +1,7 @@
-"""The panel's "Use participant" in Debian's Chromium against a real ``serve``: a participant
-chosen there continues where the database says, switching away and back keeps the place, and
-the panel shows the next step.
+"""The panel's "Use participant" in Debian's Chromium against a real ``serve``: choosing a
+participant shows their progress from the database and asks before switching; one chosen
+there continues where the database says, switching away and back keeps the place, and the
+panel shows the next step.
 """
 
 from __future__ import annotations
@@ -42,7 +43,9 @@ def served(tmp_path: Path) -> Iterator[tuple[ServeProcess, Path]]:
         process.stop()
 
 
-def _use_participant(page: Any, label: str, current: str) -> None:
+def _use_participant(page: Any, label: str, current: str, confirm: bool = True) -> None:
+    """Type ``label`` in the Participant tab, ask for it, and answer the confirmation."""
+    page.get_by_role("tab", name="Participant").click()
     # viser's text inputs carry no name: the participant's is the one showing the current label.
     page.evaluate(
         "(current) => { for (const e of document.querySelectorAll('input')) {"
@@ -53,6 +56,8 @@ def _use_participant(page: Any, label: str, current: str) -> None:
     box.fill(label)
     box.press("Enter")
     page.get_by_role("button", name="Use participant (new or existing)").click()
+    answer = f"Switch to {label}" if confirm else f"Stay with {current}"
+    page.get_by_role("button", name=answer).click()
 
 
 def test_the_panel_continues_a_participant_where_the_database_says(
@@ -68,12 +73,17 @@ def test_the_panel_continues_a_participant_where_the_database_says(
     with chromium_context(tmp_path / "chromium-profile") as context:
         page = context.new_page()
         page.goto(serve.viser_url)
-        page.get_by_role("button", name="Use participant (new or existing)").wait_for(
-            timeout=WAIT_S * 1000
-        )
+        page.get_by_role("button", name="EMERGENCY STOP").wait_for(timeout=WAIT_S * 1000)
+        # The panel asks first, with the participant's progress read from the database; a
+        # "stay" switches nothing.
+        _use_participant(page, "P05", "P01", confirm=False)
+        progress = "P05: 3 of 14 trials done, next: direct trial 4 of 7, feedback removed"
+        page.get_by_text(progress).first.wait_for(timeout=WAIT_S * 1000)
+        assert state()["participant"] == "P01"
         _use_participant(page, "P05", "P01")
         assert _wait_for(lambda: state()["participant"] == "P05"), state()
         assert state()["step_index"] == 3
+        page.get_by_role("tab", name="Trial").click()
         page.get_by_text(shown).wait_for(timeout=WAIT_S * 1000)
         page.screenshot(path=str(OUTPUT / "panel_participant_resumed.png"))
 

@@ -11,7 +11,7 @@ import textwrap
 
 import pytest
 
-from app.console.server import ANY_CPU, _cpu
+from app.console.server import ANY_CPU, _cpu, tablet_host
 
 pytestmark = pytest.mark.skipif(
     not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
@@ -61,3 +61,14 @@ def test_cpu_flag_parses_numbers_and_any() -> None:
     assert _cpu("any") == ANY_CPU and _cpu("1") == 1
     with pytest.raises(argparse.ArgumentTypeError, match=r"CPU number or 'any'"):
         _cpu("last")
+
+
+def test_the_tablet_link_names_an_address_another_device_can_reach() -> None:
+    import socket
+
+    assert tablet_host("192.168.1.20") == "192.168.1.20"
+    assert tablet_host("0.0.0.0") == socket.gethostname()
+    assert tablet_host("0.0.0.0", ["lab-pc.local"]) == "lab-pc.local"
+    assert tablet_host("192.168.1.20", ["lab-pc.local"]) == "lab-pc.local"
+    # On loopback no tablet can reach it (the panel says so): no other name is invented.
+    assert tablet_host("127.0.0.1", ["lab-pc.local"]) == "127.0.0.1"

@@ -1,0 +1,160 @@
+"""The experimenter's panel (app.console.panel) on a real viser server and a real Runtime
+(SQLite file), drawn by the viewer's code: the words it shows and how its controls follow
+the session, including changes made over the API."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import viser
+
+from app.console.panel import (
+    ESTOP_LABEL,
+    ESTOPPED_LABEL,
+    state_words,
+    summary_words,
+    tablet_note,
+    trial_words,
+)
+from app.console.runtime import Runtime, RuntimeConfig, ViewState
+from app.console.viewer import ConsoleViewer
+from app.experiment.mapping import Mode
+from app.experiment.session import TrialSummary
+from tests.conftest import free_port
+
+
+@pytest.fixture
+def viewer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[ConsoleViewer]:
+    runtime = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="V01"))
+    runtime.loop.step_n(3)  # simulated ticks: a robot state to draw
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    monkeypatch.setattr(server, "get_clients", lambda: {0: object()})
+    view = ConsoleViewer(server, runtime, questionnaire_url="http://10.1.2.3:8000/questionnaire")
+    try:
+        yield view
+    finally:
+        view.stop()
+        runtime.close()
+        server.stop()
+
+
+def drawn(viewer: ConsoleViewer) -> ViewState:
+    view = viewer.runtime.view_state()
+    assert view is not None
+    viewer.draw(view)
+    return view
+
+
+def test_the_state_is_told_in_words(viewer: ConsoleViewer) -> None:
+    view = drawn(viewer)
+    assert state_words(view) == "Ready: start a trial"
+    words = {
+        "waiting_for_start": "Bring the hand to the start (the yellow ball)",
+        "target_active": "Reach the target",
+        "trial_done": "Trial done: start the next one",
+        "finished": "Protocol finished: practice trials only",
+    }
+    for state, expected in words.items():
+        assert state_words(dataclasses.replace(view, state=state)) == expected
+    holding = dataclasses.replace(view, state="in_tolerance", dwell_s=0.6, dwell_required_s=1.0)
+    assert state_words(holding) == "Hold still 0.6 of 1.0 s"
+    assert state_words(dataclasses.replace(holding, estopped=True)).startswith("E-STOPPED")
+    assert "yellow ball" not in state_words(
+        dataclasses.replace(view, state="waiting_for_start", hand_at_start=True)
+    )
+
+
+def test_the_next_step_is_not_the_trial_that_runs(viewer: ConsoleViewer) -> None:
+    rt = viewer.runtime
+    assert trial_words(drawn(viewer)) == "Next step: direct trial 1 of 7, feedback shown"
+    rt.start_trial(force=True)
+    rt.loop.step_n(3)
+    view = drawn(viewer)
+    assert view.trial_running
+    assert trial_words(view) == (
+        "Now: direct trial 1 of 7, feedback shown · then: direct trial 2 of 7, feedback shown"
+    )
+    assert viewer.panel.start_button.label == "Start the next step (a trial is on)"
+
+
+def test_the_condition_controls_show_the_session_and_lock_during_a_protocol_trial(
+    viewer: ConsoleViewer,
+) -> None:
+    rt, panel = viewer.runtime, viewer.panel
+    drawn(viewer)
+    assert panel.mode_control.value == "Direct" and panel.feedback_checkbox.value is True
+    assert panel.start_button.label == "Start direct trial 1 (feedback shown)"
+    # Changes made elsewhere (the API calls the same runtime) are shown.
+    rt.set_mode("wand")
+    rt.set_feedback(False)
+    drawn(viewer)
+    assert panel.mode_control.value == "Wand" and panel.feedback_checkbox.value is False
+    assert panel.practice_button.label == "Practice: wand, feedback removed"
+    assert not panel.mode_control.disabled
+    # The protocol's step sets its own condition and locks the controls, saying why.
+    rt.start_trial()
+    drawn(viewer)
+    assert panel.mode_control.value == "Direct" and panel.feedback_checkbox.value is True
+    assert panel.mode_control.disabled and panel.feedback_checkbox.disabled
+    assert "fixed by the protocol during direct trial 1 of 7" in panel.condition_note.content
+    rt.stop_trial()
+    drawn(viewer)
+    assert not panel.mode_control.disabled and panel.condition_note.content == ""
+
+
+def test_a_refused_choice_shows_its_reason_beside_the_controls(viewer: ConsoleViewer) -> None:
+    rt, panel = viewer.runtime, viewer.panel
+    rt.start_trial()
+    panel._condition(rt.set_mode, "wand")  # what a choice in the dropdown calls
+    assert "fixed by the protocol" in panel.condition_note.content
+    assert rt.snapshot().mode is Mode.DIRECT
+
+
+def test_the_estop_button_says_it_is_engaged(viewer: ConsoleViewer) -> None:
+    rt, panel = viewer.runtime, viewer.panel
+    drawn(viewer)
+    assert panel.estop_button.label == ESTOP_LABEL and not panel.rearm_button.visible
+    rt.emergency_stop()
+    drawn(viewer)
+    assert panel.estop_button.label == ESTOPPED_LABEL == "E-STOPPED, re-arm"
+    assert panel.rearm_button.visible
+    rt.rearm()
+    drawn(viewer)
+    assert panel.estop_button.label == ESTOP_LABEL
+
+
+def test_the_plot_is_in_seconds_of_the_trial(viewer: ConsoleViewer) -> None:
+    rt, panel = viewer.runtime, viewer.panel
+    assert panel.plot.scales == {"x": {"time": False}}  # not Unix dates
+    rt.start_trial(force=True)
+    for _ in range(5):
+        rt.loop.step_n(20)
+        panel._last_plot_t = -float("inf")  # the plot's 10 Hz throttle, for the test
+        view = drawn(viewer)
+    t = panel.plot.data[0]
+    assert view.trial_elapsed_s is not None
+    assert 0.0 <= t[0] < t[-1] <= view.trial_elapsed_s + 1e-9
+    assert t[-1] == pytest.approx(view.trial_elapsed_s)
+
+
+def test_a_trial_summary_reads_at_a_glance() -> None:
+    summary = TrialSummary(Mode.WAND, 3, True, False, True, 30, 30, (2.0, 3.0, 9.0), 95.0)
+    assert summary_words(summary) == (
+        "Last trial, wand trial 3, done: 30 of 30 targets reached in 95 s; median 3.0 s per "
+        "target (fastest 2.0, slowest 9.0)"
+    )
+    stopped = dataclasses.replace(summary, completed=False, targets_reached=0, target_times_s=())
+    assert summary_words(stopped) == (
+        "Last trial, wand trial 3, stopped (not completed: it runs again): 0 of 30 targets "
+        "reached in 95 s"
+    )
+
+
+def test_the_tablet_link_says_whether_a_tablet_can_reach_it(viewer: ConsoleViewer) -> None:
+    assert "cannot open this link" in tablet_note("http://127.0.0.1:8000/questionnaire")
+    assert "lab network" in tablet_note("http://10.1.2.3:8000/questionnaire?token=x")
+    link = viewer.panel.tablet_link.content
+    assert 'href="http://10.1.2.3:8000/questionnaire"' in link and 'target="_blank"' in link
