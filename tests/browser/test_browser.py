@@ -450,7 +450,7 @@ def test_a_hostile_label_typed_in_the_console_is_refused_and_shown_as_text(
     page = browser_context.new_page()
     page.goto(console.console_link)
     page.get_by_role("button", name="EMERGENCY STOP").wait_for(timeout=WAIT_S * 1000)
-    page.get_by_role("tab", name="Participant").click()
+    page.get_by_role("tab", name="Participant").click(no_wait_after=True)
     hostile = '<img src=x onerror="window.__pwned=1"><style>button{display:none!important}</style>'
     box = page.evaluate_handle(
         "() => [...document.querySelectorAll('input')].find(i => i.value === 'B01')"
