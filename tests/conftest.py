@@ -65,6 +65,7 @@ class ServeProcess:
     #: The URLs serve printed: the console's (with its token when one is needed), the tablet's.
     console_url: str = ""
     tablet_url: str = ""
+    participant_url: str = ""
 
     @property
     def token(self) -> str | None:
@@ -135,8 +136,10 @@ def start_serve(tmp_dir: Path, *extra: str) -> ServeProcess:
         output = serve.output()
         console = re.search(r"^console:\s+(\S+)", output, re.MULTILINE)
         tablet = re.search(r"^tablet:\s+(\S+)", output, re.MULTILINE)
-        if console and tablet and _port_open(api_port):
+        participant = re.search(r"^participant:\s+(\S+)", output, re.MULTILINE)
+        if console and tablet and participant and _port_open(api_port):
             serve.console_url, serve.tablet_url = console.group(1), tablet.group(1)
+            serve.participant_url = participant.group(1)
             try:
                 state = httpx.get(f"{serve.api_url}/api/state", headers=serve.auth, timeout=2.0)
                 if state.status_code == 200:

@@ -24,11 +24,12 @@ import io
 import stat
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import msgspec
 import viser
 import websockets
 import websockets.asyncio.client
@@ -104,17 +105,75 @@ def start_private_viser() -> PrivateViser:
     return PrivateViser()
 
 
-class ViserRelay:
-    """viser's client page and WebSocket on the console's server, relayed to ``socket_path``."""
+#: What a read-only page's messages may be, to reach viser: its camera (the page's own view; the
+#: participant's server has no camera callback).
+READ_ONLY_PASSES = frozenset({"ViewerCameraMessage"})
+#: The pages' title (viser's client says "Viser").
+PAGE_TITLE = "wand-teleop"
+#: viser's client shows "Software WebGL rendering detected" (a notice that covers the top left of
+#: the scene until closed) when the WebGL renderer's name, read through the
+#: ``WEBGL_debug_renderer_info`` extension, is a software one; without the extension it skips
+#: that check (its documented path for browsers that hide the renderer). Our pages hide the
+#: extension from it; nothing else of the client uses it. The renderer's name stays readable
+#: to our own tests as ``window.wandRenderer``.
+HIDE_RENDERER_NOTICE = (
+    "<script>(() => {"
+    "const name = 'WEBGL_debug_renderer_info';"
+    "for (const C of [self.WebGLRenderingContext, self.WebGL2RenderingContext]) {"
+    " if (!C) continue; const get = C.prototype.getExtension;"
+    " C.prototype.getExtension = function (n) {"
+    "  if (n !== name) return get.call(this, n);"
+    "  const info = get.call(this, n);"
+    "  if (info) self.wandRenderer = this.getParameter(info.UNMASKED_RENDERER_WEBGL);"
+    "  return null; }; }"
+    "})();</script>"
+)
 
-    def __init__(self, socket_path: Path) -> None:
+
+def client_page(head_extra: str = "") -> bytes:
+    """viser's client page titled :data:`PAGE_TITLE`, with :data:`HIDE_RENDERER_NOTICE` and
+    ``head_extra`` before its own scripts."""
+    text = VISER_CLIENT.read_text(encoding="utf-8")
+    if "<title>Viser</title>" not in text or "</head>" not in text:
+        raise ViewUnavailable(f"viser {viser.__version__}'s client page has no <title> to rewrite")
+    text = text.replace("<title>Viser</title>", f"<title>{PAGE_TITLE}</title>", 1)
+    # Before the bundle (its first <script>): the notice check runs when the app mounts.
+    first_script = text.index("<script")
+    text = text[:first_script] + HIDE_RENDERER_NOTICE + head_extra + text[first_script:]
+    return text.encode("utf-8")
+
+
+class ViserRelay:
+    """viser's client page and WebSocket on the console's server, relayed to ``socket_path``.
+
+    Args:
+        socket_path: the private viser's socket.
+        path: where the page and its WebSocket are served (the client connects to the URL it
+            was loaded from, without a trailing slash).
+        head_extra: HTML added to the page's head (styles for the participant's page).
+        read_only: relay viser's messages to the page; of what the page sends, only
+            :data:`READ_ONLY_PASSES` reaches viser (its camera: viser counts a client as
+            connected from its first camera message); the rest is dropped here (counted in
+            :attr:`dropped`).
+    """
+
+    def __init__(
+        self,
+        socket_path: Path,
+        path: str = "/",
+        head_extra: str = "",
+        read_only: bool = False,
+    ) -> None:
         self.socket_path = socket_path
-        self._page = VISER_CLIENT.read_bytes()
+        self.path = path
+        self.read_only = read_only
+        self.dropped = 0
+        self._page = client_page(head_extra)
 
     def install(self, app: Starlette) -> None:
-        """Add the page (``GET /``) and the WebSocket (``/``) to ``app``."""
-        app.router.add_route("/", self.page, methods=["GET"], include_in_schema=False)
-        app.router.add_websocket_route("/", self.websocket)
+        """Add the page (``GET path``) and the WebSocket (``path``) to ``app``."""
+        app.router.add_route(self.path, self.page, methods=["GET"], include_in_schema=False)
+        app.router.add_websocket_route(self.path, self.websocket)
 
     async def page(self, request: Request) -> Response:
         return Response(self._page, media_type="text/html; charset=utf-8")
@@ -136,12 +195,30 @@ class ViserRelay:
             return
         await ws.accept(subprotocol=upstream.subprotocol)
         try:
-            await _pump(ws, upstream)
+            await _pump(ws, upstream, self._passes if self.read_only else None)
         finally:
             await upstream.close()
 
+    def _passes(self, message: bytes | str) -> bool:
+        """Whether a message from a read-only page may go to viser (its camera only)."""
+        try:
+            raw = message.encode() if isinstance(message, str) else message
+            decoded = msgspec.msgpack.decode(raw)
+        except (msgspec.DecodeError, TypeError):
+            decoded = None
+        if isinstance(decoded, dict) and decoded.get("type") in READ_ONLY_PASSES:
+            return True
+        self.dropped += 1
+        return False
 
-async def _pump(ws: WebSocket, upstream: websockets.asyncio.client.ClientConnection) -> None:
+
+async def _pump(
+    ws: WebSocket,
+    upstream: websockets.asyncio.client.ClientConnection,
+    passes: Callable[[bytes | str], bool] | None = None,
+) -> None:
+    """Relay both ways; with ``passes``, what the page sends only where it says so."""
+
     async def down() -> None:
         async for message in upstream:
             if isinstance(message, bytes):
@@ -154,10 +231,12 @@ async def _pump(ws: WebSocket, upstream: websockets.asyncio.client.ClientConnect
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
                 return
-            if message.get("bytes") is not None:
-                await upstream.send(message["bytes"])
-            elif message.get("text") is not None:
-                await upstream.send(message["text"])
+            data = message.get("bytes")
+            if data is None:
+                data = message.get("text")
+            if data is None or (passes is not None and not passes(data)):
+                continue
+            await upstream.send(data)
 
     tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
     try:
@@ -176,4 +255,12 @@ async def _pump(ws: WebSocket, upstream: websockets.asyncio.client.ClientConnect
             await ws.close()
 
 
-__all__ = ["VISER_CLIENT", "PrivateViser", "ViewUnavailable", "ViserRelay", "start_private_viser"]
+__all__ = [
+    "PAGE_TITLE",
+    "VISER_CLIENT",
+    "PrivateViser",
+    "ViewUnavailable",
+    "ViserRelay",
+    "client_page",
+    "start_private_viser",
+]

@@ -14,7 +14,8 @@ handshakes alike, so no route can forget a check. In order:
 3. The access token, when :attr:`Access.console_token` is set: ``Authorization: Bearer``, the
    ``token`` query parameter or the cookie set by the console's link. Missing or wrong: 401 and
    nothing runs. The tablet token (:attr:`Access.tablet_token`) opens only
-   :data:`TABLET_ROUTES` (403 elsewhere).
+   :data:`TABLET_ROUTES`, the participant page's (:attr:`Access.participant_token`) only
+   :data:`PARTICIPANT_ROUTES` (403 elsewhere).
 4. State-changing methods take ``application/json`` only (415): an HTML form or a ``text/plain``
    "simple" request, which a foreign page can send without a CORS preflight, never reaches a
    route. A request without a body and without a content type is let through.
@@ -55,8 +56,11 @@ TABLET_ROUTES = frozenset(
         ("POST", "/api/questionnaires"),
     }
 )
+#: (method, path) pairs the participant page's token opens: the page and its WebSocket (a
+#: WebSocket handshake counts as a GET), whose relay drops whatever the page sends.
+PARTICIPANT_ROUTES = frozenset({("GET", "/participant")})
 #: Pages that a link with ``?token=`` opens: the token moves into a cookie and out of the URL.
-LINK_PAGES = frozenset({"/", "/questionnaire"})
+LINK_PAGES = frozenset({"/", "/questionnaire", "/participant"})
 SECURITY_HEADERS = (
     (b"x-frame-options", b"DENY"),
     (b"content-security-policy", b"frame-ancestors 'none'"),
@@ -115,12 +119,16 @@ class Access:
         console_token: the experimenter's token; None: no token needed (loopback default).
         tablet_token: the questionnaire tablet's token (only :data:`TABLET_ROUTES`); None
             when no token is needed.
+        participant_token: the participant page's token (only :data:`PARTICIPANT_ROUTES`: a
+            screen or headset that shows the scene and can do nothing else); None when no
+            token is needed.
     """
 
     hosts: frozenset[str]
     port: int
     console_token: str | None = None
     tablet_token: str | None = None
+    participant_token: str | None = None
     origins: frozenset[str] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -142,10 +150,20 @@ class Access:
     def tablet_cookie(self) -> str:
         return f"wand_tablet_{self.port}"
 
-    def link(self, host: str, path: str = "/", tablet: bool = False) -> str:
+    @property
+    def participant_cookie(self) -> str:
+        return f"wand_participant_{self.port}"
+
+    def link(
+        self, host: str, path: str = "/", tablet: bool = False, participant: bool = False
+    ) -> str:
         """The URL to open (with its token when one is needed)."""
         url = f"http://{_url_host(host)}:{self.port}{path}"
-        token = self.tablet_token if tablet else self.console_token
+        token = self.console_token
+        if tablet:
+            token = self.tablet_token
+        elif participant:
+            token = self.participant_token
         return f"{url}?{urlencode({'token': token})}" if token else url
 
     def host_allowed(self, header: str | None) -> bool:
@@ -155,7 +173,8 @@ class Access:
         return name is not None and name in self.hosts and port == self.port
 
     def role(self, token: str | None) -> str | None:
-        """``"console"``, ``"tablet"`` or None for ``token`` (constant-time comparisons)."""
+        """``"console"``, ``"tablet"``, ``"participant"`` or None for ``token`` (constant-time
+        comparisons)."""
         if not self.tokens_required:
             return "console"
         if not token:
@@ -165,6 +184,8 @@ class Access:
             return "console"
         if self.tablet_token and hmac.compare_digest(given, self.tablet_token.encode()):
             return "tablet"
+        if self.participant_token and hmac.compare_digest(given, self.participant_token.encode()):
+            return "participant"
         return None
 
 
@@ -250,6 +271,8 @@ class SecurityMiddleware:
         method = "GET" if scope["type"] == "websocket" else scope["method"]
         if role == "tablet" and (method, scope["path"]) not in TABLET_ROUTES:
             return 403, "the questionnaire tablet's token opens only the questionnaire", []
+        if role == "participant" and (method, scope["path"]) not in PARTICIPANT_ROUTES:
+            return 403, "the participant page's token opens only the participant page", []
         if scope["type"] == "http" and method in STATE_CHANGING:
             content_type = headers.get("content-type")
             if content_type is not None:
@@ -276,7 +299,8 @@ class SecurityMiddleware:
             except Exception:  # a malformed cookie header is no token
                 return None
             # The console's cookie wins over the tablet's when a browser holds both.
-            for name in (self.access.console_cookie, self.access.tablet_cookie):
+            access = self.access
+            for name in (access.console_cookie, access.tablet_cookie, access.participant_cookie):
                 if name in cookie and self.access.role(cookie[name].value) is not None:
                     return cookie[name].value
         return None
@@ -294,7 +318,11 @@ class SecurityMiddleware:
             return None
         rest = urlencode([(k, v) for k, v in pairs if k != "token"])
         location = scope["path"] + (f"?{rest}" if rest else "")
-        name = self.access.console_cookie if role == "console" else self.access.tablet_cookie
+        name = {
+            "console": self.access.console_cookie,
+            "tablet": self.access.tablet_cookie,
+            "participant": self.access.participant_cookie,
+        }[role]
         return location, name, token
 
 
@@ -358,6 +386,7 @@ async def _deny_websocket(scope: Scope, send: Send, status: int, message: str) -
 
 __all__ = [
     "LOOPBACK_NAMES",
+    "PARTICIPANT_ROUTES",
     "TABLET_ROUTES",
     "TOKEN_ENV",
     "Access",

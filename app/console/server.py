@@ -148,18 +148,27 @@ def access_for(args: argparse.Namespace) -> Access:
     required = args.token or args.token_file is not None or not is_loopback(args.host)
     console = (given or new_token()) if required else None
     tablet = new_token() if required else None
-    return Access(host_names(args.host, args.server_name), args.port, console, tablet)
+    participant = new_token() if required else None
+    return Access(host_names(args.host, args.server_name), args.port, console, tablet, participant)
 
 
-def console_app(runtime: Runtime, access: Access, view_socket: Path) -> Any:
+def console_app(
+    runtime: Runtime, access: Access, view_socket: Path, participant_socket: Path | None = None
+) -> Any:
     """The one ASGI application serve runs: the API, the questionnaire page, viser's page and
-    relayed WebSocket (to ``view_socket``), all behind the security middleware."""
+    relayed WebSocket (to ``view_socket``), the participant's page at ``/participant``
+    (relayed one way to ``participant_socket``), all behind the security middleware."""
     from app.console.api import create_app
+    from app.console.participant_view import PARTICIPANT_CSS, PARTICIPANT_PATH
     from app.console.relay import ViserRelay
     from app.console.security import SecurityMiddleware
 
     app = create_app(runtime)
     ViserRelay(view_socket).install(app)
+    if participant_socket is not None:
+        ViserRelay(
+            participant_socket, PARTICIPANT_PATH, head_extra=PARTICIPANT_CSS, read_only=True
+        ).install(app)
     return SecurityMiddleware(app, access)
 
 
@@ -244,6 +253,7 @@ def _run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.console.limits import WS_MAX_MESSAGE_BYTES
+    from app.console.participant_view import PARTICIPANT_PATH, ParticipantView
     from app.console.relay import PrivateViser
     from app.console.viewer import ConsoleViewer
 
@@ -274,6 +284,7 @@ def _run(args: argparse.Namespace) -> int:
         api_socket.close()
         raise
     view: PrivateViser | None = None
+    participant_view: PrivateViser | None = None
     viewer: ConsoleViewer | None = None
     tracker: natnet.NatNetHand | None = None
     try:
@@ -293,15 +304,24 @@ def _run(args: argparse.Namespace) -> int:
             runtime.add_input_status("natnet", tracker.status)
         runtime.start()
         view = PrivateViser()
+        # The participant's page: a viser server of its own (the scene, no GUI to click).
+        participant_view = PrivateViser()
         here = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
         # The tablet is another device: on a wildcard address, this machine's name.
         there = socket.gethostname() if args.host in ("0.0.0.0", "::") else args.host
         console_url = access.link(here, "/")
         tablet_url = access.link(there, "/questionnaire", tablet=True)
-        viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_url)
+        participant_url = access.link(there, PARTICIPANT_PATH, participant=True)
+        viewer = ConsoleViewer(
+            view.server,
+            runtime,
+            questionnaire_url=tablet_url,
+            participant=ParticipantView(participant_view.server, runtime.robot, runtime.layout),
+            participant_url=participant_url,
+        )
         viewer.start()
         config = uvicorn.Config(
-            console_app(runtime, access, view.socket_path),
+            console_app(runtime, access, view.socket_path, participant_view.socket_path),
             host=args.host,
             port=args.port,
             log_level="warning",
@@ -315,6 +335,7 @@ def _run(args: argparse.Namespace) -> int:
         api_server = uvicorn.Server(config)
         print(f"console:     {console_url}", flush=True)
         print(f"tablet:      {tablet_url}  (the questionnaire only)", flush=True)
+        print(f"participant: {participant_url}  (the scene only, drives nothing)", flush=True)
         api_url = f"http://{here}:{args.port}"
         print(f"API:         {api_url}/api  (docs at {api_url}/docs)", flush=True)
         if access.tokens_required:
@@ -365,6 +386,8 @@ def _run(args: argparse.Namespace) -> int:
         finally:
             if view is not None:
                 view.stop()
+            if participant_view is not None:
+                participant_view.stop()
             print("stopped; database closed", flush=True)
 
 

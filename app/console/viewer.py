@@ -1,13 +1,14 @@
-"""The console's viser scene (the headset view) and the experimenter's GUI.
+"""The console's viser scene and the experimenter's GUI (the participant's page is drawn too).
 
 The viewer only sends commands to :class:`app.console.runtime.Runtime` and reads its snapshots. A
 display thread redraws the scene at ``display_rate_hz`` from the latest snapshot, so drawing never
 slows the control loop, and batches each frame's updates in ``server.atomic()``.
 
 Colours follow the paper: the robot's effector light magenta and semi-transparent, the desired
-effector dark blue, the target red (green while the robot is within tolerance), all cubes of the
-same size. In Wand mode a stick joins the hand to the desired effector. Removing feedback hides
-the blue cube and the wand, nothing else.
+effector dark blue, the target red (green while the robot is within tolerance); the cubes are
+nested so that each shows when they coincide (see :mod:`app.console.scene`, which draws the
+scene into the console's server and the participant's). In Wand mode a stick joins the hand to
+the desired effector. Removing feedback hides the blue cube and the wand, nothing else.
 """
 
 from __future__ import annotations
@@ -26,35 +27,24 @@ import pinocchio as pin
 import viser
 import viser.uplot
 
+from app.console.participant_view import ConsoleOverlays
+
+# The scene's nodes, sizes and colours live in app.console.scene (drawn into both views).
+from app.console.scene import Scene, place
 from app.data.text import markdown_literal
 from app.errors import WandError
 from app.experiment.frames import (
     angle_deg,
-    pose_values,
     position_wxyz_from_se3,
     se3_from_position_wxyz,
 )
 
 if TYPE_CHECKING:
+    from app.console.participant_view import ParticipantView
     from app.console.runtime import Runtime, ViewState
 
 FloatArray = npt.NDArray[np.float64]
 
-#: Edge of the three cubes (effector, desired, target) and of the held cube, metres.
-CUBE_SIZE_M = 0.06
-#: Radius of the drawn wand, metres.
-WAND_RADIUS_M = 0.006
-
-EFFECTOR_RGB = (255, 120, 230)  # light magenta
-EFFECTOR_OPACITY = 0.5
-DESIRED_RGB = (10, 30, 140)  # dark blue
-TARGET_RGB = (220, 30, 30)
-TARGET_OK_RGB = (30, 190, 60)
-HAND_RGB = (200, 170, 120)
-START_RGB = (250, 200, 0)
-
-TABLE_RGB = (150, 120, 90)
-WORKSPACE_RGB = (90, 160, 230)
 #: The emergency stop's key in the console (viser hotkey; also in the command palette).
 ESTOP_HOTKEY: Final = "space"
 
@@ -95,60 +85,6 @@ def stale_overlay_html(beat: int) -> str:
     )
 
 
-def _rgb(rgba: tuple[float, float, float, float]) -> tuple[int, int, int]:
-    return (int(rgba[0] * 255), int(rgba[1] * 255), int(rgba[2] * 255))
-
-
-#: What each scene handle was last sent: (position, wxyz) as tuples of floats.
-_Sent = dict[int, tuple[tuple[float, ...], tuple[float, ...]]]
-
-
-def _place(handle: Any, T: pin.SE3, sent: _Sent | None) -> None:
-    """Move a scene handle to a world pose (wxyz through app.experiment.frames); unchanged:
-    nothing sent.
-
-    Every assignment is a message to every client, built while this thread holds the GIL that
-    the control loop and the pose stream need: the nodes that did not move (a still arm, a
-    target waiting to be reached) send nothing. The comparison is on plain tuples against what
-    was sent last (``sent``, per handle); None for a handle that clients move too (the
-    gizmo), which is compared with the handle's own state instead.
-    """
-    values = pose_values(T)
-    position, wxyz = tuple(values[:3]), tuple(values[3:])
-    if sent is None:
-        if not np.array_equal(handle.position, position):
-            handle.position = position
-        if not np.array_equal(handle.wxyz, wxyz):
-            handle.wxyz = wxyz
-        return
-    last = sent.get(id(handle))
-    if last is not None and last == (position, wxyz):
-        return
-    if last is None or last[0] != position:
-        handle.position = position
-    if last is None or last[1] != wxyz:
-        handle.wxyz = wxyz
-    sent[id(handle)] = (position, wxyz)
-
-
-#: The held stick's grip in the hand frame: along the hand's +x axis (the cylinder is along z).
-_GRIP = pin.SE3(pin.exp3(np.array([0.0, np.pi / 2, 0.0])), np.zeros(3))
-
-
-def _wand_pose(T_world_hand: pin.SE3, T_world_tip: pin.SE3) -> tuple[pin.SE3, float]:
-    """Pose of a cylinder (axis z, centred) joining the hand to the tip, and its length (m)."""
-    a = T_world_hand.translation
-    b = T_world_tip.translation
-    axis = b - a
-    length = float(np.linalg.norm(axis))
-    if length < 1e-9:
-        return pin.SE3(np.eye(3), a.copy()), 0.0
-    z = axis / length
-    # Any rotation taking +z onto the stick direction (the cylinder is symmetric about z).
-    rotation = pin.Quaternion.FromTwoVectors(np.array([0.0, 0.0, 1.0]), z).toRotationMatrix()
-    return pin.SE3(rotation, (a + b) / 2.0), length
-
-
 class ConsoleViewer:
     """Builds the scene and GUI on ``server`` and keeps them in sync with ``runtime``.
 
@@ -157,6 +93,8 @@ class ConsoleViewer:
         runtime: the session host (commands and snapshots).
         display_rate_hz: how often the scene is redrawn from a snapshot.
         questionnaire_url: the questionnaire page, linked from the GUI (None: no link).
+        participant: the participant's page (its own viser server), drawn by the same thread.
+        participant_url: the participant's page, linked from the GUI (None: no link).
     """
 
     def __init__(
@@ -165,11 +103,12 @@ class ConsoleViewer:
         runtime: Runtime,
         display_rate_hz: float = 45.0,
         questionnaire_url: str | None = None,
+        participant: ParticipantView | None = None,
+        participant_url: str | None = None,
     ) -> None:
         self.server = server
         self.runtime = runtime
         self.display_period_s = 1.0 / display_rate_hz
-        self._sent: _Sent = {}  # what each scene handle was last sent (see _place)
         self.robot = runtime.robot
         self.layout = runtime.layout
         # Our own Pinocchio data: the robot model's data belongs to the control thread.
@@ -187,82 +126,22 @@ class ConsoleViewer:
         self._beat = 0
         self._last_beat = -float("inf")
         self.questionnaire_url = questionnaire_url
+        self.participant = participant
         self._build_scene()
         self._build_gui()
+        self.overlays = ConsoleOverlays(server, self.layout, participant_url)
 
     # --- scene --------------------------------------------------------------------------------
     def _build_scene(self) -> None:
+        # The scene is the participant's too (app.console.scene); the console adds the gizmo.
+        self.scene = Scene(self.server, self.robot, self.layout)
+        sc = self.scene
+        self.visuals, self.link_handles = sc.visuals, sc.link_handles
+        self.effector, self.desired, self.wand = sc.effector, sc.desired, sc.wand
+        self.target, self.target_ok = sc.target, sc.target_ok
+        self.held_cube, self.held_stick_grip = sc.held_cube, sc.held_stick_grip
+        self.start_marker = sc.start_marker
         scene = self.server.scene
-        scene.set_up_direction("+z")
-        box = self.layout.box
-        lo, hi = np.array(box.lower_m), np.array(box.upper_m)
-        # The table the arm stands over, where the targets are: all of them lie above it.
-        scene.add_grid(
-            "/table", width=3.0, height=3.0, cell_size=0.1, position=(0.0, 0.0, box.table_z_m)
-        )
-        scene.add_box(
-            "/table/top",
-            color=TABLE_RGB,
-            dimensions=(3.0, 3.0, 0.01),
-            position=(0.0, 0.0, box.table_z_m - 0.006),
-            opacity=0.35,
-        )
-        # The workspace box the desired effector is kept in (drawn as its 12 edges).
-        corners = np.array(
-            [
-                [x, y, z]
-                for x in (lo[0], hi[0])
-                for y in (lo[1], hi[1])
-                for z in (max(lo[2], box.floor_z_m), hi[2])
-            ]
-        )
-        edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
-        scene.add_line_segments(
-            "/workspace",
-            points=np.array([[corners[a], corners[b]] for a, b in edges], dtype=np.float32),
-            colors=WORKSPACE_RGB,
-            thickness=0.006,  # metres
-        )
-        cam = self.server.initial_camera
-        cam.position = self.layout.eye_position_world
-        cam.look_at = self.layout.look_at_world
-        cam.up = (0.0, 0.0, 1.0)
-
-        # The effector's own visual is left out: the magenta cube stands for the effector, as in
-        # the paper's AR view, and an opaque tool would hide it.
-        self.visuals = tuple(v for v in self.robot.visuals if v.frame_id != self.robot.ee_frame_id)
-        self.link_handles = [
-            scene.add_mesh_simple(
-                f"/robot/link_{i}_{v.frame_name}",
-                vertices=np.asarray(v.mesh.vertices, dtype=np.float32),
-                faces=np.asarray(v.mesh.faces, dtype=np.uint32),
-                color=_rgb(v.rgba),
-                flat_shading=False,
-            )
-            for i, v in enumerate(self.visuals)
-        ]
-        size = (CUBE_SIZE_M, CUBE_SIZE_M, CUBE_SIZE_M)
-        self.effector = scene.add_box(
-            "/cubes/effector", color=EFFECTOR_RGB, dimensions=size, opacity=EFFECTOR_OPACITY
-        )
-        self.desired = scene.add_box("/cubes/desired", color=DESIRED_RGB, dimensions=size)
-        self.target = scene.add_box("/cubes/target", color=TARGET_RGB, dimensions=size)
-        self.target_ok = scene.add_box(
-            "/cubes/target_ok", color=TARGET_OK_RGB, dimensions=size, visible=False
-        )
-        self.wand = scene.add_cylinder(
-            "/hand/wand", radius=WAND_RADIUS_M, height=1.0, color=DESIRED_RGB, visible=False
-        )
-        self.held_cube = scene.add_box(
-            "/hand/held_cube", color=HAND_RGB, dimensions=size, opacity=0.8, visible=False
-        )
-        self.held_stick_grip = scene.add_cylinder(
-            "/hand/held_grip", radius=0.015, height=0.12, color=HAND_RGB, visible=False
-        )
-        self.start_marker = scene.add_icosphere(
-            "/start_marker", radius=0.02, color=START_RGB, opacity=0.7, visible=False
-        )
-        _place(self.start_marker, self.layout.T_world_hand_start, self._sent)
         p, q = position_wxyz_from_se3(self.layout.T_world_hand_start)
         self.gizmo = scene.add_transform_controls(
             "/gizmo_hand", scale=0.15, position=p, wxyz=q, depth_test=False, opacity=0.8
@@ -395,7 +274,10 @@ class ConsoleViewer:
 
     def _frame(self) -> None:
         # Nobody looking, nothing to draw: a client that connects gets the next frame.
-        view = self.runtime.view_state() if self.server.get_clients() else None
+        watched = bool(self.server.get_clients()) or (
+            self.participant is not None and self.participant.watched()
+        )
+        view = self.runtime.view_state() if watched else None
         if view is not None:
             self.draw(view)
             self._heartbeat()
@@ -406,6 +288,8 @@ class ConsoleViewer:
         if now - self._last_beat >= HEARTBEAT_PERIOD_S:
             self._beat += 1
             self.stale_overlay.content = stale_overlay_html(self._beat)
+            if self.participant is not None:
+                self.participant.heartbeat()
             self._last_beat = now
 
     def _frame_failed(self, exc: Exception) -> None:
@@ -451,64 +335,24 @@ class ConsoleViewer:
 
     def _move_gizmo(self, T_world_hand: pin.SE3 | None) -> None:
         if T_world_hand is not None:
-            _place(self.gizmo, T_world_hand, None)
+            place(self.gizmo, T_world_hand, None)
 
     def draw(self, view: ViewState) -> None:
-        """Update every scene node and status widget from one view state."""
+        """Update every scene node (both views) and status widget from one view state."""
         T_world_base = self.layout.T_world_base
-        model = self.robot.model
-        pin.framesForwardKinematics(model, self._data, view.q)
-        with self.server.atomic():
-            for handle, visual in zip(self.link_handles, self.visuals, strict=True):
-                _place(
-                    handle,
-                    T_world_base * self._data.oMf[visual.frame_id] * visual.T_frame_mesh,
-                    self._sent,
-                )
-            _place(self.effector, view.T_world_effector, self._sent)
-            self._draw_desired(view)
-            self._draw_target(view)
-            self._draw_hand(view)
-            self.start_marker.visible = view.show_start_marker
+        pin.framesForwardKinematics(self.robot.model, self._data, view.q)
+        link_poses = [
+            T_world_base * self._data.oMf[visual.frame_id] * visual.T_frame_mesh
+            for visual in self.visuals
+        ]
+        if self.server.get_clients():
+            with self.server.atomic():
+                self.scene.draw(view, link_poses)
+            self.overlays.draw(view)
+        if self.participant is not None and self.participant.watched():
+            self.participant.draw(view, link_poses)
         self._draw_status(view)
         self.frames_drawn += 1
-
-    # A hidden node is not moved (nothing to send); it is placed before it is shown again.
-
-    def _draw_desired(self, view: ViewState) -> None:
-        show = view.feedback and view.T_world_desired is not None
-        if show and view.T_world_desired is not None:
-            _place(self.desired, view.T_world_desired, self._sent)
-        self.desired.visible = show
-        wand = show and view.mode == "wand" and view.T_world_hand is not None
-        if wand and view.T_world_hand is not None and view.T_world_desired is not None:
-            T, length = _wand_pose(view.T_world_hand, view.T_world_desired)
-            _place(self.wand, T, self._sent)
-            length = max(round(length, 4), 1e-4)  # 0.1 mm steps: no message for tremor
-            if self.wand.height != length:
-                self.wand.height = length
-        self.wand.visible = wand
-
-    def _draw_target(self, view: ViewState) -> None:
-        T_target = view.T_world_target
-        shown = self.target_ok if view.in_tolerance else self.target
-        hidden = self.target if view.in_tolerance else self.target_ok
-        if T_target is not None:
-            _place(shown, T_target, self._sent)
-        shown.visible = T_target is not None
-        hidden.visible = False
-
-    def _draw_hand(self, view: ViewState) -> None:
-        T_hand = view.T_world_hand
-        cube = T_hand is not None and view.mode == "direct"
-        stick = T_hand is not None and view.mode == "wand"
-        if cube and T_hand is not None:
-            _place(self.held_cube, T_hand, self._sent)
-        if stick and T_hand is not None:
-            # The grip lies along the hand's +x axis, the wand's direction.
-            _place(self.held_stick_grip, T_hand.act(_GRIP), self._sent)
-        self.held_cube.visible = cube
-        self.held_stick_grip.visible = stick
 
     def _draw_fault(self, view: ViewState) -> None:
         """The red banner while the loop is in its fault state, and its clear button."""

@@ -476,7 +476,7 @@ def _pixels_near(path: Path, rgb: tuple[int, int, int], tol: int, scene_only: bo
 def test_space_stops_the_arm_and_a_fault_shows_a_red_banner_until_cleared(
     console: Console, browser_context: Any
 ) -> None:
-    from app.console.viewer import WORKSPACE_RGB
+    from app.console.scene import WORKSPACE_RGB
 
     OUTPUT.mkdir(parents=True, exist_ok=True)
     api = httpx.Client(base_url=console.api_url, timeout=10.0, headers=console.auth)

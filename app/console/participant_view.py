@@ -1,0 +1,252 @@
+"""The participant's page and the overlays both views share.
+
+The participant's page (``/participant`` on the console's one port) is the scene alone, seen
+from the participant's eye point, for a second monitor, a projector or a headset's browser: no
+panel, no e-stop button, no gizmo, no notices. It is a second viser server on its own private
+Unix socket (:func:`app.console.relay.start_private_viser`), relayed one way only
+(:class:`app.console.relay.ViserRelay` with ``read_only=True``: nothing the page sends reaches
+any server), and the viewer thread draws the same :class:`app.console.scene.Scene` into it.
+
+The eye point is the layout's (:attr:`app.experiment.layout.Layout.eye_position_world`): the
+operator's head, 0.35 m behind the hand start (away from the robot) and 0.45 m above it,
+looking at the effector start, as the paper's headset saw the arm. The page's camera is not
+draggable (the canvas takes no pointer input), so a touch on the projector's PC cannot move it.
+
+Overlays (viser GUI HTML, which the client renders as it is, without script): a latched red
+E-STOPPED banner over the scene while the e-stop is engaged (both views), the "view stale"
+heartbeat (the participant's; the console has its own), and in the console a small top and
+side view of the workspace (:func:`depth_map_svg`) so the experimenter judges depth at a glance.
+"""
+
+from __future__ import annotations
+
+import html
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pinocchio as pin
+import viser
+
+from app.console.scene import (
+    DESIRED_RGB,
+    DESIRED_SIZE_M,
+    EFFECTOR_RGB,
+    EFFECTOR_SIZE_M,
+    HAND_RGB,
+    TARGET_OK_RGB,
+    TARGET_RGB,
+    TARGET_SIZE_M,
+    Scene,
+)
+
+if TYPE_CHECKING:
+    from app.console.runtime import ViewState
+    from app.experiment.layout import Layout
+    from robot.model import RobotModel
+
+#: Where the participant's page is served on the console's port.
+PARTICIPANT_PATH = "/participant"
+#: The participant's camera's vertical field of view (degrees): a monitor or projector at
+#: arm's length; a headset's browser shows the same picture.
+PARTICIPANT_FOV_DEG = 60.0
+#: How often the console's top/side view is redrawn (Hz): it is HTML, rebuilt by the browser.
+DEPTH_MAP_RATE_HZ = 5.0
+
+#: Added to the participant's page: the panel and the notices hidden, our overlays kept (a
+#: child may be visible in a hidden parent), and the canvas not draggable.
+PARTICIPANT_CSS = (
+    "<style>"
+    "[data-floating-window],[data-dock-side]{visibility:hidden!important}"
+    ".wand-overlay,.wand-overlay *{visibility:visible}"
+    ".wand-view-stale{visibility:hidden}"
+    ".mantine-Notifications-root{display:none!important}"
+    "canvas{pointer-events:none!important}"
+    "</style>"
+)
+
+
+def estop_banner_html(estopped: bool, fault: str | None, participant: bool) -> str:
+    """The banner over a view while the arm is stopped (empty when it is not).
+
+    E-stop: "E-STOPPED" in red, latched until re-armed (the controller latches it). A fault
+    stops the arm too: the participant sees "STOPPED"; the console has its own fault banner
+    with the reason, in the panel.
+    """
+    if estopped:
+        words = "E-STOPPED" if participant else "E-STOPPED: the arm is stopped until re-armed"
+    elif fault is not None and participant:
+        words = "STOPPED"
+    else:
+        return ""
+    if participant:
+        place = "left:0;right:0;top:0;text-align:center;font-size:44px;padding:18px"
+    else:
+        place = "left:16px;top:16px;font-size:24px;padding:10px 18px;border-radius:6px"
+    return (
+        f'<div class="wand-overlay" id="wand-estop" style="position:fixed;{place};'
+        "z-index:9000;background:#c0141c;color:#fff;font-family:sans-serif;font-weight:700;"
+        f'pointer-events:none;box-shadow:0 2px 10px rgba(0,0,0,.4)">{html.escape(words)}</div>'
+    )
+
+
+def _square(x: float, y: float, size: float, rgb: tuple[int, int, int], fill: bool) -> str:
+    colour = f"rgb{rgb}"
+    style = f'fill="{colour}" fill-opacity="0.85"' if fill else 'fill="none"'
+    return (
+        f'<rect x="{x - size / 2:.1f}" y="{y - size / 2:.1f}" width="{size:.1f}" '
+        f'height="{size:.1f}" {style} stroke="{colour}" stroke-width="2"/>'
+    )
+
+
+def depth_map_svg(view: ViewState, layout: Layout) -> str:
+    """A top view and a side view of the workspace with the cubes, as SVG (in the console).
+
+    Top view: the participant's left-right (world y) across, depth (world x) up the page, the
+    robot at the top. Side view: depth (world x) across, the robot on the left, height (z) up,
+    the table as a line. Cubes are drawn to scale: target red (green in tolerance), current
+    magenta, desired dark blue (only while feedback is shown), the hand a tan dot.
+    """
+    box = layout.box
+    lo, hi = np.array(box.lower_m), np.array(box.upper_m)
+    base = layout.T_world_base.translation
+    hand_start = layout.T_world_hand_start.translation
+    x0, x1 = min(lo[0], base[0]) - 0.1, max(hi[0], hand_start[0]) + 0.1
+    y0, y1 = lo[1] - 0.1, hi[1] + 0.1
+    z0, z1 = box.table_z_m - 0.05, hi[2] + 0.1
+    width_px = 150.0
+    s = width_px / max(y1 - y0, x1 - x0)  # px per metre, the same in both views
+
+    def top(p: np.ndarray) -> tuple[float, float]:
+        return (p[1] - y0) * s, (x1 - p[0]) * s
+
+    def side(p: np.ndarray) -> tuple[float, float]:
+        return (p[0] - x0) * s, (z1 - p[2]) * s
+
+    cubes: list[tuple[pin.SE3 | None, float, tuple[int, int, int], bool]] = [
+        (
+            view.T_world_target,
+            TARGET_SIZE_M,
+            TARGET_OK_RGB if view.in_tolerance else TARGET_RGB,
+            False,
+        ),
+        (view.T_world_effector, EFFECTOR_SIZE_M, EFFECTOR_RGB, False),
+        (view.T_world_desired if view.feedback else None, DESIRED_SIZE_M, DESIRED_RGB, True),
+    ]
+
+    def panel(project: object, rect: tuple[np.ndarray, np.ndarray], extra: str) -> str:
+        assert callable(project)
+        (ax, ay), (bx, by) = project(rect[0]), project(rect[1])
+        parts = [
+            f'<rect x="{min(ax, bx):.1f}" y="{min(ay, by):.1f}" width="{abs(bx - ax):.1f}" '
+            f'height="{abs(by - ay):.1f}" fill="none" stroke="rgb(90,160,230)" '
+            'stroke-width="1.5"/>',
+            extra,
+        ]
+        for T, size, rgb, fill in cubes:
+            if T is not None:
+                cx, cy = project(T.translation)
+                parts.append(_square(cx, cy, size * s, rgb, fill))
+        if view.T_world_hand is not None:
+            hx, hy = project(view.T_world_hand.translation)
+            parts.append(f'<circle cx="{hx:.1f}" cy="{hy:.1f}" r="4" fill="rgb{HAND_RGB}"/>')
+        return "".join(parts)
+
+    floor = max(lo[2], box.floor_z_m)
+    bx, by = top(base)
+    top_svg = panel(
+        top,
+        (np.array([lo[0], lo[1], 0.0]), np.array([hi[0], hi[1], 0.0])),
+        f'<circle cx="{bx:.1f}" cy="{by:.1f}" r="6" fill="rgb(110,110,115)"/>',
+    )
+    tz = (z1 - box.table_z_m) * s
+    sx, sy = side(base)
+    side_svg = panel(
+        side,
+        (np.array([lo[0], 0.0, floor]), np.array([hi[0], 0.0, hi[2]])),
+        f'<line x1="0" y1="{tz:.1f}" x2="{(x1 - x0) * s:.1f}" y2="{tz:.1f}" '
+        'stroke="rgb(150,120,90)" stroke-width="4"/>'
+        f'<rect x="{sx - 6:.1f}" y="{sy:.1f}" width="12" height="{tz - sy:.1f}" '
+        'fill="rgb(110,110,115)"/>',
+    )
+    w_top, h_top = (y1 - y0) * s, (x1 - x0) * s
+    w_side, h_side = (x1 - x0) * s, (z1 - z0) * s
+    label = 'font-size="11" fill="#333" font-family="sans-serif"'
+    return (
+        '<div class="wand-overlay" id="wand-depth-map" style="position:fixed;left:12px;'
+        "bottom:96px;z-index:8000;background:rgba(255,255,255,.88);border-radius:6px;"
+        'padding:6px;pointer-events:none;box-shadow:0 1px 6px rgba(0,0,0,.25)">'
+        f'<svg width="{w_top + w_side + 16:.0f}" height="{max(h_top, h_side) + 16:.0f}">'
+        f'<text x="2" y="11" {label}>top (robot up)</text>'
+        f'<g transform="translate(0,14)">{top_svg}</g>'
+        f'<text x="{w_top + 16:.0f}" y="11" {label}>side (robot left)</text>'
+        f'<g transform="translate({w_top + 16:.0f},14)">{side_svg}</g>'
+        "</svg></div>"
+    )
+
+
+class ParticipantView:
+    """The participant's viser server: the scene and its overlays, nothing that takes input.
+
+    Args:
+        server: a viser server of its own (on its private socket).
+        robot, layout: as for :class:`app.console.scene.Scene`.
+    """
+
+    def __init__(self, server: viser.ViserServer, robot: RobotModel, layout: Layout) -> None:
+        from app.console.viewer import stale_overlay_html
+
+        self.server = server
+        server.gui.configure_theme(show_logo=False, show_share_button=False)
+        self.scene = Scene(server, robot, layout, participant=True)
+        server.initial_camera.fov = float(np.radians(PARTICIPANT_FOV_DEG))
+        self._stale = stale_overlay_html
+        self.stale_overlay = server.gui.add_html(stale_overlay_html(0), order=-1000.0)
+        self.estop_banner = server.gui.add_html("", order=-999.0)
+        self._beat = 0
+
+    def watched(self) -> bool:
+        return bool(self.server.get_clients())
+
+    def draw(self, view: ViewState, link_poses: list[pin.SE3]) -> None:
+        with self.server.atomic():
+            self.scene.draw(view, link_poses)
+        banner = estop_banner_html(view.estopped, view.fault, participant=True)
+        if self.estop_banner.content != banner:
+            self.estop_banner.content = banner
+
+    def heartbeat(self) -> None:
+        self._beat += 1
+        self.stale_overlay.content = self._stale(self._beat)
+
+
+class ConsoleOverlays:
+    """What the console's view shows over its scene: the E-STOPPED banner, the top/side view,
+    and the link to the participant's page (in the panel)."""
+
+    def __init__(
+        self, server: viser.ViserServer, layout: Layout, participant_url: str | None
+    ) -> None:
+        gui = server.gui
+        self.layout = layout
+        self.estop_banner = gui.add_html("", order=-999.0)
+        self.depth_map = gui.add_html("", order=-998.0)
+        self._last_map = -float("inf")
+        self.participant_link = None
+        if participant_url:
+            self.participant_link = gui.add_html(
+                f'<a href="{html.escape(participant_url)}" target="_blank" rel="noopener">'
+                "Participant view (open on the participant's screen)</a>",
+                order=-997.0,
+            )
+
+    def draw(self, view: ViewState) -> None:
+        banner = estop_banner_html(view.estopped, view.fault, participant=False)
+        if self.estop_banner.content != banner:
+            self.estop_banner.content = banner
+        now = time.monotonic()
+        if now - self._last_map >= 1.0 / DEPTH_MAP_RATE_HZ:
+            self._last_map = now
+            svg = depth_map_svg(view, self.layout)
+            if self.depth_map.content != svg:
+                self.depth_map.content = svg
