@@ -11,9 +11,9 @@ that when they coincide (the robot on its desired pose, a target in tolerance) e
   (8 cm across on the Gen3);
 - the robot's current effector: a larger translucent magenta cube with opaque magenta edges,
   through which the blue one shows;
-- the target: the largest, a faint red shell with thick red edges; while the robot is within
-  tolerance it turns green with a green halo, and for :data:`FLASH_S` after a target is reached
-  a larger green flash stays where it was.
+- the target: the largest, thick red edges and faint far faces; while the robot is within
+  tolerance it turns green with a green halo (three rings), and for :data:`FLASH_S` after a
+  target is reached larger green rings stay where it was.
 
 The arm's last two links are drawn translucent, so the cubes at the wrist are not hidden by it.
 Depth: a table the size of the layout's workspace footprint at its table height (with a 10 cm
@@ -63,7 +63,7 @@ LAST_LINK_OPACITY = 0.3
 TRANSLUCENT_LINKS = 2
 
 EFFECTOR_RGB = (255, 120, 230)  # light magenta
-EFFECTOR_OPACITY = 0.35
+EFFECTOR_OPACITY = 0.45
 DESIRED_RGB = (10, 30, 140)  # dark blue
 TARGET_RGB = (220, 30, 30)
 TARGET_OK_RGB = (30, 190, 60)
@@ -73,6 +73,7 @@ START_RGB = (250, 200, 0)
 TABLE_RGB = (150, 120, 90)
 WORKSPACE_RGB = (90, 160, 230)
 PEDESTAL_RGB = (110, 110, 115)
+DROP_LINE_RGB = (70, 70, 70)
 #: Edge lines (world thickness, metres).
 EDGE_THICKNESS_M = 0.004
 #: The footprints' height above the table, metres (above the grid, below anything else).
@@ -126,6 +127,18 @@ def cube_edges(size_m: float) -> npt.NDArray[np.float32]:
     corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
     edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
     return np.array([[corners[a], corners[b]] for a, b in edges], dtype=np.float32)
+
+
+def halo_rings(radius_m: float, segments: int = 48) -> npt.NDArray[np.float32]:
+    """Three circles of ``radius_m`` about the origin (in the xy, xz and yz planes) as line
+    segments, (3 * segments, 2, 3): a halo that reads from any eye point."""
+    a = np.linspace(0.0, 2.0 * np.pi, segments + 1)
+    c, s = radius_m * np.cos(a), radius_m * np.sin(a)
+    zero = np.zeros_like(a)
+    rings = [np.stack(axes, axis=1) for axes in ((c, s, zero), (c, zero, s), (zero, c, s))]
+    return np.concatenate([np.stack([ring[:-1], ring[1:]], axis=1) for ring in rings]).astype(
+        np.float32
+    )
 
 
 #: The held stick's grip in the hand frame: along the hand's +x axis (the cylinder is along z).
@@ -218,23 +231,22 @@ class Scene:
             "/cubes/effector/edges",
             points=cube_edges(EFFECTOR_SIZE_M),
             colors=EFFECTOR_RGB,
-            thickness=EDGE_THICKNESS_M,
+            thickness=EDGE_THICKNESS_M * 1.5,
         )
         self.target = self._target_shell("/cubes/target", TARGET_RGB, visible=True)
         self.target_ok = self._target_shell("/cubes/target_ok", TARGET_OK_RGB, visible=False)
-        self.halo = scene.add_icosphere(
+        # Rings, not a translucent sphere: a sphere's faces would tint the cubes inside it.
+        self.halo = scene.add_line_segments(
             "/cubes/target_ok/halo",
-            radius=HALO_RADIUS_M,
-            color=TARGET_OK_RGB,
-            opacity=0.22,
-            subdivisions=2,
+            points=halo_rings(HALO_RADIUS_M),
+            colors=TARGET_OK_RGB,
+            thickness=EDGE_THICKNESS_M,
         )
-        self.flash = scene.add_icosphere(
+        self.flash = scene.add_line_segments(
             "/cubes/flash",
-            radius=FLASH_RADIUS_M,
-            color=TARGET_OK_RGB,
-            opacity=0.35,
-            subdivisions=2,
+            points=halo_rings(FLASH_RADIUS_M),
+            colors=TARGET_OK_RGB,
+            thickness=EDGE_THICKNESS_M * 2,
             visible=False,
         )
         self.wand = scene.add_cylinder(
@@ -275,6 +287,10 @@ class Scene:
             color=rgb,
             dimensions=(TARGET_SIZE_M,) * 3,
             opacity=TARGET_OPACITY,
+            # Its far faces only: a translucent face in front would write depth over the
+            # translucent magenta cube inside it and hide it (three.js draws transparent
+            # objects with depth writes, sorted by their centres, which coincide here).
+            side="back",
             visible=visible,
         )
         scene.add_line_segments(
@@ -357,18 +373,15 @@ class Scene:
             "desired": footprint("/depth/desired", DESIRED_RGB, DESIRED_SIZE_M),
             "effector": footprint("/depth/effector", EFFECTOR_RGB, EFFECTOR_SIZE_M),
             "target": footprint("/depth/target", TARGET_RGB, TARGET_SIZE_M),
+            "target_ok": footprint("/depth/target_ok", TARGET_OK_RGB, TARGET_SIZE_M),
         }
-        self._target_footprint_rgb = TARGET_RGB
         # One node for the three drop-lines (desired, effector, target): one message per frame
-        # at most; a hidden cube's line is collapsed onto the table.
-        self._drop_colors = np.array(
-            [[c, c] for c in (DESIRED_RGB, EFFECTOR_RGB, TARGET_RGB)], dtype=np.uint8
-        )
-        self._drop_colors_sent = self._drop_colors
+        # at most; a hidden cube's line is collapsed onto the table. Neutral grey: the
+        # footprints carry the colours.
         self.drop_lines = scene.add_line_segments(
             "/depth/drop_lines",
             points=np.zeros((3, 2, 3), dtype=np.float32),
-            colors=self._drop_colors,
+            colors=DROP_LINE_RGB,
             thickness=0.003,
         )
 
@@ -447,7 +460,12 @@ class Scene:
             ("target", view.T_world_target),
         )
         points = np.zeros((3, 2, 3), dtype=np.float32)
+        if view.T_world_target is not None:
+            # Green in tolerance, as the target: two nodes shown in turn (as the shells).
+            self.footprints["target" if view.in_tolerance else "target_ok"].visible = False
         for i, (name, T) in enumerate(cubes):
+            if name == "target" and view.in_tolerance:
+                name = "target_ok"
             node = self.footprints[name]
             if T is None:
                 node.visible = False
@@ -457,15 +475,8 @@ class Scene:
             node.visible = True
             points[i, 0] = _mm(p)
             points[i, 1] = _mm(np.array([p[0], p[1], z_table]))
-        rgb = TARGET_OK_RGB if view.in_tolerance else TARGET_RGB
-        if rgb != self._target_footprint_rgb:
-            self.footprints["target"].color = rgb
-            self._target_footprint_rgb = rgb
-        colors = self._drop_colors.copy()
-        colors[2] = rgb
+        if view.T_world_target is None:
+            self.footprints["target_ok"].visible = False
         if self._drop_points is None or not np.array_equal(points, self._drop_points):
             self.drop_lines.points = points
             self._drop_points = points
-        if not np.array_equal(colors, self._drop_colors_sent):
-            self.drop_lines.colors = colors
-            self._drop_colors_sent = colors
