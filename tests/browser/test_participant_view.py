@@ -58,7 +58,7 @@ def blue(rgb: Pixels) -> Pixels:
     """The desired cube's dark blue, lit or shaded, also seen through the magenta shell (the
     workspace box's light blue edges are not: their green is high)."""
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-    return (b > r + 40) & (b > g + 60) & (r < 130) & (g < 100)
+    return (b > r + 60) & (b > g + 70) & (r < 150) & (g < 130)
 
 
 def magenta(rgb: Pixels) -> Pixels:
@@ -76,8 +76,11 @@ def green(rgb: Pixels) -> Pixels:
     return (g > 120) & (g > r + 60) & (g > b + 40)
 
 
-#: Enough pixels of a colour to call the cube seen (a 2-3 px edge along a side is ~200).
-SEEN_PX = 300
+#: Enough pixels of a colour to call the cube seen. Measured at 1280x800: this look gave, on
+#: the desired pose, blue 4108 / magenta 2532 / red 2047, in tolerance blue 2869 / magenta 1019 /
+#: green 3897; the look before issue 13 (equal 6 cm cubes, an opaque wrist) blue 515 and
+#: magenta 174 on the desired pose, which this threshold fails.
+SEEN_PX = 800
 
 
 def counts(path: Path) -> dict[str, int]:
@@ -185,6 +188,7 @@ def test_the_participant_page_shows_each_cube_when_they_coincide(
         OUTPUT / "participant_on_desired.png",
         lambda c: c["blue"] > SEEN_PX and c["magenta"] > SEEN_PX and c["red"] > SEEN_PX,
     )
+    print("on the desired pose:", seen)
     assert seen["blue"] > SEEN_PX, f"the desired cube shows at the wrist: {seen}"
     assert seen["magenta"] > SEEN_PX, f"the current effector shows at the wrist: {seen}"
     assert seen["red"] > SEEN_PX, f"the target shows: {seen}"
@@ -209,6 +213,7 @@ def test_the_participant_page_shows_each_cube_when_they_coincide(
         OUTPUT / "participant_in_tolerance.png",
         lambda c: c["green"] > SEEN_PX and c["blue"] > SEEN_PX and c["magenta"] > SEEN_PX,
     )
+    print("in tolerance:", seen)
     assert seen["green"] > SEEN_PX, f"the reached target shows green: {seen}"
     assert seen["blue"] > SEEN_PX, f"the desired cube shows inside it: {seen}"
     assert seen["magenta"] > SEEN_PX, f"the current effector shows inside it: {seen}"
