@@ -195,6 +195,9 @@ class Scene:
         self._drop_points: npt.NDArray[np.float32] | None = None
         scene = server.scene
         scene.set_up_direction("+z")
+        # No shadow maps: rendering them doubles a frame's cost in software WebGL (this machine's
+        # Chromium; benchmarks/view.py), and the footprints under the cubes are the depth cue.
+        scene.configure_default_lights(enabled=True, cast_shadow=False)
         self._build_table()
         cam = server.initial_camera
         cam.position = layout.eye_position_world

@@ -1,0 +1,589 @@
+"""The participant's view: pose to scene, pose to pixels, frames drawn, server-side latency.
+
+In Debian's Chromium (software WebGL on this machine), against a real ``serve`` and, in the
+same run, a bare viser server moving one box from a thread at the viewer's rate (45 Hz) to the
+last pose it received over a WebSocket (the baseline), measured the same way:
+
+- **pose to scene**: from sending a hand pose over the WebSocket (``/api/ws/pose``; the
+  baseline's own socket) to the first frame the page renders with the blue cube's scene node at
+  its new place (a per-frame hook: three.js announces its renderer and scenes to
+  ``__THREE_DEVTOOLS__``; the hook wraps ``renderer.render`` and reads the node's position);
+- **pose to pixels**: to the first screencast frame (Chrome's ``Page.startScreencast``, frames
+  with their swap timestamps) in which the blue pixels' centroid has moved to the new place;
+- both as p50/p95 over ``--jumps`` 4 cm jumps of the hand (Direct mode, so the desired cube
+  jumps 4 cm too), at 1280x800 and 800x500;
+- **frames drawn per second** while a 1 kHz stream moves the hand (render calls counted);
+- **arrival to scene message** (server side): from sending a pose to a loopback viser client
+  receiving the scene message that carries it (decoded; its position identifies the pose),
+  during the 1 kHz stream: an upper bound on arrival-to-leaving-the-process (two loopback hops);
+- **missed control ticks** during the 1 kHz stream with the console's page alone and with the
+  participant's page open too (what the second viser server costs the control loop).
+
+Goals (issue 13): pose to scene and pose to pixels within 1.2x of the bare baseline at both
+sizes; arrival to scene message p99 under one viewer frame (22 ms at 45 Hz). The machine is
+shared: the load average is printed with the table. Run from the worktree::
+
+    PYTHONPATH=. .venv/bin/python benchmarks/view.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import io
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import httpx
+import msgspec
+import numpy as np
+import viser
+import websockets
+import zstandard
+from PIL import Image
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ingest import REPO, free_port, stop, wait_http
+
+from app.console.participant_view import PARTICIPANT_FOV_DEG
+from app.console.scene import DESIRED_RGB, DESIRED_SIZE_M
+from app.experiment.layout import default_layout
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader"]
+VIEWER_HZ = 45.0
+JUMP_M = 0.04
+HOLD_S = 0.8  # between jumps: the picture settles, the next jump starts from rest
+STREAM_RATE_HZ = 1000.0
+STREAM_STEP_M = 0.00002  # 2 cm/s at 1 kHz
+SIZES = ((1280, 800), (800, 500))
+SCENE_GOAL_RATIO = 1.2
+ARRIVAL_GOAL_MS = 22.0
+
+#: The per-frame page hook (see the module docstring). Records [epoch ms, x, y, z] of the
+#: dark blue cube's node (the highest node of that colour: its footprint on the table is
+#: the same blue) at every render.
+HOOK = """
+(() => {
+  const hex = "HEX";
+  window.__wandFrames = [];
+  window.__THREE_DEVTOOLS__ = new EventTarget();
+  window.__THREE_DEVTOOLS__.addEventListener('observe', (e) => {
+    const o = e.detail;
+    if (!o || typeof o.render !== 'function' || o.__wandWrapped) return;
+    o.__wandWrapped = true;
+    const render = o.render.bind(o);
+    o.render = (scene, camera) => {
+      render(scene, camera);
+      let best = null;
+      scene.traverse(m => {
+        if (m.isMesh && m.material && m.material.color
+            && m.material.color.getHexString() === hex && m.parent
+            && (best === null || m.parent.position.z > best.position.z)) best = m.parent;
+      });
+      window.__wandFrames.push([performance.timeOrigin + performance.now(),
+        best ? best.position.x : null, best ? best.position.y : null,
+        best ? best.position.z : null]);
+    };
+  });
+})();
+""".replace("HEX", "".join(f"{c:02x}" for c in DESIRED_RGB))
+
+
+def blue_mask(rgb: np.ndarray) -> np.ndarray:
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    return (b > r + 60) & (b > g + 70) & (r < 150) & (g < 130)
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+# --- the baseline: a bare viser server, one box, moved at the viewer's rate ------------
+class BareViser:
+    """One box on a bare viser server, moved from a thread at 45 Hz to the last position a
+    WebSocket client sent (``{"position_m": [x, y, z]}``)."""
+
+    def __init__(self, position: tuple[float, float, float]) -> None:
+        layout = default_layout()
+        self.port, self.pose_port = free_port(), free_port()
+        self.server = viser.ViserServer(host="127.0.0.1", port=self.port, verbose=False)
+        self.server.scene.set_up_direction("+z")
+        cam = self.server.initial_camera
+        cam.position, cam.look_at, cam.up = (
+            layout.eye_position_world,
+            layout.look_at_world,
+            (0, 0, 1),
+        )
+        cam.fov = float(np.radians(PARTICIPANT_FOV_DEG))
+        self.box = self.server.scene.add_box(
+            "/cubes/desired", color=DESIRED_RGB, dimensions=(DESIRED_SIZE_M,) * 3, position=position
+        )
+        self.latest: tuple[float, ...] = position
+        self._stop = threading.Event()
+        self._loop = asyncio.new_event_loop()
+        threading.Thread(target=self._serve, daemon=True).start()
+        threading.Thread(target=self._move, daemon=True).start()
+        self.url = f"http://127.0.0.1:{self.port}/"
+        self.ws_url = f"ws://127.0.0.1:{self.pose_port}/"
+        self.view_ws = f"ws://127.0.0.1:{self.port}/"
+
+    def _serve(self) -> None:
+        async def handler(ws: Any) -> None:
+            async for message in ws:
+                self.latest = tuple(json.loads(message)["position_m"])
+
+        async def main() -> None:
+            async with websockets.serve(handler, "127.0.0.1", self.pose_port):
+                while not self._stop.is_set():
+                    await asyncio.sleep(0.1)
+
+        self._loop.run_until_complete(main())
+
+    def _move(self) -> None:
+        sent: tuple[float, ...] | None = None
+        while not self._stop.wait(1.0 / VIEWER_HZ):
+            if self.server.get_clients() and self.latest != sent:
+                sent = self.latest
+                self.box.position = sent
+
+    def close(self) -> None:
+        self._stop.set()
+        self.server.stop()
+
+
+CAMERA_MESSAGE = msgspec.msgpack.encode(
+    {
+        "type": "ViewerCameraMessage",
+        "wxyz": [1.0, 0.0, 0.0, 0.0],
+        "position": [1.0, 0.0, 0.5],
+        "fov": 1.0,
+        "near": 0.01,
+        "far": 100.0,
+        "image_height": 800,
+        "image_width": 1280,
+        "look_at": [0.0, 0.0, 0.0],
+        "up_direction": [0.0, 0.0, 1.0],
+    }
+)
+
+
+# --- a viser client that records the cube's scene messages -------------------------------------
+class SceneTap:
+    """A loopback viser client: (receive time in epoch ms, position) of every position message
+    of ``/cubes/desired`` it gets."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.received: list[tuple[float, tuple[float, float, float]]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
+        self._thread.start()
+
+    async def _run(self) -> None:
+        zstd = zstandard.ZstdDecompressor()
+        async with websockets.connect(
+            self.url,
+            subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
+            max_size=None,
+            compression=None,
+        ) as ws:
+            # A camera message: viser counts a client as connected from its first one.
+            await ws.send(CAMERA_MESSAGE)
+            while not self._stop.is_set():
+                try:
+                    data = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                now = time.time() * 1000.0
+                if not isinstance(data, bytes):
+                    continue
+                size = int.from_bytes(data[:8], "little")
+                clen = int.from_bytes(data[8:16], "little")
+                inner = msgspec.msgpack.decode(
+                    zstd.decompress(data[16 : 16 + clen], max_output_size=size)
+                )
+                for m in inner.get("messages", ()):
+                    if m.get("type") == "SetPositionMessage" and m.get("name") == "/cubes/desired":
+                        self.received.append((now, tuple(m["position"])))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+# --- the pose sender: 100 Hz holding, jumps, a 1 kHz stream ---------------------------------------
+class Sender:
+    """Streams the hand (``body(position)`` messages) from its own thread: ``position`` is held
+    at 100 Hz (a quiet source would re-anchor the mapping at its next pose, and the desired
+    cube would not jump), ``jump`` switches it, ``stream`` runs a 1 kHz ramp along y."""
+
+    def __init__(self, url: str, body: Any, position: np.ndarray) -> None:
+        self.url, self.body = url, body
+        self.position = position.copy()
+        self.jumps: list[float] = []
+        self.stream_sent: list[tuple[float, float]] = []  # (epoch ms, y offset)
+        self._stream_n = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
+        self._thread.start()
+
+    async def _run(self) -> None:
+        async with websockets.connect(self.url, max_size=None) as ws:
+
+            async def drain() -> None:
+                async for _ in ws:
+                    pass
+
+            reader = asyncio.create_task(drain())
+            origin = None
+            while not self._stop.is_set():
+                if self._stream_n > 0:
+                    if origin is None:
+                        origin = self.position.copy()
+                        start = time.perf_counter()
+                        k = 0
+                    k += 1
+                    p = origin + np.array([0.0, STREAM_STEP_M * k, 0.0])
+                    self.stream_sent.append((time.time() * 1000.0, STREAM_STEP_M * k))
+                    await ws.send(json.dumps(self.body(p)))
+                    self._stream_n -= 1
+                    if self._stream_n == 0:
+                        self.position, origin = p, None
+                    delay = start + k / STREAM_RATE_HZ - time.perf_counter()
+                    await asyncio.sleep(max(0.0, delay))
+                    continue
+                await ws.send(json.dumps(self.body(self.position)))
+                await asyncio.sleep(0.01)
+            reader.cancel()
+
+    def jump(self, dy: float) -> None:
+        self.position = self.position + np.array([0.0, dy, 0.0])
+        self.jumps.append(time.time() * 1000.0)
+
+    def stream(self, seconds: float) -> None:
+        self.stream_sent.clear()
+        self._stream_n = int(seconds * STREAM_RATE_HZ)
+        while self._stream_n > 0:
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+@contextmanager
+def chromium() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+def measure_jumps(
+    browser: Any, url: str, sender: Sender, size: tuple[int, int], jumps: int
+) -> dict[str, list[float]]:
+    """Pose-to-scene and pose-to-pixels (ms) of ``jumps`` jumps, alternating +/- 4 cm."""
+    page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    page.add_init_script(HOOK)
+    page.goto(url)
+    page.wait_for_selector("canvas", timeout=180_000)
+    deadline = time.monotonic() + 180
+    while not page.evaluate("() => window.__wandFrames.some(f => f[1] !== null)"):
+        assert time.monotonic() < deadline, "the blue cube was never drawn"
+        page.wait_for_timeout(200)
+    page.wait_for_timeout(2000)
+    cdp = page.context.new_cdp_session(page)
+    shots: list[tuple[float, str]] = []
+
+    def on_frame(event: dict[str, Any]) -> None:
+        shots.append((event["metadata"]["timestamp"] * 1000.0, event["data"]))
+        cdp.send("Page.screencastFrameAck", {"sessionId": event["sessionId"]})
+
+    cdp.on("Page.screencastFrame", on_frame)
+    cdp.send("Page.startScreencast", {"format": "jpeg", "quality": 70, "everyNthFrame": 1})
+    page.evaluate("() => { window.__wandFrames = []; }")
+    sender.jumps.clear()
+    for k in range(jumps):
+        sender.jump(JUMP_M if k % 2 == 0 else -JUMP_M)
+        page.wait_for_timeout(HOLD_S * 1000)
+    cdp.send("Page.stopScreencast")
+    frames = page.evaluate("() => window.__wandFrames")
+    page.close()
+    if os.environ.get("VIEW_BENCH_DEBUG"):
+        print(
+            url,
+            size,
+            "frames",
+            len(frames),
+            "with node",
+            sum(f[2] is not None for f in frames),
+            "shots",
+            len(shots),
+            frames[:3],
+            file=sys.stderr,
+        )
+
+    scene: list[float] = []
+    pixels: list[float] = []
+    centroids: list[tuple[float, np.ndarray]] = []
+    for t, data in shots:
+        image = Image.open(io.BytesIO(base64.b64decode(data))).convert("RGB")
+        ys, xs = np.nonzero(blue_mask(np.asarray(image, dtype=np.int32)))
+        if xs.size > 20:
+            centroids.append((t, np.array([xs.mean(), ys.mean()])))
+    for k, t_jump in enumerate(sender.jumps):
+        t_next = sender.jumps[k + 1] if k + 1 < len(sender.jumps) else t_jump + HOLD_S * 1000
+        # Scene: the node within 5 mm of where it settles after the jump (the mapping may turn
+        # the hand's 4 cm into another direction, never another length).
+        after = [
+            np.array(f[1:], dtype=float)
+            for f in frames
+            if t_jump <= f[0] < t_next and f[1] is not None
+        ]
+        times = [f[0] for f in frames if t_jump <= f[0] < t_next and f[1] is not None]
+        before = [
+            np.array(f[1:], dtype=float) for f in frames if f[0] < t_jump and f[1] is not None
+        ]
+        if before and after and np.linalg.norm(after[-1] - before[-1]) > JUMP_M / 2:
+            i = next(i for i, p in enumerate(after) if np.linalg.norm(p - after[-1]) < 0.005)
+            scene.append(times[i] - t_jump)
+        # Pixels: the centroid past half-way from where it was to where it settles.
+        c_before = [c for t, c in centroids if t < t_jump]  # frames come only on repaints
+        c_after = [(t, c) for t, c in centroids if t_jump <= t < t_next]
+        if c_before and len(c_after) >= 2:
+            old, new = c_before[-1], c_after[-1][1]
+            shift = float(np.linalg.norm(new - old))
+            if shift > 3:
+                hit = next(t for t, c in c_after if np.linalg.norm(c - old) > shift / 2)
+                pixels.append(hit - t_jump)
+    return {"scene": scene, "pixels": pixels}
+
+
+def stream_phase(
+    browser: Any,
+    urls: list[str],
+    sender: Sender,
+    tap: SceneTap | None,
+    seconds: float,
+    state_url: str | None,
+) -> dict[str, float | list[float]]:
+    """A 1 kHz stream with ``urls`` open: frames drawn per second (first page), arrival to
+    scene message (ms, from ``tap``), missed control ticks (from ``state_url``)."""
+    pages = []
+    for url in urls:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.add_init_script(HOOK)
+        page.goto(url)
+        page.wait_for_selector("canvas", timeout=180_000)
+        pages.append(page)
+    time.sleep(5.0)  # the initial scene drawn
+    before = httpx.get(state_url).json()["loop"] if state_url else None
+    pages[0].evaluate("() => { window.__wandFrames = []; }")
+    if tap is not None:
+        tap.received.clear()
+    t0 = time.time() * 1000.0
+    done = threading.Event()
+    threading.Thread(target=lambda: (sender.stream(seconds), done.set()), daemon=True).start()
+    while not done.is_set():
+        pages[0].wait_for_timeout(100)
+    t1 = time.time() * 1000.0
+    frames = pages[0].evaluate("() => window.__wandFrames")
+    after = httpx.get(state_url).json()["loop"] if state_url else None
+    for page in pages:
+        page.close()
+    drawn = [f for f in frames if t0 <= f[0] <= t1]
+    out: dict[str, float | list[float]] = {"fps": len(drawn) / ((t1 - t0) / 1000.0)}
+    if before is not None and after is not None:
+        ticks = after["ticks"] - before["ticks"]
+        out["missed"] = (after["missed_ticks"] - before["missed_ticks"]) / max(ticks, 1.0)
+    if tap is not None and sender.stream_sent:
+        sent = sender.stream_sent
+        times = np.array([t for t, _ in sent])
+        offsets = np.array([dy for _, dy in sent])
+        latencies = []
+        first: tuple[np.ndarray, float] | None = None
+        for t_recv, position in tap.received:
+            p = np.array(position, dtype=float)
+            if first is None:
+                # The first message carries the last pose sent before it (an estimate that
+                # fixes the origin; it is not counted).
+                i0 = int(np.searchsorted(times, t_recv)) - 1
+                if i0 >= 0:
+                    first = (p, float(offsets[i0]))
+                continue
+            # The ramp is straight (the mapping turns it, keeps its length): the distance from
+            # the first message's position says which pose a message carries.
+            travelled = first[1] + float(np.linalg.norm(p - first[0]))
+            i = int(np.argmin(np.abs(offsets - travelled)))
+            if abs(offsets[i] - travelled) < STREAM_STEP_M * 0.6 and times[i] <= t_recv:
+                latencies.append(t_recv - times[i])
+        out["arrival"] = latencies
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--jumps", type=int, default=30)
+    parser.add_argument("--stream-s", type=float, default=3.0)
+    args = parser.parse_args()
+    load_before = os.getloadavg()
+    port = free_port()
+    api = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    rows: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp, chromium() as browser:
+        serve = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "app.cli",
+                "serve",
+                "--port",
+                str(port),
+                "--db",
+                str(Path(tmp) / "view.sqlite"),
+            ],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.DEVNULL,
+        )
+        bare = None
+        try:
+            wait_http(f"{api}/api/state", serve)
+            state = httpx.get(f"{api}/api/state").json()
+            start = state["start_hand"]
+            wxyz = start["wxyz"]
+
+            def serve_body(p: np.ndarray) -> dict[str, Any]:
+                return {"t_s": 0.0, "frame": "world", "position_m": p.tolist(), "wxyz": wxyz}
+
+            sender = Sender(
+                f"ws://127.0.0.1:{port}/api/ws/pose", serve_body, np.array(start["position_m"])
+            )
+            time.sleep(1.0)
+            # A trial running: the desired effector follows the hand (and is drawn).
+            httpx.post(f"{api}/api/trial/start", json={}).raise_for_status()
+            httpx.post(f"{api}/api/trial/force-start", json={})
+            deadline = time.monotonic() + 30
+            while httpx.get(f"{api}/api/state").json()["desired"] is None:
+                assert time.monotonic() < deadline, "no desired effector"
+                time.sleep(0.2)
+            desired = httpx.get(f"{api}/api/state").json()["desired"]["position_m"]
+            bare = BareViser(tuple(desired))
+            bare_sender = Sender(
+                bare.ws_url,
+                lambda p: {
+                    "position_m": (p - np.array(start["position_m"]) + np.array(desired)).tolist()
+                },
+                np.array(start["position_m"]),
+            )
+            for size in SIZES:
+                key = f"{size[0]}x{size[1]}"
+                rows[("serve", key)] = measure_jumps(
+                    browser, f"{api}/participant", sender, size, args.jumps
+                )
+                rows[("bare", key)] = measure_jumps(
+                    browser, bare.url, bare_sender, size, args.jumps
+                )
+            tap = SceneTap(f"ws://127.0.0.1:{port}/participant")
+            rows["serve_stream"] = stream_phase(
+                browser, [f"{api}/participant"], sender, tap, args.stream_s, f"{api}/api/state"
+            )
+            tap.close()
+            bare_tap = SceneTap(bare.view_ws)
+            rows["bare_stream"] = stream_phase(
+                browser, [bare.url], bare_sender, bare_tap, args.stream_s, None
+            )
+            bare_tap.close()
+            # What the participant's page costs the control loop: the console alone, then with it.
+            rows["console_only"] = stream_phase(
+                browser, [f"{api}/"], sender, None, args.stream_s, f"{api}/api/state"
+            )
+            rows["console_participant"] = stream_phase(
+                browser,
+                [f"{api}/", f"{api}/participant"],
+                sender,
+                None,
+                args.stream_s,
+                f"{api}/api/state",
+            )
+            sender.close()
+            bare_sender.close()
+        finally:
+            stop(serve)
+            if bare is not None:
+                bare.close()
+    print_table(rows, args, load_before, os.getloadavg())
+    return 0
+
+
+def print_table(
+    rows: dict[Any, Any],
+    args: argparse.Namespace,
+    load_before: tuple[float, ...],
+    load_after: tuple[float, ...],
+) -> None:
+    print(
+        f"\nbenchmarks/view.py: {args.jumps} jumps of {JUMP_M * 100:.0f} cm per size, "
+        f"a {args.stream_s:g} s 1 kHz stream; Chromium (SwiftShader); load average "
+        f"{load_before[0]:.2f} before, {load_after[0]:.2f} after (2 CPUs, shared)"
+    )
+    print(
+        f"{'measure':<34}{'serve p50':>10}{'p95':>8}{'bare p50':>10}{'p95':>8}"
+        f"{'ratio p50':>10}{'p95':>7}  goal"
+    )
+    for size in SIZES:
+        key = f"{size[0]}x{size[1]}"
+        for what, label in (("scene", "pose to scene"), ("pixels", "pose to pixels")):
+            s, b = rows[("serve", key)][what], rows[("bare", key)][what]
+            s50, s95, b50, b95 = (
+                percentile(s, 50),
+                percentile(s, 95),
+                percentile(b, 50),
+                percentile(b, 95),
+            )
+            r50, r95 = s50 / b50, s95 / b95
+            met = "met" if r50 <= SCENE_GOAL_RATIO and r95 <= SCENE_GOAL_RATIO else "NOT met"
+            print(
+                f"{label + ' ' + key + f' (n={len(s)}/{len(b)})':<34}{s50:>8.0f}ms{s95:>6.0f}ms"
+                f"{b50:>8.0f}ms{b95:>6.0f}ms{r50:>9.2f}x{r95:>6.2f}x  <= {SCENE_GOAL_RATIO}x "
+                f"{met}"
+            )
+    s, b = rows["serve_stream"], rows["bare_stream"]
+    print(
+        f"{'frames drawn / s, 1 kHz stream':<34}{s['fps']:>10.1f}{'':>8}{b['fps']:>10.1f}"
+        f"{'':>8}{s['fps'] / max(b['fps'], 1e-9):>9.2f}x"
+    )
+    sa, ba = s.get("arrival", []), b.get("arrival", [])
+    p99 = percentile(sa, 99)
+    print(
+        f"{'arrival to scene msg (n=' + str(len(sa)) + ')':<34}{percentile(sa, 50):>8.1f}ms"
+        f"{percentile(sa, 95):>6.1f}ms{percentile(ba, 50):>8.1f}ms{percentile(ba, 95):>6.1f}ms"
+        f"   p99 {p99:.1f} ms (bare {percentile(ba, 99):.1f})  < {ARRIVAL_GOAL_MS:g} ms "
+        f"{'met' if p99 < ARRIVAL_GOAL_MS else 'NOT met'}"
+    )
+    c, cp = rows["console_only"], rows["console_participant"]
+    print(
+        f"{'missed ticks, 1 kHz stream':<34}console page alone {c['missed'] * 100:.2f} %, "
+        f"with the participant's page {cp['missed'] * 100:.2f} % "
+        f"(serve stream with the participant page alone {s['missed'] * 100:.2f} %)"
+    )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
