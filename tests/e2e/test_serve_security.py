@@ -244,12 +244,14 @@ def test_serve_opens_one_port_and_a_foreign_host_gets_nothing_on_it(
         ports = _listening_tcp_ports(target.process.pid)
         # viser listens on a private Unix socket only: the console's port is the one TCP port.
         assert ports == {target.api_port}, ports
+        # Two private viser servers: the console's view and the participant's.
         views = [p for p in _unix_sockets(target.process.pid) if p.endswith("viser.sock")]
-        assert len(views) == 1, views
-        directory = Path(views[0]).parent
-        assert directory.stat().st_mode & 0o077 == 0, oct(directory.stat().st_mode)
+        assert len(views) == 2, views
+        for view in views:
+            directory = Path(view).parent
+            assert directory.stat().st_mode & 0o077 == 0, oct(directory.stat().st_mode)
         for port in ports:
-            for path in ("/", "/docs", "/questionnaire", "/api/state"):
+            for path in ("/", "/participant", "/docs", "/questionnaire", "/api/state"):
                 r = httpx.get(
                     f"http://127.0.0.1:{port}{path}", headers={**target.auth, "Host": FOREIGN_HOST}
                 )
