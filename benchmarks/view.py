@@ -365,7 +365,7 @@ def measure_jumps(
         # Pixels: the centroid past half-way from where it was to where it settles.
         c_before = [c for t, c in centroids if t < t_jump]  # frames come only on repaints
         c_after = [(t, c) for t, c in centroids if t_jump <= t < t_next]
-        if c_before and len(c_after) >= 2:
+        if c_before and c_after:  # on-demand rendering: one frame may be all there is
             old, new = c_before[-1], c_after[-1][1]
             shift = float(np.linalg.norm(new - old))
             if shift > 3:
