@@ -309,10 +309,20 @@ def measure_jumps(
     page.wait_for_timeout(2000)
     cdp = page.context.new_cdp_session(page)
     shots: list[tuple[float, str]] = []
+    unacked: list[int] = []
 
     def on_frame(event: dict[str, Any]) -> None:
+        # Acknowledged from the loop below: a CDP call inside Playwright's event handler (sync
+        # API) is never answered, and without acknowledgements Chrome sends no further frame.
         shots.append((event["metadata"]["timestamp"] * 1000.0, event["data"]))
-        cdp.send("Page.screencastFrameAck", {"sessionId": event["sessionId"]})
+        unacked.append(event["sessionId"])
+
+    def wait(ms: float) -> None:
+        end = time.monotonic() + ms / 1000.0
+        while time.monotonic() < end:
+            page.wait_for_timeout(5)
+            while unacked:
+                cdp.send("Page.screencastFrameAck", {"sessionId": unacked.pop()})
 
     cdp.on("Page.screencastFrame", on_frame)
     cdp.send("Page.startScreencast", {"format": "jpeg", "quality": 70, "everyNthFrame": 1})
@@ -320,7 +330,7 @@ def measure_jumps(
     sender.jumps.clear()
     for k in range(jumps):
         sender.jump(JUMP_M if k % 2 == 0 else -JUMP_M)
-        page.wait_for_timeout(HOLD_S * 1000)
+        wait(HOLD_S * 1000)
     cdp.send("Page.stopScreencast")
     frames = page.evaluate("() => window.__wandFrames")
     page.close()
