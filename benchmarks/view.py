@@ -309,11 +309,13 @@ def measure_jumps(
     page.wait_for_timeout(2000)
     cdp = page.context.new_cdp_session(page)
     shots: list[tuple[float, str]] = []
+    received: list[float] = []
     unacked: list[int] = []
 
     def on_frame(event: dict[str, Any]) -> None:
         # Acknowledged from the loop below: a CDP call inside Playwright's event handler (sync
         # API) is never answered, and without acknowledgements Chrome sends no further frame.
+        received.append(time.time() * 1000.0)
         shots.append((event["metadata"]["timestamp"] * 1000.0, event["data"]))
         unacked.append(event["sessionId"])
 
@@ -351,6 +353,12 @@ def measure_jumps(
     scene: list[float] = []
     pixels: list[float] = []
     centroids: list[tuple[float, np.ndarray]] = []
+    # The frames' swap timestamps are on Chrome's own clock (not always the epoch): mapped to
+    # the wall clock by the smallest delay between a swap and its frame reaching us, which
+    # makes pose to pixels an estimate low by that delay (a few ms at most).
+    if shots:
+        offset = min(r - t for r, (t, _) in zip(received, shots, strict=True))
+        shots = [(t + offset, data) for t, data in shots]
     for t, data in shots:
         image = Image.open(io.BytesIO(base64.b64decode(data))).convert("RGB")
         ys, xs = np.nonzero(blue_mask(np.asarray(image, dtype=np.int32)))
