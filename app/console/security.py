@@ -15,8 +15,10 @@ handshakes alike, so no route can forget a check. In order:
    ``token`` query parameter or the cookie set by the console's link. Missing or wrong: 401 and
    nothing runs. The tablet token (:attr:`Access.tablet_token`) opens only
    :data:`TABLET_ROUTES`, the pointer's (:attr:`Access.pointer_token`, a phone or headset as
-   the hand) only :data:`POINTER_ROUTES` (403 elsewhere). The role is left in the scope
-   (``scope["wand_role"]``) for the pose stream, which names a pointer's source itself.
+   the hand) only :data:`POINTER_ROUTES`, the participant page's
+   (:attr:`Access.participant_token`) only :data:`PARTICIPANT_ROUTES` (403 elsewhere). The role
+   is left in the scope (``scope["wand_role"]``) for the pose stream, which names a pointer's
+   source itself.
 4. State-changing methods take ``application/json`` only (415): an HTML form or a ``text/plain``
    "simple" request, which a foreign page can send without a CORS preflight, never reaches a
    route. A request without a body and without a content type is let through.
@@ -65,9 +67,13 @@ POINTER_ROUTES = frozenset(
         ("GET", "/api/ws/pose"),
     }
 )
+#: (method, path) pairs the participant page's token opens: the page and its WebSocket (a
+#: WebSocket handshake counts as a GET), whose relay drops whatever the page sends.
+PARTICIPANT_ROUTES = frozenset({("GET", "/participant")})
 #: Pages that a link with ``?token=`` opens: the token moves into a cookie and out of the URL.
-LINK_PAGES = frozenset({"/", "/questionnaire", "/pointer"})
-#: Where the middleware leaves the request's role ("console", "tablet", "pointer").
+LINK_PAGES = frozenset({"/", "/questionnaire", "/pointer", "/participant"})
+#: Where the middleware leaves the request's role ("console", "tablet", "pointer",
+#: "participant").
 ROLE_KEY = "wand_role"
 SECURITY_HEADERS = (
     (b"x-frame-options", b"DENY"),
@@ -130,6 +136,9 @@ class Access:
         pointer_token: the phone or headset pointer's token (only :data:`POINTER_ROUTES`);
             None when no token is needed.
         scheme: ``"https"`` under ``serve --tls``, else ``"http"`` (the origins and links).
+        participant_token: the participant page's token (only :data:`PARTICIPANT_ROUTES`: a
+            screen or headset that shows the scene and can do nothing else); None when no
+            token is needed.
     """
 
     hosts: frozenset[str]
@@ -138,6 +147,7 @@ class Access:
     tablet_token: str | None = None
     pointer_token: str | None = None
     scheme: str = "http"
+    participant_token: str | None = None
     origins: frozenset[str] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -165,17 +175,34 @@ class Access:
     def pointer_cookie(self) -> str:
         return f"wand_pointer_{self.port}"
 
-    def cookie_for(self, role: str) -> str:
-        return {"tablet": self.tablet_cookie, "pointer": self.pointer_cookie}.get(
-            role, self.console_cookie
-        )
+    @property
+    def participant_cookie(self) -> str:
+        return f"wand_participant_{self.port}"
 
-    def link(self, host: str, path: str = "/", tablet: bool = False, pointer: bool = False) -> str:
+    def cookie_for(self, role: str) -> str:
+        return {
+            "tablet": self.tablet_cookie,
+            "pointer": self.pointer_cookie,
+            "participant": self.participant_cookie,
+        }.get(role, self.console_cookie)
+
+    def link(
+        self,
+        host: str,
+        path: str = "/",
+        tablet: bool = False,
+        pointer: bool = False,
+        participant: bool = False,
+    ) -> str:
         """The URL to open (with its token when one is needed)."""
         url = f"{self.scheme}://{_url_host(host)}:{self.port}{path}"
-        token = (
-            self.tablet_token if tablet else self.pointer_token if pointer else self.console_token
-        )
+        token = self.console_token
+        if tablet:
+            token = self.tablet_token
+        elif pointer:
+            token = self.pointer_token
+        elif participant:
+            token = self.participant_token
         return f"{url}?{urlencode({'token': token})}" if token else url
 
     def host_allowed(self, header: str | None) -> bool:
@@ -185,8 +212,8 @@ class Access:
         return name is not None and name in self.hosts and port == self.port
 
     def role(self, token: str | None) -> str | None:
-        """``"console"``, ``"tablet"``, ``"pointer"`` or None for ``token`` (constant-time
-        comparisons)."""
+        """``"console"``, ``"tablet"``, ``"pointer"``, ``"participant"`` or None for ``token``
+        (constant-time comparisons)."""
         if not self.tokens_required:
             return "console"
         if not token:
@@ -198,6 +225,8 @@ class Access:
             return "tablet"
         if self.pointer_token and hmac.compare_digest(given, self.pointer_token.encode()):
             return "pointer"
+        if self.participant_token and hmac.compare_digest(given, self.participant_token.encode()):
+            return "participant"
         return None
 
 
@@ -285,6 +314,8 @@ class SecurityMiddleware:
             return 403, "the questionnaire tablet's token opens only the questionnaire", []
         if role == "pointer" and (method, scope["path"]) not in POINTER_ROUTES:
             return 403, "the pointer's token opens only the pointer page and its pose stream", []
+        if role == "participant" and (method, scope["path"]) not in PARTICIPANT_ROUTES:
+            return 403, "the participant page's token opens only the participant page", []
         scope[ROLE_KEY] = role
         if scope["type"] == "http" and method in STATE_CHANGING:
             content_type = headers.get("content-type")
@@ -313,7 +344,12 @@ class SecurityMiddleware:
                 return None
             # The console's cookie wins over the others when a browser holds several.
             access = self.access
-            for name in (access.console_cookie, access.tablet_cookie, access.pointer_cookie):
+            for name in (
+                access.console_cookie,
+                access.tablet_cookie,
+                access.pointer_cookie,
+                access.participant_cookie,
+            ):
                 if name in cookie and self.access.role(cookie[name].value) is not None:
                     return cookie[name].value
         return None
@@ -394,6 +430,7 @@ async def _deny_websocket(scope: Scope, send: Send, status: int, message: str) -
 
 __all__ = [
     "LOOPBACK_NAMES",
+    "PARTICIPANT_ROUTES",
     "POINTER_ROUTES",
     "ROLE_KEY",
     "TABLET_ROUTES",

@@ -29,6 +29,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from app.console import arms
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
 from app.console.security import TOKEN_ENV, Access, host_names, is_loopback, new_token
 from app.data.text import check_label
@@ -159,20 +160,49 @@ def access_for(args: argparse.Namespace) -> Access:
     console = (given or new_token()) if required else None
     tablet = new_token() if required else None
     pointer = new_token() if required else None
+    participant = new_token() if required else None
     scheme = "https" if getattr(args, "tls", False) else "http"
     hosts = host_names(args.host, args.server_name)
-    return Access(hosts, args.port, console, tablet, pointer, scheme)
+    return Access(
+        hosts,
+        args.port,
+        console,
+        tablet,
+        pointer_token=pointer,
+        scheme=scheme,
+        participant_token=participant,
+    )
 
 
-def console_app(runtime: Runtime, access: Access, view_socket: Path) -> Any:
+def tablet_host(bind: str, server_names: list[str] | tuple[str, ...] = ()) -> str:
+    """The host name the tablet's link uses: another device must reach it. A name given with
+    ``--server-name`` (the lab PC's DNS name) first; else the bound address, or on a wildcard
+    bind this machine's name; a loopback bind stays loopback (no tablet can reach it, and the
+    console's panel says so)."""
+    if server_names and not is_loopback(bind):
+        return server_names[0]
+    if bind in ("0.0.0.0", "::", ""):
+        return socket.gethostname()
+    return bind
+
+
+def console_app(
+    runtime: Runtime, access: Access, view_socket: Path, participant_socket: Path | None = None
+) -> Any:
     """The one ASGI application serve runs: the API, the questionnaire page, viser's page and
-    relayed WebSocket (to ``view_socket``), all behind the security middleware."""
+    relayed WebSocket (to ``view_socket``), the participant's page at ``/participant``
+    (relayed one way to ``participant_socket``), all behind the security middleware."""
     from app.console.api import create_app
+    from app.console.participant_view import PARTICIPANT_CSS, PARTICIPANT_PATH
     from app.console.relay import ViserRelay
     from app.console.security import SecurityMiddleware
 
     app = create_app(runtime)
     ViserRelay(view_socket).install(app)
+    if participant_socket is not None:
+        ViserRelay(
+            participant_socket, PARTICIPANT_PATH, head_extra=PARTICIPANT_CSS, read_only=True
+        ).install(app)
     return SecurityMiddleware(app, access)
 
 
@@ -247,6 +277,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     natnet.add_arguments(parser)
     replay.add_arguments(parser)
+    arms.add_arguments(parser)
     parser.add_argument(
         "--cpu",
         type=_cpu,
@@ -260,10 +291,11 @@ def run(args: argparse.Namespace) -> int:
     """Run until Ctrl-C or SIGTERM; returns the exit status (2: could not start, one line on
     stderr saying why)."""
     from app.errors import StorageError
+    from robot.errors import BackendUnavailable, InvalidServoConfig
 
     try:
         return _run(args)
-    except (StartupError, StorageError) as exc:
+    except (StartupError, StorageError, BackendUnavailable, InvalidServoConfig) as exc:
         print(f"wand-teleop serve: {exc}".replace("\n", " "), file=sys.stderr, flush=True)
         return EXIT_CANNOT_START
 
@@ -272,6 +304,7 @@ def _run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.console.limits import WS_MAX_MESSAGE_BYTES
+    from app.console.participant_view import PARTICIPANT_PATH, ParticipantView
     from app.console.registration_panel import RegistrationPanel
     from app.console.relay import PrivateViser
     from app.console.tls import TlsFiles, self_signed
@@ -304,6 +337,7 @@ def _run(args: argparse.Namespace) -> int:
         api_socket.close()
         raise
     view: PrivateViser | None = None
+    participant_view: PrivateViser | None = None
     viewer: ConsoleViewer | None = None
     registration_panel: RegistrationPanel | None = None
     tracker: natnet.NatNetHand | replay.ReplayHand | None = None
@@ -341,20 +375,29 @@ def _run(args: argparse.Namespace) -> int:
         if isinstance(tracker, replay.ReplayHand):
             tracker.start()  # after the loop: the first poses meet a running session
         view = PrivateViser()
+        # The participant's page: a viser server of its own (the scene, no GUI to click).
+        participant_view = PrivateViser()
         here = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
-        # The tablet is another device: on a wildcard address, this machine's name.
-        there = socket.gethostname() if args.host in ("0.0.0.0", "::") else args.host
+        # The tablet is another device: an address it can reach (see tablet_host).
+        there = tablet_host(args.host, args.server_name)
         console_url = access.link(here, "/")
         tablet_url = access.link(there, "/questionnaire", tablet=True)
         pointer_url = access.link(there, "/pointer", pointer=True)
+        participant_url = access.link(there, PARTICIPANT_PATH, participant=True)
         if args.tls:
             tls = self_signed(access.hosts)
-        viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_url)
+        viewer = ConsoleViewer(
+            view.server,
+            runtime,
+            questionnaire_url=tablet_url,
+            participant=ParticipantView(participant_view.server, runtime.robot, runtime.layout),
+            participant_url=participant_url,
+        )
         viewer.start()
         # Refreshed by its commands (its own refresh thread is not started: see the module).
         registration_panel = RegistrationPanel(view.server, runtime.registration)
         config = uvicorn.Config(
-            console_app(runtime, access, view.socket_path),
+            console_app(runtime, access, view.socket_path, participant_view.socket_path),
             host=args.host,
             port=args.port,
             log_level="warning",
@@ -371,6 +414,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"console:     {console_url}", flush=True)
         print(f"tablet:      {tablet_url}  (the questionnaire only)", flush=True)
         print(f"pointer:     {pointer_url}  (a phone or headset as the hand)", flush=True)
+        print(f"participant: {participant_url}  (the scene only, drives nothing)", flush=True)
         if tls is not None:
             print(f"TLS certificate (self-signed) SHA-256 {tls.fingerprint_sha256}", flush=True)
         api_url = f"{access.scheme}://{here}:{args.port}"
@@ -427,6 +471,8 @@ def _run(args: argparse.Namespace) -> int:
                 view.stop()
             if tls is not None:
                 tls.remove()
+            if participant_view is not None:
+                participant_view.stop()
             print("stopped; database closed", flush=True)
 
 
@@ -439,5 +485,7 @@ def _runtime(args: argparse.Namespace) -> Runtime:
             wand_length_m=args.wand_length,
             participant=args.participant,
             registration_threshold_m=args.registration_threshold_mm / 1000.0,
+            backend_factory=arms.backend_factory(args),
+            servo_config=arms.servo_config(args),
         )
     )
