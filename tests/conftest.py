@@ -65,6 +65,7 @@ class ServeProcess:
     #: The URLs serve printed: the console's (with its token when one is needed), the tablet's.
     console_url: str = ""
     tablet_url: str = ""
+    participant_url: str = ""
 
     @property
     def token(self) -> str | None:
@@ -78,17 +79,22 @@ class ServeProcess:
         return {"Authorization": f"Bearer {self.token}"} if self.token else {}
 
     @property
+    def tls(self) -> bool:
+        """Whether serve runs with ``--tls`` (its URLs are https)."""
+        return self.console_url.startswith("https:")
+
+    @property
     def api_url(self) -> str:
-        return f"http://127.0.0.1:{self.api_port}"
+        return f"{'https' if self.tls else 'http'}://127.0.0.1:{self.api_port}"
 
     @property
     def ws_url(self) -> str:
-        return f"ws://127.0.0.1:{self.api_port}/api/ws/pose"
+        return f"{'wss' if self.tls else 'ws'}://127.0.0.1:{self.api_port}/api/ws/pose"
 
     @property
     def viser_url(self) -> str:
         """The view: viser's page, served and relayed on the console's one port."""
-        return f"http://127.0.0.1:{self.api_port}/"
+        return f"{self.api_url}/"
 
     def output(self) -> str:
         return self.log_path.read_text(encoding="utf-8", errors="replace")
@@ -135,10 +141,15 @@ def start_serve(tmp_dir: Path, *extra: str) -> ServeProcess:
         output = serve.output()
         console = re.search(r"^console:\s+(\S+)", output, re.MULTILINE)
         tablet = re.search(r"^tablet:\s+(\S+)", output, re.MULTILINE)
-        if console and tablet and _port_open(api_port):
+        participant = re.search(r"^participant:\s+(\S+)", output, re.MULTILINE)
+        if console and tablet and participant and _port_open(api_port):
             serve.console_url, serve.tablet_url = console.group(1), tablet.group(1)
+            serve.participant_url = participant.group(1)
             try:
-                state = httpx.get(f"{serve.api_url}/api/state", headers=serve.auth, timeout=2.0)
+                # --tls: a self-signed certificate made at start (its tests check it).
+                state = httpx.get(
+                    f"{serve.api_url}/api/state", headers=serve.auth, timeout=2.0, verify=False
+                )
                 if state.status_code == 200:
                     return serve
             except httpx.HTTPError:

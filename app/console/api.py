@@ -21,6 +21,7 @@ from typing import Annotated, Any, Literal
 
 import pinocchio as pin
 from fastapi import APIRouter, FastAPI, Request, WebSocket, WebSocketDisconnect
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.params import Depends
 from fastapi.responses import HTMLResponse, JSONResponse
@@ -37,6 +38,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.console.limits import MAX_BATCH_POSES, BodyLimit, check_stream_message
 from app.console.runtime import Runtime
+from app.console.security import ROLE_KEY
 from app.data.text import LABEL_MAX_LENGTH, LABEL_PATTERN
 from app.errors import (
     DuplicateAnswer,
@@ -45,6 +47,7 @@ from app.errors import (
     InvalidLabel,
     InvalidPose,
     NotFound,
+    RegistrationError,
     RequestTooLarge,
     SessionStateError,
     SourceConflict,
@@ -176,13 +179,26 @@ class Pose(BaseModel):
 
 
 class TrialStartIn(_Edge):
-    """Start a trial; mode and feedback default to the protocol's next step."""
+    """Start the protocol's next step, or (``practice``) a practice trial."""
 
-    mode: ModeName | None = None
-    feedback: StrictBool | None = Field(default=None, description="Whether the blue cube is shown.")
+    mode: ModeName | None = Field(
+        default=None,
+        description="Practice: the mode (default the current one). Otherwise, if given, it must "
+        "be the next step's (409 otherwise).",
+    )
+    feedback: StrictBool | None = Field(
+        default=None,
+        description="Whether the blue cube is shown. Practice: default the current setting; "
+        "otherwise, if given, it must be the next step's (409 otherwise).",
+    )
     force: StrictBool = Field(
         default=False,
         description="Begin at once instead of waiting for the hand and robot at the start point.",
+    )
+    practice: StrictBool = Field(
+        default=False,
+        description="A practice trial (stored with trial number 0; the protocol keeps its "
+        "place), even in the next step's condition.",
     )
 
 
@@ -222,11 +238,75 @@ class ParticipantIn(_Edge):
     label: Label
 
 
+class ProgressOut(BaseModel):
+    """A participant's place in the protocol, from the database."""
+
+    label: str
+    known: bool = Field(description="Whether the participant is in the database already.")
+    participant_index: int
+    trials_done: int
+    trials_total: int
+    next_step: dict[str, Any] | None = Field(description="{mode, number, feedback}; null: done.")
+    questionnaires_owed: int
+    summary: str = Field(description='In words: "P03: 1 of 14 trials done, next: ...".')
+
+
 def _integral(value: Any) -> Any:
     # JSON Schema counts 2.0 as an integer; strict pydantic would not.
     if isinstance(value, float) and value.is_integer():
         return int(value)
     return value
+
+
+#: A registration coordinate, m (farther from its frame's origin is no point of this lab).
+Coordinate = Annotated[float, Field(ge=-20.0, le=20.0)]
+Point3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+
+#: The hand source name of the phone or headset pointer page.
+POINTER_SOURCE = "pointer"
+#: How often the pointer page sends its pose while the hold button is pressed.
+POINTER_RATE_HZ = 30.0
+#: The pointer page runs only its own inline script and talks only to its own origin.
+POINTER_CSP = (
+    "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
+    "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
+)
+
+
+class PointerOut(BaseModel):
+    source: str
+    start_hand: Pose | None
+    rate_hz: float
+
+
+class RegistrationStartIn(_Edge):
+    frame: Literal["tracker", "headset"] = Field(
+        default="tracker", description="The frame registered to the world frame W."
+    )
+    points: Annotated[int, BeforeValidator(_integral)] = Field(
+        default=6, ge=3, le=6, description="Poses the console moves the arm to (6 recommended)."
+    )
+    tip_m: Point3 | None = Field(
+        default=None,
+        description="The tool's tip in its rigid body's frame, m (null: the body's origin).",
+    )
+
+
+class RegistrationPointIn(_Edge):
+    tracker_m: Point3 | None = Field(
+        default=None,
+        description="The tip in the registered frame, m (null: the mean of the tracker's "
+        "frames of the last 0.3 s).",
+    )
+    world_m: Point3 | None = Field(
+        default=None,
+        description="A marked point's world coordinates, m (null: the robot's effector, which "
+        "must be at its registration pose).",
+    )
+
+
+class RegistrationFrameIn(_Edge):
+    frame: Literal["tracker", "headset"] = "tracker"
 
 
 Likert = Annotated[int, Field(ge=-3, le=3), BeforeValidator(_integral)]
@@ -296,7 +376,9 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 
 def _status_of(exc: WandError) -> int:
-    if isinstance(exc, InvalidPose | UnknownFrame | InvalidAnswer | InvalidLabel):
+    if isinstance(
+        exc, InvalidPose | UnknownFrame | InvalidAnswer | InvalidLabel | RegistrationError
+    ):
         return 422
     if isinstance(exc, Faulted):
         return 503
@@ -387,6 +469,9 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         await ws.accept()
         # An unnamed stream is this connection: another connection is another source.
         connection_source = f"ws:{next(stream_numbers)}"
+        # A pointer's token streams as the source "pointer" only: it can never pose as
+        # another source (a tracker's name) to take the hand.
+        pointer = ws.scope.get(ROLE_KEY) == "pointer"
         while True:
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
@@ -395,11 +480,21 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
             if text is None:
                 reply = json.dumps({"seq": None, "ok": False, "status": status, "error": error})
             else:
-                reply = _stream_one(host, text, connection_source)
+                reply = _stream_one(host, text, connection_source, pointer)
             try:
                 await ws.send_text(reply)
             except (WebSocketDisconnect, RuntimeError):
                 return
+
+    @api.get("/pointer")
+    def get_pointer() -> PointerOut:
+        """What the pointer page needs: the hand pose it starts from (W) and its stream's name."""
+        T = host.layout.T_world_hand_start
+        return PointerOut(
+            source=POINTER_SOURCE,
+            start_hand=Pose.of(T),
+            rate_hz=POINTER_RATE_HZ,
+        )
 
     @api.get("/state")
     def get_state() -> dict[str, Any]:
@@ -410,7 +505,9 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     def start_trial(body: TrialStartIn | None = None) -> dict[str, Any]:
         """Start the next trial (mode and feedback default to the protocol's next step)."""
         body = body or TrialStartIn()
-        host.start_trial(mode=body.mode, feedback=body.feedback, force=body.force)
+        host.start_trial(
+            mode=body.mode, feedback=body.feedback, force=body.force, practice=body.practice
+        )
         return host.state()
 
     @api.post("/trial/force-start")
@@ -473,11 +570,62 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         host.set_hand_source(body.source)
         return host.state()
 
+    registration = host.registration
+
+    @api.get("/registration")
+    def get_registration() -> dict[str, Any]:
+        """The registration in force per frame (date, residuals, flag) and the procedure's."""
+        return registration.status()
+
+    @api.post("/registration/start")
+    def start_registration(body: RegistrationStartIn | None = None) -> dict[str, Any]:
+        """Begin a registration: the arm moves to the first of its poses (outside a trial)."""
+        body = body or RegistrationStartIn()
+        return registration.start(body.frame, body.points, body.tip_m)
+
+    @api.post("/registration/point")
+    def record_registration_point(body: RegistrationPointIn | None = None) -> dict[str, Any]:
+        """Record one point pair (the tool's tip held on the effector); the arm moves on."""
+        body = body or RegistrationPointIn()
+        return registration.record(body.tracker_m, body.world_m)
+
+    @api.post("/registration/fit")
+    def fit_registration() -> dict[str, Any]:
+        """Fit the points recorded so far (at least 3): RMS and worst residual."""
+        return registration.fit()
+
+    @api.post("/registration/accept")
+    def accept_registration() -> dict[str, Any]:
+        """Use the fit from now on; stored with the session and reused at the next serve."""
+        return registration.accept()
+
+    @api.post("/registration/redo")
+    def redo_registration() -> dict[str, Any]:
+        """Drop the recorded points and start again at the first pose."""
+        return registration.redo()
+
+    @api.post("/registration/cancel")
+    def cancel_registration() -> dict[str, Any]:
+        """Leave the procedure; the registration in force stays."""
+        return registration.cancel()
+
+    @api.post("/registration/acknowledge")
+    def acknowledge_registration(body: RegistrationFrameIn | None = None) -> dict[str, Any]:
+        """Accept a flagged registration (worst residual over the threshold) for this run."""
+        return registration.acknowledge((body or RegistrationFrameIn()).frame)
+
     @api.put("/participant")
     def set_participant(body: ParticipantIn) -> dict[str, Any]:
         """Select the participant (created on demand) for the following trials."""
         host.set_participant(body.label)
         return host.state()
+
+    @api.get("/participants/{label}/progress", response_model=ProgressOut)
+    def get_progress(
+        label: Annotated[str, PathParam(pattern=LABEL_PATTERN, max_length=LABEL_MAX_LENGTH)],
+    ) -> ProgressOut:
+        """Where a participant stands in their protocol (read from the database)."""
+        return ProgressOut(**host.participant_progress(label).as_json())
 
     @api.post("/questionnaires", status_code=201, response_model=QuestionnaireOut)
     def post_questionnaire(body: QuestionnaireIn) -> QuestionnaireOut:
@@ -517,12 +665,19 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     def questionnaire_page() -> HTMLResponse:
         return HTMLResponse((WEB_ASSETS / "questionnaire.html").read_text(encoding="utf-8"))
 
+    @app.get("/pointer", response_class=HTMLResponse, include_in_schema=False)
+    def pointer_page() -> HTMLResponse:
+        return HTMLResponse(
+            (WEB_ASSETS / "pointer.html").read_text(encoding="utf-8"),
+            headers={"Content-Security-Policy": POINTER_CSP, "Cache-Control": "no-store"},
+        )
+
     return app
 
 
-def _stream_one(host: Runtime, text: str, connection_source: str) -> str:
+def _stream_one(host: Runtime, text: str, connection_source: str, pointer: bool = False) -> str:
     """Handle one stream message; errors are reported, the stream stays open. A message
-    without a ``source`` counts as the connection's own source.
+    without a ``source`` counts as the connection's own source; a pointer's is ``pointer``.
 
     A source other than the active one is answered 409 once its message is parsed into a
     pose (a malformed one is a 422 from anyone), before the pose is converted to W and checked:
@@ -533,8 +688,14 @@ def _stream_one(host: Runtime, text: str, connection_source: str) -> str:
         pose = StreamPoseIn.model_validate_json(text)
     except ValidationError as exc:
         return _stream_error(text, 422, _pydantic_message(exc))
+    source = pose.source or connection_source
+    if pointer:
+        if pose.source not in (None, POINTER_SOURCE):
+            return _stream_refusal(
+                pose.seq, 403, f"the pointer's token streams as {POINTER_SOURCE!r} only"
+            )
+        source = POINTER_SOURCE
     try:
-        source = pose.source or connection_source
         T_frame_hand = pose.to_se3()  # a malformed pose is a 422, whoever sends it
         host.check_hand_source(source)
         ack = host.submit_hand_poses([(pose.frame, T_frame_hand, pose.t_s)], source)

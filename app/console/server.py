@@ -20,6 +20,7 @@ import argparse
 import contextlib
 import errno
 import gc
+import math
 import os
 import signal
 import socket
@@ -28,11 +29,12 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from app.console import arms
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
 from app.console.security import TOKEN_ENV, Access, host_names, is_loopback, new_token
 from app.data.text import check_label
 from app.errors import InputError, InvalidLabel
-from app.inputs import natnet
+from app.inputs import natnet, replay
 
 #: Python thread switch interval under serve, s (see the measurement in run()).
 SWITCH_INTERVAL_S = 0.0002
@@ -169,6 +171,15 @@ def _positive_length(text: str) -> float:
     return value
 
 
+def _positive_mm(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(
+            f"the threshold must be a positive number of mm, got {text}"
+        )
+    return value
+
+
 def _label(text: str) -> str:
     try:
         return check_label(text)
@@ -188,18 +199,50 @@ def access_for(args: argparse.Namespace) -> Access:
     required = args.token or args.token_file is not None or not is_loopback(args.host)
     console = (given or new_token()) if required else None
     tablet = new_token() if required else None
-    return Access(host_names(args.host, args.server_name), args.port, console, tablet)
+    pointer = new_token() if required else None
+    participant = new_token() if required else None
+    scheme = "https" if getattr(args, "tls", False) else "http"
+    hosts = host_names(args.host, args.server_name)
+    return Access(
+        hosts,
+        args.port,
+        console,
+        tablet,
+        pointer_token=pointer,
+        scheme=scheme,
+        participant_token=participant,
+    )
 
 
-def console_app(runtime: Runtime, access: Access, view_socket: Path) -> Any:
+def tablet_host(bind: str, server_names: list[str] | tuple[str, ...] = ()) -> str:
+    """The host name the tablet's link uses: another device must reach it. A name given with
+    ``--server-name`` (the lab PC's DNS name) first; else the bound address, or on a wildcard
+    bind this machine's name; a loopback bind stays loopback (no tablet can reach it, and the
+    console's panel says so)."""
+    if server_names and not is_loopback(bind):
+        return server_names[0]
+    if bind in ("0.0.0.0", "::", ""):
+        return socket.gethostname()
+    return bind
+
+
+def console_app(
+    runtime: Runtime, access: Access, view_socket: Path, participant_socket: Path | None = None
+) -> Any:
     """The one ASGI application serve runs: the API, the questionnaire page, viser's page and
-    relayed WebSocket (to ``view_socket``), all behind the security middleware."""
+    relayed WebSocket (to ``view_socket``), the participant's page at ``/participant``
+    (relayed one way to ``participant_socket``), all behind the security middleware."""
     from app.console.api import create_app
+    from app.console.participant_view import PARTICIPANT_CSS, PARTICIPANT_PATH
     from app.console.relay import ViserRelay
     from app.console.security import SecurityMiddleware
 
     app = create_app(runtime)
     ViserRelay(view_socket).install(app)
+    if participant_socket is not None:
+        ViserRelay(
+            participant_socket, PARTICIPANT_PATH, head_extra=PARTICIPANT_CSS, read_only=True
+        ).install(app)
     return SecurityMiddleware(app, access)
 
 
@@ -234,6 +277,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[],
         help="another name the console is reached by, e.g. lab-pc.local (repeatable)",
     )
+    parser.add_argument(
+        "--tls",
+        action="store_true",
+        help="serve HTTPS with a self-signed certificate made at start (a phone's or "
+        "headset's browser gives the pointer page the device's orientation only on a secure "
+        "origin)",
+    )
     parser.add_argument("--db", type=Path, default=DEFAULT_DB, help="SQLite study database")
     parser.add_argument("--robot", choices=ROBOT_NAMES, default="gen3", help="simulated arm")
     parser.add_argument(
@@ -253,12 +303,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--input",
-        choices=("api", "natnet"),
+        choices=("api", "natnet", "replay"),
         default="api",
-        help="the hand's source: the API's stream and the view's gizmo (default), or OptiTrack "
-        "Motive over NatNet",
+        help="the hand's source: the API's stream and the view's gizmo (default), OptiTrack "
+        "Motive over NatNet, or the replay of a recorded session",
+    )
+    parser.add_argument(
+        "--registration-threshold-mm",
+        type=_positive_mm,
+        default=5.0,
+        help="a registration whose worst residual is larger is flagged, and trials are refused "
+        "until it is redone or accepted anyway (mm; default 5)",
     )
     natnet.add_arguments(parser)
+    replay.add_arguments(parser)
+    arms.add_arguments(parser)
     parser.add_argument(
         "--nice",
         type=_nice,
@@ -280,10 +339,11 @@ def run(args: argparse.Namespace) -> int:
     """Run until Ctrl-C or SIGTERM; returns the exit status (2: could not start, one line on
     stderr saying why)."""
     from app.errors import StorageError
+    from robot.errors import BackendUnavailable, InvalidServoConfig
 
     try:
         return _run(args)
-    except (StartupError, StorageError) as exc:
+    except (StartupError, StorageError, BackendUnavailable, InvalidServoConfig) as exc:
         print(f"wand-teleop serve: {exc}".replace("\n", " "), file=sys.stderr, flush=True)
         return EXIT_CANNOT_START
 
@@ -292,7 +352,10 @@ def _run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.console.limits import WS_MAX_MESSAGE_BYTES
+    from app.console.participant_view import PARTICIPANT_PATH, ParticipantView
+    from app.console.registration_panel import RegistrationPanel
     from app.console.relay import PrivateViser
+    from app.console.tls import TlsFiles, self_signed
     from app.console.viewer import ConsoleViewer
 
     access = access_for(args)
@@ -329,8 +392,11 @@ def _run(args: argparse.Namespace) -> int:
         api_socket.close()
         raise
     view: PrivateViser | None = None
+    participant_view: PrivateViser | None = None
     viewer: ConsoleViewer | None = None
-    tracker: natnet.NatNetHand | None = None
+    registration_panel: RegistrationPanel | None = None
+    tracker: natnet.NatNetHand | replay.ReplayHand | None = None
+    tls: TlsFiles | None = None
     try:
         if args.input == "natnet":
             try:
@@ -346,17 +412,47 @@ def _run(args: argparse.Namespace) -> int:
                 print(f"error: {exc}", file=sys.stderr, flush=True)
                 return 2
             runtime.add_input_status("natnet", tracker.status)
+        elif args.input == "replay":
+            try:
+                replay_config = replay.config_from_args(args)
+                track = replay.load_track(replay_config)
+            except InputError as exc:
+                print(f"error: {exc}", file=sys.stderr, flush=True)
+                return 2
+            tracker = replay.ReplayHand(
+                track,
+                runtime.hand,
+                replay_config.speed,
+                on_error=lambda exc: runtime.input_fault("replay", exc),
+            )
+            runtime.add_input_status("replay", tracker.status)
         runtime.start()
+        if isinstance(tracker, replay.ReplayHand):
+            tracker.start()  # after the loop: the first poses meet a running session
         view = PrivateViser()
+        # The participant's page: a viser server of its own (the scene, no GUI to click).
+        participant_view = PrivateViser()
         here = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
-        # The tablet is another device: on a wildcard address, this machine's name.
-        there = socket.gethostname() if args.host in ("0.0.0.0", "::") else args.host
+        # The tablet is another device: an address it can reach (see tablet_host).
+        there = tablet_host(args.host, args.server_name)
         console_url = access.link(here, "/")
         tablet_url = access.link(there, "/questionnaire", tablet=True)
-        viewer = ConsoleViewer(view.server, runtime, questionnaire_url=tablet_url)
+        pointer_url = access.link(there, "/pointer", pointer=True)
+        participant_url = access.link(there, PARTICIPANT_PATH, participant=True)
+        if args.tls:
+            tls = self_signed(access.hosts)
+        viewer = ConsoleViewer(
+            view.server,
+            runtime,
+            questionnaire_url=tablet_url,
+            participant=ParticipantView(participant_view.server, runtime.robot, runtime.layout),
+            participant_url=participant_url,
+        )
         viewer.start()
+        # Refreshed by its commands (its own refresh thread is not started: see the module).
+        registration_panel = RegistrationPanel(view.server, runtime.registration)
         config = uvicorn.Config(
-            console_app(runtime, access, view.socket_path),
+            console_app(runtime, access, view.socket_path, participant_view.socket_path),
             host=args.host,
             port=args.port,
             log_level="warning",
@@ -366,11 +462,17 @@ def _run(args: argparse.Namespace) -> int:
             # them costs the interpreter the control loop shares).
             ws_per_message_deflate=False,
             ws_max_size=WS_MAX_MESSAGE_BYTES,  # larger: closed (1009) before it is read
+            ssl_certfile=None if tls is None else str(tls.cert_path),
+            ssl_keyfile=None if tls is None else str(tls.key_path),
         )
         api_server = uvicorn.Server(config)
         print(f"console:     {console_url}", flush=True)
         print(f"tablet:      {tablet_url}  (the questionnaire only)", flush=True)
-        api_url = f"http://{here}:{args.port}"
+        print(f"pointer:     {pointer_url}  (a phone or headset as the hand)", flush=True)
+        print(f"participant: {participant_url}  (the scene only, drives nothing)", flush=True)
+        if tls is not None:
+            print(f"TLS certificate (self-signed) SHA-256 {tls.fingerprint_sha256}", flush=True)
+        api_url = f"{access.scheme}://{here}:{args.port}"
         print(f"API:         {api_url}/api  (docs at {api_url}/docs)", flush=True)
         if access.tokens_required:
             print(
@@ -417,6 +519,8 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     finally:
         api_socket.close()
+        if registration_panel is not None:
+            registration_panel.stop()
         if viewer is not None:
             viewer.stop()
         if tracker is not None:
@@ -426,6 +530,10 @@ def _run(args: argparse.Namespace) -> int:
         finally:
             if view is not None:
                 view.stop()
+            if tls is not None:
+                tls.remove()
+            if participant_view is not None:
+                participant_view.stop()
             print("stopped; database closed", flush=True)
 
 
@@ -437,5 +545,8 @@ def _runtime(args: argparse.Namespace) -> Runtime:
             mode=args.mode,
             wand_length_m=args.wand_length,
             participant=args.participant,
+            registration_threshold_m=args.registration_threshold_mm / 1000.0,
+            backend_factory=arms.backend_factory(args),
+            servo_config=arms.servo_config(args),
         )
     )
