@@ -24,6 +24,9 @@ chromium:
 # The pointer page's WebXR test loads an emulated XR runtime (npm's iwer, pinned by its lock).
 XR_EMULATOR := tests/browser/xr/node_modules/iwer/build/iwer.min.js
 $(XR_EMULATOR): tests/browser/xr/package-lock.json
+	@command -v npm >/dev/null 2>&1 || { \
+	  echo "installing Debian's npm for the WebXR test's emulator"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq npm; }
 	npm ci --prefix tests/browser/xr --no-audit --no-fund
 xr-emulator: $(XR_EMULATOR)
 
