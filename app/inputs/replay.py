@@ -1,6 +1,7 @@
 """A logged session's hand poses played back as the hand, through the same path as a live input.
 
-``serve --input replay --replay FILE [--session ID] [--trial ID] [--speed X]`` reads the hand
+``serve --input replay --replay FILE [--participant LABEL] [--session ID] [--trial ID]
+[--speed X]`` reads the hand
 poses a study database recorded (the ``samples`` table: the hand in W, on the session clock)
 and streams them into :class:`app.inputs.hand.HandInput` as the source ``replay``, paced at the
 recorded times divided by ``speed``. So a recorded session can be reviewed with the view: the
@@ -53,15 +54,18 @@ class ReplayConfig:
 
     Attributes:
         path: a study database written by ``serve`` or ``simulate`` (read only).
-        session_id: the session to replay (None: the last session with samples).
+        session_id: the session to replay (None: the last session with samples, of
+            ``participant`` when given).
         trial_id: one trial of it (the ``trials.id`` in that file; None: all its trials).
         speed: times real time (1.0: as recorded).
+        participant: the participant's label: only their sessions (None: anyone's).
     """
 
     path: Path
     session_id: int | None = None
     trial_id: int | None = None
     speed: float = 1.0
+    participant: str | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and MIN_SPEED <= self.speed <= MAX_SPEED):
@@ -118,6 +122,22 @@ def _read_track(conn: sqlite3.Connection, path: Path, config: ReplayConfig) -> R
     ]
     if not with_samples:
         raise InputError(f"--replay {path}: no session in it recorded a hand")
+    if config.participant is not None:
+        labels = {
+            int(sid): str(label)
+            for sid, label in conn.execute(
+                "SELECT sessions.id, participants.label FROM sessions"
+                " JOIN participants ON participants.id = sessions.participant_id"
+            )
+        }
+        theirs = [sid for sid in with_samples if labels.get(sid) == config.participant]
+        if not theirs:
+            known = sorted({labels[sid] for sid in with_samples if sid in labels})
+            raise InputError(
+                f"--replay {path}: participant {config.participant!r} recorded no hand; "
+                f"participants with one: {', '.join(known)}"
+            )
+        with_samples = theirs
     session_id = config.session_id if config.session_id is not None else with_samples[-1]
     if session_id not in with_samples:
         raise InputError(
@@ -265,6 +285,11 @@ def add_arguments(parser: Any) -> None:
     group = parser.add_argument_group("replay of a recorded session (--input replay)")
     group.add_argument("--replay", type=Path, help="the study database to replay (read only)")
     group.add_argument(
+        "--participant",
+        default=None,
+        help="replay this participant's sessions only (with --session: one of theirs)",
+    )
+    group.add_argument(
         "--session", type=int, default=None, help="its session id (default: the last one)"
     )
     group.add_argument(
@@ -283,4 +308,4 @@ def config_from_args(args: Any) -> ReplayConfig:
     """
     if args.replay is None:
         raise InputError("--input replay needs --replay FILE (a study database)")
-    return ReplayConfig(args.replay, args.session, args.trial, args.speed)
+    return ReplayConfig(args.replay, args.session, args.trial, args.speed, args.participant)

@@ -16,10 +16,10 @@ from app.inputs.replay import MAX_TRIAL_GAP_S, ReplayConfig, ReplayHand, load_tr
 START = (0.3, 0.0, 0.2)
 
 
-def _record(path: Path, trials: list[list[tuple[float, float]]]) -> None:
+def _record(path: Path, trials: list[list[tuple[float, float]]], label: str = "P01") -> None:
     """One session; each trial a list of (t, x offset of the hand in m) at 100 Hz."""
     with Recorder(path) as rec:
-        pid = rec.ensure_participant("P01", 0)
+        pid = rec.ensure_participant(label, 0 if label == "P01" else 1)
         sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
         for trial in trials:
             tid = rec.start_trial(sid, "direct", 1, True, trial[0][0])
@@ -90,3 +90,18 @@ def test_a_file_that_is_no_study_is_refused_in_one_line(tmp_path: Path) -> None:
         load_track(ReplayConfig(empty))
     with pytest.raises(InputError, match="--speed must be between"):
         ReplayConfig(empty, speed=100.0)
+
+
+def test_a_participant_chooses_their_last_session_and_an_unknown_one_is_named(
+    tmp_path: Path,
+) -> None:
+    db = tmp_path / "r.sqlite"
+    _record(db, [[(0.0, 0.0), (0.01, 0.001)]], label="P01")
+    _record(db, [[(5.0, 0.0), (5.01, 0.002), (5.02, 0.003)]], label="P02")
+    assert load_track(ReplayConfig(db)).session_id == 2  # the last session by default
+    p01 = load_track(ReplayConfig(db, participant="P01"))
+    assert p01.session_id == 1 and len(p01.offset_s) == 2
+    with pytest.raises(InputError, match=r"participant 'P09' recorded no hand; .*P01, P02"):
+        load_track(ReplayConfig(db, participant="P09"))
+    with pytest.raises(InputError, match="session 2 has no recorded hand; sessions with one: 1"):
+        load_track(ReplayConfig(db, session_id=2, participant="P01"))
