@@ -1,6 +1,6 @@
 """A logged session's hand poses played back as the hand, through the same path as a live input.
 
-``serve --input replay --replay FILE [--participant LABEL] [--session ID] [--trial ID]
+``serve --input replay --replay FILE [--replay-participant LABEL] [--session ID] [--trial ID]
 [--speed X]`` reads the hand
 poses a study database recorded (the ``samples`` table: the hand in W, on the session clock)
 and streams them into :class:`app.inputs.hand.HandInput` as the source ``replay``, paced at the
@@ -285,9 +285,10 @@ def add_arguments(parser: Any) -> None:
     group = parser.add_argument_group("replay of a recorded session (--input replay)")
     group.add_argument("--replay", type=Path, help="the study database to replay (read only)")
     group.add_argument(
-        "--participant",
+        "--replay-participant",
+        metavar="LABEL",
         default=None,
-        help="replay this participant's sessions only (with --session: one of theirs)",
+        help="replay this participant's last session (with --session: check it is theirs)",
     )
     group.add_argument(
         "--session", type=int, default=None, help="its session id (default: the last one)"
@@ -308,4 +309,4 @@ def config_from_args(args: Any) -> ReplayConfig:
     """
     if args.replay is None:
         raise InputError("--input replay needs --replay FILE (a study database)")
-    return ReplayConfig(args.replay, args.session, args.trial, args.speed, args.participant)
+    return ReplayConfig(args.replay, args.session, args.trial, args.speed, args.replay_participant)
