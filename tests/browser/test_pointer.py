@@ -59,7 +59,9 @@ def test_the_pointer_page_streams_the_device_orientation_as_the_hand(
         state = client.get("/api/state", headers=serve.auth).json()
         start = _pose(state["start_hand"])
         r = client.post(
-            "/api/trial/start", json={"force": True, "mode": "wand"}, headers=serve.auth
+            "/api/trial/start",
+            json={"force": True, "mode": "wand", "practice": True},
+            headers=serve.auth,
         )
         assert r.status_code == 200, r.text
 
@@ -79,14 +81,18 @@ def test_the_pointer_page_streams_the_device_orientation_as_the_hand(
             orient(0.0)
             page.goto(pointer_url)
             assert "token=" not in page.url  # moved into the cookie
-            page.wait_for_function(
-                "document.getElementById('connection').textContent === 'connected'",
-                timeout=WAIT_S * 1000,
+            assert wait_for(
+                lambda: page.evaluate(
+                    "document.getElementById('connection').textContent === 'connected'"
+                ),
+                WAIT_S,
             )
             assert page.evaluate("window.isSecureContext") is True
-            page.wait_for_function(
-                "document.getElementById('orientation').textContent.startsWith('0.0, 0.0, 0.0')",
-                timeout=WAIT_S * 1000,
+            assert wait_for(
+                lambda: page.evaluate(
+                    "document.getElementById('orientation').textContent.startsWith('0.0, 0.0, 0.0')"
+                ),
+                WAIT_S,
             )
             # Nothing is sent before the hold button is pressed.
             assert state_now()["hand_source"] is None
@@ -112,9 +118,11 @@ def test_the_pointer_page_streams_the_device_orientation_as_the_hand(
                 10,
             )
             # The round-trip time is shown on the page.
-            page.wait_for_function(
-                "/^[0-9]+\\.[0-9] ms/.test(document.getElementById('rtt').textContent)",
-                timeout=WAIT_S * 1000,
+            assert wait_for(
+                lambda: page.evaluate(
+                    "/^[0-9]+\\.[0-9] ms/.test(document.getElementById('rtt').textContent)"
+                ),
+                WAIT_S,
             )
             # One source at a time: another stream is refused while the pointer drives.
             pose = {"t_s": 0.0, "position_m": start.translation.tolist(), "wxyz": [1, 0, 0, 0]}
@@ -162,7 +170,7 @@ def test_a_webxr_controller_drives_the_hand_while_its_trigger_is_held(
             return client.get("/api/state").json()
 
         start = _pose(state_now()["start_hand"])
-        r = client.post("/api/trial/start", json={"force": True, "mode": "wand"})
+        r = client.post("/api/trial/start", json={"force": True, "mode": "wand", "practice": True})
         assert r.status_code == 200, r.text
         with chromium_context(tmp_path / "profile") as context:
             context.add_init_script(path=str(XR_RUNTIME))

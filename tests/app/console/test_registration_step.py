@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -60,6 +61,9 @@ def test_the_arm_goes_to_each_pose_and_the_tool_is_read_there(runtime: Runtime) 
             with pytest.raises(RegistrationError, match=r"moved 2\.5 mm"):
                 step.record()
             step._frames.clear()
+        # The tool held still at this pose: the previous pose's frames leave the recording's
+        # window (runtime.clock() is the wall clock; the loop steps much faster than real time).
+        time.sleep(0.35)
         step.observe(pin.SE3(np.eye(3), tip), runtime.clock())
         status = step.record()
         assert status["procedure"]["points"] == k + 1
