@@ -22,7 +22,8 @@ Rows (times per step, microseconds; ratios against the baseline's median):
 - pink: pink.solve_ik with one FrameTask (Configuration.update + set_target + solve_ik) on the
   same configurations and targets, with the first installed QP solver.
 
-The three are interleaved sample by sample, so machine load affects them alike.
+The first table's rows are interleaved sample by sample, so machine load affects them alike;
+the envelope's rows are a second pass, interleaved with the baseline again.
 Goals: the full step within 2x the baseline; the full step with the envelope within 3x.
 
 With ``--parts``, a second table (a second run of the same steps, so the first table's numbers
@@ -158,6 +159,23 @@ def main() -> None:
         sim.step(dt)
         d = clock()
         t_base[i], t_servo[i], t_full[i] = b - a, c - b, d - c
+        if pink_step is not None and i % args.pink_every == 0:
+            e = clock()
+            pink_step(q, T_des)
+            t_pink.append(clock() - e)
+        t += dt
+    # The envelope's rows in a second pass of their own, interleaved with the baseline again:
+    # three more arms stepped in the first pass would evict the caches the first table's
+    # steps run in, and slow its baseline more than its full step (the first table's ratio
+    # would then flatter the full step).
+    t_base2 = np.empty(n)
+    t = 0.0
+    for i in range(n):
+        T_des = targets[(i // retarget) % len(targets)]
+        q_env = sim_env.read_state().q
+        a = clock()
+        baseline(q_env, T_des)
+        t_base2[i] = clock() - a
         enveloped.set_desired(T_des, t)
         e = clock()
         enveloped.step(t)
@@ -172,10 +190,6 @@ def main() -> None:
         pressed.step(4.0 + t)
         sim_low.step(dt)
         t_low[i] = clock() - g
-        if pink_step is not None and i % args.pink_every == 0:
-            e = clock()
-            pink_step(q, T_des)
-            t_pink.append(clock() - e)
         t += dt
 
     def row(name: str, samples: np.ndarray, ref: float) -> str:
@@ -189,9 +203,6 @@ def main() -> None:
     print("|--------------------------------------|---------|-----------|-----------|--------|")
     print(row("baseline (FK+frame+log6+J+DLS)", t_base, ref))
     print(row("full (ArmController + SimulatedArm)", t_full, ref))
-    print(row("full with envelope + reduced speed", t_env, ref))
-    print(row("full with envelope, on the table", t_low, ref))
-    print(row("envelope check (forced)", t_check, ref))
     print(row("servo only (compute)", t_servo, ref))
     print(row("set_desired", t_set, ref))
     if t_pink:
@@ -199,7 +210,16 @@ def main() -> None:
     ratio = float(np.median(t_full)) / float(np.median(t_base))
     verdict = "met" if ratio <= 2.0 else "NOT met"
     print(f"full / baseline (median) = {ratio:.2f}; goal <= 2.0: {verdict}")
-    ratio_env = float(np.median(t_env)) / float(np.median(t_base))
+    print()
+    ref2 = float(np.median(t_base2)) / 1000.0
+    print("The collision envelope (second pass, interleaved with the baseline again):")
+    print("| step                                 | samples | median us |    p99 us | x base |")
+    print("|--------------------------------------|---------|-----------|-----------|--------|")
+    print(row("baseline (FK+frame+log6+J+DLS)", t_base2, ref2))
+    print(row("full with envelope + reduced speed", t_env, ref2))
+    print(row("full with envelope, on the table", t_low, ref2))
+    print(row("envelope check (forced)", t_check, ref2))
+    ratio_env = float(np.median(t_env)) / float(np.median(t_base2))
     verdict = "met" if ratio_env <= 3.0 else "NOT met"
     checks = enveloped.servo.envelope.checks
     print(
