@@ -364,6 +364,19 @@ def measure_jumps(
         ys, xs = np.nonzero(blue_mask(np.asarray(image, dtype=np.int32)))
         if xs.size > 20:
             centroids.append((t, np.array([xs.mean(), ys.mean()])))
+    if os.environ.get("VIEW_BENCH_DEBUG") and shots:
+        name = f"/tmp/view_shot_{size[0]}_{len(centroids)}.jpg"
+        Path(name).write_bytes(base64.b64decode(shots[len(shots) // 2][1]))
+        print(
+            "centroids",
+            len(centroids),
+            [(round(t), c.round(1).tolist()) for t, c in centroids[:4]],
+            "jumps",
+            [round(j) for j in sender.jumps[:4]],
+            "shots t",
+            [round(t) for t, _ in shots[:4]],
+            file=sys.stderr,
+        )
     for k, t_jump in enumerate(sender.jumps):
         t_next = sender.jumps[k + 1] if k + 1 < len(sender.jumps) else t_jump + HOLD_S * 1000
         # Scene: the node within 5 mm of where it settles after the jump (the mapping may turn
