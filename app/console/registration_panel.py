@@ -6,13 +6,11 @@ procedure the pose the arm moves to, whether it is there, the points recorded an
 each point's residual. A refused command is shown in the folder, never raised. The text is
 refreshed after every command and by "Refresh status" (a refresh thread of its own made the
 console's other controls stop answering Playwright's clicks in the browser tests; not
-understood yet, so it is not started: see the module's ``start``).
+understood yet, so there is none).
 """
 
 from __future__ import annotations
 
-import logging
-import threading
 import time
 from typing import Any
 
@@ -21,10 +19,6 @@ import viser
 from app.console.registration_step import RECOMMENDED_POINTS, RegistrationStep
 from app.data.text import markdown_literal
 from app.errors import WandError
-
-log = logging.getLogger(__name__)
-
-REFRESH_S = 0.25
 
 
 def _mm(value: float | None) -> str:
@@ -76,7 +70,8 @@ def status_markdown(status: dict[str, Any]) -> str:
 
 
 class RegistrationPanel:
-    """The "Registration" folder; :meth:`start` begins its refresh thread."""
+    """The "Registration" folder, refreshed after each of its commands and by its "Refresh
+    status" button."""
 
     def __init__(self, server: viser.ViserServer, step: RegistrationStep) -> None:
         self.server = server
@@ -106,8 +101,6 @@ class RegistrationPanel:
         self.cancel_button.on_click(lambda _: self._command(self.step.cancel))
         self.ack_button.on_click(lambda _: self._command(self.step.acknowledge))
         self.refresh_button.on_click(lambda _: self.refresh())
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self._shown = ""
 
     def _command(self, fn: Any, *args: Any) -> None:
@@ -123,21 +116,3 @@ class RegistrationPanel:
         if text != self._shown:
             self.text.content = text
             self._shown = text
-
-    def start(self) -> None:
-        self._thread = threading.Thread(
-            target=self._run, name="wand-teleop-registration-panel", daemon=True
-        )
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-
-    def _run(self) -> None:
-        while not self._stop.wait(REFRESH_S):
-            try:
-                self.refresh()
-            except Exception:  # the top of a long-lived thread: log, go on
-                log.exception("registration panel refresh failed")

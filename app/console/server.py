@@ -394,7 +394,6 @@ def _run(args: argparse.Namespace) -> int:
     view: PrivateViser | None = None
     participant_view: PrivateViser | None = None
     viewer: ConsoleViewer | None = None
-    registration_panel: RegistrationPanel | None = None
     tracker: natnet.NatNetHand | replay.ReplayHand | None = None
     tls: TlsFiles | None = None
     try:
@@ -450,7 +449,8 @@ def _run(args: argparse.Namespace) -> int:
         )
         viewer.start()
         # Refreshed by its commands (its own refresh thread is not started: see the module).
-        registration_panel = RegistrationPanel(view.server, runtime.registration)
+        # Its folder's buttons refresh it (viser keeps the callbacks, and with them the panel).
+        RegistrationPanel(view.server, runtime.registration)
         config = uvicorn.Config(
             console_app(runtime, access, view.socket_path, participant_view.socket_path),
             host=args.host,
@@ -519,8 +519,6 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     finally:
         api_socket.close()
-        if registration_panel is not None:
-            registration_panel.stop()
         if viewer is not None:
             viewer.stop()
         if tracker is not None:

@@ -251,7 +251,7 @@ def test_serve_opens_one_port_and_a_foreign_host_gets_nothing_on_it(
             directory = Path(view).parent
             assert directory.stat().st_mode & 0o077 == 0, oct(directory.stat().st_mode)
         for port in ports:
-            for path in ("/", "/participant", "/docs", "/questionnaire", "/api/state"):
+            for path in ("/", "/participant", "/pointer", "/docs", "/questionnaire", "/api/state"):
                 r = httpx.get(
                     f"http://127.0.0.1:{port}{path}", headers={**target.auth, "Host": FOREIGN_HOST}
                 )
