@@ -72,7 +72,13 @@ ARRIVAL_GOAL_MS = 22.0
 
 #: The per-frame page hook (see the module docstring). Records [epoch ms, x, y, z] of the
 #: dark blue cube's node (the highest node of that colour: its footprint on the table is
-#: the same blue) at every render.
+#: the same blue) at every render of a scene by a WebGL renderer.
+#:
+#: Only renderers are wrapped, and every argument is passed on: three.js announces other
+#: objects with a ``render`` method too (viser's post-processing passes, whose ``render`` takes
+#: the renderer and its buffers). An earlier hook wrapped those as well, dropped their
+#: arguments and called ``traverse`` on a renderer, so the pass threw and the page showed the
+#: scene under a near-white veil: no blue pixel was ever found (pose to pixels n=0).
 HOOK = """
 (() => {
   const hex = "HEX";
@@ -80,11 +86,12 @@ HOOK = """
   window.__THREE_DEVTOOLS__ = new EventTarget();
   window.__THREE_DEVTOOLS__.addEventListener('observe', (e) => {
     const o = e.detail;
-    if (!o || typeof o.render !== 'function' || o.__wandWrapped) return;
+    if (!o || !o.isWebGLRenderer || typeof o.render !== 'function' || o.__wandWrapped) return;
     o.__wandWrapped = true;
-    const render = o.render.bind(o);
-    o.render = (scene, camera) => {
-      render(scene, camera);
+    const render = o.render;
+    o.render = function (scene, camera, ...rest) {
+      const out = render.call(this, scene, camera, ...rest);
+      if (!scene || !scene.isScene) return out;
       let best = null;
       scene.traverse(m => {
         if (m.isMesh && m.material && m.material.color
@@ -94,6 +101,7 @@ HOOK = """
       window.__wandFrames.push([performance.timeOrigin + performance.now(),
         best ? best.position.x : null, best ? best.position.y : null,
         best ? best.position.z : null]);
+      return out;
     };
   });
 })();
@@ -238,8 +246,21 @@ class Sender:
         self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
         self._thread.start()
 
+    async def _connect(self) -> Any:
+        """The socket, retried for a while: the bare server's pose socket is opened by its own
+        thread, which may not listen yet (a refused first connection ended this thread, and
+        with it the baseline's jumps)."""
+        deadline = time.monotonic() + 30.0
+        while True:
+            try:
+                return await websockets.connect(self.url, max_size=None)
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                await asyncio.sleep(0.1)
+
     async def _run(self) -> None:
-        async with websockets.connect(self.url, max_size=None) as ws:
+        async with await self._connect() as ws:
 
             async def drain() -> None:
                 async for _ in ws:
@@ -412,9 +433,15 @@ def stream_phase(
     tap: SceneTap | None,
     seconds: float,
     state_url: str | None,
+    rest: Any = None,
 ) -> dict[str, float | list[float]]:
     """A 1 kHz stream with ``urls`` open: frames drawn per second (first page), arrival to
-    scene message (ms, from ``tap``), missed control ticks (from ``state_url``)."""
+    scene message (ms, from ``tap``), missed control ticks (from ``state_url``).
+
+    ``rest()``: where the blue cube rests before the stream (the ramp's origin in the scene),
+    read just before it starts: the distance of a message's position from it says which pose
+    of the ramp the message carries.
+    """
     pages = []
     for url in urls:
         page = browser.new_page(viewport={"width": 1280, "height": 800})
@@ -427,6 +454,7 @@ def stream_phase(
     pages[0].evaluate("() => { window.__wandFrames = []; }")
     if tap is not None:
         tap.received.clear()
+    origin = None if rest is None else np.asarray(rest(), dtype=float)
     t0 = time.time() * 1000.0
     done = threading.Event()
     threading.Thread(target=lambda: (sender.stream(seconds), done.set()), daemon=True).start()
@@ -447,19 +475,13 @@ def stream_phase(
         times = np.array([t for t, _ in sent])
         offsets = np.array([dy for _, dy in sent])
         latencies = []
-        first: tuple[np.ndarray, float] | None = None
+        assert origin is not None, "the arrival needs the cube's rest position"
         for t_recv, position in tap.received:
-            p = np.array(position, dtype=float)
-            if first is None:
-                # The first message carries the last pose sent before it (an estimate that
-                # fixes the origin; it is not counted).
-                i0 = int(np.searchsorted(times, t_recv)) - 1
-                if i0 >= 0:
-                    first = (p, float(offsets[i0]))
-                continue
             # The ramp is straight (the mapping turns it, keeps its length): the distance from
-            # the first message's position says which pose a message carries.
-            travelled = first[1] + float(np.linalg.norm(p - first[0]))
+            # the rest position says which pose a message carries. (An earlier estimate took
+            # the first message as carrying the last pose sent before it; a message is 10-20
+            # poses late, so the origin was off by that and few messages matched: n=7.)
+            travelled = float(np.linalg.norm(np.array(position, dtype=float) - origin))
             i = int(np.argmin(np.abs(offsets - travelled)))
             if abs(offsets[i] - travelled) < STREAM_STEP_M * 0.6 and times[i] <= t_recv:
                 latencies.append(t_recv - times[i])
@@ -533,12 +555,24 @@ def main() -> int:
                 )
             tap = SceneTap(f"ws://127.0.0.1:{port}/participant")
             rows["serve_stream"] = stream_phase(
-                browser, [f"{api}/participant"], sender, tap, args.stream_s, f"{api}/api/state"
+                browser,
+                [f"{api}/participant"],
+                sender,
+                tap,
+                args.stream_s,
+                f"{api}/api/state",
+                rest=lambda: httpx.get(f"{api}/api/state").json()["desired"]["position_m"],
             )
             tap.close()
             bare_tap = SceneTap(bare.view_ws)
             rows["bare_stream"] = stream_phase(
-                browser, [bare.url], bare_sender, bare_tap, args.stream_s, None
+                browser,
+                [bare.url],
+                bare_sender,
+                bare_tap,
+                args.stream_s,
+                None,
+                rest=lambda: np.array(bare.box.position),
             )
             bare_tap.close()
             # What the participant's page costs the control loop: the console alone, then with it.

@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from app.experiment.frames import position_wxyz_from_se3, se3_from_position_wxyz
+from app.console.scene import PoseQueue
+from app.experiment.frames import pose_values, se3_from_position_wxyz
 
 
 class HandGizmo:
@@ -31,6 +32,9 @@ class HandGizmo:
 
     def __init__(self, handle: Any, T_world_hand: pin.SE3, world_axes: bool = True) -> None:
         self.handle = handle
+        # viser's setters compare with np.allclose first, about 10x the message's own cost;
+        # the node is moved every frame while a stream drives the hand (app.console.scene).
+        self._queue = PoseQueue(handle)
         self._lock = threading.Lock()
         self._world_axes = world_axes
         self._R_gizmo_hand = np.eye(3)
@@ -74,11 +78,13 @@ class HandGizmo:
         else:
             T_gizmo = T_world_hand
             self._R_gizmo_hand = np.eye(3)
-        position, wxyz = position_wxyz_from_se3(T_gizmo)
-        if not np.array_equal(self.handle.position, position):
-            self.handle.position = position
-        if not np.array_equal(self.handle.wxyz, wxyz):
-            self.handle.wxyz = wxyz
+        values = pose_values(T_gizmo)
+        position, wxyz = tuple(values[:3]), tuple(values[3:])
+        # Exactly (a drag moves the node too, and the node is the hand once a tab claims it).
+        if tuple(self.handle.position.tolist()) != position:
+            self._queue.position(self.handle, position)
+        if tuple(self.handle.wxyz.tolist()) != wxyz:
+            self._queue.wxyz(self.handle, wxyz)
 
     def drag_ended(self) -> None:
         """After a drag: fold the node's rotation into the hand's and turn the node back to

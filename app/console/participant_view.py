@@ -211,9 +211,9 @@ class ParticipantView:
     def draw(self, view: ViewState, link_poses: list[pin.SE3]) -> None:
         with self.server.atomic():
             self.scene.draw(view, link_poses)
-        banner = estop_banner_html(view.estopped, view.fault, participant=True)
-        if self.estop_banner.content != banner:
-            self.estop_banner.content = banner
+            banner = estop_banner_html(view.estopped, view.fault, participant=True)
+            if self.estop_banner.content != banner:
+                self.estop_banner.content = banner
 
     def heartbeat(self) -> None:
         self._beat += 1

@@ -24,6 +24,7 @@ feedback: removing feedback hides exactly the blue cube and the wand.
 
 from __future__ import annotations
 
+import math
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -31,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 import viser
+import viser._messages as _viser_messages
 
 from app.experiment.frames import pose_values
 
@@ -84,16 +86,92 @@ TABLE_MARGIN_M = 0.1
 #: What each scene handle was last sent: (position, wxyz) as tuples of floats.
 Sent = dict[int, tuple[tuple[float, ...], tuple[float, ...]]]
 
+#: A node that moved less than this since it was last sent, and turned less than
+#: :data:`MIN_TURN_RAD`, is not sent again (m): a servo settling on its goal, or tremor, would
+#: otherwise cost a message per node and frame for motion nobody can see (0.1 mm at arm's length
+#: is far below a pixel).
+MIN_MOVE_M = 1e-4
+#: The smallest turn sent (rad, about 0.06 deg).
+MIN_TURN_RAD = 1e-3
+#: |<q_sent, q>| at or above this: turned less than MIN_TURN_RAD (the angle is 2 acos |<.,.>|).
+_MIN_TURN_COS = math.cos(MIN_TURN_RAD / 2.0)
 
-def place(handle: Any, T: pin.SE3, sent: Sent | None) -> None:
-    """Move a scene handle to a world pose (wxyz through app.experiment.frames); unchanged:
-    nothing sent.
 
-    Every assignment is a message to every client, built while this thread holds the GIL that
-    the control loop and the pose stream need: the nodes that did not move (a still arm, a
-    target waiting to be reached) send nothing. The comparison is on plain tuples against what
-    was sent last (``sent``, per handle); None for a handle that clients move too (the
-    gizmo), which is compared with the handle's own state instead.
+def _moved(last: tuple[float, ...], new: tuple[float, ...]) -> bool:
+    dx, dy, dz = new[0] - last[0], new[1] - last[1], new[2] - last[2]
+    return dx * dx + dy * dy + dz * dz >= MIN_MOVE_M * MIN_MOVE_M
+
+
+def _turned(last: tuple[float, ...], new: tuple[float, ...]) -> bool:
+    dot = last[0] * new[0] + last[1] * new[1] + last[2] * new[2] + last[3] * new[3]
+    return abs(dot) < _MIN_TURN_COS
+
+
+class PoseQueue:
+    """Sends scene nodes' poses the cheap way: one viser message per changed vector.
+
+    viser's own ``handle.position = ...`` casts the value and compares it with ``np.allclose``
+    before queueing the same message; measured on this machine that is about 10x the cost of
+    the message itself (0.5 ms against 0.05 ms a node under load, and a frame moves about 20
+    nodes in each of two servers, all while holding the GIL the control loop and the pose
+    stream need). The comparison is done once here, on plain tuples, against what was sent
+    last; then the node's state is written and the message queued exactly as viser's setter
+    does (``SetPositionMessage`` / ``SetOrientationMessage`` through the scene's queue, which
+    stamps the owner). A viser whose handles lack those internals gets the public setters
+    (:attr:`direct` False), which send the same messages.
+    """
+
+    def __init__(self, probe: Any) -> None:
+        self.direct = self._supports(probe)
+
+    @staticmethod
+    def _supports(handle: Any) -> bool:
+        impl = getattr(handle, "_impl", None)
+        api = getattr(impl, "api", None)
+        return (
+            callable(getattr(api, "_queue_scene_message", None))
+            and isinstance(getattr(impl, "position", None), np.ndarray)
+            and isinstance(getattr(impl, "wxyz", None), np.ndarray)
+            and isinstance(getattr(impl, "name", None), str)
+            and hasattr(_viser_messages, "SetPositionMessage")
+            and hasattr(_viser_messages, "SetOrientationMessage")
+        )
+
+    def position(self, handle: Any, position: tuple[float, ...]) -> None:
+        if not self.direct:
+            handle.position = position
+            return
+        impl = handle._impl
+        impl.position[:] = position
+        impl.api._queue_scene_message(
+            _viser_messages.SetPositionMessage(impl.name, position)  # type: ignore[arg-type]
+        )
+
+    def wxyz(self, handle: Any, wxyz: tuple[float, ...]) -> None:
+        if not self.direct:
+            handle.wxyz = wxyz
+            return
+        impl = handle._impl
+        impl.wxyz[:] = wxyz
+        impl.api._queue_scene_message(
+            _viser_messages.SetOrientationMessage(impl.name, wxyz)  # type: ignore[arg-type]
+        )
+
+
+#: The public setters (a handle without viser's internals, or no queue given).
+_PUBLIC = PoseQueue(None)
+
+
+def place(handle: Any, T: pin.SE3, sent: Sent | None, queue: PoseQueue | None = None) -> None:
+    """Move a scene handle to a world pose (wxyz through app.experiment.frames); a node that
+    moved less than :data:`MIN_MOVE_M` and turned less than :data:`MIN_TURN_RAD` since it was
+    last sent: nothing sent.
+
+    Every message goes to every client, built while this thread holds the GIL that the control
+    loop and the pose stream need: the nodes that did not move (a still arm, a target waiting
+    to be reached) send nothing. The comparison is on plain tuples against what was sent last
+    (``sent``, per handle); None for a handle that clients move too (the gizmo), which is
+    compared with the handle's own state instead (exactly: a drag may have moved it).
     """
     values = pose_values(T)
     position, wxyz = tuple(values[:3]), tuple(values[3:])
@@ -103,21 +181,30 @@ def place(handle: Any, T: pin.SE3, sent: Sent | None) -> None:
         if not np.array_equal(handle.wxyz, wxyz):
             handle.wxyz = wxyz
         return
+    queue = queue or _PUBLIC
     last = sent.get(id(handle))
-    if last is not None and last == (position, wxyz):
+    if last is None:
+        queue.position(handle, position)
+        queue.wxyz(handle, wxyz)
+        sent[id(handle)] = (position, wxyz)
         return
-    if last is None or last[0] != position:
-        handle.position = position
-    if last is None or last[1] != wxyz:
-        handle.wxyz = wxyz
-    sent[id(handle)] = (position, wxyz)
+    moved, turned = _moved(last[0], position), _turned(last[1], wxyz)
+    if not moved and not turned:
+        return
+    if moved:
+        queue.position(handle, position)
+    if turned:
+        queue.wxyz(handle, wxyz)
+    sent[id(handle)] = (position if moved else last[0], wxyz if turned else last[1])
 
 
-def _set_position(handle: Any, position: tuple[float, ...], sent: Sent) -> None:
+def _set_position(
+    handle: Any, position: tuple[float, ...], sent: Sent, queue: PoseQueue | None = None
+) -> None:
     """Move a node that never rotates (a footprint) when its position changed."""
     last = sent.get(id(handle))
     if last is None or last[0] != position:
-        handle.position = position
+        (queue or _PUBLIC).position(handle, position)
         sent[id(handle)] = (position, ())
 
 
@@ -165,7 +252,7 @@ def _rgb(rgba: tuple[float, float, float, float]) -> tuple[int, int, int]:
 
 def _mm(values: FloatArray) -> tuple[float, ...]:
     """A position rounded to 1 mm: the depth cues send nothing for sub-millimetre tremor."""
-    return tuple(round(float(v), 3) for v in values)
+    return tuple(round(v, 3) for v in values.tolist())
 
 
 class Scene:
@@ -192,7 +279,7 @@ class Scene:
         self._sent: Sent = {}
         self._flash_until = -float("inf")
         self._last_target: tuple[int | None, int | None, pin.SE3 | None] = (None, None, None)
-        self._drop_points: npt.NDArray[np.float32] | None = None
+        self._drop_key: tuple[tuple[tuple[float, ...], tuple[float, ...]], ...] | None = None
         scene = server.scene
         scene.set_up_direction("+z")
         # No shadow maps: rendering them doubles a frame's cost in software WebGL (this machine's
@@ -224,6 +311,7 @@ class Scene:
         self.desired = scene.add_box(
             "/cubes/desired", color=DESIRED_RGB, dimensions=(DESIRED_SIZE_M,) * 3
         )
+        self._queue = PoseQueue(self.desired)
         self.effector = scene.add_box(
             "/cubes/effector",
             color=EFFECTOR_RGB,
@@ -279,7 +367,7 @@ class Scene:
         self.start_marker = scene.add_icosphere(
             "/start_marker", radius=0.02, color=START_RGB, opacity=0.7, visible=False
         )
-        place(self.start_marker, layout.T_world_hand_start, self._sent)
+        place(self.start_marker, layout.T_world_hand_start, self._sent, self._queue)
         self._build_depth_cues()
 
     # --- building -----------------------------------------------------------------------------
@@ -393,8 +481,8 @@ class Scene:
         """Move every node to ``view`` (world frame W); ``link_poses``: T_world_mesh per
         visual of :attr:`visuals`. Call inside ``server.atomic()``."""
         for handle, T in zip(self.link_handles, link_poses, strict=True):
-            place(handle, T, self._sent)
-        place(self.effector, view.T_world_effector, self._sent)
+            place(handle, T, self._sent, self._queue)
+        place(self.effector, view.T_world_effector, self._sent, self._queue)
         self._draw_desired(view)
         self._draw_target(view)
         self._draw_hand(view)
@@ -406,12 +494,12 @@ class Scene:
     def _draw_desired(self, view: ViewState) -> None:
         show = view.feedback and view.T_world_desired is not None
         if show and view.T_world_desired is not None:
-            place(self.desired, view.T_world_desired, self._sent)
+            place(self.desired, view.T_world_desired, self._sent, self._queue)
         self.desired.visible = show
         wand = show and view.mode == "wand" and view.T_world_hand is not None
         if wand and view.T_world_hand is not None and view.T_world_desired is not None:
             T, length = wand_pose(view.T_world_hand, view.T_world_desired)
-            place(self.wand, T, self._sent)
+            place(self.wand, T, self._sent, self._queue)
             length = max(round(length, 4), 1e-4)  # 0.1 mm steps: no message for tremor
             if self.wand.height != length:
                 self.wand.height = length
@@ -422,7 +510,7 @@ class Scene:
         shown = self.target_ok if view.in_tolerance else self.target
         hidden = self.target if view.in_tolerance else self.target_ok
         if T_target is not None:
-            place(shown, T_target, self._sent)
+            place(shown, T_target, self._sent, self._queue)
         shown.visible = T_target is not None
         hidden.visible = False
         # A target reached: the next one is shown (same trial, the index moved on). The flash
@@ -436,7 +524,7 @@ class Scene:
             and view.target_index is not None
             and view.target_index > index
         ):
-            place(self.flash, T_last, self._sent)
+            place(self.flash, T_last, self._sent, self._queue)
             self._flash_until = now + FLASH_S
         self._last_target = (view.trial_number, view.target_index, T_target)
         self.flash.visible = now < self._flash_until
@@ -446,40 +534,44 @@ class Scene:
         cube = T_hand is not None and view.mode == "direct"
         stick = T_hand is not None and view.mode == "wand"
         if cube and T_hand is not None:
-            place(self.held_cube, T_hand, self._sent)
+            place(self.held_cube, T_hand, self._sent, self._queue)
         if stick and T_hand is not None:
             # The grip lies along the hand's +x axis, the wand's direction.
-            place(self.held_stick_grip, T_hand.act(_GRIP), self._sent)
+            place(self.held_stick_grip, T_hand.act(_GRIP), self._sent, self._queue)
         self.held_cube.visible = cube
         self.held_stick_grip.visible = stick
 
     def _draw_depth(self, view: ViewState) -> None:
         """Footprints on the table under each shown cube and the drop-lines down to it."""
-        z_table = self.layout.box.table_z_m + FOOTPRINT_LIFT_M
+        z_table = round(self.layout.box.table_z_m + FOOTPRINT_LIFT_M, 3)
         desired = view.T_world_desired if view.feedback else None
         cubes = (
             ("desired", desired),
             ("effector", view.T_world_effector),
             ("target", view.T_world_target),
         )
-        points = np.zeros((3, 2, 3), dtype=np.float32)
+        # Plain tuples (1 mm steps), compared with what was sent: an array is built only for a
+        # message.
+        lines: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
         if view.T_world_target is not None:
             # Green in tolerance, as the target: two nodes shown in turn (as the shells).
             self.footprints["target" if view.in_tolerance else "target_ok"].visible = False
-        for i, (name, T) in enumerate(cubes):
+        for name, T in cubes:
             if name == "target" and view.in_tolerance:
                 name = "target_ok"
             node = self.footprints[name]
             if T is None:
                 node.visible = False
+                lines.append(((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
                 continue
-            p = T.translation
-            _set_position(node, _mm(np.array([p[0], p[1], z_table])), self._sent)
+            p = _mm(T.translation)
+            foot = (p[0], p[1], z_table)
+            _set_position(node, foot, self._sent, self._queue)
             node.visible = True
-            points[i, 0] = _mm(p)
-            points[i, 1] = _mm(np.array([p[0], p[1], z_table]))
+            lines.append((p, foot))
         if view.T_world_target is None:
             self.footprints["target_ok"].visible = False
-        if self._drop_points is None or not np.array_equal(points, self._drop_points):
-            self.drop_lines.points = points
-            self._drop_points = points
+        key = tuple(lines)
+        if key != self._drop_key:
+            self.drop_lines.points = np.array(lines, dtype=np.float32)
+            self._drop_key = key

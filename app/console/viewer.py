@@ -236,10 +236,13 @@ class ConsoleViewer:
             self.participant is not None and self.participant.watched()
         )
         view = self.runtime.view_state() if watched else None
-        if view is not None:
-            self.draw(view)
-            self._heartbeat()
-        self._gizmo_as_hand()
+        # One atomic block for the console's whole frame (scene, panel, heartbeat, gizmo): one
+        # wake-up of viser's sending thread per frame (see draw).
+        with self.server.atomic():
+            if view is not None:
+                self.draw(view)
+                self._heartbeat()
+            self._gizmo_as_hand()
 
     def _heartbeat(self) -> None:
         now = time.monotonic()
@@ -294,20 +297,26 @@ class ConsoleViewer:
             self.hand_gizmo.place(T_world_hand)
 
     def draw(self, view: ViewState) -> None:
-        """Update every scene node (both views) and status widget from one view state."""
+        """Update every scene node (both views) and status widget from one view state.
+
+        Each server's updates of a frame are queued inside its ``atomic()`` block: the client
+        applies them together, and viser's sending thread is woken once per frame and server
+        instead of once per message (a wake-up is a write to its event loop's socket, made
+        while this thread holds the GIL).
+        """
         T_world_base = self.layout.T_world_base
         pin.framesForwardKinematics(self.robot.model, self._data, view.q)
         link_poses = [
             T_world_base * self._data.oMf[visual.frame_id] * visual.T_frame_mesh
             for visual in self.visuals
         ]
-        if self.server.get_clients():
-            with self.server.atomic():
+        with self.server.atomic():
+            if self.server.get_clients():
                 self.scene.draw(view, link_poses)
-            self.overlays.draw(view)
+                self.overlays.draw(view)
+            self._draw_status(view)
         if self.participant is not None and self.participant.watched():
             self.participant.draw(view, link_poses)
-        self._draw_status(view)
         self.frames_drawn += 1
 
     def _draw_fault(self, view: ViewState) -> None:
