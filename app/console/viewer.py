@@ -49,6 +49,9 @@ ESTOP_HOTKEY: Final = "space"
 #: How many points the live error plot keeps.
 PLOT_POINTS = 300
 
+#: The panel's running times, errors and dwell bar are redrawn at most this often (s); any
+#: other change of what it shows is drawn in the frame it happens.
+PANEL_PERIOD_S = 0.1
 #: A view not updated for this long says "view stale" over the scene (s).
 STALE_AFTER_S = 0.5
 #: How often a drawn frame renews the heartbeat that keeps "view stale" away (s).
@@ -123,6 +126,8 @@ class ConsoleViewer:
         self._last_error_log = -float("inf")
         self._beat = 0
         self._last_beat = -float("inf")
+        self._panel_key: tuple[Any, ...] | None = None
+        self._panel_t = -float("inf")
         self.questionnaire_url = questionnaire_url
         self.participant = participant
         self._build_scene()
@@ -339,5 +344,45 @@ class ConsoleViewer:
             self.clear_fault_button.visible = True
 
     def _draw_status(self, view: ViewState) -> None:
+        """The fault banner every frame; the panel when something it shows in words changed,
+        else at :data:`PANEL_PERIOD_S` (its times, errors and dwell bar read to 0.1 s: redrawn
+        at 45 Hz they cost as much as the console's scene)."""
         self._draw_fault(view)
-        self.panel.draw(view)
+        key = _panel_key(view)
+        now = time.monotonic()
+        if key != self._panel_key or now - self._panel_t >= PANEL_PERIOD_S:
+            self.panel.draw(view)
+            self._panel_key, self._panel_t = key, now
+
+
+def _panel_key(view: ViewState) -> tuple[Any, ...]:
+    """What the panel shows that is not a running time, an error or the dwell: a change of any
+    of these redraws it in the same frame."""
+    return (
+        view.state,
+        view.estopped,
+        view.fault,
+        view.mode,
+        view.feedback,
+        view.participant,
+        view.trial_number,
+        view.target_index,
+        view.in_tolerance,
+        view.trial_running,
+        view.practice,
+        view.protocol_lock,
+        view.storage_problem,
+        view.hand_source,
+        view.external_stream,
+        view.input_lost,
+        view.awaiting_hand,
+        view.next_step,
+        view.current_step,
+        view.after_step,
+        view.next_condition,
+        view.next_number,
+        view.last_trial,
+        view.questionnaire_due,
+        view.hand_at_start,
+        view.recent_target_times_s,
+    )

@@ -133,6 +133,7 @@ def test_the_plot_is_in_seconds_of_the_trial(viewer: ConsoleViewer) -> None:
     for _ in range(5):
         rt.loop.step_n(20)
         panel._last_plot_t = -float("inf")  # the plot's 10 Hz throttle, for the test
+        viewer._panel_t = -float("inf")  # and the panel's (its running values at 10 Hz)
         view = drawn(viewer)
     t = panel.plot.data[0]
     assert view.trial_elapsed_s is not None

@@ -110,3 +110,100 @@ def test_the_depth_map_and_the_banner_say_what_is_shown(rig: Any) -> None:
     # A fault stops the arm: the participant sees it stopped (the console has the fault banner).
     assert "STOPPED" in estop_banner_html(False, "disk full", participant=True)
     assert estop_banner_html(False, "disk full", participant=False) == ""
+
+
+def test_poses_go_through_the_fast_path_and_small_moves_send_nothing(rig: Any) -> None:
+    from app.console.scene import MIN_MOVE_M, MIN_TURN_RAD, PoseQueue, Sent, place
+
+    _, server = rig
+    box = server.scene.add_box("/probe", dimensions=(0.1, 0.1, 0.1), color=(1, 2, 3))
+    queue = PoseQueue(box)
+    assert queue.direct, "this viser's node internals changed: the public setters are used"
+    sent: Sent = {}
+    T = pin.SE3(pin.exp3(np.array([0.1, 0.2, 0.3])), np.array([0.4, -0.1, 0.5]))
+    place(box, T, sent, queue)
+    assert np.allclose(box.position, T.translation, atol=0, rtol=0)
+    R = pin.Quaternion(box.wxyz[0], *box.wxyz[1:]).toRotationMatrix()
+    assert np.allclose(R, T.rotation, atol=1e-12)
+    # Below both thresholds: the node keeps what was sent.
+    tiny = pin.SE3(pin.exp3(np.array([0.0, 0.0, MIN_TURN_RAD / 3])), np.zeros(3))
+    nudged = pin.SE3(T.rotation, T.translation + np.array([MIN_MOVE_M / 3, 0.0, 0.0])) * tiny
+    place(box, nudged, sent, queue)
+    assert np.array_equal(box.position, T.translation)
+    # Past the position threshold only: the position is sent, the orientation kept.
+    moved = pin.SE3(T.rotation, T.translation + np.array([3 * MIN_MOVE_M, 0.0, 0.0])) * tiny
+    wxyz = box.wxyz.copy()
+    place(box, moved, sent, queue)
+    assert np.allclose(box.position, moved.translation, atol=0, rtol=0)
+    assert np.array_equal(box.wxyz, wxyz)
+    # A turn past its threshold is sent.
+    turned = moved * pin.SE3(pin.exp3(np.array([0.0, 0.0, 3 * MIN_TURN_RAD])), np.zeros(3))
+    place(box, turned, sent, queue)
+    R = pin.Quaternion(box.wxyz[0], *box.wxyz[1:]).toRotationMatrix()
+    assert np.allclose(R, turned.rotation, atol=1e-12)
+
+
+def test_the_fast_path_reaches_a_client_as_the_setter_would(rig: Any) -> None:
+    """What a connected client receives for a node moved through the fast path: the same
+    SetPositionMessage viser's own setter queues (decoded from the wire)."""
+    import asyncio
+
+    import msgspec
+    import websockets
+    import zstandard
+
+    from app.console.scene import PoseQueue
+
+    _, server = rig
+    box = server.scene.add_box("/probe", dimensions=(0.1, 0.1, 0.1), color=(1, 2, 3))
+    queue = PoseQueue(box)
+    port = server.get_port()
+
+    async def receive() -> list[tuple[str, tuple[float, ...]]]:
+        got: list[tuple[str, tuple[float, ...]]] = []
+        zstd = zstandard.ZstdDecompressor()
+        async with websockets.connect(
+            f"ws://127.0.0.1:{port}/",
+            subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
+            max_size=None,
+        ) as ws:
+            # viser counts a client as connected from its first camera message (a browser's).
+            camera = {
+                "type": "ViewerCameraMessage",
+                "wxyz": [1.0, 0.0, 0.0, 0.0],
+                "position": [1.0, 0.0, 0.5],
+                "fov": 1.0,
+                "near": 0.01,
+                "far": 100.0,
+                "image_height": 800,
+                "image_width": 1280,
+                "look_at": [0.0, 0.0, 0.0],
+                "up_direction": [0.0, 0.0, 1.0],
+            }
+            await ws.send(msgspec.msgpack.encode(camera))
+            await asyncio.sleep(0.5)  # the backlog
+
+            async def until(n: int) -> None:
+                deadline = asyncio.get_running_loop().time() + 10.0
+                while len(got) < n and asyncio.get_running_loop().time() < deadline:
+                    data = await asyncio.wait_for(ws.recv(), 10.0)
+                    assert isinstance(data, bytes)
+                    size = int.from_bytes(data[:8], "little")
+                    clen = int.from_bytes(data[8:16], "little")
+                    inner = msgspec.msgpack.decode(
+                        zstd.decompress(data[16 : 16 + clen], max_output_size=size)
+                    )
+                    for m in inner.get("messages", ()):
+                        if m.get("type") == "SetPositionMessage" and m.get("name") == "/probe":
+                            got.append((m["owner"], tuple(m["position"])))
+
+            # One at a time: two pending updates of one node coalesce into the last.
+            queue.position(box, (0.25, 0.5, 0.75))
+            await until(1)
+            box.position = (0.5, 0.25, 0.125)  # viser's own setter, for comparison
+            await until(2)
+        return got
+
+    got = asyncio.run(receive())
+    assert [p for _, p in got] == [(0.25, 0.5, 0.75), (0.5, 0.25, 0.125)]
+    assert got[0][0] == got[1][0], "stamped with the same owner as the setter's"
