@@ -1204,11 +1204,17 @@ class Session:
             )
 
     def snapshot(self) -> SessionSnapshot:
-        """A consistent copy of everything shown, taken under the lock."""
-        with self._lock:
-            return self._snapshot()
+        """A consistent copy of everything shown, taken under the lock.
 
-    def _snapshot(self) -> SessionSnapshot:
+        Only the values are gathered under the lock (copies, or objects nothing mutates); the
+        snapshot object is built after it is released: its construction was a third of the
+        time the viewer's 45 Hz snapshot held the lock that every pose and tick wait on.
+        """
+        with self._lock:
+            fields = self._snapshot_fields()
+        return SessionSnapshot(**fields)
+
+    def _snapshot_fields(self) -> dict[str, Any]:
         state = self._state
         running = state in RUNNING_STATES
         trial = self._trial
@@ -1233,7 +1239,7 @@ class Session:
         after: TrialSpec | None = None
         if trial is not None and trial.step is not None:
             after = next((s for s in self.steps if s not in self._done and s != trial.step), None)
-        return SessionSnapshot(
+        return dict(
             t=self._t,
             state=state,
             trial_running=running,
