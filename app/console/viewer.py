@@ -241,12 +241,15 @@ class ConsoleViewer:
             self.participant is not None and self.participant.watched()
         )
         view = self.runtime.view_state() if watched else None
+        if view is None:
+            # Not even an atomic block: its end wakes viser's sending thread, sent or not.
+            self._gizmo_as_hand()
+            return
         # One atomic block for the console's whole frame (scene, panel, heartbeat, gizmo): one
         # wake-up of viser's sending thread per frame (see draw).
         with self.server.atomic():
-            if view is not None:
-                self.draw(view)
-                self._heartbeat()
+            self.draw(view)
+            self._heartbeat()
             self._gizmo_as_hand()
 
     def _heartbeat(self) -> None:
