@@ -1,4 +1,4 @@
-"""The study database: SQLite in WAL mode, schema version 1 (``docs/architecture.md``).
+"""The study database: SQLite in WAL mode, schema version 3 (``docs/architecture.md``).
 
 Two ways in:
 
@@ -37,10 +37,18 @@ import numpy.typing as npt
 from app.data.recording import MODES, row7, sample_row
 from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 
-SCHEMA_VERSION = 2
-#: Versions this program opens: version 1 files gain version 2's table (tracker_frames) when
-#: opened writable; read-only, they are read as they are.
-READABLE_SCHEMA_VERSIONS = (1, 2)
+SCHEMA_VERSION = 3
+#: Versions this program opens: older files gain the later versions' additions (version 2's
+#: tracker_frames table, version 3's design columns of sessions) when opened writable;
+#: read-only, they are read as they are.
+READABLE_SCHEMA_VERSIONS = (1, 2, 3)
+
+# Version 3's addition: the study design each session ran (app.experiment.design): the file's
+# text and its SHA-256.
+_DESIGN_COLUMNS = (
+    "ALTER TABLE sessions ADD COLUMN design_text TEXT;"
+    "ALTER TABLE sessions ADD COLUMN design_sha256 TEXT"
+)
 
 # Version 2's addition: one row per tracker frame (a NatNet source's frames with Motive's stamps).
 _TRACKER_FRAMES_SCHEMA = """
@@ -121,7 +129,7 @@ CREATE TABLE sessions(
     id INTEGER PRIMARY KEY, participant_id INTEGER NOT NULL REFERENCES participants(id),
     robot TEXT NOT NULL, wand_length_m REAL NOT NULL, control_period_s REAL NOT NULL,
     sample_rate_hz REAL NOT NULL, seed INTEGER, config_json TEXT, started_wall REAL NOT NULL,
-    ended_wall REAL);
+    ended_wall REAL, design_text TEXT, design_sha256 TEXT);
 CREATE TABLE registrations(
     id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id),
     frame TEXT NOT NULL, matrix_json TEXT NOT NULL, rms_m REAL, worst_m REAL, n_points INTEGER);
@@ -199,6 +207,8 @@ class SessionRow:
     config: dict[str, Any] | None
     started_wall: float
     ended_wall: float | None
+    design_text: str | None = None
+    design_sha256: str | None = None
 
 
 @dataclass(frozen=True)
@@ -397,7 +407,7 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
                 f"{readable}; use the wand-teleop release that wrote it or a new file"
             )
         if versions[0] < SCHEMA_VERSION and not _read_only(file):
-            _upgrade(conn)
+            _upgrade(conn, versions[0])
     except sqlite3.DatabaseError as exc:
         conn.close()
         if _read_only(file) or isinstance(exc, sqlite3.OperationalError):
@@ -409,11 +419,18 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
     return conn
 
 
-def _upgrade(conn: sqlite3.Connection) -> None:
-    """Version 1 -> 2: add the tracker_frames table (nothing else changes)."""
+def _upgrade(conn: sqlite3.Connection, version: int) -> None:
+    """From ``version`` to the current one: 1 -> 2 adds the tracker_frames table, 2 -> 3 the
+    sessions' design columns (nothing else changes; old sessions have no design)."""
     conn.execute("BEGIN IMMEDIATE")
     try:
-        for statement in _TRACKER_FRAMES_SCHEMA.split(";"):
+        steps = []
+        if version < 2:
+            steps.append(_TRACKER_FRAMES_SCHEMA)
+        columns = {r[1] for r in conn.execute("PRAGMA table_info(sessions)")}
+        if version < 3 and "design_text" not in columns:
+            steps.append(_DESIGN_COLUMNS)
+        for statement in ";".join(steps).split(";"):
             if statement.strip():
                 conn.execute(statement)
         conn.execute("UPDATE schema_version SET version = ?", (SCHEMA_VERSION,))
@@ -491,6 +508,7 @@ def _insert_session(
     sample_rate_hz: float,
     seed: int | None,
     config: dict[str, Any] | None,
+    design: tuple[str, str] | None = None,
 ) -> int:
     if (
         conn.execute("SELECT 1 FROM participants WHERE id = ?", (participant_id,)).fetchone()
@@ -499,7 +517,8 @@ def _insert_session(
         raise NotFound(f"no participant with id {participant_id}; create it first")
     cursor = conn.execute(
         "INSERT INTO sessions(id, participant_id, robot, wand_length_m, control_period_s,"
-        " sample_rate_hz, seed, config_json, started_wall) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        " sample_rate_hz, seed, config_json, started_wall, design_text, design_sha256)"
+        " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         (
             session_id,
             int(participant_id),
@@ -510,6 +529,8 @@ def _insert_session(
             None if seed is None else int(seed),
             _json(config),
             time.time(),
+            None if design is None else str(design[0]),
+            None if design is None else str(design[1]),
         ),
     )
     return int(cursor.lastrowid or 0)
@@ -791,8 +812,10 @@ class Store:
         sample_rate_hz: float,
         seed: int | None = None,
         config: dict[str, Any] | None = None,
+        design: tuple[str, str] | None = None,
     ) -> int:
-        """A new session row (started now); :class:`NotFound` for an unknown participant."""
+        """A new session row (started now); :class:`NotFound` for an unknown participant.
+        ``design``: the study design's (text, SHA-256)."""
         with self._lock, _Transaction(self._conn) as conn:
             return _insert_session(
                 conn,
@@ -804,6 +827,7 @@ class Store:
                 sample_rate_hz,
                 seed,
                 config,
+                design,
             )
 
     def end_session(self, session_id: int) -> None:
@@ -833,6 +857,8 @@ class Store:
                 config=_unjson(r["config_json"]),
                 started_wall=r["started_wall"],
                 ended_wall=r["ended_wall"],
+                design_text=r["design_text"] if "design_text" in r.keys() else None,  # noqa: SIM118
+                design_sha256=r["design_sha256"] if "design_sha256" in r.keys() else None,  # noqa: SIM118
             )
             for r in self._select("sessions", participant_id=participant_id)
         ]
@@ -1323,8 +1349,10 @@ class Recorder:
         sample_rate_hz: float,
         seed: int | None = None,
         config: dict[str, Any] | None = None,
+        design: tuple[str, str] | None = None,
     ) -> int:
-        """A new session; waits for the insert, so an unknown participant raises NotFound."""
+        """A new session; waits for the insert, so an unknown participant raises NotFound.
+        ``design``: the study design's (text, SHA-256)."""
         with self._lock:
             self._next_session += 1
             session_id = self._next_session
@@ -1339,6 +1367,7 @@ class Recorder:
                 sample_rate_hz,
                 seed,
                 config,
+                design,
             )
         )
         return session_id

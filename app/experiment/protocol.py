@@ -13,7 +13,7 @@ last trial of the second mode, in the order the modes were used, with feedback f
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
@@ -21,6 +21,13 @@ from app.errors import WandError
 from app.experiment.mapping import Mode, parse_mode
 
 TRIALS_PER_MODE = 7
+#: The most trials per mode a study design may ask for (``app.experiment.design``).
+MAX_TRIALS_PER_MODE = 99
+#: How the order of the modes changes between participants: ``"latin"`` (a balanced Latin
+#: square, Williams' design; with two modes the paper's alternation) or ``"none"`` (everyone in
+#: the listed order).
+Counterbalancing = Literal["latin", "none"]
+COUNTERBALANCINGS: tuple[str, ...] = ("latin", "none")
 #: Trial numbers (1-based, within a mode) run without the desired-effector feedback.
 NO_FEEDBACK_TRIALS: tuple[int, ...] = (4, 6)
 #: When questionnaires are due: after the whole session (the paper's), or after each mode.
@@ -38,7 +45,8 @@ class TrialSpec:
 
     Attributes:
         mode: the mapping used.
-        number: 1..7, the trial's rank within its mode.
+        number: 1..7 in the paper's protocol (at most :data:`MAX_TRIALS_PER_MODE` in a study
+            design's), the trial's rank within its mode.
         feedback: whether the desired effector (and the wand) is shown.
     """
 
@@ -48,8 +56,10 @@ class TrialSpec:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mode", parse_mode(self.mode))
-        if not 1 <= self.number <= TRIALS_PER_MODE:
-            raise ProtocolError(f"trial number must be in 1..{TRIALS_PER_MODE}, got {self.number}")
+        if not 1 <= self.number <= MAX_TRIALS_PER_MODE:
+            raise ProtocolError(
+                f"trial number must be in 1..{MAX_TRIALS_PER_MODE}, got {self.number}"
+            )
 
     @property
     def condition(self) -> Condition:
@@ -104,6 +114,34 @@ class Protocol:
         Raises:
             ProtocolError: a negative index, or an unknown questionnaire timing.
         """
+        return cls.from_schedule(
+            index,
+            (Mode.DIRECT, Mode.WAND),
+            TRIALS_PER_MODE,
+            NO_FEEDBACK_TRIALS,
+            "latin",
+            questionnaires,
+        )
+
+    @classmethod
+    def from_schedule(
+        cls,
+        index: int,
+        modes: Sequence[Mode | str],
+        trials_per_mode: int = TRIALS_PER_MODE,
+        no_feedback: Iterable[int] = NO_FEEDBACK_TRIALS,
+        counterbalancing: Counterbalancing = "latin",
+        questionnaires: QuestionnaireTiming = "session",
+    ) -> Protocol:
+        """Participant ``index``'s protocol of a schedule: ``trials_per_mode`` trials in each of
+        ``modes``, the trials numbered in ``no_feedback`` without the feedback, the modes
+        ordered by ``counterbalancing`` (:func:`mode_order_for`). The paper's is
+        :meth:`for_participant`.
+
+        Raises:
+            ProtocolError: a negative index, no or repeated modes, a trial count out of range,
+                a no-feedback trial outside it, an unknown counterbalancing or timing.
+        """
         if isinstance(index, bool) or not isinstance(index, int) or index < 0:
             raise ProtocolError(f"participant index must be an integer >= 0, got {index!r}")
         if questionnaires not in QUESTIONNAIRE_TIMINGS:
@@ -111,32 +149,49 @@ class Protocol:
                 f"questionnaire timing must be one of {', '.join(QUESTIONNAIRE_TIMINGS)}, "
                 f"got {questionnaires!r}"
             )
-        order = (Mode.DIRECT, Mode.WAND) if index % 2 == 0 else (Mode.WAND, Mode.DIRECT)
+        parsed = tuple(parse_mode(m) for m in modes)
+        if not parsed or len(set(parsed)) != len(parsed):
+            raise ProtocolError(f"a protocol needs one or more distinct modes, got {list(modes)}")
+        if not 1 <= trials_per_mode <= MAX_TRIALS_PER_MODE:
+            raise ProtocolError(
+                f"trials per mode must be in 1..{MAX_TRIALS_PER_MODE}, got {trials_per_mode}"
+            )
+        hidden = frozenset(no_feedback)
+        outside = sorted(n for n in hidden if not 1 <= n <= trials_per_mode)
+        if outside:
+            raise ProtocolError(
+                f"trials without feedback {outside} are not in 1..{trials_per_mode}"
+            )
+        order = mode_order_for(parsed, index, counterbalancing)
         trials = tuple(
-            TrialSpec(mode, number, number not in NO_FEEDBACK_TRIALS)
+            TrialSpec(mode, number, number not in hidden)
             for mode in order
-            for number in range(1, TRIALS_PER_MODE + 1)
+            for number in range(1, trials_per_mode + 1)
         )
         return cls(index, trials, questionnaires)
 
     @property
-    def mode_order(self) -> tuple[Mode, Mode]:
-        """The two modes in the order the participant uses them."""
-        return self.trials[0].mode, self.trials[-1].mode
+    def mode_order(self) -> tuple[Mode, ...]:
+        """The modes in the order the participant uses them."""
+        return tuple(dict.fromkeys(t.mode for t in self.trials))
 
     @property
     def questionnaires_due(self) -> tuple[QuestionnaireDue, ...]:
         """The 4 questionnaires, each with the trial after which it is due, in order.
 
-        Modes in the order used, with feedback first; all after the session's last trial
-        (``"session"``), or both conditions of a mode after that mode's trial 7 (``"mode"``).
+        Modes in the order used, with feedback first (a condition only when the mode has trials
+        with it); all after the session's last trial (``"session"``), or a mode's conditions
+        after that mode's last trial, trial 7 in the paper (``"mode"``).
         """
         due = []
         for mode in self.mode_order:
-            last = next(t for t in self.trials if t.mode is mode and t.number == TRIALS_PER_MODE)
+            last = [t for t in self.trials if t.mode is mode][-1]
             if self.questionnaire_timing == "session":
                 last = self.trials[-1]
-            due += [QuestionnaireDue(Condition(mode, fb), last) for fb in (True, False)]
+            shown = {t.feedback for t in self.trials if t.mode is mode}
+            due += [
+                QuestionnaireDue(Condition(mode, fb), last) for fb in (True, False) if fb in shown
+            ]
         return tuple(due)
 
     def trial(self, mode: Mode | str, number: int) -> TrialSpec:
@@ -185,3 +240,42 @@ class Protocol:
             if spec not in done:
                 return Step("trial", spec, ())
         return Step("finished", None, ())
+
+
+def williams_row(n: int, row: int) -> tuple[int, ...]:
+    """Row ``row`` of a balanced Latin square of ``n`` conditions (Williams 1949).
+
+    Every condition comes first equally often and follows every other equally often across
+    the rows (``n`` rows for even ``n``, ``2 n`` for odd ``n``, the second ``n`` reversed).
+    For ``n = 2``: (0, 1), (1, 0), the paper's alternation.
+    """
+    if n < 1:
+        raise ProtocolError(f"a Latin square needs n >= 1, got {n}")
+    first = [0]
+    low, high = 1, n - 1
+    for j in range(1, n):
+        if j % 2:
+            first.append(low)
+            low += 1
+        else:
+            first.append(high)
+            high -= 1
+    rows = n if n % 2 == 0 else 2 * n
+    r = row % rows
+    sequence = [(c + r) % n for c in first]
+    if r >= n:
+        sequence.reverse()
+    return tuple(sequence)
+
+
+def mode_order_for(
+    modes: Sequence[Mode], index: int, counterbalancing: Counterbalancing = "latin"
+) -> tuple[Mode, ...]:
+    """The order of ``modes`` for participant ``index`` (see :data:`Counterbalancing`)."""
+    if counterbalancing == "none":
+        return tuple(modes)
+    if counterbalancing == "latin":
+        return tuple(modes[i] for i in williams_row(len(modes), index))
+    raise ProtocolError(
+        f"counterbalancing must be one of {', '.join(COUNTERBALANCINGS)}, got {counterbalancing!r}"
+    )

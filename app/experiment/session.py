@@ -370,6 +370,10 @@ class Session:
             who completed them all starts ``finished``. Steps not in ``protocol`` are ignored.
         answered: questionnaires already answered; those due after a completed step and not
             answered are due at once.
+        targets: every mode's trial targets and their reachability (a study design's target
+            set, ``app.experiment.design.Design.make_targets``); None: the paper's, from
+            ``config`` (:func:`app.experiment.targets.reachable_targets`). Their count must be
+            ``config.n_targets``.
     """
 
     def __init__(
@@ -387,8 +391,16 @@ class Session:
         questionnaires_after: dict[int, tuple[Condition, ...]] | None = None,
         completed: Iterable[TrialSpec] = (),
         answered: Iterable[Condition] = (),
+        targets: ReachableTargets | None = None,
     ) -> None:
         self.config = config if config is not None else SessionConfig()
+        if targets is not None:
+            counts = {len(t) for t in targets.targets.values()}
+            if counts != {self.config.n_targets}:
+                raise ValueError(
+                    f"the session's targets number {sorted(counts)} per trial, its config says "
+                    f"n_targets={self.config.n_targets}"
+                )
         if recorder is not None and session_id is None:
             raise ValueError("a Session with a recorder needs the recorder's session_id")
         self.robot = robot
@@ -430,7 +442,7 @@ class Session:
         self._T_world_start_hand = layout.T_world_hand_start
         self._T_world_start_eff = layout.T_world_effector_start
         self._T_base_start_eff = self._T_base_world * self._T_world_start_eff
-        self._reachable: ReachableTargets | None = None
+        self._reachable: ReachableTargets | None = targets
         self._targets: dict[Mode, tuple[Target, ...]] = {}
         # Per mode: each target's (position as 3 floats, rotation) in the base frame.
         self._targets_base: dict[Mode, tuple[_BaseTarget, ...]] = {}

@@ -202,6 +202,14 @@ def trial_targets(
     return _assemble_trial(mode, layout, hands)
 
 
+def targets_from_hands(
+    mode: Mode | str, layout: Layout, hands: Sequence[pin.SE3]
+) -> tuple[Target, ...]:
+    """A trial's targets in ``mode`` from its outer hand targets (world frame), each followed
+    by the centre: the assembly of :func:`trial_targets`, for target sets of other shapes."""
+    return _assemble_trial(mode, layout, hands)
+
+
 def _assemble_trial(
     mode: Mode | str, layout: Layout, hands: Sequence[pin.SE3]
 ) -> tuple[Target, ...]:

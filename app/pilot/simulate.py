@@ -38,10 +38,10 @@ import numpy as np
 
 from app.data.recording import TrialDeferredRecorder
 from app.errors import StorageError, WandError
+from app.experiment.design import Design, load_design
 from app.experiment.layout import default_layout
 from app.experiment.mapping import Mode
 from app.experiment.session import SessionConfig, SessionState, TargetResult
-from app.experiment.targets import reachable_targets
 
 #: ``simulate``'s control period (s). Coarser than ``serve``'s 1 ms because the results do not
 #: depend on it: the servo's bandwidth is k = 0.5 1/s (a 2 s time constant, k * period = 0.005),
@@ -77,18 +77,40 @@ class StudyConfig:
     robot: str
     control_period_s: float
     sample_rate_hz: float
-    n_targets: int
+    n_targets: int | None
     jobs: int
     first_index: int = 0
     progress: bool = True
+    #: The study design (None: the paper's, ``app/experiment/designs/paper.toml``); its target
+    #: set's size is replaced by ``n_targets`` when that is given.
+    design: Design | None = None
+    #: Put before every participant label (a sweep's combination: ``c03-S01``).
+    label_prefix: str = ""
+    #: Extra values for the sessions' ``config_json`` (a sweep's varied parameters).
+    extra: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def study_design(self) -> Design:
+        design = self.design if self.design is not None else load_design()
+        return design if self.n_targets is None else design.with_target_count(self.n_targets)
+
+    @property
+    def trials_per_participant(self) -> int:
+        return len(self.study_design.protocol(0).trials)
+
+    @property
+    def targets_per_trial(self) -> int:
+        return self.session_config().n_targets
 
     def session_config(self) -> SessionConfig:
-        return SessionConfig(
+        return self.study_design.session_config(
             control_period_s=self.control_period_s,
             sample_rate_hz=self.sample_rate_hz,
-            n_targets=self.n_targets,
             seed=self.seed,
         )
+
+    def label(self, index: int) -> str:
+        return self.label_prefix + participant_label(index)
 
 
 def targets_report(config: StudyConfig) -> str:
@@ -96,15 +118,11 @@ def targets_report(config: StudyConfig) -> str:
     from robot.model import load_robot
 
     cfg = config.session_config()
-    report = reachable_targets(
-        load_robot(config.robot),
-        default_layout(config.robot, cfg.wand_length_m),
-        cfg.seed,
-        n_outer=cfg.n_targets // 2,
-        distance_m=cfg.target_distance_m,
-        max_rotation_deg=cfg.max_rotation_deg,
+    design = config.study_design
+    report = design.make_targets(
+        load_robot(config.robot), default_layout(config.robot, cfg.wand_length_m), cfg.seed
     ).report
-    return f"targets of seed {cfg.seed}: " + report.summary()
+    return f"targets ({design.targets}) of seed {cfg.seed}: " + report.summary()
 
 
 @dataclass(frozen=True)
@@ -169,7 +187,6 @@ def simulate_participant(
     from app.experiment.layout import default_layout
     from app.experiment.loop import ControlLoop
     from app.experiment.participant import ParticipantParams, SimulatedParticipant
-    from app.experiment.protocol import Protocol
     from app.experiment.session import Session
     from robot.backends.sim import SimulatedArm
     from robot.model import load_robot
@@ -180,13 +197,15 @@ def simulate_participant(
     layout = default_layout(config.robot, session_config.wand_length_m)
     seed = participant_seed(config.seed, index)
     params = ParticipantParams.from_seed(seed)
-    label = participant_label(index)
+    label = config.label(index)
+    design = config.study_design
     arm = SimulatedArm(
         robot,
         q0=_start_configuration(robot, layout),
         control_period_s=config.control_period_s,
     )
-    protocol = Protocol.for_participant(index)
+    protocol = design.protocol(index)
+    targets = design.make_targets(robot, layout, session_config.seed)
     with Recorder(db) as recorder:
         participant_id = recorder.ensure_participant(
             label,
@@ -201,7 +220,13 @@ def simulate_participant(
             config.control_period_s,
             config.sample_rate_hz,
             seed=config.seed,
-            config={**session_config.as_dict(), "source": "simulate"},
+            config={
+                **session_config.as_dict(),
+                "source": "simulate",
+                "design": design.summary(),
+                **dict(config.extra),
+            },
+            design=(design.text, design.sha256),
         )
         deferred = TrialDeferredRecorder(recorder)
         session = Session(
@@ -214,6 +239,7 @@ def simulate_participant(
             session_id=session_id,
             participant_label=label,
             participant_index=index,
+            targets=targets,
         )
         person = SimulatedParticipant(session, params, seed)
         loop = ControlLoop(session, arm, config.control_period_s)
@@ -413,7 +439,7 @@ def run_study(config: StudyConfig) -> list[ParticipantRun]:
     from tqdm import tqdm
 
     indices = range(config.first_index, config.first_index + config.participants)
-    total = config.participants * 14 * config.n_targets
+    total = config.participants * config.trials_per_participant * config.targets_per_trial
     bar = tqdm(
         total=total,
         unit="target",
@@ -468,16 +494,17 @@ def summary_table(runs: Sequence[ParticipantRun]) -> str:
     lines = [f"targets reached: {reached}/{total}"]
     results = [res for r in runs for res in r.results]
     lines.append("median time per target (s); * = without feedback")
-    lines.append(f"{'trial':>5} | {'direct':>8} | {'wand':>8}")
+    modes = list(dict.fromkeys(sorted((x.mode for x in results), key=list(Mode).index)))
+    lines.append(f"{'trial':>5} | " + " | ".join(f"{m.value:>8}" for m in modes))
     numbers = sorted({res.trial_number for res in results})
     for n in numbers:
         cells = []
-        for mode in (Mode.DIRECT, Mode.WAND):
+        for mode in modes:
             times = [x.time_s for x in results if x.mode is mode and x.trial_number == n]
             fb = {x.feedback for x in results if x.mode is mode and x.trial_number == n}
             mark = "*" if fb == {False} else " "
             cells.append(f"{statistics.median(times):7.2f}{mark}" if times else f"{'-':>8}")
-        lines.append(f"{n:>5} | {cells[0]} | {cells[1]}")
+        lines.append(f"{n:>5} | " + " | ".join(cells))
     sim = sum(r.simulated_s for r in runs)
     wall = sum(r.wall_s for r in runs)
     lines.append(
@@ -508,7 +535,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         ),
     )
     parser.add_argument("--sample-rate", type=float, default=100.0, help="samples per s")
-    parser.add_argument("--targets", type=int, default=30, help="targets per trial (even)")
+    parser.add_argument(
+        "--targets",
+        type=int,
+        default=None,
+        help="targets per trial (even; default: the design's, 30 in the paper's)",
+    )
+    parser.add_argument(
+        "--design",
+        type=Path,
+        default=None,
+        help="study design file (TOML; default: the paper's, app/experiment/designs/paper.toml)",
+    )
     parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
     parser.add_argument(
         "--first-index", type=int, default=0, help="index of the first participant (0-based)"
@@ -531,7 +569,7 @@ def _config_from_args(args: argparse.Namespace) -> StudyConfig:
             f"--sample-rate must be > 0 and at most one sample per control period "
             f"({1.0 / args.control_period:.0f} Hz), got {args.sample_rate}"
         )
-    if args.targets < 2 or args.targets % 2:
+    if args.targets is not None and (args.targets < 2 or args.targets % 2):
         raise ValueError(f"--targets must be an even number >= 2, got {args.targets}")
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
@@ -551,6 +589,7 @@ def _config_from_args(args: argparse.Namespace) -> StudyConfig:
         jobs=args.jobs,
         first_index=args.first_index,
         progress=not args.no_progress,
+        design=load_design(args.design),
     )
 
 
@@ -562,8 +601,7 @@ def _check_labels_free(config: StudyConfig) -> None:
     with Store(config.db) as store:
         taken = {p.label for p in store.participants()}
     labels = [
-        participant_label(i)
-        for i in range(config.first_index, config.first_index + config.participants)
+        config.label(i) for i in range(config.first_index, config.first_index + config.participants)
     ]
     clash = [label for label in labels if label in taken]
     if clash:
@@ -579,6 +617,7 @@ def run(args: argparse.Namespace) -> int:
         config = _config_from_args(args)
         config.db.parent.mkdir(parents=True, exist_ok=True)
         _check_labels_free(config)
+        config.session_config()  # the design with the command line's values
     except (ValueError, WandError) as exc:
         print(f"wand-teleop simulate: error: {exc}", file=sys.stderr)
         return 2

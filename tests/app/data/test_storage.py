@@ -604,6 +604,8 @@ def test_a_version_1_file_gains_the_tracker_frames_table_and_keeps_its_rows(
     # Make it a file as version 1 wrote it: no tracker_frames, version 1.
     conn = sqlite3.connect(path)
     conn.execute("DROP TABLE tracker_frames")
+    conn.execute("ALTER TABLE sessions DROP COLUMN design_text")
+    conn.execute("ALTER TABLE sessions DROP COLUMN design_sha256")
     conn.execute("UPDATE schema_version SET version = 1")
     conn.commit()
     conn.close()
@@ -611,8 +613,36 @@ def test_a_version_1_file_gains_the_tracker_frames_table_and_keeps_its_rows(
         assert [s.id for s in store.sessions()] == [sid]  # nothing lost
         assert store.tracker_frames(sid) == []
         version = store.connection.execute("SELECT version FROM schema_version").fetchall()
-    assert [tuple(r) for r in version] == [(2,)]
+    assert [tuple(r) for r in version] == [(SCHEMA_VERSION,)]
     with Recorder(path) as rec:
         rec.tracker_frame(sid, 0.5, "natnet", 1, True, (1, 2, 3), 100)
     with Store(path) as store:
         assert len(store.tracker_frames(sid)) == 1
+
+
+# -- study designs (schema version 3) ---------------------------------------------------------
+
+
+def test_a_session_stores_its_design_and_a_version_2_file_gains_the_columns(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "v2.sqlite"
+    with Recorder(path) as rec:
+        pid = rec.ensure_participant("P01", 0)
+        old = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
+    conn = sqlite3.connect(path)
+    conn.execute("ALTER TABLE sessions DROP COLUMN design_text")
+    conn.execute("ALTER TABLE sessions DROP COLUMN design_sha256")
+    conn.execute("UPDATE schema_version SET version = 2")
+    conn.commit()
+    conn.close()
+    with Store(path) as store:  # opened writable: upgraded, the old session has no design
+        assert [(s.id, s.design_text) for s in store.sessions()] == [(old, None)]
+    with Recorder(path) as rec:
+        new = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0, design=("[study]\n", "abc"))
+    with Store(path) as store:
+        rows = {s.id: s for s in store.sessions()}
+        version = store.connection.execute("SELECT version FROM schema_version").fetchall()
+    assert [tuple(r) for r in version] == [(SCHEMA_VERSION,)] and SCHEMA_VERSION == 3
+    assert (rows[old].design_text, rows[old].design_sha256) == (None, None)
+    assert (rows[new].design_text, rows[new].design_sha256) == ("[study]\n", "abc")

@@ -35,8 +35,10 @@ def test_invalid_participant_index_is_refused() -> None:
 
 
 def test_trial_spec_validates_its_number_and_mode() -> None:
-    with pytest.raises(ProtocolError, match=r"1\.\.7"):
-        TrialSpec(Mode.WAND, 8, True)
+    with pytest.raises(ProtocolError, match=r"1\.\.99"):
+        TrialSpec(Mode.WAND, 0, True)
+    with pytest.raises(ProtocolError, match="no trial 8"):
+        Protocol.for_participant(0).trial(Mode.WAND, 8)
     assert TrialSpec("wand", 1, True).mode is Mode.WAND  # type: ignore[arg-type]
     with pytest.raises(WandError):
         TrialSpec("joystick", 1, True)  # type: ignore[arg-type]
