@@ -25,6 +25,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "re-run a recorded hand stream through a mapping on the simulated arm, into a new study "
         "database",
     ),
+    "sweep": (
+        "app.sweep.run",
+        "run every combination of a design's varied parameters with simulated participants, on "
+        "Dask, and write the sweep report",
+    ),
     "report": ("app.analysis.report", "write the paper's metrics, statistics and figures as HTML"),
     "export": ("app.data.export", "write the study database as tidy CSV or Parquet tables"),
 }

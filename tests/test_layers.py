@@ -27,6 +27,10 @@ ALLOWED: dict[str, frozenset[str]] = {
     "app.analysis": frozenset({"app.errors", "app.experiment", "app.data", "robot"}),
     "app.pilot": frozenset({"app.errors", "app.inputs", "app.experiment", "app.data", "robot"}),
     "app.console": frozenset({"app.errors", "app.inputs", "app.experiment", "app.data", "robot"}),
+    # Sweeps run simulated studies (app.pilot) and report on them (app.analysis).
+    "app.sweep": frozenset(
+        {"app.errors", "app.pilot", "app.analysis", "app.experiment", "app.data", "robot"}
+    ),
     # The CLI names its subcommands' modules as strings and imports them on demand.
     "app.cli": frozenset(),
     "app": frozenset(),  # app/__init__.py

@@ -18,7 +18,7 @@ import os
 import sqlite3
 import sys
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,6 +74,7 @@ from app.analysis.stats import (
 )
 from app.data.text import neutralise_cell, neutralise_frame
 from app.errors import StorageError
+from app.experiment.design import Design, DesignError, load_design, parse_design
 
 MODES = ("direct", "wand")
 COMPONENTS = ("position", "angle")
@@ -89,6 +90,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--no-progress", action="store_true", help="do not show the progress bar on stderr"
+    )
+    parser.add_argument(
+        "--design",
+        type=Path,
+        default=None,
+        help="study design whose condition labels to use (default: the designs stored with "
+        "the sessions, else the paper's)",
     )
 
 
@@ -115,6 +123,11 @@ class StudyAnalysis:
     ballistic_end: dict[str, float] = field(default_factory=dict)
     #: participants stored as simulated, out of ``participants``.
     n_simulated: int = 0
+    #: mode -> the study design's condition label (``Direct``, ``Wand`` in the paper's).
+    condition_labels: dict[str, str] = field(default_factory=dict)
+    #: every session ran the paper's design (or stored none, as before designs were stored):
+    #: the report then has the paper's figures; otherwise the design's conditions only.
+    paper_design: bool = True
 
 
 TARGET_COLUMNS = (
@@ -138,11 +151,30 @@ TARGET_COLUMNS = (
 )
 
 
-def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> StudyAnalysis:
-    """Stream every trial, reduce it, and aggregate the study (see the module docstring)."""
+def analyse(
+    conn: sqlite3.Connection,
+    db_path: Path,
+    progress: bool = True,
+    participants_only: Collection[str] | None = None,
+    design: Design | None = None,
+) -> StudyAnalysis:
+    """Stream every trial, reduce it, and aggregate the study (see the module docstring).
+
+    ``participants_only``: analyse these participants' trials only (a sweep's combination).
+    ``design``: the study design whose condition labels the report uses (None: the sessions'
+    stored designs, else the paper's).
+    """
     notes: list[str] = []
     trials = load_trials(conn)
     participants = participant_labels(conn)
+    if participants_only is not None:
+        keep = set(participants_only)
+        trials = [t for t in trials if t.participant in keep]
+        participants = [p for p in participants if p in keep]
+    labels, paper, design_notes = condition_labels(conn, design)
+    notes.extend(design_notes)
+    # The paper's two modes always (its figures have a panel each), then any other recorded.
+    modes = (*MODES, *sorted({t.mode for t in trials} - set(MODES)))
     rows: list[tuple[object, ...]] = []
     # (participant, mode) -> key -> list of (K, n) arrays; trials with feedback only.
     profile_parts: dict[tuple[str, str], dict[str, list[FloatArray]]] = defaultdict(
@@ -208,7 +240,7 @@ def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> S
 
     profiles: dict[str, dict[str, ProfileSummary]] = {}
     splits: dict[str, dict[str, PhaseSplit]] = {}
-    for mode in MODES:
+    for mode in modes:
         profiles[mode] = {}
         splits[mode] = {}
         for component in COMPONENTS:
@@ -222,7 +254,7 @@ def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> S
     # The ballistic phase ends at the position split; when that is refused (the median motion
     # has no adjustment phase), the whole median motion is taken as ballistic, and said so.
     ballistic_end: dict[str, float] = {}
-    for mode in MODES:
+    for mode in modes:
         split = splits[mode]["position"]
         ballistic_end[mode] = split.time_fraction
         if not np.isfinite(split.time_fraction) and np.isfinite(split.motion_end_fraction):
@@ -239,14 +271,14 @@ def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> S
             )
             for component in COMPONENTS
         }
-        for mode in MODES
+        for mode in modes
     }
     coordination: dict[str, dict[str, dict[str, CoordinationCurve]]] = {}
     coordination_median: dict[str, dict[str, CoordinationCurve]] = {}
     for stream in STREAMS:
         coordination[stream] = {}
         coordination_median[stream] = {}
-        for mode in MODES:
+        for mode in modes:
             split_time = ballistic_end[mode]
             curves = {
                 label: coordination_curve(
@@ -281,7 +313,44 @@ def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> S
         hand_ballistic=hand_ballistic,
         ballistic_end=ballistic_end,
         n_simulated=simulated_participants(conn),
+        condition_labels=labels,
+        paper_design=paper,
     )
+
+
+def condition_labels(
+    conn: sqlite3.Connection, design: Design | None = None
+) -> tuple[dict[str, str], bool, list[str]]:
+    """(mode -> condition label, whether the study is the paper's, notes) from ``design`` or
+    else the designs stored with the sessions (schema version 3; none stored: the paper's)."""
+    paper = load_design()
+    notes: list[str] = []
+    designs: list[Design] = []
+    if design is not None:
+        designs = [design]
+    else:
+        columns = {r[1] for r in conn.execute("PRAGMA table_info(sessions)")}
+        if "design_text" in columns:
+            rows = conn.execute(
+                "SELECT design_text, min(id) FROM sessions WHERE design_text IS NOT NULL "
+                "GROUP BY design_sha256 ORDER BY min(id)"
+            ).fetchall()
+            for text, session_id in rows:
+                try:
+                    designs.append(parse_design(str(text), f"session {session_id}'s design"))
+                except DesignError as exc:
+                    notes.append(f"A stored design cannot be read ({exc}); its labels are unused.")
+    if not designs:
+        designs = [paper]
+    labels: dict[str, str] = {}
+    for d in designs:
+        for condition in d.conditions:
+            labels.setdefault(condition.mode.value, condition.label)
+    names = sorted({d.name for d in designs})
+    if len(names) > 1:
+        notes.append(f"The sessions ran {len(names)} study designs: {', '.join(names)}.")
+    is_paper = all(d.sha256 == paper.sha256 or d.text == paper.text for d in designs)
+    return labels, is_paper, notes
 
 
 # --------------------------------------------------------------------------------------------
@@ -322,6 +391,43 @@ def summary_table(analysis: StudyAnalysis) -> pd.DataFrame:
             ),
         }
     )
+    return pd.DataFrame(rows)
+
+
+def condition_table(analysis: StudyAnalysis) -> pd.DataFrame:
+    """Per condition of the design (its label) and feedback: participants, targets reached,
+    median time per target, overshoot and desired effector's 80 % response time."""
+    t = analysis.targets
+    rows: list[dict[str, object]] = []
+    if t.empty:
+        return pd.DataFrame(rows)
+    named = analysis.condition_labels
+    order = [*named, *sorted(set(t["mode"]) - set(named))]
+    for mode in order:
+        for feedback in (True, False):
+            sel = t[(t["mode"] == mode) & (t["feedback"] == feedback)]
+            if sel.empty:
+                continue
+
+            def median(column: str, sel: pd.DataFrame = sel) -> float:
+                values = sel[column].to_numpy(dtype=np.float64)
+                values = values[np.isfinite(values)]
+                return float(np.median(values)) if len(values) else math.nan
+
+            rows.append(
+                {
+                    "condition": analysis.condition_labels.get(mode, mode),
+                    "mode": mode,
+                    "feedback": "with" if feedback else "without",
+                    "participants": int(sel["participant"].nunique()),
+                    "trials": int(sel["trial_id"].nunique()),
+                    "targets reached": f"{int(sel['reached'].sum())}/{len(sel)}",
+                    "median time per target (s)": median("time_s"),
+                    "median overshoot, translation (%)": median("overshoot_position_pct"),
+                    "median overshoot, rotation (%)": median("overshoot_angle_pct"),
+                    "median 80 % response, position (s)": median("response80_des_position_s"),
+                }
+            )
     return pd.DataFrame(rows)
 
 
@@ -567,7 +673,9 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
     jobs: list[FigureJob] = []
     t = analysis.targets
     summary = summary_table(analysis)
+    conditions = condition_table(analysis)
     tables: dict[str, pd.DataFrame] = {
+        "conditions.csv": conditions,
         "summary.csv": summary,
         "targets.csv": t,
         "phase_split.csv": split_table(analysis),
@@ -579,6 +687,9 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         "questionnaire_wilcoxon.csv": analysis.questionnaire.pairs,
         "questionnaire_pvalues.csv": pvalue_table(analysis),
     }
+    if not analysis.paper_design:  # the paper's tables are of its four conditions
+        kept = ("conditions.csv", "targets.csv", "questionnaire_answers.csv")
+        tables = {name: tables[name] for name in kept}
     for name, frame in tables.items():
         # A label a spreadsheet would run as a formula is prefixed (app.data.text).
         neutralise_frame(frame).to_csv(out / name, index=False)
@@ -593,12 +704,22 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         f"{len(analysis.participants)} participant(s), {len(analysis.trials)} trial(s), "
         f"{analysis.n_samples} samples logged at "
         f"{', '.join(f'{r:g}' for r in analysis.sample_rates_hz) or 'n/a'} Hz.</p>",
-        "<h2>Summary</h2>",
-        _html_table(summary),
+        "<h2>Conditions of the study design</h2>",
+        _html_table(conditions) if not conditions.empty else "<p class='note'>No targets.</p>",
     ]
+    if analysis.paper_design:
+        parts += ["<h2>Summary</h2>", _html_table(summary)]
+    else:
+        parts.append(
+            "<p class='note'>The study design is not the paper's: the report compares its "
+            "conditions (above, and conditions.csv; targets.csv has every target) and leaves "
+            "out the paper's figures, which are drawn for its Direct and Wand conditions.</p>"
+        )
     for note in analysis.notes:
         parts.append(f"<p class='note'>{html.escape(note)}</p>")
     parts += ["<h2>Definitions</h2>", DEFINITIONS]
+    if not analysis.paper_design:
+        return _finish(parts, tables, jobs, out)
 
     have_targets = not t.empty and analysis.n_samples > 0
     parts.append("<h2>Time per target, overshoot and response time</h2>")
@@ -723,6 +844,13 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         questions = ", ".join(f"{q}: {QUESTION_TEXT[q]}" for q in QUESTIONS)
         parts.append(f"<p>Questions: {html.escape(questions)}.</p>")
 
+    return _finish(parts, tables, jobs, out)
+
+
+def _finish(
+    parts: list[str], tables: dict[str, pd.DataFrame], jobs: list[FigureJob], out: Path
+) -> Path:
+    """The list of tables, the figures drawn, index.html written; its path."""
     parts.append("<h2>Tables (CSV)</h2><ul>")
     parts += [f"<li><a href='{name}'>{name}</a></li>" for name in tables]
     parts.append("</ul></body></html>")
@@ -739,12 +867,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"wand-teleop report: --out {out} is a file; give a directory", file=sys.stderr)
         return 2
     try:
+        design = None if args.design is None else load_design(args.design)
+    except DesignError as exc:
+        print(f"wand-teleop report: error: {exc}", file=sys.stderr)
+        return 2
+    try:
         conn = open_study(args.db)
     except StorageError as exc:
         print(f"wand-teleop report: {exc}", file=sys.stderr)
         return 2
     try:
-        analysis = analyse(conn, Path(args.db), progress=not args.no_progress)
+        analysis = analyse(conn, Path(args.db), progress=not args.no_progress, design=design)
     except sqlite3.DatabaseError as exc:
         print(f"wand-teleop report: cannot read {args.db}: {exc}", file=sys.stderr)
         return 2

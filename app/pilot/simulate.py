@@ -361,6 +361,30 @@ def protocol_trials(
     return session.target_results()
 
 
+def simulate_rows(config: StudyConfig, index: int) -> tuple[ParticipantRun, bytes]:
+    """Participant ``index`` simulated into a temporary database of this process, returned as
+    the database's serialized image (``sqlite3.Connection.serialize``): what a worker of
+    another machine sends back to the driver, which alone writes the study database
+    (:func:`merge_image`). The temporary file is removed."""
+    with tempfile.TemporaryDirectory(prefix="wand-participant-") as tmp:
+        db = Path(tmp, f"p{index}.sqlite")
+        run = simulate_participant(config, index, db)
+        conn = sqlite3.connect(db)
+        try:
+            image = conn.serialize()
+        finally:
+            conn.close()
+    return run, image
+
+
+def merge_image(image: bytes, target: Path) -> None:
+    """Append the rows of a serialized study database (:func:`simulate_rows`) to ``target``."""
+    with tempfile.TemporaryDirectory(prefix="wand-merge-", dir=target.parent) as tmp:
+        source = Path(tmp, "part.sqlite")
+        source.write_bytes(image)  # an image is a database file's content
+        merge_database(source, target)
+
+
 # ----------------------------------------------------------------------------- merging
 
 

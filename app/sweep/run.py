@@ -1,0 +1,397 @@
+"""``wand-teleop sweep DESIGN --vary KEY=VALUES ... --participants N``: every combination of the
+varied values, each run as a whole simulated study, on Dask.
+
+A combination is the design with its values (:meth:`app.experiment.design.Design.with_overrides`:
+``targets`` names a target set, any other key a session parameter, ``wand_length`` standing for
+``wand_length_m``). VALUES is ``START:STOP:N`` (N evenly spaced numbers, both ends included) or
+a comma-separated list. Combination k's participants are labelled ``cKK-S01``...: participant
+``i`` has the same seed in every combination (the study seed and ``i``), so combinations are
+compared on the same simulated people.
+
+Each (combination, participant) is one task: a worker simulates it into a temporary database of
+its own, builds its own robot model, and returns the database's image
+(:func:`app.pilot.simulate.simulate_rows`); only this process writes ``--db``, appending the
+images in (combination, participant) order whatever order they finish in, so the file holds the
+same rows as a serial run (``--workers 0``) except for the wall-clock columns. A
+``distributed.LocalCluster`` of ``--workers`` processes (one thread each, on 127.0.0.1, no
+dashboard) by default; ``--scheduler tcp://HOST:PORT`` uses a running cluster instead (its
+workers need wand-teleop installed). The sweep report (:mod:`app.sweep.report`) is written next
+to the database.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.errors import WandError
+from app.experiment.design import Design, load_design, resolve_parameter
+from app.pilot.simulate import (
+    DEFAULT_CONTROL_PERIOD_S,
+    ParticipantRun,
+    StudyConfig,
+    merge_image,
+    simulate_rows,
+)
+
+#: The ``sweep`` key of a session's ``config_json``: its combination and values.
+SWEEP_KEY = "sweep"
+
+
+class SweepError(WandError, ValueError):
+    """A sweep that cannot run (a bad --vary, an existing database)."""
+
+
+@dataclass(frozen=True)
+class Vary:
+    """One varied key and its values, in order."""
+
+    key: str
+    values: tuple[Any, ...]
+
+
+@dataclass(frozen=True)
+class Combination:
+    """One point of the sweep: its number and the value of every varied key."""
+
+    number: int
+    values: tuple[tuple[str, Any], ...]
+
+    @property
+    def prefix(self) -> str:
+        return f"c{self.number:02d}-"
+
+    def describe(self) -> str:
+        return ", ".join(f"{k}={_fmt(v)}" for k, v in self.values)
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def parse_vary(text: str, design: Design) -> Vary:
+    """``KEY=START:STOP:N`` or ``KEY=A,B,C`` checked against ``design``.
+
+    Raises:
+        SweepError: no ``=``, a bad range, an unknown key or a value the key refuses.
+    """
+    key, sep, spec = text.partition("=")
+    key = key.strip()
+    if not sep or not key or not spec.strip():
+        raise SweepError(f"--vary {text!r}: expected KEY=START:STOP:N or KEY=A,B,...")
+    values: list[Any]
+    if ":" in spec:
+        parts = spec.split(":")
+        try:
+            start, stop, n = float(parts[0]), float(parts[1]), int(parts[2])
+        except (ValueError, IndexError) as exc:
+            raise SweepError(f"--vary {text!r}: a range is START:STOP:N (N >= 1)") from exc
+        if len(parts) != 3 or n < 1 or not (math.isfinite(start) and math.isfinite(stop)):
+            raise SweepError(f"--vary {text!r}: a range is START:STOP:N (N >= 1)")
+        values = [float(round(v, 12)) for v in np.linspace(start, stop, n)]
+    else:
+        values = [_value(v.strip()) for v in spec.split(",") if v.strip()]
+    if not values or len(set(values)) != len(values):
+        raise SweepError(f"--vary {text!r}: needs distinct values")
+    if key != "targets":
+        resolve_parameter(key, "--vary")
+    for value in values:  # each value through the design's own checks, now
+        design.with_overrides(**{key: value}).session_config()
+    return Vary(key, tuple(values))
+
+
+def _value(text: str) -> Any:
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def combinations(varies: Sequence[Vary]) -> list[Combination]:
+    """Every combination, the first key varying slowest."""
+    keys = [v.key for v in varies]
+    if len(set(keys)) != len(keys):
+        raise SweepError(f"--vary: a key is given twice ({', '.join(keys)})")
+    return [
+        Combination(k, tuple(zip(keys, values, strict=True)))
+        for k, values in enumerate(itertools.product(*(v.values for v in varies)), start=1)
+    ]
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """What a sweep runs."""
+
+    design: Design
+    varies: tuple[Vary, ...]
+    participants: int
+    seed: int
+    db: Path
+    robot: str = "gen3"
+    control_period_s: float = DEFAULT_CONTROL_PERIOD_S
+    sample_rate_hz: float = 100.0
+    n_targets: int | None = None
+    workers: int = 2
+    scheduler: str | None = None
+    progress: bool = True
+
+    def combinations(self) -> list[Combination]:
+        return combinations(self.varies)
+
+    def study(self, combination: Combination) -> StudyConfig:
+        """The simulated study of one combination."""
+        values = dict(combination.values)
+        return StudyConfig(
+            participants=self.participants,
+            seed=self.seed,
+            db=self.db,
+            robot=self.robot,
+            control_period_s=self.control_period_s,
+            sample_rate_hz=self.sample_rate_hz,
+            n_targets=self.n_targets,
+            jobs=1,
+            progress=False,
+            design=self.design.with_overrides(**values),
+            label_prefix=combination.prefix,
+            extra=(
+                (
+                    SWEEP_KEY,
+                    {
+                        "combination": combination.number,
+                        "values": values,
+                        "varied": [v.key for v in self.varies],
+                    },
+                ),
+            ),
+        )
+
+    def tasks(self) -> list[tuple[StudyConfig, int]]:
+        """(study, participant index) in the order the database receives them."""
+        return [
+            (self.study(c), index)
+            for c in self.combinations()
+            for index in range(self.participants)
+        ]
+
+
+def _task(study: StudyConfig, index: int) -> tuple[ParticipantRun, bytes]:
+    """A worker's task: one participant of one combination (its own robot model and file)."""
+    return simulate_rows(study, index)
+
+
+def _in_order(
+    results: Iterator[tuple[int, tuple[ParticipantRun, bytes]]], n: int
+) -> Iterator[tuple[int, tuple[ParticipantRun, bytes]]]:
+    """``results`` (task number, result) in any order -> in task order, holding early ones."""
+    held: dict[int, tuple[ParticipantRun, bytes]] = {}
+    next_task = 0
+    for number, result in results:
+        held[number] = result
+        while next_task in held:
+            yield next_task, held.pop(next_task)
+            next_task += 1
+    if next_task != n:
+        raise SweepError(f"the sweep returned {next_task} of {n} tasks")
+
+
+def run_sweep(
+    config: SweepConfig, on_done: Callable[[int, ParticipantRun], None] | None = None
+) -> list[ParticipantRun]:
+    """Run every task into ``config.db`` (created; it must not exist); the runs in task order.
+
+    ``config.workers == 0`` with no scheduler: in this process, one task after the other (the
+    serial reference). Otherwise on Dask: ``config.scheduler`` or a LocalCluster.
+    """
+    from tqdm import tqdm
+
+    tasks = config.tasks()
+    bar = tqdm(
+        total=len(tasks),
+        unit="participant",
+        desc="sweep",
+        file=sys.stderr,
+        disable=not config.progress,
+        dynamic_ncols=True,
+    )
+    runs: list[ParticipantRun] = []
+    try:
+        for _, (run, image) in _in_order(_results(config, tasks, bar.update), len(tasks)):
+            merge_image(image, config.db)
+            runs.append(run)
+            if on_done is not None:
+                on_done(len(runs), run)
+    finally:
+        bar.close()
+    return runs
+
+
+def _results(
+    config: SweepConfig, tasks: list[tuple[StudyConfig, int]], tick: Callable[[], object]
+) -> Iterator[tuple[int, tuple[ParticipantRun, bytes]]]:
+    if config.workers == 0 and config.scheduler is None:
+        for number, (study, index) in enumerate(tasks):
+            result = _task(study, index)
+            tick()
+            yield number, result
+        return
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if config.scheduler is None:
+        cluster = LocalCluster(
+            n_workers=config.workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            scheduler_port=0,
+            dashboard_address=None,
+            worker_dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+    try:
+        with Client(cluster if cluster is not None else config.scheduler) as client:
+            futures = {
+                client.submit(_task, study, index, key=f"sweep-task-{number}", pure=False): number
+                for number, (study, index) in enumerate(tasks)
+            }
+            for future in as_completed(futures):
+                result = future.result()  # a worker's error is raised here
+                number = futures.pop(future)
+                future.release()
+                tick()
+                yield number, result
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``sweep`` subcommand's options."""
+    parser.add_argument("design", type=Path, help="study design file (TOML)")
+    parser.add_argument(
+        "--vary",
+        action="append",
+        default=[],
+        metavar="KEY=VALUES",
+        help=(
+            "a varied key: targets=paper,translation or a session parameter such as "
+            "wand_length=0.2:0.8:7 (START:STOP:N or A,B,...); repeat for more keys"
+        ),
+    )
+    parser.add_argument("--participants", type=int, default=20, help="per combination")
+    parser.add_argument("--seed", type=int, default=1, help="study seed")
+    parser.add_argument(
+        "--db", type=Path, default=Path("data/sweep.sqlite"), help="new study database (SQLite)"
+    )
+    parser.add_argument(
+        "--scheduler", default=None, help="a running Dask scheduler, tcp://HOST:PORT"
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="LocalCluster worker processes (default: the CPUs; 0: no Dask, serially here)",
+    )
+    parser.add_argument("--robot", default="gen3", help="robot model (gen3, panda, ur5)")
+    parser.add_argument("--control-period", type=float, default=DEFAULT_CONTROL_PERIOD_S, help="s")
+    parser.add_argument(
+        "--targets", type=int, default=None, help="targets per trial (default: the design's)"
+    )
+    parser.add_argument("--no-report", action="store_true", help="no sweep report")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace) -> SweepConfig:
+    """Validated options; raises ValueError (DesignError, SweepError) with a message."""
+    from robot.model import ROBOT_NAMES
+
+    design = load_design(args.design)
+    if not args.vary:
+        raise SweepError("give at least one --vary KEY=VALUES")
+    varies = tuple(parse_vary(v, design) for v in args.vary)
+    if args.participants < 1:
+        raise SweepError(f"--participants must be >= 1, got {args.participants}")
+    if args.robot not in ROBOT_NAMES:
+        raise SweepError(f"--robot must be one of {', '.join(ROBOT_NAMES)}, got {args.robot!r}")
+    if not (math.isfinite(args.control_period) and 0 < args.control_period <= 0.02):
+        raise SweepError(f"--control-period must be in (0, 0.02] s, got {args.control_period}")
+    if args.targets is not None:
+        design.with_target_count(args.targets)
+    workers = (os.cpu_count() or 1) if args.workers is None else args.workers
+    if workers < 0 or (workers == 0 and args.scheduler is not None):
+        raise SweepError(f"--workers must be >= 1 (0: serially, without Dask), got {workers}")
+    if args.scheduler is not None and not str(args.scheduler).startswith(("tcp://", "tls://")):
+        raise SweepError(f"--scheduler must be tcp://HOST:PORT, got {args.scheduler!r}")
+    db = Path(args.db)
+    if db.exists():
+        raise SweepError(f"--db {db} already exists; a sweep writes a new database")
+    config = SweepConfig(
+        design=design,
+        varies=varies,
+        participants=args.participants,
+        seed=args.seed,
+        db=db,
+        robot=args.robot,
+        control_period_s=args.control_period,
+        n_targets=args.targets,
+        workers=workers,
+        scheduler=args.scheduler,
+        progress=not args.no_progress,
+    )
+    for combination in config.combinations():  # every combination's configuration, now
+        config.study(combination).session_config()
+    return config
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the sweep, then its report. Exit 2 on bad arguments, 1 if a target was missed."""
+    try:
+        config = config_from_args(args)
+        config.db.parent.mkdir(parents=True, exist_ok=True)
+    except (ValueError, WandError) as exc:
+        print(f"wand-teleop sweep: error: {exc}", file=sys.stderr)
+        return 2
+    combos = config.combinations()
+    where = config.scheduler or (
+        "this process" if config.workers == 0 else f"a LocalCluster of {config.workers} workers"
+    )
+    print(f"{len(combos)} combinations x {config.participants} participants on {where}", flush=True)
+    started = time.perf_counter()
+    try:
+        runs = run_sweep(config)
+    except WandError as exc:
+        print(f"wand-teleop sweep: failed: {exc}", file=sys.stderr)
+        return 1
+    reached = sum(r.targets_reached for r in runs)
+    total = sum(r.targets_total for r in runs)
+    print(
+        f"targets reached: {reached}/{total}; wall time {time.perf_counter() - started:.1f} s; "
+        f"database {config.db}"
+    )
+    if not args.no_report:
+        from app.sweep.report import write_sweep_report
+
+        out = write_sweep_report(config.db, progress=config.progress)
+        print(f"sweep report {out}")
+    return 0 if reached == total else 1
+
+
+def with_workers(config: SweepConfig, workers: int, db: Path) -> SweepConfig:
+    """``config`` on ``workers`` workers into ``db`` (benchmarks, tests)."""
+    return replace(config, workers=workers, db=db)
