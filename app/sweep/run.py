@@ -247,20 +247,28 @@ def _results(
             tick()
             yield number, result
         return
+    import dask
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None
     if config.scheduler is None:
-        cluster = LocalCluster(
-            n_workers=config.workers,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            scheduler_port=0,
-            dashboard_address=None,
-            worker_dashboard_address=None,
-            silence_logs=logging.ERROR,
-        )
+        # Loopback only, no dashboard (and no bokeh). distributed's scheduler always runs an
+        # HTTP server; with no routes it serves nothing, on a free loopback port rather than
+        # 8787 (which another cluster on the machine may hold).
+        with dask.config.set(
+            {"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}
+        ):
+            cluster = LocalCluster(
+                n_workers=config.workers,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                scheduler_port=0,
+                dashboard_address=None,
+                worker_dashboard_address=None,
+                silence_logs=logging.ERROR,
+                scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+            )
     try:
         with Client(cluster if cluster is not None else config.scheduler) as client:
             futures = {

@@ -1,0 +1,204 @@
+"""``wand-teleop sweep``: a 2-worker LocalCluster on this machine writes the same rows as the
+serial run, the report is one self-contained page, bad arguments exit 2."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from app.experiment.design import load_design, parse_design
+from app.sweep.report import participant_metrics, report_path
+from app.sweep.run import SweepConfig, SweepError, combinations, parse_vary, run_sweep
+
+pytestmark = pytest.mark.timeout(600)
+
+#: Two conditions, one trial each, two targets a trial: a participant is ~10 simulated s.
+TINY = """
+[study]
+name = "tiny"
+
+[[conditions]]
+label = "Direct"
+mapping = "direct"
+
+[[conditions]]
+label = "Wand"
+mapping = "wand"
+
+[trials]
+per_condition = 1
+without_feedback = []
+
+[targets]
+use = "paper"
+"""
+
+
+def tiny_config(db: Path, workers: int) -> SweepConfig:
+    design = parse_design(TINY, "tiny.toml")
+    varies = (
+        parse_vary("wand_length=0.3:0.5:2", design),
+        parse_vary("targets=paper,translation", design),
+    )
+    return SweepConfig(
+        design=design,
+        varies=varies,
+        participants=1,
+        seed=3,
+        db=db,
+        n_targets=2,
+        workers=workers,
+        progress=False,
+    )
+
+
+def table_rows(db: Path) -> dict[str, list[tuple[object, ...]]]:
+    """Every table's rows without the wall-clock columns (the only ones a run may change)."""
+    out = {}
+    with sqlite3.connect(db) as conn:
+        tables = [
+            r[0]
+            for r in conn.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name"
+            )
+        ]
+        for table in tables:
+            columns = [
+                r[1]
+                for r in conn.execute(f"PRAGMA table_info({table})")
+                if not r[1].endswith("_wall")
+            ]
+            out[table] = conn.execute(
+                f"SELECT {', '.join(columns)} FROM {table} ORDER BY rowid"
+            ).fetchall()
+    return out
+
+
+@pytest.fixture(scope="module")
+def serial_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    db = tmp_path_factory.mktemp("serial") / "sweep.sqlite"
+    runs = run_sweep(tiny_config(db, workers=0))
+    assert len(runs) == 4 and all(r.targets_reached == r.targets_total == 4 for r in runs)
+    return db
+
+
+def test_a_two_worker_local_cluster_writes_the_rows_of_the_serial_run(
+    serial_db: Path, tmp_path: Path
+) -> None:
+    db = tmp_path / "cluster.sqlite"
+    done: list[int] = []
+    runs = run_sweep(tiny_config(db, workers=2), on_done=lambda n, run: done.append(n))
+    assert done == [1, 2, 3, 4]
+    assert [r.label for r in runs] == ["c01-S01", "c02-S01", "c03-S01", "c04-S01"]
+    serial, cluster = table_rows(serial_db), table_rows(db)
+    assert serial.keys() == cluster.keys()
+    for table in serial:
+        assert cluster[table] == serial[table], table
+    assert len(serial["samples"]) > 1000 and len(serial["sessions"]) == 4
+
+
+def test_combinations_carry_their_values_into_the_sessions(serial_db: Path) -> None:
+    with sqlite3.connect(serial_db) as conn:
+        rows = conn.execute(
+            "SELECT p.label, s.wand_length_m, s.design_sha256, s.config_json "
+            "FROM sessions s JOIN participants p ON p.id = s.participant_id ORDER BY s.id"
+        ).fetchall()
+        modes = conn.execute("SELECT DISTINCT mode FROM trials ORDER BY mode").fetchall()
+    assert [r[0] for r in rows] == ["c01-S01", "c02-S01", "c03-S01", "c04-S01"]
+    assert [r[1] for r in rows] == [0.3, 0.3, 0.5, 0.5]
+    assert {r[2] for r in rows} == {parse_design(TINY).sha256}
+    assert ['"targets": "paper"' in r[3] for r in rows] == [True, False, True, False]
+    assert modes == [("direct",), ("wand",)]
+
+
+def test_the_sweep_report_is_one_page_with_every_metric_against_every_key(
+    serial_db: Path,
+) -> None:
+    from app.sweep.report import write_sweep_report
+
+    frame = participant_metrics(serial_db)
+    assert len(frame) == 8  # 4 combinations x 1 participant x 2 conditions
+    assert set(frame["condition"]) == {"Direct", "Wand"}
+    assert frame["time_s"].notna().all()
+    out = write_sweep_report(serial_db)
+    assert out == report_path(serial_db) and out.parent == serial_db.parent
+    page = out.read_text()
+    assert "Against wand_length" in page and "Against targets" in page
+    assert len(re.findall(r"src='data:image/png;base64,", page)) == 2
+    assert "src='http" not in page and "<script" not in page  # self-contained
+
+
+def test_vary_parsing() -> None:
+    design = load_design()
+    assert parse_vary("wand_length=0.2:0.8:7", design).values == (
+        0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8,
+    )  # fmt: skip
+    assert parse_vary("targets=paper,translation", design).values == ("paper", "translation")
+    assert len(combinations([parse_vary("wand_length=0.2:0.8:7", design),
+                             parse_vary("targets=paper,translation", design)])) == 14  # fmt: skip
+    for bad, message in [
+        ("wand_length", "expected KEY="),
+        ("wand_length=1:2", "START:STOP:N"),
+        ("wand_length=0.3,0.3", "distinct"),
+        ("wand_girth=1,2", "not a session parameter"),
+        ("targets=paper,spiral", "no target set 'spiral'"),
+        ("wand_length=-1,0.5", "wand_length_m must be a positive"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            parse_vary(bad, design)
+    with pytest.raises(SweepError, match="given twice"):
+        combinations([parse_vary("targets=paper", design)] * 2)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--vary", "wand_length=0.3,0.5", "--participants", "0"], "--participants"),
+        ([], "at least one --vary"),
+        (["--vary", "colour=red"], "colour: not a session parameter"),
+        (["--vary", "targets=paper", "--scheduler", "http://x"], "tcp://HOST:PORT"),
+    ],
+)
+def test_bad_arguments_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
+    design = tmp_path / "tiny.toml"
+    design.write_text(TINY)
+    db = tmp_path / "out.sqlite"
+    assert main(["sweep", str(design), "--db", str(db), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not db.exists()
+
+
+def test_a_bad_design_file_exits_2_naming_the_file_and_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    design = tmp_path / "bad.toml"
+    design.write_text(TINY.replace("per_condition = 1", "per_condition = 1\nrepeats = 2"))
+    db = tmp_path / "out.sqlite"
+    assert main(["sweep", str(design), "--vary", "targets=paper", "--db", str(db)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{design}: trials.repeats: unknown key" in err and len(err.splitlines()) == 1
+    assert not db.exists()
+
+
+def test_an_existing_database_is_refused(tmp_path: Path) -> None:
+    from app.sweep.run import config_from_args
+
+    db = tmp_path / "old.sqlite"
+    db.write_bytes(b"")
+    design = tmp_path / "tiny.toml"
+    design.write_text(TINY)
+    args = argparse.Namespace(
+        design=design, vary=["targets=paper"], participants=1, seed=1, db=db, scheduler=None,
+        workers=0, robot="gen3", control_period=0.01, targets=None, no_report=True,
+        no_progress=True,
+    )  # fmt: skip
+    with pytest.raises(SweepError, match="already exists"):
+        config_from_args(args)
