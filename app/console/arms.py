@@ -146,11 +146,13 @@ def backend_factory(args: argparse.Namespace) -> BackendFactory | None:
 def servo_config(args: argparse.Namespace) -> ServoConfig:
     """The servo's parameters from the flags: the collision envelope with the layout's table
     (in the base frame), the reduced speed."""
-    from app.experiment.layout import default_layout
+    from app.experiment.layout import DEFAULT_WAND_LENGTH_M, default_layout
 
     envelope = None
     if getattr(args, "collision_envelope", "on") == "on":
-        layout = default_layout(args.robot, args.wand_length)
+        # The base and the table do not depend on the wand's length (None: the design's).
+        wand = args.wand_length if args.wand_length is not None else DEFAULT_WAND_LENGTH_M
+        layout = default_layout(args.robot, wand)
         envelope = EnvelopeConfig.with_table(layout.T_world_base, layout.box.table_z_m)
     reduced = REDUCED_SPEED_MPS if getattr(args, "reduced_speed", False) else None
     return ServoConfig(envelope=envelope, reduced_speed_mps=reduced)

@@ -34,6 +34,7 @@ from app.errors import (
     SessionStateError,
     StorageError,
 )
+from app.experiment.design import Design, load_design
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
@@ -43,7 +44,6 @@ from app.experiment.registration import FrameRegistry, Registration
 from app.experiment.session import (
     RUNNING_STATES,
     Session,
-    SessionConfig,
     SessionSnapshot,
     SessionState,
     TrialSummary,
@@ -81,12 +81,15 @@ class RuntimeConfig:
         backend_factory: builds the arm's backend from the model (``serve --robot-backend``,
             :mod:`app.console.arms`); None: the simulated arm.
         servo_config: the servo's parameters (None: ``ServoConfig()``).
+        design: the study design (``serve --design``; None: the paper's): conditions,
+            protocol, targets and tolerances; stored with every session.
     """
 
     db_path: Path = DEFAULT_DB
     robot: str = "gen3"
     mode: str = "direct"
-    wand_length_m: float = 0.45
+    #: None: the design's (0.45 m in the paper's); a value overrides the design's.
+    wand_length_m: float | None = None
     participant: str | None = None
     control_period_s: float = 0.001
     sample_rate_hz: float = 100.0
@@ -95,6 +98,7 @@ class RuntimeConfig:
     registration_threshold_m: float = 0.005
     backend_factory: Callable[[RobotModel], RobotBackend] | None = None
     servo_config: ServoConfig | None = None
+    design: Design | None = None
 
 
 @dataclass(frozen=True)
@@ -220,7 +224,14 @@ class Runtime:
     def __init__(self, config: RuntimeConfig, clock: Any = time.monotonic) -> None:
         self.config = config
         self.clock = clock
-        self.layout: Layout = default_layout(config.robot, config.wand_length_m)
+        design = config.design if config.design is not None else load_design()
+        if config.wand_length_m is not None:
+            design = design.with_overrides(wand_length_m=config.wand_length_m)
+        self.design: Design = design
+        self.session_config = design.session_config(
+            control_period_s=config.control_period_s, sample_rate_hz=config.sample_rate_hz
+        )
+        self.layout: Layout = default_layout(config.robot, self.session_config.wand_length_m)
         self.registry = FrameRegistry(
             [Registration.from_transform("robot_base", self.layout.T_world_base)]
         )
@@ -251,11 +262,8 @@ class Runtime:
             self.store.close()
             self.recorder.close()
             raise
-        self.session_config = SessionConfig(
-            control_period_s=config.control_period_s,
-            wand_length_m=config.wand_length_m,
-            sample_rate_hz=config.sample_rate_hz,
-        )
+        # The design's targets, the same for every participant (computed once).
+        self.targets = design.make_targets(self.robot, self.layout, self.session_config.seed)
         self.session_id: int | None = None
         self.session = self._new_session(config.participant)
         _keep_mode(self.session, config.mode)
@@ -291,19 +299,21 @@ class Runtime:
         label = label or self._resumed_label() or self._next_label()
         index = self._participant_index_for(label)
         participant_id = self.recorder.ensure_participant(label, index)
-        protocol = Protocol.for_participant(index)
+        protocol = self.design.protocol(index)
         completed, answered = self._progress(participant_id, protocol)
         session_id = self.recorder.create_session(
             participant_id,
             self.config.robot,
-            self.config.wand_length_m,
+            self.session_config.wand_length_m,
             self.config.control_period_s,
             self.config.sample_rate_hz,
             config={
                 **self.session_config.as_dict(),
                 "source": "serve",
+                "design": self.design.summary(),
                 CLOCK_AT_START_KEY: float(self.clock()),
             },
+            design=(self.design.text, self.design.sha256),
         )
         self.session_id = session_id
         return Session(
@@ -319,6 +329,7 @@ class Runtime:
             completed=completed,
             answered=answered,
             servo_config=self.config.servo_config,
+            targets=self.targets,
         )
 
     def _progress(
@@ -340,7 +351,7 @@ class Runtime:
         interrupted (a crash or a kill), unless their protocol is finished."""
         for label in reversed(self.recorder.interrupted.participants):
             participant = self.store.participant(label)
-            protocol = Protocol.for_participant(participant.participant_index)
+            protocol = self.design.protocol(participant.participant_index)
             completed, _ = self._progress(participant.id, protocol)
             if len(completed) < len(protocol.trials):
                 return label
@@ -390,7 +401,7 @@ class Runtime:
         """
         label = check_label(label)
         index = self._participant_index_for(label)
-        protocol = Protocol.for_participant(index)
+        protocol = self.design.protocol(index)
         try:
             participant_id: int | None = self.store.participant(label).id
         except NotFound:

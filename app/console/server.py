@@ -293,7 +293,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="mapping before the first trial (protocol trials follow the participant's order)",
     )
     parser.add_argument(
-        "--wand-length", type=_positive_length, default=0.45, help="wand length, metres"
+        "--wand-length",
+        type=_positive_length,
+        default=None,
+        help="wand length, metres (default: the design's, 0.45 in the paper's)",
+    )
+    parser.add_argument(
+        "--design",
+        type=Path,
+        default=None,
+        help="study design file (TOML; default: the paper's, app/experiment/designs/paper.toml)",
     )
     parser.add_argument(
         "--participant",
@@ -339,11 +348,19 @@ def run(args: argparse.Namespace) -> int:
     """Run until Ctrl-C or SIGTERM; returns the exit status (2: could not start, one line on
     stderr saying why)."""
     from app.errors import StorageError
+    from app.experiment.design import DesignError, load_design
     from robot.errors import BackendUnavailable, InvalidServoConfig
 
     try:
+        args.study_design = load_design(getattr(args, "design", None))  # before anything starts
         return _run(args)
-    except (StartupError, StorageError, BackendUnavailable, InvalidServoConfig) as exc:
+    except (
+        StartupError,
+        StorageError,
+        BackendUnavailable,
+        InvalidServoConfig,
+        DesignError,
+    ) as exc:
         print(f"wand-teleop serve: {exc}".replace("\n", " "), file=sys.stderr, flush=True)
         return EXIT_CANNOT_START
 
@@ -546,5 +563,6 @@ def _runtime(args: argparse.Namespace) -> Runtime:
             registration_threshold_m=args.registration_threshold_mm / 1000.0,
             backend_factory=arms.backend_factory(args),
             servo_config=arms.servo_config(args),
+            design=getattr(args, "study_design", None),
         )
     )
