@@ -208,12 +208,15 @@ def _in_order(
 
 
 def run_sweep(
-    config: SweepConfig, on_done: Callable[[int, ParticipantRun], None] | None = None
+    config: SweepConfig,
+    on_done: Callable[[int, ParticipantRun], None] | None = None,
+    client: Any | None = None,
 ) -> list[ParticipantRun]:
     """Run every task into ``config.db`` (created; it must not exist); the runs in task order.
 
     ``config.workers == 0`` with no scheduler: in this process, one task after the other (the
-    serial reference). Otherwise on Dask: ``config.scheduler`` or a LocalCluster.
+    serial reference). Otherwise on Dask: ``client`` (a ``distributed.Client`` already
+    connected), else ``config.scheduler``, else a LocalCluster of ``config.workers``.
     """
     from tqdm import tqdm
 
@@ -228,7 +231,8 @@ def run_sweep(
     )
     runs: list[ParticipantRun] = []
     try:
-        for _, (run, image) in _in_order(_results(config, tasks, bar.update), len(tasks)):
+        results = _results(config, tasks, bar.update, client)
+        for _, (run, image) in _in_order(results, len(tasks)):
             merge_image(image, config.db)
             runs.append(run)
             if on_done is not None:
@@ -239,51 +243,73 @@ def run_sweep(
 
 
 def _results(
-    config: SweepConfig, tasks: list[tuple[StudyConfig, int]], tick: Callable[[], object]
+    config: SweepConfig,
+    tasks: list[tuple[StudyConfig, int]],
+    tick: Callable[[], object],
+    client: Any | None = None,
 ) -> Iterator[tuple[int, tuple[ParticipantRun, bytes]]]:
+    if client is not None:
+        yield from _on(client, tasks, tick)
+        return
     if config.workers == 0 and config.scheduler is None:
         for number, (study, index) in enumerate(tasks):
             result = _task(study, index)
             tick()
             yield number, result
         return
-    import dask
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client
 
-    cluster = None
-    if config.scheduler is None:
-        # Loopback only, no dashboard (and no bokeh). distributed's scheduler always runs an
-        # HTTP server; with no routes it serves nothing, on a free loopback port rather than
-        # 8787 (which another cluster on the machine may hold).
-        with dask.config.set(
-            {"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}
-        ):
-            cluster = LocalCluster(
-                n_workers=config.workers,
-                threads_per_worker=1,
-                processes=True,
-                host="127.0.0.1",
-                scheduler_port=0,
-                dashboard_address=None,
-                worker_dashboard_address=None,
-                silence_logs=logging.ERROR,
-                scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
-            )
+    cluster = local_cluster(config.workers) if config.scheduler is None else None
     try:
-        with Client(cluster if cluster is not None else config.scheduler) as client:
-            futures = {
-                client.submit(_task, study, index, key=f"sweep-task-{number}", pure=False): number
-                for number, (study, index) in enumerate(tasks)
-            }
-            for future in as_completed(futures):
-                result = future.result()  # a worker's error is raised here
-                number = futures.pop(future)
-                future.release()
-                tick()
-                yield number, result
+        with Client(cluster if cluster is not None else config.scheduler) as own:
+            yield from _on(own, tasks, tick)
     finally:
         if cluster is not None:
             cluster.close()
+
+
+def local_cluster(workers: int) -> Any:
+    """A ``distributed.LocalCluster`` of ``workers`` processes of one thread, on 127.0.0.1.
+
+    No dashboard (and no bokeh). distributed's scheduler always runs an HTTP server; with no
+    routes it serves nothing, on a free loopback port rather than 8787 (which another cluster
+    on the machine may hold).
+    """
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set(
+        {"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}
+    ):
+        return LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            scheduler_port=0,
+            dashboard_address=None,
+            worker_dashboard_address=None,
+            silence_logs=logging.ERROR,
+            scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+        )
+
+
+def _on(
+    client: Any, tasks: list[tuple[StudyConfig, int]], tick: Callable[[], object]
+) -> Iterator[tuple[int, tuple[ParticipantRun, bytes]]]:
+    """Every task submitted to ``client``; (task number, result) as they finish."""
+    from distributed import as_completed
+
+    futures = {
+        client.submit(_task, study, index, key=f"sweep-task-{number}", pure=False): number
+        for number, (study, index) in enumerate(tasks)
+    }
+    for future in as_completed(futures):
+        result = future.result()  # a worker's error is raised here
+        number = futures.pop(future)
+        future.release()
+        tick()
+        yield number, result
 
 
 # ----------------------------------------------------------------------------- command line
