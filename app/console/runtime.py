@@ -541,6 +541,7 @@ class Runtime:
         """What GET /api/state returns: the snapshot, the loop counters, the hand source."""
         snap = self.snapshot()
         out = state_json(snap)
+        out["trials_per_mode"] = self.design.per_condition
         if snap.fault is not None:
             out["fault"] = {**out["fault"], "wall": self.fault_wall}
         out["external_stream"] = self.external_stream_active()
@@ -615,7 +616,7 @@ class Runtime:
             estopped=snap.estopped,
             participant=snap.participant_label,
             trial_number=snap.trial_number or None,
-            trials_per_mode=TRIALS_PER_MODE,
+            trials_per_mode=self.design.per_condition,
             target_index=snap.target_index,
             targets_per_trial=snap.n_targets,
             dwell_fraction=snap.dwell_progress if snap.in_tolerance else 0.0,

@@ -102,6 +102,11 @@ RESERVED_PARAMS = frozenset(
         "start_angle_tolerance_deg",
     }
 )
+#: Fields a sweep may not vary directly: the target set's and the command line's.
+_NOT_OVERRIDDEN = frozenset(
+    {"seed", "n_targets", "target_distance_m", "max_rotation_deg", "control_period_s",
+     "sample_rate_hz"}
+)  # fmt: skip
 _TOLERANCES = {
     "position_m": "position_tolerance_m",
     "angle_deg": "angle_tolerance_deg",
@@ -251,6 +256,11 @@ class Design:
                 targets = str(value)
                 continue
             name = resolve_parameter(key, self.source)
+            if name in _NOT_OVERRIDDEN:
+                raise DesignError(
+                    f"{self.source}: {key}: set by the target set or the command line, not "
+                    "varied as a parameter (vary targets=SET instead, or give --seed)"
+                )
             overrides[name] = _typed(name, value, f"{self.source}: {key}")
         return dataclasses.replace(self, targets=targets, overrides=overrides)
 

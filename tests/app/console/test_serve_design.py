@@ -54,6 +54,7 @@ def test_the_runtime_runs_the_design_and_stores_it(tmp_path: Path) -> None:
         assert len(runtime.targets.targets[Mode.WAND]) == 30
         progress = runtime.participant_progress("P01")
         assert progress.trials_total == 3
+        assert runtime.state()["trials_per_mode"] == 3
     finally:
         runtime.close()
     with Store(tmp_path / "s.sqlite") as store:

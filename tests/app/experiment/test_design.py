@@ -169,6 +169,13 @@ def test_overrides_resolve_short_names_and_refuse_unknown_ones() -> None:
         load_design().with_overrides(targets="spiral")
     with pytest.raises(DesignError, match="expected a number"):
         load_design().with_overrides(wand_length="long")
+    with pytest.raises(DesignError, match="n_targets: set by the target set"):
+        load_design().with_overrides(n_targets=4)
+    tight = load_design().with_overrides(dwell=0.5, position_tolerance=0.01)
+    assert (tight.session_config().dwell_s, tight.session_config().position_tolerance_m) == (
+        0.5,
+        0.01,
+    )
 
 
 def test_balanced_latin_square_orders() -> None:
