@@ -3,7 +3,10 @@
 A 2 x 5 sweep of the paper's design (``targets=paper,translation`` x ``wand_length=0.3:0.5:5``),
 ``--participants`` simulated participants per combination with ``--targets`` targets a trial,
 each on a ``distributed.LocalCluster`` of 1 and of 2 worker processes (127.0.0.1, no
-dashboard), ``--repeats`` times, alternating which goes first. Each cluster is started and
+dashboard), ``--repeats`` times, alternating which goes first. "Tasks running at once" (the tasks' own
+wall times summed over the sweep's wall time) tells the scheduling apart from the machine: near
+2 with two workers, a speed-up below it means each task ran slower (other processes took the
+CPUs), not that the workers waited. Each cluster is started and
 warmed up (every worker imports the simulator and loads the robot model) before the clock
 starts, so the time is the sweep's: tasks, image transfer, and the driver merging every image
 into a new database. The start-up is shown apart. Goal: two workers at least 1.7x faster (the
@@ -11,7 +14,7 @@ ideal is 2x on two cores). Other processes on the machine slow both sides; ``upt
 average is printed before and after: above ~1 on this 2-CPU machine the figure is not a quiet
 measurement.
 
-Run: ``.venv/bin/python benchmarks/sweep.py [--participants 1] [--targets 6] [--repeats 1]``
+Run: ``.venv/bin/python benchmarks/sweep.py [--participants 1] [--targets 6] [--repeats 2]``
 """
 
 from __future__ import annotations
@@ -43,8 +46,10 @@ def _uptime() -> str:
     return subprocess.run(["uptime"], capture_output=True, text=True, check=False).stdout.strip()
 
 
-def timed(config: SweepConfig, workers: int, folder: Path, label: str) -> tuple[float, float]:
-    """(start-up s, sweep s) on a fresh LocalCluster of ``workers``."""
+def timed(
+    config: SweepConfig, workers: int, folder: Path, label: str
+) -> tuple[float, float, float]:
+    """(start-up s, sweep s, the tasks' own wall s summed) on a fresh LocalCluster."""
     from distributed import Client
 
     started = time.perf_counter()
@@ -63,14 +68,14 @@ def timed(config: SweepConfig, workers: int, folder: Path, label: str) -> tuple[
     total = sum(r.targets_total for r in runs)
     if reached != total:
         raise SystemExit(f"{label}: {reached}/{total} targets reached")
-    return startup, elapsed
+    return startup, elapsed, sum(r.wall_s for r in runs)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--participants", type=int, default=1)
     parser.add_argument("--targets", type=int, default=6)
-    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
     design = load_design()
     config = SweepConfig(
@@ -94,24 +99,33 @@ def main() -> None:
     )
     times: dict[int, list[float]] = {1: [], 2: []}
     startups: dict[int, list[float]] = {1: [], 2: []}
+    busy: dict[int, list[float]] = {1: [], 2: []}
     with tempfile.TemporaryDirectory(prefix="wand-bench-sweep-") as tmp:
         for repeat in range(args.repeats):
             order = (1, 2) if repeat % 2 == 0 else (2, 1)
             for workers in order:
-                startup, elapsed = timed(config, workers, Path(tmp), f"r{repeat}-w{workers}")
+                startup, elapsed, tasks_s = timed(
+                    config, workers, Path(tmp), f"r{repeat}-w{workers}"
+                )
                 startups[workers].append(startup)
                 times[workers].append(elapsed)
+                busy[workers].append(tasks_s / elapsed)
                 print(
-                    f"  repeat {repeat + 1}, {workers} worker(s): {elapsed:.1f} s "
-                    f"(cluster start-up and warm-up {startup:.1f} s)",
+                    f"  repeat {repeat + 1}, {workers} worker(s): {elapsed:.1f} s, tasks "
+                    f"{tasks_s:.1f} s summed (cluster start-up and warm-up {startup:.1f} s); "
+                    f"{_uptime()}",
                     flush=True,
                 )
     one, two = statistics.median(times[1]), statistics.median(times[2])
     print()
-    print(f"| workers | sweep wall s (median of {args.repeats}) | tasks/min | speed-up |")
-    print("|---|---|---|---|")
-    print(f"| 1 | {one:.1f} | {60 * n_tasks / one:.2f} | 1.00x (baseline) |")
-    print(f"| 2 | {two:.1f} | {60 * n_tasks / two:.2f} | {one / two:.2f}x |")
+    print(
+        f"| workers | sweep wall s (median of {args.repeats}) | tasks/min | "
+        "tasks running at once (summed task s / wall s) | speed-up |"
+    )
+    print("|---|---|---|---|---|")
+    b1, b2 = statistics.median(busy[1]), statistics.median(busy[2])
+    print(f"| 1 | {one:.1f} | {60 * n_tasks / one:.2f} | {b1:.2f} | 1.00x (baseline) |")
+    print(f"| 2 | {two:.1f} | {60 * n_tasks / two:.2f} | {b2:.2f} | {one / two:.2f}x |")
     print(f"goal >= 1.7x: {'met' if one / two >= 1.7 else 'NOT met'}")
     print(f"load after: {_uptime()}")
     sys.stdout.flush()
