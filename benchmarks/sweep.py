@@ -3,10 +3,10 @@
 A 2 x 5 sweep of the paper's design (``targets=paper,translation`` x ``wand_length=0.3:0.5:5``),
 ``--participants`` simulated participants per combination with ``--targets`` targets a trial,
 each on a ``distributed.LocalCluster`` of 1 and of 2 worker processes (127.0.0.1, no
-dashboard), ``--repeats`` times, alternating which goes first. "Tasks running at once" (the tasks' own
-wall times summed over the sweep's wall time) tells the scheduling apart from the machine: near
-2 with two workers, a speed-up below it means each task ran slower (other processes took the
-CPUs), not that the workers waited. Each cluster is started and
+dashboard), ``--repeats`` times, alternating which goes first. "Tasks running at once" (the
+tasks' own wall times summed over the sweep's wall time) tells the scheduling apart from the
+machine: near 2 with two workers, a speed-up below it means each task ran slower (other
+processes took the CPUs), not that the workers waited. Each cluster is started and
 warmed up (every worker imports the simulator and loads the robot model) before the clock
 starts, so the time is the sweep's: tasks, image transfer, and the driver merging every image
 into a new database. The start-up is shown apart. Goal: two workers at least 1.7x faster (the
