@@ -165,6 +165,7 @@ class ParticipantProgress:
     trials_total: int
     next_step: TrialSpec | None
     questionnaires_owed: int
+    trials_per_mode: int = TRIALS_PER_MODE
 
     def describe(self) -> str:
         """One line: "P03: 1 of 14 trials done, next: direct trial 2 of 7, feedback shown"."""
@@ -172,7 +173,7 @@ class ParticipantProgress:
         if self.next_step is None:
             rest = "protocol finished, practice trials only"
         else:
-            rest = f"next: {describe_step(self.next_step)}"
+            rest = f"next: {describe_step(self.next_step, self.trials_per_mode)}"
         owed = ""
         if self.questionnaires_owed:
             owed = f", {self.questionnaires_owed} questionnaire(s) owed"
@@ -425,6 +426,7 @@ class Runtime:
             len(protocol.trials),
             next_step,
             owed,
+            self.design.per_condition,
         )
 
     def tick(self, t: float) -> None:
@@ -591,6 +593,7 @@ class Runtime:
             return None
         q = snap.q
         nxt = snap.next_step
+        per_mode = self.design.per_condition
         questionnaire_due = None
         if snap.questionnaire_due is not None:
             due = snap.questionnaire_due
@@ -600,7 +603,7 @@ class Runtime:
         elif nxt is None:
             next_step = "protocol finished"
         else:
-            next_step = describe_step(nxt)
+            next_step = describe_step(nxt, per_mode)
         waiting_or_running = snap.trial_running or snap.state is SessionState.WAITING_FOR_START
         current = snap.trial if waiting_or_running and snap.trial is not None else None
         return ViewState(
@@ -634,8 +637,10 @@ class Runtime:
             storage_problem=self._storage_problem(),
             trial_running=snap.trial_running,
             practice=snap.practice,
-            current_step=None if current is None else describe_step(current),
-            after_step=None if snap.after_step is None else describe_step(snap.after_step),
+            current_step=None if current is None else describe_step(current, per_mode),
+            after_step=(
+                None if snap.after_step is None else describe_step(snap.after_step, per_mode)
+            ),
             next_condition=None if nxt is None else (nxt.mode.value, nxt.feedback),
             next_number=None if nxt is None else nxt.number,
             trial_elapsed_s=snap.trial_elapsed_s,

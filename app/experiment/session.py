@@ -443,6 +443,12 @@ class Session:
         self._T_world_start_eff = layout.T_world_effector_start
         self._T_base_start_eff = self._T_base_world * self._T_world_start_eff
         self._reachable: ReachableTargets | None = targets
+        #: Trials per mode (7 in the paper's), for the steps' descriptions: a protocol's own;
+        #: for a bare list of steps (a replay's subset) the paper's unless a number exceeds it.
+        numbers = [spec.number for spec in self.steps]
+        self._per_mode = (
+            max(numbers) if isinstance(protocol, Protocol) else max(TRIALS_PER_MODE, *numbers)
+        )
         self._targets: dict[Mode, tuple[Target, ...]] = {}
         # Per mode: each target's (position as 3 floats, rotation) in the base frame.
         self._targets_base: dict[Mode, tuple[_BaseTarget, ...]] = {}
@@ -863,7 +869,8 @@ class Session:
         if self._state is not SessionState.WAITING_FOR_START and self._state not in RUNNING_STATES:
             return None
         return (
-            f"fixed by the protocol during {describe_step(trial.step)}; stop the trial to change it"
+            f"fixed by the protocol during {describe_step(trial.step, self._per_mode)}; "
+            "stop the trial to change it"
         )
 
     def _refuse_in_protocol_trial(self, what: str) -> None:
@@ -923,8 +930,8 @@ class Session:
                 )
                 if wrong:
                     raise self._refuse(
-                        f"the protocol's next step is {describe_step(nxt)}; start a practice "
-                        "trial to run another condition"
+                        f"the protocol's next step is {describe_step(nxt, self._per_mode)}; "
+                        "start a practice trial to run another condition"
                     )
                 trial = _Trial(nxt.mode, nxt.number, nxt.feedback, nxt)
             self._targets_for(trial.mode)
@@ -1296,10 +1303,11 @@ class Session:
         )
 
 
-def describe_step(spec: TrialSpec) -> str:
-    """A protocol step in words: "direct trial 2 of 7, feedback shown"."""
+def describe_step(spec: TrialSpec, trials_per_mode: int = TRIALS_PER_MODE) -> str:
+    """A protocol step in words: "direct trial 2 of 7, feedback shown" (7: the paper's
+    trials per mode; a study design's may differ)."""
     shown = "feedback shown" if spec.feedback else "feedback removed"
-    return f"{spec.mode.value} trial {spec.number} of {TRIALS_PER_MODE}, {shown}"
+    return f"{spec.mode.value} trial {spec.number} of {trials_per_mode}, {shown}"
 
 
 def default_questionnaires(

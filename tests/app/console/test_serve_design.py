@@ -55,6 +55,7 @@ def test_the_runtime_runs_the_design_and_stores_it(tmp_path: Path) -> None:
         progress = runtime.participant_progress("P01")
         assert progress.trials_total == 3
         assert runtime.state()["trials_per_mode"] == 3
+        assert progress.describe().endswith("next: wand trial 1 of 3, feedback shown")
     finally:
         runtime.close()
     with Store(tmp_path / "s.sqlite") as store:
