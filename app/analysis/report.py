@@ -293,6 +293,8 @@ def analyse(
             coordination_median[stream][mode] = median_curve(list(curves.values()))
 
     answers = load_questionnaires(conn)
+    if participants_only is not None:
+        answers = answers[answers["participant"].isin(set(participants))].reset_index(drop=True)
     qstats = questionnaire_stats(answers)
     notes.extend(qstats.notes)
     rates = sorted({t.sample_rate_hz for t in trials})
