@@ -195,3 +195,17 @@ def test_merge_refuses_a_table_it_does_not_know(tmp_path: Path) -> None:
         merge_database(source, target)
     with Store(target) as store:
         assert store.participants() == []  # nothing half-merged
+
+
+def test_a_bad_design_exits_2_naming_the_file_and_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.experiment.design import paper_design_text
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text(paper_design_text().replace("dwell_s = 1.0", "dwell = 1.0"))
+    code, db = simulate(tmp_path, "--design", str(bad))
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"wand-teleop simulate: error: {bad}: tolerances.dwell: unknown key")
+    assert len(err.splitlines()) == 1 and not db.exists()
