@@ -202,3 +202,22 @@ def test_an_existing_database_is_refused(tmp_path: Path) -> None:
     )  # fmt: skip
     with pytest.raises(SweepError, match="already exists"):
         config_from_args(args)
+
+
+def test_the_command_runs_the_sweep_and_writes_its_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    design = tmp_path / "tiny.toml"
+    design.write_text(TINY)
+    db = tmp_path / "out.sqlite"
+    argv = ["sweep", str(design), "--vary", "dwell=0.5,1.0", "--participants", "1",
+            "--targets", "2", "--workers", "0", "--db", str(db), "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "2 combinations x 1 participants on this process" in out
+    assert "targets reached: 8/8" in out and f"sweep report {report_path(db)}" in out
+    assert "Against dwell" in report_path(db).read_text()
+    with sqlite3.connect(db) as conn:
+        dwell = [r[0] for r in conn.execute("SELECT json_extract(config_json, '$.dwell_s') "
+                                            "FROM sessions ORDER BY id")]  # fmt: skip
+    assert dwell == [0.5, 1.0]
