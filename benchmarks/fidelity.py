@@ -48,6 +48,28 @@ class Row(NamedTuple):
     paper: str
     simulation: str
     passed: bool
+    #: Printed under the table (why a row cannot pass, or how to read it); empty: none.
+    note: str = ""
+
+
+#: Why the simulation cannot meet "Wand: effector coordination above y = x" (the numbers come
+#: from ``benchmarks/wand_coordination.py``, which moves a hand through the paper's targets with
+#: every timing below and reads the curves with the report's functions).
+WAND_EFFECTOR_NOTE = (
+    "A rigid wand cannot put the tip above y = x while the hand is below. The tip's rotation "
+    "error is the hand's; its position error is the hand's remaining translation plus the "
+    "45 cm lever times the remaining rotation, so to first order its normalised curve lies "
+    "between the hand's translation and rotation curves: on the hand's side of y = x, about "
+    "half as far. benchmarks/wand_coordination.py (20 target seeds, the paper's targets, "
+    "minimum-jerk translation and rotation, each with its own timing): rotation ending at 90 % "
+    "of the translation gives hand -0.049 (20 of 20 below), tip -0.028 (0 of 20 above); at "
+    "70 %: -0.147 / -0.087 (0 above); at 50 %: -0.245 / -0.156 (0 above); rotation starting "
+    "late (10 %): hand +0.049 (0 below), tip +0.021 (20 above); the tip on a straight path: "
+    "the same signs. Only on the line itself do they differ (synchronous: hand -0.000, tip "
+    "+0.000 with 11 of 20 above, chance). Crossing would need the hand's translation to point "
+    "against the tip's displacement on most targets, which the paper's targets (15 cm "
+    "translations, 0-45 deg rotations) do not give. Not met by the geometry, not by the model."
+)
 
 
 def _study(args: argparse.Namespace) -> Path:
@@ -290,6 +312,7 @@ def rows_of(a: StudyAnalysis) -> list[Row]:
             f"median > 0; >= {need} of {n_part} above",
             text(eff),
             eff[0] > 0 and eff[1] >= need,
+            WAND_EFFECTOR_NOTE,
         )
     )
     rows.append(
@@ -351,6 +374,9 @@ def print_table(rows: list[Row]) -> None:
         print(" | ".join(v.ljust(w) for v, w in zip(c, widths, strict=True)))
     passed = sum(r.passed for r in rows)
     print(f"\n{passed} of {len(rows)} rows pass")
+    for r in rows:
+        if r.note:
+            print(f'\nNote on "{r.result}" ({"PASS" if r.passed else "FAIL"}): {r.note}')
 
 
 def main() -> int:

@@ -21,8 +21,10 @@ for motor control; the rest is the standard account its "ballistic / adjust" rea
   component around ``ballistic_fraction`` (sd ``reach_gain_sd``, 2.5 times that for the rotation,
   :data:`ROTATION_GAIN_SD`): mostly short of the goal, sometimes past it. Its translation lasts
   ``pacing * (a + b log2(1 + D / W))`` (Fitts, slowed to the slow robot: operators of a
-  sluggish or delayed manipulator slow down and "move and wait", Sheridan & Ferrell 1963), its
-  rotation ``rotation_timing`` times that (it ends a little earlier), with end-point noise.
+  sluggish or delayed manipulator slow down and "move and wait", Sheridan & Ferrell 1963; slow
+  enough that the robot, k = 0.5 1/s, follows the primary closely and the primary fills about
+  half of a target's time, as in the paper), its rotation ``rotation_timing`` times that (it
+  ends a little earlier), with end-point noise.
 - Corrections: ``correction_delay_s`` after a movement ends, if the error it sees is above its
   satisfaction threshold, a smaller minimum-jerk movement by ``gain`` times that error (mapped
   into hand space through the mapping). With the feedback the error is the blue cube's; without
@@ -64,19 +66,29 @@ endpoint_noise           4-8 % of D       Schmidt et al. 1979 (sd proportional t
 endpoint_noise_floor_*   0.5-1.5 mm,      hand tremor / tracking floor
                          0.3-0.8 deg
 model_error_*            5-12 mm,         misjudging the mapping's hand goal; calibrated to
-                         1.5-4 deg        the need for corrections (paper: adjust phase)
+                         1.0-2.5 deg      the need for corrections (paper: adjust phase) and,
+                                          for the angle, to the ballistic phase's share of the
+                                          rotation amplitude (paper: 80-95 %; fidelity
+                                          "ballistic phase ... angle": 1.5-4 deg gave 78 %)
 gain_feedback/robot      0.75-0.95        corrections undershoot like primaries
 lag_prediction_s         0.1-0.35 s       calibrated: overshoot without feedback (paper:
                                           higher without, fig. overshoots)
 satisfied_fraction       0.35-0.55        aims inside the tolerance
 patience_s               2-3 s            no deadlock (not in the paper)
-settle_speed_*           6-12 cm/s,       waits for the robot to slow before judging it
-                         12-24 deg/s
-pacing                   3.8-4.6          calibrated: ballistic ~50 % of the time (paper,
+settle_speed_*           6-12 cm/s,       waits for the robot to slow before judging it (3-6
+                         12-24 deg/s      cm/s, nearly at rest, tried: fewer over-corrections,
+                                          and trials without feedback became faster than with,
+                                          x0.91 Direct, fidelity "higher without feedback")
+pacing                   5.6-6.8          calibrated: ballistic ~50 % of the time (paper,
                                           Results "End effector Motion"; fidelity "ballistic
-                                          phase"); Sheridan & Ferrell 1963
-rotation_timing          0.85-0.95        calibrated: hand coordination slightly below y = x
-                                          (paper, Discussion); Torres & Zipser 2004
+                                          phase": 3.8-4.6 gave 31-37 %, 5.3-6.4 gave 37-46 %,
+                                          6.1-7.4 gave 40-49 %); Sheridan & Ferrell 1963
+rotation_timing          0.90-0.98        calibrated: hand coordination slightly below y = x
+                                          (paper, Discussion), and the rotation's ballistic
+                                          phase as long as the translation's (paper: "consistent
+                                          across" components; 0.85-0.95 put the Wand angle's
+                                          split 7 points before its position's); Torres &
+                                          Zipser 2004
 reach_gain_sd            0.05-0.08        calibrated: overshoot present with feedback, within
                                           ~10 % (paper, Discussion)
 repeat_overreach         0.10-0.18        calibrated: overshoot spike at trial 2, drop at 3
@@ -168,7 +180,7 @@ class ParticipantParams:
             endpoint_noise_floor_m=u(0.0005, 0.0015),
             endpoint_noise_floor_rad=math.radians(u(0.3, 0.8)),
             model_error_m=u(0.005, 0.012),
-            model_error_rad=math.radians(u(1.5, 4.0)),
+            model_error_rad=math.radians(u(0.5, 1.5)),
             gain_feedback=u(0.75, 0.95),
             gain_robot=u(0.75, 0.95),
             lag_prediction_s=u(0.1, 0.35),
@@ -177,8 +189,8 @@ class ParticipantParams:
             settle_speed_mps=u(0.06, 0.12),
             settle_speed_rps=math.radians(u(12.0, 24.0)),
             # Drawn after the older parameters so that those keep their values per seed.
-            pacing=u(3.8, 4.6),
-            rotation_timing=u(0.85, 0.95),
+            pacing=u(5.6, 6.8),
+            rotation_timing=u(0.90, 0.98),
             reach_gain_sd=u(0.05, 0.08),
             repeat_overreach=u(0.10, 0.18),
             lag_learning=u(1.3, 1.8),
@@ -200,6 +212,17 @@ class _Movement(NamedTuple):
     R0: FloatArray
     dp: FloatArray
     dtheta: FloatArray
+
+
+class MovementRecord(NamedTuple):
+    """One movement the participant made: ``kind`` is ``"primary"`` (the ballistic movement),
+    ``"correction"``, ``"retreat"`` or ``"start"`` (back to the start point); ``target`` the
+    target index it was for (None: none shown); ``t_start`` / ``t_end`` in session time (s)."""
+
+    kind: str
+    target: int | None
+    t_start: float
+    t_end: float
 
 
 class TrialPlan(NamedTuple):
@@ -236,7 +259,11 @@ PRACTISED_NOISE = 0.9
 #: effector (Woodworth 1899; Elliott et al. 2010: end-point variability grows without vision of
 #: the controlled point): more end-point noise, less on the second such trial ("better
 #: integration of the mapping, leading to more accurate ballistic motions", paper, Discussion).
-NO_FEEDBACK_NOISE = (2.2, 1.2)
+#: Calibrated: time per target higher without feedback (fidelity; (2.2, 1.2) was enough with the
+#: unpaced primary, but with the paced one the robot follows closely, the over-corrections
+#: without feedback shrink, and Direct's trials without feedback became faster than with,
+#: x0.94; (3.5, 1.8) still gave x0.97, its second trial without feedback the fastest of all).
+NO_FEEDBACK_NOISE = (3.5, 2.5)
 
 
 def _next_slot(slot: float, period: float, t: float) -> float:
@@ -300,6 +327,8 @@ class SimulatedParticipant:
         self._no_feedback_in_mode: dict[Mode, int] = {}
         self._plan = TrialPlan(1.0, 0.0, 1.0, params.lag_prediction_s)
         self.corrections = 0  # corrective sub-movements made (all targets)
+        #: Every movement made, in order (what it was, for which target, when, in session time).
+        self.movements: list[MovementRecord] = []
         self.retreats = 0  # back-off-and-retry moves (the robot stuck at a limit)
 
     # ------------------------------------------------------------------ the tick
@@ -356,6 +385,7 @@ class SimulatedParticipant:
         dtheta: FloatArray,
         noisy: bool,
         primary: bool = False,
+        kind: str = "correction",
     ) -> None:
         p = self.params
         size = _norm(dp) + RADIUS_FOR_ANGLE_M * _norm(dtheta)
@@ -374,6 +404,10 @@ class SimulatedParticipant:
             sd_r = noise * _norm(dtheta) + p.endpoint_noise_floor_rad
             dp = dp + rng.normal(0.0, sd_p / math.sqrt(3.0), 3)
             dtheta = dtheta + rng.normal(0.0, sd_r / math.sqrt(3.0), 3)
+        kind = "primary" if primary else kind
+        self.movements.append(
+            MovementRecord(kind, self._target, t, t + max(duration, duration_rot))
+        )
         hand = self._hand
         self._move = _Movement(
             t,
@@ -426,7 +460,7 @@ class SimulatedParticipant:
         dp, dtheta = _difference(self._hand, self._start)
         if _norm(dp) < 1e-4 and _norm(dtheta) < 1e-3:
             return
-        self._start_move(t + self.params.reaction_time_s, dp, dtheta, noisy=False)
+        self._start_move(t + self.params.reaction_time_s, dp, dtheta, noisy=False, kind="start")
 
     def _new_trial(self, seen: HeadsetView, mode: Mode) -> None:
         """Count the trial (the participant knows the protocol) and plan how it will move."""
@@ -540,7 +574,7 @@ class SimulatedParticipant:
         dp, dtheta = _difference(self._hand, retreat)
         self.retreats += 1
         self._threshold_scale = 1.0
-        self._start_move(t, dp, dtheta, False)
+        self._start_move(t, dp, dtheta, False, kind="retreat")
         self._extra_wait_s = RETREAT_WAIT_S
         self._ballistic_pending = True
 

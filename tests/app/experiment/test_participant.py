@@ -86,8 +86,10 @@ def test_params_stay_in_their_documented_ranges() -> None:
     for seed in range(20):
         p = ParticipantParams.from_seed(seed)
         assert 0.85 <= p.ballistic_fraction <= 0.95
-        assert 0.85 <= p.rotation_timing < 1.0  # the rotation ends a little before the translation
-        assert p.pacing > 1.0 and p.lag_learning > 1.0 and p.repeat_overreach > 0.0
+        assert 0.90 <= p.rotation_timing < 1.0  # the rotation ends a little before the translation
+        assert 5.6 <= p.pacing <= 6.8  # the primary paced to the slow robot (see the test below)
+        assert p.lag_learning > 1.0 and p.repeat_overreach > 0.0
+        assert 0.06 <= p.settle_speed_mps <= 0.12
         # Predicting less than the robot's 2 s lag is what makes it overshoot without feedback.
         assert p.lag_prediction_s < 2.0
         assert p.satisfied_fraction < 1.0  # it aims inside the tolerance, never at its edge
@@ -141,3 +143,21 @@ def test_learns_across_the_trials_of_a_mode(robot: Any, layout: Any) -> None:
     )
     loop.step_n(20, person.on_tick)
     assert person.plan.overreach == 0.0 and person.plan.noise == 1.0
+
+
+def _first(person: SimulatedParticipant, kind: str, target: int) -> Any:
+    return next(m for m in person.movements if m.kind == kind and m.target == target)
+
+
+def test_primary_movement_fills_about_half_of_a_targets_time(robot: Any, layout: Any) -> None:
+    """Paced to the slow robot, the primary movement (with the feedback) ends near the middle of
+    a target's time, where the paper's speed-sd curve ends the ballistic phase."""
+    results, person = run_trial(robot, layout, Mode.DIRECT, True, 6, seed=2)
+    shares = []
+    for r in results:
+        primary = _first(person, "primary", r.target_index)
+        t_shown = r.t_reached - r.time_s
+        assert t_shown < primary.t_start < primary.t_end < r.t_reached
+        shares.append((primary.t_end - t_shown) / r.time_s)
+    assert 0.4 <= statistics.median(shares) <= 0.65, shares
+    assert [m.kind for m in person.movements].count("primary") >= len(results)
