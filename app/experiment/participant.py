@@ -66,10 +66,11 @@ endpoint_noise           4-8 % of D       Schmidt et al. 1979 (sd proportional t
 endpoint_noise_floor_*   0.5-1.5 mm,      hand tremor / tracking floor
                          0.3-0.8 deg
 model_error_*            5-12 mm,         misjudging the mapping's hand goal; calibrated to
-                         1.0-2.5 deg      the need for corrections (paper: adjust phase) and,
+                         0.5-1.5 deg      the need for corrections (paper: adjust phase) and,
                                           for the angle, to the ballistic phase's share of the
                                           rotation amplitude (paper: 80-95 %; fidelity
-                                          "ballistic phase ... angle": 1.5-4 deg gave 78 %)
+                                          "ballistic phase ... angle": 1.5-4 deg gave 78 %,
+                                          1-2.5 deg 79-82 %, 0.5-1.5 deg 82-84 %)
 gain_feedback/robot      0.75-0.95        corrections undershoot like primaries
 lag_prediction_s         0.1-0.35 s       calibrated: overshoot without feedback (paper:
                                           higher without, fig. overshoots)
