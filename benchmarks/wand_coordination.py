@@ -16,12 +16,14 @@ The argument. The tip's rotation error is the hand's (rigid wand: ``R_tip = R_ha
 Its position error is ``e_tip = e_hand + (R_goal - R(t)) l``: the hand's remaining translation
 plus the lever ``l`` times the remaining rotation. To first order the normalised ``|e_tip|`` is
 a weighted mix of the hand's normalised translation error and its normalised rotation error,
-so it lies between them: whatever the timing, the tip's curve lies between the hand's curve and
-y = x, on the hand's side. It can cross only where the hand's translation points against the
-tip's displacement (``d_hand . d_tip < 0``), or through the norm's convexity when the end-point
-error leaves the approach direction; with the paper's targets those are a minority of the
-targets and do not move the median. The table prints each timing scenario; the tip's side has
-the hand's sign in every row, at about half its size.
+``x_tip = w x_hand + (1 - w) y`` with ``0 <= w <= 1``, so ``y - x_tip = w (y - x_hand)``: whatever
+the timing, the tip's curve is on the hand's side of y = x, nearer to it. It can cross only
+where the hand's translation points against the tip's displacement (``d_hand . d_tip < 0``), or
+through the norm's convexity when the end-point error leaves the approach direction; with the
+paper's targets those are a minority of the targets and do not move the median. The table
+prints each timing scenario: the tip's side has the hand's sign in every row (about half its
+size when the hand's path is straight; about the same when the tip's is), except on the line
+itself (synchronous: both within 0.001 of it).
 
 Usage: ``python benchmarks/wand_coordination.py [--participants 20]``.
 """
