@@ -72,8 +72,12 @@ model_error_*            5-12 mm,         misjudging the mapping's hand goal; ca
                                           "ballistic phase ... angle": 1.5-4 deg gave 78 %,
                                           1-2.5 deg 79-82 %, 0.5-1.5 deg 82-84 %)
 gain_feedback/robot      0.75-0.95        corrections undershoot like primaries
-lag_prediction_s         0.1-0.35 s       calibrated: overshoot without feedback (paper:
-                                          higher without, fig. overshoots)
+lag_prediction_s         0.05-0.2 s       calibrated: overshoot without feedback (paper:
+                                          higher without, fig. overshoots) and time higher
+                                          without feedback (fidelity: 0.1-0.35 s with the paced
+                                          primary gave Direct x1.02 at 20 participants: the
+                                          robot follows a slow primary closely, so a longer
+                                          prediction over-corrects too little)
 satisfied_fraction       0.35-0.55        aims inside the tolerance
 patience_s               2-3 s            no deadlock (not in the paper)
 settle_speed_*           6-12 cm/s,       waits for the robot to slow before judging it (3-6
@@ -184,7 +188,7 @@ class ParticipantParams:
             model_error_rad=math.radians(u(0.5, 1.5)),
             gain_feedback=u(0.75, 0.95),
             gain_robot=u(0.75, 0.95),
-            lag_prediction_s=u(0.1, 0.35),
+            lag_prediction_s=u(0.05, 0.2),
             satisfied_fraction=u(0.35, 0.55),
             patience_s=u(2.0, 3.0),
             settle_speed_mps=u(0.06, 0.12),
