@@ -21,7 +21,7 @@ class MappingNotAnchored(WandError, RuntimeError):
 
 
 class UnknownMode(WandError, ValueError):
-    """A mode name other than ``"direct"`` and ``"wand"``."""
+    """A name that is not a mapping mode's (``app.experiment.mapping.Mode``)."""
 
 
 class UnknownFrame(WandError, KeyError):

@@ -16,7 +16,7 @@ import numpy.typing as npt
 from app.errors import InvalidAnswer, InvalidPose
 
 #: The mapping modes as stored (``app.experiment.mapping.Mode`` values).
-MODES = ("direct", "wand")
+MODES = ("direct", "wand", "scaled", "velocity")
 
 
 def row7(row: Any, what: str) -> list[float]:
@@ -109,9 +109,9 @@ class TrialDeferredRecorder:
         self._hold_rows()  # the samples before this call are written before it
         self._held.append((call, args))
 
-    def start_trial(self, *args: Any) -> int:
+    def start_trial(self, *args: Any, **kwargs: Any) -> int:
         self.write()
-        trial_id: int = self._recorder.start_trial(*args)
+        trial_id: int = self._recorder.start_trial(*args, **kwargs)
         return trial_id
 
     def sample(

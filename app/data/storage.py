@@ -1,4 +1,4 @@
-"""The study database: SQLite in WAL mode, schema version 1 (``docs/architecture.md``).
+"""The study database: SQLite in WAL mode, schema version 3 (``docs/architecture.md``).
 
 Two ways in:
 
@@ -37,10 +37,11 @@ import numpy.typing as npt
 from app.data.recording import MODES, row7, sample_row
 from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 
-SCHEMA_VERSION = 2
-#: Versions this program opens: version 1 files gain version 2's table (tracker_frames) when
-#: opened writable; read-only, they are read as they are.
-READABLE_SCHEMA_VERSIONS = (1, 2)
+SCHEMA_VERSION = 3
+#: Versions this program opens: older files are upgraded when opened writable (version 2 adds
+#: the tracker_frames table; version 3 lets ``trials.mode`` hold the hybrid mappings and adds
+#: ``trials.mapping_json``); read-only, they are read as they are.
+READABLE_SCHEMA_VERSIONS = (1, 2, 3)
 
 # Version 2's addition: one row per tracker frame (a NatNet source's frames with Motive's stamps).
 _TRACKER_FRAMES_SCHEMA = """
@@ -75,6 +76,7 @@ EVENT_KINDS = (
     "input_restored",
     "registration_accepted",
     "registration_acknowledged",
+    "wand_length_changed",
 )
 #: Key of ``sessions.config_json`` that holds the session clock (s) when the row was made, so
 #: that an interrupted session's ``ended_wall`` can be put at its last sample.
@@ -111,6 +113,17 @@ def _real(columns: Sequence[str]) -> str:
     return ", ".join(f"{c} REAL" for c in columns)
 
 
+# Version 3's trials: the mode any of the mappings, and the mapping's parameters at the start.
+_TRIALS_TABLE = (
+    """CREATE TABLE {name}(
+    id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id),
+    mode TEXT NOT NULL CHECK(mode IN ("""
+    + ",".join(f"'{m}'" for m in MODES)
+    + """)), trial_number INTEGER NOT NULL,
+    feedback INTEGER NOT NULL, t_start REAL NOT NULL, t_end REAL,
+    completed INTEGER NOT NULL DEFAULT 0, mapping_json TEXT)"""
+)
+
 _SCHEMA = (
     f"""
 CREATE TABLE schema_version(version INTEGER NOT NULL);
@@ -125,11 +138,7 @@ CREATE TABLE sessions(
 CREATE TABLE registrations(
     id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id),
     frame TEXT NOT NULL, matrix_json TEXT NOT NULL, rms_m REAL, worst_m REAL, n_points INTEGER);
-CREATE TABLE trials(
-    id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id),
-    mode TEXT NOT NULL CHECK(mode IN ('direct','wand')), trial_number INTEGER NOT NULL,
-    feedback INTEGER NOT NULL, t_start REAL NOT NULL, t_end REAL,
-    completed INTEGER NOT NULL DEFAULT 0);
+{_TRIALS_TABLE.format(name="trials")};
 CREATE TABLE targets(
     id INTEGER PRIMARY KEY, trial_id INTEGER NOT NULL REFERENCES trials(id),
     target_index INTEGER NOT NULL, kind TEXT NOT NULL CHECK(kind IN ('centre','outer')),
@@ -226,6 +235,8 @@ class Trial:
     t_start: float
     t_end: float | None
     completed: bool
+    #: The mapping at the start: {"mode", "params"} (None: a trial from before schema 3).
+    mapping: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -398,6 +409,7 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
             )
         if versions[0] < SCHEMA_VERSION and not _read_only(file):
             _upgrade(conn)
+            conn.execute("PRAGMA foreign_keys=ON")
     except sqlite3.DatabaseError as exc:
         conn.close()
         if _read_only(file) or isinstance(exc, sqlite3.OperationalError):
@@ -410,12 +422,31 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
 
 
 def _upgrade(conn: sqlite3.Connection) -> None:
-    """Version 1 -> 2: add the tracker_frames table (nothing else changes)."""
+    """Up to the current version, in one transaction. 1 -> 2: add the tracker_frames table.
+    2 -> 3: rebuild ``trials`` (SQLite cannot change a CHECK in place) with the hybrid modes
+    allowed and a ``mapping_json`` column (NULL for the older trials, all Direct or Wand)."""
+    conn.execute("PRAGMA foreign_keys=OFF")  # the rebuild drops the table targets refer to
     conn.execute("BEGIN IMMEDIATE")
     try:
-        for statement in _TRACKER_FRAMES_SCHEMA.split(";"):
-            if statement.strip():
-                conn.execute(statement)
+        # Another process may have upgraded it between our check and the lock.
+        version = conn.execute("SELECT version FROM schema_version").fetchone()[0]
+        if version < 2:
+            for statement in _TRACKER_FRAMES_SCHEMA.split(";"):
+                if statement.strip():
+                    conn.execute(statement)
+        if version < 3:
+            conn.execute(_TRIALS_TABLE.format(name="trials_v3"))
+            conn.execute(
+                "INSERT INTO trials_v3(id, session_id, mode, trial_number, feedback, t_start,"
+                " t_end, completed) SELECT id, session_id, mode, trial_number, feedback, t_start,"
+                " t_end, completed FROM trials"
+            )
+            conn.execute("DROP TABLE trials")
+            conn.execute("ALTER TABLE trials_v3 RENAME TO trials")
+            conn.execute("CREATE INDEX IF NOT EXISTS trials_session ON trials(session_id)")
+            broken = conn.execute("PRAGMA foreign_key_check").fetchall()
+            if broken:
+                raise StorageError(f"the upgrade to schema 3 left broken references: {broken}")
         conn.execute("UPDATE schema_version SET version = ?", (SCHEMA_VERSION,))
         conn.execute("COMMIT")
     except BaseException:
@@ -930,6 +961,8 @@ class Store:
                 t_start=r["t_start"],
                 t_end=r["t_end"],
                 completed=bool(r["completed"]),
+                # A row of a file not upgraded (read-only) has no mapping_json.
+                mapping=_unjson(r["mapping_json"]) if "mapping_json" in r.keys() else None,  # noqa: SIM118
             )
             for r in self._select("trials", session_id=session_id)
         ]
@@ -1361,18 +1394,36 @@ class Recorder:
         self._put(_INSERT_REGISTRATION, [row])
 
     def start_trial(
-        self, session_id: int, mode: Any, trial_number: int, feedback: bool, t_start: float
+        self,
+        session_id: int,
+        mode: Any,
+        trial_number: int,
+        feedback: bool,
+        t_start: float,
+        mapping: dict[str, Any] | None = None,
     ) -> int:
-        """The new trial's id, at once; the row is inserted by the writer."""
+        """The new trial's id, at once; the row is inserted by the writer. ``mapping``: the
+        mapping's mode and parameters ({"mode", "params"}), stored as ``mapping_json``."""
         row_mode = _mode(mode)
+        mapping_json = _json(mapping)
         self._check()
         with self._lock:
             self._next_trial += 1
             trial_id = self._next_trial
         self._put(
-            "INSERT INTO trials(id, session_id, mode, trial_number, feedback, t_start)"
-            " VALUES (?, ?, ?, ?, ?, ?)",
-            [(trial_id, session_id, row_mode, int(trial_number), int(bool(feedback)), t_start)],
+            "INSERT INTO trials(id, session_id, mode, trial_number, feedback, t_start,"
+            " mapping_json) VALUES (?, ?, ?, ?, ?, ?, ?)",
+            [
+                (
+                    trial_id,
+                    session_id,
+                    row_mode,
+                    int(trial_number),
+                    int(bool(feedback)),
+                    t_start,
+                    mapping_json,
+                )
+            ],
         )
         return trial_id
 

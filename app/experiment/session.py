@@ -52,7 +52,16 @@ import pinocchio as pin
 from app.errors import Faulted, SessionStateError
 from app.experiment.frames import PoseError, pose_error, pose_row, pose_values
 from app.experiment.layout import Layout
-from app.experiment.mapping import Mapping, Mode, make_mapping, parse_mode
+from app.experiment.mapping import (
+    MAX_WAND_LENGTH_M,
+    MIN_WAND_LENGTH_M,
+    Mapping,
+    MappingParams,
+    Mode,
+    WandMapping,
+    mapping_from_params,
+    parse_mode,
+)
 from app.experiment.protocol import TRIALS_PER_MODE, Condition, Protocol, TrialSpec
 from app.experiment.targets import ReachabilityReport, ReachableTargets, Target, reachable_targets
 from robot.controller import ArmController, ControllerState
@@ -102,6 +111,10 @@ class SessionConfig:
         watchdog_timeout_s: the controller brings the robot to rest when no hand pose arrives
             for this long during a trial.
         recent_target_times: how many of the last target times the snapshot carries.
+        scaled_gain, scaled_rotation_gain, velocity_gain, velocity_rotation_gain,
+        velocity_deadband_m, velocity_deadband_deg, wand_length_rate_m_s: the hybrid
+            mappings' parameters (:class:`app.experiment.mapping.MappingParams`, whose defaults
+            these are); the paper's protocol uses none of them.
     """
 
     position_tolerance_m: float = 0.02
@@ -118,6 +131,13 @@ class SessionConfig:
     max_rotation_deg: float = 45.0
     watchdog_timeout_s: float = 0.1
     recent_target_times: int = 5
+    scaled_gain: float = 2.0
+    scaled_rotation_gain: float = 1.0
+    velocity_gain: float = 2.0
+    velocity_rotation_gain: float = 1.0
+    velocity_deadband_m: float = 0.01
+    velocity_deadband_deg: float = 5.0
+    wand_length_rate_m_s: float = 0.1
 
     def __post_init__(self) -> None:
         positive = (
@@ -141,6 +161,23 @@ class SessionConfig:
                 f"SessionConfig.n_targets must be an even number >= 2 (outer and centre "
                 f"targets alternate), got {self.n_targets}"
             )
+        try:
+            self.mapping_params  # noqa: B018 (validates)
+        except ValueError as exc:
+            raise ValueError(f"SessionConfig.{exc}") from None
+
+    @property
+    def mapping_params(self) -> MappingParams:
+        """The hybrid mappings' parameters."""
+        return MappingParams(
+            scaled_gain=self.scaled_gain,
+            scaled_rotation_gain=self.scaled_rotation_gain,
+            velocity_gain=self.velocity_gain,
+            velocity_rotation_gain=self.velocity_rotation_gain,
+            velocity_deadband_m=self.velocity_deadband_m,
+            velocity_deadband_deg=self.velocity_deadband_deg,
+            wand_length_rate_m_s=self.wand_length_rate_m_s,
+        )
 
     def as_dict(self) -> dict[str, Any]:
         """Plain values, for the session's ``config_json``."""
@@ -195,7 +232,10 @@ class SessionSnapshot:
     target); ``T_world_hand_target_nominal`` the target's hand pose for the nominal start.
     ``after_step`` is the protocol step that follows the protocol trial waiting or running
     (None otherwise); ``trial_elapsed_s`` the time since the running trial began;
-    ``last_trial`` the summary of the last trial that ended in this session.
+    ``last_trial`` the summary of the last trial that ended in this session;
+    ``wand_length_m`` the wand's length now (during a Wand trial, the anchored stick's; else
+    the length set for practice, or the layout's) and ``wand_length_target_m`` the length it
+    slides to (:meth:`Session.set_wand_length`).
     """
 
     t: float
@@ -245,6 +285,8 @@ class SessionSnapshot:
     dwell_s: float = 0.0
     dwell_required_s: float = 0.0
     last_trial: TrialSummary | None = None
+    wand_length_m: float = 0.0
+    wand_length_target_m: float = 0.0
 
     # The errors are computed when read (the simulated participant looks 30 times a second
     # and reads none of them).
@@ -454,7 +496,11 @@ class Session:
         self._trial_id: int | None = None
         self._force_start = False
         self._mapping: Mapping | None = None
+        self._params = cfg.mapping_params
+        # The wand length set for practice and free runs (None: the anchored stick's).
+        self._wand_length_m: float | None = None
         self._hand: pin.SE3 | None = None
+        self._hand_t = -math.inf  # session time the last hand pose arrived
         self._hand_new = False
         self._hand_poses = 0  # submitted since the session was made
         self._T_world_desired: pin.SE3 | None = None
@@ -511,6 +557,7 @@ class Session:
             self._hand = hand
             self._hand_new = True
             self._hand_poses += 1
+            self._hand_t = self._t
             if self._mapping is None or self._state not in RUNNING_STATES or self._estopped:
                 return self._estopped
             if self._await_hand:
@@ -522,7 +569,7 @@ class Session:
                 # The desired pose follows the hand at once (one SE3 product), so a snapshot
                 # never shows a new hand with the previous desired pose; the tick servoes
                 # towards it.
-                self._T_world_desired = self._workspace.clamp(self._mapping.desired(hand))
+                self._T_world_desired = self._workspace.clamp(self._mapping.follow(hand))
             return False
 
     def _resume_on_hand(self) -> None:
@@ -584,6 +631,21 @@ class Session:
         return cs
 
     def _tick_running(self, t: float) -> None:
+        mapping = self._mapping
+        if mapping is not None:
+            # An integrating mapping (velocity) or a sliding wand moves the desired pose with
+            # the clock, but only while the hand is fresh: a stopped stream moves nothing, and
+            # the watchdog rests the arm as in the other modes.
+            fresh = t - self._hand_t <= self.config.watchdog_timeout_s
+            if fresh and not self._await_hand and not self._estopped:
+                moved = mapping.advance(t)
+                if moved is not None:
+                    clamped = self._workspace.clamp(moved)
+                    mapping.limit(clamped)
+                    self._T_world_desired = clamped
+                    self._hand_new = True
+            else:
+                mapping.hold(t)
         if self._hand_new and self._T_world_desired is not None:
             self._hand_new = False
             self._controller.set_desired(self._T_base_world.act(self._T_world_desired), t)
@@ -659,7 +721,7 @@ class Session:
 
     def _targets_for(self, mode: Mode) -> tuple[Target, ...]:
         if mode not in self._targets:
-            targets = self._reachable_targets().targets[mode]
+            targets = self._reachable_targets().targets[mode.targets_of]
             self._targets[mode] = targets
             in_base = [self._T_base_world * tg.T_world_effector for tg in targets]
             self._targets_base[mode] = tuple(_base_target(T) for T in in_base)
@@ -671,8 +733,15 @@ class Session:
     def _anchor(self, mode: Mode, T_world_desired: pin.SE3) -> None:
         """A new mapping for ``mode`` anchored on the current hand and ``T_world_desired``."""
         hand = self._hand if self._hand is not None else self._T_world_start_hand
-        mapping = make_mapping(mode)
-        mapping.anchor(hand, T_world_desired)
+        mapping = mapping_from_params(mode, self._params)
+        mapping.anchor(hand, T_world_desired, self._t)
+        if (
+            isinstance(mapping, WandMapping)
+            and self._wand_length_m is not None
+            and self._trial is not None
+            and self._trial.step is None  # a protocol trial keeps the layout's wand
+        ):
+            mapping.set_length(self._wand_length_m)  # slides there, rate-limited
         self._mapping = mapping
         self._mode = mode
         self._T_world_desired = T_world_desired.copy()
@@ -689,7 +758,12 @@ class Session:
         self._hand_new = False
         if self.recorder is not None:
             self._trial_id = self.recorder.start_trial(
-                self.session_id, trial.mode, trial.number, self._feedback, t
+                self.session_id,
+                trial.mode,
+                trial.number,
+                self._feedback,
+                t,
+                mapping=self._mapping_detail(trial.mode),
             )
             # The hand targets stored are those of this trial's actual anchor: the hand pose that
             # puts the desired effector on each target under the mapping just anchored (a trial
@@ -710,6 +784,7 @@ class Session:
             )
         detail = {
             "mode": trial.mode.value,
+            "mapping": self._mapping_detail(trial.mode),
             "trial_number": trial.number,
             "feedback": self._feedback,
             "step_index": self._step if trial.step is not None else None,
@@ -978,7 +1053,49 @@ class Session:
             if self._state in RUNNING_STATES and self._T_world_desired is not None:
                 self._anchor(new, self._T_world_desired)
             self._mode = new
-            self._event(self._t, "mode_changed", detail={"from": old.value, "to": new.value})
+            detail = {"from": old.value, "to": new.value, "mapping": self._mapping_detail(new)}
+            self._event(self._t, "mode_changed", detail=detail)
+
+    def _mapping_detail(self, mode: Mode) -> dict[str, Any]:
+        """What storage records of a mapping: its mode and the parameters it uses."""
+        params: dict[str, Any] = dict(self._params.for_mode(mode))
+        if mode is Mode.WAND:
+            params["wand_length_m"] = self._wand_length_now()
+        return {"mode": mode.value, "params": params}
+
+    def set_wand_length(self, length_m: float) -> float:
+        """Set the wand's length for practice and free runs (palm to tip, m). During a Wand
+        trial the tip slides there at ``wand_length_rate_m_s`` (the desired pose never jumps);
+        otherwise the next Wand anchor slides to it. Returns the length set.
+
+        Raises:
+            SessionStateError: during a protocol trial (the protocol fixes the wand), or the
+                session is finished.
+            ValueError: not a number within the wand's limits.
+        """
+        value = float(length_m)
+        if not (math.isfinite(value) and MIN_WAND_LENGTH_M <= value <= MAX_WAND_LENGTH_M):
+            raise ValueError(
+                f"the wand's length must be within {MIN_WAND_LENGTH_M} and {MAX_WAND_LENGTH_M} "
+                f"m, got {length_m!r}"
+            )
+        with self._lock:
+            if self._state is SessionState.FINISHED:
+                raise self._refuse("the session is finished")
+            self._refuse_in_protocol_trial("wand length")
+            old = self._wand_length_now()
+            self._wand_length_m = value
+            if isinstance(self._mapping, WandMapping) and self._state in RUNNING_STATES:
+                self._mapping.set_length(value)
+            self._event(self._t, "wand_length_changed", detail={"from_m": old, "to_m": value})
+            return value
+
+    def _wand_length_now(self) -> float:
+        if isinstance(self._mapping, WandMapping) and self._state in RUNNING_STATES:
+            return self._mapping.length_m
+        if self._wand_length_m is not None:
+            return self._wand_length_m
+        return self.layout.wand_length_m
 
     def set_feedback(self, visible: bool) -> None:
         """Show or hide the desired effector (blue cube) and the wand; the robot is unaffected.
@@ -1281,6 +1398,12 @@ class Session:
             dwell_s=min(dwell_s, self._dwell),
             dwell_required_s=self._dwell,
             last_trial=self._last_trial,
+            wand_length_m=self._wand_length_now(),
+            wand_length_target_m=(
+                mapping.target_length_m
+                if isinstance(mapping, WandMapping)
+                else self._wand_length_now()
+            ),
         )
 
 

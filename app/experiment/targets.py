@@ -44,7 +44,7 @@ import pinocchio as pin
 from app.errors import WandError
 from app.experiment.frames import pose_error
 from app.experiment.layout import Layout
-from app.experiment.mapping import Mode, make_mapping, parse_mode
+from app.experiment.mapping import PAPER_MODES, Mode, make_mapping, parse_mode
 
 FloatArray = npt.NDArray[np.float64]
 TargetKind = Literal["outer", "centre"]
@@ -176,10 +176,11 @@ def effector_targets(
     T_world_hand_start: pin.SE3,
     T_world_effector_start: pin.SE3,
 ) -> list[pin.SE3]:
-    """The hand targets passed through ``mode``'s mapping anchored at the nominal start."""
-    mapping = make_mapping(mode)
+    """The hand targets passed through ``mode``'s mapping anchored at the nominal start (a
+    hybrid mode's are Direct's: :attr:`app.experiment.mapping.Mode.targets_of`)."""
+    mapping = make_mapping(parse_mode(mode).targets_of)
     mapping.anchor(T_world_hand_start, T_world_effector_start)
-    return [mapping.desired(T) for T in hand_targets]
+    return [mapping.follow(T) for T in hand_targets]
 
 
 def trial_targets(
@@ -230,10 +231,10 @@ def targets_by_mode(
     distance_m: float = 0.15,
     max_rotation_deg: float = 45.0,
 ) -> dict[Mode, tuple[Target, ...]]:
-    """:func:`trial_targets` for both modes (the same hand targets)."""
+    """:func:`trial_targets` for the paper's two modes (the same hand targets)."""
     return {
         mode: trial_targets(mode, layout, seed, n_outer, distance_m, max_rotation_deg)
-        for mode in Mode
+        for mode in PAPER_MODES
     }
 
 
@@ -665,7 +666,7 @@ def reachable_targets(
         )
     checker = _Checker(robot, layout, criteria)
     T_start = layout.T_world_hand_start
-    modes = tuple(Mode)
+    modes = PAPER_MODES
     mappings = {}
     for mode in modes:
         mappings[mode] = make_mapping(mode)
@@ -677,7 +678,7 @@ def reachable_targets(
 
     def judge(k: int, hand: pin.SE3) -> tuple[TargetReach, ...]:
         return tuple(
-            checker.reach(mode, Target(2 * k, "outer", hand, mappings[mode].desired(hand)))
+            checker.reach(mode, Target(2 * k, "outer", hand, mappings[mode].follow(hand)))
             for mode in modes
         )
 

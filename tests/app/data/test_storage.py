@@ -273,7 +273,7 @@ def test_sample_rows_are_the_same_from_lists_arrays_and_prebuilt_rows(tmp_path: 
     with pytest.raises(InvalidPose, match="7 values"):
         sample_row(*args, pose[:6], pose, pose, q)
     with pytest.raises(InvalidAnswer, match="mode"):
-        sample_row(trial, 0.5, 3, True, "velocity", pose, pose, pose, q)
+        sample_row(trial, 0.5, 3, True, "joystick", pose, pose, pose, q)
 
 
 def test_q_blob_is_little_endian_float64(tmp_path: Path) -> None:
@@ -611,7 +611,7 @@ def test_a_version_1_file_gains_the_tracker_frames_table_and_keeps_its_rows(
         assert [s.id for s in store.sessions()] == [sid]  # nothing lost
         assert store.tracker_frames(sid) == []
         version = store.connection.execute("SELECT version FROM schema_version").fetchall()
-    assert [tuple(r) for r in version] == [(2,)]
+    assert [tuple(r) for r in version] == [(SCHEMA_VERSION,)]
     with Recorder(path) as rec:
         rec.tracker_frame(sid, 0.5, "natnet", 1, True, (1, 2, 3), 100)
     with Store(path) as store:

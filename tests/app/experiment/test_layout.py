@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from app.errors import InvalidPose
 from app.experiment.layout import Workspace, default_layout, layout_for_effector_start
-from app.experiment.mapping import Mode
+from app.experiment.mapping import PAPER_MODES
 from app.experiment.targets import reachable_targets
 
 coordinate = st.floats(-1e308, 1e308, allow_nan=False)
@@ -35,7 +35,7 @@ def test_every_target_of_both_modes_lies_in_the_workspace_above_the_table(
     box = layout.box
     for seed in (0, 1, 2):
         targets = reachable_targets(robot, layout, seed, n_outer=15).targets
-        for mode in Mode:
+        for mode in PAPER_MODES:
             for target in targets[mode]:
                 p = target.T_world_effector.translation
                 assert box.contains(p), (seed, mode, target.index, p)

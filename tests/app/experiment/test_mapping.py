@@ -1,4 +1,5 @@
-"""The Direct and Wand mappings: the paper's invariants, exact to 1e-9 on random poses."""
+"""The Direct and Wand mappings: the paper's invariants, exact to 1e-9 on random poses (the
+hybrid modes' own invariants are in test_mapping_hybrid.py)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from hypothesis import strategies as st
 
 from app.errors import InvalidPose, WandError
 from app.experiment.mapping import (
+    PAPER_MODES,
     DirectMapping,
     MappingNotAnchored,
     Mode,
@@ -44,7 +46,7 @@ def unit_vectors(draw: st.DrawFn) -> np.ndarray:
     return np.array([0.0, 0.0, 1.0]) if norm < 1e-3 else v / norm
 
 
-modes = st.sampled_from(list(Mode))
+modes = st.sampled_from(list(PAPER_MODES))
 
 
 def assert_se3_close(T_a: pin.SE3, T_b: pin.SE3, tol: float = TOL) -> None:
@@ -54,6 +56,7 @@ def assert_se3_close(T_a: pin.SE3, T_b: pin.SE3, tol: float = TOL) -> None:
 def anchored(mode: Mode, T_hand0: pin.SE3, T_des0: pin.SE3) -> DirectMapping | WandMapping:
     mapping = make_mapping(mode)
     mapping.anchor(T_hand0, T_des0)
+    assert isinstance(mapping, DirectMapping | WandMapping)
     return mapping
 
 
@@ -139,7 +142,7 @@ def test_reanchoring_or_switching_mode_never_makes_the_desired_pose_jump(
 ) -> None:
     mapping = anchored(first, T_hand0, T_des0)
     T_des1 = mapping.desired(T_hand1)
-    for mode in Mode:  # re-anchor in the same mode and switch to the other one
+    for mode in PAPER_MODES:  # re-anchor in the same mode and switch to the other one
         switched = anchored(mode, T_hand1, T_des1)
         assert_se3_close(switched.desired(T_hand1), T_des1)
         assert_se3_close(switched.hand_for(T_des1), T_hand1)
@@ -177,11 +180,13 @@ def test_wand_exposes_its_geometry() -> None:
 def test_unanchored_use_is_refused_with_a_clear_error(mode: Mode) -> None:
     mapping = make_mapping(mode)
     assert not mapping.anchored
-    for call in (mapping.desired, mapping.hand_for):
+    for call in (mapping.follow, mapping.hand_for):
         with pytest.raises(MappingNotAnchored, match="not anchored: call anchor"):
             call(pin.SE3.Identity())
     with pytest.raises(MappingNotAnchored):
         _ = mapping.T_world_hand0
+    with pytest.raises(MappingNotAnchored):
+        mapping.advance(1.0)
     assert issubclass(MappingNotAnchored, WandError)
 
 
@@ -199,10 +204,11 @@ def test_anchor_copies_its_inputs() -> None:
 
 
 def test_mode_values_and_parsing() -> None:
-    assert [m.value for m in Mode] == ["direct", "wand"]
+    assert [m.value for m in Mode] == ["direct", "wand", "scaled", "velocity"]
+    assert [m for m in Mode if m.paper] == list(PAPER_MODES)
     assert parse_mode("wand") is Mode.WAND
     assert isinstance(make_mapping("direct"), DirectMapping)
     assert isinstance(make_mapping(Mode.WAND), WandMapping)
     assert make_mapping("wand").mode is Mode.WAND
-    with pytest.raises(UnknownMode, match="known modes: direct, wand"):
+    with pytest.raises(UnknownMode, match="known modes: direct, wand, scaled, velocity"):
         make_mapping("joystick")

@@ -40,11 +40,21 @@ class FakeRecorder:
 
     def __init__(self) -> None:
         self.calls: list[tuple[str, tuple[Any, ...]]] = []
+        self.mappings: list[dict[str, Any] | None] = []  # start_trial's mapping, per trial
         self._trial = 0
 
-    def start_trial(self, session_id: int, mode: Any, number: int, feedback: bool, t: float) -> int:
+    def start_trial(
+        self,
+        session_id: int,
+        mode: Any,
+        number: int,
+        feedback: bool,
+        t: float,
+        mapping: dict[str, Any] | None = None,
+    ) -> int:
         self._trial += 1
         self.calls.append(("start_trial", (session_id, mode, number, feedback, t)))
+        self.mappings.append(mapping)
         return self._trial
 
     def __getattr__(self, name: str) -> Any:

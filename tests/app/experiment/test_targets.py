@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from app.errors import InvalidPose
 from app.experiment.frames import pose_error
 from app.experiment.layout import Layout, default_layout
-from app.experiment.mapping import Mode, make_mapping
+from app.experiment.mapping import PAPER_MODES, Mode, make_mapping
 from app.experiment.targets import (
     ReachabilityCriteria,
     Target,
@@ -153,7 +153,7 @@ def test_both_modes_share_the_hand_targets_and_map_them(layout: Layout) -> None:
 
 
 def test_effector_targets_are_the_mapping_of_the_start_onto_the_start(layout: Layout) -> None:
-    for mode in Mode:
+    for mode in PAPER_MODES:
         [T] = effector_targets(
             mode,
             [layout.T_world_hand_start],
@@ -285,7 +285,7 @@ def test_reachable_targets_keep_the_draws_of_seeds_that_already_pass(
     result = reachable_targets(gen3, layout, seed)
     assert result.report.ok, result.report.summary()
     assert result.report.redrawn == ()
-    for mode in Mode:
+    for mode in PAPER_MODES:
         assert _digest(_outer_hands(result.targets[mode])) == HAND_TARGETS_SHA256[seed]
         raw = trial_targets(mode, layout, seed)
         for a, b in zip(result.targets[mode], raw, strict=True):
@@ -313,7 +313,7 @@ def test_every_seed_gives_targets_reachable_in_both_modes(
     start = layout.T_world_hand_start
     hands = _outer_hands(targets[Mode.DIRECT])
     assert len(report.adjustments) == 15
-    for mode in Mode:
+    for mode in PAPER_MODES:
         assert [t.kind for t in targets[mode]] == ["outer", "centre"] * 15
         for h, t in zip(hands, _outer_hands(targets[mode]), strict=True):
             assert np.array_equal(h.homogeneous, t.homogeneous)
@@ -350,7 +350,7 @@ def test_reachable_targets_are_deterministic(gen3: RobotModel, layout: Layout) -
     a = reachable_targets(gen3, layout, 7)
     b = reachable_targets(gen3, layout, 7)
     assert a.report.adjustments == b.report.adjustments
-    for mode in Mode:
+    for mode in PAPER_MODES:
         for x, y in zip(a.targets[mode], b.targets[mode], strict=True):
             assert np.array_equal(x.T_world_hand.homogeneous, y.T_world_hand.homogeneous)
             assert np.array_equal(x.T_world_effector.homogeneous, y.T_world_effector.homogeneous)
