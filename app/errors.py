@@ -45,6 +45,10 @@ class RegistrationError(WandError, ValueError):
     """Corresponding points that do not determine a rigid transform."""
 
 
+class InvalidParameter(WandError, ValueError):
+    """A setting out of its range (a mapping's parameter, the wand's length)."""
+
+
 class InvalidAnswer(WandError, ValueError):
     """A questionnaire answer outside the protocol's scale or conditions."""
 

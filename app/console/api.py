@@ -45,6 +45,7 @@ from app.errors import (
     Faulted,
     InvalidAnswer,
     InvalidLabel,
+    InvalidParameter,
     InvalidPose,
     NotFound,
     RegistrationError,
@@ -56,12 +57,13 @@ from app.errors import (
     WandError,
 )
 from app.experiment.frames import position_wxyz_from_se3, se3_from_matrix, se3_from_position_wxyz
+from app.experiment.mapping import MAX_WAND_LENGTH_M, MIN_WAND_LENGTH_M
 
 WEB_ASSETS = Path(__file__).resolve().parents[2] / "web_assets"
 
 #: The frames a pose may be given in; each is converted to the world frame W on arrival.
 FrameName = Literal["world", "tracker", "headset", "robot_base"]
-ModeName = Literal["direct", "wand"]
+ModeName = Literal["direct", "wand", "scaled", "velocity"]
 
 Vector3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Quaternion = Annotated[list[float], Field(min_length=4, max_length=4)]
@@ -204,6 +206,15 @@ class TrialStartIn(_Edge):
 
 class ModeIn(_Edge):
     mode: ModeName
+
+
+class WandLengthIn(_Edge):
+    length_m: float = Field(
+        ge=MIN_WAND_LENGTH_M,
+        le=MAX_WAND_LENGTH_M,
+        description="The wand's length, palm to tip (m); the tip slides there, rate-limited. "
+        "Practice and free runs only (a protocol trial keeps the layout's wand).",
+    )
 
 
 class FeedbackIn(_Edge):
@@ -377,7 +388,13 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 def _status_of(exc: WandError) -> int:
     if isinstance(
-        exc, InvalidPose | UnknownFrame | InvalidAnswer | InvalidLabel | RegistrationError
+        exc,
+        InvalidPose
+        | UnknownFrame
+        | InvalidAnswer
+        | InvalidLabel
+        | RegistrationError
+        | InvalidParameter,
     ):
         return 422
     if isinstance(exc, Faulted):
@@ -528,6 +545,13 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
         host.set_mode(body.mode)
         return host.state()
 
+    @api.put("/wand-length")
+    def set_wand_length(body: WandLengthIn) -> dict[str, Any]:
+        """Change the wand's length (practice and free runs); the tip slides there at the
+        session's ``wand_length_rate_m_s``, so the desired pose never jumps."""
+        host.set_wand_length(body.length_m)
+        return host.state()
+
     @api.put("/feedback")
     def set_feedback(body: FeedbackIn) -> dict[str, Any]:
         """Show or remove the blue desired effector (and the wand); the robot is unaffected."""
@@ -664,6 +688,15 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     @app.get("/questionnaire", response_class=HTMLResponse, include_in_schema=False)
     def questionnaire_page() -> HTMLResponse:
         return HTMLResponse((WEB_ASSETS / "questionnaire.html").read_text(encoding="utf-8"))
+
+    @app.get("/gamepad", response_class=HTMLResponse, include_in_schema=False)
+    def gamepad_page() -> HTMLResponse:
+        # The console's own page (its token only): a gamepad's axis sets the wand's length,
+        # its buttons the mode, through this API.
+        return HTMLResponse(
+            (WEB_ASSETS / "gamepad.html").read_text(encoding="utf-8"),
+            headers={"Content-Security-Policy": POINTER_CSP, "Cache-Control": "no-store"},
+        )
 
     @app.get("/pointer", response_class=HTMLResponse, include_in_schema=False)
     def pointer_page() -> HTMLResponse:

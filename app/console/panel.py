@@ -31,6 +31,7 @@ import viser.uplot
 from app.data.text import markdown_literal
 from app.errors import WandError
 from app.experiment.frames import angle_deg
+from app.experiment.mapping import MAX_WAND_LENGTH_M, MIN_WAND_LENGTH_M
 
 if TYPE_CHECKING:
     from app.console.runtime import Runtime, ViewState
@@ -44,7 +45,11 @@ ESTOPPED_LABEL: Final = "E-STOPPED, re-arm"
 PLOT_POINTS = 300
 #: The plot's height in pixels: with the controls above it, inside 800 px.
 PLOT_HEIGHT_PX = 150
-MODES: Final = ("Direct", "Wand")
+MODES: Final = ("Direct", "Wand", "Scaled", "Velocity")
+#: The wand length slider's step, m.
+WAND_LENGTH_STEP_M: Final = 0.01
+#: The console's gamepad page (an axis sets the wand's length, buttons the mode).
+GAMEPAD_PATH: Final = "/gamepad"
 BEGIN_NOW: Final = "Begin now"
 STOP_TRIAL: Final = "Stop trial"
 TRIAL_BUTTONS: Final = (BEGIN_NOW, STOP_TRIAL)
@@ -191,6 +196,18 @@ class Panel:
             # One row: "Begin now" (the hand is not at the start) and "Stop trial".
             self.trial_buttons = gui.add_button_group("Trial", options=TRIAL_BUTTONS)
             self.mode_control = gui.add_dropdown("Mode", options=MODES, initial_value=MODES[0])
+            self.wand_length_slider = gui.add_slider(
+                "Wand length (m)",
+                min=MIN_WAND_LENGTH_M,
+                max=MAX_WAND_LENGTH_M,
+                step=WAND_LENGTH_STEP_M,
+                initial_value=0.45,
+            )
+            self.gamepad_link = gui.add_html(
+                f'<a id="wand-gamepad-link" href="{GAMEPAD_PATH}" target="_blank" '
+                'rel="noopener noreferrer">Gamepad page (axis: wand length, buttons: mode; '
+                "opens a new tab)</a>"
+            )
             self.feedback_checkbox = gui.add_checkbox("Feedback shown", initial_value=True)
             self.condition_note = gui.add_markdown("")
             self.status = gui.add_markdown("")
@@ -247,6 +264,11 @@ class Panel:
         def _(event: Any) -> None:
             if event.client is not None:  # a choice, not the display thread mirroring the state
                 self._condition(rt.set_mode, str(self.mode_control.value).lower())
+
+        @self.wand_length_slider.on_update
+        def _(event: Any) -> None:
+            if event.client is not None:
+                self._condition(rt.set_wand_length, float(self.wand_length_slider.value))
 
         @self.feedback_checkbox.on_update
         def _(event: Any) -> None:
@@ -423,10 +445,15 @@ class Panel:
             self.mode_control.value = mode  # type: ignore[misc]
         if view.feedback != self.feedback_checkbox.value:
             self.feedback_checkbox.value = view.feedback  # type: ignore[misc]
+        # The slider follows the length set (by the API, the gamepad or another tab).
+        length = round(view.wand_length_target_m / WAND_LENGTH_STEP_M) * WAND_LENGTH_STEP_M
+        if abs(float(self.wand_length_slider.value) - length) > WAND_LENGTH_STEP_M / 2:
+            self.wand_length_slider.value = length  # type: ignore[misc]
         locked = view.protocol_lock is not None
         if self.mode_control.disabled != locked:
             self.mode_control.disabled = locked
             self.feedback_checkbox.disabled = locked
+            self.wand_length_slider.disabled = locked
         if locked:
             assert view.protocol_lock is not None
             self._set(

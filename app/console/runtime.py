@@ -148,6 +148,9 @@ class ViewState:
     protocol_lock: str | None = None
     hand_at_start: bool = False
     questionnaire_due: str | None = None
+    #: The wand's length now and the length it slides to (m).
+    wand_length_m: float = 0.45
+    wand_length_target_m: float = 0.45
 
 
 @dataclass(frozen=True)
@@ -514,6 +517,9 @@ class Runtime:
     def set_feedback(self, visible: bool) -> None:
         self.session.set_feedback(visible)
 
+    def set_wand_length(self, length_m: float) -> None:
+        self.session.set_wand_length(length_m)
+
     def reanchor(self) -> None:
         self.session.reanchor()
 
@@ -633,6 +639,8 @@ class Runtime:
             protocol_lock=self.session.protocol_lock(),
             hand_at_start=snap.hand_at_start,
             questionnaire_due=questionnaire_due,
+            wand_length_m=snap.wand_length_m,
+            wand_length_target_m=snap.wand_length_target_m,
         )
 
     def _storage_problem(self) -> str | None:
@@ -859,6 +867,8 @@ def state_json(snap: SessionSnapshot) -> dict[str, Any]:
         "state": snap.state.value,
         "trial_running": snap.trial_running,
         "mode": snap.mode.value,
+        "wand_length_m": snap.wand_length_m,
+        "wand_length_target_m": snap.wand_length_target_m,
         "feedback": snap.feedback_visible,
         "participant": snap.participant_label,
         "participant_index": snap.participant_index,

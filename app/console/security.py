@@ -71,7 +71,7 @@ POINTER_ROUTES = frozenset(
 #: WebSocket handshake counts as a GET), whose relay drops whatever the page sends.
 PARTICIPANT_ROUTES = frozenset({("GET", "/participant")})
 #: Pages that a link with ``?token=`` opens: the token moves into a cookie and out of the URL.
-LINK_PAGES = frozenset({"/", "/questionnaire", "/pointer", "/participant"})
+LINK_PAGES = frozenset({"/", "/questionnaire", "/pointer", "/participant", "/gamepad"})
 #: Where the middleware leaves the request's role ("console", "tablet", "pointer",
 #: "participant").
 ROLE_KEY = "wand_role"

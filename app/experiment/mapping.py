@@ -54,7 +54,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from app.errors import InvalidPose, MappingNotAnchored, UnknownMode
+from app.errors import InvalidParameter, InvalidPose, MappingNotAnchored, UnknownMode
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -145,6 +145,24 @@ class MappingParams:
         if prefix is None:
             return {}
         return {k: v for k, v in self.as_dict().items() if k.startswith(prefix)}
+
+
+def check_wand_length(length_m: Any) -> float:
+    """``length_m`` as a float, checked within the wand's limits.
+
+    Raises:
+        InvalidParameter: not a number within [MIN_WAND_LENGTH_M, MAX_WAND_LENGTH_M].
+    """
+    try:
+        value = float(length_m)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not (math.isfinite(value) and MIN_WAND_LENGTH_M <= value <= MAX_WAND_LENGTH_M):
+        raise InvalidParameter(
+            f"the wand's length must be within {MIN_WAND_LENGTH_M} and {MAX_WAND_LENGTH_M} m, "
+            f"got {length_m!r}"
+        )
+    return value
 
 
 def _check_finite(T: pin.SE3, what: str) -> None:
@@ -354,16 +372,10 @@ class WandMapping(_AnchoredMapping):
         """Slide the tip to ``length_m`` from the palm, starting now, at the rate limit.
 
         Raises:
-            ValueError: not a number within [MIN_WAND_LENGTH_M, MAX_WAND_LENGTH_M].
+            InvalidParameter: not a number within [MIN_WAND_LENGTH_M, MAX_WAND_LENGTH_M].
         """
         self._require(self._T_hand_tip)
-        value = float(length_m)
-        if not (math.isfinite(value) and MIN_WAND_LENGTH_M <= value <= MAX_WAND_LENGTH_M):
-            raise ValueError(
-                f"the wand's length must be within {MIN_WAND_LENGTH_M} and {MAX_WAND_LENGTH_M} "
-                f"m, got {length_m!r}"
-            )
-        self._target_length = value
+        self._target_length = check_wand_length(length_m)
 
     def desired(self, T_world_hand: pin.SE3) -> pin.SE3:
         """Desired effector world pose (the wand tip) for the hand's world pose."""

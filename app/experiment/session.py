@@ -53,12 +53,11 @@ from app.errors import Faulted, SessionStateError
 from app.experiment.frames import PoseError, pose_error, pose_row, pose_values
 from app.experiment.layout import Layout
 from app.experiment.mapping import (
-    MAX_WAND_LENGTH_M,
-    MIN_WAND_LENGTH_M,
     Mapping,
     MappingParams,
     Mode,
     WandMapping,
+    check_wand_length,
     mapping_from_params,
     parse_mode,
 )
@@ -1071,14 +1070,9 @@ class Session:
         Raises:
             SessionStateError: during a protocol trial (the protocol fixes the wand), or the
                 session is finished.
-            ValueError: not a number within the wand's limits.
+            InvalidParameter: not a number within the wand's limits.
         """
-        value = float(length_m)
-        if not (math.isfinite(value) and MIN_WAND_LENGTH_M <= value <= MAX_WAND_LENGTH_M):
-            raise ValueError(
-                f"the wand's length must be within {MIN_WAND_LENGTH_M} and {MAX_WAND_LENGTH_M} "
-                f"m, got {length_m!r}"
-            )
+        value = check_wand_length(length_m)
         with self._lock:
             if self._state is SessionState.FINISHED:
                 raise self._refuse("the session is finished")
