@@ -17,7 +17,7 @@ import multiprocessing
 import os
 import sqlite3
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -138,10 +138,42 @@ TARGET_COLUMNS = (
 )
 
 
+def _paper_trials(
+    conn: sqlite3.Connection, trials: list[TrialInfo]
+) -> tuple[list[TrialInfo], list[str]]:
+    """The trials this report compares: the paper's two mappings, without a mode change while
+    they ran; and a note for each kind of trial left out (the hybrid modes' trials, and
+    practice trials switched between modes: their samples mix mappings)."""
+    switched = {
+        int(r[0])
+        for r in conn.execute(
+            "SELECT DISTINCT trial_id FROM events WHERE kind = 'mode_changed'"
+            " AND trial_id IS NOT NULL"
+        )
+    }
+    hybrid = Counter(t.mode for t in trials if t.mode not in MODES)
+    mixed = sum(1 for t in trials if t.mode in MODES and t.trial_id in switched)
+    notes: list[str] = []
+    if hybrid:
+        counts = ", ".join(f"{n} {mode}" for mode, n in sorted(hybrid.items()))
+        notes.append(
+            f"Trials in the hybrid mappings are not analysed ({counts}): this report compares "
+            "the paper's Direct and Wand conditions."
+        )
+    if mixed:
+        notes.append(
+            f"{mixed} trial(s) switched mapping while running (practice runs) are not "
+            "analysed: their samples mix mappings."
+        )
+    kept = [t for t in trials if t.mode in MODES and t.trial_id not in switched]
+    return kept, notes
+
+
 def analyse(conn: sqlite3.Connection, db_path: Path, progress: bool = True) -> StudyAnalysis:
     """Stream every trial, reduce it, and aggregate the study (see the module docstring)."""
     notes: list[str] = []
-    trials = load_trials(conn)
+    trials, skipped = _paper_trials(conn, load_trials(conn))
+    notes.extend(skipped)
     participants = participant_labels(conn)
     rows: list[tuple[object, ...]] = []
     # (participant, mode) -> key -> list of (K, n) arrays; trials with feedback only.

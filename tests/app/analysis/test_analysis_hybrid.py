@@ -1,0 +1,66 @@
+"""``wand-teleop report`` on a study with trials in the hybrid modes and a trial switched
+between modes: it does not crash, leaves them out and says so."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from pathlib import Path
+
+import pandas as pd
+
+from app.analysis.synthetic import write_synthetic_study
+from app.cli import main
+
+_COPY_SAMPLES = """INSERT INTO samples SELECT ?, t, target_index, feedback, ?, hand_px, hand_py,
+    hand_pz, hand_qw, hand_qx, hand_qy, hand_qz, des_px, des_py, des_pz, des_qw, des_qx, des_qy,
+    des_qz, rob_px, rob_py, rob_pz, rob_qw, rob_qx, rob_qy, rob_qz, q FROM samples
+    WHERE trial_id = ?"""
+
+
+def _copy_trial(conn: sqlite3.Connection, trial_id: int, mode: str) -> int:
+    """A copy of a trial (targets and samples) recorded as ``mode``, as practice."""
+    cur = conn.execute(
+        "INSERT INTO trials(session_id, mode, trial_number, feedback, t_start, t_end, completed,"
+        " mapping_json) SELECT session_id, ?, 0, feedback, t_start + 1000, t_end + 1000,"
+        " completed, ? FROM trials WHERE id = ?",
+        (mode, json.dumps({"mode": mode, "params": {}}), trial_id),
+    )
+    new = int(cur.lastrowid or 0)
+    columns = [r[1] for r in conn.execute("PRAGMA table_info(targets)") if r[1] not in ("id",)]
+    rest = ", ".join(c for c in columns if c != "trial_id")
+    conn.execute(
+        f"INSERT INTO targets(trial_id, {rest}) SELECT ?, {rest} FROM targets WHERE trial_id = ?",
+        (new, trial_id),
+    )
+    conn.execute(_COPY_SAMPLES, (new, mode, trial_id))
+    return new
+
+
+def test_the_report_leaves_out_hybrid_and_switched_trials_with_a_note(tmp_path: Path) -> None:
+    study = write_synthetic_study(
+        tmp_path / "s.sqlite", participants=2, trial_numbers=(1,), targets_per_trial=4
+    )
+    conn = sqlite3.connect(study.path)
+    [(first, session)] = conn.execute(
+        "SELECT id, session_id FROM trials WHERE mode = 'direct' ORDER BY id LIMIT 1"
+    ).fetchall()
+    velocity = _copy_trial(conn, first, "velocity")
+    scaled = _copy_trial(conn, first, "scaled")
+    switched = _copy_trial(conn, first, "direct")
+    conn.execute(
+        "INSERT INTO events(session_id, trial_id, t, kind, detail_json) VALUES (?, ?, 1001.0,"
+        " 'mode_changed', ?)",
+        (session, switched, json.dumps({"from": "direct", "to": "velocity"})),
+    )
+    conn.commit()
+    conn.close()
+    out = tmp_path / "report"
+    assert main(["report", "--db", str(study.path), "--out", str(out), "--no-progress"]) == 0
+    html = (out / "index.html").read_text(encoding="utf-8")
+    assert "Trials in the hybrid mappings are not analysed (1 scaled, 1 velocity)" in html
+    assert "1 trial(s) switched mapping while running" in html
+    targets = pd.read_csv(out / "targets.csv")
+    assert not {velocity, scaled, switched} & set(targets["trial_id"])
+    assert set(targets["mode"]) == {"direct", "wand"}
+    assert first in set(targets["trial_id"])
