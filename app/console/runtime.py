@@ -15,7 +15,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,7 @@ from app.errors import (
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
-from app.experiment.mapping import Mode
+from app.experiment.mapping import MappingParams, Mode
 from app.experiment.protocol import TRIALS_PER_MODE, Condition, Protocol, TrialSpec
 from app.experiment.registration import FrameRegistry, Registration
 from app.experiment.session import (
@@ -67,7 +67,10 @@ class RuntimeConfig:
     Attributes:
         db_path: the SQLite study database (created if missing).
         robot: robot name (``robot.model.ROBOT_NAMES``).
-        mode: the mapping to start in, ``"direct"`` or ``"wand"``.
+        mode: the mapping to start in (a ``Mode`` value: ``"direct"``, ``"wand"``, ``"scaled"``,
+            ``"velocity"``).
+        mapping_params: the hybrid mappings' parameters (``SessionConfig``'s fields of the same
+            names).
         wand_length_m: palm-to-effector distance at the start, metres.
         participant: participant label; ``None`` creates the next ``P<n>``.
         control_period_s: control loop period, seconds (1 kHz by default).
@@ -95,6 +98,7 @@ class RuntimeConfig:
     registration_threshold_m: float = 0.005
     backend_factory: Callable[[RobotModel], RobotBackend] | None = None
     servo_config: ServoConfig | None = None
+    mapping_params: MappingParams = field(default_factory=MappingParams)
 
 
 @dataclass(frozen=True)
@@ -254,10 +258,12 @@ class Runtime:
             self.store.close()
             self.recorder.close()
             raise
+        hybrid: dict[str, Any] = dict(config.mapping_params.as_dict())
         self.session_config = SessionConfig(
             control_period_s=config.control_period_s,
             wand_length_m=config.wand_length_m,
             sample_rate_hz=config.sample_rate_hz,
+            **hybrid,
         )
         self.session_id: int | None = None
         self.session = self._new_session(config.participant)

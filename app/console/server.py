@@ -34,6 +34,7 @@ from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
 from app.console.security import TOKEN_ENV, Access, host_names, is_loopback, new_token
 from app.data.text import check_label
 from app.errors import InputError, InvalidLabel
+from app.experiment.mapping import MappingParams, Mode
 from app.inputs import natnet, replay
 
 #: Python thread switch interval under serve, s (see the measurement in run()).
@@ -288,10 +289,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", choices=ROBOT_NAMES, default="gen3", help="simulated arm")
     parser.add_argument(
         "--mode",
-        choices=("direct", "wand"),
+        choices=[m.value for m in Mode],
         default="direct",
-        help="mapping before the first trial (protocol trials follow the participant's order)",
+        help="mapping before the first trial (protocol trials follow the participant's order; "
+        "scaled and velocity are for practice and free runs)",
     )
+    hybrid = parser.add_argument_group(
+        "hybrid mappings", "parameters of the modes beyond the paper (defaults in brackets)"
+    )
+    defaults = MappingParams()
+    for name, unit in _MAPPING_FLAGS.items():
+        hybrid.add_argument(
+            f"--{name.replace('_', '-')}",
+            type=float,
+            default=getattr(defaults, name),
+            metavar=unit,
+            help=f"[{getattr(defaults, name)}]",
+        )
     parser.add_argument(
         "--wand-length", type=_positive_length, default=0.45, help="wand length, metres"
     )
@@ -535,6 +549,25 @@ def _run(args: argparse.Namespace) -> int:
             print("stopped; database closed", flush=True)
 
 
+#: serve's flags for the hybrid mappings' parameters (MappingParams' fields) and their units.
+_MAPPING_FLAGS = {
+    "scaled_gain": "GAIN",
+    "scaled_rotation_gain": "GAIN",
+    "velocity_gain": "1/S",
+    "velocity_rotation_gain": "1/S",
+    "velocity_deadband_m": "M",
+    "velocity_deadband_deg": "DEG",
+    "wand_length_rate_m_s": "M/S",
+}
+
+
+def _mapping_params(args: argparse.Namespace) -> MappingParams:
+    try:
+        return MappingParams(**{name: getattr(args, name) for name in _MAPPING_FLAGS})
+    except ValueError as exc:
+        raise SystemExit(f"serve: {exc}") from None
+
+
 def _runtime(args: argparse.Namespace) -> Runtime:
     return Runtime(
         RuntimeConfig(
@@ -542,6 +575,7 @@ def _runtime(args: argparse.Namespace) -> Runtime:
             robot=args.robot,
             mode=args.mode,
             wand_length_m=args.wand_length,
+            mapping_params=_mapping_params(args),
             participant=args.participant,
             registration_threshold_m=args.registration_threshold_mm / 1000.0,
             backend_factory=arms.backend_factory(args),

@@ -9,6 +9,8 @@ the gamepad page's access rules.
 from __future__ import annotations
 
 import itertools
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,7 +30,8 @@ pytestmark = pytest.mark.e2e
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServeProcess]:
-    process = start_serve(tmp_path_factory.mktemp("hybrid"), "--token")
+    # A gain of serve's own (the hybrid parameters are serve flags).
+    process = start_serve(tmp_path_factory.mktemp("hybrid"), "--token", "--scaled-gain", "2.5")
     try:
         yield process
     finally:
@@ -96,7 +99,7 @@ def test_the_velocity_mode_moves_the_effector_while_the_hand_is_held_off_its_anc
     assert _desired(state(api)).isApprox(_desired(s3), 1e-9)
 
 
-def test_the_scaled_mode_moves_the_effector_twice_the_hands_translation(
+def test_the_scaled_mode_moves_the_effector_by_its_gain_times_the_hands_translation(
     api: httpx.Client, hand: HandStreamer
 ) -> None:
     s = _practice(api, hand, "scaled")
@@ -105,7 +108,7 @@ def test_the_scaled_mode_moves_the_effector_twice_the_hands_translation(
     hand.set(_along_hand_x(start, 0.03))
     s = wait_for(api, "the hand moved", lambda s: pose_of(s["hand"]).isApprox(hand.pose, 1e-9))
     moved = before.inverse() * _desired(s)
-    assert np.allclose(moved.translation, [0.06, 0.0, 0.0], atol=1e-6)  # gain 2 by default
+    assert np.allclose(moved.translation, [0.075, 0.0, 0.0], atol=1e-6)  # --scaled-gain 2.5
     assert np.allclose(moved.rotation, np.eye(3), atol=1e-6)
 
 
@@ -183,7 +186,7 @@ def test_the_database_records_each_trials_mapping(served: ServeProcess) -> None:
     assert by_mode["velocity"].mapping["params"]["velocity_gain"] == 2.0
     assert by_mode["scaled"].mapping == {
         "mode": "scaled",
-        "params": {"scaled_gain": 2.0, "scaled_rotation_gain": 1.0},
+        "params": {"scaled_gain": 2.5, "scaled_rotation_gain": 1.0},
     }
     changed = [e.detail for e in events if e.kind == "mode_changed"]
     assert {(d["from"], d["to"]) for d in changed if d} >= {("velocity", "direct")}
@@ -206,6 +209,28 @@ def test_the_gamepad_page_opens_with_the_consoles_token_only(served: ServeProces
         headers={**served.auth, "Origin": "http://evil.example"},
     )
     assert foreign.status_code == 403
+
+
+def test_serve_refuses_a_parameter_out_of_range(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "app.cli",
+            "serve",
+            "--db",
+            str(tmp_path / "s.db"),
+            "--velocity-gain",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert done.returncode != 0
+    assert "velocity_gain must be a positive number" in done.stderr
+    assert not (tmp_path / "s.db").exists()
 
 
 def test_no_stray_output(served: ServeProcess) -> None:

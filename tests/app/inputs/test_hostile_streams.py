@@ -199,7 +199,7 @@ def test_a_tick_that_raises_latches_the_fault_and_the_loop_lives_on(
             self.events: list[str] = []
 
         def __getattr__(self, name: str) -> Any:
-            def call(*args: Any) -> int:
+            def call(*args: Any, **kwargs: Any) -> int:
                 if name == "event":
                     self.events.append(args[3])
                 elif self.fail:
