@@ -631,7 +631,8 @@ class Session:
 
     def _tick_running(self, t: float) -> None:
         mapping = self._mapping
-        if mapping is not None:
+        # Direct and Scaled move only with the hand: nothing to advance (no cost per tick).
+        if mapping is not None and (mapping.integrates or mapping.mode is Mode.WAND):
             # An integrating mapping (velocity) or a sliding wand moves the desired pose with
             # the clock, but only while the hand is fresh: a stopped stream moves nothing, and
             # the watchdog rests the arm as in the other modes.
