@@ -256,6 +256,7 @@ def print_parts(
         "  pose error (actInv + log6)",
         "  _damped_least_squares",
         "    _condition_number (dsyev)",
+        "    _condition_bound (dtrtri)",
         "  _joint_limits",
         "sim.command_joint_velocities",
         "sim.step",
@@ -271,6 +272,7 @@ def print_parts(
         J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
         err = pin.log6(T_ee.actInv(T_des)).vector.copy()  # the 6x6 solve overwrites it
         JJt = J.dot(J.T)
+        U = np.asfortranarray(np.triu(np.linalg.cholesky(JJt).T))
         ticks = [clock()]
         baseline(q, T_des)
         ticks.append(clock())
@@ -288,6 +290,8 @@ def print_parts(
         servo._damped_least_squares(J, err)
         ticks.append(clock())
         servo._condition_number(JJt, 0.0)
+        ticks.append(clock())
+        servo._condition_bound(U, 0.0)
         ticks.append(clock())
         servo._joint_limits(q, command.dq)
         ticks.append(clock())

@@ -37,6 +37,7 @@ The limits:
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -127,7 +128,13 @@ class ServoCommand(NamedTuple):
         scale: the speed factor in [0, 1]: the uniform factor of the joint limits and caps,
             times the singularity factor of the motion towards a singularity (1 when there is
             none; 0 at the hard threshold, where only motion across the gradient is left).
-        condition_number: condition number of the 6 x nv Jacobian (sigma_max / sigma_min).
+        condition_number: the condition number of the 6 x nv Jacobian (sigma_max / sigma_min)
+            when ``condition_exact``; otherwise an upper bound on it that is at most
+            ``ServoConfig.singularity_lower_threshold`` (where the servo does not use the
+            value: the exact one is computed only above that, :meth:`ResolvedRateServo.
+            _damped_least_squares`). :meth:`ResolvedRateServo.condition_number` gives the
+            exact value at any configuration.
+        condition_exact: whether ``condition_number`` is the exact value (True) or the bound.
     """
 
     dq: Vector
@@ -136,6 +143,7 @@ class ServoCommand(NamedTuple):
     angle_error_rad: float
     scale: float
     condition_number: float
+    condition_exact: bool = True
 
 
 class ResolvedRateServo:
@@ -185,6 +193,14 @@ class ResolvedRateServo:
         self._lower_g: tuple[float, ...] = tuple((gain * lo).tolist())
         self._v_max: tuple[float, ...] = tuple(np.asarray(robot.v_max, dtype=np.float64).tolist())
         self._limit_gain = gain
+        # The joints with a position limit, (index, limit_gain * (upper - margin), limit_gain *
+        # (lower + margin)): only they are clamped; 1 / v_max for the speed ratios.
+        self._bounded: tuple[tuple[int, float, float], ...] = tuple(
+            (i, u, low)
+            for i, (u, low) in enumerate(zip(self._upper_g, self._lower_g, strict=True))
+            if math.isfinite(u) or math.isfinite(low)
+        )
+        self._inv_v_max: tuple[float, ...] = tuple(1.0 / v for v in self._v_max)
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
         # The optional steps (see _envelope_step): reduced speed, collision envelope.
@@ -223,13 +239,14 @@ class ResolvedRateServo:
         position_error = math.hypot(*T_ee_desired.translation.tolist())
         e = err.tolist()
         angle_error = math.hypot(e[3], e[4], e[5])
-        ok, condition_number, dq = self._damped_least_squares(J, err)
+        ok, condition_number, exact, dq = self._damped_least_squares(J, err)
         # Not ok: not for lambda > 0 and a finite J. A non-finite error: a finite but absurd
         # target (|t| ~ 1e308) overflows in the pose error. Keep the arm still in both cases.
         if not ok or not math.isfinite(position_error + sum(e)):
             return ServoCommand(
-                np.zeros(self._nv), np.zeros(6), position_error, angle_error, 0.0, condition_number
-            )
+                np.zeros(self._nv), np.zeros(6), position_error, angle_error, 0.0,
+                condition_number, exact,
+            )  # fmt: skip
 
         singular = 1.0
         if condition_number > cfg.singularity_lower_threshold:
@@ -250,29 +267,65 @@ class ResolvedRateServo:
         if self.envelope is not None:  # optional last step: the collision envelope
             dq, twist, scale = self._envelope_step(q, J, dq, twist, scale)
         return ServoCommand(
-            dq, twist, position_error, angle_error, scale * singular, condition_number
+            dq, twist, position_error, angle_error, scale * singular, condition_number, exact
         )
 
-    def _damped_least_squares(self, J: Vector, err: Vector) -> tuple[bool, float, Vector]:
-        """The 6x6 algebra in BLAS and LAPACK: (solved, cond(J), dq).
+    def _damped_least_squares(self, J: Vector, err: Vector) -> tuple[bool, float, bool, Vector]:
+        """The 6x6 algebra in BLAS and LAPACK: (solved, cond(J) or its bound, exact?, dq).
 
         dq = J^T y with (J J^T + lambda^2 I) y = gain * err, solved as the same system divided
         by the gain, A y = err with A = J J^T / gain + lambda^2 / gain I: BLAS's dsyrk forms A
         in one call (J J^T / gain plus the damping term given as its C, beta = 1; the upper
-        triangle, which is all dsyev and dposv read), so neither the twist nor the matrix needs
-        a scaling or an addition of its own. cond(J) from the eigenvalues of A
-        (:meth:`_condition_number`: the damping term shifts every eigenvalue of J J^T / gain by
-        the same lambda^2 / gain, which it subtracts; a positive factor does not change their
-        ratio).
+        triangle, which is all dposv and dsyev read), so neither the twist nor the matrix needs
+        a scaling or an addition of its own; LAPACK's dposv factors A = U^T U (Cholesky) and
+        solves.
+
+        The condition number: the servo needs it only above ``singularity_lower_threshold``
+        (below, nothing depends on it). So it first takes an upper bound from the Cholesky
+        factor the solve has just made (:meth:`_condition_bound`: one triangular inverse and
+        two sums of squares, half the cost of the eigenvalues), and computes the exact value
+        (:meth:`_condition_number`, the eigenvalues of A) only when that bound is above the
+        threshold; the joint motion is the same either way. The bound is within about 2.5x of
+        the exact value; at random configurations within 0.6 rad of the Gen3's home it is below
+        the threshold at about 4 in 5.
 
         ``err`` is overwritten (with y).
         """
         # Positional arguments throughout: f2py's keyword parsing alone costs a third of a call.
         A = blas.dsyrk(self._inv_gain, J, 1.0, self._damping_diag)  # Fortran, upper triangle
-        condition_number = self._condition_number(A, self._damping_shift)
-        # (lower=0, overwrite_a=1, overwrite_b=1): A is ours, dsyrk returned a new array.
-        _, y, info = lapack.dposv(A, err, 0, 1, 1)
-        return info == 0, condition_number, y.dot(J)  # y J = J^T y
+        # (lower=0, overwrite_a=1, overwrite_b=1): A is ours, dsyrk returned a new array; U is
+        # A's array, its upper triangle now the Cholesky factor (the strict lower triangle
+        # keeps the damping term's zeros: dsyrk and dposv write the upper one only).
+        U, y, info = lapack.dposv(A, err, 0, 1, 1)
+        if info != 0:  # not positive definite: not for lambda > 0 and a finite J
+            return False, self._jacobian_condition_number(J), True, y.dot(J)
+        shift = self._damping_shift
+        bound = self._condition_bound(U, shift)
+        if bound <= self.config.singularity_lower_threshold:
+            return True, bound, False, y.dot(J)  # y J = J^T y
+        A = blas.dsyrk(self._inv_gain, J, 1.0, self._damping_diag)  # dposv overwrote it
+        return True, self._condition_number(A, shift), True, y.dot(J)
+
+    @staticmethod
+    def _condition_bound(U: npt.NDArray[np.float64], shift: float) -> float:
+        """An upper bound on cond(J) from the Cholesky factor U of A = c J J^T + shift I.
+
+        With A's eigenvalues a_1 <= ... <= a_6 (those of c J J^T plus ``shift``):
+        a_6 <= trace(A) = ||U||_F^2 and a_1 >= 1 / trace(A^-1) = 1 / ||U^-1||_F^2, so
+        cond(J)^2 = (a_6 - shift) / (a_1 - shift) <= (||U||_F^2 - 6 shift) /
+        (1 / ||U^-1||_F^2 - shift); inf when the right side's denominator is not positive.
+        U's strict lower triangle must be zero (it is: see :meth:`_damped_least_squares`).
+        """
+        u = U.ravel("K")  # a view (Fortran order), no copy
+        trace = float(u.dot(u))
+        U_inv, info = lapack.dtrtri(U)  # upper, non-unit; a new array, lower triangle zero
+        if info != 0:
+            return math.inf
+        v = U_inv.ravel("K")
+        low = 1.0 / float(v.dot(v)) - shift
+        if not low > 0.0:
+            return math.inf
+        return math.sqrt((trace - 6.0 * shift) / low)
 
     def _joint_limits(self, q: Vector, dq: Vector) -> tuple[Vector, float]:
         """The position limits, per joint, then the speed limits, uniformly.
@@ -288,31 +341,26 @@ class ResolvedRateServo:
             that keeps every |dq_i| <= v_max_i).
         """
         gain = self._limit_gain
-        out = []
+        d = dq.tolist()
         clamped = False
-        worst = 0.0  # largest |dq_i| / v_max_i
-        for qi, di, hi_g, lo_g, v_max in zip(
-            q.tolist(), dq.tolist(), self._upper_g, self._lower_g, self._v_max, strict=True
-        ):
-            if di > 0.0:
-                room = hi_g - gain * qi  # inf for a continuous joint
-                if di > room:
-                    di = room if room > 0.0 else 0.0
-                    clamped = True
-                ratio = di / v_max
-            elif di < 0.0:
-                room = gain * qi - lo_g
-                if -di > room:
-                    di = -room if room > 0.0 else 0.0
-                    clamped = True
-                ratio = -di / v_max
-            else:
-                ratio = 0.0
-            if ratio > worst:
-                worst = ratio
-            out.append(di)
+        if self._bounded:
+            qs = q.tolist()
+            for i, hi_g, lo_g in self._bounded:  # the bounded joints only
+                di = d[i]
+                if di > 0.0:
+                    room = hi_g - gain * qs[i]
+                    if di > room:
+                        d[i] = room if room > 0.0 else 0.0
+                        clamped = True
+                elif di < 0.0:
+                    room = gain * qs[i] - lo_g
+                    if -di > room:
+                        d[i] = -room if room > 0.0 else 0.0
+                        clamped = True
+        # The largest |dq_i| / v_max_i, in C (map and max): cheaper than the loop above.
+        worst = max(map(abs, map(operator.mul, d, self._inv_v_max)))
         if clamped:
-            dq = np.array(out)
+            dq = np.array(d)
         return dq, (1.0 / worst if worst > 1.0 else 1.0)
 
     def limit_scale(self, q: Vector, dq: Vector) -> float:
@@ -388,8 +436,17 @@ class ResolvedRateServo:
         dq_up = (rate / gg) * grad  # the component along the gradient
         return max(0.0, s), dq + (s - 1.0) * dq_up
 
+    def condition_number(self, q: Vector) -> float:
+        """The exact condition number of the effector's 6 x nv LOCAL Jacobian at ``q``.
+
+        By the same code as the tick's exact value (:meth:`_condition_number`); ``compute``
+        reports it only above the lower threshold (``ServoCommand.condition_exact``).
+        """
+        J = pin.computeFrameJacobian(self._model, self._probe_data, q, self._fid, pin.LOCAL)
+        return self._jacobian_condition_number(J)
+
     def _jacobian_condition_number(self, J: Vector) -> float:
-        """cond(J), by the same code as the tick's (:meth:`_damped_least_squares`)."""
+        """cond(J), by the same code as the tick's exact value (:meth:`_damped_least_squares`)."""
         A = blas.dsyrk(self._inv_gain, J, 1.0, self._damping_diag)
         return self._condition_number(A, self._damping_shift)
 
@@ -406,11 +463,8 @@ class ResolvedRateServo:
         did not pay: Eigen's SelfAdjointEigenSolver through eigenpy (same cost within noise, also
         with one solver kept across ticks), LAPACK's dsyevd and dsyevx (no faster than dsyev at
         6 x 6), one eigendecomposition with vectors doing the solve as well (its vectors and the
-        four numpy calls of the solve cost more than dposv), and skipping the eigenvalues when
-        the bound cond^2 <= trace(JJ^T) trace((JJ^T)^-1) is below the lower threshold (true in
-        ~90 % of the workspace near home, but the bound needs a triangular inverse and two
-        norms, timed at about half of dsyev, and the reported value would then be a bound, not
-        the condition number).
+        four numpy calls of the solve cost more than dposv). The tick calls it only when the
+        bound of :meth:`_condition_bound` is above the lower threshold.
         """
         # compute_v=0, positional (f2py parses keywords slowly); reads the upper triangle only.
         w, _, info = lapack.dsyev(A, 0)

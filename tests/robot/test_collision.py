@@ -82,12 +82,13 @@ def test_gradients_are_the_distances_derivatives(gen3: Any, offsets: list[float]
         grad = envelope._gradient(int(k), results[int(k)])
         plus = np.array([envelope.distances(q + h * e)[k].distance_m for e in np.eye(7)])
         minus = np.array([envelope.distances(q - h * e)[k].distance_m for e in np.eye(7)])
-        # The distance has kinks (a box's lowest vertex changing): the gradient is then one
-        # of the one-sided derivatives.
+        # The distance has kinks (a box's lowest vertex changing; a face of the tool's box
+        # parallel to the table, where any point of the face is nearest): the gradient is then
+        # a one-sided derivative or between the two (GJK's nearest point inside the face gives
+        # their mean), never outside them.
         forward, backward = (plus - d0[k]) / h, (d0[k] - minus) / h
-        ok = np.isclose(grad, forward, rtol=0, atol=2e-3) | np.isclose(
-            grad, backward, rtol=0, atol=2e-3
-        )
+        low, high = np.minimum(forward, backward), np.maximum(forward, backward)
+        ok = (grad >= low - 2e-3) & (grad <= high + 2e-3)
         assert ok.all(), (grad, forward, backward)
 
 

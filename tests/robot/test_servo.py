@@ -103,7 +103,12 @@ def test_command_reports_errors_and_condition_number() -> None:
     assert cmd.angle_error_rad == pytest.approx(0.2)
     J = pin.computeFrameJacobian(robot.model, robot.new_data(), robot.q_home,
                                  robot.ee_frame_id, pin.LOCAL)  # fmt: skip
-    assert cmd.condition_number == pytest.approx(np.linalg.cond(J), rel=1e-6)
+    # Near home the condition number is far below the servo's lower threshold: the command
+    # carries the bound, which the exact value (on demand) does not exceed.
+    exact = ResolvedRateServo(robot).condition_number(robot.q_home)
+    assert exact == pytest.approx(np.linalg.cond(J), rel=1e-9)
+    assert not cmd.condition_exact
+    assert exact <= cmd.condition_number <= ServoConfig().singularity_lower_threshold
     # The reported twist is the one the joints produce, and it is the commanded k log6(error)
     # up to the small damping (no limit binds this close to home).
     np.testing.assert_allclose(J @ cmd.dq, cmd.twist, rtol=1e-12, atol=1e-15)
@@ -325,7 +330,8 @@ def test_one_pass_kinematics_match_pinocchio_away_from_home() -> None:
     assert cmd.position_error_m == pytest.approx(float(np.linalg.norm(T_err.translation)))
     assert cmd.angle_error_rad == pytest.approx(float(np.linalg.norm(pin.log3(T_err.rotation))))
     J = pin.computeFrameJacobian(robot.model, robot.new_data(), q, robot.ee_frame_id, pin.LOCAL)
-    assert cmd.condition_number == pytest.approx(np.linalg.cond(J), rel=1e-9)
+    assert servo.condition_number(q) == pytest.approx(np.linalg.cond(J), rel=1e-9)
+    assert cmd.condition_number >= servo.condition_number(q)
     # The one-pass Jacobian is the LOCAL frame Jacobian: J dq is the commanded twist.
     commanded = ServoConfig().gain * pin.log6(T_err).vector
     np.testing.assert_allclose(J @ cmd.dq, commanded, atol=2e-3 * float(np.linalg.norm(commanded)))
@@ -369,5 +375,40 @@ def test_condition_number_is_exact_up_to_the_singularity(elbow_rad) -> None:
     expected = float(np.linalg.cond(J))
     cmd = servo.compute(q, robot.forward(q + 0.01))
     # An eigenvalue solver is exact to about eps cond^2 relative on sigma_min^2.
-    assert cmd.condition_number == pytest.approx(expected, rel=1e-12 + 1e-15 * expected**2)
+    tolerance = 1e-12 + 1e-15 * expected**2
+    assert servo.condition_number(q) == pytest.approx(expected, rel=tolerance)
+    if expected > ServoConfig().singularity_lower_threshold:  # the servo uses it: exact
+        assert cmd.condition_exact
+        assert cmd.condition_number == pytest.approx(expected, rel=tolerance)
+    else:
+        assert cmd.condition_number >= expected * (1.0 - tolerance)
     assert expected > 1.0 / elbow_rad  # the configurations do approach the singularity
+
+
+def test_the_reported_condition_number_is_exact_wherever_the_servo_uses_it() -> None:
+    # Below the lower threshold the command carries an upper bound (from the Cholesky factor of
+    # the solve), never below the exact value and never above the threshold; above it, the
+    # exact value. At random configurations, from home out to the stretched arm, all three arms.
+    config = ServoConfig()
+    rng = np.random.default_rng(11)
+    seen = {True: 0, False: 0}
+    for name in ("gen3", "panda", "ur5"):
+        robot = ROBOTS[name]
+        servo = ResolvedRateServo(robot, config)
+        data = robot.new_data()
+        for k in range(150):
+            spread = 0.2 + 2.0 * (k % 5) / 4.0
+            q = robot.q_home + rng.uniform(-spread, spread, robot.nq)
+            q = np.clip(q, robot.q_lower, robot.q_upper)
+            cmd = servo.compute(q, offset_target(robot, rng.uniform(-0.1, 0.1, 3)))
+            J = pin.computeFrameJacobian(robot.model, data, q, robot.ee_frame_id, pin.LOCAL)
+            exact = float(np.linalg.cond(J))
+            seen[cmd.condition_exact] += 1
+            if cmd.condition_exact and exact > 1e7:  # numerically singular: inf or huge
+                assert cmd.condition_number > config.singularity_hard_threshold
+            elif cmd.condition_exact:
+                assert cmd.condition_number == pytest.approx(exact, rel=1e-9 + 1e-15 * exact**2)
+            else:
+                assert exact * (1.0 - 1e-9) <= cmd.condition_number
+                assert cmd.condition_number <= config.singularity_lower_threshold
+    assert seen[True] > 0 and seen[False] > 0  # both paths were taken
