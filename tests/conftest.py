@@ -16,8 +16,16 @@ from pathlib import Path
 
 import httpx
 import pytest
+from hypothesis import settings
 
 REPO = Path(__file__).resolve().parent.parent
+
+# Hypothesis explores new examples on every local run (and keeps the failures it finds in
+# .hypothesis/ to replay them first); under CI=true it draws the same examples every run, so
+# a landing passes or fails on the code, not on the draw, and prints the example to replay.
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+if os.environ.get("CI", "").lower() == "true":
+    settings.load_profile("ci")
 STARTUP_TIMEOUT_S = 90.0
 
 
