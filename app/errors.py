@@ -21,7 +21,7 @@ class MappingNotAnchored(WandError, RuntimeError):
 
 
 class UnknownMode(WandError, ValueError):
-    """A mode name other than ``"direct"`` and ``"wand"``."""
+    """A name that is not a mapping mode's (``app.experiment.mapping.Mode``)."""
 
 
 class UnknownFrame(WandError, KeyError):
@@ -43,6 +43,10 @@ class UnknownFrame(WandError, KeyError):
 
 class RegistrationError(WandError, ValueError):
     """Corresponding points that do not determine a rigid transform."""
+
+
+class InvalidParameter(WandError, ValueError):
+    """A setting out of its range (a mapping's parameter, the wand's length)."""
 
 
 class InvalidAnswer(WandError, ValueError):

@@ -38,13 +38,14 @@ from app.data.recording import MODES, row7, sample_row
 from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
 
 SCHEMA_VERSION = 3
-#: Versions this program opens: older files gain the later versions' additions (version 2's
-#: tracker_frames table, version 3's design columns of sessions) when opened writable;
-#: read-only, they are read as they are.
+#: Versions this program opens: older files are upgraded when opened writable (version 2 adds
+#: the tracker_frames table; version 3 lets ``trials.mode`` hold the hybrid mappings, adds
+#: ``trials.mapping_json`` and the sessions' design columns); read-only, they are read as they
+#: are.
 READABLE_SCHEMA_VERSIONS = (1, 2, 3)
 
-# Version 3's addition: the study design each session ran (app.experiment.design): the file's
-# text and its SHA-256.
+# Version 3's addition to sessions: the study design each session ran (app.experiment.design):
+# the file's text and its SHA-256.
 _DESIGN_COLUMNS = (
     "ALTER TABLE sessions ADD COLUMN design_text TEXT;"
     "ALTER TABLE sessions ADD COLUMN design_sha256 TEXT"
@@ -83,6 +84,7 @@ EVENT_KINDS = (
     "input_restored",
     "registration_accepted",
     "registration_acknowledged",
+    "wand_length_changed",
 )
 #: Key of ``sessions.config_json`` that holds the session clock (s) when the row was made, so
 #: that an interrupted session's ``ended_wall`` can be put at its last sample.
@@ -119,6 +121,17 @@ def _real(columns: Sequence[str]) -> str:
     return ", ".join(f"{c} REAL" for c in columns)
 
 
+# Version 3's trials: the mode any of the mappings, and the mapping's parameters at the start.
+_TRIALS_TABLE = (
+    """CREATE TABLE {name}(
+    id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id),
+    mode TEXT NOT NULL CHECK(mode IN ("""
+    + ",".join(f"'{m}'" for m in MODES)
+    + """)), trial_number INTEGER NOT NULL,
+    feedback INTEGER NOT NULL, t_start REAL NOT NULL, t_end REAL,
+    completed INTEGER NOT NULL DEFAULT 0, mapping_json TEXT)"""
+)
+
 _SCHEMA = (
     f"""
 CREATE TABLE schema_version(version INTEGER NOT NULL);
@@ -133,11 +146,7 @@ CREATE TABLE sessions(
 CREATE TABLE registrations(
     id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id),
     frame TEXT NOT NULL, matrix_json TEXT NOT NULL, rms_m REAL, worst_m REAL, n_points INTEGER);
-CREATE TABLE trials(
-    id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id),
-    mode TEXT NOT NULL CHECK(mode IN ('direct','wand')), trial_number INTEGER NOT NULL,
-    feedback INTEGER NOT NULL, t_start REAL NOT NULL, t_end REAL,
-    completed INTEGER NOT NULL DEFAULT 0);
+{_TRIALS_TABLE.format(name="trials")};
 CREATE TABLE targets(
     id INTEGER PRIMARY KEY, trial_id INTEGER NOT NULL REFERENCES trials(id),
     target_index INTEGER NOT NULL, kind TEXT NOT NULL CHECK(kind IN ('centre','outer')),
@@ -236,6 +245,8 @@ class Trial:
     t_start: float
     t_end: float | None
     completed: bool
+    #: The mapping at the start: {"mode", "params"} (None: a trial from before schema 3).
+    mapping: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -407,7 +418,8 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
                 f"{readable}; use the wand-teleop release that wrote it or a new file"
             )
         if versions[0] < SCHEMA_VERSION and not _read_only(file):
-            _upgrade(conn, versions[0])
+            _upgrade(conn)
+            conn.execute("PRAGMA foreign_keys=ON")
     except sqlite3.DatabaseError as exc:
         conn.close()
         if _read_only(file) or isinstance(exc, sqlite3.OperationalError):
@@ -419,20 +431,37 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
     return conn
 
 
-def _upgrade(conn: sqlite3.Connection, version: int) -> None:
-    """From ``version`` to the current one: 1 -> 2 adds the tracker_frames table, 2 -> 3 the
-    sessions' design columns (nothing else changes; old sessions have no design)."""
+def _upgrade(conn: sqlite3.Connection) -> None:
+    """Up to the current version, in one transaction. 1 -> 2: add the tracker_frames table.
+    2 -> 3: rebuild ``trials`` (SQLite cannot change a CHECK in place) with the hybrid modes
+    allowed and a ``mapping_json`` column (NULL for the older trials, all Direct or Wand), and
+    add the sessions' design columns (NULL: old sessions ran the paper's design)."""
+    conn.execute("PRAGMA foreign_keys=OFF")  # the rebuild drops the table targets refer to
     conn.execute("BEGIN IMMEDIATE")
     try:
-        steps = []
+        # Another process may have upgraded it between our check and the lock.
+        version = conn.execute("SELECT version FROM schema_version").fetchone()[0]
         if version < 2:
-            steps.append(_TRACKER_FRAMES_SCHEMA)
-        columns = {r[1] for r in conn.execute("PRAGMA table_info(sessions)")}
-        if version < 3 and "design_text" not in columns:
-            steps.append(_DESIGN_COLUMNS)
-        for statement in ";".join(steps).split(";"):
-            if statement.strip():
-                conn.execute(statement)
+            for statement in _TRACKER_FRAMES_SCHEMA.split(";"):
+                if statement.strip():
+                    conn.execute(statement)
+        if version < 3:
+            conn.execute(_TRIALS_TABLE.format(name="trials_v3"))
+            conn.execute(
+                "INSERT INTO trials_v3(id, session_id, mode, trial_number, feedback, t_start,"
+                " t_end, completed) SELECT id, session_id, mode, trial_number, feedback, t_start,"
+                " t_end, completed FROM trials"
+            )
+            conn.execute("DROP TABLE trials")
+            conn.execute("ALTER TABLE trials_v3 RENAME TO trials")
+            conn.execute("CREATE INDEX IF NOT EXISTS trials_session ON trials(session_id)")
+            broken = conn.execute("PRAGMA foreign_key_check").fetchall()
+            if broken:
+                raise StorageError(f"the upgrade to schema 3 left broken references: {broken}")
+            columns = {r[1] for r in conn.execute("PRAGMA table_info(sessions)")}
+            if "design_text" not in columns:
+                for statement in _DESIGN_COLUMNS.split(";"):
+                    conn.execute(statement)
         conn.execute("UPDATE schema_version SET version = ?", (SCHEMA_VERSION,))
         conn.execute("COMMIT")
     except BaseException:
@@ -956,6 +985,8 @@ class Store:
                 t_start=r["t_start"],
                 t_end=r["t_end"],
                 completed=bool(r["completed"]),
+                # A row of a file not upgraded (read-only) has no mapping_json.
+                mapping=_unjson(r["mapping_json"]) if "mapping_json" in r.keys() else None,  # noqa: SIM118
             )
             for r in self._select("trials", session_id=session_id)
         ]
@@ -1390,18 +1421,36 @@ class Recorder:
         self._put(_INSERT_REGISTRATION, [row])
 
     def start_trial(
-        self, session_id: int, mode: Any, trial_number: int, feedback: bool, t_start: float
+        self,
+        session_id: int,
+        mode: Any,
+        trial_number: int,
+        feedback: bool,
+        t_start: float,
+        mapping: dict[str, Any] | None = None,
     ) -> int:
-        """The new trial's id, at once; the row is inserted by the writer."""
+        """The new trial's id, at once; the row is inserted by the writer. ``mapping``: the
+        mapping's mode and parameters ({"mode", "params"}), stored as ``mapping_json``."""
         row_mode = _mode(mode)
+        mapping_json = _json(mapping)
         self._check()
         with self._lock:
             self._next_trial += 1
             trial_id = self._next_trial
         self._put(
-            "INSERT INTO trials(id, session_id, mode, trial_number, feedback, t_start)"
-            " VALUES (?, ?, ?, ?, ?, ?)",
-            [(trial_id, session_id, row_mode, int(trial_number), int(bool(feedback)), t_start)],
+            "INSERT INTO trials(id, session_id, mode, trial_number, feedback, t_start,"
+            " mapping_json) VALUES (?, ?, ?, ?, ?, ?, ?)",
+            [
+                (
+                    trial_id,
+                    session_id,
+                    row_mode,
+                    int(trial_number),
+                    int(bool(feedback)),
+                    t_start,
+                    mapping_json,
+                )
+            ],
         )
         return trial_id
 

@@ -273,7 +273,7 @@ def test_sample_rows_are_the_same_from_lists_arrays_and_prebuilt_rows(tmp_path: 
     with pytest.raises(InvalidPose, match="7 values"):
         sample_row(*args, pose[:6], pose, pose, q)
     with pytest.raises(InvalidAnswer, match="mode"):
-        sample_row(trial, 0.5, 3, True, "velocity", pose, pose, pose, q)
+        sample_row(trial, 0.5, 3, True, "joystick", pose, pose, pose, q)
 
 
 def test_q_blob_is_little_endian_float64(tmp_path: Path) -> None:
