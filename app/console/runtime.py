@@ -15,7 +15,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,16 +34,16 @@ from app.errors import (
     SessionStateError,
     StorageError,
 )
+from app.experiment.design import Design, load_design
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
-from app.experiment.mapping import Mode
+from app.experiment.mapping import MappingParams, Mode
 from app.experiment.protocol import TRIALS_PER_MODE, Condition, Protocol, TrialSpec
 from app.experiment.registration import FrameRegistry, Registration
 from app.experiment.session import (
     RUNNING_STATES,
     Session,
-    SessionConfig,
     SessionSnapshot,
     SessionState,
     TrialSummary,
@@ -67,7 +67,10 @@ class RuntimeConfig:
     Attributes:
         db_path: the SQLite study database (created if missing).
         robot: robot name (``robot.model.ROBOT_NAMES``).
-        mode: the mapping to start in, ``"direct"`` or ``"wand"``.
+        mode: the mapping to start in (a ``Mode`` value: ``"direct"``, ``"wand"``, ``"scaled"``,
+            ``"velocity"``).
+        mapping_params: the hybrid mappings' parameters (``SessionConfig``'s fields of the same
+            names).
         wand_length_m: palm-to-effector distance at the start, metres.
         participant: participant label; ``None`` creates the next ``P<n>``.
         control_period_s: control loop period, seconds (1 kHz by default).
@@ -81,12 +84,15 @@ class RuntimeConfig:
         backend_factory: builds the arm's backend from the model (``serve --robot-backend``,
             :mod:`app.console.arms`); None: the simulated arm.
         servo_config: the servo's parameters (None: ``ServoConfig()``).
+        design: the study design (``serve --design``; None: the paper's): conditions,
+            protocol, targets and tolerances; stored with every session.
     """
 
     db_path: Path = DEFAULT_DB
     robot: str = "gen3"
     mode: str = "direct"
-    wand_length_m: float = 0.45
+    #: None: the design's (0.45 m in the paper's); a value overrides the design's.
+    wand_length_m: float | None = None
     participant: str | None = None
     control_period_s: float = 0.001
     sample_rate_hz: float = 100.0
@@ -95,6 +101,8 @@ class RuntimeConfig:
     registration_threshold_m: float = 0.005
     backend_factory: Callable[[RobotModel], RobotBackend] | None = None
     servo_config: ServoConfig | None = None
+    design: Design | None = None
+    mapping_params: MappingParams = field(default_factory=MappingParams)
 
 
 @dataclass(frozen=True)
@@ -148,6 +156,9 @@ class ViewState:
     protocol_lock: str | None = None
     hand_at_start: bool = False
     questionnaire_due: str | None = None
+    #: The wand's length now and the length it slides to (m).
+    wand_length_m: float = 0.45
+    wand_length_target_m: float = 0.45
 
 
 @dataclass(frozen=True)
@@ -161,6 +172,7 @@ class ParticipantProgress:
     trials_total: int
     next_step: TrialSpec | None
     questionnaires_owed: int
+    trials_per_mode: int = TRIALS_PER_MODE
 
     def describe(self) -> str:
         """One line: "P03: 1 of 14 trials done, next: direct trial 2 of 7, feedback shown"."""
@@ -168,7 +180,7 @@ class ParticipantProgress:
         if self.next_step is None:
             rest = "protocol finished, practice trials only"
         else:
-            rest = f"next: {describe_step(self.next_step)}"
+            rest = f"next: {describe_step(self.next_step, self.trials_per_mode)}"
         owed = ""
         if self.questionnaires_owed:
             owed = f", {self.questionnaires_owed} questionnaire(s) owed"
@@ -220,7 +232,18 @@ class Runtime:
     def __init__(self, config: RuntimeConfig, clock: Any = time.monotonic) -> None:
         self.config = config
         self.clock = clock
-        self.layout: Layout = default_layout(config.robot, config.wand_length_m)
+        design = config.design if config.design is not None else load_design()
+        if config.wand_length_m is not None:
+            design = design.with_overrides(wand_length_m=config.wand_length_m)
+        self.design: Design = design
+        # The command line's hybrid mapping parameters (serve --scaled-gain, ...) under the
+        # design's: a design that sets one of them wins.
+        self.session_config = design.session_config(
+            control_period_s=config.control_period_s,
+            sample_rate_hz=config.sample_rate_hz,
+            **config.mapping_params.as_dict(),
+        )
+        self.layout: Layout = default_layout(config.robot, self.session_config.wand_length_m)
         self.registry = FrameRegistry(
             [Registration.from_transform("robot_base", self.layout.T_world_base)]
         )
@@ -251,11 +274,8 @@ class Runtime:
             self.store.close()
             self.recorder.close()
             raise
-        self.session_config = SessionConfig(
-            control_period_s=config.control_period_s,
-            wand_length_m=config.wand_length_m,
-            sample_rate_hz=config.sample_rate_hz,
-        )
+        # The design's targets, the same for every participant (computed once).
+        self.targets = design.make_targets(self.robot, self.layout, self.session_config.seed)
         self.session_id: int | None = None
         self.session = self._new_session(config.participant)
         _keep_mode(self.session, config.mode)
@@ -291,19 +311,21 @@ class Runtime:
         label = label or self._resumed_label() or self._next_label()
         index = self._participant_index_for(label)
         participant_id = self.recorder.ensure_participant(label, index)
-        protocol = Protocol.for_participant(index)
+        protocol = self.design.protocol(index)
         completed, answered = self._progress(participant_id, protocol)
         session_id = self.recorder.create_session(
             participant_id,
             self.config.robot,
-            self.config.wand_length_m,
+            self.session_config.wand_length_m,
             self.config.control_period_s,
             self.config.sample_rate_hz,
             config={
                 **self.session_config.as_dict(),
                 "source": "serve",
+                "design": self.design.summary(),
                 CLOCK_AT_START_KEY: float(self.clock()),
             },
+            design=(self.design.text, self.design.sha256),
         )
         self.session_id = session_id
         return Session(
@@ -319,6 +341,7 @@ class Runtime:
             completed=completed,
             answered=answered,
             servo_config=self.config.servo_config,
+            targets=self.targets,
         )
 
     def _progress(
@@ -340,7 +363,7 @@ class Runtime:
         interrupted (a crash or a kill), unless their protocol is finished."""
         for label in reversed(self.recorder.interrupted.participants):
             participant = self.store.participant(label)
-            protocol = Protocol.for_participant(participant.participant_index)
+            protocol = self.design.protocol(participant.participant_index)
             completed, _ = self._progress(participant.id, protocol)
             if len(completed) < len(protocol.trials):
                 return label
@@ -390,7 +413,7 @@ class Runtime:
         """
         label = check_label(label)
         index = self._participant_index_for(label)
-        protocol = Protocol.for_participant(index)
+        protocol = self.design.protocol(index)
         try:
             participant_id: int | None = self.store.participant(label).id
         except NotFound:
@@ -414,6 +437,7 @@ class Runtime:
             len(protocol.trials),
             next_step,
             owed,
+            self.design.per_condition,
         )
 
     def tick(self, t: float) -> None:
@@ -514,6 +538,9 @@ class Runtime:
     def set_feedback(self, visible: bool) -> None:
         self.session.set_feedback(visible)
 
+    def set_wand_length(self, length_m: float) -> None:
+        self.session.set_wand_length(length_m)
+
     def reanchor(self) -> None:
         self.session.reanchor()
 
@@ -530,6 +557,7 @@ class Runtime:
         """What GET /api/state returns: the snapshot, the loop counters, the hand source."""
         snap = self.snapshot()
         out = state_json(snap)
+        out["trials_per_mode"] = self.design.per_condition
         if snap.fault is not None:
             out["fault"] = {**out["fault"], "wall": self.fault_wall}
         out["external_stream"] = self.external_stream_active()
@@ -579,6 +607,7 @@ class Runtime:
             return None
         q = snap.q
         nxt = snap.next_step
+        per_mode = self.design.per_condition
         questionnaire_due = None
         if snap.questionnaire_due is not None:
             due = snap.questionnaire_due
@@ -588,7 +617,7 @@ class Runtime:
         elif nxt is None:
             next_step = "protocol finished"
         else:
-            next_step = describe_step(nxt)
+            next_step = describe_step(nxt, per_mode)
         waiting_or_running = snap.trial_running or snap.state is SessionState.WAITING_FOR_START
         current = snap.trial if waiting_or_running and snap.trial is not None else None
         return ViewState(
@@ -604,7 +633,7 @@ class Runtime:
             estopped=snap.estopped,
             participant=snap.participant_label,
             trial_number=snap.trial_number or None,
-            trials_per_mode=TRIALS_PER_MODE,
+            trials_per_mode=self.design.per_condition,
             target_index=snap.target_index,
             targets_per_trial=snap.n_targets,
             dwell_fraction=snap.dwell_progress if snap.in_tolerance else 0.0,
@@ -622,8 +651,10 @@ class Runtime:
             storage_problem=self._storage_problem(),
             trial_running=snap.trial_running,
             practice=snap.practice,
-            current_step=None if current is None else describe_step(current),
-            after_step=None if snap.after_step is None else describe_step(snap.after_step),
+            current_step=None if current is None else describe_step(current, per_mode),
+            after_step=(
+                None if snap.after_step is None else describe_step(snap.after_step, per_mode)
+            ),
             next_condition=None if nxt is None else (nxt.mode.value, nxt.feedback),
             next_number=None if nxt is None else nxt.number,
             trial_elapsed_s=snap.trial_elapsed_s,
@@ -633,6 +664,8 @@ class Runtime:
             protocol_lock=self.session.protocol_lock(),
             hand_at_start=snap.hand_at_start,
             questionnaire_due=questionnaire_due,
+            wand_length_m=snap.wand_length_m,
+            wand_length_target_m=snap.wand_length_target_m,
         )
 
     def _storage_problem(self) -> str | None:
@@ -859,6 +892,8 @@ def state_json(snap: SessionSnapshot) -> dict[str, Any]:
         "state": snap.state.value,
         "trial_running": snap.trial_running,
         "mode": snap.mode.value,
+        "wand_length_m": snap.wand_length_m,
+        "wand_length_target_m": snap.wand_length_target_m,
         "feedback": snap.feedback_visible,
         "participant": snap.participant_label,
         "participant_index": snap.participant_index,
