@@ -38,6 +38,13 @@ def _recorded_hand(db: Path, trial_id: int) -> np.ndarray:
     return np.concatenate([np.column_stack([c[k] for k in cols]) for c in chunks])
 
 
+def _recorded_span_s(db: Path, trial_id: int) -> float:
+    """First to last sample of the recorded trial, s of the session clock."""
+    with Store(db) as store:
+        t = np.concatenate([c["t"] for c in store.iter_samples([trial_id])])
+    return float(t[-1] - t[0])
+
+
 def _nearest(rows: np.ndarray, row: np.ndarray) -> float:
     return float(np.min(np.max(np.abs(rows - row), axis=1)))
 
@@ -57,7 +64,8 @@ def test_a_recorded_trial_drives_the_live_session(
     state = httpx.get(f"{api}/api/state").json()
     status = state["inputs"]["replay"]
     assert status["trials"] == [1] and status["poses"] == len(recorded)
-    assert status["duration_s"] == pytest.approx((15.12 - 0.0) / 4, abs=0.5)
+    # The recorded trial's span played at 4x (its length comes from the simulated participant).
+    assert status["duration_s"] == pytest.approx(_recorded_span_s(recording, 1) / 4, abs=0.1)
     # The live hand is one of the recorded poses, exactly (W in, W out).
     hand = np.array(state["hand"]["position_m"] + state["hand"]["wxyz"])
     assert _nearest(recorded, hand) < 1e-9
