@@ -43,8 +43,9 @@ ESTOP_LABEL: Final = "EMERGENCY STOP (space)"
 ESTOPPED_LABEL: Final = "E-STOPPED, re-arm"
 #: How many points the live error plot keeps (10 Hz: the last 30 s of the trial).
 PLOT_POINTS = 300
-#: The plot's height in pixels: with the controls above it, inside 800 px.
-PLOT_HEIGHT_PX = 150
+#: The plot's height in pixels: with the controls above it (the wand length slider too), its
+#: axis label inside the panel at 1280x800.
+PLOT_HEIGHT_PX = 110
 MODES: Final = ("Direct", "Wand", "Scaled", "Velocity")
 #: The wand length slider's step, m.
 WAND_LENGTH_STEP_M: Final = 0.01
@@ -203,11 +204,6 @@ class Panel:
                 step=WAND_LENGTH_STEP_M,
                 initial_value=0.45,
             )
-            self.gamepad_link = gui.add_html(
-                f'<a id="wand-gamepad-link" href="{GAMEPAD_PATH}" target="_blank" '
-                'rel="noopener noreferrer">Gamepad page (axis: wand length, buttons: mode; '
-                "opens a new tab)</a>"
-            )
             self.feedback_checkbox = gui.add_checkbox("Feedback shown", initial_value=True)
             self.condition_note = gui.add_markdown("")
             self.status = gui.add_markdown("")
@@ -242,6 +238,13 @@ class Panel:
             )
             self.reanchor_button = gui.add_button("Re-anchor")
             self.release_source_button = gui.add_button("Release hand source")
+            # In this tab, not the trial's: there the line would push the error plot below
+            # the fold at 1280x800.
+            self.gamepad_link = gui.add_html(
+                f'<a id="wand-gamepad-link" href="{GAMEPAD_PATH}" target="_blank" '
+                'rel="noopener noreferrer">Gamepad page (axis: wand length, buttons: mode; '
+                "opens a new tab)</a>"
+            )
         if questionnaire_url:
             from app.console.security import qr_pixels
 

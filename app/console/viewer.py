@@ -388,4 +388,5 @@ def _panel_key(view: ViewState) -> tuple[Any, ...]:
         view.questionnaire_due,
         view.hand_at_start,
         view.recent_target_times_s,
+        view.wand_length_target_m,  # the wand length slider (set from the API or a gamepad)
     )
