@@ -121,7 +121,11 @@ def test_the_console_registers_the_tracker_and_the_next_serve_reuses_it(
             status = httpx.get(f"{api}/api/registration").json()["procedure"]
             assert status["pose_index"] == k
             poses.append(status["pose_m"])
-            threading.Event().wait(0.4)  # a few frames of the held tool
+            # The arm still creeps inside the settled band (its approach is exponential) and
+            # the tool follows it through 20 ms polls; the fit's rotation, taken over a few
+            # cm and read at the workspace's corners 1 m away, magnifies a 0.1 mm lag tenfold:
+            # hold long enough for the averaging window to see the arm all but still.
+            threading.Event().wait(1.2)
             r = httpx.post(f"{api}/api/registration/point", json={})
             assert r.status_code == 200, r.text
         # The arm went to 4 distinct poses spread in all three axes.
