@@ -5,11 +5,8 @@ the session, including changes made over the API."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
-import viser
 
 from app.console.panel import (
     ESTOP_LABEL,
@@ -19,33 +16,10 @@ from app.console.panel import (
     tablet_note,
     trial_words,
 )
-from app.console.runtime import Runtime, RuntimeConfig, ViewState
 from app.console.viewer import ConsoleViewer
 from app.experiment.mapping import Mode
 from app.experiment.session import TrialSummary
-from tests.conftest import free_port
-
-
-@pytest.fixture
-def viewer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[ConsoleViewer]:
-    runtime = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="V01"))
-    runtime.loop.step_n(3)  # simulated ticks: a robot state to draw
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
-    monkeypatch.setattr(server, "get_clients", lambda: {0: object()})
-    view = ConsoleViewer(server, runtime, questionnaire_url="http://10.1.2.3:8000/questionnaire")
-    try:
-        yield view
-    finally:
-        view.stop()
-        runtime.close()
-        server.stop()
-
-
-def drawn(viewer: ConsoleViewer) -> ViewState:
-    view = viewer.runtime.view_state()
-    assert view is not None
-    viewer.draw(view)
-    return view
+from tests.app.console.conftest import drawn
 
 
 def test_the_state_is_told_in_words(viewer: ConsoleViewer) -> None:

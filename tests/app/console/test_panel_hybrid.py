@@ -4,39 +4,12 @@ protocol trial) and the gamepad page's link."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from pathlib import Path
-
 import pytest
-import viser
 
 from app.console.panel import GAMEPAD_PATH, MODES
-from app.console.runtime import Runtime, RuntimeConfig, ViewState
 from app.console.viewer import ConsoleViewer
 from app.experiment.mapping import Mode
-from tests.conftest import free_port
-
-
-@pytest.fixture
-def viewer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[ConsoleViewer]:
-    runtime = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="V01"))
-    runtime.loop.step_n(3)
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
-    monkeypatch.setattr(server, "get_clients", lambda: {0: object()})
-    view = ConsoleViewer(server, runtime)
-    try:
-        yield view
-    finally:
-        view.stop()
-        runtime.close()
-        server.stop()
-
-
-def drawn(viewer: ConsoleViewer) -> ViewState:
-    view = viewer.runtime.view_state()
-    assert view is not None
-    viewer.draw(view)
-    return view
+from tests.app.console.conftest import drawn
 
 
 def test_the_mode_control_has_every_mode_and_shows_the_current_one(
