@@ -73,6 +73,8 @@ TARGET_OPACITY = 0.18
 HAND_RGB = (200, 170, 120)
 START_RGB = (250, 200, 0)
 TABLE_RGB = (150, 120, 90)
+#: The participant's opaque table: about the translucent one's colour over the white background.
+TABLE_LIGHT_RGB = (205, 185, 160)
 WORKSPACE_RGB = (90, 160, 230)
 PEDESTAL_RGB = (110, 110, 115)
 DROP_LINE_RGB = (70, 70, 70)
@@ -82,6 +84,12 @@ EDGE_THICKNESS_M = 0.004
 FOOTPRINT_LIFT_M = 0.004
 #: The table's margin around the workspace footprint (and the robot's base), metres.
 TABLE_MARGIN_M = 0.1
+#: The participant's table grid: its lines' colour and width (m).
+GRID_RGB = (120, 95, 70)
+GRID_THICKNESS_M = 0.0015
+#: The participant's two plain lights (app.console.scene.Scene._build_plain_lights).
+HEMISPHERE_INTENSITY = 1.6
+KEY_LIGHT_INTENSITY = 1.8
 
 #: What each scene handle was last sent: (position, wxyz) as tuples of floats.
 Sent = dict[int, tuple[tuple[float, ...], tuple[float, ...]]]
@@ -246,6 +254,20 @@ def wand_pose(T_world_hand: pin.SE3, T_world_tip: pin.SE3) -> tuple[pin.SE3, flo
     return pin.SE3(rotation, (a + b) / 2.0), length
 
 
+def grid_lines(lo: FloatArray, hi: FloatArray, z: float, cell: float) -> npt.NDArray[np.float32]:
+    """Segments of a grid of ``cell`` squares over the rectangle ``lo``..``hi`` (x, y) at
+    height ``z``, its lines on the multiples of ``cell`` and the rectangle's border."""
+
+    def ticks(a: float, b: float) -> list[float]:
+        inner = np.arange(math.ceil(a / cell), math.floor(b / cell) + 1) * cell
+        return sorted({a, b, *(float(v) for v in inner if a < v < b)})
+
+    xs, ys = ticks(float(lo[0]), float(hi[0])), ticks(float(lo[1]), float(hi[1]))
+    segments = [((x, ys[0], z), (x, ys[-1], z)) for x in xs]
+    segments += [((xs[0], y, z), (xs[-1], y, z)) for y in ys]
+    return np.array(segments, dtype=np.float32)
+
+
 def _rgb(rgba: tuple[float, float, float, float]) -> tuple[int, int, int]:
     return (int(rgba[0] * 255), int(rgba[1] * 255), int(rgba[2] * 255))
 
@@ -282,9 +304,13 @@ class Scene:
         self._drop_key: tuple[tuple[tuple[float, ...], tuple[float, ...]], ...] | None = None
         scene = server.scene
         scene.set_up_direction("+z")
-        # No shadow maps: rendering them doubles a frame's cost in software WebGL (this machine's
-        # Chromium; benchmarks/view.py), and the footprints under the cubes are the depth cue.
-        scene.configure_default_lights(enabled=True, cast_shadow=False)
+        if participant:
+            self._build_plain_lights()
+        else:
+            # No shadow maps: rendering them doubles a frame's cost in software WebGL (this
+            # machine's Chromium; benchmarks/view.py), and the footprints under the cubes are
+            # the depth cue.
+            scene.configure_default_lights(enabled=True, cast_shadow=False)
         self._build_table()
         cam = server.initial_camera
         cam.position = layout.eye_position_world
@@ -371,6 +397,37 @@ class Scene:
         self._build_depth_cues()
 
     # --- building -----------------------------------------------------------------------------
+    def _build_plain_lights(self) -> None:
+        """The participant's lighting: a hemisphere light and one directional light, no
+        environment map and none of viser's default (cascaded) lights.
+
+        The environment map's image-based lighting is sampled for every pixel of every lit
+        surface; in software WebGL it cost the participant's page most of its frames
+        (``benchmarks/participant_frames.py``: about 5x more frames without it). Two plain
+        lights keep every face lit (the hemisphere's ground colour lights the faces turned
+        down) and the colours the cubes are told apart by.
+        """
+        scene = self.server.scene
+        scene.configure_default_lights(enabled=False, cast_shadow=False)
+        scene.configure_environment_map(None)
+        scene.add_light_hemisphere(
+            "/lights/sky",
+            sky_color=(255, 255, 255),
+            ground_color=(150, 150, 150),
+            intensity=HEMISPHERE_INTENSITY,
+        )
+        # From above, behind the eye point: the faces the participant sees are the lit ones.
+        eye = np.array(self.layout.eye_position_world, dtype=float)
+        look = np.array(self.layout.look_at_world, dtype=float)
+        key = look + (eye - look) * 2.0 + np.array([0.0, 0.4, 1.5])
+        scene.add_light_directional(
+            "/lights/key",
+            color=(255, 255, 255),
+            intensity=KEY_LIGHT_INTENSITY,
+            position=tuple(float(v) for v in key),
+            cast_shadow=False,
+        )
+
     def _target_shell(self, name: str, rgb: tuple[int, int, int], visible: bool) -> Any:
         scene = self.server.scene
         shell = scene.add_box(
@@ -405,19 +462,31 @@ class Scene:
         z = box.table_z_m
         self.table = scene.add_box(
             "/table/top",
-            color=TABLE_RGB,
+            color=TABLE_LIGHT_RGB if self.participant else TABLE_RGB,
             dimensions=(float(size[0]), float(size[1]), 0.02),
             position=(float(centre[0]), float(centre[1]), z - 0.01),
-            opacity=0.55,
+            # The participant's table opaque: nothing is seen through it from the eye point,
+            # and a translucent table is blended over most of the picture every frame.
+            opacity=None if self.participant else 0.55,
         )
-        scene.add_grid(
-            "/table/grid",
-            width=float(size[0]),
-            height=float(size[1]),
-            cell_size=0.1,
-            section_size=0.5,
-            position=(float(centre[0]), float(centre[1]), z + 0.001),
-        )
+        if self.participant:
+            # The 10 cm grid as thin lines: viser's grid is a shaded plane (and a shadow
+            # plane) over the whole table, computed for each of its pixels every frame.
+            scene.add_line_segments(
+                "/table/grid",
+                points=grid_lines(lo, hi, z + 0.001, 0.1),
+                colors=GRID_RGB,
+                thickness=GRID_THICKNESS_M,
+            )
+        else:
+            scene.add_grid(
+                "/table/grid",
+                width=float(size[0]),
+                height=float(size[1]),
+                cell_size=0.1,
+                section_size=0.5,
+                position=(float(centre[0]), float(centre[1]), z + 0.001),
+            )
         pedestal = float(base[2] - z)
         if pedestal > 0.01:
             scene.add_cylinder(
