@@ -121,7 +121,7 @@ def _screen_lines(pv: ParticipantView) -> None:
     """Every line node re-added as 1-pixel screen-space lines."""
     sc = pv.server.scene
     for handle in list(sc._handle_from_node_name.values()):
-        if type(handle).__name__ == "LineSegmentsHandle":
+        if isinstance(handle, viser.LineSegmentsHandle):
             handle.thickness_units = "screen"
             handle.thickness = 1.0
 

@@ -215,6 +215,12 @@ class ParticipantView:
             if self.estop_banner.content != banner:
                 self.estop_banner.content = banner
 
+    def move_desired(self, T_world_desired: pin.SE3) -> None:
+        """The desired cube to its new pose now (the viewer's fast lane), in one message
+        batch."""
+        with self.server.atomic():
+            self.scene.move_desired(T_world_desired)
+
     def heartbeat(self) -> None:
         self._beat += 1
         self.stale_overlay.content = self._stale(self._beat)

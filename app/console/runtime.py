@@ -595,6 +595,11 @@ class Runtime:
         }
         return out
 
+    def desired_pose(self) -> pin.SE3 | None:
+        """The desired effector in W while a target runs, else None (one lock, no snapshot:
+        the viewer's fast lane reads it at twice its frame rate)."""
+        return self.session.desired_pose()
+
     def view_state(self) -> ViewState | None:
         """What the viewer draws, from one snapshot; None before the first control tick.
 

@@ -424,7 +424,7 @@ class Scene:
             "/lights/key",
             color=(255, 255, 255),
             intensity=KEY_LIGHT_INTENSITY,
-            position=tuple(float(v) for v in key),
+            position=(float(key[0]), float(key[1]), float(key[2])),
             cast_shadow=False,
         )
 
@@ -557,6 +557,12 @@ class Scene:
         self._draw_hand(view)
         self.start_marker.visible = view.show_start_marker
         self._draw_depth(view)
+
+    def move_desired(self, T_world_desired: pin.SE3) -> None:
+        """The desired cube alone to a new pose, if it is shown (the viewer's fast lane: its
+        full frame shows, hides and moves everything else, the wand and the depth cues)."""
+        if self.desired.visible:
+            place(self.desired, T_world_desired, self._sent, self._queue)
 
     # A hidden node is not moved (nothing to send); it is placed before it is shown again.
 

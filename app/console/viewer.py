@@ -2,7 +2,11 @@
 
 The viewer only sends commands to :class:`app.console.runtime.Runtime` and reads its snapshots. A
 display thread redraws the scene at ``display_rate_hz`` from the latest snapshot, so drawing never
-slows the control loop, and batches each frame's updates in ``server.atomic()``.
+slows the control loop, and batches each frame's updates in ``server.atomic()``. The desired
+cube (the pose a participant needs first) has a fast lane: at :data:`FAST_LANE_FACTOR` times the
+frame rate, before anything else of a frame, its pose alone is read (one lock, no snapshot) and
+sent, so a hand pose reaches the scene message within half a frame plus that send, not a frame
+plus the whole frame's drawing (``benchmarks/view.py``'s arrival to scene message).
 
 Colours follow the paper: the robot's effector light magenta and semi-transparent, the desired
 effector dark blue, the target red (green while the robot is within tolerance); the cubes are
@@ -45,6 +49,10 @@ FloatArray = npt.NDArray[np.float64]
 
 #: The emergency stop's key in the console (viser hotkey; also in the command palette).
 ESTOP_HOTKEY: Final = "space"
+
+#: The desired cube's pose is sent this many times per frame (the fast lane, see the module's
+#: docstring): twice, so its wait for the next send is at most half a frame (11 ms at 45 Hz).
+FAST_LANE_FACTOR: Final = 2
 
 #: How many points the live error plot keeps.
 PLOT_POINTS = 300
@@ -219,21 +227,42 @@ class ConsoleViewer:
 
     def _run(self) -> None:
         next_t = time.monotonic()
+        period = self.display_period_s / FAST_LANE_FACTOR
+        tick = 0
         while not self._stop.is_set():
             # The thread never ends on an error: a failed frame (viser's buffers shared with
             # its own thread have raised "deque mutated during iteration" here) is logged and
             # the next one drawn. The heartbeat is renewed only by a frame drawn whole, so the
             # browser says "view stale" while frames keep failing.
             try:
-                self._frame()
+                self._send_desired()
+                if tick % FAST_LANE_FACTOR == 0:
+                    self._frame()
             except Exception as exc:
                 self._frame_failed(exc)
-            next_t += self.display_period_s
+            tick += 1
+            next_t += period
             delay = next_t - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
             else:
                 next_t = time.monotonic()
+
+    def _send_desired(self) -> None:
+        """The fast lane: the desired cube's pose, read alone, sent now to each view someone
+        looks at (the participant's first), if the last frame showed it."""
+        participant = self.participant is not None and self.participant.watched()
+        console = bool(self.server.get_clients())
+        if not (participant or console):
+            return
+        T = self.runtime.desired_pose()
+        if T is None:
+            return
+        if participant and self.participant is not None:
+            self.participant.move_desired(T)
+        if console:
+            with self.server.atomic():
+                self.scene.move_desired(T)
 
     def _frame(self) -> None:
         # Nobody looking, nothing to draw: a client that connects gets the next frame.

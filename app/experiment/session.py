@@ -1334,6 +1334,15 @@ class Session:
                 mapping,
             )
 
+    def desired_pose(self) -> pin.SE3 | None:
+        """The desired effector in W while a target runs (None otherwise), without the rest of
+        the snapshot: what the viewer sends first, at twice its frame rate (the pose a
+        participant needs first; the viewer's fast lane, app.console.viewer)."""
+        with self._lock:
+            if self._state not in RUNNING_STATES or self._T_world_desired is None:
+                return None
+            return self._T_world_desired.copy()
+
     def snapshot(self) -> SessionSnapshot:
         """A consistent copy of everything shown, taken under the lock.
 

@@ -4,6 +4,7 @@ heartbeat that keeps "view stale" away is renewed only by frames drawn whole. A 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import sqlite3
@@ -11,11 +12,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pinocchio as pin
 import pytest
 import viser
 
 from app.console.runtime import Runtime, RuntimeConfig
 from app.console.viewer import STALE_AFTER_S, ConsoleViewer, stale_overlay_html
+from tests.app.console.conftest import drawn
 from tests.conftest import free_port
 from tests.conftest import wait_for as shared_wait_for
 
@@ -111,3 +115,51 @@ def test_the_status_says_when_the_database_cannot_be_written(
     assert view is not None and view.storage_problem is None
     viewer.draw(view)
     assert "STORAGE" not in viewer.status.content
+
+
+def test_the_desired_cube_is_sent_alone_between_frames_while_shown(viewer: ConsoleViewer) -> None:
+    """The fast lane: the desired cube's new pose reaches the scene without a frame (nothing
+    else moves), and not while feedback hides it."""
+    rt = viewer.runtime
+    rt.start_trial(force=True)
+    rt.loop.step_n(3)
+    view = drawn(viewer)
+    assert view.T_world_desired is not None and viewer.scene.desired.visible
+    frames, effector = viewer.frames_drawn, np.array(viewer.scene.effector.position)
+
+    def hand_moved(dy: float) -> pin.SE3:
+        T_hand = rt.layout.T_world_hand_start * pin.SE3(np.eye(3), np.array([0.0, dy, 0.0]))
+        rt.submit_gizmo_pose(T_hand, 0)
+        rt.loop.step_n(2)
+        T = rt.desired_pose()
+        assert T is not None
+        return T
+
+    T = hand_moved(0.005)
+    assert not np.allclose(viewer.scene.desired.position, T.translation)
+    viewer._send_desired()
+    assert np.allclose(viewer.scene.desired.position, T.translation, atol=1e-6)
+    assert viewer.frames_drawn == frames
+    assert np.array_equal(viewer.scene.effector.position, effector), "only the desired cube"
+
+    current = rt.view_state()
+    assert current is not None
+    viewer.draw(dataclasses.replace(current, feedback=False))
+    assert not viewer.scene.desired.visible
+    before = np.array(viewer.scene.desired.position)
+    hand_moved(0.01)
+    viewer._send_desired()
+    assert np.array_equal(viewer.scene.desired.position, before), "a hidden cube is not moved"
+
+
+def test_the_runtime_gives_the_desired_pose_only_while_a_target_runs(
+    viewer: ConsoleViewer,
+) -> None:
+    rt = viewer.runtime
+    assert rt.desired_pose() is None
+    rt.start_trial(force=True)
+    rt.loop.step_n(3)
+    snap = rt.snapshot()
+    T = rt.desired_pose()
+    assert snap.T_world_desired is not None and T is not None
+    assert np.allclose(T.homogeneous, snap.T_world_desired.homogeneous)
