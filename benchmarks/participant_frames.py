@@ -126,6 +126,19 @@ def _screen_lines(pv: ParticipantView) -> None:
             handle.thickness = 1.0
 
 
+def _material(material: str, *names: str) -> Variant:
+    """Nodes drawn with another of viser's materials ("standard" is PBR, "toon5" Lambert-like
+    in five bands)."""
+
+    def apply(pv: ParticipantView) -> None:
+        for name in names:
+            handles = getattr(pv.scene, name)
+            for h in handles if isinstance(handles, list) else [handles]:
+                h.material = material
+
+    return apply
+
+
 VARIANTS: dict[str, tuple[Variant | None, str]] = {
     "full": (None, "the participant's scene as serve draws it"),
     "console_look": (
@@ -137,6 +150,8 @@ VARIANTS: dict[str, tuple[Variant | None, str]] = {
     "opaque_links": (_opaque_links, "the arm's links all opaque (no translucent links)"),
     "no_table": (_remove("/table/top", "/table/grid", "/table/pedestal"), "table, grid, pedestal"),
     "no_grid": (_remove("/table/grid"), "the table's grid removed"),
+    "standard_table": (_material("standard", "table"), "the table in the standard material"),
+    "toon_links": (_material("toon5", "link_handles"), "the arm's links in the toon material"),
     "no_workspace": (_remove("/workspace"), "the workspace box's edges removed"),
     "no_depth": (_hide("footprints", "drop_lines"), "footprints and drop-lines hidden"),
     "no_target": (_hide("target", "target_ok", "halo", "flash"), "target shell, halo hidden"),
@@ -276,6 +291,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--only", default=",".join(VARIANTS), help="comma-separated variants")
+    parser.add_argument("--rounds", type=int, default=1, help="each variant this often (median)")
     parser.add_argument("--shots", type=Path, default=None, help="a screenshot per variant here")
     args = parser.parse_args()
     names = [n for n in args.only.split(",") if n]
@@ -297,17 +313,20 @@ def main() -> int:
         rows.append(
             ("bare (first)", fps(browser, f"http://127.0.0.1:{bare.port}/", args.seconds, False))
         )
-        for name in names:
-            driven = Driven(runtime, view, name)
-            url = f"http://127.0.0.1:{driven.port}/"
-            if VARIANTS[name][0] == "dpr":
-                url += "?fixedDpr=0.5"
-            try:
-                shot = None if args.shots is None else args.shots / f"{name}.png"
-                rows.append((name, fps(browser, url, args.seconds, True, shot)))
-            finally:
-                driven.close()
-            print(f"{name}: {rows[-1][1]:.1f} frames/s", file=sys.stderr, flush=True)
+        measured: dict[str, list[float]] = {name: [] for name in names}
+        for _ in range(args.rounds):
+            for name in dict.fromkeys(names):  # interleaved: each round visits every variant
+                driven = Driven(runtime, view, name)
+                url = f"http://127.0.0.1:{driven.port}/"
+                if VARIANTS[name][0] == "dpr":
+                    url += "?fixedDpr=0.5"
+                try:
+                    shot = None if args.shots is None else args.shots / f"{name}.png"
+                    measured[name].append(fps(browser, url, args.seconds, True, shot))
+                finally:
+                    driven.close()
+                print(f"{name}: {measured[name][-1]:.1f} frames/s", file=sys.stderr, flush=True)
+        rows += [(name, float(np.median(values))) for name, values in measured.items()]
         rows.append(
             ("bare (last)", fps(browser, f"http://127.0.0.1:{bare.port}/", args.seconds, False))
         )
@@ -318,7 +337,8 @@ def main() -> int:
     full = dict(rows).get("full")
     print(
         f"\nbenchmarks/participant_frames.py: frames drawn per second at 1280x800, {args.seconds:g}"
-        f" s each, Chromium {CHROMIUM} (SwiftShader); load average {load_before[0]:.2f} before, "
+        f" s each, median of {args.rounds} interleaved round(s), Chromium {CHROMIUM} (SwiftShader);"
+        f" load average {load_before[0]:.2f} before, "
         f"{load_after[0]:.2f} after (2 CPUs, shared)"
     )
     print(f"{'variant':<16}{'frames/s':>9}{'vs bare':>9}{'vs full':>9}  what")

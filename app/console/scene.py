@@ -74,7 +74,7 @@ HAND_RGB = (200, 170, 120)
 START_RGB = (250, 200, 0)
 TABLE_RGB = (150, 120, 90)
 #: The participant's opaque table: about the translucent one's colour over the white background.
-TABLE_LIGHT_RGB = (205, 185, 160)
+TABLE_LIGHT_RGB = (228, 216, 200)
 WORKSPACE_RGB = (90, 160, 230)
 PEDESTAL_RGB = (110, 110, 115)
 DROP_LINE_RGB = (70, 70, 70)
@@ -466,8 +466,11 @@ class Scene:
             dimensions=(float(size[0]), float(size[1]), 0.02),
             position=(float(centre[0]), float(centre[1]), z - 0.01),
             # The participant's table opaque: nothing is seen through it from the eye point,
-            # and a translucent table is blended over most of the picture every frame.
+            # and a translucent table is blended over most of the picture every frame. Toon
+            # (Lambert-like) shading: it covers half the picture, and a flat top lit from one
+            # side looks the same without the standard material's per-pixel reflections.
             opacity=None if self.participant else 0.55,
+            material="toon5" if self.participant else "standard",
         )
         if self.participant:
             # The 10 cm grid as thin lines: viser's grid is a shaded plane (and a shadow
