@@ -20,6 +20,10 @@ Depth: a table the size of the layout's workspace footprint at its table height 
 grid and a pedestal under the base), a drop-line from each cube to the table and a coloured
 footprint ("shadow") of each cube on it. The desired cube's drop-line and footprint go with the
 feedback: removing feedback hides exactly the blue cube and the wand.
+
+The participant's scene is cheap to draw (its browser may render WebGL in software): two plain
+lights instead of viser's environment map and cascaded lights, an opaque toon-shaded table and
+its grid as thin lines (``benchmarks/participant_frames.py`` measures what each costs).
 """
 
 from __future__ import annotations
