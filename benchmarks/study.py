@@ -20,8 +20,13 @@ under 15 s), ``--repeats`` times, each in a fresh child process (so no run inher
 caches or heap), with their median.
 
 Table 3: the same participant seed at 1 ms (serve's period) and at the default, trials 1 (with
-feedback) and 4 (without) of each mode, all targets: median time per target; goal: they differ
-by less than 2 %.
+feedback) and 4 (without) of each mode, all targets, compared target by target (the same targets
+in the same order at both periods): the mean time per target and the median of the per-target
+differences; goal: both under 2 % in every condition. The medians of the two periods are printed
+too, but not judged: a target's time is bimodal (one corrective sub-movement or two, about 6.5
+or 10.5 s without feedback), so a median over 30 targets jumps by seconds when one target near
+the middle takes the other branch (two of 30 did in a run of 2026-12-21: medians 10.14 against
+8.75 s, means 8.92 against 8.90 s). The last column counts the targets more than 10 % apart.
 
 Table 4: ``run_study`` (what ``wand-teleop simulate`` runs) with ``--jobs-participants``
 participants, ``--jobs 1`` and ``--jobs 2``: simulated seconds per wall second overall.
@@ -51,7 +56,7 @@ from app.experiment.layout import default_layout
 from app.experiment.mapping import Mode
 from app.experiment.participant import ParticipantParams, SimulatedParticipant
 from app.experiment.protocol import Protocol
-from app.experiment.session import Session, SessionConfig
+from app.experiment.session import Session, SessionConfig, TargetResult
 from app.pilot.simulate import (
     DEFAULT_CONTROL_PERIOD_S,
     StudyConfig,
@@ -224,6 +229,14 @@ def whole_protocol(n_targets: int, repeats: int) -> None:
     print()
 
 
+def _check_paired(a: list[TargetResult], b: list[TargetResult]) -> None:
+    """Both periods' results name the same targets in the same order (the pairing)."""
+    keys_a = [(r.mode, r.trial_number, r.feedback, r.target_index) for r in a]
+    keys_b = [(r.mode, r.trial_number, r.feedback, r.target_index) for r in b]
+    if keys_a != keys_b:
+        raise SystemExit("table 3: the two periods' runs did not reach the same targets in order")
+
+
 def compare_periods(
     n_trials_per_mode: int, n_targets: int, extra_periods: tuple[float, ...] = ()
 ) -> None:
@@ -234,44 +247,65 @@ def compare_periods(
         return
     fine = protocol_trials(0.001, numbers, n_targets)
     coarse = protocol_trials(DT, numbers, n_targets)
+    _check_paired(fine, coarse)
     ms = f"{DT * 1e3:.0f} ms"
     print(
         f"Table 3: 1 ms vs {ms} control period, participant 0 (seed 1), trials {numbers} per "
         f"mode x {n_targets} targets"
     )
-    print(f"| mode   | feedback | targets | median 1 ms (s) | median {ms:>5} (s) | difference |")
-    print("|--------|----------|---------|-----------------|------------------|------------|")
+    print(
+        f"| mode   | feedback | targets | median 1 ms / {ms} (s) | mean 1 ms (s) | "
+        f"mean {ms} (s) | mean diff | median paired diff | > 10 % apart |"
+    )
+    print(
+        "|--------|----------|---------|-------------------------|---------------|"
+        "----------------|-----------|--------------------|--------------|"
+    )
     worst = 0.0
     groups = [(m, fb) for m in (Mode.DIRECT, Mode.WAND) for fb in (True, False)] + [
         (m, None) for m in (Mode.DIRECT, Mode.WAND)
     ]
     for mode, fb in groups:
-        a = [r.time_s for r in fine if r.mode is mode and (fb is None or r.feedback == fb)]
-        b = [r.time_s for r in coarse if r.mode is mode and (fb is None or r.feedback == fb)]
-        if not a or not b:
+        pairs = [
+            (r.time_s, s.time_s)
+            for r, s in zip(fine, coarse, strict=True)
+            if r.mode is mode and (fb is None or r.feedback == fb)
+        ]
+        if not pairs:
             continue
-        ma, mb = statistics.median(a), statistics.median(b)
-        diff = (mb - ma) / ma
-        worst = max(worst, abs(diff))
+        a = [x for x, _ in pairs]
+        b = [y for _, y in pairs]
+        mean_a, mean_b = statistics.fmean(a), statistics.fmean(b)
+        mean_diff = (mean_b - mean_a) / mean_a
+        paired = statistics.median((y - x) / x for x, y in pairs)
+        # Targets that took the other branch (one more or one fewer correction) at one period.
+        apart = sum(1 for x, y in pairs if abs(y - x) > 0.1 * x)
+        worst = max(worst, abs(mean_diff), abs(paired))
         label = "all" if fb is None else ("yes" if fb else "no")
+        medians = f"{statistics.median(a):.3f} / {statistics.median(b):.3f}"
         print(
-            f"| {mode.value:<6} | {label:<8} | {len(a):>7} | {ma:>15.3f} | {mb:>16.3f} | "
-            f"{diff * 100:>+9.2f}% |"
+            f"| {mode.value:<6} | {label:<8} | {len(pairs):>7} | {medians:>23} | "
+            f"{mean_a:>13.3f} | {mean_b:>14.3f} | {mean_diff * 100:>+8.2f}% | "
+            f"{paired * 100:>+17.2f}% | {apart:>12} |"
         )
     verdict = "met" if worst < 0.02 else "NOT met"
-    print(f"largest difference {worst * 100:.2f}%; goal < 2 %: {verdict}")
+    print(f"largest mean or paired difference {worst * 100:.2f}%; goal < 2 %: {verdict}")
     for period in extra_periods:
         try:
             other = protocol_trials(period, numbers, n_targets)
         except WandError as exc:
             print(f"at {period * 1e3:.0f} ms: {exc}")
             continue
+        _check_paired(fine, other)
         diffs = []
         for mode in (Mode.DIRECT, Mode.WAND):
-            m_fine = statistics.median(r.time_s for r in fine if r.mode is mode)
-            m_other = statistics.median(r.time_s for r in other if r.mode is mode)
+            m_fine = statistics.fmean(r.time_s for r in fine if r.mode is mode)
+            m_other = statistics.fmean(r.time_s for r in other if r.mode is mode)
             diffs.append(f"{mode.value} {(m_other - m_fine) / m_fine * 100:+.2f}%")
-        print(f"at {period * 1e3:.0f} ms: every target reached; vs 1 ms: {', '.join(diffs)}")
+        print(
+            f"at {period * 1e3:.0f} ms: every target reached; mean time per target vs 1 ms: "
+            f"{', '.join(diffs)}"
+        )
     print()
 
 
