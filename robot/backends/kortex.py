@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -37,6 +36,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from robot.backends.base import RobotState
+from robot.backends.streamed import StreamedArm
 from robot.errors import BackendFault, BackendUnavailable, InvalidConfiguration, InvalidServoConfig
 from robot.model import RobotModel
 
@@ -160,7 +160,7 @@ def _wrap_deg(angle: float) -> float:
     return wrapped - 180.0
 
 
-class KortexArm:
+class KortexArm(StreamedArm):
     """The Gen3 behind Kortex: implements :class:`robot.backends.base.RobotBackend`.
 
     Connects at construction (TCP and UDP transports, a session on each, single-level
@@ -178,6 +178,8 @@ class KortexArm:
         InvalidConfiguration: the model is not a 7-joint arm.
     """
 
+    STREAM_NAME = "Kortex stream"
+
     def __init__(
         self,
         robot: RobotModel,
@@ -189,45 +191,19 @@ class KortexArm:
             raise InvalidConfiguration(
                 f"the Kortex backend drives a 7-joint Gen3, not {robot.name}"
             )
-        self.robot = robot
         self.config = config if config is not None else KortexConfig()
+        self._init_stream(robot, clock, self.config.rate_hz)
         self.api = api if api is not None else load_kortex_api()
-        self._clock = clock
         self._data = robot.new_data()
         self._fid = robot.ee_frame_id
-        self._nq = robot.nq
-        # Held around every call to the arm: stop() (any thread) and the stream never interleave.
-        self._lock = threading.Lock()
-        self._command = np.zeros(self._nq)
-        self._t_command = -math.inf
-        self._stopped = True  # nothing to send until the controller commands
-        self._error: BaseException | None = None
-        self._closed = False
-        self._wake = threading.Event()
-        self._state: RobotState | None = None
         self._q_prev: Vector | None = None
-        # Counters, for /api/state and the tests.
-        self.cycles = 0
         self.commands_sent = 0
         self.limited_commands = 0
-        self.stops = 0
-        self.watchdog_stops = 0
-        self.faults = 0
         self._tcp: Any = None
         self._udp: Any = None
         self._sessions: list[Any] = []
         self._base: Any = None
-        try:
-            self._connect()
-        except BaseException as exc:
-            self._disconnect()
-            if isinstance(exc, BackendUnavailable):
-                raise
-            raise BackendUnavailable(
-                f"cannot drive the Gen3 at {self.config.address}: {type(exc).__name__}: {exc}"
-            ) from exc
-        self._thread = threading.Thread(target=self._run, name="kortex-stream", daemon=True)
-        self._thread.start()
+        self._start(f"drive the Gen3 at {self.config.address}", "kortex-stream")
 
     # --- connection ---------------------------------------------------------------------------
     def _connect(self) -> None:
@@ -286,38 +262,6 @@ class KortexArm:
         self._tcp = self._udp = None
 
     # --- RobotBackend -------------------------------------------------------------------------
-    def read_state(self) -> RobotState:
-        """The last feedback (joint positions and velocities, rad and rad/s) and the model's
-        effector pose at those positions.
-
-        Raises:
-            BackendFault: the stream failed (a refused command, a lost connection, the arm in
-                fault) since the last call: raised once, here, in the control thread.
-        """
-        error, self._error = self._error, None
-        if error is not None:
-            raise error
-        state = self._state
-        assert state is not None  # set by _connect
-        return state
-
-    def command_joint_velocities(self, dq: Vector) -> None:
-        """Store the joint velocities (rad/s) for the stream's next cycle.
-
-        Raises:
-            InvalidConfiguration: wrong length or a non-finite entry (refused, nothing stored).
-        """
-        arr = np.asarray(dq, dtype=np.float64)
-        if arr.shape != (self._nq,) or not bool(np.isfinite(arr).all()):
-            raise InvalidConfiguration(
-                f"gen3: expected {self._nq} finite joint velocities (rad/s), got {arr.tolist()}"
-            )
-        command = arr.copy()
-        with self._lock:
-            self._command = command
-            self._t_command = self._clock()
-            self._stopped = False
-
     def stop(self) -> None:
         """``Base.Stop()`` now (waits for a call under way); nothing is sent until the next
         command. A failure is not raised here: it becomes the fault (next read_state)."""
@@ -330,9 +274,7 @@ class KortexArm:
         """Stop the stream and the arm, close the sessions, disconnect. Idempotent."""
         if self._closed:
             return
-        self._closed = True
-        self._wake.set()
-        self._thread.join(timeout=5.0)
+        self._end_stream()
         with self._lock:
             self._disconnect()
 
@@ -352,43 +294,30 @@ class KortexArm:
         }
 
     # --- the stream ---------------------------------------------------------------------------
-    def _run(self) -> None:
-        period = 1.0 / self.config.rate_hz
-        deadline = time.monotonic()
-        while not self._closed:
-            try:
-                self._cycle()
-            except Exception as exc:  # the thread must outlive any cycle; the arm stops
-                self._latch(exc)
-                with self._lock:
-                    self._stopped = True
-                    self._send_stop()
-            self.cycles += 1
-            deadline += period
-            now = time.monotonic()
-            if deadline < now:  # late (a slow call): no burst of catch-up cycles
-                deadline = now
-            self._wake.wait(deadline - now)
-
     def _cycle(self) -> None:
-        with self._lock:
-            if self._closed:
-                return
-            feedback = self._refresh()
-            if feedback.base.active_state == self.api.Common_pb2.ARMSTATE_IN_FAULT:
-                raise BackendFault(
-                    f"the Gen3 reports a fault (fault_bank_a={feedback.base.fault_bank_a:#x}, "
-                    f"fault_bank_b={feedback.base.fault_bank_b:#x}); clear it in Kinova's web app"
-                )
-            if self._stopped:
-                return
-            if self._clock() - self._t_command > self.config.command_timeout_s:
-                # The controller went quiet (a stalled loop): stop, send nothing until it is back.
-                self._stopped = True
-                self.watchdog_stops += 1
-                self._send_stop()
-                return
-            self._send(self._command)
+        feedback = self._refresh()
+        if feedback.base.active_state == self.api.Common_pb2.ARMSTATE_IN_FAULT:
+            raise BackendFault(
+                f"the Gen3 reports a fault (fault_bank_a={feedback.base.fault_bank_a:#x}, "
+                f"fault_bank_b={feedback.base.fault_bank_b:#x}); clear it in Kinova's web app"
+            )
+        if self._stopped:
+            return
+        if not self._commanded_recently(self.config.command_timeout_s):
+            # The controller went quiet (a stalled loop): stop, send nothing until it is back.
+            self._stopped = True
+            self.watchdog_stops += 1
+            self._send_stop()
+            return
+        self._send(self._command)
+
+    def _on_command(self) -> None:
+        """Nothing else: a stop is one ``Base.Stop()``, with nothing left to send after it."""
+
+    def _on_stream_error(self) -> None:
+        """The arm stops: ``Base.Stop()``, and nothing is sent until the next command."""
+        self._stopped = True
+        self._send_stop()
 
     def _refresh(self) -> Any:
         """One cyclic feedback -> the state (degrees -> radians; continuous joints unwrapped)."""
@@ -455,11 +384,3 @@ class KortexArm:
             self.stops += 1
         except Exception as exc:
             self._latch(BackendFault(f"Base.Stop() failed: {type(exc).__name__}: {exc}"))
-
-    def _latch(self, exc: BaseException) -> None:
-        """Keep the failure for the control thread's next read_state (the first one wins)."""
-        self.faults += 1
-        if not isinstance(exc, BackendFault):
-            exc = BackendFault(f"Kortex stream: {type(exc).__name__}: {exc}")
-        if self._error is None:
-            self._error = exc

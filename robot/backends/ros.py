@@ -39,7 +39,8 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from robot.backends.base import RobotState
-from robot.errors import BackendFault, BackendUnavailable, InvalidConfiguration, InvalidServoConfig
+from robot.backends.streamed import StreamedArm
+from robot.errors import BackendFault, BackendUnavailable, InvalidServoConfig
 from robot.model import RobotModel
 
 Vector = npt.NDArray[np.float64]
@@ -136,7 +137,7 @@ def stamp(t_unix: float) -> dict[str, int]:
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
-class RosServoArm:
+class RosServoArm(StreamedArm):
     """A ROS 2 arm behind MoveIt Servo: implements :class:`robot.backends.base.RobotBackend`.
 
     Connects at construction (rosbridge, the command topic advertised, the joint states
@@ -154,6 +155,8 @@ class RosServoArm:
             the model's joints within ``connect_timeout_s``.
     """
 
+    STREAM_NAME = "ROS stream"
+
     def __init__(
         self,
         robot: RobotModel,
@@ -162,43 +165,21 @@ class RosServoArm:
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
     ) -> None:
-        self.robot = robot
         self.config = cfg = config if config is not None else RosConfig()
+        self._init_stream(robot, clock, cfg.rate_hz)
         self._rl = roslibpy if roslibpy is not None else load_roslibpy()
-        self._clock, self._wall = clock, wall
+        self._wall = wall
         self._data = robot.new_data()  # the stream thread's
         self._data_js = robot.new_data()  # rosbridge's thread's (joint states)
         self._fid = robot.ee_frame_id
-        self._nq = robot.nq
         model = robot.model
         self.joint_names = [cfg.joint_prefix + model.names[j] for j in range(1, model.njoints)]
-        self._lock = threading.Lock()
-        self._command = np.zeros(self._nq)
-        self._t_command = -math.inf
         self._stopping = 0  # stop messages still to publish
-        self._stopped = True
-        self._error: BaseException | None = None
-        self._closed = False
-        self._wake = threading.Event()
         self._first_state = threading.Event()
-        self._state: RobotState | None = None
         self.published = 0
-        self.stops = 0
-        self.watchdog_stops = 0
         self.joint_states = 0
-        self.faults = 0
         self._ros: Any = None
-        try:
-            self._connect()
-        except BaseException as exc:
-            self._disconnect()
-            if isinstance(exc, BackendUnavailable):
-                raise
-            raise BackendUnavailable(
-                f"cannot reach rosbridge at ws://{cfg.host}:{cfg.port}: {type(exc).__name__}: {exc}"
-            ) from exc
-        self._thread = threading.Thread(target=self._run, name="ros-servo-stream", daemon=True)
-        self._thread.start()
+        self._start(f"reach rosbridge at ws://{cfg.host}:{cfg.port}", "ros-servo-stream")
 
     # --- connection ---------------------------------------------------------------------------
     def _connect(self) -> None:
@@ -274,38 +255,8 @@ class RosServoArm:
             self._latch(exc)
 
     # --- RobotBackend -------------------------------------------------------------------------
-    def read_state(self) -> RobotState:
-        """The last joint state and the model's effector pose at it.
-
-        Raises:
-            BackendFault: the connection was lost or the stream failed since the last call
-                (raised once, in the control thread).
-        """
-        error, self._error = self._error, None
-        if error is not None:
-            raise error
-        state = self._state
-        assert state is not None  # set before _connect returns
-        return state
-
-    def command_joint_velocities(self, dq: Vector) -> None:
-        """Store the joint velocities (rad/s) for the stream's next message.
-
-        Raises:
-            InvalidConfiguration: wrong length or a non-finite entry (refused).
-        """
-        arr = np.asarray(dq, dtype=np.float64)
-        if arr.shape != (self._nq,) or not bool(np.isfinite(arr).all()):
-            raise InvalidConfiguration(
-                f"{self.robot.name}: expected {self._nq} finite joint velocities (rad/s), "
-                f"got {arr.tolist()}"
-            )
-        command = arr.copy()
-        with self._lock:
-            self._command = command
-            self._t_command = self._clock()
-            self._stopped = False
-            self._stopping = 0
+    def _on_command(self) -> None:
+        self._stopping = 0  # a new command ends the stop messages
 
     def stop(self) -> None:
         """Publish the stop now (zero twist, or the current pose) and nothing after a few of
@@ -329,9 +280,7 @@ class RosServoArm:
                     self._publish_stop()
             except Exception:
                 pass
-        self._closed = True
-        self._wake.set()
-        self._thread.join(timeout=5.0)
+        self._end_stream()
         self._disconnect()
 
     def status(self) -> dict[str, Any]:
@@ -349,24 +298,7 @@ class RosServoArm:
         }
 
     # --- the stream ---------------------------------------------------------------------------
-    def _run(self) -> None:
-        period = 1.0 / self.config.rate_hz
-        deadline = time.monotonic()
-        while not self._closed:
-            try:
-                with self._lock:
-                    self._cycle()
-            except Exception as exc:  # the thread outlives any cycle
-                self._latch(exc)
-            deadline += period
-            now = time.monotonic()
-            if deadline < now:
-                deadline = now
-            self._wake.wait(deadline - now)
-
     def _cycle(self) -> None:
-        if self._closed:
-            return
         if self._ros is None or not self._ros.is_connected:
             raise BackendFault(f"rosbridge at ws://{self.config.host}:{self.config.port} is gone")
         if self._stopped:
@@ -374,13 +306,18 @@ class RosServoArm:
                 self._stopping -= 1
                 self._publish_stop()
             return
-        if self._clock() - self._t_command > self.config.command_timeout_s:
+        if not self._commanded_recently(self.config.command_timeout_s):
             self._stopped = True
             self._stopping = STOP_MESSAGES - 1
             self.watchdog_stops += 1
             self._publish_stop()
             return
         self._publish(self._command)
+
+    def _on_stream_error(self) -> None:
+        """Nothing more: a publish that failed cannot be followed by a stop that would get
+        through, and MoveIt Servo halts by itself once no command comes for its
+        ``incoming_command_timeout``; the fault stops the controller."""
 
     def _twist(self, dq: Vector) -> tuple[Vector, pin.SE3]:
         """(twist of the effector, LOCAL [v; w] in m/s and rad/s, for ``dq``; the pose at q)."""
@@ -446,10 +383,3 @@ class RosServoArm:
             self.published += 1
         except Exception as exc:
             self._latch(BackendFault(f"stop not published: {type(exc).__name__}: {exc}"))
-
-    def _latch(self, exc: BaseException) -> None:
-        self.faults += 1
-        if not isinstance(exc, BackendFault):
-            exc = BackendFault(f"ROS stream: {type(exc).__name__}: {exc}")
-        if self._error is None:
-            self._error = exc
