@@ -47,6 +47,28 @@ for motor control; the rest is the standard account its "ballistic / adjust" rea
   in any case, is replaced by a retreat: the hand goes back to the start point, waits
   ``RETREAT_WAIT_S`` and makes a new ballistic movement.
 
+The hybrid mappings (:mod:`app.experiment.mapping`):
+
+- Scaled Direct is a position mapping like Direct and Wand: the same sub-movements, aimed at
+  ``mapping.hand_for(target)``, which divides the effector's displacement by the gains (a hand
+  movement of 7.5 cm for a 15 cm target at gain 2). Corrections go through ``hand_for`` as well,
+  so they are scaled down in the same way.
+- Velocity (rate control) is steered, not reached for: at each look the participant wants the
+  effector it sees (the blue desired one with the feedback, else the robot's, extrapolated
+  ``lag_prediction_s`` ahead as above) to close its remaining error ``E = inv(T_seen) T_target``
+  at ``rate_gain`` (1/s, a P-controller: the body twist ``rate_gain * log6(E)``; without the
+  feedback ``rate_gain_robot``, lower, because the robot it steers on lags the desired pose by
+  its own 2 s time constant), and holds its hand where the mapping commands that twist: the
+  displacement from the anchor ``twist / gain`` plus the deadband, in the twist's direction
+  (:meth:`app.experiment.mapping.VelocityMapping.twist_for` inverted), at most
+  ``RATE_MAX_HAND_M`` / ``RATE_MAX_HAND_RAD`` from the anchor (an arm's comfortable push). When
+  the error it sees is within its satisfaction threshold, or the target is green, it brings the
+  hand back to the anchor (inside the deadband: the effector holds still). The hand follows that
+  goal with the first-order lag ``RATE_HAND_TIME_CONSTANT_S`` and end-point noise proportional
+  to the push; it starts ``reaction_time_s`` after a new target appears. After ``patience_s``
+  with the target not reached and the robot at rest, it steers on the robot's effector even with
+  the feedback shown, with a tighter threshold (the robot may stop short of the desired pose).
+
 Sources of the parameters (ranges drawn per participant in :meth:`ParticipantParams.from_seed`;
 "paper" = /work/shared/paper.tex, "fidelity" = the row of ``benchmarks/fidelity.py`` it is
 calibrated to):
@@ -99,6 +121,13 @@ reach_gain_sd            0.05-0.08        calibrated: overshoot present with fee
 repeat_overreach         0.10-0.18        calibrated: overshoot spike at trial 2, drop at 3
                                           (paper, Results "Overshoot", Discussion)
 lag_learning             1.3-1.8          calibrated: trial 6 overshoot below trial 4 (paper)
+rate_gain                1.0-1.5 1/s      rate control (not in the paper; RATE_GAIN_RANGE): the
+                                          closing rate aimed for on an integrating tool, low
+                                          enough that the loop with the 0.1 s visual delay and
+                                          the hand's 0.15 s lag does not oscillate
+rate_gain_robot          0.25-0.4 1/s     steering on the lagging robot (k = 0.5 1/s) makes the
+                                          loop second order: a gain below k keeps it damped
+                                          (RATE_GAIN_ROBOT_RANGE)
 REPEAT_NOISE etc.        constants        see their comments below
 ======================== ================ ====================================================
 
@@ -119,7 +148,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from app.experiment.mapping import Mode
+from app.experiment.mapping import Mode, VelocityMapping
 from app.experiment.session import RUNNING_STATES, HeadsetView, Session, SessionState
 
 FloatArray = npt.NDArray[np.float64]
@@ -134,6 +163,16 @@ TRUST_ANGLE_RAD = math.radians(40.0)
 #: is well conditioned), then waits this long.
 RETREAT_FRACTION = 1.0
 RETREAT_WAIT_S = 1.5
+#: Rate control (the velocity mapping, see the module docstring): the range of the closing rate
+#: a participant aims for when steering the desired effector it sees (1/s), and when steering
+#: the robot's lagging effector (the feedback hidden).
+RATE_GAIN_RANGE = (1.0, 1.5)
+RATE_GAIN_ROBOT_RANGE = (0.25, 0.4)
+#: How far from the anchor the hand is pushed at most, m and rad.
+RATE_MAX_HAND_M = 0.15
+RATE_MAX_HAND_RAD = math.radians(60.0)
+#: The hand follows its rate-control goal with this first-order time constant, s.
+RATE_HAND_TIME_CONSTANT_S = 0.15
 
 
 @dataclass(frozen=True)
@@ -163,6 +202,8 @@ class ParticipantParams:
     reach_gain_sd: float = 0.0
     repeat_overreach: float = 0.0
     lag_learning: float = 1.0
+    rate_gain: float = 1.2
+    rate_gain_robot: float = 0.3
     perception_rate_hz: float = 30.0
     submit_rate_hz: float = 240.0
 
@@ -199,6 +240,8 @@ class ParticipantParams:
             reach_gain_sd=u(0.05, 0.08),
             repeat_overreach=u(0.10, 0.18),
             lag_learning=u(1.3, 1.8),
+            rate_gain=u(*RATE_GAIN_RANGE),
+            rate_gain_robot=u(*RATE_GAIN_ROBOT_RANGE),
         )
 
     def as_dict(self) -> dict[str, float]:
@@ -284,6 +327,21 @@ def _norm(v: FloatArray) -> float:
     return math.hypot(x, y, z)
 
 
+def _grow(x: FloatArray, deadband: float) -> FloatArray:
+    """``x`` lengthened by ``deadband`` along itself (what the velocity mapping's ``shrink``
+    takes back off); zero stays zero."""
+    norm = _norm(x)
+    if norm <= 1e-12:
+        return np.zeros(3)
+    return np.asarray(x * (1.0 + deadband / norm), dtype=np.float64)
+
+
+def _capped(x: FloatArray, limit: float) -> FloatArray:
+    """``x`` shortened to ``limit`` along itself when longer."""
+    norm = _norm(x)
+    return x if norm <= limit else np.asarray(x * (limit / norm), dtype=np.float64)
+
+
 def _min_jerk(s: float) -> float:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
@@ -335,6 +393,14 @@ class SimulatedParticipant:
         #: Every movement made, in order (what it was, for which target, when, in session time).
         self.movements: list[MovementRecord] = []
         self.retreats = 0  # back-off-and-retry moves (the robot stuck at a limit)
+        # Rate control (the velocity mapping): the hand pose it holds its hand at, when (session
+        # time) it starts steering on the current target, whether it steers on the robot even
+        # with the feedback (impatient), the last tracking time and the open "push" record.
+        self._hand_goal: pin.SE3 | None = None
+        self._steer_from = math.inf
+        self._steer_on_robot = False
+        self._t_tracked = 0.0
+        self._push: int | None = None
 
     # ------------------------------------------------------------------ the tick
 
@@ -352,6 +418,8 @@ class SimulatedParticipant:
             )
             if self._move is not None:
                 self._advance(t)
+            elif self._hand_goal is not None:
+                self._track(t)
             self.session.submit_hand_pose(self._hand, t)
 
     @property
@@ -382,6 +450,20 @@ class SimulatedParticipant:
         f = _min_jerk(min(s, 1.0))
         f_rot = _min_jerk(min(s_rot, 1.0))
         self._hand = pin.SE3(pin.exp3(f_rot * move.dtheta).dot(move.R0), move.p0 + f * move.dp)
+
+    def _track(self, t: float) -> None:
+        """Rate control: the hand follows its goal with a first-order lag."""
+        goal = self._hand_goal
+        assert goal is not None
+        dt = t - self._t_tracked
+        self._t_tracked = t
+        if dt <= 0.0:
+            return
+        alpha = 1.0 - math.exp(-dt / RATE_HAND_TIME_CONSTANT_S)
+        dp, dtheta = _difference(self._hand, goal)
+        self._hand = pin.SE3(
+            pin.exp3(alpha * dtheta) @ self._hand.rotation, self._hand.translation + alpha * dp
+        )
 
     def _start_move(
         self,
@@ -443,6 +525,12 @@ class SimulatedParticipant:
         if seen.trials_started != self._trial_key or seen.target_index != self._target:
             self._new_target(t, seen, snap.mapping.mode)
             return
+        if isinstance(snap.mapping, VelocityMapping):
+            self._steer(t, seen, snap.mapping)
+            return
+        if self._hand_goal is not None:  # switched away from the velocity mode mid-trial
+            self._hand_goal = None
+            self._end_push(t)
         if self._move is not None or self._t_decide is None or t < self._t_decide:
             return
         self._decide(t, seen, snap)
@@ -458,6 +546,8 @@ class SimulatedParticipant:
         return found
 
     def _go_to_start(self, t: float) -> None:
+        self._hand_goal = None  # rate control ends with the trial
+        self._end_push(t)
         if self._going_to_start or self._move is not None:
             return
         self._going_to_start = True
@@ -494,6 +584,16 @@ class SimulatedParticipant:
         # The ballistic movement is planned when it starts; _decide with ballistic=True does it.
         self._t_decide = t + max(0.0, self.params.reaction_time_s - self.params.visual_delay_s)
         self._ballistic_pending = True
+        self._end_push(t)
+        if mode is Mode.VELOCITY:
+            # Rate control: steering starts after the same reaction time; till then the hand
+            # stays where it is.
+            self._steer_from = self._t_decide
+            self._steer_on_robot = False
+            self._t_last_action = t
+            if self._hand_goal is None:
+                self._hand_goal = self._hand.copy()
+                self._t_tracked = t
 
     def _decide(self, t: float, seen: HeadsetView, snap: HeadsetView) -> None:
         p = self.params
@@ -568,6 +668,68 @@ class SimulatedParticipant:
             return
         self.corrections += 1
         self._start_move(t, dp, dtheta, True)
+
+    def _steer(self, t: float, seen: HeadsetView, mapping: VelocityMapping) -> None:
+        """Rate control (the velocity mapping; see the module docstring): a P-controller on the
+        effector it sees, through the hand's displacement from the anchor."""
+        if t < self._steer_from or seen.T_world_target is None:
+            return
+        p = self.params
+        cfg = self.session.config
+        anchor = mapping.T_world_hand0
+        if self._hand_goal is None:
+            self._hand_goal, self._t_tracked = self._hand.copy(), t
+        if seen.in_tolerance:
+            self._hold(t, anchor)  # green: the effector still, and wait for the dwell
+            return
+        settled = self._robot_settled(t, seen, 0.005, math.radians(3.0))
+        if t - self._t_last_action > p.patience_s and settled:
+            # Not reached and the robot at rest: steer on the robot itself, more precisely.
+            self._steer_on_robot = True
+            self._threshold_scale *= 0.7
+            self._t_last_action = t
+        T_seen: pin.SE3 | None
+        if seen.feedback_visible and seen.T_world_desired is not None and not self._steer_on_robot:
+            T_seen, rate = seen.T_world_desired, p.rate_gain
+        else:
+            T_seen, rate = self._predicted_robot(t, seen), p.rate_gain_robot
+        if T_seen is None:
+            return
+        dp_e, dth_e = _difference(T_seen, seen.T_world_target)
+        scale = p.satisfied_fraction * self._threshold_scale
+        if _norm(dp_e) < scale * cfg.position_tolerance_m and _norm(dth_e) < scale * math.radians(
+            cfg.angle_tolerance_deg
+        ):
+            self._hold(t, anchor)
+            return
+        # The body twist that closes the seen error at `rate`, and the hand displacement that
+        # commands it (VelocityMapping.twist_for inverted: past the deadband, then capped).
+        xi = rate * pin.log6(T_seen.inverse() * seen.T_world_target).vector
+        push_p = _capped(_grow(xi[:3] / mapping.gain, mapping.deadband_m), RATE_MAX_HAND_M)
+        push_r = _capped(
+            _grow(xi[3:] / mapping.rotation_gain, mapping.deadband_rad), RATE_MAX_HAND_RAD
+        )
+        rng = self._rng
+        sd_p = p.endpoint_noise * _norm(push_p) + p.endpoint_noise_floor_m
+        sd_r = p.endpoint_noise * _norm(push_r) + p.endpoint_noise_floor_rad
+        push_p = push_p + rng.normal(0.0, sd_p / math.sqrt(3.0), 3)
+        push_r = push_r + rng.normal(0.0, sd_r / math.sqrt(3.0), 3)
+        self._hand_goal = anchor * pin.SE3(pin.exp3(push_r), push_p)
+        if self._push is None:
+            self._push = len(self.movements)
+            self.movements.append(MovementRecord("push", self._target, t, t))
+        else:
+            self.movements[self._push] = self.movements[self._push]._replace(t_end=t)
+
+    def _hold(self, t: float, anchor: pin.SE3) -> None:
+        """Rate control: the hand back to the anchor (inside the deadband: nothing moves)."""
+        self._hand_goal = anchor
+        self._end_push(t)
+
+    def _end_push(self, t: float) -> None:
+        if self._push is not None:
+            self.movements[self._push] = self.movements[self._push]._replace(t_end=t)
+            self._push = None
 
     def _retreat(self, t: float, H_goal: pin.SE3) -> None:
         """Move the hand part of the way back towards the start, wait, then a new ballistic."""
