@@ -29,9 +29,25 @@ FloatArray = npt.NDArray[np.float64]
 
 FEEDBACK_COLOUR = "#2ca02c"  # green: trials with feedback
 NO_FEEDBACK_COLOUR = "#d62ad6"  # magenta: trials without
-MODE_COLOURS = {"direct": "#d62728", "wand": "#1f77b4"}
+MODE_COLOURS = {
+    "direct": "#d62728",
+    "wand": "#1f77b4",
+    "scaled": "#ff7f0e",
+    "velocity": "#9467bd",
+}
+#: The paper's modes: what every figure draws when not told which conditions to draw.
 MODES = ("direct", "wand")
 DPI = 110
+
+
+def mode_colour(mode: str) -> str:
+    """The line colour of ``mode`` (grey for a mode without one)."""
+    return MODE_COLOURS.get(mode, "#555555")
+
+
+def _name(mode: str, labels: Mapping[str, str] | None) -> str:
+    """What a figure calls a mode: its condition label, else the mode's name capitalised."""
+    return (labels or {}).get(mode) or mode.capitalize()
 
 
 def box_stats(values: FloatArray, label: str = "") -> dict[str, object] | None:
@@ -69,13 +85,29 @@ def _no_data(ax: plt.Axes, text: str = "no data") -> None:
     ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="grey")
 
 
-def trial_boxplots(targets: pd.DataFrame, column: str, ylabel: str, title: str, path: Path) -> Path:
-    """Box plots of ``targets[column]`` per trial number, one panel per mode.
+def trial_boxplots(
+    targets: pd.DataFrame,
+    column: str,
+    ylabel: str,
+    title: str,
+    path: Path,
+    modes: Sequence[str] = MODES,
+    labels: Mapping[str, str] | None = None,
+) -> Path:
+    """Box plots of ``targets[column]`` per trial number, one panel per mode of ``modes`` (two
+    a row), titled by ``labels`` (mode -> condition label).
 
     ``targets`` has columns mode, trial_number, feedback and ``column`` (one row per target).
     """
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
-    for ax, mode in zip(axes, MODES, strict=True):
+    n_rows = max(1, math.ceil(len(modes) / 2))
+    n_cols = 1 if len(modes) == 1 else 2
+    fig, grid = plt.subplots(
+        n_rows, n_cols, figsize=(11, 0.6 + 3.6 * n_rows), sharey=True, squeeze=False
+    )
+    axes = list(grid.flat)
+    for ax in axes[len(modes) :]:
+        ax.set_visible(False)
+    for ax, mode in zip(axes, modes, strict=False):
         rows = targets[targets["mode"] == mode] if len(targets) else targets
         stats_list: list[dict[str, object]] = []
         colours: list[str] = []
@@ -104,10 +136,11 @@ def trial_boxplots(targets: pd.DataFrame, column: str, ylabel: str, title: str, 
             ax.set_xticks(positions)
         else:
             _no_data(ax)
-        ax.set_title(f"{mode.capitalize()} mapping")
+        ax.set_title(f"{_name(mode, labels)} mapping")
         ax.set_xlabel("trial number")
         ax.grid(axis="y", alpha=0.3)
-    axes[0].set_ylabel(ylabel)
+    for row in grid:
+        row[0].set_ylabel(ylabel)
     fig.legend(
         handles=[
             Patch(facecolor=FEEDBACK_COLOUR, label="with feedback"),
@@ -126,6 +159,7 @@ def profile_figure(
     splits: Mapping[str, PhaseSplit],
     mode: str,
     path: Path,
+    label: str | None = None,
 ) -> Path:
     """Median normalised error and speed profiles with sd bands, phase split dotted.
 
@@ -145,7 +179,7 @@ def profile_figure(
             if summary.n_targets == 0:
                 _no_data(ax)
             else:
-                colour = MODE_COLOURS[mode]
+                colour = mode_colour(mode)
                 ax.plot(summary.grid, median, color=colour, linewidth=2, label="median")
                 ax.fill_between(
                     summary.grid, median - sd, median + sd, color=colour, alpha=0.25, label="± sd"
@@ -164,29 +198,34 @@ def profile_figure(
             ax.grid(alpha=0.3)
         axes[1, col].set_xlabel("normalised time (target shown → reached)")
     fig.suptitle(
-        f"{mode.capitalize()} mapping: desired effector, trials with feedback — median motion and "
-        "speed profiles",
+        f"{label or mode.capitalize()} mapping: desired effector, trials with feedback — median "
+        "motion and speed profiles",
         fontsize=10,
     )
     fig.tight_layout()
     return _save(fig, path)
 
 
-def ballistic_figure(profiles: Mapping[str, Mapping[str, BallisticProfile]], path: Path) -> Path:
+def ballistic_figure(
+    profiles: Mapping[str, Mapping[str, BallisticProfile]],
+    path: Path,
+    modes: Sequence[str] = MODES,
+    labels: Mapping[str, str] | None = None,
+) -> Path:
     """The hand in the ballistic phase (trials with feedback), normalised in time and amplitude:
     median trajectories (left) and velocities (right), translation solid and rotation dashed,
-    one colour per mode, interquartile bands."""
+    one colour per mode of ``modes``, interquartile bands."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharex=True)
     drawn = False
-    for mode in MODES:
-        colour = MODE_COLOURS[mode]
+    for mode in modes:
+        colour = mode_colour(mode)
         for component, style in (("position", "-"), ("angle", "--")):
             p = profiles.get(mode, {}).get(component)
             if p is None or p.n_targets == 0:
                 continue
             drawn = True
             label = (
-                f"{mode.capitalize()} {'translation' if component == 'position' else 'rotation'}"
+                f"{_name(mode, labels)} {'translation' if component == 'position' else 'rotation'}"
             )
             for ax, median, low, high in (
                 (axes[0], p.error_median, p.error_q25, p.error_q75),
@@ -217,17 +256,19 @@ def coordination_figure(
     medians: Mapping[str, CoordinationCurve],
     stream: str,
     path: Path,
+    modes: Sequence[str] = MODES,
+    labels: Mapping[str, str] | None = None,
 ) -> Path:
     """Ballistic-phase spatial coordination: rotation vs position normalised error.
 
     ``per_participant[mode][label]`` light curves, ``medians[mode]`` bold with black outline,
-    and the ``y = x`` line.
+    and the ``y = x`` line, for each mode of ``modes``.
     """
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1, label="y = x")
     drawn = False
-    for mode in MODES:
-        colour = MODE_COLOURS[mode]
+    for mode in modes:
+        colour = mode_colour(mode)
         for curve in per_participant.get(mode, {}).values():
             if curve.n_targets:
                 ax.plot(curve.position, curve.rotation, color=colour, alpha=0.25, linewidth=1)
@@ -240,7 +281,7 @@ def coordination_figure(
                 median.rotation,
                 color=colour,
                 linewidth=2.5,
-                label=f"{mode.capitalize()}: median of participants",
+                label=f"{_name(mode, labels)}: median of participants",
             )
             drawn = True
     if not drawn:
@@ -328,13 +369,17 @@ def pvalue_figure(
     test_name: str,
     path: Path,
 ) -> Path:
-    """Heat maps of the 4x4 pairwise p-value matrices, one per question, values written in."""
-    fig, axes = plt.subplots(2, 3, figsize=(15, 9.5))
+    """Heat maps of the pairwise p-value matrices (one row and column per condition of
+    ``labels``), one per question, values written in."""
+    crowded = len(labels) > 4  # a design's conditions: smaller numbers, labels turned
+    fig, axes = plt.subplots(2, 3, figsize=(18, 13) if crowded else (15, 9.5))
     fig.subplots_adjust(left=0.07, right=0.85, wspace=0.5, hspace=0.35)
     short = [lbl.replace(", ", "\n") for lbl in labels]
+    value_size = 5.5 if crowded else 8
     image = None
     for ax, (question, text) in zip(axes.flat, question_text.items(), strict=True):
-        matrix = np.asarray(pvalues.get(question, np.full((4, 4), np.nan)))
+        n = len(labels)
+        matrix = np.asarray(pvalues.get(question, np.full((n, n), np.nan)))
         image = ax.imshow(
             np.where(np.isfinite(matrix), matrix, np.nan), vmin=0, vmax=1, cmap="viridis_r"
         )
@@ -349,13 +394,13 @@ def pvalue_figure(
                     txt,
                     ha="center",
                     va="center",
-                    fontsize=8,
+                    fontsize=value_size,
                     fontweight="bold" if bold else "normal",
                     # viridis_r is light for small p and dark for large p.
                     color="white" if np.isfinite(value) and value > 0.5 else "black",
                 )
         ax.set_xticks(range(len(short)))
-        ax.set_xticklabels(short, fontsize=7)
+        ax.set_xticklabels(short, fontsize=7, rotation=90 if crowded else 0)
         ax.set_yticks(range(len(short)))
         ax.set_yticklabels(short, fontsize=7)
         ax.set_title(f"{question}: {text}", fontsize=9)

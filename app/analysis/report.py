@@ -17,7 +17,7 @@ import multiprocessing
 import os
 import sqlite3
 import sys
-from collections import Counter, defaultdict
+from collections import defaultdict
 from collections.abc import Callable, Collection
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -71,6 +71,7 @@ from app.analysis.stats import (
     QuestionnaireStats,
     condition_label,
     questionnaire_stats,
+    wilcoxon_paired,
 )
 from app.data.text import neutralise_cell, neutralise_frame
 from app.errors import StorageError
@@ -125,9 +126,22 @@ class StudyAnalysis:
     n_simulated: int = 0
     #: mode -> the study design's condition label (``Direct``, ``Wand`` in the paper's).
     condition_labels: dict[str, str] = field(default_factory=dict)
-    #: every session ran the paper's design (or stored none, as before designs were stored):
-    #: the report then has the paper's figures; otherwise the design's conditions only.
+    #: every session ran the paper's design (or stored none, as before designs were stored).
     paper_design: bool = True
+    #: the modes compared, in the design's order (the paper's: direct, wand), then any other
+    #: recorded; every figure has a panel or a curve for each.
+    modes: tuple[str, ...] = MODES
+    #: the (mode, feedback) conditions of the summary and the questionnaire statistics (the
+    #: paper's four for the paper's design; else those the trials ran, in ``modes`` order).
+    conditions: tuple[tuple[str, bool], ...] = CONDITIONS
+
+    def label(self, mode: str) -> str:
+        """The design's label of ``mode`` (its name capitalised when the design has none)."""
+        return self.condition_labels.get(mode) or mode.capitalize()
+
+    def condition_name(self, mode: str, feedback: bool) -> str:
+        """``"Wand, feedback"``: a (mode, feedback) condition as the tables and figures name it."""
+        return condition_label(mode, feedback, self.condition_labels.get(mode))
 
 
 TARGET_COLUMNS = (
@@ -151,12 +165,11 @@ TARGET_COLUMNS = (
 )
 
 
-def _paper_trials(
+def _analysed_trials(
     conn: sqlite3.Connection, trials: list[TrialInfo]
 ) -> tuple[list[TrialInfo], list[str]]:
-    """The trials this report compares: the paper's two mappings, without a mode change while
-    they ran; and a note for each kind of trial left out (the hybrid modes' trials, and
-    practice trials switched between modes: their samples mix mappings)."""
+    """The trials this report compares: every mapping's, except those with a mode change while
+    they ran (practice runs: their samples mix mappings), with a note when some are left out."""
     switched = {
         int(r[0])
         for r in conn.execute(
@@ -164,21 +177,14 @@ def _paper_trials(
             " AND trial_id IS NOT NULL"
         )
     }
-    hybrid = Counter(t.mode for t in trials if t.mode not in MODES)
-    mixed = sum(1 for t in trials if t.mode in MODES and t.trial_id in switched)
+    mixed = sum(1 for t in trials if t.trial_id in switched)
     notes: list[str] = []
-    if hybrid:
-        counts = ", ".join(f"{n} {mode}" for mode, n in sorted(hybrid.items()))
-        notes.append(
-            f"Trials in the hybrid mappings are not analysed ({counts}): this report compares "
-            "the paper's Direct and Wand conditions."
-        )
     if mixed:
         notes.append(
             f"{mixed} trial(s) switched mapping while running (practice runs) are not "
             "analysed: their samples mix mappings."
         )
-    kept = [t for t in trials if t.mode in MODES and t.trial_id not in switched]
+    kept = [t for t in trials if t.trial_id not in switched]
     return kept, notes
 
 
@@ -196,7 +202,7 @@ def analyse(
     stored designs, else the paper's).
     """
     notes: list[str] = []
-    trials, skipped = _paper_trials(conn, load_trials(conn))
+    trials, skipped = _analysed_trials(conn, load_trials(conn))
     notes.extend(skipped)
     participants = participant_labels(conn)
     if participants_only is not None:
@@ -205,8 +211,19 @@ def analyse(
         participants = [p for p in participants if p in keep]
     labels, paper, design_notes = condition_labels(conn, design)
     notes.extend(design_notes)
-    # The paper's two modes always (its figures have a panel each), then any other recorded.
-    modes = (*MODES, *sorted({t.mode for t in trials} - set(MODES)))
+    # The design's conditions in its order (the paper's: direct, wand; each figure has a panel
+    # or a curve for each, data or not), then any other mode recorded.
+    modes = (*labels, *sorted({t.mode for t in trials} - set(labels)))
+    # The paper's four conditions always for its design (its tables and matrices have them),
+    # else those the trials ran; then any other the trials ran.
+    ran = {(t.mode, t.feedback) for t in trials}
+    conditions = CONDITIONS if paper else ()
+    conditions += tuple(
+        (m, fb)
+        for m in modes
+        for fb in (True, False)
+        if (m, fb) in ran and (m, fb) not in conditions
+    )
     rows: list[tuple[object, ...]] = []
     # (participant, mode) -> key -> list of (K, n) arrays; trials with feedback only.
     profile_parts: dict[tuple[str, str], dict[str, list[FloatArray]]] = defaultdict(
@@ -327,7 +344,7 @@ def analyse(
     answers = load_questionnaires(conn)
     if participants_only is not None:
         answers = answers[answers["participant"].isin(set(participants))].reset_index(drop=True)
-    qstats = questionnaire_stats(answers)
+    qstats = questionnaire_stats(answers, conditions, labels)
     notes.extend(qstats.notes)
     rates = sorted({t.sample_rate_hz for t in trials})
     return StudyAnalysis(
@@ -349,6 +366,8 @@ def analyse(
         n_simulated=simulated_participants(conn),
         condition_labels=labels,
         paper_design=paper,
+        modes=modes,
+        conditions=conditions,
     )
 
 
@@ -395,7 +414,7 @@ def summary_table(analysis: StudyAnalysis) -> pd.DataFrame:
     """Participants, targets reached and median time per target, per mode and feedback."""
     rows = []
     t = analysis.targets
-    for mode, feedback in CONDITIONS:
+    for mode, feedback in analysis.conditions:
         sel = t[(t["mode"] == mode) & (t["feedback"] == feedback)] if len(t) else t
         times = sel["time_s"].to_numpy(dtype=np.float64) if len(sel) else np.zeros(0)
         finite = times[np.isfinite(times)]
@@ -470,6 +489,7 @@ def split_table(analysis: StudyAnalysis) -> pd.DataFrame:
     return pd.DataFrame(
         [
             {
+                "condition": analysis.label(mode),
                 "mode": mode,
                 "component": component,
                 "targets": analysis.profiles[mode][component].n_targets,
@@ -478,7 +498,7 @@ def split_table(analysis: StudyAnalysis) -> pd.DataFrame:
                 "median motion ends at": split.motion_end_fraction,
                 "method": split.method,
             }
-            for mode in MODES
+            for mode in analysis.modes
             for component, split in analysis.splits[mode].items()
         ]
     )
@@ -487,7 +507,7 @@ def split_table(analysis: StudyAnalysis) -> pd.DataFrame:
 def profile_table(analysis: StudyAnalysis) -> pd.DataFrame:
     """Median and sd profiles in long form (mode, component, t, error/speed median/sd)."""
     frames = []
-    for mode in MODES:
+    for mode in analysis.modes:
         for component, s in analysis.profiles[mode].items():
             frames.append(
                 pd.DataFrame(
@@ -509,7 +529,7 @@ def coordination_table(analysis: StudyAnalysis) -> pd.DataFrame:
     """Every coordination curve in long form (stream, mode, participant or 'median', point)."""
     frames = []
     for stream in STREAMS:
-        for mode in MODES:
+        for mode in analysis.modes:
             curves = dict(analysis.coordination[stream][mode])
             curves["median"] = analysis.coordination_median[stream][mode]
             for label, c in curves.items():
@@ -536,12 +556,13 @@ def coordination_side_table(analysis: StudyAnalysis) -> pd.DataFrame:
     below it (the side is the mean of rotation - position error along the curve)."""
     rows = []
     for stream in STREAMS:
-        for mode in MODES:
+        for mode in analysis.modes:
             sides = [coordination_side(c) for c in analysis.coordination[stream][mode].values()]
             sides = [v for v in sides if np.isfinite(v)]
             rows.append(
                 {
                     "stream": STREAM_TEXT[stream],
+                    "condition": analysis.label(mode),
                     "mode": mode,
                     "median curve: mean(rotation - position)": coordination_side(
                         analysis.coordination_median[stream][mode]
@@ -554,9 +575,108 @@ def coordination_side_table(analysis: StudyAnalysis) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+#: The per-target metrics compared between conditions (participants' medians): column -> text.
+COMPARED_METRICS = {
+    "time_s": "time per target (s)",
+    "overshoot_position_pct": "overshoot, translation (%)",
+    "overshoot_angle_pct": "overshoot, rotation (%)",
+}
+#: The desired effector's coordination side per participant (trials with feedback).
+COORDINATION_METRIC = "coordination side, desired (rotation - position)"
+
+
+def participant_medians(analysis: StudyAnalysis) -> pd.DataFrame:
+    """One row per (participant, mode, feedback): the median of each compared metric over the
+    participant's targets in that condition (the time over the targets reached), and, for the
+    trials with feedback, the side of its desired-effector coordination curve."""
+    t = analysis.targets
+    columns = ["participant", "mode", "feedback", *COMPARED_METRICS, COORDINATION_METRIC]
+    if t.empty:
+        return pd.DataFrame(columns=columns)
+    frame = (
+        t.groupby(["participant", "mode", "feedback"])[list(COMPARED_METRICS)]
+        .median()
+        .reset_index()
+    )
+    sides = []
+    for row in frame.itertuples(index=False):
+        curve = analysis.coordination["des"].get(str(row.mode), {}).get(str(row.participant))
+        side = coordination_side(curve) if row.feedback and curve is not None else math.nan
+        sides.append(side if curve is not None and curve.n_targets else math.nan)
+    frame[COORDINATION_METRIC] = sides
+    return frame[columns]
+
+
+def comparison_table(analysis: StudyAnalysis) -> pd.DataFrame:
+    """Paired comparisons over participants of their medians (:func:`participant_medians`):
+    every pair of conditions in the trials with feedback, and each condition with against
+    without feedback; the questionnaires' test (:func:`app.analysis.stats.wilcoxon_paired`)."""
+    medians = participant_medians(analysis)
+    rows: list[dict[str, object]] = []
+    modes = [m for m in analysis.modes if (medians["mode"] == m).any()]
+
+    def column(mode: str, feedback: bool, metric: str) -> pd.Series:
+        sel = medians[(medians["mode"] == mode) & (medians["feedback"] == feedback)]
+        return sel.set_index("participant")[metric].astype(np.float64)
+
+    def add(comparison: str, metric: str, a: tuple[str, bool], b: tuple[str, bool]) -> None:
+        x, y = column(*a, metric), column(*b, metric)
+        if x.dropna().empty or y.dropna().empty:
+            return
+        both = pd.concat([x.rename("a"), y.rename("b")], axis=1)
+        res = wilcoxon_paired(both["a"].to_numpy(), both["b"].to_numpy())
+        rows.append(
+            {
+                "comparison": comparison,
+                "metric": COMPARED_METRICS.get(metric, metric),
+                "condition a": analysis.condition_name(*a),
+                "condition b": analysis.condition_name(*b),
+                "participants (pairs)": res.n,
+                "median a": float(x.median()),
+                "median b": float(y.median()),
+                "statistic": res.statistic,
+                "p": res.p_value,
+                "note": res.note,
+            }
+        )
+
+    for metric in (*COMPARED_METRICS, COORDINATION_METRIC):
+        for i, first in enumerate(modes):
+            for second in modes[i + 1 :]:
+                add("between conditions, with feedback", metric, (first, True), (second, True))
+    for metric in COMPARED_METRICS:
+        for mode in modes:
+            add("feedback effect", metric, (mode, True), (mode, False))
+    columns = ["comparison", "metric", "condition a", "condition b", "participants (pairs)",
+               "median a", "median b", "statistic", "p", "note"]  # fmt: skip
+    return pd.DataFrame(rows, columns=columns)
+
+
+def learning_table(analysis: StudyAnalysis) -> pd.DataFrame:
+    """Per condition and trial number (the order a participant ran them in that condition): the
+    medians over every target of the time (reached ones) and the overshoots."""
+    t = analysis.targets
+    rows: list[dict[str, object]] = []
+    for mode in analysis.modes:
+        sel = t[t["mode"] == mode] if len(t) else t
+        for number in sorted(sel["trial_number"].unique()) if len(sel) else []:
+            trial = sel[sel["trial_number"] == number]
+            row: dict[str, object] = {
+                "condition": analysis.label(mode),
+                "mode": mode,
+                "trial": int(number),
+                "feedback": "with" if bool(trial["feedback"].iloc[0]) else "without",
+                "participants": int(trial["participant"].nunique()),
+            }
+            for metric, text in COMPARED_METRICS.items():
+                row[f"median {text}"] = float(trial[metric].median())
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def pvalue_table(analysis: StudyAnalysis) -> pd.DataFrame:
-    """The 4x4 p-value matrices stacked: one row per (question, condition)."""
-    labels = [condition_label(*c) for c in CONDITIONS]
+    """The p-value matrices stacked: one row per (question, condition)."""
+    labels = [analysis.condition_name(*c) for c in analysis.conditions]
     frames = []
     for question, matrix in analysis.questionnaire.pvalues.items():
         frame = pd.DataFrame(matrix, columns=labels)
@@ -708,9 +828,14 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
     t = analysis.targets
     summary = summary_table(analysis)
     conditions = condition_table(analysis)
+    comparisons = comparison_table(analysis)
+    learning = learning_table(analysis)
     tables: dict[str, pd.DataFrame] = {
         "conditions.csv": conditions,
         "summary.csv": summary,
+        "comparisons.csv": comparisons,
+        "learning.csv": learning,
+        "participant_medians.csv": participant_medians(analysis),
         "targets.csv": t,
         "phase_split.csv": split_table(analysis),
         "profiles.csv": profile_table(analysis),
@@ -721,9 +846,6 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         "questionnaire_wilcoxon.csv": analysis.questionnaire.pairs,
         "questionnaire_pvalues.csv": pvalue_table(analysis),
     }
-    if not analysis.paper_design:  # the paper's tables are of its four conditions
-        kept = ("conditions.csv", "targets.csv", "questionnaire_answers.csv")
-        tables = {name: tables[name] for name in kept}
     for name, frame in tables.items():
         # A label a spreadsheet would run as a formula is prefixed (app.data.text).
         neutralise_frame(frame).to_csv(out / name, index=False)
@@ -741,19 +863,19 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         "<h2>Conditions of the study design</h2>",
         _html_table(conditions) if not conditions.empty else "<p class='note'>No targets.</p>",
     ]
-    if analysis.paper_design:
-        parts += ["<h2>Summary</h2>", _html_table(summary)]
-    else:
+    if not analysis.paper_design:
+        names = ", ".join(analysis.label(m) for m in analysis.modes)
         parts.append(
             "<p class='note'>The study design is not the paper's: the report compares its "
-            "conditions (above, and conditions.csv; targets.csv has every target) and leaves "
-            "out the paper's figures, which are drawn for its Direct and Wand conditions.</p>"
+            f"{len(analysis.modes)} conditions ({html.escape(names)}), each with the paper's "
+            "analysis, and every pair of them (Comparisons below).</p>"
         )
+    parts += ["<h2>Summary</h2>", _html_table(summary)]
     for note in analysis.notes:
         parts.append(f"<p class='note'>{html.escape(note)}</p>")
     parts += ["<h2>Definitions</h2>", DEFINITIONS]
-    if not analysis.paper_design:
-        return _finish(parts, tables, jobs, out)
+    modes = analysis.modes
+    labels = {mode: analysis.label(mode) for mode in modes}
 
     have_targets = not t.empty and analysis.n_samples > 0
     parts.append("<h2>Time per target, overshoot and response time</h2>")
@@ -802,23 +924,44 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         for name, column, ylabel, title in boxes:
             if column != "time_s" and not have_targets:
                 continue
-            jobs.append((figures.trial_boxplots, (t, column, ylabel, title, out / name)))
+            jobs.append(
+                (figures.trial_boxplots, (t, column, ylabel, title, out / name, modes, labels))
+            )
             parts += [f"<h3>{html.escape(title)}</h3>", _img(name, title)]
         if not have_targets:
             parts.append("<p class='note'>No samples: overshoot and response times need them.</p>")
+        parts += [
+            "<h3>Learning: medians per trial of each condition</h3>",
+            _html_table(learning),
+            "<h2>Comparisons between conditions</h2>",
+            "<p>Each participant's median per condition (time per target over the targets "
+            "reached, overshoot over all targets, the side of the desired effector's "
+            "coordination curve), compared over the participants who ran both conditions with "
+            f"the {html.escape(TEST_NAME)}: every pair of conditions in the trials with "
+            "feedback, and each condition with against without feedback.</p>",
+            _html_table(comparisons)
+            if not comparisons.empty
+            else "<p class='note'>No condition has data to compare.</p>",
+        ]
 
     parts.append("<h2>Normalised motion and speed profiles (desired effector)</h2>")
     if have_targets:
         parts.append(_html_table(split_table(analysis)))
-        for mode in MODES:
+        for mode in modes:
             name = f"profiles_{mode}.png"
             jobs.append(
                 (
                     figures.profile_figure,
-                    (analysis.profiles[mode], analysis.splits[mode], mode, out / name),
+                    (
+                        analysis.profiles[mode],
+                        analysis.splits[mode],
+                        mode,
+                        out / name,
+                        labels[mode],
+                    ),
                 )
             )
-            parts.append(_img(name, f"{mode} profiles"))
+            parts.append(_img(name, f"{labels[mode]} profiles"))
         parts.append("<h2>Spatial coordination in the ballistic phase</h2>")
         for stream in STREAMS:
             name = f"coordination_{stream}.png"
@@ -830,6 +973,8 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
                         analysis.coordination_median[stream],
                         stream,
                         out / name,
+                        modes,
+                        labels,
                     ),
                 )
             )
@@ -837,21 +982,30 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         parts.append(_html_table(coordination_side_table(analysis)))
         parts.append("<h2>Hand motion in the ballistic phase</h2>")
         jobs.append(
-            (figures.ballistic_figure, (analysis.hand_ballistic, out / "hand_ballistic.png"))
+            (
+                figures.ballistic_figure,
+                (analysis.hand_ballistic, out / "hand_ballistic.png", modes, labels),
+            )
         )
         parts.append(_img("hand_ballistic.png", "hand ballistic trajectories and velocities"))
     else:
         parts.append("<p class='note'>No samples: no profiles and no coordination curves.</p>")
 
     parts.append("<h2>Questionnaires</h2>")
-    labels = [condition_label(*c) for c in CONDITIONS]
+    condition_names = [analysis.condition_name(*c) for c in analysis.conditions]
     if analysis.answers.empty:
         parts.append("<p class='note'>No questionnaires in the database: no statistics.</p>")
     else:
         jobs.append(
             (
                 figures.questionnaire_figure,
-                (analysis.answers, CONDITIONS, labels, QUESTION_TEXT, out / "questionnaire.png"),
+                (
+                    analysis.answers,
+                    analysis.conditions,
+                    condition_names,
+                    QUESTION_TEXT,
+                    out / "questionnaire.png",
+                ),
             )
         )
         jobs.append(
@@ -859,7 +1013,7 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
                 figures.pvalue_figure,
                 (
                     analysis.questionnaire.pvalues,
-                    labels,
+                    condition_names,
                     QUESTION_TEXT,
                     TEST_NAME,
                     out / "pvalues.png",

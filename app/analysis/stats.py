@@ -1,17 +1,19 @@
 """Questionnaire statistics: Shapiro-Wilk per group and paired Wilcoxon signed-rank tests.
 
-Four conditions (mode x feedback) per question. Each participant answers once per condition, so
-the comparisons are paired by participant: for every pair of conditions, the participants who
-answered both enter a two-sided Wilcoxon signed-rank test (``scipy.stats.wilcoxon``,
-``zero_method="wilcox"``: zero differences are dropped). The exact null distribution is used
-when there are no ties and no zero differences, the normal approximation otherwise. Situations
-where a test cannot be computed give NaN and a note, never an exception.
+The paper's four conditions (mode x feedback) per question, or a design's. Each participant
+answers once per condition, so the comparisons are paired by participant: for every pair of
+conditions, the participants who answered both enter a two-sided Wilcoxon signed-rank test
+(``scipy.stats.wilcoxon``, ``zero_method="wilcox"``: zero differences are dropped). The exact
+null distribution is used when there are no ties and no zero differences, the normal
+approximation otherwise. Situations where a test cannot be computed give NaN and a note, never
+an exception.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -48,9 +50,10 @@ QUESTION_TEXT = {
 }
 
 
-def condition_label(mode: str, feedback: bool) -> str:
-    """Human-readable condition name, e.g. ``"Wand, no feedback"``."""
-    return f"{mode.capitalize()}, {'feedback' if feedback else 'no feedback'}"
+def condition_label(mode: str, feedback: bool, name: str | None = None) -> str:
+    """Human-readable condition name, e.g. ``"Wand, no feedback"`` (``name``: the design's
+    label of the mode, instead of the mode's name capitalised)."""
+    return f"{name or mode.capitalize()}, {'feedback' if feedback else 'no feedback'}"
 
 
 class TestResult(NamedTuple):
@@ -114,8 +117,9 @@ def wilcoxon_paired(x: FloatArray, y: FloatArray) -> TestResult:
 class QuestionnaireStats(NamedTuple):
     """Statistics of every question.
 
-    ``normality``: one row per (question, condition) with n, W, p, note. ``pvalues[q]``: 4x4
-    matrix in :data:`CONDITIONS` order (NaN on the diagonal and where no test was possible).
+    ``normality``: one row per (question, condition) with n, W, p, note. ``pvalues[q]``: square
+    matrix in the conditions' order (:data:`CONDITIONS` by default; NaN on the diagonal and
+    where no test was possible).
     ``pairs``: one row per (question, condition a, condition b) with n, statistic, p, note.
     ``notes``: report-level notes (e.g. no questionnaires at all).
     """
@@ -126,20 +130,35 @@ class QuestionnaireStats(NamedTuple):
     notes: list[str]
 
 
-def _paired_table(answers: pd.DataFrame, question: str) -> pd.DataFrame:
+def _paired_table(
+    answers: pd.DataFrame, question: str, conditions: Sequence[tuple[str, bool]]
+) -> pd.DataFrame:
     """participant x condition table of one question's answers (NaN where not answered)."""
     table = answers.pivot_table(
         index="participant", columns=["mode", "feedback"], values=question, aggfunc="first"
     )
-    return table.reindex(columns=pd.MultiIndex.from_tuples(CONDITIONS, names=["mode", "feedback"]))
+    return table.reindex(
+        columns=pd.MultiIndex.from_tuples(list(conditions), names=["mode", "feedback"])
+    )
 
 
-def questionnaire_stats(answers: pd.DataFrame) -> QuestionnaireStats:
+def questionnaire_stats(
+    answers: pd.DataFrame,
+    conditions: Sequence[tuple[str, bool]] = CONDITIONS,
+    names: Mapping[str, str] | None = None,
+) -> QuestionnaireStats:
     """Shapiro-Wilk per group and pairwise Wilcoxon p-values per question.
 
     ``answers`` has columns participant, mode, feedback, q1..q6 (as
-    :func:`app.analysis.data.load_questionnaires` returns).
+    :func:`app.analysis.data.load_questionnaires` returns); ``conditions`` the (mode, feedback)
+    pairs compared, in the matrices' order (the paper's four by default); ``names`` the design's
+    label of each mode.
     """
+    conds = tuple(conditions)
+
+    def label(mode: str, feedback: bool) -> str:
+        return condition_label(mode, feedback, (names or {}).get(mode))
+
     notes: list[str] = []
     normality_rows: list[dict[str, object]] = []
     pair_rows: list[dict[str, object]] = []
@@ -153,31 +172,31 @@ def questionnaire_stats(answers: pd.DataFrame) -> QuestionnaireStats:
             f"{MIN_PARTICIPANTS}, so their p-values are not computed"
         )
     for question in QUESTIONS:
-        matrix = np.full((len(CONDITIONS), len(CONDITIONS)), math.nan)
+        matrix = np.full((len(conds), len(conds)), math.nan)
         if not answers.empty:
-            table = _paired_table(answers, question)
-            columns = [table[c].to_numpy(dtype=np.float64) for c in CONDITIONS]
-            for (mode, feedback), values in zip(CONDITIONS, columns, strict=True):
+            table = _paired_table(answers, question, conds)
+            columns = [table[c].to_numpy(dtype=np.float64) for c in conds]
+            for (mode, feedback), values in zip(conds, columns, strict=True):
                 res = shapiro(values)
                 normality_rows.append(
                     {
                         "question": question,
-                        "condition": condition_label(mode, feedback),
+                        "condition": label(mode, feedback),
                         "n": res.n,
                         "W": res.statistic,
                         "p": res.p_value,
                         "note": res.note,
                     }
                 )
-            for i in range(len(CONDITIONS)):
-                for j in range(i + 1, len(CONDITIONS)):
+            for i in range(len(conds)):
+                for j in range(i + 1, len(conds)):
                     res = wilcoxon_paired(columns[i], columns[j])
                     matrix[i, j] = matrix[j, i] = res.p_value
                     pair_rows.append(
                         {
                             "question": question,
-                            "condition_a": condition_label(*CONDITIONS[i]),
-                            "condition_b": condition_label(*CONDITIONS[j]),
+                            "condition_a": label(*conds[i]),
+                            "condition_b": label(*conds[j]),
                             "n": res.n,
                             "statistic": res.statistic,
                             "p": res.p_value,

@@ -1,5 +1,6 @@
 """``wand-teleop report`` on a study with trials in the hybrid modes and a trial switched
-between modes: it does not crash, leaves them out and says so."""
+between modes: it analyses the hybrid modes' trials beside the paper's, and leaves the switched
+one out with a note."""
 
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ def _copy_trial(conn: sqlite3.Connection, trial_id: int, mode: str) -> int:
     return new
 
 
-def test_the_report_leaves_out_hybrid_and_switched_trials_with_a_note(tmp_path: Path) -> None:
+def test_the_report_analyses_hybrid_trials_and_leaves_out_switched_ones(tmp_path: Path) -> None:
     study = write_synthetic_study(
         tmp_path / "s.sqlite", participants=2, trial_numbers=(1,), targets_per_trial=4
     )
@@ -58,9 +59,14 @@ def test_the_report_leaves_out_hybrid_and_switched_trials_with_a_note(tmp_path: 
     out = tmp_path / "report"
     assert main(["report", "--db", str(study.path), "--out", str(out), "--no-progress"]) == 0
     html = (out / "index.html").read_text(encoding="utf-8")
-    assert "Trials in the hybrid mappings are not analysed (1 scaled, 1 velocity)" in html
+    assert "not analysed (" not in html
     assert "1 trial(s) switched mapping while running" in html
     targets = pd.read_csv(out / "targets.csv")
-    assert not {velocity, scaled, switched} & set(targets["trial_id"])
-    assert set(targets["mode"]) == {"direct", "wand"}
-    assert first in set(targets["trial_id"])
+    assert {velocity, scaled, first} <= set(targets["trial_id"])
+    assert switched not in set(targets["trial_id"])
+    assert set(targets["mode"]) == {"direct", "wand", "scaled", "velocity"}
+    # The paper's four conditions, then the hybrids' (practice trials, with feedback).
+    summary = pd.read_csv(out / "summary.csv")
+    assert list(summary["mode"])[:6] == ["direct", "direct", "wand", "wand", "scaled", "velocity"]
+    assert (summary["targets"][4:6] == 4).all()
+    assert (out / "profiles_scaled.png").is_file() and (out / "profiles_velocity.png").is_file()

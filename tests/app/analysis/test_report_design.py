@@ -85,8 +85,15 @@ def test_the_report_compares_the_designs_conditions(
     assert conditions["median time per target (s)"].notna().all()
     page = (out / "index.html").read_text()
     assert "Wand 35 cm" in page and "not the paper's" in page
-    assert not (out / "profiles_direct.png").exists()  # the paper's figures are left out
-    assert not (out / "summary.csv").exists()
+    # The paper's analysis, per condition of the design, in its order and with its labels.
+    assert (out / "profiles_direct.png").is_file() and (out / "profiles_wand.png").is_file()
+    summary = pd.read_csv(out / "summary.csv")
+    assert list(summary["mode"])[:4] == ["wand", "wand", "direct", "direct"]
+    comparisons = pd.read_csv(out / "comparisons.csv")
+    between = comparisons[comparisons["comparison"] == "between conditions, with feedback"]
+    assert set(zip(between["condition a"], between["condition b"], strict=True)) == {
+        ("Wand 35 cm, feedback", "Hand-locked, feedback")
+    }
 
 
 def test_report_design_overrides_the_labels_and_a_bad_one_exits_2(
