@@ -3,8 +3,13 @@
 Tables (one row per observation, one column per variable, ids and participant labels repeated
 so that each file can be used alone in pandas or R):
 
-- ``participants``, ``sessions`` (with ``participant_label``), ``registrations`` (the 4x4
-  matrix as ``m00`` .. ``m33``, row-major, metres), ``trials``;
+- ``participants``, ``sessions`` (with ``participant_label`` and the study design it ran:
+  ``design_name``, the ``[study]`` name of its file, and ``design_sha256``; NULL before designs
+  were stored, schema version 3), ``designs`` (one row per design the sessions ran:
+  ``design_sha256``, ``design_name``, ``design_text``, the file's whole text, and ``sessions``,
+  how many ran it), ``registrations`` (the 4x4 matrix as ``m00`` .. ``m33``, row-major,
+  metres), ``trials`` (with ``mapping_json``: the mapping's mode and parameters at the trial's
+  start, ``{"mode", "params"}``; NULL for older trials);
 - ``targets``: with the trial's mode, number, feedback and the participant label; poses in the
   world frame W as position (m) and quaternion wxyz;
 - ``events``: with the trial's mode and number where the event belongs to a trial;
@@ -20,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +64,7 @@ _QUERIES: dict[str, str] = {
     "sessions": """
         SELECT se.id AS session_id, se.participant_id, p.label AS participant_label, se.robot,
                se.wand_length_m, se.control_period_s, se.sample_rate_hz, se.seed, se.config_json,
-               se.started_wall, se.ended_wall
+               se.started_wall, se.ended_wall, se.design_text, se.design_sha256
         FROM sessions se JOIN participants p ON p.id = se.participant_id ORDER BY se.id""",
     "registrations": """
         SELECT r.id AS registration_id, r.session_id, p.label AS participant_label, r.frame,
@@ -67,7 +73,8 @@ _QUERIES: dict[str, str] = {
                              JOIN participants p ON p.id = se.participant_id ORDER BY r.id""",
     "trials": """
         SELECT tr.id AS trial_id, tr.session_id, se.participant_id, p.label AS participant_label,
-               tr.mode, tr.trial_number, tr.feedback, tr.t_start, tr.t_end, tr.completed
+               tr.mode, tr.trial_number, tr.feedback, tr.t_start, tr.t_end, tr.completed,
+               tr.mapping_json
         FROM trials tr JOIN sessions se ON se.id = tr.session_id
                        JOIN participants p ON p.id = se.participant_id ORDER BY tr.id""",
     "targets": f"""
@@ -163,8 +170,18 @@ def tables(store: Store) -> dict[str, pd.DataFrame]:
     present = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     # A version 1 file opened read-only has no tracker_frames table: its export has none.
     queries = {n: q for n, q in _QUERIES.items() if n != "tracker_frames" or n in present}
+    # A version 1 or 2 file opened read-only has no designs and no mappings: exported as NULL.
+    for table, alias, columns in (
+        ("sessions", "se", _DESIGN_COLUMNS),
+        ("trials", "tr", ("mapping_json",)),
+    ):
+        have = {r[1] for r in conn.execute(f"PRAGMA table_info({table})")}
+        for column in columns:
+            if column not in have:
+                queries[table] = queries[table].replace(f"{alias}.{column}", f"NULL AS {column}", 1)
     frames = {name: _typed(pd.read_sql_query(sql, conn)) for name, sql in queries.items()}
     frames["registrations"] = _expand_matrix(frames["registrations"])
+    frames["sessions"], frames["designs"] = _designs(frames["sessions"])
     wide = frames["questionnaires_wide"]
     long = wide.melt(
         id_vars=["questionnaire_id", "participant_id", "participant_label", "mode", "feedback"],
@@ -179,12 +196,49 @@ def tables(store: Store) -> dict[str, pd.DataFrame]:
         long["question"].map(dict(enumerate(QUESTION_NAMES, start=1))).astype(object),
     )
     long = long.sort_values(["questionnaire_id", "question"], kind="stable").reset_index(drop=True)
-    order = ["participants", "sessions", "registrations", "trials", "targets", "events"]
+    order = ["participants", "sessions", "designs", "registrations", "trials", "targets"]
+    order += ["events"]
     order += ["tracker_frames"] if "tracker_frames" in frames else []
     result = {name: frames[name] for name in order}
     result["questionnaires_wide"] = wide
     result["questionnaires_long"] = long
     return result
+
+
+_DESIGN_COLUMNS = ("design_text", "design_sha256")
+
+
+def design_name(text: object) -> str | None:
+    """The ``[study]`` name of a stored design's TOML text (None: no design, or no name)."""
+    if not isinstance(text, str):
+        return None
+    try:
+        name = tomllib.loads(text).get("study", {}).get("name")
+    except (tomllib.TOMLDecodeError, AttributeError):
+        return None
+    return name if isinstance(name, str) else None
+
+
+def _designs(sessions: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The sessions with ``design_name`` and ``design_sha256`` in place of the design's text,
+    and one row per design (by SHA-256, in the order of the first session that ran it)."""
+    names = [design_name(text) for text in sessions["design_text"]]
+    designs = pd.DataFrame(
+        {
+            "design_sha256": sessions["design_sha256"].astype(object),
+            "design_name": pd.Series(names, dtype=object),
+            "design_text": sessions["design_text"].astype(object),
+        }
+    )
+    designs = designs[designs["design_sha256"].notna()]
+    counts = designs.groupby("design_sha256", sort=False).size()
+    designs = designs.drop_duplicates("design_sha256").reset_index(drop=True)
+    designs["sessions"] = designs["design_sha256"].map(counts).astype("int64")
+    sessions = sessions.drop(columns="design_text")
+    sessions.insert(sessions.columns.get_loc("design_sha256"), "design_name", names)
+    sessions["design_name"] = sessions["design_name"].astype(object)
+    sessions["design_sha256"] = sessions["design_sha256"].astype(object)
+    return sessions, designs
 
 
 def _typed(df: pd.DataFrame) -> pd.DataFrame:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sqlite3
 from pathlib import Path
 from typing import Any
@@ -14,9 +15,15 @@ from app.cli import main
 from app.data.storage import Recorder, Store
 
 POSE_COLUMNS = ("px", "py", "pz", "qw", "qx", "qy", "qz")
+DESIGN = '[study]\nname = "mine"\n\n[[conditions]]\nlabel = "D"\nmapping = "direct"\n'
+MAPPINGS = [
+    {"mode": "direct", "params": {}},
+    {"mode": "velocity", "params": {"velocity_gain": 1.5, "velocity_deadband_m": 0.01}},
+]
 TABLES = (
     "participants",
     "sessions",
+    "designs",
     "registrations",
     "trials",
     "targets",
@@ -35,11 +42,13 @@ def _build(path: Path) -> dict[str, Any]:
     with Recorder(path, batch_rows=16) as rec:
         for k, (label, mode) in enumerate((("P01", "direct"), ("P02", "wand"))):
             pid = rec.ensure_participant(label, k, simulated=True, params={"k": k})
-            sid = rec.create_session(pid, "gen3", 0.45, 0.002, 100.0, seed=k)
+            # The first participant's session ran a design; the second is as before designs.
+            design = (DESIGN, "ab" * 32) if k == 0 else None
+            sid = rec.create_session(pid, "gen3", 0.45, 0.002, 100.0, seed=k, design=design)
             matrix = np.eye(4)
             matrix[0, 3] = 0.1 * (k + 1)
             rec.add_registration(sid, "mocap", matrix, 0.001, 0.003, 5)
-            trial = rec.start_trial(sid, mode, k + 4, k == 0, 1.0)
+            trial = rec.start_trial(sid, mode, k + 4, k == 0, 1.0, mapping=MAPPINGS[k])
             targets = [
                 (i, "centre" if i % 2 == 0 else "outer", rng.normal(size=7), rng.normal(size=7))
                 for i in range(3)
@@ -139,6 +148,20 @@ def test_export_reads_back_equal(tmp_path: Path, fmt: str, capsys: pytest.Captur
         ["P02", "wand", 5, True],
         ["P02", "wand", 6, False],
     ]
+    # Each trial's mapping and its parameters, as recorded (NULL: none recorded).
+    mappings = [None if pd.isna(m) else json.loads(m) for m in trials["mapping_json"]]
+    assert mappings == [MAPPINGS[0], None, MAPPINGS[1], None]
+
+    sessions = _read(out / f"sessions.{fmt}")
+    assert sessions["design_name"].isna().tolist() == [False, True]
+    assert sessions["design_name"].iloc[0] == "mine"
+    assert sessions["design_sha256"].iloc[0] == "ab" * 32
+    assert "design_text" not in sessions  # once per design, in designs
+    designs = _read(out / f"designs.{fmt}")
+    assert designs[["design_sha256", "design_name", "sessions"]].values.tolist() == [
+        ["ab" * 32, "mine", 1]
+    ]
+    assert designs["design_text"].iloc[0] == DESIGN
 
     participants = _read(out / f"participants.{fmt}")
     assert participants["participant_label"].tolist() == ["P01", "P02"]
