@@ -27,7 +27,7 @@ import socket
 import sys
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app.console import arms
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
@@ -36,6 +36,9 @@ from app.data.text import check_label
 from app.errors import InputError, InvalidLabel
 from app.experiment.mapping import MappingParams, Mode
 from app.inputs import natnet, replay
+
+if TYPE_CHECKING:
+    from app.experiment.design import Design
 
 #: Python thread switch interval under serve, s (see the measurement in run()).
 SWITCH_INTERVAL_S = 0.0002
@@ -358,15 +361,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _study_design(args: argparse.Namespace) -> Design:
+    """``--design``'s study design; without it the replayed session's under ``--input replay``
+    (its track read here once, kept in ``args.replay_track``), else the paper's.
+
+    Raises:
+        DesignError: a design file (or the replayed session's stored design) that is invalid.
+    """
+    from app.experiment.design import load_design, parse_design
+
+    path = getattr(args, "design", None)
+    if path is None and getattr(args, "input", None) == "replay":
+        try:
+            track = replay.load_track(replay.config_from_args(args))
+        except InputError:
+            return load_design()  # _run reports the replay's error and exits 2
+        args.replay_track = track
+        if track.design_text is not None:
+            return parse_design(
+                track.design_text, f"{args.replay}: session {track.session_id}'s design"
+            )
+    return load_design(path)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run until Ctrl-C or SIGTERM; returns the exit status (2: could not start, one line on
     stderr saying why)."""
     from app.errors import StorageError
-    from app.experiment.design import DesignError, load_design
+    from app.experiment.design import DesignError
     from robot.errors import BackendUnavailable, InvalidServoConfig
 
     try:
-        args.study_design = load_design(getattr(args, "design", None))  # before anything starts
+        args.study_design = _study_design(args)  # before anything starts
         return _run(args)
     except (
         StartupError,
@@ -445,7 +471,7 @@ def _run(args: argparse.Namespace) -> int:
         elif args.input == "replay":
             try:
                 replay_config = replay.config_from_args(args)
-                track = replay.load_track(replay_config)
+                track = getattr(args, "replay_track", None) or replay.load_track(replay_config)
             except InputError as exc:
                 print(f"error: {exc}", file=sys.stderr, flush=True)
                 return 2

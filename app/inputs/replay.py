@@ -16,6 +16,10 @@ computes again from it. The gap between two recorded trials (the experimenter's 
 questionnaire) is shortened to :data:`MAX_TRIAL_GAP_S` of recorded time; within a trial the
 recorded timing is kept. The ``tracker_frames`` table holds a tracker's timestamps, not its
 poses, so the samples' hand is the pose that is replayed whatever its source was.
+
+Without ``--design``, ``serve`` runs the study design the replayed session ran
+(:attr:`ReplayTrack.design_text`; the paper's when it stored none), so the session it writes
+stores that design.
 """
 
 from __future__ import annotations
@@ -77,14 +81,16 @@ class ReplayConfig:
 
 class ReplayTrack(NamedTuple):
     """The recorded hand of a session: playback offsets (s of recorded time from the first
-    pose, trial gaps shortened), positions (N, 3) in W (m), quaternions (N, 4) wxyz, and the
-    trial id of each pose."""
+    pose, trial gaps shortened), positions (N, 3) in W (m), quaternions (N, 4) wxyz, the
+    trial id of each pose, and the study design's text the session ran (None: none stored,
+    as before schema version 3)."""
 
     offset_s: npt.NDArray[np.float64]
     position_m: npt.NDArray[np.float64]
     wxyz: npt.NDArray[np.float64]
     trial_id: npt.NDArray[np.int64]
     session_id: int
+    design_text: str | None = None
 
 
 def load_track(config: ReplayConfig) -> ReplayTrack:
@@ -177,7 +183,15 @@ def _read_track(conn: sqlite3.Connection, path: Path, config: ReplayConfig) -> R
     steps = np.diff(t, prepend=t[0])
     new_trial = np.concatenate(([False], trial_ids[1:] != trial_ids[:-1]))
     steps = np.where(new_trial, np.minimum(np.maximum(steps, 0.0), MAX_TRIAL_GAP_S), steps)
-    return ReplayTrack(np.cumsum(steps), data[:, 2:5], data[:, 5:9], trial_ids, session_id)
+    design_text = None
+    if "design_text" in {r[1] for r in conn.execute("PRAGMA table_info(sessions)")}:
+        row = conn.execute(
+            "SELECT design_text FROM sessions WHERE id = ?", (session_id,)
+        ).fetchone()
+        design_text = None if row is None or row[0] is None else str(row[0])
+    return ReplayTrack(
+        np.cumsum(steps), data[:, 2:5], data[:, 5:9], trial_ids, session_id, design_text
+    )
 
 
 class ReplayHand:

@@ -19,13 +19,17 @@ control rate, as ``simulate`` records by default; ``serve`` records 100 Hz at 1 
 is held for ten ticks). The trial ends when the session ends it (all targets reached) or when
 the recorded hand ends (then stopped, not completed). Through the recorded mapping a
 ``simulate`` trial is reproduced: the desired poses to 1e-9 and the robot poses to 1e-6
-(``tests/app/pilot/test_replay_study.py``). Practice trials (number 0) are not replayed.
+(``tests/app/pilot/test_replay_study.py``). Practice trials (number 0) are not replayed. Each
+output session stores the study design its recorded session ran (``sessions.design_text`` and
+``design_sha256``, and the design's summary in ``config_json``), so ``report`` labels the
+replayed conditions as the recording's.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import sys
 from pathlib import Path
 from typing import Any
@@ -59,6 +63,10 @@ def _session_config(row: SessionRow, wand_length_m: float | None) -> SessionConf
     if wand_length_m is not None:
         config = dataclasses.replace(config, wand_length_m=wand_length_m)
     return config
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def _hand_and_q(store: Store, trial_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -197,6 +205,8 @@ def _write(
                 seed=row.seed,
                 config={
                     **config.as_dict(),
+                    # The recorded session's design summary (its conditions' labels), kept.
+                    **({"design": row.config["design"]} if "design" in (row.config or {}) else {}),
                     "source": "replay",
                     "replay": {
                         "db": str(db),
@@ -204,6 +214,12 @@ def _write(
                         "mode": None if new_mode is None else new_mode.value,
                     },
                 },
+                # The design the recorded session ran (None before designs were stored).
+                design=(
+                    (row.design_text, row.design_sha256 or _sha256(row.design_text))
+                    if row.design_text is not None
+                    else None
+                ),
             )
             protocol = Protocol(person.participant_index, tuple(specs))
             for i, tr in enumerate(trials):

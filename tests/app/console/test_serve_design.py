@@ -3,13 +3,15 @@ with every session; a bad file stops serve before anything starts (one line, exi
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import pytest
 
 from app.cli import main
 from app.console.runtime import Runtime, RuntimeConfig
-from app.data.storage import Store
+from app.console.server import _study_design
+from app.data.storage import Recorder, Store
 from app.experiment.design import load_design, parse_design
 from app.experiment.mapping import Mode
 
@@ -90,3 +92,41 @@ def test_serve_refuses_a_bad_design_in_one_line(
         f"wand-teleop serve: {bad}: targets.shuffle: unknown key (known here: sets, use)"
     )
     assert not db.exists()
+
+
+def _recording(path: Path, design: str | None) -> None:
+    """One session that ran ``design`` (None: stored none), one trial with two hand samples."""
+    with Recorder(path) as rec:
+        pid = rec.ensure_participant("P01", 0)
+        stored = None if design is None else (design, parse_design(design).sha256)
+        sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0, design=stored)
+        tid = rec.start_trial(sid, "wand", 1, True, 0.0)
+        for t in (0.0, 0.01):
+            hand = [0.3, 0.0, 0.2, 1.0, 0.0, 0.0, 0.0]
+            rec.sample(tid, t, 0, True, "wand", hand, hand, hand, [0.0] * 7)
+        rec.end_trial(tid, 0.01, True)
+
+
+def _replay_args(db: Path, design: Path | None = None) -> argparse.Namespace:
+    return argparse.Namespace(
+        input="replay", design=design, replay=db, session=None, trial=None, speed=1.0,
+        replay_participant=None,
+    )  # fmt: skip
+
+
+def test_serve_replaying_a_session_runs_its_design_unless_told_another(tmp_path: Path) -> None:
+    db = tmp_path / "recorded.sqlite"
+    _recording(db, WAND_ONLY)
+    args = _replay_args(db)
+    design = _study_design(args)
+    assert design.text == WAND_ONLY and design.name == "wand only"
+    assert args.replay_track.session_id == 1  # read once, for the replay itself
+    # An explicit --design wins; a recording without a stored design replays the paper's.
+    mine = tmp_path / "mine.toml"
+    mine.write_text(WAND_ONLY.replace("wand only", "mine"))
+    assert _study_design(_replay_args(db, mine)).name == "mine"
+    older = tmp_path / "older.sqlite"
+    _recording(older, None)
+    assert _study_design(_replay_args(older)).sha256 == load_design().sha256
+    # (The runtime stores the design it runs with its session:
+    # test_the_runtime_runs_the_design_and_stores_it.)

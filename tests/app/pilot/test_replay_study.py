@@ -42,6 +42,18 @@ def test_the_recorded_mapping_reproduces_the_study(study: Path, tmp_path: Path) 
     out = tmp_path / "replay.sqlite"
     done = replay_participant(study, "S01", out)
     assert len(done) == 14
+    # The replayed session ran the recorded session's study design, and stores it.
+    with Store(study) as store:
+        (source,) = store.sessions()
+    with Store(out) as store:
+        (session,) = store.sessions()
+    assert source.design_text is not None and source.design_sha256 is not None
+    assert (session.design_text, session.design_sha256) == (
+        source.design_text,
+        source.design_sha256,
+    )
+    assert session.config is not None and source.config is not None
+    assert session.config["design"] == source.config["design"]
     recorded, replayed = _trials(study), _trials(out)
     assert recorded.keys() == replayed.keys()
     for key, (rec, completed, t_end) in recorded.items():
