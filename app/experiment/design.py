@@ -35,13 +35,17 @@ names it and the file):
       directions as axes (``n_outer``, ``rotation_deg``).
     - ``kind = "random"``: directions uniform on the sphere, distance uniform in
       ``[min_distance_m, distance_m]``, rotation up to ``max_rotation_deg``, all drawn from the
-      set's own ``seed`` (required: the same targets for every study seed).
+      set's own ``seed`` (required: the same targets for every study seed); an unreachable
+      target is drawn again from that seed and its number.
     - ``kind = "poses"``: ``poses = [{offset_m = [x, y, z], rotation_deg = [rx, ry, rz]}, ...]``:
       each outer hand target as the start pose moved by ``offset_m`` (world frame) and turned
       about the palm by the rotation vector ``rotation_deg`` (world frame, degrees).
 
-    Every outer target is followed by the centre (the start), as in the paper. Sets other than
-    ``fibonacci`` are checked for reachability but used as given.
+    Every outer target is followed by the centre (the start), as in the paper. Every set is
+    checked for reachability (IK with margins, :mod:`app.experiment.targets`): ``fibonacci``
+    and ``translation`` redraw an unreachable target's rotation, ``random`` redraws the whole
+    target from the set's seed, ``rotation`` is used as given, and ``poses`` (which cannot be
+    redrawn) are refused when one is out of reach, naming it (:func:`build_targets`).
 
 Errors are :class:`DesignError` (``FILE: KEY: why``, one line); the commands print it and exit 2.
 """
@@ -52,6 +56,7 @@ import dataclasses
 import hashlib
 import math
 import tomllib
+from collections.abc import Iterator
 from collections.abc import Mapping as MappingABC
 from dataclasses import dataclass, field
 from importlib import resources
@@ -75,9 +80,13 @@ from app.experiment.protocol import (
 )
 from app.experiment.session import SessionConfig
 from app.experiment.targets import (
+    DEFAULT_MAX_REDRAWS,
+    REDRAW_STREAM,
+    ReachabilityReport,
     ReachableTargets,
     check_reachability,
     fibonacci_sphere,
+    reachable_outer_targets,
     reachable_targets,
     targets_from_hands,
 )
@@ -285,8 +294,15 @@ class Design:
         return dataclasses.replace(self, target_sets=sets)
 
     def make_targets(self, robot: Any, layout: Layout, seed: int) -> ReachableTargets:
-        """Every mode's trial targets for a session of study seed ``seed``."""
-        return build_targets(self.target_set, robot, layout, seed)
+        """Every mode's trial targets for a session of study seed ``seed``.
+
+        Raises:
+            DesignError: a list of poses with one out of reach (see :func:`build_targets`).
+        """
+        try:
+            return build_targets(self.target_set, robot, layout, seed)
+        except DesignError as exc:
+            raise DesignError(f"{self.source}: {exc}") from exc
 
     def summary(self) -> dict[str, Any]:
         """Plain values describing the design (stored in a session's config_json)."""
@@ -607,7 +623,20 @@ def _vector(table: _Table, name: str, default: Any = ...) -> tuple[float, float,
 
 
 def build_targets(ts: TargetSet, robot: Any, layout: Layout, seed: int) -> ReachableTargets:
-    """The target set's trial targets in every mode, and their reachability."""
+    """The target set's trial targets in every mode, and their reachability.
+
+    ``fibonacci`` and ``translation`` sets redraw an unreachable target's rotation
+    (:func:`app.experiment.targets.reachable_targets`); a ``random`` set redraws the whole
+    target (direction, distance, rotation) from the target's own stream
+    ``default_rng([seed, REDRAW_STREAM, k])``, up to ``DEFAULT_MAX_REDRAWS`` times
+    (:func:`app.experiment.targets.reachable_outer_targets`: the first draws are the set's, so a
+    reachable target is the same as without redraws, whatever its neighbours needed). A
+    ``rotation`` set is checked and used as given; a list of ``poses`` cannot be redrawn: one
+    that is out of reach is refused.
+
+    Raises:
+        DesignError: a ``poses`` set with a pose out of reach (named, with why).
+    """
     if ts.kind in ("fibonacci", "translation"):
         return reachable_targets(
             robot,
@@ -617,9 +646,64 @@ def build_targets(ts: TargetSet, robot: Any, layout: Layout, seed: int) -> Reach
             distance_m=ts.distance_m,
             max_rotation_deg=ts.max_rotation_deg,
         )
+    if ts.kind == "random":
+        T_start = layout.T_world_hand_start
+        first = _random_offsets(ts, np.random.default_rng(ts.seed), ts.n_outer)
+
+        def tries(k: int) -> Iterator[tuple[pin.SE3, float]]:
+            yield _offset_hand(T_start, *first[k]), float(np.linalg.norm(first[k][1]))
+            rng = np.random.default_rng([ts.seed, REDRAW_STREAM, k])
+            for _ in range(DEFAULT_MAX_REDRAWS):
+                offset, rotvec = _random_offsets(ts, rng, 1)[0]
+                yield _offset_hand(T_start, offset, rotvec), float(np.linalg.norm(rotvec))
+
+        return reachable_outer_targets(robot, layout, [tries(k) for k in range(ts.n_outer)])
     hands = hand_targets(ts, layout)
     by_mode = {mode: targets_from_hands(mode, layout, hands) for mode in Mode}
-    return ReachableTargets(by_mode, check_reachability(robot, layout, by_mode))
+    report = check_reachability(robot, layout, by_mode)
+    if ts.kind == "poses" and not report.ok:
+        raise DesignError(_unreachable_poses(ts, report))
+    return ReachableTargets(by_mode, report)
+
+
+def _unreachable_poses(ts: TargetSet, report: ReachabilityReport) -> str:
+    """The error for a ``poses`` set with poses out of reach: each pose, and why."""
+    why: dict[int, str] = {}
+    for r in report.failures:
+        if r.kind == "outer":
+            why.setdefault(r.index // 2, f"{r.mode.value}: {'; '.join(r.problems)}")
+    parts = []
+    for k, text in sorted(why.items()):
+        offset, rotation = ts.poses[k]
+        parts.append(
+            f"poses[{k}] (offset_m = {list(offset)}, rotation_deg = {list(rotation)}) is out "
+            f"of reach ({text})"
+        )
+    return (
+        f"targets.sets.{ts.name}: {'; '.join(parts)}; a list of poses is used as given, not "
+        "redrawn: move or remove the pose"
+    )
+
+
+def _random_offsets(
+    ts: TargetSet, rng: np.random.Generator, n: int
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` draws of a ``random`` set: (translation m, rotation vector rad), world frame."""
+    offsets = []
+    for _ in range(n):
+        direction = rng.standard_normal(3)
+        direction /= np.linalg.norm(direction)
+        distance = float(rng.uniform(ts.min_distance_m, ts.distance_m))
+        axis = rng.standard_normal(3)
+        axis /= np.linalg.norm(axis)
+        angle = math.radians(float(rng.uniform(0.0, ts.max_rotation_deg)))
+        offsets.append((distance * direction, angle * axis))
+    return offsets
+
+
+def _offset_hand(T_start: pin.SE3, translation: np.ndarray, rotvec: np.ndarray) -> pin.SE3:
+    """The start pose moved by ``translation`` and turned about the palm by ``rotvec`` (W)."""
+    return pin.SE3(pin.exp3(rotvec) @ T_start.rotation, T_start.translation + translation)
 
 
 def hand_targets(ts: TargetSet, layout: Layout) -> list[pin.SE3]:
@@ -629,26 +713,15 @@ def hand_targets(ts: TargetSet, layout: Layout) -> list[pin.SE3]:
     if ts.kind == "rotation":
         angle = math.radians(ts.rotation_deg)
         offsets = [(np.zeros(3), angle * axis) for axis in fibonacci_sphere(ts.n_outer)]
-    elif ts.kind == "random":
-        rng = np.random.default_rng(ts.seed)
-        for _ in range(ts.n_outer):
-            direction = rng.standard_normal(3)
-            direction /= np.linalg.norm(direction)
-            distance = float(rng.uniform(ts.min_distance_m, ts.distance_m))
-            axis = rng.standard_normal(3)
-            axis /= np.linalg.norm(axis)
-            angle = math.radians(float(rng.uniform(0.0, ts.max_rotation_deg)))
-            offsets.append((distance * direction, angle * axis))
+    elif ts.kind == "random":  # the first draws (build_targets redraws the unreachable ones)
+        offsets = _random_offsets(ts, np.random.default_rng(ts.seed), ts.n_outer)
     elif ts.kind == "poses":
         offsets = [
             (np.array(offset), np.radians(np.array(rotation))) for offset, rotation in ts.poses
         ]
     else:
         raise DesignError(f"target set {ts.name}: kind {ts.kind!r} has no explicit hand targets")
-    return [
-        pin.SE3(pin.exp3(rotvec) @ T_start.rotation, T_start.translation + translation)
-        for translation, rotvec in offsets
-    ]
+    return [_offset_hand(T_start, translation, rotvec) for translation, rotvec in offsets]
 
 
 def stored_design(config: MappingABC[str, Any] | None) -> dict[str, Any] | None:

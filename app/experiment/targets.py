@@ -32,7 +32,7 @@ recorded in the :class:`ReachabilityReport`.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from collections.abc import Mapping as MappingABC
 from dataclasses import dataclass, replace
 from typing import Literal, NamedTuple, Protocol
@@ -722,6 +722,79 @@ def reachable_targets(
     by_mode = {mode: _assemble_trial(mode, layout, hands) for mode in modes}
     ordered: list[TargetReach] = []
     for i, mode in enumerate(modes):
+        for k, results in enumerate(outer_results):
+            ordered.append(results[i])
+            ordered.append(replace(centre[mode], index=2 * k + 1, q=centre[mode].q.copy()))
+    report = ReachabilityReport(
+        robot.name, checker.criteria, checker.q_centre, tuple(ordered), tuple(adjustments)
+    )
+    return ReachableTargets(by_mode, report)
+
+
+def reachable_outer_targets(
+    robot: _RobotLike,
+    layout: Layout,
+    candidates: Sequence[Iterable[tuple[pin.SE3, float]]],
+    criteria: ReachabilityCriteria | None = None,
+) -> ReachableTargets:
+    """Both paper modes' trial targets from outer hand targets, each the first of its
+    ``candidates`` (``(T_world_hand, rotation angle rad)``, the first draw then its redraws, in
+    order) whose effector targets pass ``criteria`` in both modes (IK from the centre, as in
+    :func:`check_reachability`); when none passes, the first is kept and the report says it
+    fails. Each outer target is followed by the centre. The candidates are consumed lazily, so
+    a redraw is drawn only when the draws before it failed (a random set's redraws: see
+    :func:`app.experiment.design.build_targets`).
+
+    Raises:
+        UnreachableLayout: the layout's centre pose cannot be reached from ``q_home``.
+        ValueError: an outer target without any candidate.
+    """
+    checker = _Checker(robot, layout, criteria)
+    T_start = layout.T_world_hand_start
+    mappings = {}
+    for mode in PAPER_MODES:
+        mappings[mode] = make_mapping(mode)
+        mappings[mode].anchor(T_start, layout.T_world_effector_start)
+    centre = {
+        mode: checker.reach(mode, Target(1, "centre", T_start, layout.T_world_effector_start))
+        for mode in PAPER_MODES
+    }
+    hands: list[pin.SE3] = []
+    outer_results: list[tuple[TargetReach, ...]] = []
+    adjustments: list[TargetAdjustment] = []
+    for k, tries in enumerate(candidates):
+        first: tuple[pin.SE3, float, tuple[TargetReach, ...]] | None = None
+        kept = None
+        redraws = 0  # the candidates tried after the first
+        for tried, (hand, angle) in enumerate(tries):
+            results = tuple(
+                checker.reach(mode, Target(2 * k, "outer", hand, mappings[mode].follow(hand)))
+                for mode in PAPER_MODES
+            )
+            if first is None:
+                first = (hand, angle, results)
+            if all(r.ok for r in results):
+                kept, redraws = (hand, angle, results), tried
+                break
+        if first is None:
+            raise ValueError(f"outer target {k} has no candidate")
+        ok = kept is not None
+        hand, angle, results = kept if kept is not None else first
+        hands.append(hand)
+        outer_results.append(results)
+        adjustments.append(
+            TargetAdjustment(
+                outer=k,
+                redraws=redraws,
+                shrink_steps=0,
+                drawn_angle_deg=math.degrees(first[1]),
+                angle_deg=math.degrees(angle),
+                ok=ok,
+            )
+        )
+    by_mode = {mode: _assemble_trial(mode, layout, hands) for mode in PAPER_MODES}
+    ordered: list[TargetReach] = []
+    for i, mode in enumerate(PAPER_MODES):
         for k, results in enumerate(outer_results):
             ordered.append(results[i])
             ordered.append(replace(centre[mode], index=2 * k + 1, q=centre[mode].q.copy()))

@@ -642,10 +642,11 @@ def run(args: argparse.Namespace) -> int:
         config.db.parent.mkdir(parents=True, exist_ok=True)
         _check_labels_free(config)
         config.session_config()  # the design with the command line's values
+        report = targets_report(config)  # a list of poses out of reach is refused here
     except (ValueError, WandError) as exc:
         print(f"wand-teleop simulate: error: {exc}", file=sys.stderr)
         return 2
-    print(targets_report(config), flush=True)
+    print(report, flush=True)
     started = time.perf_counter()
     try:
         runs = run_study(config)

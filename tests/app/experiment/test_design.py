@@ -18,10 +18,10 @@ from app.experiment.design import (
     parse_design,
 )
 from app.experiment.layout import default_layout
-from app.experiment.mapping import Mode
+from app.experiment.mapping import PAPER_MODES, Mode
 from app.experiment.protocol import Condition, Protocol, williams_row
 from app.experiment.session import SessionConfig
-from app.experiment.targets import reachable_targets
+from app.experiment.targets import check_reachability, reachable_targets, targets_from_hands
 from robot.model import load_robot
 
 pytestmark = pytest.mark.timeout(120)
@@ -160,6 +160,76 @@ def test_a_random_set_is_drawn_from_its_own_seed() -> None:
     assert not np.allclose(hand_targets(other, layout)[0].translation, a[0].translation)
 
 
+FAR_RANDOM = """
+[study]
+name = "far"
+
+[[conditions]]
+label = "Direct"
+mapping = "direct"
+
+[[conditions]]
+label = "Wand"
+mapping = "wand"
+
+[targets]
+use = "far"
+
+[targets.sets.far]
+kind = "random"
+seed = 2
+n_outer = 8
+distance_m = 0.25
+min_distance_m = 0.25
+max_rotation_deg = 60
+"""
+
+
+def test_a_random_set_redraws_the_targets_out_of_reach() -> None:
+    """25 cm away with up to 60 deg of rotation: one of the first draws is out of the Gen3's
+    reach (or margins); it is drawn again from its own stream, the others stay as drawn."""
+    design = parse_design(FAR_RANDOM, "far.toml")
+    robot, layout = load_robot("gen3"), default_layout("gen3")
+    drawn = hand_targets(design.target_set, layout)
+    by_mode = {mode: targets_from_hands(mode, layout, drawn) for mode in PAPER_MODES}
+    as_drawn = check_reachability(robot, layout, by_mode)
+    failing = {r.index for r in as_drawn.failures if r.kind == "outer"}
+    assert failing  # the precondition: something to redraw
+    built = design.make_targets(robot, layout, 1)
+    assert built.report.ok, built.report.summary()
+    redrawn = {a.index for a in built.report.redrawn}
+    assert redrawn == failing
+    for target in built.targets[Mode.WAND][::2]:  # the outer targets
+        same = np.array_equal(target.T_world_hand.homogeneous, drawn[target.index // 2].homogeneous)
+        assert same == (target.index not in redrawn)
+        distance = np.linalg.norm(
+            target.T_world_hand.translation - layout.T_world_hand_start.translation
+        )
+        assert distance == pytest.approx(0.25)  # a redraw is a draw of the same set
+    again = design.make_targets(robot, layout, 7)  # the set's own seed, not the study's
+    assert all(
+        np.array_equal(x.T_world_hand.homogeneous, y.T_world_hand.homogeneous)
+        for x, y in zip(built.targets[Mode.WAND], again.targets[Mode.WAND], strict=True)
+    )
+    assert "targets redrawn: " in built.report.summary()
+
+
+def test_a_list_of_poses_with_one_out_of_reach_is_refused_naming_it() -> None:
+    text = MINIMAL.replace(
+        "{ offset_m = [0.0, 0.1, 0.0], rotation_deg = [0.0, 0.0, 30.0] },",
+        "{ offset_m = [0.0, 0.1, 0.0], rotation_deg = [0.0, 0.0, 30.0] },\n"
+        "    { offset_m = [0.6, 0.0, 0.0] },",
+    )
+    design = parse_design(text, "mine.toml")
+    layout = default_layout("gen3", 0.6)
+    with pytest.raises(DesignError) as refused:
+        design.make_targets(load_robot("gen3"), layout, 4)
+    message = str(refused.value)
+    assert message.startswith("mine.toml: targets.sets.few: poses[2] (offset_m = [0.6, 0.0, 0.0]")
+    assert "out of reach" in message and "poses[0]" not in message and "poses[1]" not in message
+    assert "not redrawn" in message
+
+
 def test_overrides_resolve_short_names_and_refuse_unknown_ones() -> None:
     design = load_design().with_overrides(wand_length=0.3)
     assert design.session_config().wand_length_m == 0.3
@@ -236,3 +306,19 @@ def test_two_conditions_may_not_share_a_mode_a_label_or_disagree_on_a_parameter(
 def test_an_unreadable_file_is_a_one_line_error(tmp_path: Path) -> None:
     with pytest.raises(DesignError, match=r"missing\.toml: cannot read the design"):
         load_design(tmp_path / "missing.toml")
+
+
+def test_simulate_refuses_a_list_of_poses_out_of_reach_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.cli import main
+
+    design = tmp_path / "far.toml"
+    design.write_text(MINIMAL.replace("offset_m = [0.1, 0.0, 0.0]", "offset_m = [0.0, 0.0, -0.6]"))
+    db = tmp_path / "s.sqlite"
+    code = main(["simulate", "--design", str(design), "--db", str(db), "--participants", "1"])
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert err.startswith(f"wand-teleop simulate: error: {design}: targets.sets.few: poses[0]")
+    assert not db.exists()
