@@ -221,3 +221,32 @@ def test_the_command_runs_the_sweep_and_writes_its_report(
         dwell = [r[0] for r in conn.execute("SELECT json_extract(config_json, '$.dwell_s') "
                                             "FROM sessions ORDER BY id")]  # fmt: skip
     assert dwell == [0.5, 1.0]
+
+
+def test_a_sweep_of_the_hybrid_design_varies_the_velocity_gain(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The example design's four conditions, the velocity mode's gain varied: every target
+    reached, the gain in each session and in each velocity trial's mapping."""
+    design = Path(__file__).parents[3] / "app" / "experiment" / "designs" / "hybrid.toml"
+    db = tmp_path / "hybrid.sqlite"
+    argv = ["sweep", str(design), "--vary", "velocity_gain=0.5,2.5", "--participants", "1",
+            "--targets", "2", "--workers", "0", "--db", str(db), "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "targets reached: 48/48" in out  # 2 combinations x 4 conditions x 3 trials x 2
+    assert "Against velocity_gain" in report_path(db).read_text()
+    with sqlite3.connect(db) as conn:
+        query = "SELECT json_extract(config_json, '$.velocity_gain') FROM sessions ORDER BY id"
+        gains = [r[0] for r in conn.execute(query)]
+        trial_gains = conn.execute(
+            "SELECT DISTINCT s.id, json_extract(t.mapping_json, '$.params.velocity_gain') "
+            "FROM trials t JOIN sessions s ON s.id = t.session_id WHERE t.mode = 'velocity' "
+            "ORDER BY s.id"
+        ).fetchall()
+        modes = {r[0] for r in conn.execute("SELECT DISTINCT mode FROM trials")}
+    assert gains == [0.5, 2.5]
+    assert [g for _, g in trial_gains] == [0.5, 2.5]
+    assert modes == {"direct", "wand", "scaled", "velocity"}
+    frame = participant_metrics(db)
+    assert set(frame["condition"]) == {"Direct", "Wand", "Scaled", "Velocity"}
