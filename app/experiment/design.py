@@ -648,11 +648,14 @@ def build_targets(ts: TargetSet, robot: Any, layout: Layout, seed: int) -> Reach
         )
     if ts.kind == "random":
         T_start = layout.T_world_hand_start
-        first = _random_offsets(ts, np.random.default_rng(ts.seed), ts.n_outer)
+        if ts.seed is None:  # parse_design requires it; a set built in code may lack it
+            raise DesignError(f"targets.sets.{ts.name}: a random set needs its seed")
+        set_seed = ts.seed
+        first = _random_offsets(ts, np.random.default_rng(set_seed), ts.n_outer)
 
         def tries(k: int) -> Iterator[tuple[pin.SE3, float]]:
             yield _offset_hand(T_start, *first[k]), float(np.linalg.norm(first[k][1]))
-            rng = np.random.default_rng([ts.seed, REDRAW_STREAM, k])
+            rng = np.random.default_rng([set_seed, REDRAW_STREAM, k])
             for _ in range(DEFAULT_MAX_REDRAWS):
                 offset, rotvec = _random_offsets(ts, rng, 1)[0]
                 yield _offset_hand(T_start, offset, rotvec), float(np.linalg.norm(rotvec))

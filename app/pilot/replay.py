@@ -206,7 +206,7 @@ def _write(
                 config={
                     **config.as_dict(),
                     # The recorded session's design summary (its conditions' labels), kept.
-                    **({"design": row.config["design"]} if "design" in (row.config or {}) else {}),
+                    **{k: v for k, v in (row.config or {}).items() if k == "design"},
                     "source": "replay",
                     "replay": {
                         "db": str(db),
