@@ -322,3 +322,18 @@ def test_simulate_refuses_a_list_of_poses_out_of_reach_in_one_line(
     assert len(err.splitlines()) == 1
     assert err.startswith(f"wand-teleop simulate: error: {design}: targets.sets.few: poses[0]")
     assert not db.exists()
+
+
+def test_the_example_hybrid_design_has_the_four_mappings_and_their_parameters() -> None:
+    design = load_design(Path(__file__).parents[3] / "app/experiment/designs/hybrid.toml")
+    assert [(c.label, c.mode) for c in design.conditions] == [
+        ("Direct", Mode.DIRECT),
+        ("Wand", Mode.WAND),
+        ("Scaled", Mode.SCALED),
+        ("Velocity", Mode.VELOCITY),
+    ]
+    config = design.session_config()
+    assert (config.scaled_gain, config.velocity_gain) == (2.0, 1.0)
+    # A balanced Latin square: each participant of four starts with another condition.
+    assert {design.protocol(i).trials[0].mode for i in range(4)} == set(Mode)
+    assert len(design.protocol(0).trials) == 12
