@@ -672,13 +672,19 @@ class SimulatedParticipant:
     def _steer(self, t: float, seen: HeadsetView, mapping: VelocityMapping) -> None:
         """Rate control (the velocity mapping; see the module docstring): a P-controller on the
         effector it sees, through the hand's displacement from the anchor."""
+        p = self.params
+        if self._hand_goal is None:
+            # The mode switched to velocity during this target (a practice run): stop the
+            # movement under way, hold the hand, steer after a reaction time.
+            self._move = None
+            self._hand_goal, self._t_tracked = self._hand.copy(), t
+            self._steer_from = t + max(0.0, p.reaction_time_s - p.visual_delay_s)
+            self._steer_on_robot = False
+            self._t_last_action = t
         if t < self._steer_from or seen.T_world_target is None:
             return
-        p = self.params
         cfg = self.session.config
         anchor = mapping.T_world_hand0
-        if self._hand_goal is None:
-            self._hand_goal, self._t_tracked = self._hand.copy(), t
         if seen.in_tolerance:
             self._hold(t, anchor)  # green: the effector still, and wait for the dwell
             return

@@ -124,3 +124,33 @@ def test_same_seed_same_run(robot: Any, layout: Any, mode: Mode) -> None:
     assert [r.time_s for r in first.results] == [r.time_s for r in again.results]
     assert np.array_equal(np.array(first.hand), np.array(again.hand))
     assert [r.time_s for r in first.results] != [r.time_s for r in other.results]
+
+
+@pytest.mark.parametrize(
+    ("first", "then"), [(Mode.DIRECT, Mode.VELOCITY), (Mode.VELOCITY, Mode.SCALED)]
+)
+def test_a_mode_switched_during_a_target_is_piloted_from_there(
+    robot: Any, layout: Any, first: Mode, then: Mode
+) -> None:
+    """A practice trial switched between a position mapping and the rate control while a target
+    is shown: the participant drops what it was doing and goes on in the new mode."""
+    config = SessionConfig(control_period_s=DT, n_targets=4, seed=1)
+    q0 = solve_ik(robot, layout.T_base_effector_start, robot.q_home).q
+    arm = SimulatedArm(robot, q0=q0, control_period_s=DT)
+    session = Session(robot, arm, layout, Protocol.for_participant(0), config)
+    person = SimulatedParticipant(session, ParticipantParams.from_seed(4), 4)
+    loop = ControlLoop(session, arm, DT)
+    session.start_trial(mode=first, feedback=True, practice=True)
+    assert loop.run_until(
+        lambda: session.view().target_index == 0, max_duration_s=20.0, on_tick=person.on_tick
+    )
+    loop.run_for(1.0, on_tick=person.on_tick)  # into the first movement
+    session.set_mode(then)
+    assert loop.run_until(
+        lambda: session.state is SessionState.TRIAL_DONE,
+        max_duration_s=120.0,
+        on_tick=person.on_tick,
+    )
+    assert [r.target_index for r in session.target_results()] == list(range(4))
+    kinds = {m.kind for m in person.movements}
+    assert "push" in kinds and "primary" in kinds
