@@ -322,6 +322,18 @@ def analyse(
         }
         for mode in modes
     }
+    for mode in modes:
+        if profiles[mode]["position"].n_targets and not hand_ballistic[mode]["position"].n_targets:
+            why = (
+                "in rate control the hand pushes away from its anchor and comes back, it does "
+                "not travel to a hand target"
+                if mode == "velocity"
+                else "the hand never travelled to its hand targets"
+            )
+            notes.append(
+                f"{labels.get(mode, mode.capitalize())}: no hand ballistic phase and no hand "
+                f"coordination curve ({why}); the desired effector's are shown."
+            )
     coordination: dict[str, dict[str, dict[str, CoordinationCurve]]] = {}
     coordination_median: dict[str, dict[str, CoordinationCurve]] = {}
     for stream in STREAMS:

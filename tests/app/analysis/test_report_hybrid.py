@@ -68,3 +68,5 @@ def test_each_pair_of_conditions_and_each_feedback_effect_is_tested(report: Path
     ]
     page = (report / "index.html").read_text(encoding="utf-8")
     assert "Comparisons between conditions" in page and "not analysed" not in page
+    # Rate control has no hand movement to a hand target: said, not drawn empty in silence.
+    assert "Velocity: no hand ballistic phase" in page
