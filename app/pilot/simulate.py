@@ -555,7 +555,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_CONTROL_PERIOD_S,
         help=(
             f"control period in s (default {DEFAULT_CONTROL_PERIOD_S}; serve uses 0.001: the "
-            "median time per target differs by < 2 %%, see benchmarks/study.py)"
+            "time per target differs by < 2 %% on average and target by target, see "
+            "benchmarks/study.py)"
         ),
     )
     parser.add_argument("--sample-rate", type=float, default=100.0, help="samples per s")
