@@ -1,7 +1,9 @@
 """``wand-teleop replay``: a recorded hand stream re-run through a mapping on the simulated arm.
 
-    wand-teleop replay --db study.sqlite --participant P01 [--trial N] [--mode direct|wand]
-                       [--from-mode direct|wand] [--wand-length L] --out replay.sqlite
+    wand-teleop replay --db study.sqlite --participant P01 [--trial N] [--mode MODE]
+                       [--from-mode MODE] [--wand-length L] --out replay.sqlite
+
+(MODE: direct, wand, scaled or velocity)
 
 answers "what would this hand have done in the other mode, or with a 30 cm wand": every
 protocol trial of the participant (or those numbered ``N``) is run again on the simulated arm,
@@ -22,7 +24,10 @@ the recorded hand ends (then stopped, not completed). Through the recorded mappi
 (``tests/app/pilot/test_replay_study.py``). Practice trials (number 0) are not replayed. Each
 output session stores the study design its recorded session ran (``sessions.design_text`` and
 ``design_sha256``, and the design's summary in ``config_json``), so ``report`` labels the
-replayed conditions as the recording's.
+replayed conditions as the recording's. The hybrid mappings (scaled, velocity) take their gains
+and deadbands from the recorded session's configuration (``MappingParams``' defaults when it has
+none): a direct recording replayed through ``--mode velocity`` shows what that hand would have
+commanded as a rate.
 """
 
 from __future__ import annotations
@@ -251,12 +256,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--trial", type=int, default=None, help="only the trials with this number (1..7)"
     )
+    modes = [m.value for m in Mode]
     parser.add_argument(
-        "--mode", choices=("direct", "wand"), default=None, help="the mapping (default: recorded)"
+        "--mode", choices=modes, default=None, help="the mapping (default: recorded)"
     )
     parser.add_argument(
         "--from-mode",
-        choices=("direct", "wand"),
+        choices=modes,
         default=None,
         help="only the trials recorded in this mode (default: all)",
     )

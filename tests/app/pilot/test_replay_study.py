@@ -109,3 +109,45 @@ def test_unknown_participants_and_existing_outputs_are_refused(study: Path, tmp_
         replay_participant(study, "S01", study)
     with pytest.raises(ReplayError, match="no recorded protocol trial numbered 9"):
         replay_participant(study, "S01", tmp_path / "b.sqlite", trial_number=9)
+
+
+@pytest.mark.parametrize(("mode", "gain"), [("scaled", 2.0), ("velocity", 2.0)])
+def test_a_recorded_hand_replays_through_a_hybrid_mapping(
+    study: Path, tmp_path: Path, mode: str, gain: float
+) -> None:
+    """``--mode`` takes every mapping: the direct trial's hand, replayed through Scaled, moves
+    the desired effector ``scaled_gain`` times as far from its anchor; through Velocity, the
+    desired effector keeps moving while the hand is off its anchor (the session's defaults: the
+    simulated study stored no hybrid parameters)."""
+    out = tmp_path / f"{mode}.sqlite"
+    cmd = [
+        sys.executable, "-m", "app.cli", "replay", "--db", str(study), "--participant", "S01",
+        "--trial", "1", "--from-mode", "direct", "--mode", mode, "--out", str(out),
+    ]  # fmt: skip
+    run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    with Store(out) as store:
+        (trial,) = store.trials()
+    assert (trial.mode, trial.trial_number) == (mode, 1)
+    assert trial.mapping is not None and trial.mapping["mode"] == mode
+    rec = _trials(study)[("direct", 1)][0]
+    rep = _trials(out)[(mode, 1)][0]
+    n = min(len(rec["t"]), len(rep["t"]))
+    hand = np.stack([rep[f"hand_p{a}"][:n] for a in "xyz"], axis=1)
+    des = np.stack([rep[f"des_p{a}"][:n] for a in "xyz"], axis=1)
+    np.testing.assert_allclose(hand[:, 0], rec["hand_px"][:n], rtol=0, atol=1e-12)
+    hand_travel = np.linalg.norm(hand - hand[0], axis=1)
+    des_travel = np.linalg.norm(des - des[0], axis=1)
+    if mode == "scaled":
+        # Before the workspace box can clamp it: the desired effector travels gain x the hand.
+        k = int(np.argmax(hand_travel > 0.02))
+        assert k > 0
+        assert des_travel[k] == pytest.approx(gain * hand_travel[k], rel=1e-6)
+    else:
+        # Rate control: where the hand rests away from its anchor (past the 1 cm deadband) the
+        # desired effector goes on moving (through Direct it would rest with the hand).
+        hand_step = np.linalg.norm(np.diff(hand, axis=0), axis=1)
+        des_step = np.linalg.norm(np.diff(des, axis=0), axis=1)
+        still_away = (hand_step < 1e-7) & (hand_travel[1:] > 0.03)
+        assert still_away.sum() > 10
+        assert np.median(des_step[still_away]) > 1e-4  # > 1 cm/s at 100 Hz
