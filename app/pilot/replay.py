@@ -1,7 +1,9 @@
 """``wand-teleop replay``: a recorded hand stream re-run through a mapping on the simulated arm.
 
-    wand-teleop replay --db study.sqlite --participant P01 [--trial N] [--mode direct|wand]
-                       [--from-mode direct|wand] [--wand-length L] --out replay.sqlite
+    wand-teleop replay --db study.sqlite --participant P01 [--trial N] [--mode MODE]
+                       [--from-mode MODE] [--wand-length L] --out replay.sqlite
+
+(MODE: direct, wand, scaled or velocity)
 
 answers "what would this hand have done in the other mode, or with a 30 cm wand": every
 protocol trial of the participant (or those numbered ``N``) is run again on the simulated arm,
@@ -19,13 +21,20 @@ control rate, as ``simulate`` records by default; ``serve`` records 100 Hz at 1 
 is held for ten ticks). The trial ends when the session ends it (all targets reached) or when
 the recorded hand ends (then stopped, not completed). Through the recorded mapping a
 ``simulate`` trial is reproduced: the desired poses to 1e-9 and the robot poses to 1e-6
-(``tests/app/pilot/test_replay_study.py``). Practice trials (number 0) are not replayed.
+(``tests/app/pilot/test_replay_study.py``). Practice trials (number 0) are not replayed. Each
+output session stores the study design its recorded session ran (``sessions.design_text`` and
+``design_sha256``, and the design's summary in ``config_json``), so ``report`` labels the
+replayed conditions as the recording's. The hybrid mappings (scaled, velocity) take their gains
+and deadbands from the recorded session's configuration (``MappingParams``' defaults when it has
+none): a direct recording replayed through ``--mode velocity`` shows what that hand would have
+commanded as a rate.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import sys
 from pathlib import Path
 from typing import Any
@@ -59,6 +68,10 @@ def _session_config(row: SessionRow, wand_length_m: float | None) -> SessionConf
     if wand_length_m is not None:
         config = dataclasses.replace(config, wand_length_m=wand_length_m)
     return config
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def _hand_and_q(store: Store, trial_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -197,6 +210,8 @@ def _write(
                 seed=row.seed,
                 config={
                     **config.as_dict(),
+                    # The recorded session's design summary (its conditions' labels), kept.
+                    **{k: v for k, v in (row.config or {}).items() if k == "design"},
                     "source": "replay",
                     "replay": {
                         "db": str(db),
@@ -204,6 +219,12 @@ def _write(
                         "mode": None if new_mode is None else new_mode.value,
                     },
                 },
+                # The design the recorded session ran (None before designs were stored).
+                design=(
+                    (row.design_text, row.design_sha256 or _sha256(row.design_text))
+                    if row.design_text is not None
+                    else None
+                ),
             )
             protocol = Protocol(person.participant_index, tuple(specs))
             for i, tr in enumerate(trials):
@@ -235,12 +256,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--trial", type=int, default=None, help="only the trials with this number (1..7)"
     )
+    modes = [m.value for m in Mode]
     parser.add_argument(
-        "--mode", choices=("direct", "wand"), default=None, help="the mapping (default: recorded)"
+        "--mode", choices=modes, default=None, help="the mapping (default: recorded)"
     )
     parser.add_argument(
         "--from-mode",
-        choices=("direct", "wand"),
+        choices=modes,
         default=None,
         help="only the trials recorded in this mode (default: all)",
     )

@@ -555,7 +555,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_CONTROL_PERIOD_S,
         help=(
             f"control period in s (default {DEFAULT_CONTROL_PERIOD_S}; serve uses 0.001: the "
-            "median time per target differs by < 2 %%, see benchmarks/study.py)"
+            "time per target differs by < 2 %% on average and target by target, see "
+            "benchmarks/study.py)"
         ),
     )
     parser.add_argument("--sample-rate", type=float, default=100.0, help="samples per s")
@@ -642,10 +643,11 @@ def run(args: argparse.Namespace) -> int:
         config.db.parent.mkdir(parents=True, exist_ok=True)
         _check_labels_free(config)
         config.session_config()  # the design with the command line's values
+        report = targets_report(config)  # a list of poses out of reach is refused here
     except (ValueError, WandError) as exc:
         print(f"wand-teleop simulate: error: {exc}", file=sys.stderr)
         return 2
-    print(targets_report(config), flush=True)
+    print(report, flush=True)
     started = time.perf_counter()
     try:
         runs = run_study(config)
