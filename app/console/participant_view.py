@@ -209,24 +209,17 @@ class ParticipantView:
         return bool(self.server.get_clients())
 
     def draw(self, view: ViewState, link_poses: list[pin.SE3]) -> None:
-        """One frame, in one message batch, flushed: viser's sender waits up to a window
-        (1/60 s) after each batch it sent before it sends the next one, unless flushed, and
-        the fast lane's batches come every half frame (11 ms at 45 Hz), so without the flush
-        each waited for most of that window (``benchmarks/view.py``'s arrival to scene
-        message)."""
         with self.server.atomic():
             self.scene.draw(view, link_poses)
             banner = estop_banner_html(view.estopped, view.fault, participant=True)
             if self.estop_banner.content != banner:
                 self.estop_banner.content = banner
-        self.server.flush()
 
     def move_desired(self, T_world_desired: pin.SE3) -> None:
         """The desired cube to its new pose now (the viewer's fast lane), in one message
-        batch, flushed (see :meth:`draw`)."""
+        batch."""
         with self.server.atomic():
             self.scene.move_desired(T_world_desired)
-        self.server.flush()
 
     def heartbeat(self) -> None:
         self._beat += 1

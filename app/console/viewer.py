@@ -263,7 +263,6 @@ class ConsoleViewer:
         if console:
             with self.server.atomic():
                 self.scene.move_desired(T)
-            self.server.flush()  # not held for viser's window (ParticipantView.draw)
 
     def _frame(self) -> None:
         # Nobody looking, nothing to draw: a client that connects gets the next frame.
@@ -281,7 +280,6 @@ class ConsoleViewer:
             self.draw(view)
             self._heartbeat()
             self._gizmo_as_hand()
-        self.server.flush()  # not held for viser's window (ParticipantView.draw)
 
     def _heartbeat(self) -> None:
         now = time.monotonic()
