@@ -5,8 +5,10 @@ display thread redraws the scene at ``display_rate_hz`` from the latest snapshot
 slows the control loop, and batches each frame's updates in ``server.atomic()``. The desired
 cube (the pose a participant needs first) has a fast lane: at :data:`FAST_LANE_FACTOR` times the
 frame rate, before anything else of a frame, its pose alone is read (one lock, no snapshot) and
-sent, so a hand pose reaches the scene message within half a frame plus that send, not a frame
-plus the whole frame's drawing (``benchmarks/view.py``'s arrival to scene message).
+sent, so a hand pose reaches the scene message within half a frame plus that send (and viser's
+sender's batching window), not a frame plus the whole frame's drawing (``benchmarks/view.py``'s
+arrival to scene message). The servers are not flushed after each send: that cut the arrival
+further but tripled the pose acknowledgements' p50 under ``benchmarks/load.py``.
 
 Colours follow the paper: the robot's effector light magenta and semi-transparent, the desired
 effector dark blue, the target red (green while the robot is within tolerance); the cubes are
