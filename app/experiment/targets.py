@@ -641,6 +641,59 @@ class ReachableTargets(NamedTuple):
     report: ReachabilityReport
 
 
+class _OuterJudge:
+    """Outer hand targets judged in both paper modes (IK from the centre, against the criteria),
+    and the trials and report assembled from the kept ones: what :func:`reachable_targets` and
+    :func:`reachable_outer_targets` share.
+
+    Raises:
+        UnreachableLayout: the layout's centre pose cannot be reached from ``q_home``.
+    """
+
+    def __init__(
+        self, robot: _RobotLike, layout: Layout, criteria: ReachabilityCriteria | None
+    ) -> None:
+        self.layout = layout
+        self.checker = checker = _Checker(robot, layout, criteria)
+        T_start = layout.T_world_hand_start
+        self.mappings = {}
+        for mode in PAPER_MODES:
+            self.mappings[mode] = make_mapping(mode)
+            self.mappings[mode].anchor(T_start, layout.T_world_effector_start)
+        self.centre = {
+            mode: checker.reach(mode, Target(1, "centre", T_start, layout.T_world_effector_start))
+            for mode in PAPER_MODES
+        }
+
+    def outer(self, k: int, hand: pin.SE3) -> tuple[TargetReach, ...]:
+        """Outer target ``k`` (trial index ``2 k``) at ``hand``, judged in each paper mode."""
+        return tuple(
+            self.checker.reach(mode, Target(2 * k, "outer", hand, self.mappings[mode].follow(hand)))
+            for mode in PAPER_MODES
+        )
+
+    def assemble(
+        self,
+        robot_name: str,
+        hands: list[pin.SE3],
+        outer_results: list[tuple[TargetReach, ...]],
+        adjustments: list[TargetAdjustment],
+    ) -> ReachableTargets:
+        """Each mode's trial (every outer target followed by the centre) and the report."""
+        by_mode = {mode: _assemble_trial(mode, self.layout, hands) for mode in PAPER_MODES}
+        ordered: list[TargetReach] = []
+        for i, mode in enumerate(PAPER_MODES):
+            centre = self.centre[mode]
+            for k, results in enumerate(outer_results):
+                ordered.append(results[i])
+                ordered.append(replace(centre, index=2 * k + 1, q=centre.q.copy()))
+        checker = self.checker
+        report = ReachabilityReport(
+            robot_name, checker.criteria, checker.q_centre, tuple(ordered), tuple(adjustments)
+        )
+        return ReachableTargets(by_mode, report)
+
+
 def reachable_targets(
     robot: _RobotLike,
     layout: Layout,
@@ -672,24 +725,8 @@ def reachable_targets(
         raise ValueError(
             f"max_redraws and shrink_steps must be >= 0, got {max_redraws} and {shrink_steps}"
         )
-    checker = _Checker(robot, layout, criteria)
+    judge = _OuterJudge(robot, layout, criteria)
     T_start = layout.T_world_hand_start
-    modes = PAPER_MODES
-    mappings = {}
-    for mode in modes:
-        mappings[mode] = make_mapping(mode)
-        mappings[mode].anchor(T_start, layout.T_world_effector_start)
-    centre = {
-        mode: checker.reach(mode, Target(1, "centre", T_start, layout.T_world_effector_start))
-        for mode in modes
-    }
-
-    def judge(k: int, hand: pin.SE3) -> tuple[TargetReach, ...]:
-        return tuple(
-            checker.reach(mode, Target(2 * k, "outer", hand, mappings[mode].follow(hand)))
-            for mode in modes
-        )
-
     rng = np.random.default_rng(seed)
     hands: list[pin.SE3] = []
     outer_results: list[tuple[TargetReach, ...]] = []
@@ -703,7 +740,7 @@ def reachable_targets(
         )
         for candidate in candidates:
             hand = _hand_target(T_start, direction, distance_m, candidate.axis, candidate.angle)
-            results = judge(k, hand)
+            results = judge.outer(k, hand)
             if all(r.ok for r in results):
                 break
         redraws, shrunk, _, angle = candidate
@@ -719,16 +756,7 @@ def reachable_targets(
                 ok=all(r.ok for r in results),
             )
         )
-    by_mode = {mode: _assemble_trial(mode, layout, hands) for mode in modes}
-    ordered: list[TargetReach] = []
-    for i, mode in enumerate(modes):
-        for k, results in enumerate(outer_results):
-            ordered.append(results[i])
-            ordered.append(replace(centre[mode], index=2 * k + 1, q=centre[mode].q.copy()))
-    report = ReachabilityReport(
-        robot.name, checker.criteria, checker.q_centre, tuple(ordered), tuple(adjustments)
-    )
-    return ReachableTargets(by_mode, report)
+    return judge.assemble(robot.name, hands, outer_results, adjustments)
 
 
 def reachable_outer_targets(
@@ -749,16 +777,7 @@ def reachable_outer_targets(
         UnreachableLayout: the layout's centre pose cannot be reached from ``q_home``.
         ValueError: an outer target without any candidate.
     """
-    checker = _Checker(robot, layout, criteria)
-    T_start = layout.T_world_hand_start
-    mappings = {}
-    for mode in PAPER_MODES:
-        mappings[mode] = make_mapping(mode)
-        mappings[mode].anchor(T_start, layout.T_world_effector_start)
-    centre = {
-        mode: checker.reach(mode, Target(1, "centre", T_start, layout.T_world_effector_start))
-        for mode in PAPER_MODES
-    }
+    judge = _OuterJudge(robot, layout, criteria)
     hands: list[pin.SE3] = []
     outer_results: list[tuple[TargetReach, ...]] = []
     adjustments: list[TargetAdjustment] = []
@@ -767,10 +786,7 @@ def reachable_outer_targets(
         kept = None
         redraws = 0  # the candidates tried after the first
         for tried, (hand, angle) in enumerate(tries):
-            results = tuple(
-                checker.reach(mode, Target(2 * k, "outer", hand, mappings[mode].follow(hand)))
-                for mode in PAPER_MODES
-            )
+            results = judge.outer(k, hand)
             if first is None:
                 first = (hand, angle, results)
             if all(r.ok for r in results):
@@ -792,16 +808,7 @@ def reachable_outer_targets(
                 ok=ok,
             )
         )
-    by_mode = {mode: _assemble_trial(mode, layout, hands) for mode in PAPER_MODES}
-    ordered: list[TargetReach] = []
-    for i, mode in enumerate(PAPER_MODES):
-        for k, results in enumerate(outer_results):
-            ordered.append(results[i])
-            ordered.append(replace(centre[mode], index=2 * k + 1, q=centre[mode].q.copy()))
-    report = ReachabilityReport(
-        robot.name, checker.criteria, checker.q_centre, tuple(ordered), tuple(adjustments)
-    )
-    return ReachableTargets(by_mode, report)
+    return judge.assemble(robot.name, hands, outer_results, adjustments)
 
 
 def _rotation_candidates(
