@@ -236,12 +236,17 @@ class ConsoleViewer:
             # its own thread have raised "deque mutated during iteration" here) is logged and
             # the next one drawn. The heartbeat is renewed only by a frame drawn whole, so the
             # browser says "view stale" while frames keep failing.
+            # Apart: a failing fast lane must not stop the frames (nor a failing frame the
+            # fast lane).
             try:
                 self._send_desired()
-                if tick % FAST_LANE_FACTOR == 0:
-                    self._frame()
             except Exception as exc:
                 self._frame_failed(exc)
+            if tick % FAST_LANE_FACTOR == 0:
+                try:
+                    self._frame()
+                except Exception as exc:
+                    self._frame_failed(exc)
             tick += 1
             next_t += period
             delay = next_t - time.monotonic()

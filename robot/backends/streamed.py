@@ -21,6 +21,7 @@ when their configuration is set; they implement ``_connect``, ``_disconnect``, `
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -35,6 +36,8 @@ from robot.errors import BackendFault, BackendUnavailable, InvalidConfiguration
 from robot.model import RobotModel
 
 Vector = npt.NDArray[np.float64]
+
+_log = logging.getLogger("wand_teleop.backend")
 
 
 class StreamedArm(ABC):
@@ -58,6 +61,9 @@ class StreamedArm(ABC):
         self._closed = False
         self._wake = threading.Event()
         self._state: RobotState | None = None
+        # Why the stream thread ended while not closed: raised by every read_state from then on
+        # (the backend cannot move the arm any more; a new one must be made).
+        self._dead: str | None = None
         # Counters, for /api/state and the tests.
         self.cycles = 0
         self.stops = 0
@@ -105,6 +111,8 @@ class StreamedArm(ABC):
             BackendFault: the stream failed (a refused command, a lost connection, the arm in
                 fault) since the last call: raised once, here, in the control thread.
         """
+        if self._dead is not None:
+            raise BackendFault(self._dead)
         error, self._error = self._error, None
         if error is not None:
             raise error
@@ -141,6 +149,27 @@ class StreamedArm(ABC):
 
     # --- the stream ---------------------------------------------------------------------------
     def _run(self) -> None:
+        """The thread's top: anything that escapes the stream's loop (not a cycle's failure,
+        which the loop handles) ends the stream for good, so it stops the arm and every later
+        read_state raises, where the control loop's fault handler stops everything and shows
+        and records it; nothing is left streaming a stale command, or silently not streaming."""
+        try:
+            self._stream()
+        except BaseException as exc:
+            self._dead = (
+                f"{self.STREAM_NAME} thread ended: {type(exc).__name__}: {exc}; the arm was "
+                "stopped, restart serve to drive it again"
+            )
+            self.faults += 1
+            _log.error("%s", self._dead, exc_info=exc)
+            try:
+                with self._lock:
+                    self._stopped = True
+                    self._on_stream_error()
+            except Exception:
+                _log.exception("%s: the stop after the thread's end failed", self.STREAM_NAME)
+
+    def _stream(self) -> None:
         deadline = time.monotonic()
         while not self._closed:
             try:

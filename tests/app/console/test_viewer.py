@@ -71,6 +71,21 @@ def test_an_exception_in_a_frame_is_logged_and_drawing_goes_on(
     assert viewer.stale_overlay.content == stale_overlay_html(viewer._beat)
 
 
+def test_a_fast_lane_that_keeps_failing_stops_no_frame(viewer: ConsoleViewer) -> None:
+    """The desired cube's fast lane and the frame fail apart: a broken fast lane is counted and
+    every frame is still drawn (and the heartbeat renewed)."""
+
+    def broken_fast_lane() -> None:
+        raise RuntimeError("fast lane broken")
+
+    viewer._send_desired = broken_fast_lane  # type: ignore[method-assign]
+    viewer.start()
+    assert _wait_for(lambda: viewer.frames_drawn >= 5)
+    assert viewer.frame_errors >= 5
+    assert viewer.last_frame_error == "RuntimeError: fast lane broken"
+    assert viewer._thread is not None and viewer._thread.is_alive()
+
+
 def test_frames_that_keep_failing_let_the_view_go_stale(viewer: ConsoleViewer) -> None:
     def broken_draw(view: Any) -> None:
         raise RuntimeError("deque mutated during iteration")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -273,3 +274,40 @@ def test_only_a_seven_joint_arm(fake: Any) -> None:
 
     with pytest.raises(InvalidConfiguration):
         KortexArm(load_robot("ur5"), KortexConfig(address=ADDRESS))
+
+
+class _WaitFailsOnce(threading.Event):
+    """The stream's pacing wait, failing once when armed (outside any cycle's own guard)."""
+
+    armed = False
+
+    def wait(self, timeout: float | None = None) -> bool:
+        if self.armed:
+            self.armed = False
+            raise RuntimeError("the pacing wait failed")
+        return super().wait(timeout)
+
+
+def test_a_stream_thread_that_ends_stops_the_arm_and_every_read_raises(
+    fake: Any, gen3: Any
+) -> None:
+    """STYLE.md, Safety first: the stream thread never ends silently. A failure outside a
+    cycle ends it; it stops the arm (Base.Stop) and read_state raises from then on, every time,
+    so the control loop's fault state holds (a cleared fault cannot resume a dead stream)."""
+    arm = _arm(gen3)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        wake = _WaitFailsOnce()
+        arm._wake = wake
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) >= 1, 5.0)
+        stops_before = len(fake_arm.calls("Stop"))
+        wake.armed = True
+        assert wait_for(lambda: not arm._thread.is_alive(), 5.0)
+        assert len(fake_arm.calls("Stop")) == stops_before + 1
+        for _ in range(2):
+            with pytest.raises(BackendFault, match="thread ended: RuntimeError"):
+                arm.read_state()
+        assert arm.status()["faults"] == 1
+    finally:
+        arm.close()
