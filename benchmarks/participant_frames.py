@@ -46,26 +46,12 @@ from app.console.scene import DESIRED_RGB, DESIRED_SIZE_M  # noqa: E402
 # isort: split
 # After the app's imports (view.py puts this directory first again).
 from ingest import free_port  # noqa: E402
-from view import CHROMIUM, VIEWER_HZ, chromium  # noqa: E402
+from view import CHROMIUM, VIEWER_HZ, chromium, render_hook  # noqa: E402
 
 #: Counts renders of a scene by a WebGL renderer (epoch ms of each).
-COUNT_HOOK = """
-(() => {
-  window.__wandRenders = [];
-  window.__THREE_DEVTOOLS__ = new EventTarget();
-  window.__THREE_DEVTOOLS__.addEventListener('observe', (e) => {
-    const o = e.detail;
-    if (!o || !o.isWebGLRenderer || typeof o.render !== 'function' || o.__wandWrapped) return;
-    o.__wandWrapped = true;
-    const render = o.render;
-    o.render = function (scene, camera, ...rest) {
-      const out = render.call(this, scene, camera, ...rest);
-      if (scene && scene.isScene) window.__wandRenders.push(performance.now());
-      return out;
-    };
-  });
-})();
-"""
+COUNT_HOOK = render_hook(
+    "window.__wandRenders = [];", "window.__wandRenders.push(performance.now());"
+)
 
 #: Changes a built view; returns the nodes to keep hidden (the scene shows some every frame).
 Variant = Callable[[ParticipantView], list[Any] | None]

@@ -70,6 +70,7 @@ SIZES = ((1280, 800), (800, 500))
 SCENE_GOAL_RATIO = 1.2
 ARRIVAL_GOAL_MS = 22.0
 
+
 #: The per-frame page hook (see the module docstring). Records [epoch ms, x, y, z] of the
 #: dark blue cube's node (the highest node of that colour: its footprint on the table is
 #: the same blue) at every render of a scene by a WebGL renderer.
@@ -79,20 +80,32 @@ ARRIVAL_GOAL_MS = 22.0
 #: the renderer and its buffers). An earlier hook wrapped those as well, dropped their
 #: arguments and called ``traverse`` on a renderer, so the pass threw and the page showed the
 #: scene under a near-white veil: no blue pixel was ever found (pose to pixels n=0).
-HOOK = """
-(() => {
-  const hex = "HEX";
-  window.__wandFrames = [];
+def render_hook(init_js: str, on_render_js: str) -> str:
+    """A page init script that runs ``on_render_js`` (with ``scene``) after every render of a
+    scene by a WebGL renderer, and ``init_js`` once (see the comment above: only renderers are
+    wrapped, every argument passed on)."""
+    return f"""
+(() => {{
+  {init_js}
   window.__THREE_DEVTOOLS__ = new EventTarget();
-  window.__THREE_DEVTOOLS__.addEventListener('observe', (e) => {
+  window.__THREE_DEVTOOLS__.addEventListener('observe', (e) => {{
     const o = e.detail;
     if (!o || !o.isWebGLRenderer || typeof o.render !== 'function' || o.__wandWrapped) return;
     o.__wandWrapped = true;
     const render = o.render;
-    o.render = function (scene, camera, ...rest) {
+    o.render = function (scene, camera, ...rest) {{
       const out = render.call(this, scene, camera, ...rest);
-      if (!scene || !scene.isScene) return out;
-      let best = null;
+      if (scene && scene.isScene) {{ {on_render_js} }}
+      return out;
+    }};
+  }});
+}})();
+"""
+
+
+HOOK = render_hook(
+    'const hex = "HEX"; window.__wandFrames = [];',
+    """let best = null;
       scene.traverse(m => {
         if (m.isMesh && m.material && m.material.color
             && m.material.color.getHexString() === hex && m.parent
@@ -100,12 +113,8 @@ HOOK = """
       });
       window.__wandFrames.push([performance.timeOrigin + performance.now(),
         best ? best.position.x : null, best ? best.position.y : null,
-        best ? best.position.z : null]);
-      return out;
-    };
-  });
-})();
-""".replace("HEX", "".join(f"{c:02x}" for c in DESIRED_RGB))
+        best ? best.position.z : null]);""",
+).replace("HEX", "".join(f"{c:02x}" for c in DESIRED_RGB))
 
 
 def blue_mask(rgb: np.ndarray) -> np.ndarray:
