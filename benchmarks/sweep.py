@@ -30,7 +30,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from app.experiment.design import load_design
-from app.sweep.run import SweepConfig, local_cluster, parse_vary, run_sweep
+from app.sweep.cluster import local_cluster
+from app.sweep.run import SweepConfig, parse_vary, run_sweep
 
 
 def _warm() -> int:

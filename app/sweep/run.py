@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import logging
 import math
 import os
 import sys
@@ -259,6 +258,8 @@ def _results(
         return
     from distributed import Client
 
+    from app.sweep.cluster import local_cluster
+
     cluster = local_cluster(config.workers) if config.scheduler is None else None
     try:
         with Client(cluster if cluster is not None else config.scheduler) as own:
@@ -266,32 +267,6 @@ def _results(
     finally:
         if cluster is not None:
             cluster.close()
-
-
-def local_cluster(workers: int) -> Any:
-    """A ``distributed.LocalCluster`` of ``workers`` processes of one thread, on 127.0.0.1.
-
-    No dashboard (and no bokeh). distributed's scheduler always runs an HTTP server; with no
-    routes it serves nothing, on a free loopback port rather than 8787 (which another cluster
-    on the machine may hold).
-    """
-    import dask
-    from distributed import LocalCluster
-
-    with dask.config.set(
-        {"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}
-    ):
-        return LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            scheduler_port=0,
-            dashboard_address=None,
-            worker_dashboard_address=None,
-            silence_logs=logging.ERROR,
-            scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
-        )
 
 
 def _on(

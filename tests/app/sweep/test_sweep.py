@@ -4,8 +4,11 @@ serial run, the report is one self-contained page, bad arguments exit 2."""
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -250,3 +253,28 @@ def test_a_sweep_of_the_hybrid_design_varies_the_velocity_gain(
     assert modes == {"direct", "wand", "scaled", "velocity"}
     frame = participant_metrics(db)
     assert set(frame["condition"]) == {"Direct", "Wand", "Scaled", "Velocity"}
+
+
+def test_a_local_cluster_sweep_shuts_down_without_a_traceback(tmp_path: Path) -> None:
+    """The command as a user runs it, in its own process: a 2-worker LocalCluster starts, runs,
+    and closes (client first, then the cluster: workers retired, nannies closed, the scheduler
+    last) with nothing on stderr that reads as a failure, so a real worker error, which
+    distributed logs at ERROR with its traceback, stands out."""
+    design = tmp_path / "tiny.toml"
+    design.write_text(TINY)
+    db = tmp_path / "out.sqlite"
+    argv = [sys.executable, "-m", "app.cli", "sweep", str(design), "--vary",
+            "wand_length=0.3,0.5", "--participants", "1", "--targets", "2", "--workers", "2",
+            "--db", str(db), "--no-report", "--no-progress"]  # fmt: skip
+    root = Path(__file__).parents[3]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    done = subprocess.run(
+        argv, cwd=root, env=env, capture_output=True, text=True, timeout=300, check=False
+    )
+    assert done.returncode == 0, done.stderr
+    assert "on a LocalCluster of 2 workers" in done.stdout
+    assert "targets reached: 8/8" in done.stdout
+    for mark in ("Traceback", "CommClosedError", " - ERROR - ", " - WARNING - "):
+        assert mark not in done.stderr, done.stderr
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("SELECT COUNT(*) FROM sessions").fetchone() == (2,)
