@@ -48,7 +48,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/ingest.py
 	$(BIN)/python benchmarks/ingest.py --viewer
 	$(BIN)/python benchmarks/load.py
-	$(BIN)/python benchmarks/natnet.py
+	$(BIN)/python benchmarks/natnet_input.py
 	$(BIN)/python benchmarks/bad_input.py
 	$(BIN)/python benchmarks/report.py
 

@@ -30,23 +30,17 @@ import numpy as np
 import pinocchio as pin
 import viser
 
-# This directory, which Python puts first for a script, after the packages: its natnet.py would
-# shadow the natnet package the runtime imports.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if p and Path(p).resolve() != _HERE] + [str(_HERE)]
+# Sibling benchmarks: this directory is first on sys.path when a benchmark runs as a script.
+from ingest import free_port
+from view import CHROMIUM, VIEWER_HZ, chromium, render_hook
 
-from app.console.participant_view import (  # noqa: E402
+from app.console.participant_view import (
     PARTICIPANT_CSS,
     PARTICIPANT_FOV_DEG,
     ParticipantView,
 )
-from app.console.runtime import Runtime, RuntimeConfig, ViewState  # noqa: E402
-from app.console.scene import DESIRED_RGB, DESIRED_SIZE_M  # noqa: E402
-
-# isort: split
-# After the app's imports (view.py puts this directory first again).
-from ingest import free_port  # noqa: E402
-from view import CHROMIUM, VIEWER_HZ, chromium, render_hook  # noqa: E402
+from app.console.runtime import Runtime, RuntimeConfig, ViewState
+from app.console.scene import DESIRED_RGB, DESIRED_SIZE_M
 
 #: Counts renders of a scene by a WebGL renderer (epoch ms of each).
 COUNT_HOOK = render_hook(

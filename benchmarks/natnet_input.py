@@ -12,35 +12,29 @@ package's bare ``DataFrame.read_from_buffer``; ours is ``NatNetSource.handle_dat
 check, that parse, the suffix fix, the rigid body's pose in the tracker frame, the record).
 Goal: within 1.5x of the bare parse.
 
-Run: ``.venv/bin/python benchmarks/natnet.py [--seconds 3] [--bodies 4]``
+Run: ``.venv/bin/python benchmarks/natnet_input.py [--seconds 3] [--bodies 4]``
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
+import math
+import multiprocessing
+import statistics
+import tempfile
+import time
+from multiprocessing.queues import Queue
+from multiprocessing.synchronize import Event
 from pathlib import Path
 
-# Run as a script, this file's folder is first on sys.path and its name would hide the natnet
-# package: drop the folder (nothing here imports a sibling benchmark module).
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import numpy as np
+from natnet.data_frame import DataFrame
+from natnet.packet_buffer import PacketBuffer
+from natnet.version import Version
 
-import argparse  # noqa: E402
-import math  # noqa: E402
-import multiprocessing  # noqa: E402
-import statistics  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from multiprocessing.queues import Queue  # noqa: E402
-from multiprocessing.synchronize import Event  # noqa: E402
-
-import numpy as np  # noqa: E402
-from natnet.data_frame import DataFrame  # noqa: E402
-from natnet.packet_buffer import PacketBuffer  # noqa: E402
-from natnet.version import Version  # noqa: E402
-
-from app.console.runtime import Runtime, RuntimeConfig  # noqa: E402
-from app.inputs import motive_sim as ms  # noqa: E402
-from app.inputs.natnet import NatNetConfig, NatNetSource, TrackerFrame  # noqa: E402
+from app.console.runtime import Runtime, RuntimeConfig
+from app.inputs import motive_sim as ms
+from app.inputs.natnet import NatNetConfig, NatNetSource, TrackerFrame
 
 
 def _frames(n: int, bodies: int) -> list[bytes]:
