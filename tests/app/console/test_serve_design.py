@@ -14,32 +14,13 @@ from app.console.server import _study_design
 from app.data.storage import Recorder, Store
 from app.experiment.design import load_design, parse_design
 from app.experiment.mapping import Mode
+from tests.designs import MINIMAL
 
 pytestmark = pytest.mark.timeout(120)
 
-WAND_ONLY = """
-[study]
-name = "wand only"
-
-[[conditions]]
-label = "Short wand"
-mapping = "wand"
-params = { wand_length_m = 0.35 }
-
-[trials]
-per_condition = 3
-without_feedback = [3]
-
-[tolerances]
-dwell_s = 0.5
-
-[targets]
-use = "rotation"
-"""
-
 
 def test_the_runtime_runs_the_design_and_stores_it(tmp_path: Path) -> None:
-    design = parse_design(WAND_ONLY, "wand.toml")
+    design = parse_design(MINIMAL, "mine.toml")
     runtime = Runtime(
         RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="P01", design=design)
     )
@@ -47,13 +28,13 @@ def test_the_runtime_runs_the_design_and_stores_it(tmp_path: Path) -> None:
         steps = runtime.session.steps
         assert [(s.mode, s.number, s.feedback) for s in steps] == [
             (Mode.WAND, 1, True),
-            (Mode.WAND, 2, True),
-            (Mode.WAND, 3, False),
+            (Mode.WAND, 2, False),
+            (Mode.WAND, 3, True),
         ]
-        assert runtime.session_config.wand_length_m == 0.35
-        assert runtime.session_config.dwell_s == 0.5
-        assert runtime.layout.wand_length_m == 0.35
-        assert len(runtime.targets.targets[Mode.WAND]) == 30
+        assert runtime.session_config.wand_length_m == 0.6
+        assert runtime.session_config.position_tolerance_m == 0.03
+        assert runtime.layout.wand_length_m == 0.6
+        assert len(runtime.targets.targets[Mode.WAND]) == 4
         progress = runtime.participant_progress("P01")
         assert progress.trials_total == 3
         assert runtime.state()["trials_per_mode"] == 3
@@ -62,9 +43,9 @@ def test_the_runtime_runs_the_design_and_stores_it(tmp_path: Path) -> None:
         runtime.close()
     with Store(tmp_path / "s.sqlite") as store:
         (session,) = store.sessions()
-    assert session.design_text == WAND_ONLY and session.design_sha256 == design.sha256
-    assert session.wand_length_m == 0.35
-    assert session.config is not None and session.config["design"]["name"] == "wand only"
+    assert session.design_text == MINIMAL and session.design_sha256 == design.sha256
+    assert session.wand_length_m == 0.6
+    assert session.config is not None and session.config["design"]["name"] == "mine"
 
 
 def test_without_a_design_the_runtime_runs_the_paper_and_stores_it(tmp_path: Path) -> None:
@@ -83,7 +64,7 @@ def test_serve_refuses_a_bad_design_in_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text(WAND_ONLY.replace('use = "rotation"', 'use = "rotation"\nshuffle = true'))
+    bad.write_text(MINIMAL.replace('use = "few"', 'use = "few"\nshuffle = true'))
     db = tmp_path / "s.sqlite"
     code = main(["serve", "--design", str(bad), "--db", str(db), "--port", "0"])
     assert code == 2
@@ -116,15 +97,15 @@ def _replay_args(db: Path, design: Path | None = None) -> argparse.Namespace:
 
 def test_serve_replaying_a_session_runs_its_design_unless_told_another(tmp_path: Path) -> None:
     db = tmp_path / "recorded.sqlite"
-    _recording(db, WAND_ONLY)
+    _recording(db, MINIMAL)
     args = _replay_args(db)
     design = _study_design(args)
-    assert design.text == WAND_ONLY and design.name == "wand only"
+    assert design.text == MINIMAL and design.name == "mine"
     assert args.replay_track.session_id == 1  # read once, for the replay itself
     # An explicit --design wins; a recording without a stored design replays the paper's.
-    mine = tmp_path / "mine.toml"
-    mine.write_text(WAND_ONLY.replace("wand only", "mine"))
-    assert _study_design(_replay_args(db, mine)).name == "mine"
+    other = tmp_path / "other.toml"
+    other.write_text(MINIMAL.replace('name = "mine"', 'name = "other"'))
+    assert _study_design(_replay_args(db, other)).name == "other"
     older = tmp_path / "older.sqlite"
     _recording(older, None)
     assert _study_design(_replay_args(older)).sha256 == load_design().sha256

@@ -23,35 +23,9 @@ from app.experiment.protocol import Condition, Protocol, williams_row
 from app.experiment.session import SessionConfig
 from app.experiment.targets import check_reachability, reachable_targets, targets_from_hands
 from robot.model import load_robot
+from tests.designs import MINIMAL
 
 pytestmark = pytest.mark.timeout(120)
-
-MINIMAL = """
-[study]
-name = "mine"
-
-[[conditions]]
-label = "Long wand"
-mapping = "wand"
-params = { wand_length_m = 0.6 }
-
-[trials]
-per_condition = 3
-without_feedback = [2]
-
-[tolerances]
-position_m = 0.03
-
-[targets]
-use = "few"
-
-[targets.sets.few]
-kind = "poses"
-poses = [
-    { offset_m = [0.1, 0.0, 0.0] },
-    { offset_m = [0.0, 0.1, 0.0], rotation_deg = [0.0, 0.0, 30.0] },
-]
-"""
 
 
 def test_the_paper_design_gives_the_built_in_protocol_for_every_participant() -> None:
