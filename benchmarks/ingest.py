@@ -38,6 +38,8 @@ import websockets
 from fastapi import FastAPI, WebSocket, WebSocketDisconnect
 
 REPO = Path(__file__).resolve().parent.parent
+# The checkout's tests/ (not installed) for its viser client; after the installed packages.
+sys.path.append(str(REPO))
 
 
 def free_port() -> int:
@@ -97,28 +99,11 @@ class ViewerLoad(NamedTuple):
 async def watch_view(url: str, stop: asyncio.Event) -> ViewerLoad:
     """A viser client (the headset view in a browser, without the drawing): receives every
     scene update ``serve`` sends until ``stop`` is set."""
-    import msgspec
-    import viser
+    from tests.viser_client import viewer
 
     n = size = 0
-    async with websockets.connect(
-        url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None
-    ) as ws:
-        # viser counts a client as connected (and serve draws for it) from its first camera
-        # message, as a browser sends when the page opens.
-        camera = {
-            "type": "ViewerCameraMessage",
-            "wxyz": [1.0, 0.0, 0.0, 0.0],
-            "position": [0.0, 0.0, 1.0],
-            "fov": 1.0,
-            "near": 0.01,
-            "far": 100.0,
-            "image_height": 720,
-            "image_width": 1280,
-            "look_at": [0.0, 0.0, 0.0],
-            "up_direction": [0.0, 0.0, 1.0],
-        }
-        await ws.send(msgspec.msgpack.encode(camera))
+    # serve draws for it from its first camera message, as a browser sends when the page opens
+    async with viewer(url) as ws:
         while not stop.is_set():
             try:
                 message = await asyncio.wait_for(ws.recv(), 0.1)
@@ -197,6 +182,18 @@ def wait_http(url: str, process: subprocess.Popen[bytes], timeout_s: float = 90.
     raise RuntimeError(f"{url} did not answer within {timeout_s} s")
 
 
+def spawn_serve(port: int, db: Path, *extra: str) -> subprocess.Popen[bytes]:
+    """``wand-teleop serve`` of this checkout on ``port`` into ``db`` (plus ``extra``
+    arguments), its output discarded: wait for it with :func:`wait_http`, end it with
+    :func:`stop`."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--db", str(db), *extra],
+        cwd=REPO,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        stdout=subprocess.DEVNULL,
+    )
+
+
 def stop(process: subprocess.Popen[bytes]) -> None:
     if process.poll() is None:
         process.send_signal(signal.SIGINT)
@@ -240,22 +237,7 @@ def main() -> int:
             env=env,
             stdout=subprocess.DEVNULL,
         )
-        serve = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "app.cli",
-                "serve",
-                "--port",
-                str(api_port),
-                "--db",
-                str(Path(tmp) / "bench.sqlite"),
-                *args.serve_arg,
-            ],
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.DEVNULL,
-        )
+        serve = spawn_serve(api_port, Path(tmp) / "bench.sqlite", *args.serve_arg)
         try:
             wait_http(f"http://127.0.0.1:{echo_port}/health", echo)
             api = f"http://127.0.0.1:{api_port}"

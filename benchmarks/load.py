@@ -33,9 +33,7 @@ import concurrent.futures
 import json
 import math
 import multiprocessing
-import os
 import sqlite3
-import subprocess
 import sys
 import tempfile
 import time
@@ -52,13 +50,13 @@ from ingest import (
     StreamResult,
     ViewerLoad,
     free_port,
+    spawn_serve,
     stop,
     stream,
     wait_http,
     watch_view,
 )
 
-REPO = Path(__file__).resolve().parent.parent
 #: Stream k's hand is offset by k times this along x, so a stored sample says which stream it
 #: came from (m).
 STREAM_OFFSET_M = 0.0005
@@ -229,7 +227,6 @@ def main() -> int:
         parser.error("--duration must be in (0, 120] s: the benchmark is bounded")
 
     n = int(args.rate * args.duration)
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     api_port = free_port()
     api = f"http://127.0.0.1:{api_port}"
     ws_url = f"ws://127.0.0.1:{api_port}/api/ws/pose"
@@ -237,22 +234,7 @@ def main() -> int:
     context = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "load.sqlite"
-        serve = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "app.cli",
-                "serve",
-                "--port",
-                str(api_port),
-                "--db",
-                str(db),
-                *args.serve_arg,
-            ],
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.DEVNULL,
-        )
+        serve = spawn_serve(api_port, db, *args.serve_arg)
         try:
             wait_http(f"{api}/api/state", serve)
             start = httpx.get(f"{api}/api/state").json()["start_hand"]

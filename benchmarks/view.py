@@ -34,7 +34,6 @@ import base64
 import io
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import threading
@@ -45,19 +44,18 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import msgspec
 import numpy as np
 import viser
 import websockets
-import zstandard
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ingest import REPO, free_port, stop, wait_http
+from ingest import free_port, spawn_serve, stop, wait_http
 
 from app.console.participant_view import PARTICIPANT_FOV_DEG
 from app.console.scene import DESIRED_RGB, DESIRED_SIZE_M
 from app.experiment.layout import default_layout
+from tests.viser_client import SceneFrames, viewer
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader"]
@@ -179,22 +177,6 @@ class BareViser:
         self.server.stop()
 
 
-CAMERA_MESSAGE = msgspec.msgpack.encode(
-    {
-        "type": "ViewerCameraMessage",
-        "wxyz": [1.0, 0.0, 0.0, 0.0],
-        "position": [1.0, 0.0, 0.5],
-        "fov": 1.0,
-        "near": 0.01,
-        "far": 100.0,
-        "image_height": 800,
-        "image_width": 1280,
-        "look_at": [0.0, 0.0, 0.0],
-        "up_direction": [0.0, 0.0, 1.0],
-    }
-)
-
-
 # --- a viser client that records the cube's scene messages -------------------------------------
 class SceneTap:
     """A loopback viser client: (receive time in epoch ms, position) of every position message
@@ -208,15 +190,8 @@ class SceneTap:
         self._thread.start()
 
     async def _run(self) -> None:
-        zstd = zstandard.ZstdDecompressor()
-        async with websockets.connect(
-            self.url,
-            subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
-            max_size=None,
-            compression=None,
-        ) as ws:
-            # A camera message: viser counts a client as connected from its first one.
-            await ws.send(CAMERA_MESSAGE)
+        frames = SceneFrames()
+        async with viewer(self.url, compression=None) as ws:
             while not self._stop.is_set():
                 try:
                     data = await asyncio.wait_for(ws.recv(), 0.2)
@@ -225,14 +200,8 @@ class SceneTap:
                 now = time.time() * 1000.0
                 if not isinstance(data, bytes):
                     continue
-                size = int.from_bytes(data[:8], "little")
-                clen = int.from_bytes(data[8:16], "little")
-                inner = msgspec.msgpack.decode(
-                    zstd.decompress(data[16 : 16 + clen], max_output_size=size)
-                )
-                for m in inner.get("messages", ()):
-                    if m.get("type") == "SetPositionMessage" and m.get("name") == "/cubes/desired":
-                        self.received.append((now, tuple(m["position"])))
+                for m in frames.positions(data, "/cubes/desired"):
+                    self.received.append((now, tuple(m["position"])))
 
     def close(self) -> None:
         self._stop.set()
@@ -506,24 +475,9 @@ def main() -> int:
     load_before = os.getloadavg()
     port = free_port()
     api = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     rows: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp, chromium() as browser:
-        serve = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "app.cli",
-                "serve",
-                "--port",
-                str(port),
-                "--db",
-                str(Path(tmp) / "view.sqlite"),
-            ],
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.DEVNULL,
-        )
+        serve = spawn_serve(port, Path(tmp) / "view.sqlite")
         bare = None
         try:
             wait_http(f"{api}/api/state", serve)

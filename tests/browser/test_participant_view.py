@@ -18,19 +18,17 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import msgspec
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 import pytest
-import viser
-import websockets
 from PIL import Image
 
 from app.experiment.frames import position_wxyz_from_se3, se3_from_position_wxyz
 from tests.browser.test_browser import OUTPUT, WAIT_S, chromium_context
 from tests.conftest import ServeProcess, start_serve
 from tests.conftest import wait_for as shared_wait_for
+from tests.viser_client import client_message, viewer
 
 pytestmark = pytest.mark.browser
 
@@ -277,33 +275,10 @@ def test_the_participant_token_opens_the_participant_page_only(served: ServeProc
     assert httpx.get(f"{base}/participant", headers=tablet).status_code == 403
 
 
-def _viser_message(kind: str, **fields: Any) -> bytes:
-    """A message as viser's client sends it: msgpack of its fields and its type."""
-    return msgspec.msgpack.encode({"type": kind, **fields})
-
-
-CAMERA = _viser_message(
-    "ViewerCameraMessage",
-    wxyz=[1.0, 0.0, 0.0, 0.0],
-    position=[1.0, 0.0, 0.5],
-    fov=1.0,
-    near=0.01,
-    far=100.0,
-    image_height=800,
-    image_width=1280,
-    look_at=[0.0, 0.0, 0.0],
-    up_direction=[0.0, 0.0, 1.0],
-)
-
-
 async def _send_as_viser_client(url: str, token: str, messages: list[bytes]) -> None:
-    async with websockets.connect(
-        url,
-        subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
-        additional_headers={"Authorization": f"Bearer {token}"},
-        max_size=None,
-    ) as ws:
-        for message in [CAMERA, *messages]:
+    headers = {"Authorization": f"Bearer {token}"}
+    async with viewer(url, additional_headers=headers) as ws:
+        for message in messages:
             await ws.send(message)
         await asyncio.sleep(1.5)  # let viser handle them before the socket closes
 
@@ -335,8 +310,8 @@ def test_nothing_the_participant_page_sends_moves_the_hand_or_changes_the_sessio
     moved = start * pin.SE3(np.eye(3), np.array([0.0, 0.03, 0.0]))
     p, q = position_wxyz_from_se3(moved)
     drag = [
-        _viser_message("TransformControlsDragStartMessage", name="/gizmo_hand"),
-        _viser_message(
+        client_message("TransformControlsDragStartMessage", name="/gizmo_hand"),
+        client_message(
             "TransformControlsUpdateMessage",
             name="/gizmo_hand",
             wxyz=q.tolist(),
@@ -347,8 +322,8 @@ def test_nothing_the_participant_page_sends_moves_the_hand_or_changes_the_sessio
     # scene nodes, a command (the e-stop's hotkey), garbage.
     hostile = [
         *drag,
-        _viser_message("GuiUpdateMessage", uuid="any", updates={"value": True}),
-        _viser_message(
+        client_message("GuiUpdateMessage", uuid="any", updates={"value": True}),
+        client_message(
             "SceneNodeClickMessage",
             name="/cubes/target",
             instance_index=None,

@@ -148,11 +148,8 @@ def test_the_fast_path_reaches_a_client_as_the_setter_would(rig: Any) -> None:
     SetPositionMessage viser's own setter queues (decoded from the wire)."""
     import asyncio
 
-    import msgspec
-    import websockets
-    import zstandard
-
     from app.console.scene import PoseQueue
+    from tests.viser_client import SceneFrames, viewer
 
     _, server = rig
     box = server.scene.add_box("/probe", dimensions=(0.1, 0.1, 0.1), color=(1, 2, 3))
@@ -161,26 +158,8 @@ def test_the_fast_path_reaches_a_client_as_the_setter_would(rig: Any) -> None:
 
     async def receive() -> list[tuple[str, tuple[float, ...]]]:
         got: list[tuple[str, tuple[float, ...]]] = []
-        zstd = zstandard.ZstdDecompressor()
-        async with websockets.connect(
-            f"ws://127.0.0.1:{port}/",
-            subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
-            max_size=None,
-        ) as ws:
-            # viser counts a client as connected from its first camera message (a browser's).
-            camera = {
-                "type": "ViewerCameraMessage",
-                "wxyz": [1.0, 0.0, 0.0, 0.0],
-                "position": [1.0, 0.0, 0.5],
-                "fov": 1.0,
-                "near": 0.01,
-                "far": 100.0,
-                "image_height": 800,
-                "image_width": 1280,
-                "look_at": [0.0, 0.0, 0.0],
-                "up_direction": [0.0, 0.0, 1.0],
-            }
-            await ws.send(msgspec.msgpack.encode(camera))
+        frames = SceneFrames()
+        async with viewer(f"ws://127.0.0.1:{port}/") as ws:
             await asyncio.sleep(0.5)  # the backlog
 
             async def until(n: int) -> None:
@@ -188,14 +167,8 @@ def test_the_fast_path_reaches_a_client_as_the_setter_would(rig: Any) -> None:
                 while len(got) < n and asyncio.get_running_loop().time() < deadline:
                     data = await asyncio.wait_for(ws.recv(), 10.0)
                     assert isinstance(data, bytes)
-                    size = int.from_bytes(data[:8], "little")
-                    clen = int.from_bytes(data[8:16], "little")
-                    inner = msgspec.msgpack.decode(
-                        zstd.decompress(data[16 : 16 + clen], max_output_size=size)
-                    )
-                    for m in inner.get("messages", ()):
-                        if m.get("type") == "SetPositionMessage" and m.get("name") == "/probe":
-                            got.append((m["owner"], tuple(m["position"])))
+                    for m in frames.positions(data, "/probe"):
+                        got.append((m["owner"], tuple(m["position"])))
 
             # One at a time: two pending updates of one node coalesce into the last.
             queue.position(box, (0.25, 0.5, 0.75))
