@@ -8,7 +8,8 @@ validation changes nothing: a malformed pose never reaches the session, so it ne
 Every ``/api`` route hangs off one router whose documented error responses (one
 :class:`ErrorOut` body for every 4xx) match what the routes and
 :mod:`app.console.security` (Host, Origin, token and content-type checks, in front of the whole
-application under ``serve``) return; ``tests/e2e/test_schema.py`` holds them to it.
+application under ``serve``) return; ``tests/e2e/test_schema.py`` (schemathesis against
+``serve``) and ``tests/app/console/test_api.py`` hold them to it.
 """
 
 from __future__ import annotations
