@@ -5,9 +5,10 @@ Rows (times per step, microseconds; ratios against the baseline's median):
 - baseline: the bare resolved-rate step, ``baseline.make_bare_step``: Pinocchio forward
   kinematics, updateFramePlacement, log6 of the pose error, computeFrameJacobian (LOCAL) and a
   6x6 damped least-squares solve (the same LAPACK routine the servo uses), nothing else;
-- full step: ArmController.step (backend read, servo with every limit, watchdog bookkeeping,
-  command) + SimulatedArm.step (1 ms);
-- servo only: ResolvedRateServo.compute at the same configurations;
+- full step: ArmController.step (backend read, servo with every limit and the workspace box the
+  session gives it, the default layout's; watchdog bookkeeping, command) + SimulatedArm.step
+  (1 ms);
+- servo only: ResolvedRateServo.compute at the same configurations, with the same box;
 - full with envelope: the full step with the collision envelope (robot/collision.py: the
   Gen3's self and table distances, the table 30 cm below the base) and the reduced speed on,
   on an arm of its own driven to the same targets. The envelope computes a pair's distance only
@@ -49,6 +50,8 @@ import numpy as np
 import pinocchio as pin
 from baseline import make_bare_step
 
+from app.experiment.layout import default_layout
+from app.experiment.session import with_workspace
 from robot import (
     ArmController,
     ResolvedRateServo,
@@ -76,8 +79,10 @@ def main() -> None:
 
     robot = load_robot("gen3")
     sim = SimulatedArm(robot)
-    controller = ArmController(robot, sim)
-    servo = ResolvedRateServo(robot)
+    # The servo as the session configures it: with its layout's workspace box.
+    session_servo = with_workspace(None, default_layout())
+    controller = ArmController(robot, sim, session_servo)
+    servo = ResolvedRateServo(robot, session_servo)
     sim_env = SimulatedArm(robot)
     enveloped = ArmController(
         robot,
@@ -228,7 +233,7 @@ def main() -> None:
     )
     if args.parts:
         print()
-        print_parts(robot, targets, n, baseline, row)
+        print_parts(robot, targets, n, baseline, row, session_servo)
 
 
 def print_parts(
@@ -237,10 +242,11 @@ def print_parts(
     n: int,
     baseline: Callable[[np.ndarray, pin.SE3], np.ndarray],
     row: Callable[[str, np.ndarray, float], str],
+    config: ServoConfig,
 ) -> None:
     """Where the full step's time goes: each part timed alone, interleaved with the baseline."""
     sim = SimulatedArm(robot)
-    controller = ArmController(robot, sim)
+    controller = ArmController(robot, sim, config)
     # A second arm given the same commands follows the same trajectory: the backend's parts
     # are timed on it, at the configuration the controller's step started from.
     other = SimulatedArm(robot)
@@ -258,6 +264,7 @@ def print_parts(
         "    _condition_number (dsyev)",
         "    _condition_bound (dtrtri)",
         "  _joint_limits",
+        "  _box_step (workspace box)",
         "sim.command_joint_velocities",
         "sim.step",
     ]
@@ -295,6 +302,8 @@ def print_parts(
         ticks.append(clock())
         servo._joint_limits(q, command.dq)
         ticks.append(clock())
+        servo._box_step(q, J, T_ee, command.dq, command.twist, command.scale)
+        ticks.append(clock())
         other.command_joint_velocities(command.dq)
         ticks.append(clock())
         other.step(dt)
@@ -308,7 +317,7 @@ def print_parts(
     print("|--------------------------------------|---------|-----------|-----------|--------|")
     for name in names:
         print(row(name, samples[name], ref))
-    top = [names[2], names[3], names[9], names[10]]
+    top = ["sim.read_state", names[3], "sim.command_joint_velocities", "sim.step"]
     own = float(np.median(samples[names[1]])) - sum(float(np.median(samples[k])) for k in top)
     label = "controller's own (full - 4 parts)"
     print(f"| {label:<36} |         | {own / 1000:>9.1f} |           | {own / 1000 / ref:>6.2f} |")

@@ -31,7 +31,14 @@ The limits:
   not lock up at the threshold: MoveIt's uniform slowdown stops the whole motion there, and an
   arm whose way to the target (or back) first raises the condition number (the Gen3's wrist
   with joint_6 near 0) then never moves again. The speed limits and caps then scale the
-  resulting motion uniformly.
+  resulting motion uniformly;
+- the workspace box (optional, :class:`WorkspaceBox`; the session always sets it): the
+  effector's origin never leaves a box. Near a face its speed out through that face is at most
+  ``limit_gain`` times the distance left (the joint limits' rule, in Cartesian space), so it
+  approaches the face exponentially and never crosses it; from outside it may only come back.
+  Keeping the desired pose inside the box is not enough: a desired pose out of reach (a
+  stretched arm) leaves the servo reducing the orientation error alone, which can swing the
+  whole arm about its first joint, out of the box and behind the base.
 """
 
 from __future__ import annotations
@@ -53,6 +60,43 @@ from robot.model import RobotModel
 Vector = npt.NDArray[np.float64]
 
 _ROOM_FLOOR = 1e-12  # rad/s; the speed allowed towards a limit once at the margin
+
+
+@dataclass(frozen=True, eq=False)
+class WorkspaceBox:
+    """An axis-aligned box, in a frame F, that the effector's origin may not leave.
+
+    Attributes:
+        T_frame_base: the base's pose in F (the box's axes are F's), e.g. the world frame's
+            ``T_world_base``.
+        lower_m: the box's lower corner in F (x, y, z), metres.
+        upper_m: its upper corner, metres.
+    """
+
+    T_frame_base: pin.SE3
+    lower_m: tuple[float, float, float]
+    upper_m: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        values = (*self.lower_m, *self.upper_m)
+        if len(self.lower_m) != 3 or len(self.upper_m) != 3:
+            raise InvalidServoConfig("WorkspaceBox needs 3-D corners")
+        if not all(math.isfinite(v) for v in values):
+            raise InvalidServoConfig(f"WorkspaceBox corners must be finite, got {values}")
+        if not all(lo < hi for lo, hi in zip(self.lower_m, self.upper_m, strict=True)):
+            raise InvalidServoConfig(
+                f"WorkspaceBox lower corner {self.lower_m} not below {self.upper_m}"
+            )
+        if not np.isfinite(self.T_frame_base.homogeneous).all():
+            raise InvalidServoConfig("WorkspaceBox.T_frame_base must be finite")
+
+    def contains(self, p_base: Vector, tolerance_m: float = 0.0) -> bool:
+        """Whether a position in the base frame lies in the box (within ``tolerance_m``)."""
+        u = self.T_frame_base.act(np.asarray(p_base, dtype=np.float64)).tolist()
+        return all(
+            lo - tolerance_m <= x <= hi + tolerance_m
+            for x, lo, hi in zip(u, self.lower_m, self.upper_m, strict=True)
+        )
 
 
 @dataclass(frozen=True)
@@ -78,6 +122,8 @@ class ServoConfig:
             the servo; None: off.
         reduced_speed_mps: the reduced-speed mode's cap on the effector's linear speed, m/s
             (ISO 10218-1: 0.25), on top of the arm's Cartesian caps; None: off.
+        workspace: the box the effector's origin may not leave (:class:`WorkspaceBox`), the
+            servo's last step; None: none (the session always gives its layout's).
     """
 
     gain: float = 0.5
@@ -90,6 +136,7 @@ class ServoConfig:
     stop_deceleration_rps2: float = 3.0
     envelope: EnvelopeConfig | None = None
     reduced_speed_mps: float | None = None
+    workspace: WorkspaceBox | None = None
 
     def __post_init__(self) -> None:
         positive = {
@@ -207,6 +254,28 @@ class ResolvedRateServo:
         if cfg.reduced_speed_mps is not None:
             self._max_v = min(self._max_v, float(cfg.reduced_speed_mps))
         self.envelope = None if cfg.envelope is None else CollisionEnvelope(robot, cfg.envelope)
+        box = cfg.workspace
+        # The box as plain floats: the rows of R_frame_base and its offset (u = R p + t, a
+        # base-frame position in the box's frame), and its corners. The exact check is skipped
+        # while the effector cannot be near a face: ``_box_path`` is the lever times the sum of
+        # |q - q_prev|_1 over the calls, a bound on how far the effector can have moved, and the
+        # check is due again when it reaches ``_box_due`` (at the last check: the path then plus
+        # the distance to the nearest face beyond v_max / limit_gain, where no face can bind).
+        self._box: tuple[tuple[float, ...], ...] | None = None
+        if box is not None:
+            R = box.T_frame_base.rotation
+            t = box.T_frame_base.translation
+            self._box = (
+                tuple(R.ravel().tolist()),
+                tuple(t.tolist()),
+                tuple(box.lower_m),
+                tuple(box.upper_m),
+            )
+        self._box_lever = _effector_lever(robot)
+        self._box_reach = self._max_v / gain
+        self._box_q_prev: list[float] | None = None
+        self._box_path = 0.0
+        self._box_due = 0.0
 
     def compute(
         self, q: Vector, T_base_desired: pin.SE3, T_base_ee: pin.SE3 | None = None
@@ -264,8 +333,10 @@ class ResolvedRateServo:
         if scale < 1.0:
             dq *= scale
             twist *= scale
-        if self.envelope is not None:  # optional last step: the collision envelope
+        if self.envelope is not None:  # optional step: the collision envelope
             dq, twist, scale = self._envelope_step(q, J, dq, twist, scale)
+        if self._box is not None:  # last: the workspace box
+            dq, twist, scale = self._box_step(q, J, T_base_ee, dq, twist, scale)
         return ServoCommand(
             dq, twist, position_error, angle_error, scale * singular, condition_number, exact
         )
@@ -510,3 +581,102 @@ class ResolvedRateServo:
         before = math.sqrt(float(dq.dot(dq)))
         ratio = math.sqrt(float(out.dot(out))) / before if before > 0.0 else 1.0
         return out, twist, scale * min(1.0, ratio)
+
+    # --- the workspace box (WorkspaceBox) -------------------------------------------------
+
+    def _box_step(
+        self,
+        q: Vector,
+        J: Vector,
+        T_base_ee: pin.SE3,
+        dq: Vector,
+        twist: Vector,
+        scale: float,
+    ) -> tuple[Vector, Vector, float]:
+        """Keep the effector's origin in the workspace box (see the module docstring).
+
+        While the effector cannot have come within v_max / limit_gain of a face since the last
+        exact check (the path bound, see ``__init__``): unchanged, at the cost of one list and a
+        sum. Near a face, the effector's velocity in the box's frame is compared with what each
+        face allows (out through it at most limit_gain times the distance left; nothing out once
+        past it). A velocity over that has its excess removed by damped least squares (the arm
+        slides along the face instead of stopping), and whatever the arm's Jacobian could not
+        remove is scaled away uniformly, as are the joint limits and caps the correction may
+        exceed; a uniform scale keeps the collision envelope's guarantee too.
+
+        Returns:
+            (dq, twist, scale), unchanged when no face binds.
+        """
+        assert self._box is not None
+        ql = q.tolist()
+        previous, self._box_q_prev = self._box_q_prev, ql
+        if previous is not None:
+            self._box_path += self._box_lever * sum(map(abs, map(operator.sub, ql, previous)))
+        if self._box_path < self._box_due:
+            return dq, twist, scale
+        R, t, lo, hi = self._box
+        x, y, z = T_base_ee.translation.tolist()
+        u = (
+            R[0] * x + R[1] * y + R[2] * z + t[0],
+            R[3] * x + R[4] * y + R[5] * z + t[1],
+            R[6] * x + R[7] * y + R[8] * z + t[2],
+        )
+        nearest = min(min(ui - a, b - ui) for ui, a, b in zip(u, lo, hi, strict=True))
+        reach = self._box_reach
+        self._box_due = self._box_path + (nearest - reach if nearest > reach else 0.0)
+        if nearest > reach:
+            return dq, twist, scale
+        M = np.array(R).reshape(3, 3) @ T_base_ee.rotation  # LOCAL linear velocity -> box frame
+        gain = self._limit_gain
+        v = M @ twist[:3]
+        allowed = np.array(
+            [
+                min(max(vi, -gain * max(0.0, ui - a)), gain * max(0.0, b - ui))
+                for vi, ui, a, b in zip(v.tolist(), u, lo, hi, strict=True)
+            ]
+        )
+        excess = v - allowed
+        if not excess.any():
+            return dq, twist, scale
+        # Remove the excess: J dq_fix = [-M^T excess; 0] by the same damped least squares.
+        fix = np.zeros(6)
+        fix[:3] = -(M.T @ excess)
+        A = J @ J.T + self._damping_shift * self.config.gain * np.eye(6)
+        out = dq + J.T @ np.linalg.solve(A, fix)
+        factor = self.limit_scale(q, out)
+        new_twist = J.dot(out)
+        w = new_twist.tolist()
+        lin = math.hypot(w[0], w[1], w[2])
+        ang = math.hypot(w[3], w[4], w[5])
+        if lin * factor > self._max_v:
+            factor = self._max_v / lin
+        if ang * factor > self._max_w:
+            factor = self._max_w / ang
+        # What the correction left out through a face: scaled until within every face's rule
+        # (the allowed speed is >= 0 outwards, so a factor in [0, 1] always exists).
+        v_out = (M @ new_twist[:3]).tolist()
+        for vi, ui, a, b in zip(v_out, u, lo, hi, strict=True):
+            if vi > 0.0:
+                room = gain * max(0.0, b - ui)
+                if vi * factor > room:
+                    factor = room / vi
+            elif vi < 0.0:
+                room = gain * max(0.0, ui - a)
+                if -vi * factor > room:
+                    factor = room / -vi
+        if factor < 1.0:
+            out *= factor
+            new_twist *= factor
+        before = math.sqrt(float(dq.dot(dq)))
+        ratio = math.sqrt(float(out.dot(out))) / before if before > 0.0 else 1.0
+        return out, new_twist, scale * min(1.0, ratio)
+
+
+def _effector_lever(robot: RobotModel) -> float:
+    """A bound on how far the effector's origin moves per radian of any joint, m/rad: the
+    chain's length from the first joint to the effector frame."""
+    model = robot.model
+    chain = sum(
+        float(np.linalg.norm(model.jointPlacements[j].translation)) for j in range(2, model.njoints)
+    )
+    return chain + float(np.linalg.norm(model.frames[robot.ee_frame_id].placement.translation))

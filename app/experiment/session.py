@@ -41,7 +41,7 @@ import math
 import threading
 from collections import deque
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
 from typing import Any, NamedTuple
 
@@ -64,11 +64,24 @@ from app.experiment.mapping import (
 from app.experiment.protocol import TRIALS_PER_MODE, Condition, Protocol, TrialSpec
 from app.experiment.targets import ReachabilityReport, ReachableTargets, Target, reachable_targets
 from robot.controller import ArmController, ControllerState
+from robot.servo import ServoConfig, WorkspaceBox
 
 FloatArray = npt.NDArray[np.float64]
 
 #: Session time tolerance when comparing a dwell or a sample period (float rounding of k * dt).
 _TIME_EPS = 1e-9
+
+
+def with_workspace(servo_config: ServoConfig | None, layout: Layout) -> ServoConfig:
+    """``servo_config`` (None: the defaults) with the layout's workspace box as its
+    :class:`robot.servo.WorkspaceBox`, unless it has one: the servo never drives the effector
+    out of the box the desired pose is kept in, nor below the table's clearance."""
+    config = servo_config if servo_config is not None else ServoConfig()
+    if config.workspace is not None:
+        return config
+    box = layout.box
+    lower = (box.lower_m[0], box.lower_m[1], box.floor_z_m)
+    return replace(config, workspace=WorkspaceBox(layout.T_world_base.copy(), lower, box.upper_m))
 
 
 class SessionState(StrEnum):
@@ -402,7 +415,8 @@ class Session:
         session_id: the recorder's session row (required with a recorder).
         participant_label: shown in the snapshot.
         participant_index: 0-based index (decides the order of the modes).
-        servo_config: the controller's ``robot.servo.ServoConfig`` (None: its defaults).
+        servo_config: the controller's ``robot.servo.ServoConfig`` (None: its defaults); the
+            layout's workspace box is added to it (:func:`with_workspace`).
         questionnaires_after: protocol step index -> questionnaires due after it (None: the
             protocol's, or for a bare list of steps the same rule, see
             :func:`default_questionnaires`).
@@ -428,7 +442,7 @@ class Session:
         session_id: int | None = None,
         participant_label: str = "",
         participant_index: int = 0,
-        servo_config: Any | None = None,
+        servo_config: ServoConfig | None = None,
         questionnaires_after: dict[int, tuple[Condition, ...]] | None = None,
         completed: Iterable[TrialSpec] = (),
         answered: Iterable[Condition] = (),
@@ -469,7 +483,7 @@ class Session:
         self._controller = ArmController(
             robot,
             backend,
-            servo_config=servo_config,
+            servo_config=with_workspace(servo_config, layout),
             watchdog_timeout_s=self.config.watchdog_timeout_s,
         )
         cfg = self.config

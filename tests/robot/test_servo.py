@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -13,6 +14,7 @@ from hypothesis import strategies as st
 
 from robot import ArmController, ResolvedRateServo, ServoConfig, SimulatedArm, load_robot
 from robot.errors import InvalidServoConfig
+from robot.servo import WorkspaceBox
 
 ROBOTS = {name: load_robot(name) for name in ("gen3", "panda", "ur5")}
 
@@ -412,3 +414,106 @@ def test_the_reported_condition_number_is_exact_wherever_the_servo_uses_it() -> 
                 assert exact * (1.0 - 1e-9) <= cmd.condition_number
                 assert cmd.condition_number <= config.singularity_lower_threshold
     assert seen[True] > 0 and seen[False] > 0  # both paths were taken
+
+
+# --- the workspace box --------------------------------------------------------------------------
+#: The default layout's workspace in the Gen3's base frame (W = base there), floor at the
+#: table's clearance; and a state recorded in a simulated no-feedback Wand trial with a 0.6 m
+#: wand (the participant model's seed 1, S02): the arm stretched (joint_4 near 0), the desired
+#: pose at the box's edge and out of reach. Before the box step the servo, left with the
+#: orientation error alone, swung joint_1 by 2 rad and took the effector 0.76 m out of the box,
+#: behind the base.
+BOX_LOWER, BOX_UPPER = (0.2, -0.35, -0.25), (0.9, 0.7, 0.7)
+STRETCHED_Q = np.array([0.1025, 1.1063, 2.4129, -0.1046, -0.0432, -2.046, 2.9634])
+OUT_OF_REACH = pin.XYZQUATToSE3(np.array([0.7787, -0.3269, 0.644, 0.195, -0.6482, -0.4647, 0.5708]))
+
+
+def _box(T_frame_base=None, lower=BOX_LOWER, upper=BOX_UPPER):
+    return WorkspaceBox(pin.SE3.Identity() if T_frame_base is None else T_frame_base, lower, upper)
+
+
+def _worst_outside(box, p_base) -> float:
+    """How far a base-frame position lies outside ``box`` (m; <= 0 inside)."""
+    u = box.T_frame_base.act(np.asarray(p_base))
+    return float(max((np.array(box.lower_m) - u).max(), (u - np.array(box.upper_m)).max()))
+
+
+def test_an_out_of_reach_desired_pose_no_longer_swings_the_arm_out_of_the_workspace() -> None:
+    robot = ROBOTS["gen3"]
+    box = _box()
+    assert box.contains(robot.forward(STRETCHED_Q).translation)
+    assert box.contains(OUT_OF_REACH.translation)
+    free = run(robot, OUT_OF_REACH, 6.0, dt=0.01, q0=STRETCHED_Q)
+    held = run(robot, OUT_OF_REACH, 6.0, dt=0.01, q0=STRETCHED_Q, config=ServoConfig(workspace=box))
+    # The scenario: without the box the effector leaves it by tens of centimetres.
+    assert max(_worst_outside(box, s.T_base_ee.translation) for s in free) > 0.3
+    # With it, never (to the step's curvature), and the arm still moves: it slides along the
+    # faces rather than locking up at the first one it meets.
+    assert max(_worst_outside(box, s.T_base_ee.translation) for s in held) < 1e-4
+    path = sum(
+        float(np.linalg.norm(b.T_base_ee.translation - a.T_base_ee.translation))
+        for a, b in itertools.pairwise(held)
+    )
+    assert path > 0.1
+
+
+def test_the_box_step_changes_nothing_away_from_the_faces() -> None:
+    robot = ROBOTS["gen3"]
+    T = offset_target(robot, [0.05, -0.04, 0.03], (0.2, -0.1, 0.3))
+    big = _box(lower=(-5.0, -5.0, -5.0), upper=(5.0, 5.0, 5.0))
+    plain = ResolvedRateServo(robot).compute(robot.q_home, T)
+    boxed = ResolvedRateServo(robot, ServoConfig(workspace=big)).compute(robot.q_home, T)
+    np.testing.assert_array_equal(plain.dq, boxed.dq)
+    assert plain.scale == boxed.scale
+
+
+def test_from_outside_the_box_the_effector_may_only_come_back() -> None:
+    robot = ROBOTS["gen3"]
+    p = robot.forward(robot.q_home).translation
+    # The box's upper x face 3 cm behind the effector: it is 3 cm outside.
+    box = _box(
+        lower=(p[0] - 0.5, p[1] - 0.5, p[2] - 0.5), upper=(p[0] - 0.03, p[1] + 0.5, p[2] + 0.5)
+    )
+    data = robot.new_data()
+    servo = ResolvedRateServo(robot, ServoConfig(workspace=box))
+    outward = servo.compute(robot.q_home, offset_target(robot, [0.1, 0.0, 0.0]))
+    assert effector_twist(robot, data, robot.q_home, outward.dq)[0] <= 1e-9  # no further out
+    inward = servo.compute(robot.q_home, offset_target(robot, [-0.1, 0.0, 0.0]))
+    R = robot.forward(robot.q_home).rotation
+    v_base = R @ effector_twist(robot, data, robot.q_home, inward.dq)[:3]
+    assert v_base[0] < -0.01  # coming back at speed
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    offset=st.tuples(*[st.floats(-0.6, 0.6)] * 3),
+    turn=st.tuples(*[st.floats(-2.5, 2.5)] * 3),
+    size=st.tuples(*[st.floats(0.08, 0.4)] * 3),
+    frame_turn=st.tuples(*[st.floats(-0.8, 0.8)] * 3),
+    lag=st.sampled_from([0.0, 0.02]),
+)
+def test_the_effector_never_leaves_the_box_it_starts_in(
+    offset, turn, size, frame_turn, lag
+) -> None:
+    """Any desired pose (in reach or far out), any box around the start, in a turned frame."""
+    robot = ROBOTS["gen3"]
+    start = robot.forward(robot.q_home)
+    R_fb = pin.exp3(np.array(frame_turn))
+    T_frame_base = pin.SE3(R_fb, np.array([0.1, -0.2, 0.05]))
+    c = T_frame_base.act(start.translation)
+    lower = tuple(float(c[i] - size[i]) for i in range(3))
+    upper = tuple(float(c[i] + size[(i + 1) % 3]) for i in range(3))
+    box = _box(T_frame_base, lower, upper)
+    T_desired = pin.SE3(
+        pin.exp3(np.array(turn)) @ start.rotation, start.translation + np.array(offset)
+    )
+    states = run(robot, T_desired, 3.0, dt=0.01, lag=lag, config=ServoConfig(workspace=box))
+    worst = max(_worst_outside(box, s.T_base_ee.translation) for s in states)
+    assert worst < 2e-3 if lag else worst < 1e-4
+
+
+def test_a_bad_workspace_box_is_refused() -> None:
+    with pytest.raises(InvalidServoConfig, match="not below"):
+        _box(lower=(0.0, 0.0, 0.0), upper=(1.0, -1.0, 1.0))
+    with pytest.raises(InvalidServoConfig, match="finite"):
+        _box(lower=(0.0, float("nan"), 0.0), upper=(1.0, 1.0, 1.0))

@@ -22,10 +22,12 @@ from app.experiment.session import (
     SessionState,
     TargetResult,
     default_questionnaires,
+    with_workspace,
 )
 from app.experiment.targets import solve_ik
 from robot.backends.base import RobotState
 from robot.backends.sim import SimulatedArm
+from robot.servo import ServoConfig, WorkspaceBox
 
 DT = 0.001
 
@@ -928,3 +930,23 @@ def test_a_trial_that_ends_leaves_its_summary(rig: Rig) -> None:
     assert summary.targets_reached == 2 and summary.n_targets == 4
     assert summary.target_times_s == pytest.approx((1.0, 1.5), abs=0.002)
     assert summary.median_time_s == pytest.approx(1.25, abs=0.002)
+
+
+def test_the_servo_keeps_the_effector_in_the_layouts_workspace(robot: Any, layout: Any) -> None:
+    """The session gives its servo the box it keeps the desired pose in (floor at the table's
+    clearance), so a desired pose out of reach cannot take the arm out of it either; a servo
+    config with a box of its own keeps it."""
+    session = Rig(robot, layout).session
+    box = session._controller.servo.config.workspace
+    assert box is not None
+    ws = layout.box
+    assert box.lower_m == (ws.lower_m[0], ws.lower_m[1], ws.floor_z_m)
+    assert box.upper_m == ws.upper_m
+    assert box.T_frame_base.isApprox(layout.T_world_base)
+    # A base-frame point just inside the world box is inside the servo's, and one below the
+    # table's clearance is not.
+    inside = layout.T_world_base.actInv(np.array([ws.lower_m[0] + 0.01, 0.0, ws.floor_z_m + 0.01]))
+    below = layout.T_world_base.actInv(np.array([ws.lower_m[0] + 0.01, 0.0, ws.floor_z_m - 0.01]))
+    assert box.contains(inside) and not box.contains(below)
+    own = WorkspaceBox(pin.SE3.Identity(), (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    assert with_workspace(ServoConfig(workspace=own), layout).workspace is own
