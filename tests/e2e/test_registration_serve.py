@@ -40,6 +40,9 @@ class Tool:
         self.tip_world: np.ndarray | None = None
         self.on_effector = False
         self._stop = threading.Event()
+        # tip_world and on_effector change together: the follower's answer to a request sent
+        # while on_effector held must not overwrite a tip set after it was cleared.
+        self._lock = threading.Lock()
         self._rng = np.random.default_rng(7)
         self._threads = [
             threading.Thread(target=self._stream, daemon=True),
@@ -70,7 +73,15 @@ class Tool:
             while not self._stop.wait(0.02):
                 if self.on_effector:
                     state = client.get("/api/state").json()
-                    self.tip_world = np.array(state["effector"]["position_m"])
+                    with self._lock:
+                        if self.on_effector:
+                            self.tip_world = np.array(state["effector"]["position_m"])
+
+    def hold_at(self, tip_world: np.ndarray) -> None:
+        """Stop following the effector and hold the tip at ``tip_world``."""
+        with self._lock:
+            self.on_effector = False
+            self.tip_world = tip_world
 
     def _stream(self) -> None:
         while not self._stop.wait(0.01):
@@ -147,8 +158,8 @@ def test_the_console_registers_the_tracker_and_the_next_serve_reuses_it(
         assert tracker["origin"] == "accepted" and not tracker["flagged"]
         # From now on the tool's poses reach the session through the registration: the hand
         # is where the tool's body is in W.
-        tool.on_effector = False
-        tool.tip_world = np.array([0.45, 0.05, 0.15])
+        tool.hold_at(np.array([0.45, 0.05, 0.15]))
+        assert tool.tip_world is not None
         body_world = tool.tip_world - T_WORLD_TRACKER.rotation @ R_TRACKER_TOOL @ TIP_M
         assert wait_for(
             lambda: (
