@@ -547,6 +547,20 @@ class ResolvedRateServo:
             return math.inf
         return math.sqrt(hi / lo)
 
+    def _limits_factor(self, q: Vector, J: Vector, dq: Vector) -> tuple[float, Vector]:
+        """(the largest uniform scale in [0, 1] that keeps ``dq`` within the joint limits and
+        the Cartesian caps, the twist ``J dq`` before that scale): after a step's correction."""
+        factor = self.limit_scale(q, dq)
+        twist = J.dot(dq)
+        v = twist.tolist()
+        lin = math.hypot(v[0], v[1], v[2])
+        ang = math.hypot(v[3], v[4], v[5])
+        if lin * factor > self._max_v:
+            factor = self._max_v / lin
+        if ang * factor > self._max_w:
+            factor = self._max_w / ang
+        return factor, twist
+
     # --- the optional collision envelope (robot/collision.py) -----------------------------
 
     def _envelope_step(
@@ -566,15 +580,7 @@ class ResolvedRateServo:
         out, changed = self.envelope.limit(q, dq)
         if not changed:
             return dq, twist, scale
-        factor = self.limit_scale(q, out)
-        twist = J.dot(out)
-        v = twist.tolist()
-        lin = math.hypot(v[0], v[1], v[2])
-        ang = math.hypot(v[3], v[4], v[5])
-        if lin * factor > self._max_v:
-            factor = self._max_v / lin
-        if ang * factor > self._max_w:
-            factor = self._max_w / ang
+        factor, twist = self._limits_factor(q, J, out)
         if factor < 1.0:
             out *= factor
             twist *= factor
@@ -643,15 +649,7 @@ class ResolvedRateServo:
         fix[:3] = -(M.T @ excess)
         A = J @ J.T + self._damping_shift * self.config.gain * np.eye(6)
         out = dq + J.T @ np.linalg.solve(A, fix)
-        factor = self.limit_scale(q, out)
-        new_twist = J.dot(out)
-        w = new_twist.tolist()
-        lin = math.hypot(w[0], w[1], w[2])
-        ang = math.hypot(w[3], w[4], w[5])
-        if lin * factor > self._max_v:
-            factor = self._max_v / lin
-        if ang * factor > self._max_w:
-            factor = self._max_w / ang
+        factor, new_twist = self._limits_factor(q, J, out)
         # What the correction left out through a face: scaled until within every face's rule
         # (the allowed speed is >= 0 outwards, so a factor in [0, 1] always exists).
         v_out = (M @ new_twist[:3]).tolist()
