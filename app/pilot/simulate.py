@@ -41,6 +41,7 @@ from app.errors import StorageError, WandError
 from app.experiment.design import Design, load_design
 from app.experiment.layout import default_layout
 from app.experiment.mapping import Mode
+from app.experiment.protocol import TrialSpec
 from app.experiment.session import SessionConfig, SessionState, TargetResult
 
 #: ``simulate``'s control period (s). Coarser than ``serve``'s 1 ms because the results do not
@@ -140,6 +141,14 @@ class ParticipantRun:
     @property
     def targets_reached(self) -> int:
         return len(self.results)
+
+
+def _trial_words(spec: TrialSpec | None) -> str:
+    """``wand trial 4 (without feedback)``, as a failure message names a trial."""
+    if spec is None:
+        return "the practice trial"
+    shown = "with" if spec.feedback else "without"
+    return f"{spec.mode.value} trial {spec.number} ({shown} feedback)"
 
 
 def participant_label(index: int) -> str:
@@ -270,9 +279,12 @@ def simulate_participant(
                     if loop.t - t_trial > max_s:
                         snap = session.snapshot()
                         raise WandError(
-                            f"{label}: {spec} did not finish in {max_s:.0f} simulated s (target "
-                            f"{snap.target_index} of {snap.n_targets} still active); the target "
-                            "may be out of the robot's reach"
+                            f"{label}: {_trial_words(spec)} did not finish in "
+                            f"{max_s:.0f} simulated s (target "
+                            f"{snap.target_index} of {snap.n_targets} still active): the "
+                            "simulated participant did not reach it (the targets were checked "
+                            "reachable; with the feedback removed a long wand can defeat the "
+                            "model)"
                         )
                     loop.step_n(check, on_tick)
                     if on_target is not None:

@@ -24,6 +24,7 @@ import json
 import math
 import sqlite3
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -199,8 +200,16 @@ def _table_html(frame: pd.DataFrame) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
-def write_sweep_report(db: Path, out: Path | None = None, progress: bool = False) -> Path:
-    """Write the sweep report of ``db`` (default: :func:`report_path`); its path."""
+def write_sweep_report(
+    db: Path,
+    out: Path | None = None,
+    progress: bool = False,
+    failures: Sequence[str] = (),
+) -> Path:
+    """Write the sweep report of ``db`` (default: :func:`report_path`); its path.
+
+    ``failures``: the simulated participants that failed and are not in ``db`` (their messages),
+    listed at the top."""
     frame = participant_metrics(db, progress=progress)
     out = report_path(db) if out is None else out
     varied: list[str] = list(frame.attrs["varied"])
@@ -238,6 +247,16 @@ def write_sweep_report(db: Path, out: Path | None = None, progress: bool = False
         f"<style>{_CSS}</style></head><body><h1>wand-teleop sweep report</h1>",
         "<p class='note'><b>Simulated data.</b> Every participant of a sweep is simulated "
         "(app.experiment.participant); differences show what the model predicts, not people.</p>",
+        *(
+            [
+                f"<div class='failed'><b>{len(failures)} simulated participant(s) failed and "
+                "are left out</b> (their combinations have fewer participants):<ul>"
+                + "".join(f"<li>{html.escape(m)}</li>" for m in failures)
+                + "</ul></div>"
+            ]
+            if failures
+            else []
+        ),
         f"<p>Database <code>{html.escape(str(db))}</code>; design SHA-256 "
         f"<code>{html.escape(design[0] if design else 'none stored')}</code>; varied: "
         f"{html.escape(', '.join(varied))}; {len(combos)} combinations.</p>",
@@ -270,4 +289,5 @@ _CSS = (
     "table{border-collapse:collapse;font-size:0.85em;margin:0.5em 0}"
     "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
     ".note{background:#fff4d6;padding:0.5em}img{max-width:100%}"
+    ".failed{background:#fde2e2;border:1px solid #c00;padding:0.5em}"
 )

@@ -17,6 +17,10 @@ same rows as a serial run (``--workers 0``) except for the wall-clock columns. A
 dashboard) by default; ``--scheduler tcp://HOST:PORT`` uses a running cluster instead (its
 workers need wand-teleop installed). The sweep report (:mod:`app.sweep.report`) is written next
 to the database.
+
+A participant whose simulation fails (a trial that does not finish, :class:`app.errors.WandError`)
+does not stop the sweep: its rows are left out, the others are written, and the command lists
+each failure, puts them at the top of the report and exits 1.
 """
 
 from __future__ import annotations
@@ -50,6 +54,22 @@ SWEEP_KEY = "sweep"
 
 class SweepError(WandError, ValueError):
     """A sweep that cannot run (a bad --vary, an existing database)."""
+
+
+@dataclass(frozen=True)
+class TaskFailed:
+    """A task whose simulated participant failed (its rows are not written).
+
+    Attributes:
+        label: the participant's label in the sweep (``cKK-SNN``).
+        message: the failure, as the simulation said it.
+    """
+
+    label: str
+    message: str
+
+
+TaskResult = tuple[ParticipantRun, bytes] | TaskFailed
 
 
 @dataclass(frozen=True)
@@ -186,16 +206,20 @@ class SweepConfig:
         ]
 
 
-def _task(study: StudyConfig, index: int) -> tuple[ParticipantRun, bytes]:
-    """A worker's task: one participant of one combination (its own robot model and file)."""
-    return simulate_rows(study, index)
+def _task(study: StudyConfig, index: int) -> TaskResult:
+    """A worker's task: one participant of one combination (its own robot model and file); a
+    simulation that fails is returned as :class:`TaskFailed` (anything else is raised)."""
+    try:
+        return simulate_rows(study, index)
+    except WandError as exc:
+        return TaskFailed(study.label(index), str(exc))
 
 
 def _in_order(
-    results: Iterator[tuple[int, tuple[ParticipantRun, bytes]]], n: int
-) -> Iterator[tuple[int, tuple[ParticipantRun, bytes]]]:
+    results: Iterator[tuple[int, TaskResult]], n: int
+) -> Iterator[tuple[int, TaskResult]]:
     """``results`` (task number, result) in any order -> in task order, holding early ones."""
-    held: dict[int, tuple[ParticipantRun, bytes]] = {}
+    held: dict[int, TaskResult] = {}
     next_task = 0
     for number, result in results:
         held[number] = result
@@ -210,8 +234,13 @@ def run_sweep(
     config: SweepConfig,
     on_done: Callable[[int, ParticipantRun], None] | None = None,
     client: Any | None = None,
+    failures: list[TaskFailed] | None = None,
 ) -> list[ParticipantRun]:
     """Run every task into ``config.db`` (created; it must not exist); the runs in task order.
+
+    A participant whose simulation fails: with ``failures`` (a list), appended to it and left
+    out, and the sweep goes on; without, raised (:class:`app.errors.WandError`) once the tasks
+    before it are written.
 
     ``config.workers == 0`` with no scheduler: in this process, one task after the other (the
     serial reference). Otherwise on Dask: ``client`` (a ``distributed.Client`` already
@@ -231,7 +260,13 @@ def run_sweep(
     runs: list[ParticipantRun] = []
     try:
         results = _results(config, tasks, bar.update, client)
-        for _, (run, image) in _in_order(results, len(tasks)):
+        for _, result in _in_order(results, len(tasks)):
+            if isinstance(result, TaskFailed):
+                if failures is None:
+                    raise WandError(result.message)
+                failures.append(result)
+                continue
+            run, image = result
             merge_image(image, config.db)
             runs.append(run)
             if on_done is not None:
@@ -246,7 +281,7 @@ def _results(
     tasks: list[tuple[StudyConfig, int]],
     tick: Callable[[], object],
     client: Any | None = None,
-) -> Iterator[tuple[int, tuple[ParticipantRun, bytes]]]:
+) -> Iterator[tuple[int, TaskResult]]:
     if client is not None:
         yield from _on(client, tasks, tick)
         return
@@ -271,7 +306,7 @@ def _results(
 
 def _on(
     client: Any, tasks: list[tuple[StudyConfig, int]], tick: Callable[[], object]
-) -> Iterator[tuple[int, tuple[ParticipantRun, bytes]]]:
+) -> Iterator[tuple[int, TaskResult]]:
     """Every task submitted to ``client``; (task number, result) as they finish."""
     from distributed import as_completed
 
@@ -382,10 +417,19 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"{len(combos)} combinations x {config.participants} participants on {where}", flush=True)
     started = time.perf_counter()
+    failures: list[TaskFailed] = []
     try:
-        runs = run_sweep(config)
+        runs = run_sweep(config, failures=failures)
     except WandError as exc:
         print(f"wand-teleop sweep: failed: {exc}", file=sys.stderr)
+        return 1
+    for failed in failures:
+        print(f"wand-teleop sweep: failed: {failed.message} (left out)", file=sys.stderr)
+    if not runs:
+        print(
+            "wand-teleop sweep: no simulated participant finished: no database, no report",
+            file=sys.stderr,
+        )
         return 1
     reached = sum(r.targets_reached for r in runs)
     total = sum(r.targets_total for r in runs)
@@ -396,9 +440,17 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_report:
         from app.sweep.report import write_sweep_report
 
-        out = write_sweep_report(config.db, progress=config.progress)
+        out = write_sweep_report(
+            config.db, progress=config.progress, failures=[f.message for f in failures]
+        )
         print(f"sweep report {out}")
-    return 0 if reached == total else 1
+    if failures:
+        print(
+            f"{len(failures)} of {len(config.tasks())} simulated participants failed and are "
+            "left out (listed above and at the top of the report)",
+            file=sys.stderr,
+        )
+    return 0 if reached == total and not failures else 1
 
 
 def with_workers(config: SweepConfig, workers: int, db: Path) -> SweepConfig:

@@ -14,9 +14,18 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
+from app.errors import WandError
 from app.experiment.design import load_design, parse_design
+from app.pilot.simulate import ParticipantRun, StudyConfig
 from app.sweep.report import participant_metrics, report_path
-from app.sweep.run import SweepConfig, SweepError, combinations, parse_vary, run_sweep
+from app.sweep.run import (
+    SweepConfig,
+    SweepError,
+    TaskFailed,
+    combinations,
+    parse_vary,
+    run_sweep,
+)
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -278,3 +287,75 @@ def test_a_local_cluster_sweep_shuts_down_without_a_traceback(tmp_path: Path) ->
         assert mark not in done.stderr, done.stderr
     with sqlite3.connect(db) as conn:
         assert conn.execute("SELECT COUNT(*) FROM sessions").fetchone() == (2,)
+
+
+def _failing_at(label: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The simulated participant ``label`` fails as a trial that never finishes does."""
+    import app.sweep.run as run_module
+
+    real = run_module.simulate_rows
+
+    def simulate_rows(study: StudyConfig, index: int) -> tuple[ParticipantRun, bytes]:
+        if study.label(index) == label:
+            raise WandError(f"{label}: wand trial 4 did not finish in 240 simulated s")
+        return real(study, index)
+
+    monkeypatch.setattr(run_module, "simulate_rows", simulate_rows)
+
+
+def test_a_participant_that_fails_is_left_out_and_the_sweep_goes_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _failing_at("c02-S01", monkeypatch)
+    failures: list[TaskFailed] = []
+    runs = run_sweep(tiny_config(tmp_path / "a.sqlite", workers=0), failures=failures)
+    assert [r.label for r in runs] == ["c01-S01", "c03-S01", "c04-S01"]
+    assert failures == [
+        TaskFailed("c02-S01", "c02-S01: wand trial 4 did not finish in 240 simulated s")
+    ]
+    with sqlite3.connect(tmp_path / "a.sqlite") as conn:
+        labels = [r[0] for r in conn.execute("SELECT label FROM participants ORDER BY id")]
+    assert labels == ["c01-S01", "c03-S01", "c04-S01"]
+    # Without a list to collect them, the first failure is raised (benchmarks, scripts).
+    with pytest.raises(WandError, match="c02-S01: wand trial 4 did not finish"):
+        run_sweep(tiny_config(tmp_path / "b.sqlite", workers=0))
+
+
+def test_the_command_reports_a_failed_participant_writes_the_rest_and_exits_1(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _failing_at("c01-S01", monkeypatch)
+    design = tmp_path / "tiny.toml"
+    design.write_text(TINY)
+    db = tmp_path / "out.sqlite"
+    argv = ["sweep", str(design), "--vary", "dwell=0.5,1.0", "--participants", "1",
+            "--targets", "2", "--workers", "0", "--db", str(db), "--no-progress"]  # fmt: skip
+    assert main(argv) == 1
+    captured = capsys.readouterr()
+    assert "targets reached: 4/4" in captured.out  # the one that ran
+    assert "c01-S01: wand trial 4 did not finish in 240 simulated s (left out)" in captured.err
+    assert "1 of 2 simulated participants failed" in captured.err
+    page = report_path(db).read_text()
+    assert "1 simulated participant(s) failed and are left out" in page
+    assert "c01-S01: wand trial 4 did not finish" in page
+
+
+def test_a_sweep_in_which_every_participant_fails_says_so_and_writes_no_report(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import app.sweep.run as run_module
+
+    def simulate_rows(study: StudyConfig, index: int) -> tuple[ParticipantRun, bytes]:
+        raise WandError(f"{study.label(index)}: wand trial 4 did not finish")
+
+    monkeypatch.setattr(run_module, "simulate_rows", simulate_rows)
+    design = tmp_path / "tiny.toml"
+    design.write_text(TINY)
+    db = tmp_path / "out.sqlite"
+    argv = ["sweep", str(design), "--vary", "dwell=0.5,1.0", "--participants", "1",
+            "--targets", "2", "--workers", "0", "--db", str(db), "--no-progress"]  # fmt: skip
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.count("did not finish (left out)") == 2
+    assert "no simulated participant finished: no database, no report" in err
+    assert not report_path(db).exists()
