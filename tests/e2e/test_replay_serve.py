@@ -55,7 +55,7 @@ def test_a_recorded_trial_drives_the_live_session(
     recorded = _recorded_hand(recording, 1)
     serve = serve_factory(
         "--input", "replay", "--replay", str(recording), "--session", "1", "--trial", "1",
-        "--speed", "4",
+        "--speed", "1",
     )  # fmt: skip
     api = serve.api_url
     r = httpx.post(f"{api}/api/trial/start", json={"mode": "direct", "force": True}, timeout=5)
@@ -64,8 +64,10 @@ def test_a_recorded_trial_drives_the_live_session(
     state = httpx.get(f"{api}/api/state").json()
     status = state["inputs"]["replay"]
     assert status["trials"] == [1] and status["poses"] == len(recorded)
-    # The recorded trial's span played at 4x (its length comes from the simulated participant).
-    assert status["duration_s"] == pytest.approx(_recorded_span_s(recording, 1) / 4, abs=0.1)
+    # The recorded trial's span played at 1x (its length comes from the simulated participant).
+    # The replay starts with serve, not with the trial: at 4x its 4.3 s were over before a slow
+    # machine had serve up and the trial started, and the trial never saw the hand move.
+    assert status["duration_s"] == pytest.approx(_recorded_span_s(recording, 1), abs=0.1)
     # The live hand is one of the recorded poses, exactly (W in, W out).
     hand = np.array(state["hand"]["position_m"] + state["hand"]["wxyz"])
     assert _nearest(recorded, hand) < 1e-9
