@@ -320,23 +320,18 @@ class ResolvedRateServo:
         singular = 1.0
         if condition_number > cfg.singularity_lower_threshold:
             singular, dq = self._away_from_singularity(q, dq, condition_number)
-        dq, scale = self._joint_limits(q, dq)
-        # What the joints produce (the commanded twist unless clamped), and its two norms.
+        qs = q.tolist()  # the joint limits' and the box's floats
+        dq, scale = self._joint_limits(qs, dq)
+        # What the joints produce (the commanded twist unless clamped), within the caps.
         twist = J.dot(dq)
-        v = twist.tolist()
-        lin = math.hypot(v[0], v[1], v[2])
-        ang = math.hypot(v[3], v[4], v[5])
-        if lin * scale > self._max_v:
-            scale = self._max_v / lin
-        if ang * scale > self._max_w:
-            scale = self._max_w / ang
+        scale = self._cap_factor(twist, scale)
         if scale < 1.0:
             dq *= scale
             twist *= scale
         if self.envelope is not None:  # optional step: the collision envelope
             dq, twist, scale = self._envelope_step(q, J, dq, twist, scale)
         if self._box is not None:  # last: the workspace box
-            dq, twist, scale = self._box_step(q, J, T_base_ee, dq, twist, scale)
+            dq, twist, scale = self._box_step(qs, q, J, T_base_ee, dq, twist, scale)
         return ServoCommand(
             dq, twist, position_error, angle_error, scale * singular, condition_number, exact
         )
@@ -398,7 +393,7 @@ class ResolvedRateServo:
             return math.inf
         return math.sqrt((trace - 6.0 * shift) / low)
 
-    def _joint_limits(self, q: Vector, dq: Vector) -> tuple[Vector, float]:
+    def _joint_limits(self, qs: list[float], dq: Vector) -> tuple[Vector, float]:
         """The position limits, per joint, then the speed limits, uniformly.
 
         Each joint's speed towards its limit is cut to the room it has left (``limit_gain``
@@ -406,6 +401,10 @@ class ResolvedRateServo:
         would stop the whole arm as soon as one joint reaches its margin while the target still
         pulls it on, and the arm could then never move towards that target again; clamped, the
         other joints go on reducing the error.
+
+        Args:
+            qs: the joint positions as floats (``q.tolist()``), rad.
+            dq: joint velocities, rad/s.
 
         Returns:
             (dq, or a new array if a joint was clamped; the largest uniform scale in [0, 1]
@@ -415,7 +414,6 @@ class ResolvedRateServo:
         d = dq.tolist()
         clamped = False
         if self._bounded:
-            qs = q.tolist()
             for i, hi_g, lo_g in self._bounded:  # the bounded joints only
                 di = d[i]
                 if di > 0.0:
@@ -547,11 +545,8 @@ class ResolvedRateServo:
             return math.inf
         return math.sqrt(hi / lo)
 
-    def _limits_factor(self, q: Vector, J: Vector, dq: Vector) -> tuple[float, Vector]:
-        """(the largest uniform scale in [0, 1] that keeps ``dq`` within the joint limits and
-        the Cartesian caps, the twist ``J dq`` before that scale): after a step's correction."""
-        factor = self.limit_scale(q, dq)
-        twist = J.dot(dq)
+    def _cap_factor(self, twist: Vector, factor: float) -> float:
+        """``factor`` lowered until ``factor * twist`` is within the Cartesian caps."""
         v = twist.tolist()
         lin = math.hypot(v[0], v[1], v[2])
         ang = math.hypot(v[3], v[4], v[5])
@@ -559,7 +554,21 @@ class ResolvedRateServo:
             factor = self._max_v / lin
         if ang * factor > self._max_w:
             factor = self._max_w / ang
-        return factor, twist
+        return factor
+
+    def _limits_factor(self, q: Vector, J: Vector, dq: Vector) -> tuple[float, Vector]:
+        """(the largest uniform scale in [0, 1] that keeps ``dq`` within the joint limits and
+        the Cartesian caps, the twist ``J dq`` before that scale): after a step's correction."""
+        twist = J.dot(dq)
+        return self._cap_factor(twist, self.limit_scale(q, dq)), twist
+
+    @staticmethod
+    def _speed_scale(before: Vector, after: Vector, scale: float) -> float:
+        """The command's speed factor after a step changed ``before`` into ``after``: ``scale``
+        times how much slower (never faster) the joints now move."""
+        norm = math.sqrt(float(before.dot(before)))
+        ratio = math.sqrt(float(after.dot(after))) / norm if norm > 0.0 else 1.0
+        return scale * min(1.0, ratio)
 
     # --- the optional collision envelope (robot/collision.py) -----------------------------
 
@@ -584,14 +593,13 @@ class ResolvedRateServo:
         if factor < 1.0:
             out *= factor
             twist *= factor
-        before = math.sqrt(float(dq.dot(dq)))
-        ratio = math.sqrt(float(out.dot(out))) / before if before > 0.0 else 1.0
-        return out, twist, scale * min(1.0, ratio)
+        return out, twist, self._speed_scale(dq, out, scale)
 
     # --- the workspace box (WorkspaceBox) -------------------------------------------------
 
     def _box_step(
         self,
+        qs: list[float],
         q: Vector,
         J: Vector,
         T_base_ee: pin.SE3,
@@ -614,10 +622,9 @@ class ResolvedRateServo:
             (dq, twist, scale), unchanged when no face binds.
         """
         assert self._box is not None
-        ql = q.tolist()
-        previous, self._box_q_prev = self._box_q_prev, ql
+        previous, self._box_q_prev = self._box_q_prev, qs
         if previous is not None:
-            self._box_path += self._box_lever * sum(map(abs, map(operator.sub, ql, previous)))
+            self._box_path += self._box_lever * sum(map(abs, map(operator.sub, qs, previous)))
         if self._box_path < self._box_due:
             return dq, twist, scale
         R, t, lo, hi = self._box
@@ -634,12 +641,12 @@ class ResolvedRateServo:
             return dq, twist, scale
         M = np.array(R).reshape(3, 3) @ T_base_ee.rotation  # LOCAL linear velocity -> box frame
         gain = self._limit_gain
+        # Per axis, the speed each face allows outwards (>= 0): through the upper, the lower.
+        up = [gain * max(0.0, b - ui) for ui, b in zip(u, hi, strict=True)]
+        down = [gain * max(0.0, ui - a) for ui, a in zip(u, lo, strict=True)]
         v = M @ twist[:3]
         allowed = np.array(
-            [
-                min(max(vi, -gain * max(0.0, ui - a)), gain * max(0.0, b - ui))
-                for vi, ui, a, b in zip(v.tolist(), u, lo, hi, strict=True)
-            ]
+            [min(max(vi, -d), w) for vi, w, d in zip(v.tolist(), up, down, strict=True)]
         )
         excess = v - allowed
         if not excess.any():
@@ -653,21 +660,15 @@ class ResolvedRateServo:
         # What the correction left out through a face: scaled until within every face's rule
         # (the allowed speed is >= 0 outwards, so a factor in [0, 1] always exists).
         v_out = (M @ new_twist[:3]).tolist()
-        for vi, ui, a, b in zip(v_out, u, lo, hi, strict=True):
-            if vi > 0.0:
-                room = gain * max(0.0, b - ui)
-                if vi * factor > room:
-                    factor = room / vi
-            elif vi < 0.0:
-                room = gain * max(0.0, ui - a)
-                if -vi * factor > room:
-                    factor = room / -vi
+        for vi, w, d in zip(v_out, up, down, strict=True):
+            if vi * factor > w:
+                factor = w / vi
+            elif -vi * factor > d:
+                factor = d / -vi
         if factor < 1.0:
             out *= factor
             new_twist *= factor
-        before = math.sqrt(float(dq.dot(dq)))
-        ratio = math.sqrt(float(out.dot(out))) / before if before > 0.0 else 1.0
-        return out, new_twist, scale * min(1.0, ratio)
+        return out, new_twist, self._speed_scale(dq, out, scale)
 
 
 def _effector_lever(robot: RobotModel) -> float:

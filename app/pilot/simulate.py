@@ -41,8 +41,7 @@ from app.errors import StorageError, WandError
 from app.experiment.design import Design, load_design
 from app.experiment.layout import default_layout
 from app.experiment.mapping import Mode
-from app.experiment.protocol import TrialSpec
-from app.experiment.session import SessionConfig, SessionState, TargetResult
+from app.experiment.session import SessionConfig, SessionState, TargetResult, describe_step
 
 #: ``simulate``'s control period (s). Coarser than ``serve``'s 1 ms because the results do not
 #: depend on it: the servo's bandwidth is k = 0.5 1/s (a 2 s time constant, k * period = 0.005),
@@ -141,14 +140,6 @@ class ParticipantRun:
     @property
     def targets_reached(self) -> int:
         return len(self.results)
-
-
-def _trial_words(spec: TrialSpec | None) -> str:
-    """``wand trial 4 (without feedback)``, as a failure message names a trial."""
-    if spec is None:
-        return "the practice trial"
-    shown = "with" if spec.feedback else "without"
-    return f"{spec.mode.value} trial {spec.number} ({shown} feedback)"
 
 
 def participant_label(index: int) -> str:
@@ -278,9 +269,13 @@ def simulate_participant(
                 while not trial_over():
                     if loop.t - t_trial > max_s:
                         snap = session.snapshot()
+                        trial = (
+                            "a practice trial"
+                            if spec is None
+                            else describe_step(spec, design.per_condition)
+                        )
                         raise WandError(
-                            f"{label}: {_trial_words(spec)} did not finish in "
-                            f"{max_s:.0f} simulated s (target "
+                            f"{label}: {trial}, did not finish in {max_s:.0f} simulated s (target "
                             f"{snap.target_index} of {snap.n_targets} still active): the "
                             "simulated participant did not reach it (the targets were checked "
                             "reachable; with the feedback removed a long wand can defeat the "

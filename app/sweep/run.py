@@ -446,7 +446,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"sweep report {out}")
     if failures:
         print(
-            f"{len(failures)} of {len(config.tasks())} simulated participants failed and are "
+            f"{len(failures)} of {len(runs) + len(failures)} simulated participants failed and are "
             "left out (listed above and at the top of the report)",
             file=sys.stderr,
         )

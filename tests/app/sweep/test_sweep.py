@@ -91,6 +91,16 @@ def table_rows(db: Path) -> dict[str, list[tuple[object, ...]]]:
     return out
 
 
+def dwell_sweep(tmp_path: Path) -> tuple[list[str], Path]:
+    """``sweep`` of TINY over two dwells, serially, one participant of 2 targets: (argv, db)."""
+    design = tmp_path / "tiny.toml"
+    design.write_text(TINY)
+    db = tmp_path / "out.sqlite"
+    argv = ["sweep", str(design), "--vary", "dwell=0.5,1.0", "--participants", "1",
+            "--targets", "2", "--workers", "0", "--db", str(db), "--no-progress"]  # fmt: skip
+    return argv, db
+
+
 @pytest.fixture(scope="module")
 def serial_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
     db = tmp_path_factory.mktemp("serial") / "sweep.sqlite"
@@ -219,11 +229,7 @@ def test_an_existing_database_is_refused(tmp_path: Path) -> None:
 def test_the_command_runs_the_sweep_and_writes_its_report(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    design = tmp_path / "tiny.toml"
-    design.write_text(TINY)
-    db = tmp_path / "out.sqlite"
-    argv = ["sweep", str(design), "--vary", "dwell=0.5,1.0", "--participants", "1",
-            "--targets", "2", "--workers", "0", "--db", str(db), "--no-progress"]  # fmt: skip
+    argv, db = dwell_sweep(tmp_path)
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "2 combinations x 1 participants on this process" in out
@@ -325,11 +331,7 @@ def test_the_command_reports_a_failed_participant_writes_the_rest_and_exits_1(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _failing_at("c01-S01", monkeypatch)
-    design = tmp_path / "tiny.toml"
-    design.write_text(TINY)
-    db = tmp_path / "out.sqlite"
-    argv = ["sweep", str(design), "--vary", "dwell=0.5,1.0", "--participants", "1",
-            "--targets", "2", "--workers", "0", "--db", str(db), "--no-progress"]  # fmt: skip
+    argv, db = dwell_sweep(tmp_path)
     assert main(argv) == 1
     captured = capsys.readouterr()
     assert "targets reached: 4/4" in captured.out  # the one that ran
@@ -349,11 +351,7 @@ def test_a_sweep_in_which_every_participant_fails_says_so_and_writes_no_report(
         raise WandError(f"{study.label(index)}: wand trial 4 did not finish")
 
     monkeypatch.setattr(run_module, "simulate_rows", simulate_rows)
-    design = tmp_path / "tiny.toml"
-    design.write_text(TINY)
-    db = tmp_path / "out.sqlite"
-    argv = ["sweep", str(design), "--vary", "dwell=0.5,1.0", "--participants", "1",
-            "--targets", "2", "--workers", "0", "--db", str(db), "--no-progress"]  # fmt: skip
+    argv, db = dwell_sweep(tmp_path)
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert err.count("did not finish (left out)") == 2
