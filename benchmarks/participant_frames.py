@@ -3,8 +3,9 @@
 The participant's scene (:class:`app.console.participant_view.ParticipantView`, the same class
 ``serve`` draws) on a viser server of its own, moved at the viewer's rate (45 Hz) as during a
 stream (the desired and current cubes sliding, the arm turning a little, the heartbeat at
-10 Hz), is loaded in Debian's Chromium (software WebGL) once per variant: the scene as it is,
-then with one element removed or changed. Frames drawn per second are counted (three.js's
+10 Hz), is loaded in Debian's Chromium (software WebGL) once per variant, with the participant
+page's own head (its CSS, no multisampling, its pixel ratio): the scene as it is, then with one
+element removed or changed (``msaa``, ``dpr_1``: the page's settings undone). Frames drawn per second are counted (three.js's
 ``renderer.render`` calls, the same hook as ``benchmarks/view.py``) over ``--seconds``, against a
 bare viser page (one box moved at 45 Hz) in the same run, loaded first and last (the machine is
 shared: the two bare figures say how steady it was). Run from the worktree::
@@ -37,6 +38,8 @@ from view import CHROMIUM, VIEWER_HZ, chromium, render_hook
 from app.console.participant_view import (
     PARTICIPANT_CSS,
     PARTICIPANT_FOV_DEG,
+    PARTICIPANT_NO_MSAA_JS,
+    PARTICIPANT_PIXEL_RATIO_JS,
     ParticipantView,
 )
 from app.console.runtime import Runtime, RuntimeConfig, ViewState
@@ -134,6 +137,8 @@ VARIANTS: dict[str, tuple[Variant | None, str]] = {
     "toon_links": (_material("toon5", "link_handles"), "the arm's links in the toon material"),
     "no_workspace": (_remove("/workspace"), "the workspace box's edges removed"),
     "no_depth": (_hide("footprints", "drop_lines"), "footprints and drop-lines hidden"),
+    "no_drop_lines": (_hide("drop_lines"), "the drop-lines hidden"),
+    "no_footprints": (_hide("footprints"), "the footprints hidden"),
     "no_target": (_hide("target", "target_ok", "halo", "flash"), "target shell, halo hidden"),
     "no_effector": (_hide("effector"), "the magenta cube and its edges hidden"),
     "screen_lines": (_screen_lines, "every line 1 px screen-space"),
@@ -141,7 +146,9 @@ VARIANTS: dict[str, tuple[Variant | None, str]] = {
     "no_env": (_no_env, "viser's environment map off, lights kept"),
     "no_lights_env": (_no_lights_no_env, "lights and environment map off"),
     "no_overlays": ("overlays", "no heartbeat or e-stop HTML (no GUI messages)"),  # type: ignore[dict-item]
-    "dpr_05": ("dpr", "the page at ?fixedDpr=0.5"),  # type: ignore[dict-item]
+    "dpr_05": ("dpr:0.5", "the page at ?fixedDpr=0.5"),  # type: ignore[dict-item]
+    "dpr_1": ("dpr:1", "the page at ?fixedDpr=1 (full resolution)"),  # type: ignore[dict-item]
+    "msaa": ("msaa", "the page with viser's 4x multisampling (no PARTICIPANT_NO_MSAA_JS)"),  # type: ignore[dict-item]
 }
 
 
@@ -250,9 +257,18 @@ class Bare:
         self.server.stop()
 
 
-def fps(browser: Any, url: str, seconds: float, css: bool, shot: Path | None = None) -> float:
+def fps(
+    browser: Any,
+    url: str,
+    seconds: float,
+    css: bool,
+    shot: Path | None = None,
+    scripts: tuple[str, ...] = (),
+) -> float:
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     page.add_init_script(COUNT_HOOK)
+    for script in scripts:  # the participant page's own head scripts, before viser's bundle
+        page.add_init_script(script.removeprefix("<script>").removesuffix("</script>"))
     page.goto(url)
     page.wait_for_selector("canvas", timeout=180_000)
     if css:
@@ -298,11 +314,17 @@ def main() -> int:
             for name in dict.fromkeys(names):  # interleaved: each round visits every variant
                 driven = Driven(runtime, view, name)
                 url = f"http://127.0.0.1:{driven.port}/"
-                if VARIANTS[name][0] == "dpr":
-                    url += "?fixedDpr=0.5"
+                page_variant = VARIANTS[name][0]
+                if isinstance(page_variant, str) and page_variant.startswith("dpr:"):
+                    url += "?fixedDpr=" + page_variant.removeprefix("dpr:")
                 try:
                     shot = None if args.shots is None else args.shots / f"{name}.png"
-                    measured[name].append(fps(browser, url, args.seconds, True, shot))
+                    scripts = [PARTICIPANT_PIXEL_RATIO_JS]
+                    if page_variant != "msaa":
+                        scripts.append(PARTICIPANT_NO_MSAA_JS)
+                    measured[name].append(
+                        fps(browser, url, args.seconds, True, shot, tuple(scripts))
+                    )
                 finally:
                     driven.close()
                 print(f"{name}: {measured[name][-1]:.1f} frames/s", file=sys.stderr, flush=True)

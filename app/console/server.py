@@ -237,7 +237,7 @@ def console_app(
     relayed WebSocket (to ``view_socket``), the participant's page at ``/participant``
     (relayed one way to ``participant_socket``), all behind the security middleware."""
     from app.console.api import create_app
-    from app.console.participant_view import PARTICIPANT_CSS, PARTICIPANT_PATH
+    from app.console.participant_view import PARTICIPANT_HEAD, PARTICIPANT_PATH
     from app.console.relay import ViserRelay
     from app.console.security import SecurityMiddleware
 
@@ -245,7 +245,7 @@ def console_app(
     ViserRelay(view_socket).install(app)
     if participant_socket is not None:
         ViserRelay(
-            participant_socket, PARTICIPANT_PATH, head_extra=PARTICIPANT_CSS, read_only=True
+            participant_socket, PARTICIPANT_PATH, head_extra=PARTICIPANT_HEAD, read_only=True
         ).install(app)
     return SecurityMiddleware(app, access)
 
