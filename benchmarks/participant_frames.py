@@ -5,10 +5,11 @@ The participant's scene (:class:`app.console.participant_view.ParticipantView`, 
 stream (the desired and current cubes sliding, the arm turning a little, the heartbeat at
 10 Hz), is loaded in Debian's Chromium (software WebGL) once per variant, with the participant
 page's own head (its CSS, no multisampling, its pixel ratio): the scene as it is, then with one
-element removed or changed (``msaa``, ``dpr_1``: the page's settings undone). Frames drawn per second are counted (three.js's
-``renderer.render`` calls, the same hook as ``benchmarks/view.py``) over ``--seconds``, against a
-bare viser page (one box moved at 45 Hz) in the same run, loaded first and last (the machine is
-shared: the two bare figures say how steady it was). Run from the worktree::
+element removed or changed (``msaa``, ``dpr_1``: the page's settings undone). Frames drawn per
+second are counted (three.js's ``renderer.render`` calls, the same hook as
+``benchmarks/view.py``) over ``--seconds``, against a bare viser page (one box moved at 45 Hz)
+in the same run, loaded first and last (the machine is shared: the two bare figures say how
+steady it was). Run from the worktree::
 
     PYTHONPATH=. .venv/bin/python benchmarks/participant_frames.py [--only full,no_links]
 """

@@ -259,6 +259,52 @@ def test_an_estop_shows_a_latched_banner_over_both_views(
     api.close()
 
 
+#: The scene's canvas (three.js marks its renderer's with data-engine): its WebGL context's
+#: antialias attribute and the canvas's drawn and CSS widths.
+_CANVAS_JS = """() => {
+  const c = document.querySelector('canvas[data-engine]');
+  const gl = c && (c.getContext('webgl2') || c.getContext('webgl'));
+  return gl ? [gl.getContextAttributes().antialias, c.width, c.clientWidth] : null;
+}"""
+
+
+def _canvas(page: Any, url: str, width_ratio: float) -> tuple[bool, int, int]:
+    """The page's canvas (antialias, drawn width, CSS width) once it is drawn at
+    ``width_ratio`` of its CSS width."""
+    page.goto(url)
+    page.wait_for_selector("canvas[data-engine]", timeout=WAIT_S * 1000)
+    seen: list[Any] = []
+
+    def sized() -> bool:
+        seen[:] = [page.evaluate(_CANVAS_JS)]
+        return seen[0] is not None and abs(seen[0][1] - width_ratio * seen[0][2]) <= 1
+
+    _wait_for(sized)
+    antialias, width, css_width = seen[0]
+    return bool(antialias), int(width), int(css_width)
+
+
+def test_the_participant_page_draws_without_multisampling_at_three_quarter_resolution(
+    served: ServeProcess, browser: Any
+) -> None:
+    """Software WebGL draws the participant's scene at 0.75 of the window's pixels and without
+    multisampling (issue 13's frame rate); ``?fixedDpr=1`` gives the full resolution back, and
+    the console's view keeps viser's own settings."""
+    page = browser.new_page()
+    antialias, width, css_width = _canvas(page, served.participant_url, 0.75)
+    assert not antialias, "the participant page's context is not multisampled"
+    assert abs(width - 0.75 * css_width) <= 1, (width, css_width)
+    assert "fixedDpr=0.75" in page.url
+    base = served.participant_url.split("?")[0]  # the token is a cookie by now
+    antialias, width, css_width = _canvas(page, f"{base}?fixedDpr=1", 1.0)
+    assert (antialias, width) == (False, css_width), "the URL's pixel ratio is kept"
+    console = browser.new_page()
+    antialias, width, css_width = _canvas(console, served.console_url, 1.0)
+    assert antialias and width == css_width, "the console keeps viser's antialiasing"
+    page.close()
+    console.close()
+
+
 def test_the_participant_token_opens_the_participant_page_only(served: ServeProcess) -> None:
     token = served.participant_url.split("token=", 1)[1]
     assert token and token != served.token
