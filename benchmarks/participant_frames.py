@@ -4,8 +4,9 @@ The participant's scene (:class:`app.console.participant_view.ParticipantView`, 
 ``serve`` draws) on a viser server of its own, moved at the viewer's rate (45 Hz) as during a
 stream (the desired and current cubes sliding, the arm turning a little, the heartbeat at
 10 Hz), is loaded in Debian's Chromium (software WebGL) once per variant, with the participant
-page's own head (its CSS, no multisampling, its pixel ratio): the scene as it is, then with one
-element removed or changed (``msaa``, ``dpr_1``: the page's settings undone). Frames drawn per
+page's own head (its CSS, no multisampling, its pixel ratio, viser's background quad culled):
+the scene as it is, then with one element removed or changed (``msaa``, ``dpr_1``,
+``background_quad``: the page's settings undone). Frames drawn per
 second are counted (three.js's ``renderer.render`` calls, the same hook as
 ``benchmarks/view.py``) over ``--seconds``, against a bare viser page (one box moved at 45 Hz)
 in the same run, loaded first and last (the machine is shared: the two bare figures say how
@@ -39,6 +40,7 @@ from view import CHROMIUM, VIEWER_HZ, chromium, render_hook
 from app.console.participant_view import (
     PARTICIPANT_CSS,
     PARTICIPANT_FOV_DEG,
+    PARTICIPANT_NO_BACKGROUND_QUAD_JS,
     PARTICIPANT_NO_MSAA_JS,
     PARTICIPANT_PIXEL_RATIO_JS,
     ParticipantView,
@@ -150,6 +152,7 @@ VARIANTS: dict[str, tuple[Variant | None, str]] = {
     "dpr_05": ("dpr:0.5", "the page at ?fixedDpr=0.5"),  # type: ignore[dict-item]
     "dpr_1": ("dpr:1", "the page at ?fixedDpr=1 (full resolution)"),  # type: ignore[dict-item]
     "msaa": ("msaa", "the page with viser's 4x multisampling (no PARTICIPANT_NO_MSAA_JS)"),  # type: ignore[dict-item]
+    "background_quad": ("background_quad", "viser's background quad drawn (no culling script)"),  # type: ignore[dict-item]
 }
 
 
@@ -323,6 +326,8 @@ def main() -> int:
                     scripts = [PARTICIPANT_PIXEL_RATIO_JS]
                     if page_variant != "msaa":
                         scripts.append(PARTICIPANT_NO_MSAA_JS)
+                    if page_variant != "background_quad":
+                        scripts.append(PARTICIPANT_NO_BACKGROUND_QUAD_JS)
                     measured[name].append(
                         fps(browser, url, args.seconds, True, shot, tuple(scripts))
                     )

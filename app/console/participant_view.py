@@ -101,8 +101,46 @@ PARTICIPANT_PIXEL_RATIO_JS = (
     "history.replaceState(history.state, '', url);"
     "})();</script>"
 )
+#: Added to the participant's page before viser's bundle: viser's background-image quad culled
+#: while it shows no image. viser draws a full-screen quad in every frame for its background
+#: image; with no image its fragment shader discards every pixel, but only after running for
+#: each of them (and it writes the depth itself, so no pixel is rejected early). In software
+#: WebGL that was a quarter of this scene's frame (in the page at 1280x800, no multisampling:
+#: 22.7 -> 15.4 ms a frame). The quad's program is recognised at link time by its fragment
+#: shader (viser's ``depthMap`` / ``hasDepth`` uniforms and its ``if (!enabled)`` early exit);
+#: its vertex shader is given the same ``enabled`` uniform and moves the quad out of view while
+#: it is false, so nothing is rasterised. With an image (``enabled`` true) it is drawn as before;
+#: a viser whose shader reads otherwise is left as it is.
+PARTICIPANT_NO_BACKGROUND_QUAD_JS = (
+    "<script>(() => {"
+    "const marks = ['uniform sampler2D depthMap;', 'uniform bool hasDepth;', 'if (!enabled)'];"
+    "const line = 'gl_Position = projectionMatrix * modelViewMatrix * vec4(position, 1.0);';"
+    "const tag = '// wand: culled without an image';"
+    "for (const C of [self.WebGLRenderingContext, self.WebGL2RenderingContext]) {"
+    " if (!C) continue; const link = C.prototype.linkProgram;"
+    " C.prototype.linkProgram = function (program) {"
+    "  const shaders = this.getAttachedShaders(program) || [];"
+    "  const of = (type) =>"
+    "   shaders.find((s) => this.getShaderParameter(s, this.SHADER_TYPE) === type);"
+    "  const fs = of(this.FRAGMENT_SHADER), vs = of(this.VERTEX_SHADER);"
+    "  const fsrc = fs ? this.getShaderSource(fs) || '' : '';"
+    "  const vsrc = vs ? this.getShaderSource(vs) || '' : '';"
+    "  if (marks.every((m) => fsrc.includes(m)) && vsrc.includes(line) && !vsrc.includes(tag)) {"
+    "   const at = vsrc.lastIndexOf('void main()');"
+    "   this.shaderSource(vs, vsrc.slice(0, at) + 'uniform bool enabled; ' + tag + '\\n'"
+    "    + vsrc.slice(at).replace(line,"
+    "     line + ' if (!enabled) gl_Position = vec4(2.0, 2.0, 2.0, 1.0);'));"
+    "   this.compileShader(vs); }"
+    "  return link.call(this, program); }; }"
+    "})();</script>"
+)
 #: Everything added to the participant's page's head.
-PARTICIPANT_HEAD = PARTICIPANT_CSS + PARTICIPANT_NO_MSAA_JS + PARTICIPANT_PIXEL_RATIO_JS
+PARTICIPANT_HEAD = (
+    PARTICIPANT_CSS
+    + PARTICIPANT_NO_MSAA_JS
+    + PARTICIPANT_PIXEL_RATIO_JS
+    + PARTICIPANT_NO_BACKGROUND_QUAD_JS
+)
 
 
 def estop_banner_html(estopped: bool, fault: str | None, participant: bool) -> str:
