@@ -262,7 +262,7 @@ def print_parts(
         "  pose error (actInv + log6)",
         "  _damped_least_squares",
         "    _condition_number (dsyev)",
-        "    _condition_bound (dtrtri)",
+        "    _sigma_bounds (dtrtri)",
         "  _joint_limits",
         "  _box_step (workspace box)",
         "sim.command_joint_velocities",
@@ -298,11 +298,11 @@ def print_parts(
         ticks.append(clock())
         servo._condition_number(JJt, 0.0)
         ticks.append(clock())
-        servo._condition_bound(U, 0.0)
+        servo._sigma_bounds(U, 0.0)
         ticks.append(clock())
         servo._joint_limits(q.tolist(), command.dq)
         ticks.append(clock())
-        servo._box_step(q.tolist(), q, J, T_ee, command.dq, command.twist, command.scale)
+        servo._box_step(q, J, T_ee, command.dq, command.twist, command.scale)
         ticks.append(clock())
         other.command_joint_velocities(command.dq)
         ticks.append(clock())

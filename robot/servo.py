@@ -248,19 +248,26 @@ class ResolvedRateServo:
             if math.isfinite(u) or math.isfinite(low)
         )
         self._inv_v_max: tuple[float, ...] = tuple(1.0 / v for v in self._v_max)
+        self._v_slowest = min(self._v_max)
+        # The joint limits' fast path (see _joint_limits): the smallest room left at the last
+        # refresh (rad/s; -inf: none yet) and the joint-space path then.
+        self._room_min = -math.inf
+        self._room_origin = 0.0
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
         # The optional steps (see _envelope_step): reduced speed, collision envelope.
         if cfg.reduced_speed_mps is not None:
             self._max_v = min(self._max_v, float(cfg.reduced_speed_mps))
         self.envelope = None if cfg.envelope is None else CollisionEnvelope(robot, cfg.envelope)
+        self._cap_floor = min(self._max_v, self._max_w)
         box = cfg.workspace
         # The box as plain floats: the rows of R_frame_base and its offset (u = R p + t, a
         # base-frame position in the box's frame), and its corners. The exact check is skipped
-        # while the effector cannot be near a face: ``_box_path`` is the lever times the sum of
-        # |q - q_prev|_1 over the calls, a bound on how far the effector can have moved, and the
-        # check is due again when it reaches ``_box_due`` (at the last check: the path then plus
-        # the distance to the nearest face beyond v_max / limit_gain, where no face can bind).
+        # while the effector cannot be near a face: the lever times the joint-space path since
+        # the last check (``_path``, below) bounds how far the effector can have moved, and the
+        # check is due again when the path reaches ``_box_due`` (at the last check: the path
+        # then plus the distance to the nearest face beyond v_max / limit_gain, where no face
+        # can bind, over the lever).
         self._box: tuple[tuple[float, ...], ...] | None = None
         if box is not None:
             R = box.T_frame_base.rotation
@@ -271,11 +278,26 @@ class ResolvedRateServo:
                 tuple(box.lower_m),
                 tuple(box.upper_m),
             )
-        self._box_lever = _effector_lever(robot)
+        lever = _effector_lever(robot)
+        self._box_lever = lever
         self._box_reach = self._max_v / gain
-        self._box_q_prev: list[float] | None = None
-        self._box_path = 0.0
-        self._box_due = 0.0
+        self._box_due = 0.0  # the path (rad, see below) at which the box's exact check is due
+        # The joint-space path: the sum over the calls of |q - q_prev|_1, rad. With the lever
+        # (m/rad) it bounds how far the effector has moved since a given call (the box's
+        # skip); with the Jacobian's Lipschitz constant, how far J has changed (the condition
+        # bound's skip, see _damped_least_squares). Both hold for any sequence of q (the
+        # triangle inequality), so a jump between calls is accounted for as well.
+        self._q_prev: list[float] | None = None
+        self._path = 0.0
+        # The condition bound's skip: ||J(q) - J(q0)||_2 <= lipschitz * |q - q0|_1 (see
+        # _jacobian_lipschitz); with sigma bounds (s_max, s_min) of J at q0, Weyl's inequality
+        # keeps cond(J(q)) <= (s_max + d) / (s_min - d), d = lipschitz * path since q0, and
+        # that is <= the lower threshold while d <= budget = (c s_min - s_max) / (c + 1).
+        self._cond_lipschitz = _jacobian_lipschitz(robot, lever)
+        self._cond_origin = 0.0  # the path at q0
+        self._cond_budget = -1.0  # < 0: no skip (nothing known yet)
+        self._cond_sigma = (0.0, 0.0)  # (s_max, s_min) bounds at q0
+        self._sqrt_gain = math.sqrt(float(cfg.gain))
 
     def compute(
         self, q: Vector, T_base_desired: pin.SE3, T_base_ee: pin.SE3 | None = None
@@ -308,6 +330,10 @@ class ResolvedRateServo:
         position_error = math.hypot(*T_ee_desired.translation.tolist())
         e = err.tolist()
         angle_error = math.hypot(e[3], e[4], e[5])
+        qs = q.tolist()  # the path's, the joint limits' and the box's floats
+        previous, self._q_prev = self._q_prev, qs
+        if previous is not None:
+            self._path += sum(map(abs, map(operator.sub, qs, previous)))
         ok, condition_number, exact, dq = self._damped_least_squares(J, err)
         # Not ok: not for lambda > 0 and a finite J. A non-finite error: a finite but absurd
         # target (|t| ~ 1e308) overflows in the pose error. Keep the arm still in both cases.
@@ -320,18 +346,19 @@ class ResolvedRateServo:
         singular = 1.0
         if condition_number > cfg.singularity_lower_threshold:
             singular, dq = self._away_from_singularity(q, dq, condition_number)
-        qs = q.tolist()  # the joint limits' and the box's floats
         dq, scale = self._joint_limits(qs, dq)
         # What the joints produce (the commanded twist unless clamped), within the caps.
         twist = J.dot(dq)
-        scale = self._cap_factor(twist, scale)
+        # |v| and |w| are at most |twist|: below both caps, neither can bind (one BLAS call).
+        if blas.dnrm2(twist) * scale > self._cap_floor:
+            scale = self._cap_factor(twist, scale)
         if scale < 1.0:
             dq *= scale
             twist *= scale
         if self.envelope is not None:  # optional step: the collision envelope
             dq, twist, scale = self._envelope_step(q, J, dq, twist, scale)
         if self._box is not None:  # last: the workspace box
-            dq, twist, scale = self._box_step(qs, q, J, T_base_ee, dq, twist, scale)
+            dq, twist, scale = self._box_step(q, J, T_base_ee, dq, twist, scale)
         return ServoCommand(
             dq, twist, position_error, angle_error, scale * singular, condition_number, exact
         )
@@ -347,51 +374,66 @@ class ResolvedRateServo:
         solves.
 
         The condition number: the servo needs it only above ``singularity_lower_threshold``
-        (below, nothing depends on it). So it first takes an upper bound from the Cholesky
-        factor the solve has just made (:meth:`_condition_bound`: one triangular inverse and
-        two sums of squares, half the cost of the eigenvalues), and computes the exact value
-        (:meth:`_condition_number`, the eigenvalues of A) only when that bound is above the
-        threshold; the joint motion is the same either way. The bound is within about 2.5x of
-        the exact value; at random configurations within 0.6 rad of the Gen3's home it is below
-        the threshold at about 4 in 5.
+        (below, nothing depends on it). So it first takes an upper bound, and computes the exact
+        value (:meth:`_condition_number`, the eigenvalues of A) only when that bound is above
+        the threshold; the joint motion is the same either way. The bound comes from the
+        Cholesky factor the solve has just made (:meth:`_sigma_bounds`: one triangular inverse
+        and two sums of squares, half the cost of the eigenvalues), within about 2.5x of the
+        exact value (at random configurations within 0.6 rad of the Gen3's home it is below the
+        threshold at about 4 in 5), or, while J cannot have changed enough since the last such
+        bound to cross the threshold, from that bound and the joint-space path since (Weyl's
+        inequality, see ``__init__``; no LAPACK call: most ticks, the arm moving at a fraction
+        of its speed).
 
         ``err`` is overwritten (with y).
         """
         # Positional arguments throughout: f2py's keyword parsing alone costs a third of a call.
-        A = blas.dsyrk(self._inv_gain, J, 1.0, self._damping_diag)  # Fortran, upper triangle
+        # J.T is a Fortran view of J (C order, as Pinocchio returns it): with trans=1 dsyrk reads
+        # it as it is (given J, f2py would first copy it to Fortran order).
+        A = blas.dsyrk(self._inv_gain, J.T, 1.0, self._damping_diag, 1)  # Fortran, upper
         # (lower=0, overwrite_a=1, overwrite_b=1): A is ours, dsyrk returned a new array; U is
         # A's array, its upper triangle now the Cholesky factor (the strict lower triangle
         # keeps the damping term's zeros: dsyrk and dposv write the upper one only).
         U, y, info = lapack.dposv(A, err, 0, 1, 1)
         if info != 0:  # not positive definite: not for lambda > 0 and a finite J
+            self._cond_budget = -1.0
             return False, self._jacobian_condition_number(J), True, y.dot(J)
-        shift = self._damping_shift
-        bound = self._condition_bound(U, shift)
-        if bound <= self.config.singularity_lower_threshold:
+        drift = self._cond_lipschitz * (self._path - self._cond_origin)
+        if drift <= self._cond_budget:  # False for a NaN path: then the bound is computed
+            s_max, s_min = self._cond_sigma
+            return True, (s_max + drift) / (s_min - drift), False, y.dot(J)
+        threshold = self.config.singularity_lower_threshold
+        s_max, s_min = self._sigma_bounds(U, self._damping_shift)
+        bound = s_max / s_min if s_min > 0.0 else math.inf
+        # The skip's budget from here: negative (no skip) when the bound is over the threshold.
+        self._cond_origin = self._path
+        self._cond_sigma = (s_max, s_min)
+        self._cond_budget = (threshold * s_min - s_max) / (threshold + 1.0) if s_min > 0.0 else -1.0
+        if bound <= threshold:
             return True, bound, False, y.dot(J)  # y J = J^T y
         A = blas.dsyrk(self._inv_gain, J, 1.0, self._damping_diag)  # dposv overwrote it
-        return True, self._condition_number(A, shift), True, y.dot(J)
+        return True, self._condition_number(A, self._damping_shift), True, y.dot(J)
 
-    @staticmethod
-    def _condition_bound(U: npt.NDArray[np.float64], shift: float) -> float:
-        """An upper bound on cond(J) from the Cholesky factor U of A = c J J^T + shift I.
+    def _sigma_bounds(self, U: npt.NDArray[np.float64], shift: float) -> tuple[float, float]:
+        """Bounds (s_max >= sigma_max(J), s_min <= sigma_min(J)) from the Cholesky factor U of
+        A = J J^T / gain + shift I; s_max / s_min bounds cond(J) (s_min is 0 when unknown).
 
-        With A's eigenvalues a_1 <= ... <= a_6 (those of c J J^T plus ``shift``):
+        With A's eigenvalues a_1 <= ... <= a_6 (sigma_i^2 / gain + shift):
         a_6 <= trace(A) = ||U||_F^2 and a_1 >= 1 / trace(A^-1) = 1 / ||U^-1||_F^2, so
-        cond(J)^2 = (a_6 - shift) / (a_1 - shift) <= (||U||_F^2 - 6 shift) /
-        (1 / ||U^-1||_F^2 - shift); inf when the right side's denominator is not positive.
-        U's strict lower triangle must be zero (it is: see :meth:`_damped_least_squares`).
+        sigma_max^2 <= gain (||U||_F^2 - 6 shift) and sigma_min^2 >= gain (1 / ||U^-1||_F^2 -
+        shift). U's strict lower triangle must be zero (it is: see
+        :meth:`_damped_least_squares`).
         """
         u = U.ravel("K")  # a view (Fortran order), no copy
-        trace = float(u.dot(u))
+        s_max = self._sqrt_gain * math.sqrt(max(0.0, blas.ddot(u, u) - 6.0 * shift))
         U_inv, info = lapack.dtrtri(U)  # upper, non-unit; a new array, lower triangle zero
         if info != 0:
-            return math.inf
+            return s_max, 0.0
         v = U_inv.ravel("K")
-        low = 1.0 / float(v.dot(v)) - shift
+        low = 1.0 / blas.ddot(v, v) - shift
         if not low > 0.0:
-            return math.inf
-        return math.sqrt((trace - 6.0 * shift) / low)
+            return s_max, 0.0
+        return s_max, self._sqrt_gain * math.sqrt(low)
 
     def _joint_limits(self, qs: list[float], dq: Vector) -> tuple[Vector, float]:
         """The position limits, per joint, then the speed limits, uniformly.
@@ -406,12 +448,32 @@ class ResolvedRateServo:
             qs: the joint positions as floats (``q.tolist()``), rad.
             dq: joint velocities, rad/s.
 
+        The common case costs one max: when no joint is faster than the slowest joint's
+        v_max and none faster than the smallest room any bounded joint can have left (the room
+        at the last exact pass, less limit_gain times the joint-space path since, which bounds
+        how far any joint has moved), no limit binds and ``(dq, 1.0)`` is what the exact pass
+        would return.
+
         Returns:
             (dq, or a new array if a joint was clamped; the largest uniform scale in [0, 1]
             that keeps every |dq_i| <= v_max_i).
         """
         gain = self._limit_gain
         d = dq.tolist()
+        fastest = max(map(abs, d))
+        if fastest <= self._v_slowest:
+            # False for a NaN path or speed: then the exact pass below runs.
+            if fastest <= self._room_min - gain * (self._path - self._room_origin):
+                return dq, 1.0
+            if self._bounded:  # refresh the smallest room (limit_gain * distance to a margin)
+                self._room_origin = self._path
+                self._room_min = min(
+                    min(hi_g - gain * qs[i], gain * qs[i] - lo_g) for i, hi_g, lo_g in self._bounded
+                )
+            else:
+                self._room_min = math.inf
+            if fastest <= self._room_min:
+                return dq, 1.0
         clamped = False
         if self._bounded:
             for i, hi_g, lo_g in self._bounded:  # the bounded joints only
@@ -533,7 +595,7 @@ class ResolvedRateServo:
         with one solver kept across ticks), LAPACK's dsyevd and dsyevx (no faster than dsyev at
         6 x 6), one eigendecomposition with vectors doing the solve as well (its vectors and the
         four numpy calls of the solve cost more than dposv). The tick calls it only when the
-        bound of :meth:`_condition_bound` is above the lower threshold.
+        bound of :meth:`_sigma_bounds` is above the lower threshold.
         """
         # compute_v=0, positional (f2py parses keywords slowly); reads the upper triangle only.
         w, _, info = lapack.dsyev(A, 0)
@@ -599,7 +661,6 @@ class ResolvedRateServo:
 
     def _box_step(
         self,
-        qs: list[float],
         q: Vector,
         J: Vector,
         T_base_ee: pin.SE3,
@@ -622,10 +683,7 @@ class ResolvedRateServo:
             (dq, twist, scale), unchanged when no face binds.
         """
         assert self._box is not None
-        previous, self._box_q_prev = self._box_q_prev, qs
-        if previous is not None:
-            self._box_path += self._box_lever * sum(map(abs, map(operator.sub, qs, previous)))
-        if self._box_path < self._box_due:
+        if self._path < self._box_due:  # False for a NaN path: then the box is checked
             return dq, twist, scale
         R, t, lo, hi = self._box
         x, y, z = T_base_ee.translation.tolist()
@@ -636,7 +694,7 @@ class ResolvedRateServo:
         )
         nearest = min(min(ui - a, b - ui) for ui, a, b in zip(u, lo, hi, strict=True))
         reach = self._box_reach
-        self._box_due = self._box_path + (nearest - reach if nearest > reach else 0.0)
+        self._box_due = self._path + (nearest - reach if nearest > reach else 0.0) / self._box_lever
         if nearest > reach:
             return dq, twist, scale
         M = np.array(R).reshape(3, 3) @ T_base_ee.rotation  # LOCAL linear velocity -> box frame
@@ -679,3 +737,28 @@ def _effector_lever(robot: RobotModel) -> float:
         float(np.linalg.norm(model.jointPlacements[j].translation)) for j in range(2, model.njoints)
     )
     return chain + float(np.linalg.norm(model.frames[robot.ee_frame_id].placement.translation))
+
+
+_REVOLUTE = frozenset(
+    {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned"}
+)
+
+
+def _jacobian_lipschitz(robot: RobotModel, lever: float) -> float:
+    """L with ||J(q) - J(q0)||_2 <= L |q - q0|_1 for the effector's LOCAL Jacobian, any q, q0.
+
+    Column k of the LOCAL Jacobian is joint k's unit twist [v_k; w_k] in the effector frame:
+    |w_k| = 1 and |v_k| (the effector's distance from axis k) <= ``lever``. It depends only on
+    the joints after k, and its derivative in q_j (j > k) is the Lie bracket of columns j and k,
+    [w_j x v_k - w_k x v_j; w_j x w_k], of norm at most sqrt(1 + (2 lever)^2). So at most
+    nv - 1 columns change with any one joint, ||dJ/dq_j||_2 <= ||dJ/dq_j||_F <= sqrt(nv - 1)
+    sqrt(1 + 4 lever^2), and the bound follows along the segment from q0 to q. (For the Gen3
+    about 6.4 against about 1.9 measured: a safe, loose constant.) Infinite (no skip) when a
+    joint is not a one-axis revolute joint, where this argument does not hold.
+    """
+    model = robot.model
+    if model.nq != model.nv or any(
+        model.joints[j].shortname() not in _REVOLUTE for j in range(1, model.njoints)
+    ):
+        return math.inf
+    return math.sqrt(max(1, model.nv - 1)) * math.sqrt(1.0 + 4.0 * lever * lever)

@@ -416,6 +416,121 @@ def test_the_reported_condition_number_is_exact_wherever_the_servo_uses_it() -> 
     assert seen[True] > 0 and seen[False] > 0  # both paths were taken
 
 
+# --- what the servo remembers between ticks -----------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["gen3", "panda", "ur5"])
+def test_the_jacobian_changes_no_faster_than_the_servo_assumes(name) -> None:
+    # The condition bound's skip rests on ||J(q) - J(q0)||_2 <= L |q - q0|_1 for any q, q0:
+    # checked with finite differences per joint and over random pairs, near and far.
+    robot = ROBOTS[name]
+    servo = ResolvedRateServo(robot)
+    L = servo._cond_lipschitz
+    assert math.isfinite(L)
+    model, data, fid = robot.model, robot.new_data(), robot.ee_frame_id
+
+    def jac(q):
+        return pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL).copy()
+
+    rng = np.random.default_rng(5)
+    worst = 0.0
+    for _ in range(200):
+        q = rng.uniform(-math.pi, math.pi, robot.nq)
+        for dq in (rng.normal(0.0, 1e-3, robot.nq), rng.normal(0.0, 0.5, robot.nq)):
+            ratio = np.linalg.norm(jac(q + dq) - jac(q), 2) / np.abs(dq).sum()
+            worst = max(worst, ratio)
+            assert ratio <= L
+    assert worst > 0.1 * L  # a bound of the right size, not one far above every change
+
+
+@st.composite
+def remembered_run(draw):
+    """A closed-loop run on one scenario, with (or without) the session's kind of box."""
+    name, T, q0, lag, dt = draw(scenario())
+    box = None
+    if draw(st.booleans()):
+        robot = ROBOTS[name]
+        p = robot.forward(robot.q_home if q0 is None else q0).translation
+        half = np.array(draw(st.tuples(*[st.floats(0.02, 0.4)] * 3)))
+        box = _box(lower=tuple(p - half), upper=tuple(p + half))
+    return name, T, q0, lag, dt, box
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(remembered_run())
+def test_a_servo_that_remembers_commands_what_a_fresh_servo_would(case) -> None:
+    # The servo skips work while the joint-space path since its last exact pass shows that
+    # nothing can bind (the condition bound, the joint limits, the box). At every tick of a
+    # closed-loop run, near home, far out of reach, into the stretched singularity, against
+    # joint limits and box faces, its command is that of a servo that has never seen a tick
+    # before, and a condition number it reports without computing it still bounds the exact one.
+    name, T, q0, lag, dt, box = case
+    robot = ROBOTS[name]
+    config = ServoConfig(workspace=box)
+
+    def check(state, command) -> None:
+        if command is None:
+            return
+        fresh = ResolvedRateServo(robot, config).compute(state.q, T, state.T_base_ee)
+        np.testing.assert_array_equal(command.dq, fresh.dq)
+        np.testing.assert_array_equal(command.twist, fresh.twist)
+        assert command.scale == fresh.scale
+        assert command.condition_exact == fresh.condition_exact
+        if command.condition_exact:
+            assert command.condition_number == fresh.condition_number
+        else:
+            exact = ResolvedRateServo(robot, config).condition_number(state.q)
+            assert exact * (1.0 - 1e-9) <= command.condition_number
+            assert command.condition_number <= config.singularity_lower_threshold
+
+    run(robot, T, seconds=1.5, dt=dt, q0=q0, lag=lag, config=config, check=check)
+
+
+def test_a_joint_that_creeps_up_to_its_limit_is_clamped_at_its_margin() -> None:
+    # Slowly (never near a speed limit) from 0.8 rad inside the margin towards a pose beyond
+    # the limit: the room left shrinks tick by tick below what the joint limits' fast path saw
+    # at its last exact pass; the joint must still stop at its margin, as a fresh servo has it.
+    robot = ROBOTS["gen3"]
+    config = ServoConfig()
+    margin = config.joint_margin_rad
+    j = 3
+    q0 = robot.q_home.copy()
+    q0[j] = robot.q_lower[j] + margin + 0.8
+    q_beyond = q0.copy()
+    q_beyond[j] = robot.q_lower[j] - 0.3
+    T = robot.forward(q_beyond)
+
+    def check(state, command) -> None:
+        if command is not None:
+            fresh = ResolvedRateServo(robot, config).compute(state.q, T, state.T_base_ee)
+            np.testing.assert_array_equal(command.dq, fresh.dq)
+            assert np.all(np.abs(command.dq) < robot.v_max)  # slow: the fast path's case
+
+    states = run(robot, T, seconds=6.0, dt=0.002, q0=q0, config=config, check=check)
+    assert min(s.q[j] for s in states) >= robot.q_lower[j] + margin - 1e-9
+    assert states[-1].q[j] < robot.q_lower[j] + margin + 0.01  # it did get there
+
+
+def test_the_servo_skips_the_condition_bound_while_the_arm_moves_slowly() -> None:
+    # What the skip is for: holding still or moving slowly near home, the bound is carried
+    # over from an earlier tick (and the command is unchanged, as the test above checks).
+    robot = ROBOTS["gen3"]
+    servo = ResolvedRateServo(robot)
+    calls = []
+    original = servo._sigma_bounds
+
+    def counting(U, shift):
+        calls.append(1)
+        return original(U, shift)
+
+    servo._sigma_bounds = counting
+    T = offset_target(robot, (0.02, 0.0, 0.0))
+    q = robot.q_home.copy()
+    for _ in range(200):
+        q = q + 0.001 * servo.compute(q, T).dq
+    assert 1 <= len(calls) < 20
+
+
 # --- the workspace box --------------------------------------------------------------------------
 #: The default layout's workspace in the Gen3's base frame (W = base there), floor at the
 #: table's clearance; and a state recorded in a simulated no-feedback Wand trial with a 0.6 m
