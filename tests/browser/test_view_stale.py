@@ -52,6 +52,20 @@ def _wait_visibility(page: Any, wanted: str, timeout_s: float) -> bool:
     return _visibility(page) == wanted
 
 
+#: Times (the page's clock, ms) of each heartbeat (a new overlay element) and of each time the
+#: overlay turned visible (its animation started, after its delay): what the page itself saw.
+WATCH_JS = """() => {
+  window.__beats = []; window.__shown = []; let last = null;
+  new MutationObserver(() => {
+    const e = document.querySelector('.wand-view-stale');
+    if (e && e !== last) { last = e; window.__beats.push(performance.now()); }
+  }).observe(document.body, {childList: true, subtree: true});
+  document.addEventListener('animationstart', (ev) => {
+    if (ev.animationName === 'wand-view-stale') window.__shown.push(performance.now());
+  }, true);
+}"""
+
+
 def test_a_frozen_view_says_view_stale_over_the_scene(
     serve_proc: ServeProcess, tmp_path: Path
 ) -> None:
@@ -60,6 +74,7 @@ def test_a_frozen_view_says_view_stale_over_the_scene(
         page = context.new_page()
         page.goto(serve_proc.viser_url)
         page.wait_for_selector(STALE, state="attached", timeout=WAIT_S * 1000)
+        page.evaluate(WATCH_JS)
         # Updated: the heartbeat keeps the words hidden (they may show for a moment while
         # the page loads, before the first heartbeat arrives).
         assert _wait_visibility(page, "hidden", WAIT_S), _visibility(page)
@@ -71,9 +86,7 @@ def test_a_frozen_view_says_view_stale_over_the_scene(
 
         serve_proc.process.send_signal(signal.SIGSTOP)
         try:
-            frozen_at = time.monotonic()
             assert _wait_visibility(page, "visible", 10.0)
-            shown_after_s = time.monotonic() - frozen_at
             page.screenshot(path=str(OUTPUT / "view_stale.png"))
             box = page.locator(f"{STALE} span").bounding_box()
             text = page.locator(f"{STALE} span").inner_text()
@@ -82,6 +95,13 @@ def test_a_frozen_view_says_view_stale_over_the_scene(
         assert "view stale" in text
         # Over the scene (left of the panel), not inside the panel.
         assert box is not None and box["x"] < 900, box
-        assert shown_after_s >= 0.3, shown_after_s  # not before ~0.5 s without updates
+        # Not before 0.5 s without updates: from the last heartbeat the page received (on a
+        # loaded machine serve may have stalled before it was frozen, so the time since the
+        # freeze can be shorter; the page's own clock says what it saw).
+        beats, shown = page.evaluate("() => [window.__beats, window.__shown]")
+        assert beats and shown, (beats, shown)
+        last_beat = max(b for b in beats if b <= shown[-1])
+        assert 450.0 <= shown[-1] - last_beat <= 1500.0, (shown[-1], last_beat)
+        print(f"overlay shown {shown[-1] - last_beat:.0f} ms after the last heartbeat")
 
         assert _wait_visibility(page, "hidden", WAIT_S), "updates came back"
