@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import weakref
+from pathlib import Path
 from typing import Any
 
 import dask
@@ -21,8 +22,9 @@ HEARTBEAT_FAILED = "Failed to communicate with scheduler during heartbeat."
 CLOSING = frozenset({"closing", "closing_gracefully", "closed"})
 
 
-def local_cluster(workers: int) -> LocalCluster:
-    """A ``distributed.LocalCluster`` of ``workers`` processes of one thread, on 127.0.0.1.
+def local_cluster(workers: int, scratch: Path | None = None) -> LocalCluster:
+    """A ``distributed.LocalCluster`` of ``workers`` processes of one thread, on 127.0.0.1,
+    keeping their scratch files under ``scratch`` (None: distributed's default directory).
 
     No dashboard (and no bokeh). distributed's scheduler always runs an HTTP server; with no
     routes it serves nothing, on a free loopback port rather than 8787 (which another cluster
@@ -44,6 +46,7 @@ def local_cluster(workers: int) -> LocalCluster:
             silence_logs=logging.ERROR,
             scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
             plugins=(QuietClose(),),
+            local_directory=None if scratch is None else str(scratch),
         )
 
 

@@ -30,6 +30,7 @@ import itertools
 import math
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
@@ -295,13 +296,23 @@ def _results(
 
     from app.sweep.cluster import local_cluster
 
-    cluster = local_cluster(config.workers) if config.scheduler is None else None
+    # A LocalCluster's workers keep their scratch files in a directory of this sweep's own
+    # (distributed's default, /tmp/dask-scratch-space, is shared by every cluster on the
+    # machine), removed when the cluster has closed.
+    scratch = (
+        None
+        if config.scheduler is not None
+        else tempfile.TemporaryDirectory(prefix="wand-sweep-dask-")
+    )
+    cluster = None if scratch is None else local_cluster(config.workers, Path(scratch.name))
     try:
         with Client(cluster if cluster is not None else config.scheduler) as own:
             yield from _on(own, tasks, tick)
     finally:
         if cluster is not None:
             cluster.close()
+        if scratch is not None:
+            scratch.cleanup()
 
 
 def _on(
@@ -423,6 +434,16 @@ def run(args: argparse.Namespace) -> int:
     except WandError as exc:
         print(f"wand-teleop sweep: failed: {exc}", file=sys.stderr)
         return 1
+    except _cluster_errors() as exc:
+        # The cluster itself failed (a worker died on a task as often as distributed allows,
+        # the scheduler went away, a disk filled): one line, not a traceback; what finished
+        # is in the database.
+        print(
+            f"wand-teleop sweep: failed: {type(exc).__name__}: {exc}; the participants that "
+            f"finished before it are in {config.db}",
+            file=sys.stderr,
+        )
+        return 1
     for failed in failures:
         print(f"wand-teleop sweep: failed: {failed.message} (left out)", file=sys.stderr)
     if not runs:
@@ -451,6 +472,17 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     return 0 if reached == total and not failures else 1
+
+
+def _cluster_errors() -> tuple[type[BaseException], ...]:
+    """What a sweep's cluster raises when it, rather than a simulation, fails: distributed's
+    ``KilledWorker`` (a task's worker died ``allowed-failures`` + 1 times) and ``OSError``
+    (``CommClosedError``, a scheduler out of reach, ``TimeoutError``, a full disk)."""
+    try:
+        from distributed import KilledWorker
+    except ImportError:  # no Dask: only a serial sweep ran
+        return (OSError,)
+    return (KilledWorker, OSError)
 
 
 def with_workers(config: SweepConfig, workers: int, db: Path) -> SweepConfig:

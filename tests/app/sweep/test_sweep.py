@@ -9,7 +9,9 @@ import re
 import sqlite3
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -110,12 +112,25 @@ def serial_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_a_two_worker_local_cluster_writes_the_rows_of_the_serial_run(
-    serial_db: Path, tmp_path: Path
+    serial_db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    # The workers keep their scratch files in a directory of this sweep's own, under the
+    # temporary directory, which is gone when the sweep is done.
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
     db = tmp_path / "cluster.sqlite"
     done: list[int] = []
-    runs = run_sweep(tiny_config(db, workers=2), on_done=lambda n, run: done.append(n))
+    scratch: list[list[Path]] = []
+
+    def on_done(n: int, run: ParticipantRun) -> None:
+        done.append(n)
+        scratch.append(sorted(temp.glob("wand-sweep-dask-*/*")))
+
+    runs = run_sweep(tiny_config(db, workers=2), on_done=on_done)
     assert done == [1, 2, 3, 4]
+    assert all(scratch), scratch  # the workers' directories, while they ran
+    assert not list(temp.glob("wand-sweep-dask-*"))  # removed with the cluster
     assert [r.label for r in runs] == ["c01-S01", "c02-S01", "c03-S01", "c04-S01"]
     serial, cluster = table_rows(serial_db), table_rows(db)
     assert serial.keys() == cluster.keys()
@@ -340,6 +355,28 @@ def test_the_command_reports_a_failed_participant_writes_the_rest_and_exits_1(
     page = report_path(db).read_text()
     assert "1 simulated participant(s) failed and are left out" in page
     assert "c01-S01: wand trial 4 did not finish" in page
+
+
+def test_a_cluster_that_fails_ends_the_command_with_one_line_and_exit_1(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A task whose worker died as often as distributed allows raises KilledWorker at the
+    # client: the command says so in one line (no traceback) and where the finished rows are.
+    from distributed import KilledWorker
+
+    import app.sweep.run as run_module
+
+    def run_sweep(*args: object, **kwargs: object) -> list[ParticipantRun]:
+        worker = SimpleNamespace(address="tcp://127.0.0.1:40001")  # a WorkerState's address
+        raise KilledWorker("sweep-task-1", worker, allowed_failures=3)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(run_module, "run_sweep", run_sweep)
+    argv, db = dwell_sweep(tmp_path)
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("wand-teleop sweep: failed: KilledWorker: ")
+    assert "sweep-task-1" in err and f"finished before it are in {db}" in err
+    assert "Traceback" not in err and err.count("\n") == 1
 
 
 def test_a_sweep_in_which_every_participant_fails_says_so_and_writes_no_report(
