@@ -174,9 +174,8 @@ class ArmController:
             # The backend's pose at q: the servo need not redo the forward kinematics.
             command = self.servo.compute(state.q, desired, state.T_base_ee)
             self._last_command = command
-            dq = command.dq
-            position_error, angle_error = command.position_error_m, command.angle_error_rad
-            scale = command.scale
+            # One unpacking (a NamedTuple's fields read by name cost a call each).
+            dq, _, position_error, angle_error, scale, _, _ = command
         with self._lock:
             estopped = self._estopped
             if estopped:  # engaged since the read above: command nothing

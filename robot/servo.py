@@ -346,7 +346,14 @@ class ResolvedRateServo:
         singular = 1.0
         if condition_number > cfg.singularity_lower_threshold:
             singular, dq = self._away_from_singularity(q, dq, condition_number)
-        dq, scale = self._joint_limits(qs, dq)
+        # The joint limits' common case inline (see _joint_limits: its first test).
+        fastest = max(map(abs, dq.tolist()))
+        if fastest <= self._v_slowest and fastest <= self._room_min - self._limit_gain * (
+            self._path - self._room_origin
+        ):
+            scale = 1.0
+        else:
+            dq, scale = self._joint_limits(qs, dq)
         # What the joints produce (the commanded twist unless clamped), within the caps.
         twist = J.dot(dq)
         # |v| and |w| are at most |twist|: below both caps, neither can bind (one BLAS call).
