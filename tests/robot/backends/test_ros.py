@@ -152,9 +152,20 @@ def test_stop_publishes_a_zero_twist_before_returning(gen3: Any, bridge: FakeRos
     try:
         arm.command_joint_velocities(np.full(7, 0.05))
         assert wait_for(lambda: len(bridge.command_messages(TWIST_TOPIC)) >= 1, 5.0)
-        n = arm.status()["published"]
+        seen = len(bridge.command_messages(TWIST_TOPIC))
         arm.stop()
-        assert arm.status()["published"] == n + 1
+        returned = time.time()  # the arm's clock for its stamps
+
+        def zeros() -> list[Any]:
+            after = bridge.command_messages(TWIST_TOPIC)[seen:]
+            return [m for m in after if not FakeRosbridge._moving(m.msg)]
+
+        assert wait_for(lambda: bool(zeros()), 5.0)
+        # The first zero twist was published (stamped) before stop returned: by stop itself,
+        # as the stream's own messages (which may come in between, at its rate) carry the
+        # command, zero only once stop has set it, under the lock stop holds while publishing.
+        first = zeros()[0].msg["header"]["stamp"]
+        assert first["sec"] + first["nanosec"] * 1e-9 <= returned
         assert wait_for(
             lambda: not FakeRosbridge._moving(bridge.command_messages(TWIST_TOPIC)[-1].msg), 5.0
         )
