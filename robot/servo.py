@@ -451,15 +451,15 @@ class ResolvedRateServo:
         pulls it on, and the arm could then never move towards that target again; clamped, the
         other joints go on reducing the error.
 
+        The common case costs one max: when no joint is faster than the slowest joint's
+        v_max and none faster than the smallest room any bounded joint can have left (the room
+        at its last refresh, less limit_gain times the joint-space path since, which bounds
+        how far any joint has moved), no limit binds and ``(dq, 1.0)`` is what the exact pass
+        would return.
+
         Args:
             qs: the joint positions as floats (``q.tolist()``), rad.
             dq: joint velocities, rad/s.
-
-        The common case costs one max: when no joint is faster than the slowest joint's
-        v_max and none faster than the smallest room any bounded joint can have left (the room
-        at the last exact pass, less limit_gain times the joint-space path since, which bounds
-        how far any joint has moved), no limit binds and ``(dq, 1.0)`` is what the exact pass
-        would return.
 
         Returns:
             (dq, or a new array if a joint was clamped; the largest uniform scale in [0, 1]
