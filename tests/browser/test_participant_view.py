@@ -194,15 +194,19 @@ def test_the_participant_page_shows_each_cube_when_they_coincide(
     # 2. The target in tolerance: the hand moved so that the desired effector sits on the
     # target (Direct: T_desired = A T_hand, so T_hand' = T_hand T_desired^-1 T_target).
     # The hand is streamed on (a quiet source lets the watchdog rest the arm) until then.
-    state = _state(api)
-    T_hand, T_des, T_target = (_pose(state[k]) for k in ("hand", "desired", "target"))
-    T_goal = T_hand * T_des.inverse() * T_target
-    _glide(api, T_hand, T_goal)
+    # Closed loop, as a person would: the goal is taken again from the state each round, since
+    # a gap in the stream on a loaded machine (lost input, then a re-anchor) moves the mapping.
     deadline = time.monotonic() + 30.0
-    while not _state(api)["in_tolerance"] and time.monotonic() < deadline:
-        assert api.post("/api/pose", json=_body(T_goal)).status_code == 200
-        time.sleep(0.02)
-    state = _state(api)
+    while True:
+        state = _state(api)
+        T_hand, T_des, T_target = (_pose(state[k]) for k in ("hand", "desired", "target"))
+        T_goal = T_hand * T_des.inverse() * T_target
+        if state["in_tolerance"] or time.monotonic() > deadline:
+            break
+        _glide(api, T_hand, T_goal)
+        for _ in range(25):  # the robot follows the desired pose (0.5 s)
+            assert api.post("/api/pose", json=_body(T_goal)).status_code == 200
+            time.sleep(0.02)
     assert state["in_tolerance"], (state["errors"], state["target_index"])
     hold = threading.Thread(target=_stream, args=(api, T_goal, 0.6), daemon=True)
     hold.start()  # keeps it there while the picture is taken (the dwell is 1 s)
