@@ -125,6 +125,8 @@ def _material(material: str, *names: str) -> Variant:
     return apply
 
 
+#: What the participant page's renderer probe (PARTICIPANT_SOFTWARE_WEBGL_JS) finds here.
+SOFTWARE_WEBGL = "<script>self.wandSoftwareWebGL = true;</script>"
 VARIANTS: dict[str, tuple[Variant | None, str]] = {
     "full": (None, "the participant's scene as serve draws it"),
     "console_look": (
@@ -323,7 +325,9 @@ def main() -> int:
                     url += "?fixedDpr=" + page_variant.removeprefix("dpr:")
                 try:
                     shot = None if args.shots is None else args.shots / f"{name}.png"
-                    scripts = [PARTICIPANT_PIXEL_RATIO_JS]
+                    # These pages come from bare viser servers, without the renderer probe
+                    # of serve's pages: this Chromium's WebGL is software (SwiftShader).
+                    scripts = [SOFTWARE_WEBGL, PARTICIPANT_PIXEL_RATIO_JS]
                     if page_variant != "msaa":
                         scripts.append(PARTICIPANT_NO_MSAA_JS)
                     if page_variant != "background_quad":

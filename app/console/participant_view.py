@@ -64,15 +64,38 @@ PARTICIPANT_CSS = (
     "canvas{pointer-events:none!important}"
     "</style>"
 )
-#: Added to the participant's page before viser's bundle: its WebGL context without
-#: multisampling. viser's canvas asks for antialiasing (4x MSAA), which in software WebGL
-#: (SwiftShader) about doubled the cost of each frame of this scene (its table, lines and
-#: translucent layers are each rasterised per sample, then resolved): 37 -> 19 ms a frame at
-#: 1280x800 measured in the page, against the bare box's 11 -> 7.5 ms. The world-unit lines
-#: (every edge, ring and grid line) keep their own smoothed edges (viser draws them a second
-#: time with a soft fringe); only the meshes' silhouettes lose their smoothing.
+#: Added to the participant's page first: whether its WebGL is software (SwiftShader, llvmpipe:
+#: a PC without a GPU, a VM), as ``self.wandSoftwareWebGL``, read from a probe context's
+#: renderer name (which :data:`app.console.relay.HIDE_RENDERER_NOTICE` records as
+#: ``self.wandRenderer``). Only there does the page give up picture quality for frames (no
+#: multisampling, a lower pixel ratio, below): a GPU draws this scene at full quality far faster
+#: than the viewer's rate. ``?webgl=software`` or ``?webgl=gpu`` in the URL decides instead.
+PARTICIPANT_SOFTWARE_WEBGL_JS = (
+    "<script>(() => {"
+    "const forced = new URL(location.href).searchParams.get('webgl');"
+    "let software = forced === 'software';"
+    "if (forced !== 'software' && forced !== 'gpu') {"
+    " try {"
+    "  const gl = document.createElement('canvas').getContext('webgl');"
+    "  if (gl) {"
+    "   gl.getExtension('WEBGL_debug_renderer_info');"
+    "   software = /swiftshader|llvmpipe|softpipe|software|basic render/i"
+    "    .test(self.wandRenderer || '');"
+    "   const lose = gl.getExtension('WEBGL_lose_context'); if (lose) lose.loseContext(); }"
+    " } catch (e) { software = false; } }"
+    "self.wandSoftwareWebGL = software;"
+    "})();</script>"
+)
+#: Added to the participant's page before viser's bundle, in software WebGL only: its WebGL
+#: context without multisampling. viser's canvas asks for antialiasing (4x MSAA), which in
+#: software WebGL (SwiftShader) about doubled the cost of each frame of this scene (its table,
+#: lines and translucent layers are each rasterised per sample, then resolved): 37 -> 19 ms a
+#: frame at 1280x800 measured in the page, against the bare box's 11 -> 7.5 ms. The world-unit
+#: lines (every edge, ring and grid line) keep their own smoothed edges (viser draws them a
+#: second time with a soft fringe); only the meshes' silhouettes lose their smoothing.
 PARTICIPANT_NO_MSAA_JS = (
     "<script>(() => {"
+    "if (!self.wandSoftwareWebGL) return;"
     "const kinds = new Set(['webgl', 'webgl2', 'experimental-webgl']);"
     "const get = HTMLCanvasElement.prototype.getContext;"
     "HTMLCanvasElement.prototype.getContext = function (kind, attributes) {"
@@ -80,22 +103,24 @@ PARTICIPANT_NO_MSAA_JS = (
     " return get.call(this, kind, attributes); };"
     "})();</script>"
 )
-#: The participant page's pixel ratio, as a fraction of the screen's (capped at 2, as viser's
-#: canvas caps it): the canvas is drawn at 0.75 of the window's pixels in each direction and
-#: scaled up by the browser. viser lowers its pixel ratio to the same floor by itself when a
-#: page draws under 38 frames/s for 2.5 s (its adaptive resolution), which a software-WebGL
-#: page always does with this scene, but only after starting at full resolution, and it
-#: resizes the canvas (new buffers, slow frames) at each step. Fixed from the start, a frame
-#: costs the scene's rasterisation and the compositor's read-back of the canvas at 56 % of the
-#: pixels (in the page, at 1280x800 without multisampling: 22 -> 15 ms a frame). A page opened
-#: with its own ``?fixedDpr=`` (viser's setting, e.g. ``?fixedDpr=1`` on a PC with a GPU) keeps it.
+#: The participant page's pixel ratio in software WebGL, as a fraction of the screen's (capped
+#: at 2, as viser's canvas caps it; with a GPU the page keeps viser's own): the canvas is drawn
+#: at 0.75 of the window's pixels in each direction and scaled up by the browser. viser lowers
+#: its pixel ratio to the same floor by itself when a page draws under 38 frames/s for 2.5 s (its
+#: adaptive resolution), which a software-WebGL page always does with this scene, but only
+#: after starting at full resolution, and it resizes the canvas (new buffers, slow frames) at
+#: each step. Fixed from the start, a frame costs the scene's rasterisation and the
+#: compositor's read-back of the canvas at 56 % of the pixels (in the page, at 1280x800 without
+#: multisampling: 22 -> 15 ms a frame). A page opened with its own ``?fixedDpr=`` (viser's
+#: setting, e.g. ``?fixedDpr=1``) keeps it.
 PARTICIPANT_PIXEL_RATIO = 0.75
-#: Sets viser's ``fixedDpr`` page setting (read from the URL when its bundle starts) to
-#: :data:`PARTICIPANT_PIXEL_RATIO` times the screen's pixel ratio, unless the URL gives one.
+#: In software WebGL, sets viser's ``fixedDpr`` page setting (read from the URL when its bundle
+#: starts) to :data:`PARTICIPANT_PIXEL_RATIO` times the screen's pixel ratio, unless the URL
+#: gives one.
 PARTICIPANT_PIXEL_RATIO_JS = (
     "<script>(() => {"
     "const url = new URL(location.href);"
-    "if (url.searchParams.has('fixedDpr')) return;"
+    "if (!self.wandSoftwareWebGL || url.searchParams.has('fixedDpr')) return;"
     "const screen = Math.min(Math.max(self.devicePixelRatio || 1, 1), 2);"
     f"url.searchParams.set('fixedDpr', String({PARTICIPANT_PIXEL_RATIO} * screen));"
     "history.replaceState(history.state, '', url);"
@@ -137,6 +162,7 @@ PARTICIPANT_NO_BACKGROUND_QUAD_JS = (
 #: Everything added to the participant's page's head.
 PARTICIPANT_HEAD = (
     PARTICIPANT_CSS
+    + PARTICIPANT_SOFTWARE_WEBGL_JS
     + PARTICIPANT_NO_MSAA_JS
     + PARTICIPANT_PIXEL_RATIO_JS
     + PARTICIPANT_NO_BACKGROUND_QUAD_JS

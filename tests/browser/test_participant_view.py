@@ -292,16 +292,21 @@ def test_the_participant_page_draws_without_multisampling_at_three_quarter_resol
     served: ServeProcess, browser: Any
 ) -> None:
     """Software WebGL draws the participant's scene at 0.75 of the window's pixels and without
-    multisampling (issue 13's frame rate); ``?fixedDpr=1`` gives the full resolution back, and
-    the console's view keeps viser's own settings."""
+    multisampling (issue 13's frame rate); ``?fixedDpr=1`` gives the full resolution back, a
+    GPU (``?webgl=gpu``: this Chromium has none) keeps viser's own settings, as the console's
+    view does."""
     page = browser.new_page()
     antialias, width, css_width = _canvas(page, served.participant_url, 0.75)
+    renderer, software = page.evaluate("() => [self.wandRenderer, self.wandSoftwareWebGL]")
+    assert "SwiftShader" in renderer and software is True, (renderer, software)
     assert not antialias, "the participant page's context is not multisampled"
     assert abs(width - 0.75 * css_width) <= 1, (width, css_width)
     assert "fixedDpr=0.75" in page.url
     base = served.participant_url.split("?")[0]  # the token is a cookie by now
     antialias, width, css_width = _canvas(page, f"{base}?fixedDpr=1", 1.0)
     assert (antialias, width) == (False, css_width), "the URL's pixel ratio is kept"
+    antialias, width, css_width = _canvas(page, f"{base}?webgl=gpu", 1.0)
+    assert antialias and width == css_width, "on a GPU the page draws at full quality"
     console = browser.new_page()
     antialias, width, css_width = _canvas(console, served.console_url, 1.0)
     assert antialias and width == css_width, "the console keeps viser's antialiasing"
