@@ -760,7 +760,7 @@ def _jacobian_lipschitz(robot: RobotModel, lever: float) -> float:
     [w_j x v_k - w_k x v_j; w_j x w_k], of norm at most sqrt(1 + (2 lever)^2). So at most
     nv - 1 columns change with any one joint, ||dJ/dq_j||_2 <= ||dJ/dq_j||_F <= sqrt(nv - 1)
     sqrt(1 + 4 lever^2), and the bound follows along the segment from q0 to q. (For the Gen3
-    about 6.4 against about 1.9 measured: a safe, loose constant.) Infinite (no skip) when a
+    about 5.6 against about 1.9 measured: a safe, loose constant.) Infinite (no skip) when a
     joint is not a one-axis revolute joint, where this argument does not hold.
     """
     model = robot.model
