@@ -43,8 +43,10 @@ from app.console.participant_view import (
     PARTICIPANT_NO_BACKGROUND_QUAD_JS,
     PARTICIPANT_NO_MSAA_JS,
     PARTICIPANT_PIXEL_RATIO_JS,
+    PARTICIPANT_SOFTWARE_WEBGL_JS,
     ParticipantView,
 )
+from app.console.relay import HIDE_RENDERER_NOTICE
 from app.console.runtime import Runtime, RuntimeConfig, ViewState
 from app.console.scene import DESIRED_RGB, DESIRED_SIZE_M
 
@@ -125,8 +127,6 @@ def _material(material: str, *names: str) -> Variant:
     return apply
 
 
-#: What the participant page's renderer probe (PARTICIPANT_SOFTWARE_WEBGL_JS) finds here.
-SOFTWARE_WEBGL = "<script>self.wandSoftwareWebGL = true;</script>"
 VARIANTS: dict[str, tuple[Variant | None, str]] = {
     "full": (None, "the participant's scene as serve draws it"),
     "console_look": (
@@ -325,9 +325,13 @@ def main() -> int:
                     url += "?fixedDpr=" + page_variant.removeprefix("dpr:")
                 try:
                     shot = None if args.shots is None else args.shots / f"{name}.png"
-                    # These pages come from bare viser servers, without the renderer probe
-                    # of serve's pages: this Chromium's WebGL is software (SwiftShader).
-                    scripts = [SOFTWARE_WEBGL, PARTICIPANT_PIXEL_RATIO_JS]
+                    # These pages come from bare viser servers: serve's page's renderer
+                    # probe first (it reads the name HIDE_RENDERER_NOTICE records).
+                    scripts = [
+                        HIDE_RENDERER_NOTICE,
+                        PARTICIPANT_SOFTWARE_WEBGL_JS,
+                        PARTICIPANT_PIXEL_RATIO_JS,
+                    ]
                     if page_variant != "msaa":
                         scripts.append(PARTICIPANT_NO_MSAA_JS)
                     if page_variant != "background_quad":

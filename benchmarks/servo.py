@@ -263,7 +263,7 @@ def print_parts(
         "  _damped_least_squares",
         "    _condition_number (dsyev)",
         "    _sigma_bounds (dtrtri)",
-        "  _joint_limits",
+        "  _joint_limits (refresh + exact pass)",
         "  _box_step (workspace box)",
         "sim.command_joint_velocities",
         "sim.step",
@@ -300,7 +300,8 @@ def print_parts(
         ticks.append(clock())
         servo._sigma_bounds(U, 0.0)
         ticks.append(clock())
-        servo._joint_limits(q.tolist(), command.dq)
+        d = command.dq.tolist()
+        servo._joint_limits(q.tolist(), command.dq, d, max(map(abs, d)))
         ticks.append(clock())
         servo._box_step(q, J, T_ee, command.dq, command.twist, command.scale)
         ticks.append(clock())

@@ -250,8 +250,9 @@ class ResolvedRateServo:
         self._inv_v_max: tuple[float, ...] = tuple(1.0 / v for v in self._v_max)
         self._v_slowest = min(self._v_max)
         # The joint limits' fast path (see _joint_limits): the smallest room left at the last
-        # refresh (rad/s; -inf: none yet) and the joint-space path then.
-        self._room_min = -math.inf
+        # refresh (rad/s; -inf: none yet; inf for ever with no bounded joint) and the
+        # joint-space path then.
+        self._room_min = -math.inf if self._bounded else math.inf
         self._room_origin = 0.0
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
@@ -346,14 +347,16 @@ class ResolvedRateServo:
         singular = 1.0
         if condition_number > cfg.singularity_lower_threshold:
             singular, dq = self._away_from_singularity(q, dq, condition_number)
-        # The joint limits' common case inline (see _joint_limits: its first test).
-        fastest = max(map(abs, dq.tolist()))
+        # The joint limits' common case, inline (see _joint_limits): no joint faster than the
+        # slowest v_max nor than the smallest room any bounded joint can have left.
+        d = dq.tolist()
+        fastest = max(map(abs, d))
         if fastest <= self._v_slowest and fastest <= self._room_min - self._limit_gain * (
             self._path - self._room_origin
         ):
             scale = 1.0
         else:
-            dq, scale = self._joint_limits(qs, dq)
+            dq, scale = self._joint_limits(qs, dq, d, fastest)
         # What the joints produce (the commanded twist unless clamped), within the caps.
         twist = J.dot(dq)
         # |v| and |w| are at most |twist|: below both caps, neither can bind (one BLAS call).
@@ -411,11 +414,14 @@ class ResolvedRateServo:
             return True, (s_max + drift) / (s_min - drift), False, y.dot(J)
         threshold = self.config.singularity_lower_threshold
         s_max, s_min = self._sigma_bounds(U, self._damping_shift)
-        bound = s_max / s_min if s_min > 0.0 else math.inf
         # The skip's budget from here: negative (no skip) when the bound is over the threshold.
         self._cond_origin = self._path
         self._cond_sigma = (s_max, s_min)
-        self._cond_budget = (threshold * s_min - s_max) / (threshold + 1.0) if s_min > 0.0 else -1.0
+        if s_min > 0.0:
+            bound = s_max / s_min
+            self._cond_budget = (threshold * s_min - s_max) / (threshold + 1.0)
+        else:
+            bound, self._cond_budget = math.inf, -1.0
         if bound <= threshold:
             return True, bound, False, y.dot(J)  # y J = J^T y
         A = blas.dsyrk(self._inv_gain, J, 1.0, self._damping_diag)  # dposv overwrote it
@@ -442,7 +448,9 @@ class ResolvedRateServo:
             return s_max, 0.0
         return s_max, self._sqrt_gain * math.sqrt(low)
 
-    def _joint_limits(self, qs: list[float], dq: Vector) -> tuple[Vector, float]:
+    def _joint_limits(
+        self, qs: list[float], dq: Vector, d: list[float], fastest: float
+    ) -> tuple[Vector, float]:
         """The position limits, per joint, then the speed limits, uniformly.
 
         Each joint's speed towards its limit is cut to the room it has left (``limit_gain``
@@ -451,34 +459,30 @@ class ResolvedRateServo:
         pulls it on, and the arm could then never move towards that target again; clamped, the
         other joints go on reducing the error.
 
-        The common case costs one max: when no joint is faster than the slowest joint's
-        v_max and none faster than the smallest room any bounded joint can have left (the room
-        at its last refresh, less limit_gain times the joint-space path since, which bounds
-        how far any joint has moved), no limit binds and ``(dq, 1.0)`` is what the exact pass
-        would return.
+        The common case is :meth:`compute`'s, before it calls this: when no joint is faster
+        than the slowest joint's v_max and none faster than the smallest room any bounded joint
+        can have left (the room at its last refresh, less limit_gain times the joint-space path
+        since, which bounds how far any joint has moved), no limit binds and ``(dq, 1.0)`` is
+        what the exact pass would return. Here, when no joint is faster than the slowest
+        v_max, the smallest room is refreshed first, which may still spare the exact pass.
 
         Args:
             qs: the joint positions as floats (``q.tolist()``), rad.
             dq: joint velocities, rad/s.
+            d: the same as floats (``dq.tolist()``).
+            fastest: the largest |dq_i|, rad/s.
 
         Returns:
             (dq, or a new array if a joint was clamped; the largest uniform scale in [0, 1]
             that keeps every |dq_i| <= v_max_i).
         """
         gain = self._limit_gain
-        d = dq.tolist()
-        fastest = max(map(abs, d))
-        if fastest <= self._v_slowest:
-            # False for a NaN path or speed: then the exact pass below runs.
-            if fastest <= self._room_min - gain * (self._path - self._room_origin):
-                return dq, 1.0
-            if self._bounded:  # refresh the smallest room (limit_gain * distance to a margin)
-                self._room_origin = self._path
-                self._room_min = min(
-                    min(hi_g - gain * qs[i], gain * qs[i] - lo_g) for i, hi_g, lo_g in self._bounded
-                )
-            else:
-                self._room_min = math.inf
+        if fastest <= self._v_slowest and self._bounded:  # False for a NaN speed
+            # Refresh the smallest room (limit_gain times the distance to a margin).
+            self._room_origin = self._path
+            self._room_min = min(
+                min(hi_g - gain * qs[i], gain * qs[i] - lo_g) for i, hi_g, lo_g in self._bounded
+            )
             if fastest <= self._room_min:
                 return dq, 1.0
         clamped = False
