@@ -19,10 +19,16 @@ what the bad client got back, and the samples the session recorded against those
 the database (from the file after serve stopped), per trial, with the largest gap between two
 stored samples and which stream's poses the stored hand samples came from.
 
+The two phases alternate ``--rounds`` times (default 3) and each percentile pools its rounds: on a
+shared machine the latency drifts between two consecutive phases by more than the goal's margin
+(a single baseline's p99 measured 0.26 to 0.55 ms on the same code within an hour), so a
+baseline taken once, before the load, made the ratio a draw. Each round's own ratio is printed
+too, to show that spread.
+
 Goals: under 1 % missed ticks, every stream's p99 within 2x of the single stream's, no sample
 lost (stored = recorded, no gap over 1.5 sample periods beyond those of the loop's own stalls).
 
-    .venv/bin/python benchmarks/load.py [--rate 500] [--duration 10] [--viewers 5]
+    .venv/bin/python benchmarks/load.py [--rate 500] [--duration 10] [--viewers 5] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -181,6 +187,16 @@ def loop_delta(before: dict[str, float], after: dict[str, float]) -> tuple[float
     return ticks, missed
 
 
+class Round(NamedTuple):
+    """One phase's results: its streams (the baseline's one, or the load's), the control
+    loop's ticks and missed ticks, and under load the viewers and the bad client."""
+
+    streams: Any  # StreamResult (baseline) or list[StreamResult] (load)
+    loop: tuple[float, float]
+    viewers: list[ViewerLoad] | None = None
+    bad: BadResult | None = None
+
+
 class TrialSamples(NamedTuple):
     duration_s: float
     stored: int
@@ -220,11 +236,19 @@ def main() -> int:
         help="seconds between two largest refused batches (0: none, to see what they cost)",
     )
     parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="baseline and load phases alternate this many times; the percentiles pool them",
+    )
+    parser.add_argument(
         "--serve-arg", action="append", default=[], help="an extra argument for serve"
     )
     args = parser.parse_args()
     if not 0 < args.duration <= 120:
         parser.error("--duration must be in (0, 120] s: the benchmark is bounded")
+    if not 1 <= args.rounds <= 10:
+        parser.error("--rounds must be in 1..10: the benchmark is bounded")
 
     n = int(args.rate * args.duration)
     api_port = free_port()
@@ -232,6 +256,8 @@ def main() -> int:
     ws_url = f"ws://127.0.0.1:{api_port}/api/ws/pose"
     view_url = f"ws://127.0.0.1:{api_port}/"  # viser's socket, relayed on the console's port
     context = multiprocessing.get_context("spawn")
+    rounds: list[Round] = []  # the baseline phases
+    loaded: list[Round] = []  # the load phases
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "load.sqlite"
         serve = spawn_serve(api_port, db, *args.serve_arg)
@@ -241,24 +267,12 @@ def main() -> int:
             batch = largest_refused_batch(api)
             workers = args.streams + 2
             with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
-                # -- baseline: one clean stream alone ------------------------------------
-                before, base = run_phase(
-                    api,
-                    lambda w: [
-                        pool.submit(
-                            stream_worker,
-                            ws_url,
-                            stream_messages(start, n, args.rate, 0),
-                            args.rate,
-                            w,
-                        )
-                    ],
-                )
-                base_result = base[0].result()
-                base_ticks, base_missed = loop_delta(before[0], before[1])
-                # -- load: streams, viewers, bad input at once ---------------------------
 
-                def submit(w: float) -> list[concurrent.futures.Future[Any]]:
+                def submit_baseline(w: float) -> list[concurrent.futures.Future[Any]]:
+                    messages = stream_messages(start, n, args.rate, 0)
+                    return [pool.submit(stream_worker, ws_url, messages, args.rate, w)]
+
+                def submit_load(w: float) -> list[concurrent.futures.Future[Any]]:
                     futures: list[concurrent.futures.Future[Any]] = [
                         pool.submit(
                             stream_worker,
@@ -288,33 +302,36 @@ def main() -> int:
                     )
                     return futures
 
-                loads, futures = run_phase(api, submit)
-                results = [f.result() for f in futures]
-            load_ticks, load_missed = loop_delta(loads[0], loads[1])
+                # Baseline and load alternate, so that both sample the machine as it is
+                # during the whole run (a shared machine's latency drifts by more than the
+                # goal's margin between two consecutive 10 s phases).
+                for k in range(args.rounds):
+                    print(f"round {k + 1} of {args.rounds}: baseline, then load", flush=True)
+                    loop, base = run_phase(api, submit_baseline)
+                    rounds.append(Round(base[0].result(), loop_delta(*loop)))
+                    loop, futures = run_phase(api, submit_load)
+                    results = [f.result() for f in futures]
+                    loaded.append(
+                        Round(
+                            results[: args.streams],
+                            loop_delta(*loop),
+                            results[args.streams],
+                            results[args.streams + 1],
+                        )
+                    )
             storage = httpx.get(f"{api}/api/state").json()["storage"]
         finally:
             stop(serve)
         conn = sqlite3.connect(db)
         trial_ids = [r[0] for r in conn.execute("SELECT id FROM trials ORDER BY id")]
         conn.close()
-        samples = {
-            name: stored_samples(db, trial_id, start["position_m"][0], args.streams)
-            for name, trial_id in zip(("baseline", "load"), trial_ids, strict=True)
-        }
-    streams: list[StreamResult] = results[: args.streams]
-    viewers: list[ViewerLoad] = results[args.streams]
-    bad: BadResult = results[args.streams + 1]
-    print_report(
-        args,
-        base_result,
-        (base_ticks, base_missed),
-        streams,
-        (load_ticks, load_missed),
-        viewers,
-        bad,
-        samples,
-        storage,
-    )
+        # The trials alternate as the phases did: baseline, load, baseline, ...
+        trials = [
+            stored_samples(db, trial_id, start["position_m"][0], args.streams)
+            for trial_id in trial_ids
+        ]
+    samples = {"baseline": trials[0::2], "load": trials[1::2]}
+    print_report(args, rounds, loaded, samples, storage)
     return 0
 
 
@@ -345,21 +362,31 @@ def _p(x: np.ndarray, q: float) -> float:
     return float(np.percentile(x, q)) if len(x) else math.nan
 
 
+def _pooled(results: list[StreamResult]) -> StreamResult:
+    """The streams of several phases as one: counts summed, latencies pooled."""
+    return StreamResult(
+        sum(r.sent for r in results),
+        sum(r.acked for r in results),
+        sum(r.errors for r in results),
+        sum(r.duration_s for r in results),
+        np.concatenate([r.latencies_s for r in results]),
+    )
+
+
 def print_report(
     args: argparse.Namespace,
-    base: StreamResult,
-    base_loop: tuple[float, float],
-    streams: list[StreamResult],
-    load_loop: tuple[float, float],
-    viewers: list[ViewerLoad],
-    bad: BadResult,
-    samples: dict[str, TrialSamples],
+    rounds: list[Round],
+    loaded: list[Round],
+    samples: dict[str, list[TrialSamples]],
     storage: dict[str, Any],
 ) -> None:
+    base = _pooled([r.streams for r in rounds])
+    streams = [_pooled([r.streams[k] for r in loaded]) for k in range(args.streams)]
     b50, b99 = _p(base.latencies_s, 50), _p(base.latencies_s, 99)
     print(
         f"\nserve under load, loopback: {args.streams} streams x {args.rate:.0f} poses/s, "
-        f"{args.viewers} viewers, 1 bad-input client, {args.duration:.0f} s per phase\n"
+        f"{args.viewers} viewers, 1 bad-input client; {args.rounds} rounds of a "
+        f"{args.duration:g} s baseline phase and a {args.duration:g} s load phase, pooled\n"
     )
     header = (
         f"{'stream':<22} {'sent':>6} {'acked':>6} {'refused':>7} "
@@ -378,38 +405,66 @@ def print_report(
             f"{name:<22} {r.sent:>6} {r.acked:>6} {r.errors:>7} "
             f"{p50 * 1e3:>7.3f} {p99 * 1e3:>7.3f} {p50 / b50:>6.2f} {p99 / b99:>6.2f}"
         )
+    # How much the ratio moves from one round to the next: the machine's noise, in the
+    # same units as the goal.
+    per_round = []
+    for base_round, load_round in zip(rounds, loaded, strict=True):
+        rb99 = _p(base_round.streams.latencies_s, 99)
+        per_round.append(
+            max(_p(s.latencies_s, 99) for s in load_round.streams) / rb99 if rb99 else math.inf
+        )
+    print(
+        "worst p99 x per round (that round's load over its baseline): "
+        + ", ".join(f"{x:.2f}" for x in per_round)
+    )
     print()
     fractions = {}
-    for name, (ticks, missed) in (("baseline", base_loop), ("load", load_loop)):
+    for name, phases in (("baseline", rounds), ("load", loaded)):
+        ticks = sum(r.loop[0] for r in phases)
+        missed = sum(r.loop[1] for r in phases)
         fractions[name] = missed / max(1.0, ticks + missed)
         print(
             f"control loop, {name:<8}: {ticks:.0f} ticks, {missed:.0f} missed "
             f"({fractions[name] * 100:.2f} %)"
         )
+    viewers = [v for r in loaded for v in (r.viewers or [])]
     received = sum(v.messages for v in viewers)
     mb = sum(v.bytes for v in viewers) / 1e6
-    print(f"viewers: {len(viewers)} clients received {received} messages, {mb:.1f} MB")
-    every = f"every {args.batch_every:g} s" if args.batch_every > 0 else "never sent"
     print(
-        f"bad input: {bad.sent} sent, {bad.accepted} accepted (should be 0); largest refused "
-        f"batch {bad.largest_batch} poses ({every}); answers {dict(sorted(bad.statuses.items()))}"
+        f"viewers: {args.viewers} clients in each load phase received {received} messages, "
+        f"{mb:.1f} MB"
+    )
+    bads = [r.bad for r in loaded if r.bad is not None]
+    statuses: Counter[str] = Counter()
+    for b in bads:
+        statuses.update(b.statuses)
+    sent_bad = sum(b.sent for b in bads)
+    accepted_bad = sum(b.accepted for b in bads)
+    every = f"every {args.batch_every:g} s" if args.batch_every > 0 else "never sent"
+    largest = bads[0].largest_batch if bads else 0
+    print(
+        f"bad input: {sent_bad} sent, {accepted_bad} accepted (should be 0); largest refused "
+        f"batch {largest} poses ({every}); answers {dict(sorted(statuses.items()))}"
     )
     print()
     header = (
-        f"{'trial':<10} {'s':>6} {'expected':>9} {'stored':>7} {'max gap ms':>10}  "
+        f"{'trials':<10} {'s':>6} {'expected':>9} {'stored':>7} {'max gap ms':>10}  "
         "stored hand samples per stream"
     )
     print(header)
     print("-" * len(header))
-    for name, s in samples.items():
-        expected = s.duration_s * SAMPLE_RATE_HZ
-        per = ", ".join(f"{k}: {v}" for k, v in s.per_stream.items())
+    stored_total = 0
+    for name, trials in samples.items():
+        duration = sum(t.duration_s for t in trials)
+        stored = sum(t.stored for t in trials)
+        stored_total += stored
+        gap = max(t.max_gap_s for t in trials)
+        per = ", ".join(f"{k}: {sum(t.per_stream[k] for t in trials)}" for k in range(args.streams))
         print(
-            f"{name:<10} {s.duration_s:>6.2f} {expected:>9.0f} {s.stored:>7} "
-            f"{s.max_gap_s * 1e3:>10.1f}  {per}"
+            f"{name:<10} {duration:>6.2f} {duration * SAMPLE_RATE_HZ:>9.0f} {stored:>7} "
+            f"{gap * 1e3:>10.1f}  {per}"
         )
     recorded, dropped = storage["recorded_rows"], storage["dropped_rows"]
-    stored_total = sum(s.stored for s in samples.values())
     print(
         f"samples recorded by the session {recorded}, stored {stored_total}, dropped {dropped}, "
         f"held at the end {storage['held_rows']}"
@@ -418,7 +473,7 @@ def print_report(
         ("missed ticks < 1 %", fractions["load"] < 0.01),
         ("p99 <= 2x single stream", worst_p99 <= 2.0),
         ("no sample lost", stored_total == recorded and dropped == 0),
-        ("no bad input accepted", bad.accepted == 0),
+        ("no bad input accepted", accepted_bad == 0),
     ]
     print("goals: " + ", ".join(f"{g}: {'yes' if ok else 'NO'}" for g, ok in goals))
 

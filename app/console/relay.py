@@ -77,6 +77,8 @@ class PrivateViser:
     Attributes:
         server: the :class:`viser.ViserServer` (scene and GUI as usual).
         socket_path: where it listens.
+        threads: the threads viser started for it (its event loop, which serialises and sends
+            the scene to each client), so that serve can give them their priority.
     """
 
     def __init__(self) -> None:
@@ -84,9 +86,11 @@ class PrivateViser:
         directory = Path(self._dir.name)
         directory.chmod(stat.S_IRWXU)
         self.socket_path = directory / "viser.sock"
+        before = set(threading.enumerate())
         # viser prints its (here meaningless) TCP URLs even when not verbose.
         with _viser_binds_unix(self.socket_path), contextlib.redirect_stdout(io.StringIO()):
             self.server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+        self.threads = [t for t in threading.enumerate() if t not in before]
         if not self.socket_path.is_socket():
             self.server.stop()
             self._dir.cleanup()

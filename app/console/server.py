@@ -25,6 +25,7 @@ import os
 import signal
 import socket
 import sys
+import threading
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -95,6 +96,56 @@ def raise_priority(nice: int) -> int | None:
     except OSError:
         return None
     return os.getpriority(os.PRIO_PROCESS, 0)
+
+
+#: The view's threads' nice value: the default one (``--nice`` raises the rest of serve's above
+#: it). See :func:`lower_priority`.
+VIEW_NICE = 0
+
+
+#: The view's threads' name as the OS shows it (``top -H``, ``ps -L``; at most 15 bytes).
+VIEW_THREAD_NAME = "wand-view"
+
+
+def _name_os_thread(native_id: int, name: str) -> None:
+    """Name a thread of this process for the OS's tools (Linux; elsewhere nothing)."""
+    with contextlib.suppress(OSError):
+        Path(f"/proc/self/task/{native_id}/comm").write_text(name[:15])
+
+
+def lower_priority(threads: list[threading.Thread], nice: int) -> int | None:
+    """Give ``threads`` (started; one by one, Linux's nice is per thread) the nice value
+    ``nice`` where theirs is lower (a higher priority), never a higher priority than they have,
+    and the OS name :data:`VIEW_THREAD_NAME` (so that ``top -H`` tells them apart). Returns the
+    lowest priority (highest nice) among them now, or None where the platform has no nice or no
+    thread is alive.
+
+    Why: the view's threads (the drawing thread, viser's event loops that serialise each frame
+    for every client) work in bursts at the display rate, on the one CPU serve's threads share
+    (:func:`pin_to_one_cpu`). At the priority of the event loop that answers poses, a pose that
+    arrived during a burst waited for the scheduler to let the loop run; at the default
+    priority the loop preempts them, and they still take turns with other programs as any
+    program does. Lowering a priority needs no privilege. Measured with benchmarks/load.py
+    (3 streams, 5 viewers, bad input; 3 interleaved rounds, pooled; the worst stream's p99 over
+    the single stream's), after the console's fast lane was dropped, serve at nice -10: with
+    the view at -10 too, 2.14-2.35x in two runs; at 0 (this), 1.57-2.52x in seven runs, four of
+    them under 2x; at 5, 1.61-1.79x in two; at 10, 2.32-2.56x (the drawing thread, starved while
+    it holds the interpreter's lock, made the others wait for it).
+    """
+    if not hasattr(os, "setpriority"):
+        return None
+    result: int | None = None
+    for thread in threads:
+        if thread.native_id is None or not thread.is_alive():
+            continue
+        _name_os_thread(thread.native_id, VIEW_THREAD_NAME)
+        # PRIO_PROCESS with a thread's id: that thread alone.
+        now = os.getpriority(os.PRIO_PROCESS, thread.native_id)
+        if now < nice:
+            os.setpriority(os.PRIO_PROCESS, thread.native_id, nice)
+        after = max(now, nice)
+        result = after if result is None else max(result, after)
+    return result
 
 
 #: ``--cpu any``: do not pin the threads.
@@ -505,6 +556,10 @@ def _run(args: argparse.Namespace) -> int:
             participant_url=participant_url,
         )
         viewer.start()
+        assert viewer.thread is not None
+        view_nice = lower_priority(
+            [viewer.thread, *view.threads, *participant_view.threads], VIEW_NICE
+        )
         # Refreshed by its commands (its own refresh thread is not started: see the module).
         # Its folder's buttons refresh it (viser keeps the callbacks, and with them the panel).
         RegistrationPanel(view.server, runtime.registration)
@@ -551,6 +606,12 @@ def _run(args: argparse.Namespace) -> int:
         print(runtime.session.reachability.summary(), flush=True)
         if cpu is not None:
             print(f"threads on CPU {cpu} (--cpu any to spread them)", flush=True)
+        if nice is not None and view_nice is not None and view_nice > nice:
+            print(
+                f"priorities: control loop and API at nice {nice}, the view's threads at "
+                f"{view_nice}",
+                flush=True,
+            )
         if args.nice is not None and nice is None:
             print(
                 f"note: serve keeps the default CPU priority (--nice {args.nice} needs "

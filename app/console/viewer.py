@@ -3,12 +3,19 @@
 The viewer only sends commands to :class:`app.console.runtime.Runtime` and reads its snapshots. A
 display thread redraws the scene at ``display_rate_hz`` from the latest snapshot, so drawing never
 slows the control loop, and batches each frame's updates in ``server.atomic()``. The desired
-cube (the pose a participant needs first) has a fast lane: at :data:`FAST_LANE_FACTOR` times the
-frame rate, before anything else of a frame, its pose alone is read (one lock, no snapshot) and
-sent, so a hand pose reaches the scene message within half a frame plus that send (and viser's
-sender's batching window), not a frame plus the whole frame's drawing (``benchmarks/view.py``'s
-arrival to scene message). The servers are not flushed after each send: that cut the arrival
-further but tripled the pose acknowledgements' p50 under ``benchmarks/load.py``.
+cube (the pose a participant needs first) has a fast lane to the participant's page: at
+:data:`FAST_LANE_FACTOR` times the frame rate, before anything else of a frame, its pose alone is
+read (one lock, no snapshot) and sent, so a hand pose reaches the scene message within half a
+frame plus that send (and viser's sender's batching window), not a frame plus the whole frame's
+drawing (``benchmarks/view.py``'s arrival to scene message). The servers are not flushed after
+each send: that cut the arrival further but tripled the pose acknowledgements' p50 under
+``benchmarks/load.py``.
+
+The console's scene gets the desired cube with its frames only. The experimenter watches it,
+the participant's motor control does not depend on it, and every fast-lane send to it was one
+more message batch for each console viewer to serialise and relay: with five console viewers
+(``benchmarks/load.py``) the pose acknowledgements' p99 went from 2.85-2.90x the single stream's
+to 2.14-2.35x without it (three interleaved rounds each).
 
 Colours follow the paper: the robot's effector light magenta and semi-transparent, the desired
 effector dark blue, the target red (green while the robot is within tolerance); the cubes are
@@ -222,6 +229,11 @@ class ConsoleViewer:
         self._thread = threading.Thread(target=self._run, name="wand-teleop-viewer", daemon=True)
         self._thread.start()
 
+    @property
+    def thread(self) -> threading.Thread | None:
+        """The drawing thread, once started."""
+        return self._thread
+
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
@@ -256,20 +268,14 @@ class ConsoleViewer:
                 next_t = time.monotonic()
 
     def _send_desired(self) -> None:
-        """The fast lane: the desired cube's pose, read alone, sent now to each view someone
-        looks at (the participant's first), if the last frame showed it."""
-        participant = self.participant is not None and self.participant.watched()
-        console = bool(self.server.get_clients())
-        if not (participant or console):
+        """The fast lane: the desired cube's pose, read alone, sent now to the participant's
+        page if someone looks at it and the last frame showed the cube (the console's scene
+        gets it with its frames: see the module's docstring)."""
+        if self.participant is None or not self.participant.watched():
             return
         T = self.runtime.desired_pose()
-        if T is None:
-            return
-        if participant and self.participant is not None:
+        if T is not None:
             self.participant.move_desired(T)
-        if console:
-            with self.server.atomic():
-                self.scene.move_desired(T)
 
     def _frame(self) -> None:
         # Nobody looking, nothing to draw: a client that connects gets the next frame.

@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -21,6 +22,7 @@ import pinocchio as pin
 import pytest
 from websockets.sync.client import connect
 
+from app.console.server import VIEW_NICE, VIEW_THREAD_NAME
 from app.data.storage import Store
 from app.experiment.frames import position_wxyz_from_se3, se3_from_position_wxyz
 from app.experiment.mapping import DirectMapping, WandMapping
@@ -323,3 +325,24 @@ def test_sigterm_stops_serve_cleanly_and_leaves_the_database_consistent(
         (trial,) = store.trials(session.id)
         assert trial.t_end is not None and not trial.completed
         assert store.sample_count([trial.id]) > 0
+
+
+def test_the_view_runs_below_the_loop_and_the_api(serve: Any) -> None:
+    """serve raises its threads' priority (as root, as CI runs) and gives the view's threads
+    (the drawing thread and both viser servers' senders, named for the OS) the default one back,
+    so that the event loop answering poses preempts their bursts."""
+    pid = serve.process.pid
+    threads = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        # After the command's closing parenthesis: field 3 (state) first, nice is field 19.
+        fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        threads[int(task.name)] = ((task / "comm").read_text().strip(), int(fields[16]))
+    main_nice = threads[pid][1]
+    view = [nice for name, nice in threads.values() if name == VIEW_THREAD_NAME]
+    # The drawing thread and at least one thread per viser server (console, participant).
+    assert len(view) >= 3, threads
+    if main_nice >= 0:
+        assert "priorities:" not in serve.output()
+        pytest.skip("serve could not raise its priority here (needs CAP_SYS_NICE)")
+    assert set(view) == {VIEW_NICE} and main_nice < VIEW_NICE, threads
+    assert f"control loop and API at nice {main_nice}, the view's threads at 0" in serve.output()

@@ -102,3 +102,52 @@ def test_the_tablet_link_names_an_address_another_device_can_reach() -> None:
     assert tablet_host("192.168.1.20", ["lab-pc.local"]) == "lab-pc.local"
     # On loopback no tablet can reach it (the panel says so): no other name is invented.
     assert tablet_host("127.0.0.1", ["lab-pc.local"]) == "127.0.0.1"
+
+
+def test_lowering_a_threads_priority_touches_that_thread_alone_and_never_raises_one() -> None:
+    out = _run(
+        """
+        import os, threading
+        from app.console.server import lower_priority
+        base = os.getpriority(os.PRIO_PROCESS, 0)
+        go = threading.Event()
+        seen = {}
+        def work(name):
+            go.wait()
+            seen[name] = os.getpriority(os.PRIO_PROCESS, 0)
+        threads = [threading.Thread(target=work, args=(n,)) for n in ("a", "b", "c")]
+        for t in threads:
+            t.start()
+        os.setpriority(os.PRIO_PROCESS, threads[2].native_id, base + 9)  # already lower
+        got = lower_priority(threads, base + 5)
+        go.set()
+        for t in threads:
+            t.join()
+        print(base, got, os.getpriority(os.PRIO_PROCESS, 0), seen["a"], seen["b"], seen["c"])
+        """
+    )
+    assert out.returncode == 0, out.stderr
+    base, got, caller, a, b, c = (int(x) for x in out.stdout.split())
+    assert caller == base, "the calling thread keeps its priority"
+    assert a == b == base + 5
+    assert c == base + 9, "a thread already below is not raised"
+    assert got == base + 9
+
+
+def test_the_view_threads_are_the_ones_viser_started() -> None:
+    out = _run(
+        """
+        import threading
+        from app.console.relay import PrivateViser
+        before = set(threading.enumerate())
+        view = PrivateViser()
+        print("threads", len(view.threads),
+              all(t.is_alive() and t not in before for t in view.threads),
+              threading.main_thread() in view.threads)
+        view.stop()
+        """
+    )
+    assert out.returncode == 0, out.stderr
+    (line,) = [x for x in out.stdout.splitlines() if x.startswith("threads ")]
+    count, new_and_alive, has_main = line.split()[1:]
+    assert int(count) >= 1 and new_and_alive == "True" and has_main == "False"

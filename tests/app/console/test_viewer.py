@@ -17,6 +17,7 @@ import pinocchio as pin
 import pytest
 import viser
 
+from app.console.participant_view import ParticipantView
 from app.console.runtime import Runtime, RuntimeConfig
 from app.console.viewer import STALE_AFTER_S, ConsoleViewer, stale_overlay_html
 from tests.app.console.conftest import drawn
@@ -132,15 +133,45 @@ def test_the_status_says_when_the_database_cannot_be_written(
     assert "STORAGE" not in viewer.status.content
 
 
-def test_the_desired_cube_is_sent_alone_between_frames_while_shown(viewer: ConsoleViewer) -> None:
-    """The fast lane: the desired cube's new pose reaches the scene without a frame (nothing
-    else moves), and not while feedback hides it."""
+@pytest.fixture
+def viewer_with_participant(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> Iterator[ConsoleViewer]:
+    """A viewer drawing the console's server and the participant's (both watched)."""
+    runtime = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="V01"))
+    runtime.tick(0.0)
+    servers = [
+        viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False) for _ in range(2)
+    ]
+    for server in servers:
+        monkeypatch.setattr(server, "get_clients", lambda: {0: object()})
+    participant = ParticipantView(servers[1], runtime.robot, runtime.layout)
+    view = ConsoleViewer(servers[0], runtime, participant=participant)
+    try:
+        yield view
+    finally:
+        view.stop()
+        runtime.close()
+        for server in servers:
+            server.stop()
+
+
+def test_the_desired_cube_is_sent_alone_between_frames_to_the_participant(
+    viewer_with_participant: ConsoleViewer,
+) -> None:
+    """The fast lane: the desired cube's new pose reaches the participant's scene without a
+    frame (nothing else moves, and the console's scene waits for its frame), and not while
+    feedback hides it."""
+    viewer = viewer_with_participant
+    assert viewer.participant is not None
+    participant = viewer.participant.scene
     rt = viewer.runtime
     rt.start_trial(force=True)
     rt.loop.step_n(3)
     view = drawn(viewer)
-    assert view.T_world_desired is not None and viewer.scene.desired.visible
-    frames, effector = viewer.frames_drawn, np.array(viewer.scene.effector.position)
+    assert view.T_world_desired is not None and participant.desired.visible
+    frames, effector = viewer.frames_drawn, np.array(participant.effector.position)
+    console_desired = np.array(viewer.scene.desired.position)
 
     def hand_moved(dy: float) -> pin.SE3:
         T_hand = rt.layout.T_world_hand_start * pin.SE3(np.eye(3), np.array([0.0, dy, 0.0]))
@@ -151,20 +182,23 @@ def test_the_desired_cube_is_sent_alone_between_frames_while_shown(viewer: Conso
         return T
 
     T = hand_moved(0.005)
-    assert not np.allclose(viewer.scene.desired.position, T.translation)
+    assert not np.allclose(participant.desired.position, T.translation)
     viewer._send_desired()
-    assert np.allclose(viewer.scene.desired.position, T.translation, atol=1e-6)
+    assert np.allclose(participant.desired.position, T.translation, atol=1e-6)
     assert viewer.frames_drawn == frames
-    assert np.array_equal(viewer.scene.effector.position, effector), "only the desired cube"
+    assert np.array_equal(participant.effector.position, effector), "only the desired cube"
+    assert np.array_equal(viewer.scene.desired.position, console_desired), "the console waits"
+    drawn(viewer)
+    assert np.allclose(viewer.scene.desired.position, T.translation, atol=1e-6)
 
     current = rt.view_state()
     assert current is not None
     viewer.draw(dataclasses.replace(current, feedback=False))
-    assert not viewer.scene.desired.visible
-    before = np.array(viewer.scene.desired.position)
+    assert not participant.desired.visible
+    before = np.array(participant.desired.position)
     hand_moved(0.01)
     viewer._send_desired()
-    assert np.array_equal(viewer.scene.desired.position, before), "a hidden cube is not moved"
+    assert np.array_equal(participant.desired.position, before), "a hidden cube is not moved"
 
 
 def test_the_runtime_gives_the_desired_pose_only_while_a_target_runs(
