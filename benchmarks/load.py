@@ -21,7 +21,7 @@ stored samples and which stream's poses the stored hand samples came from.
 
 The two phases alternate ``--rounds`` times (default 3) and each percentile pools its rounds: on a
 shared machine the latency drifts between two consecutive phases by more than the goal's margin
-(a single baseline's p99 measured 0.26 to 0.55 ms on the same code within an hour), so a
+(a single baseline's p99 measured 0.26 to 0.59 ms on the same code within an hour), so a
 baseline taken once, before the load, made the ratio a draw. Each round's own ratio is printed
 too, to show that spread.
 
@@ -256,8 +256,8 @@ def main() -> int:
     ws_url = f"ws://127.0.0.1:{api_port}/api/ws/pose"
     view_url = f"ws://127.0.0.1:{api_port}/"  # viser's socket, relayed on the console's port
     context = multiprocessing.get_context("spawn")
-    rounds: list[Round] = []  # the baseline phases
-    loaded: list[Round] = []  # the load phases
+    baselines: list[Round] = []
+    loads: list[Round] = []
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "load.sqlite"
         serve = spawn_serve(api_port, db, *args.serve_arg)
@@ -308,10 +308,10 @@ def main() -> int:
                 for k in range(args.rounds):
                     print(f"round {k + 1} of {args.rounds}: baseline, then load", flush=True)
                     loop, base = run_phase(api, submit_baseline)
-                    rounds.append(Round(base[0].result(), loop_delta(*loop)))
+                    baselines.append(Round(base[0].result(), loop_delta(*loop)))
                     loop, futures = run_phase(api, submit_load)
                     results = [f.result() for f in futures]
-                    loaded.append(
+                    loads.append(
                         Round(
                             results[: args.streams],
                             loop_delta(*loop),
@@ -331,7 +331,7 @@ def main() -> int:
             for trial_id in trial_ids
         ]
     samples = {"baseline": trials[0::2], "load": trials[1::2]}
-    print_report(args, rounds, loaded, samples, storage)
+    print_report(args, baselines, loads, samples, storage)
     return 0
 
 
@@ -375,13 +375,13 @@ def _pooled(results: list[StreamResult]) -> StreamResult:
 
 def print_report(
     args: argparse.Namespace,
-    rounds: list[Round],
-    loaded: list[Round],
+    baselines: list[Round],
+    loads: list[Round],
     samples: dict[str, list[TrialSamples]],
     storage: dict[str, Any],
 ) -> None:
-    base = _pooled([r.streams for r in rounds])
-    streams = [_pooled([r.streams[k] for r in loaded]) for k in range(args.streams)]
+    base = _pooled([r.streams for r in baselines])
+    streams = [_pooled([r.streams[k] for r in loads]) for k in range(args.streams)]
     b50, b99 = _p(base.latencies_s, 50), _p(base.latencies_s, 99)
     print(
         f"\nserve under load, loopback: {args.streams} streams x {args.rate:.0f} poses/s, "
@@ -408,7 +408,7 @@ def print_report(
     # How much the ratio moves from one round to the next: the machine's noise, in the
     # same units as the goal.
     per_round = []
-    for base_round, load_round in zip(rounds, loaded, strict=True):
+    for base_round, load_round in zip(baselines, loads, strict=True):
         rb99 = _p(base_round.streams.latencies_s, 99)
         per_round.append(
             max(_p(s.latencies_s, 99) for s in load_round.streams) / rb99 if rb99 else math.inf
@@ -419,7 +419,7 @@ def print_report(
     )
     print()
     fractions = {}
-    for name, phases in (("baseline", rounds), ("load", loaded)):
+    for name, phases in (("baseline", baselines), ("load", loads)):
         ticks = sum(r.loop[0] for r in phases)
         missed = sum(r.loop[1] for r in phases)
         fractions[name] = missed / max(1.0, ticks + missed)
@@ -427,14 +427,14 @@ def print_report(
             f"control loop, {name:<8}: {ticks:.0f} ticks, {missed:.0f} missed "
             f"({fractions[name] * 100:.2f} %)"
         )
-    viewers = [v for r in loaded for v in (r.viewers or [])]
+    viewers = [v for r in loads for v in (r.viewers or [])]
     received = sum(v.messages for v in viewers)
     mb = sum(v.bytes for v in viewers) / 1e6
     print(
         f"viewers: {args.viewers} clients in each load phase received {received} messages, "
         f"{mb:.1f} MB"
     )
-    bads = [r.bad for r in loaded if r.bad is not None]
+    bads = [r.bad for r in loads if r.bad is not None]
     statuses: Counter[str] = Counter()
     for b in bads:
         statuses.update(b.statuses)

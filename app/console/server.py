@@ -115,10 +115,9 @@ def _name_os_thread(native_id: int, name: str) -> None:
 
 def lower_priority(threads: list[threading.Thread], nice: int) -> int | None:
     """Give ``threads`` (started; one by one, Linux's nice is per thread) the nice value
-    ``nice`` where theirs is lower (a higher priority), never a higher priority than they have,
-    and the OS name :data:`VIEW_THREAD_NAME` (so that ``top -H`` tells them apart). Returns the
-    lowest priority (highest nice) among them now, or None where the platform has no nice or no
-    thread is alive.
+    ``nice`` where theirs is lower (a higher priority), never a higher priority than they have.
+    Returns the lowest priority (highest nice) among them now, or None where the platform has no
+    nice or no thread is alive.
 
     Why: the view's threads (the drawing thread, viser's event loops that serialise each frame
     for every client) work in bursts at the display rate, on the one CPU serve's threads share
@@ -138,7 +137,6 @@ def lower_priority(threads: list[threading.Thread], nice: int) -> int | None:
     for thread in threads:
         if thread.native_id is None or not thread.is_alive():
             continue
-        _name_os_thread(thread.native_id, VIEW_THREAD_NAME)
         # PRIO_PROCESS with a thread's id: that thread alone.
         now = os.getpriority(os.PRIO_PROCESS, thread.native_id)
         if now < nice:
@@ -556,10 +554,13 @@ def _run(args: argparse.Namespace) -> int:
             participant_url=participant_url,
         )
         viewer.start()
-        assert viewer.thread is not None
-        view_nice = lower_priority(
-            [viewer.thread, *view.threads, *participant_view.threads], VIEW_NICE
-        )
+        view_threads = [*view.threads, *participant_view.threads]
+        if viewer.thread is not None:
+            view_threads.append(viewer.thread)
+        for thread in view_threads:
+            if thread.native_id is not None:  # so that top -H tells them apart
+                _name_os_thread(thread.native_id, VIEW_THREAD_NAME)
+        view_nice = lower_priority(view_threads, VIEW_NICE)
         # Refreshed by its commands (its own refresh thread is not started: see the module).
         # Its folder's buttons refresh it (viser keeps the callbacks, and with them the panel).
         RegistrationPanel(view.server, runtime.registration)
