@@ -127,8 +127,8 @@ def lower_priority(threads: list[threading.Thread], nice: int) -> int | None:
     program does. Lowering a priority needs no privilege. Measured with benchmarks/load.py
     (3 streams, 5 viewers, bad input; 3 interleaved rounds, pooled; the worst stream's p99 over
     the single stream's), after the console's fast lane was dropped, serve at nice -10: with
-    the view at -10 too, 2.14-2.35x in two runs; at 0 (this), 1.57-2.52x in seven runs, four of
-    them under 2x; at 5, 1.61-1.79x in two; at 10, 2.32-2.56x (the drawing thread, starved while
+    the view at -10 too, 2.14-2.35x in two runs; at 0 (this), 1.57-2.52x in eleven runs, seven
+    of them under 2x; at 5, 1.61-1.79x in two; at 10, 2.32-2.56x (the drawing thread, starved while
     it holds the interpreter's lock, made the others wait for it).
     """
     if not hasattr(os, "setpriority"):
