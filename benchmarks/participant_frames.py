@@ -42,8 +42,7 @@ from app.console.participant_view import (
     PARTICIPANT_FOV_DEG,
     PARTICIPANT_NO_BACKGROUND_QUAD_JS,
     PARTICIPANT_NO_MSAA_JS,
-    PARTICIPANT_PIXEL_RATIO_JS,
-    PARTICIPANT_SOFTWARE_WEBGL_JS,
+    PARTICIPANT_SCRIPTS,
     ParticipantView,
 )
 from app.console.relay import HIDE_RENDERER_NOTICE
@@ -263,6 +262,13 @@ class Bare:
         self.server.stop()
 
 
+#: The page variants that undo one of the participant page's scripts.
+UNDONE_SCRIPT = {
+    "msaa": PARTICIPANT_NO_MSAA_JS,
+    "background_quad": PARTICIPANT_NO_BACKGROUND_QUAD_JS,
+}
+
+
 def fps(
     browser: Any,
     url: str,
@@ -325,20 +331,15 @@ def main() -> int:
                     url += "?fixedDpr=" + page_variant.removeprefix("dpr:")
                 try:
                     shot = None if args.shots is None else args.shots / f"{name}.png"
-                    # These pages come from bare viser servers: serve's page's renderer
-                    # probe first (it reads the name HIDE_RENDERER_NOTICE records).
-                    scripts = [
+                    # These pages come from bare viser servers: serve's page's scripts, after
+                    # HIDE_RENDERER_NOTICE (the probe reads the renderer name it records),
+                    # less the one this variant undoes.
+                    undone = UNDONE_SCRIPT.get(str(page_variant))
+                    scripts = (
                         HIDE_RENDERER_NOTICE,
-                        PARTICIPANT_SOFTWARE_WEBGL_JS,
-                        PARTICIPANT_PIXEL_RATIO_JS,
-                    ]
-                    if page_variant != "msaa":
-                        scripts.append(PARTICIPANT_NO_MSAA_JS)
-                    if page_variant != "background_quad":
-                        scripts.append(PARTICIPANT_NO_BACKGROUND_QUAD_JS)
-                    measured[name].append(
-                        fps(browser, url, args.seconds, True, shot, tuple(scripts))
+                        *(s for s in PARTICIPANT_SCRIPTS if s is not undone),
                     )
+                    measured[name].append(fps(browser, url, args.seconds, True, shot, scripts))
                 finally:
                     driven.close()
                 print(f"{name}: {measured[name][-1]:.1f} frames/s", file=sys.stderr, flush=True)

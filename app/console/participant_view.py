@@ -159,14 +159,16 @@ PARTICIPANT_NO_BACKGROUND_QUAD_JS = (
     "  return link.call(this, program); }; }"
     "})();</script>"
 )
-#: Everything added to the participant's page's head.
-PARTICIPANT_HEAD = (
-    PARTICIPANT_CSS
-    + PARTICIPANT_SOFTWARE_WEBGL_JS
-    + PARTICIPANT_NO_MSAA_JS
-    + PARTICIPANT_PIXEL_RATIO_JS
-    + PARTICIPANT_NO_BACKGROUND_QUAD_JS
+#: The participant page's scripts, in the order they run (the renderer probe first: the others
+#: read what it decided).
+PARTICIPANT_SCRIPTS = (
+    PARTICIPANT_SOFTWARE_WEBGL_JS,
+    PARTICIPANT_NO_MSAA_JS,
+    PARTICIPANT_PIXEL_RATIO_JS,
+    PARTICIPANT_NO_BACKGROUND_QUAD_JS,
 )
+#: Everything added to the participant's page's head.
+PARTICIPANT_HEAD = PARTICIPANT_CSS + "".join(PARTICIPANT_SCRIPTS)
 
 
 def estop_banner_html(estopped: bool, fault: str | None, participant: bool) -> str:
