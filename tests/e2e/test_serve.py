@@ -341,8 +341,11 @@ def test_the_view_runs_below_the_loop_and_the_api(serve: Any) -> None:
     view = [nice for name, nice in threads.values() if name == VIEW_THREAD_NAME]
     # The drawing thread and at least one thread per viser server (console, participant).
     assert len(view) >= 3, threads
-    if main_nice >= 0:
+    if main_nice >= VIEW_NICE:
+        # serve could not raise its priority (no CAP_SYS_NICE): the view is not lowered below
+        # the rest either, and nothing is announced.
+        assert set(view) == {main_nice}, threads
         assert "priorities:" not in serve.output()
-        pytest.skip("serve could not raise its priority here (needs CAP_SYS_NICE)")
-    assert set(view) == {VIEW_NICE} and main_nice < VIEW_NICE, threads
+        return
+    assert set(view) == {VIEW_NICE}, threads
     assert f"control loop and API at nice {main_nice}, the view's threads at 0" in serve.output()
