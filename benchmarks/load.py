@@ -23,12 +23,19 @@ The two phases alternate ``--rounds`` times (default 3) and each percentile pool
 shared machine the latency drifts between two consecutive phases by more than the goal's margin
 (a single baseline's p99 measured 0.26 to 0.59 ms on the same code within an hour), so a
 baseline taken once, before the load, made the ratio a draw. Each round's own ratio is printed
-too, to show that spread.
+too, to show that spread. After each load phase, a second baseline phase (the same single clean
+stream) measures the machine alone once more: its p99 over the round's first baseline is
+printed per round as the spread the machine makes with no load at all, to read the load's
+ratio against (on this 2-CPU virtual machine on 2026-12-24: 0.83-1.03x per round, pooled
+0.95x, in the run whose load measured 2.43-2.52x).
+It is not part of the goal, which keeps the load over the first baselines (``--no-recheck``
+skips it).
 
 Goals: under 1 % missed ticks, every stream's p99 within 2x of the single stream's, no sample
 lost (stored = recorded, no gap over 1.5 sample periods beyond those of the loop's own stalls).
 
     .venv/bin/python benchmarks/load.py [--rate 500] [--duration 10] [--viewers 5] [--rounds 3]
+        [--no-recheck]
 """
 
 from __future__ import annotations
@@ -242,6 +249,12 @@ def main() -> int:
         help="baseline and load phases alternate this many times; the percentiles pool them",
     )
     parser.add_argument(
+        "--no-recheck",
+        dest="recheck",
+        action="store_false",
+        help="no second baseline phase after each load phase (the machine's own spread)",
+    )
+    parser.add_argument(
         "--serve-arg", action="append", default=[], help="an extra argument for serve"
     )
     args = parser.parse_args()
@@ -258,6 +271,7 @@ def main() -> int:
     context = multiprocessing.get_context("spawn")
     baselines: list[Round] = []
     loads: list[Round] = []
+    rechecks: list[Round] = []
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "load.sqlite"
         serve = spawn_serve(api_port, db, *args.serve_arg)
@@ -306,7 +320,8 @@ def main() -> int:
                 # during the whole run (a shared machine's latency drifts by more than the
                 # goal's margin between two consecutive 10 s phases).
                 for k in range(args.rounds):
-                    print(f"round {k + 1} of {args.rounds}: baseline, then load", flush=True)
+                    then = ", then baseline again" if args.recheck else ""
+                    print(f"round {k + 1} of {args.rounds}: baseline, then load{then}", flush=True)
                     loop, base = run_phase(api, submit_baseline)
                     baselines.append(Round(base[0].result(), loop_delta(*loop)))
                     loop, futures = run_phase(api, submit_load)
@@ -319,6 +334,9 @@ def main() -> int:
                             results[args.streams + 1],
                         )
                     )
+                    if args.recheck:
+                        loop, again = run_phase(api, submit_baseline)
+                        rechecks.append(Round(again[0].result(), loop_delta(*loop)))
             storage = httpx.get(f"{api}/api/state").json()["storage"]
         finally:
             stop(serve)
@@ -330,8 +348,12 @@ def main() -> int:
             stored_samples(db, trial_id, start["position_m"][0], args.streams)
             for trial_id in trial_ids
         ]
-    samples = {"baseline": trials[0::2], "load": trials[1::2]}
-    print_report(args, baselines, loads, samples, storage)
+    # The trials follow the phases: baseline, load (, baseline again), baseline, ...
+    per_round = 3 if args.recheck else 2
+    samples = {"baseline": trials[0::per_round], "load": trials[1::per_round]}
+    if args.recheck:
+        samples["baseline 2"] = trials[2::per_round]
+    print_report(args, baselines, loads, samples, storage, rechecks)
     return 0
 
 
@@ -379,6 +401,7 @@ def print_report(
     loads: list[Round],
     samples: dict[str, list[TrialSamples]],
     storage: dict[str, Any],
+    rechecks: list[Round] | None = None,
 ) -> None:
     base = _pooled([r.streams for r in baselines])
     streams = [_pooled([r.streams[k] for r in loads]) for k in range(args.streams)]
@@ -417,14 +440,29 @@ def print_report(
         "worst p99 x per round (that round's load over its baseline): "
         + ", ".join(f"{x:.2f}" for x in per_round)
     )
+    if rechecks:
+        # The same single stream again after the load: what the machine alone does to the
+        # ratio (not part of the goal).
+        spread = [
+            _p(again.streams.latencies_s, 99) / _p(first.streams.latencies_s, 99)
+            for first, again in zip(baselines, rechecks, strict=True)
+        ]
+        pooled = _p(_pooled([r.streams for r in rechecks]).latencies_s, 99) / b99
+        print(
+            "the machine alone: a second baseline after each load, p99 x over the round's "
+            f"first: {', '.join(f'{x:.2f}' for x in spread)} (pooled {pooled:.2f}; not a goal)"
+        )
     print()
     fractions = {}
-    for name, phases in (("baseline", baselines), ("load", loads)):
+    phase_groups = [("baseline", baselines), ("load", loads)]
+    if rechecks:
+        phase_groups.append(("baseline 2", rechecks))
+    for name, phases in phase_groups:
         ticks = sum(r.loop[0] for r in phases)
         missed = sum(r.loop[1] for r in phases)
         fractions[name] = missed / max(1.0, ticks + missed)
         print(
-            f"control loop, {name:<8}: {ticks:.0f} ticks, {missed:.0f} missed "
+            f"control loop, {name:<10}: {ticks:.0f} ticks, {missed:.0f} missed "
             f"({fractions[name] * 100:.2f} %)"
         )
     viewers = [v for r in loads for v in (r.viewers or [])]
