@@ -21,7 +21,12 @@ The limits:
   ``limit -+ margin`` exponentially and never crosses it; continuous joints are skipped. This
   one clamps the joint concerned only: a uniform factor would stop the whole arm when one joint
   reaches its margin while the target pulls it on, and the arm could never move towards that
-  target again;
+  target again. A clamp must not turn the arm away from the desired pose, though: the other
+  joints' speeds were solved for a clamped joint that moved, and alone their motion can raise
+  the pose error (from the Gen3's joint_6 at its margin, the effector ran from 9.8 cm to
+  45.6 cm off a desired pose held still, in 3 s). When the clamped motion's twist points
+  against the pose error, the free joints solve again for what is left, and if even that moves
+  away the arm holds still (:meth:`ResolvedRateServo._clamped_descent`);
 - singularities (as MoveIt Servo does with the Jacobian's condition number): full speed below
   ``singularity_lower_threshold``; above it, the part of the joint motion that raises the
   condition number (its component along the condition number's gradient in joint space) is
@@ -36,9 +41,9 @@ The limits:
   effector's origin never leaves a box. Near a face its speed out through that face is at most
   ``limit_gain`` times the distance left (the joint limits' rule, in Cartesian space), so it
   approaches the face exponentially and never crosses it; from outside it may only come back.
-  Keeping the desired pose inside the box is not enough: a desired pose out of reach (a
-  stretched arm) leaves the servo reducing the orientation error alone, which can swing the
-  whole arm about its first joint, out of the box and behind the base.
+  Keeping the desired pose inside the box is not enough on its own: the effector's path to it
+  need not stay inside (a stretched arm once swung about its first joint, out of the box and
+  behind the base, when the clamp at joint_6's margin turned it away from the desired pose).
 """
 
 from __future__ import annotations
@@ -356,7 +361,12 @@ class ResolvedRateServo:
         ):
             scale = 1.0
         else:
-            dq, scale = self._joint_limits(qs, dq, d, fastest)
+            limited, scale = self._joint_limits(qs, dq, d, fastest)
+            if limited is not dq:  # a joint was clamped at its margin
+                limited, scale = self._clamped_descent(
+                    q, qs, J, e, dq, limited, scale, condition_number
+                )
+            dq = limited
         # What the joints produce (the commanded twist unless clamped), within the caps.
         twist = J.dot(dq)
         # |v| and |w| are at most |twist|: below both caps, neither can bind (one BLAS call).
@@ -504,6 +514,51 @@ class ResolvedRateServo:
         if clamped:
             dq = np.array(d)
         return dq, (1.0 / worst if worst > 1.0 else 1.0)
+
+    def _clamped_descent(
+        self,
+        q: Vector,
+        qs: list[float],
+        J: Vector,
+        e: list[float],
+        dq: Vector,
+        clamped: Vector,
+        scale: float,
+        condition_number: float,
+    ) -> tuple[Vector, float]:
+        """A joint clamped at its margin must not turn the arm away from the desired pose.
+
+        Clamping one joint's speed changes what the others' speeds produce: the twist J dq of
+        the clamped motion can point away from the pose error, and the arm then runs away
+        from a desired pose held still (from the Gen3's joint_6 at its margin and the elbow
+        near the singularity threshold: 9.8 cm to 45.6 cm from it in 3 s). While the clamped
+        motion still reduces the error (J dq . err >= 0), it is kept as it is; otherwise the
+        free joints solve again, by the same damped least squares, for the commanded twist
+        less what the clamped joints still do (the singularity rule and the limits applied to
+        that motion as to the first). If even that moves away from the desired pose, the arm
+        holds still: nothing it can do within its limits brings it closer.
+
+        Returns:
+            (the joint velocities, their uniform speed scale) as from :meth:`_joint_limits`.
+        """
+        err = np.array(e)
+        if float(J.dot(clamped).dot(err)) >= 0.0:
+            return clamped, scale
+        held = [i for i in range(self._nv) if clamped[i] != dq[i]]
+        J_free = J.copy()
+        J_free[:, held] = 0.0
+        cfg = self.config
+        wanted = cfg.gain * err - J[:, held].dot(clamped[held])
+        A = J_free.dot(J_free.T) + cfg.damping**2 * np.eye(6)
+        again = J_free.T.dot(np.linalg.solve(A, wanted))
+        again[held] = clamped[held]
+        if condition_number > cfg.singularity_lower_threshold:
+            _, again = self._away_from_singularity(q, again, condition_number)
+        d = again.tolist()
+        limited, scale = self._joint_limits(qs, again, d, max(map(abs, d)))
+        if not float(J.dot(limited).dot(err)) >= 0.0:  # also for a NaN
+            return np.zeros(self._nv), 0.0
+        return limited, scale
 
     def limit_scale(self, q: Vector, dq: Vector) -> float:
         """Largest s in [0, 1] such that ``s * dq`` meets the joint speed and position limits.

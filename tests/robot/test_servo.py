@@ -553,15 +553,16 @@ def _worst_outside(box, p_base) -> float:
     return float(max((np.array(box.lower_m) - u).max(), (u - np.array(box.upper_m)).max()))
 
 
-def test_an_out_of_reach_desired_pose_no_longer_swings_the_arm_out_of_the_workspace() -> None:
+def test_a_desired_pose_beyond_a_face_never_takes_the_effector_out_of_the_workspace() -> None:
     robot = ROBOTS["gen3"]
     box = _box()
-    assert box.contains(robot.forward(STRETCHED_Q).translation)
-    assert box.contains(OUT_OF_REACH.translation)
-    free = run(robot, OUT_OF_REACH, 6.0, dt=0.01, q0=STRETCHED_Q)
-    held = run(robot, OUT_OF_REACH, 6.0, dt=0.01, q0=STRETCHED_Q, config=ServoConfig(workspace=box))
-    # The scenario: without the box the effector leaves it by tens of centimetres.
-    assert max(_worst_outside(box, s.T_base_ee.translation) for s in free) > 0.3
+    beyond = robot.forward(robot.q_home)
+    beyond.translation = beyond.translation + np.array([0.0, -0.55, 0.0])  # 20 cm past y's face
+    assert not box.contains(beyond.translation)
+    free = run(robot, beyond, 6.0, dt=0.01)
+    held = run(robot, beyond, 6.0, dt=0.01, config=ServoConfig(workspace=box))
+    # The scenario: without the box the effector follows the desired pose out of it.
+    assert max(_worst_outside(box, s.T_base_ee.translation) for s in free) > 0.15
     # With it, never (to the step's curvature), and the arm still moves: it slides along the
     # faces rather than locking up at the first one it meets.
     assert max(_worst_outside(box, s.T_base_ee.translation) for s in held) < 1e-4
@@ -570,6 +571,42 @@ def test_an_out_of_reach_desired_pose_no_longer_swings_the_arm_out_of_the_worksp
         for a, b in itertools.pairwise(held)
     )
     assert path > 0.1
+
+
+def test_an_out_of_reach_desired_pose_does_not_swing_the_arm_out_of_the_workspace() -> None:
+    """The stretched arm (joint_6 at its margin) and a desired pose out of reach: the arm once
+    swung about its first joint, out of the box by tens of centimetres, when the clamp at
+    joint_6's margin turned its motion away from the desired pose; now it stays inside even
+    without the box."""
+    robot = ROBOTS["gen3"]
+    box = _box()
+    assert box.contains(robot.forward(STRETCHED_Q).translation)
+    assert box.contains(OUT_OF_REACH.translation)
+    free = run(robot, OUT_OF_REACH, 6.0, dt=0.01, q0=STRETCHED_Q)
+    assert max(_worst_outside(box, s.T_base_ee.translation) for s in free) < 0.0
+
+
+#: A start with joint_6 at its margin and the elbow near the singularity threshold, and a desired
+#: pose 9.8 cm and 17 deg from it, held still (from a simulated participant's trial with a 0.6 m
+#: wand and the feedback removed).
+MARGIN_Q = np.array([0.042, 1.0936, 2.1646, -0.1246, 0.2872, -2.042, 2.9128])
+_R = np.array([[-0.8888, -0.0685, -0.4531], [-0.3164, 0.8068, 0.4989], [0.3314, 0.5868, -0.7388]])
+_U, _, _Vt = np.linalg.svd(_R)
+NEAR_MARGIN_DESIRED = pin.SE3(_U @ _Vt, np.array([0.6798, 0.0128, 0.5072]))
+
+
+def test_a_joint_clamped_at_its_margin_never_runs_the_arm_away_from_the_desired_pose() -> None:
+    """The clamp keeps the other joints' speeds, solved for a joint_6 that no longer moves:
+    their motion alone went away from the desired pose, 9.8 cm to 45.6 cm from it in 3 s. Now
+    the pose error never grows and the effector stays within 2 cm of its start's distance."""
+    robot = ROBOTS["gen3"]
+    T = NEAR_MARGIN_DESIRED
+    states = run(robot, T, 3.0, dt=0.002, q0=MARGIN_Q)
+    errors = [float(np.linalg.norm(pin.log6(s.T_base_ee.actInv(T)).vector)) for s in states]
+    distances = [float(np.linalg.norm(s.T_base_ee.translation - T.translation)) for s in states]
+    assert max(errors) <= errors[0] + 1e-6
+    assert errors[-1] < 0.5 * errors[0]
+    assert max(distances) < distances[0] + 0.02
 
 
 def test_the_box_step_changes_nothing_away_from_the_faces() -> None:

@@ -113,6 +113,25 @@ def test_default_control_period_gives_the_times_of_1_ms() -> None:
         assert abs(b - a) / a < 0.02, (mode, a, b)
 
 
+def test_a_long_wand_without_feedback_is_piloted_to_the_end(tmp_path: Path) -> None:
+    """A 0.6 m wand: the feedback-removed trials put the desired pose where the Gen3's joint_6
+    reaches its margin, and the clamp there once ran the robot away from it (up to 40 cm): the
+    participant, seeing only the robot, retreated 25 times and trial 4 timed out. Two
+    participants now finish every trial with every target reached."""
+    paper = Path(__file__).resolve().parents[3] / "app" / "experiment" / "designs" / "paper.toml"
+    text = paper.read_text(encoding="utf-8")
+    assert "params = { wand_length_m = 0.45 }" in text
+    design = tmp_path / "long_wand.toml"
+    design.write_text(text.replace("wand_length_m = 0.45", "wand_length_m = 0.6"), "utf-8")
+    with contextlib.redirect_stdout(io.StringIO()):
+        code, db = simulate(tmp_path, "--participants", "2", "--design", str(design))
+    assert code == 0
+    times = target_times(db)
+    trials_per_participant = 14
+    assert len(times) == 2 * trials_per_participant * TARGETS
+    assert all(t is not None and t > 0 for *_, t in times)
+
+
 def test_parallel_jobs_give_the_same_results(one_participant: Path, tmp_path: Path) -> None:
     code, db = simulate(tmp_path, "--participants", "2", "--jobs", "2")
     assert code == 0
