@@ -6,6 +6,7 @@ Chromium's device orientation comes from the DevTools protocol's override
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import math
@@ -19,7 +20,7 @@ import httpx
 import numpy as np
 import pinocchio as pin
 import pytest
-from websockets.sync.client import connect
+import websockets
 
 from app.experiment.frames import se3_from_position_wxyz
 from tests.browser.test_browser import WAIT_S, chromium_context
@@ -142,16 +143,27 @@ def test_the_pointer_page_streams_the_device_orientation_as_the_hand(
             assert state_now()["watchdog_tripped"] is True
 
     # The pointer's token streams as "pointer" only: it cannot pose as another source.
+    message = {"seq": 1, "t_s": 0.0, "source": "natnet", **pose}
+    ack = asyncio.run(_one_tls_ack(serve.ws_url, pointer_token, message))
+    assert ack["ok"] is False and ack["status"] == 403
+
+
+async def _one_tls_ack(url: str, token: str, message: dict[str, Any]) -> dict[str, Any]:
+    """One message over ``wss://`` and its ack, with websockets' asyncio client.
+
+    Not its sync client: over TLS, about 1 connection in 550 of that client waited for a
+    handshake response that serve had sent (12 of 6573 in a loop against serve --tls, 3 s
+    timeouts; 0 of 13494 with the asyncio client, 0 of 22467 with the sync client without
+    TLS). This test failed that way twice.
+    """
     ctx = ssl.create_default_context()
     ctx.check_hostname = False
     ctx.verify_mode = ssl.CERT_NONE
-    with connect(
-        serve.ws_url, ssl=ctx, additional_headers={"Authorization": f"Bearer {pointer_token}"}
-    ) as ws:
-        message = {"seq": 1, "t_s": 0.0, "source": "natnet", **pose}
-        ws.send(json.dumps(message))
-        ack = json.loads(ws.recv(timeout=5))
-        assert ack["ok"] is False and ack["status"] == 403
+    headers = {"Authorization": f"Bearer {token}"}
+    async with websockets.connect(url, ssl=ctx, additional_headers=headers) as ws:
+        await ws.send(json.dumps(message))
+        ack: dict[str, Any] = json.loads(await asyncio.wait_for(ws.recv(), 5.0))
+        return ack
 
 
 #: Meta's Immersive Web Emulation Runtime from npm (tests/browser/xr; `make xr-emulator`).
