@@ -81,6 +81,11 @@ class InputError(WandError, RuntimeError):
     """A pose source (tracker, stream) could not start or sent something unusable."""
 
 
+class ViewFailed(WandError, RuntimeError):
+    """The view's drawing thread failed a frame: the participant may no longer see the cubes
+    they steer by (the session's fault state, as for a failed input)."""
+
+
 class InvalidLabel(WandError, ValueError):
     """A participant label that breaks the label rule (:mod:`app.data.text`)."""
 

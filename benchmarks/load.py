@@ -286,6 +286,10 @@ def main() -> int:
                     messages = stream_messages(start, n, args.rate, 0)
                     return [pool.submit(stream_worker, ws_url, messages, args.rate, w)]
 
+                def baseline_round() -> Round:
+                    loop, base = run_phase(api, submit_baseline)
+                    return Round(base[0].result(), loop_delta(*loop))
+
                 def submit_load(w: float) -> list[concurrent.futures.Future[Any]]:
                     futures: list[concurrent.futures.Future[Any]] = [
                         pool.submit(
@@ -322,8 +326,7 @@ def main() -> int:
                 for k in range(args.rounds):
                     then = ", then baseline again" if args.recheck else ""
                     print(f"round {k + 1} of {args.rounds}: baseline, then load{then}", flush=True)
-                    loop, base = run_phase(api, submit_baseline)
-                    baselines.append(Round(base[0].result(), loop_delta(*loop)))
+                    baselines.append(baseline_round())
                     loop, futures = run_phase(api, submit_load)
                     results = [f.result() for f in futures]
                     loads.append(
@@ -335,8 +338,7 @@ def main() -> int:
                         )
                     )
                     if args.recheck:
-                        loop, again = run_phase(api, submit_baseline)
-                        rechecks.append(Round(again[0].result(), loop_delta(*loop)))
+                        rechecks.append(baseline_round())
             storage = httpx.get(f"{api}/api/state").json()["storage"]
         finally:
             stop(serve)

@@ -545,6 +545,9 @@ class ResolvedRateServo:
         if float(J.dot(clamped).dot(err)) >= 0.0:
             return clamped, scale
         held = [i for i in range(self._nv) if clamped[i] != dq[i]]
+        # The same damped least squares as the tick's, in numpy rather than through
+        # _damped_least_squares, which also keeps the condition number's bound of the tick's
+        # own J (the free joints' J would corrupt it); this path is rare and 6 x 6.
         J_free = J.copy()
         J_free[:, held] = 0.0
         cfg = self.config

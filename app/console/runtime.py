@@ -33,6 +33,7 @@ from app.errors import (
     NotFound,
     SessionStateError,
     StorageError,
+    ViewFailed,
 )
 from app.experiment.design import Design, load_design
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
@@ -473,8 +474,15 @@ class Runtime:
     def input_fault(self, source: str, exc: Exception) -> None:
         """A pose source's thread failed (not a refused pose): the fault state, as for a tick
         that raised (the arm stops; /api/state, the view's banner and a ``fault`` event)."""
+        self._thread_fault(InputError(f"{source} input: {type(exc).__name__}: {exc}"))
+
+    def view_fault(self, exc: Exception) -> None:
+        """The view's drawing thread failed a frame (it draws on): the fault state, as for a
+        failed input. Called for every failed frame; only the first latches a new fault."""
+        self._thread_fault(ViewFailed(f"view: {type(exc).__name__}: {exc}"))
+
+    def _thread_fault(self, reason: Exception) -> None:
         session = getattr(self, "session", None)
-        reason = InputError(f"{source} input: {type(exc).__name__}: {exc}")
         self._on_fault(reason, session.snapshot().t if session is not None else 0.0)
 
     def _on_storage_health(self, health: StorageHealth) -> None:

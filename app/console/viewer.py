@@ -304,8 +304,15 @@ class ConsoleViewer:
             self._last_beat = now
 
     def _frame_failed(self, exc: Exception) -> None:
+        """A frame (or the fast lane) raised: the session's fault state (the arm stops; the
+        state, the banner and the database say why), counted, logged at most every
+        :data:`ERROR_LOG_PERIOD_S`; drawing goes on."""
         self.frame_errors += 1
         self.last_frame_error = f"{type(exc).__name__}: {exc}"
+        try:
+            self.runtime.view_fault(exc)
+        except Exception:  # never out of the drawing thread: logged below with the frame's
+            log.exception("reporting the view's failure failed")
         now = time.monotonic()
         if now - self._last_error_log >= ERROR_LOG_PERIOD_S:
             self._last_error_log = now

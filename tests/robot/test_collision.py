@@ -99,7 +99,9 @@ def test_closing_motion_is_slowed_from_2_cm_and_stopped_at_1_cm(gen3: Any) -> No
     T = gen3.forward(gen3.q_home)
     T.translation = np.array([0.55, 0.1, TABLE_Z - 0.5])
     distances, speeds = [], []
-    for q, dq in _run(gen3, config, T, 4000):
+    # 5 s: with a clamped joint's motion solved again (never away from the pose), the arm
+    # reaches the band sooner and settles in it over the last second (1.4 mm/s at 4 s).
+    for q, dq in _run(gen3, config, T, 5000):
         distances.append(_table_distance(probe, q))
         J = pin.computeFrameJacobian(
             gen3.model, gen3.new_data(), q, gen3.ee_frame_id, pin.LOCAL_WORLD_ALIGNED
@@ -109,9 +111,7 @@ def test_closing_motion_is_slowed_from_2_cm_and_stopped_at_1_cm(gen3: Any) -> No
     vz = np.array(speeds)
     assert d.min() >= 0.01 - 1e-4  # never closer than the stop distance
     assert 0.01 - 1e-4 <= d[-1] <= 0.02  # it came down to the band and stayed there
-    # And is not pushing on: at most settling, slowly, away from the table (1.4 mm/s up at the
-    # end since a joint clamped at its margin may no longer turn the arm away from the pose).
-    assert -1e-3 < vz[-1] < 5e-3
+    assert abs(vz[-1]) < 1e-3  # and is not pushing on
     # Slowed only inside the band: above 2 cm the descent ran at the servo's own pace.
     above = vz[(d > 0.05)]
     inside = vz[(d < 0.015)]

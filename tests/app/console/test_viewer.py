@@ -70,6 +70,15 @@ def test_an_exception_in_a_frame_is_logged_and_drawing_goes_on(
     # The heartbeat is renewed by the frames drawn since.
     assert _wait_for(lambda: viewer._beat >= 2)
     assert viewer.stale_overlay.content == stale_overlay_html(viewer._beat)
+    # And a failed frame is the session's fault state: the arm stops until the experimenter
+    # clears it, and the state, the banner and the database say why.
+    runtime = viewer.runtime
+    reason = "ViewFailed: view: RuntimeError: deque mutated during iteration"
+    assert runtime.state()["fault"]["reason"] == reason
+    assert _wait_for(lambda: viewer.fault_banner.visible)
+    assert "deque mutated during iteration" in viewer.fault_banner.content
+    runtime.recorder.flush()
+    assert [e.kind for e in runtime.store.events()].count("fault") == 1  # latched once
 
 
 def test_a_fast_lane_that_keeps_failing_stops_no_frame(viewer: ConsoleViewer) -> None:
@@ -85,6 +94,10 @@ def test_a_fast_lane_that_keeps_failing_stops_no_frame(viewer: ConsoleViewer) ->
     assert viewer.frame_errors >= 5
     assert viewer.last_frame_error == "RuntimeError: fast lane broken"
     assert viewer._thread is not None and viewer._thread.is_alive()
+    assert (
+        viewer.runtime.state()["fault"]["reason"]
+        == "ViewFailed: view: RuntimeError: fast lane broken"
+    )
 
 
 def test_frames_that_keep_failing_let_the_view_go_stale(viewer: ConsoleViewer) -> None:
@@ -97,6 +110,7 @@ def test_frames_that_keep_failing_let_the_view_go_stale(viewer: ConsoleViewer) -
     assert _wait_for(lambda: viewer.frame_errors >= 20)
     assert viewer._thread is not None and viewer._thread.is_alive()
     assert viewer._beat == 0 and viewer.stale_overlay.content == before
+    assert viewer.runtime.snapshot().fault is not None  # the arm stopped at the first one
 
 
 def test_the_overlay_shows_itself_after_the_stale_delay_unless_replaced() -> None:

@@ -13,6 +13,7 @@ import pytest
 from app.cli import main
 from app.data.storage import Store
 from app.errors import StorageError
+from app.experiment.design import paper_design_text
 from app.experiment.mapping import Mode
 from app.pilot.simulate import (
     DEFAULT_CONTROL_PERIOD_S,
@@ -118,8 +119,7 @@ def test_a_long_wand_without_feedback_is_piloted_to_the_end(tmp_path: Path) -> N
     reaches its margin, and the clamp there once ran the robot away from it (up to 40 cm): the
     participant, seeing only the robot, retreated 25 times and trial 4 timed out. Two
     participants now finish every trial with every target reached."""
-    paper = Path(__file__).resolve().parents[3] / "app" / "experiment" / "designs" / "paper.toml"
-    text = paper.read_text(encoding="utf-8")
+    text = paper_design_text()
     assert "params = { wand_length_m = 0.45 }" in text
     design = tmp_path / "long_wand.toml"
     design.write_text(text.replace("wand_length_m = 0.45", "wand_length_m = 0.6"), "utf-8")
