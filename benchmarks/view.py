@@ -9,7 +9,9 @@ last pose it received over a WebSocket (the baseline), measured the same way:
   its new place (a per-frame hook: three.js announces its renderer and scenes to
   ``__THREE_DEVTOOLS__``; the hook wraps ``renderer.render`` and reads the node's position);
 - **pose to pixels**: to the first screencast frame (Chrome's ``Page.startScreencast``, frames
-  with their swap timestamps) in which the blue pixels' centroid has moved to the new place;
+  with their swap timestamps, scaled down to ``--cast-width`` pixels, see
+  :data:`CAST_WIDTH_PX`) in which the blue cube's centroid (:func:`blue_mask`, also seen
+  through the magenta cube; :func:`cube_centroid`) has moved to the new place;
 - both as p50/p95 over ``--jumps`` 4 cm jumps of the hand (Direct mode, so the desired cube
   jumps 4 cm too), at 1280x800 and 800x500;
 - **frames drawn per second** while a 1 kHz stream moves the hand (render calls counted);
@@ -48,11 +50,12 @@ import numpy as np
 import viser
 import websockets
 from PIL import Image
+from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ingest import free_port, spawn_serve, stop, wait_http
 
-from app.console.participant_view import PARTICIPANT_FOV_DEG
+from app.console.participant_view import PARTICIPANT_CSS, PARTICIPANT_FOV_DEG
 from app.console.scene import DESIRED_RGB, DESIRED_SIZE_M
 from app.experiment.layout import default_layout
 from tests.viser_client import SceneFrames, viewer
@@ -65,6 +68,19 @@ HOLD_S = 0.8  # between jumps: the picture settles, the next jump starts from re
 STREAM_RATE_HZ = 1000.0
 STREAM_STEP_M = 0.00002  # 2 cm/s at 1 kHz
 SIZES = ((1280, 800), (800, 500))
+#: Added to the bare page: the participant page's own CSS, which hides viser's panel and its
+#: notices. Without it the bare page's "Software WebGL rendering detected" notice covered its
+#: cube (only a sliver showed beside it) and the panel's blue buttons passed the blue mask.
+BARE_CSS = PARTICIPANT_CSS.removeprefix("<style>").removesuffix("</style>")
+#: Width of the screencast's frames, pixels (Chrome scales the window's picture down to it).
+#: Chrome encodes every frame a page draws while it casts, in the browser, on the machine that
+#: draws the page. At the window's size that work loaded the page that redraws all the time (the
+#: participant's: the arm follows each jump for seconds) more than the bare one, which draws only
+#: on a jump: A/B at 1280x800 in one hour (with the colour mask and bare page as they were
+#: then), pose to pixels p50 serve 81 -> 61-64 ms and bare 61 -> 53-56 ms, the participant
+#: page's frames/s 41 -> 45-50. The swap timestamps (what is measured) are the window's,
+#: whatever the frames' size. ``--cast-width 0`` casts full size.
+CAST_WIDTH_PX = 640
 SCENE_GOAL_RATIO = 1.2
 ARRIVAL_GOAL_MS = 22.0
 
@@ -116,8 +132,32 @@ HOOK = render_hook(
 
 
 def blue_mask(rgb: np.ndarray) -> np.ndarray:
+    """The dark blue cube's pixels: its own blue, lit or shaded, and its blue seen through the
+    translucent magenta cube (about (100, 60, 152) on this page, its shaded faces down to
+    (96, 56, 136)), which is where the cube is whenever the arm is on or near the desired pose.
+
+    Not its footprint on the table (blended with the table, its green is above 90), nor the
+    magenta cube over the arm's grey links (its red is as high as its blue). Without the
+    blended colour the centroid was that of the part of the cube outside the magenta one, which
+    changes as the arm follows a jump: pose to pixels measured the arm's motion as well."""
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-    return (b > r + 60) & (b > g + 70) & (r < 150) & (g < 130)
+    own = (b > r + 60) & (b > g + 70) & (r < 150) & (g < 130)
+    through_magenta = (b > r + 30) & (b > g + 70) & (r < 125) & (g < 85)
+    return own | through_magenta
+
+
+def cube_centroid(mask: np.ndarray) -> np.ndarray | None:
+    """The (x, y) centroid of the largest blob of ``mask`` (None under 20 pixels): the cube,
+    not the stray pixels of other blends that pass the mask here and there (the blue and
+    magenta footprints over each other, JPEG fringes), whose share of a whole-picture centroid
+    changed when the footprints' drawing order did. Blobs are joined across 2 pixels first,
+    so a magenta edge drawn across the cube does not split it."""
+    labels, n = ndimage.label(ndimage.binary_dilation(mask, iterations=2))
+    if n == 0:
+        return None
+    sizes = ndimage.sum(mask, labels, index=np.arange(1, n + 1))
+    ys, xs = np.nonzero(mask & (labels == 1 + int(np.argmax(sizes))))
+    return np.array([xs.mean(), ys.mean()]) if xs.size > 20 else None
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -294,13 +334,23 @@ def chromium() -> Iterator[Any]:
 
 
 def measure_jumps(
-    browser: Any, url: str, sender: Sender, size: tuple[int, int], jumps: int
+    browser: Any,
+    url: str,
+    sender: Sender,
+    size: tuple[int, int],
+    jumps: int,
+    cast_width: int = CAST_WIDTH_PX,
+    css: str = "",
 ) -> dict[str, list[float]]:
-    """Pose-to-scene and pose-to-pixels (ms) of ``jumps`` jumps, alternating +/- 4 cm."""
+    """Pose-to-scene and pose-to-pixels (ms) of ``jumps`` jumps, alternating +/- 4 cm, the
+    screencast's frames ``cast_width`` pixels wide (0: the window's size), ``css`` added to the
+    page."""
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     page.add_init_script(HOOK)
     page.goto(url)
     page.wait_for_selector("canvas", timeout=180_000)
+    if css:
+        page.add_style_tag(content=css)
     deadline = time.monotonic() + 180
     while not page.evaluate("() => window.__wandFrames.some(f => f[1] !== null)"):
         assert time.monotonic() < deadline, "the blue cube was never drawn"
@@ -326,7 +376,10 @@ def measure_jumps(
                 cdp.send("Page.screencastFrameAck", {"sessionId": unacked.pop()})
 
     cdp.on("Page.screencastFrame", on_frame)
-    cdp.send("Page.startScreencast", {"format": "jpeg", "quality": 70, "everyNthFrame": 1})
+    cast: dict[str, Any] = {"format": "jpeg", "quality": 70, "everyNthFrame": 1}
+    if cast_width:
+        cast.update(maxWidth=cast_width, maxHeight=cast_width * size[1] // size[0])
+    cdp.send("Page.startScreencast", cast)
     page.evaluate("() => { window.__wandFrames = []; }")
     sender.jumps.clear()
     for k in range(jumps):
@@ -360,9 +413,9 @@ def measure_jumps(
         shots = [(t + offset, data) for t, data in shots]
     for t, data in shots:
         image = Image.open(io.BytesIO(base64.b64decode(data))).convert("RGB")
-        ys, xs = np.nonzero(blue_mask(np.asarray(image, dtype=np.int32)))
-        if xs.size > 20:
-            centroids.append((t, np.array([xs.mean(), ys.mean()])))
+        centre = cube_centroid(blue_mask(np.asarray(image, dtype=np.int32)))
+        if centre is not None:
+            centroids.append((t, centre))
     if os.environ.get("VIEW_BENCH_DEBUG") and shots:
         name = f"/tmp/view_shot_{size[0]}_{len(centroids)}.jpg"
         Path(name).write_bytes(base64.b64decode(shots[len(shots) // 2][1]))
@@ -469,8 +522,16 @@ def stream_phase(
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--jumps", type=int, default=30)
+    # 60, not the 30 the issue asks at least: the p95 of 30 is the second-slowest jump, one
+    # slow frame on a shared machine away from a miss either way.
+    parser.add_argument("--jumps", type=int, default=60)
     parser.add_argument("--stream-s", type=float, default=3.0)
+    parser.add_argument(
+        "--cast-width",
+        type=int,
+        default=CAST_WIDTH_PX,
+        help="width of the screencast's frames, pixels (0: the window's size)",
+    )
     args = parser.parse_args()
     load_before = os.getloadavg()
     port = free_port()
@@ -511,10 +572,10 @@ def main() -> int:
             for size in SIZES:
                 key = f"{size[0]}x{size[1]}"
                 rows[("serve", key)] = measure_jumps(
-                    browser, f"{api}/participant", sender, size, args.jumps
+                    browser, f"{api}/participant", sender, size, args.jumps, args.cast_width
                 )
                 rows[("bare", key)] = measure_jumps(
-                    browser, bare.url, bare_sender, size, args.jumps
+                    browser, bare.url, bare_sender, size, args.jumps, args.cast_width, BARE_CSS
                 )
             tap = SceneTap(f"ws://127.0.0.1:{port}/participant")
             rows["serve_stream"] = stream_phase(
@@ -566,9 +627,11 @@ def print_table(
     load_before: tuple[float, ...],
     load_after: tuple[float, ...],
 ) -> None:
+    cast = f"{args.cast_width} px wide" if args.cast_width else "at the window's size"
     print(
         f"\nbenchmarks/view.py: {args.jumps} jumps of {JUMP_M * 100:.0f} cm per size, "
-        f"a {args.stream_s:g} s 1 kHz stream; Chromium (SwiftShader); load average "
+        f"a {args.stream_s:g} s 1 kHz stream; Chromium (SwiftShader), screencast {cast}; "
+        "load average "
         f"{load_before[0]:.2f} before, {load_after[0]:.2f} after (2 CPUs, shared)"
     )
     print(

@@ -114,15 +114,32 @@ PARTICIPANT_NO_MSAA_JS = (
 #: multisampling: 22 -> 15 ms a frame). A page opened with its own ``?fixedDpr=`` (viser's
 #: setting, e.g. ``?fixedDpr=1``) keeps it.
 PARTICIPANT_PIXEL_RATIO = 0.75
+#: The most canvas pixels the participant page draws a frame in software WebGL: in a larger
+#: window its pixel ratio goes down from :data:`PARTICIPANT_PIXEL_RATIO` to fit, to
+#: :data:`PARTICIPANT_MIN_PIXEL_RATIO` at least. A frame's cost in software WebGL is about its
+#: pixels (rasterised by the CPU, then read back by the compositor). At 0.75 of a 1280x800
+#: window (576 000 pixels) a frame cost about as long as the viewer's period, so while the arm
+#: moved the page was always drawing: a new pose waited behind the frame in progress, and pose
+#: to pixels was 1.12-1.14x the bare viser page's at p50, 1.26-1.31x at p95; at a ratio of
+#: 0.55 it was 0.89-1.00x and 1.00-1.09x in the same hour (``benchmarks/view.py``). This budget
+#: gives 0.56 there and 0.59 at 1280x720; windows up to 755x475 keep 0.75.
+PARTICIPANT_PIXEL_BUDGET = 320_000
+#: The lowest pixel ratio the budget may set (a 1920x1080 window gets it; 0.39 would fit).
+PARTICIPANT_MIN_PIXEL_RATIO = 0.4
 #: In software WebGL, sets viser's ``fixedDpr`` page setting (read from the URL when its bundle
-#: starts) to :data:`PARTICIPANT_PIXEL_RATIO` times the screen's pixel ratio, unless the URL
-#: gives one.
+#: starts) to :data:`PARTICIPANT_PIXEL_RATIO` times the screen's pixel ratio, or less in a
+#: window too large for :data:`PARTICIPANT_PIXEL_BUDGET`, unless the URL gives one. The window's
+#: size is read once, when the page opens: open it at the size it is shown at (full screen).
 PARTICIPANT_PIXEL_RATIO_JS = (
     "<script>(() => {"
     "const url = new URL(location.href);"
     "if (!self.wandSoftwareWebGL || url.searchParams.has('fixedDpr')) return;"
     "const screen = Math.min(Math.max(self.devicePixelRatio || 1, 1), 2);"
-    f"url.searchParams.set('fixedDpr', String({PARTICIPANT_PIXEL_RATIO} * screen));"
+    f"const most = {PARTICIPANT_PIXEL_RATIO} * screen;"
+    "const area = (self.innerWidth || 0) * (self.innerHeight || 0);"
+    f"const fits = area > 0 ? Math.sqrt({PARTICIPANT_PIXEL_BUDGET} / area) : most;"
+    f"const ratio = Math.max(Math.min(most, fits), Math.min(most, {PARTICIPANT_MIN_PIXEL_RATIO}));"
+    "url.searchParams.set('fixedDpr', String(Math.round(ratio * 100) / 100));"
     "history.replaceState(history.state, '', url);"
     "})();</script>"
 )

@@ -288,20 +288,28 @@ def _canvas(page: Any, url: str, width_ratio: float) -> tuple[bool, int, int]:
     return bool(antialias), int(width), int(css_width)
 
 
-def test_the_participant_page_draws_without_multisampling_at_three_quarter_resolution(
+def test_the_participant_page_draws_without_multisampling_within_its_pixel_budget(
     served: ServeProcess, browser: Any
 ) -> None:
-    """Software WebGL draws the participant's scene at 0.75 of the window's pixels and without
-    multisampling (issue 13's frame rate); ``?fixedDpr=1`` gives the full resolution back, a
-    GPU (``?webgl=gpu``: this Chromium has none) keeps viser's own settings, as the console's
-    view does."""
+    """Software WebGL draws the participant's scene without multisampling, at 0.75 of the
+    window's pixels in a small window and within 320 000 canvas pixels in a large one (issue
+    13's frame rate and latency); ``?fixedDpr=1`` gives the full resolution back, a GPU
+    (``?webgl=gpu``: this Chromium has none) keeps viser's own settings, as the console's view
+    does."""
     page = browser.new_page()
+    page.set_viewport_size({"width": 800, "height": 500})
     antialias, width, css_width = _canvas(page, served.participant_url, 0.75)
     renderer, software = page.evaluate("() => [self.wandRenderer, self.wandSoftwareWebGL]")
     assert "SwiftShader" in renderer and software is True, (renderer, software)
     assert not antialias, "the participant page's context is not multisampled"
     assert abs(width - 0.75 * css_width) <= 1, (width, css_width)
     assert "fixedDpr=0.75" in page.url
+    page.close()
+    page = browser.new_page()  # the context's 1280x800
+    antialias, width, css_width = _canvas(page, served.participant_url, 0.56)
+    assert not antialias and "fixedDpr=0.56" in page.url, page.url
+    height = page.evaluate("() => document.querySelector('canvas[data-engine]').height")
+    assert width * height <= 320_000 * 1.01, (width, height)
     base = served.participant_url.split("?")[0]  # the token is a cookie by now
     antialias, width, css_width = _canvas(page, f"{base}?fixedDpr=1", 1.0)
     assert (antialias, width) == (False, css_width), "the URL's pixel ratio is kept"
