@@ -35,10 +35,9 @@ import viser
 
 # Sibling benchmarks: this directory is first on sys.path when a benchmark runs as a script.
 from ingest import free_port
-from view import CHROMIUM, VIEWER_HZ, chromium, render_hook
+from view import CHROMIUM, PARTICIPANT_PAGE_CSS, VIEWER_HZ, chromium, render_hook
 
 from app.console.participant_view import (
-    PARTICIPANT_CSS,
     PARTICIPANT_FOV_DEG,
     PARTICIPANT_NO_BACKGROUND_QUAD_JS,
     PARTICIPANT_NO_MSAA_JS,
@@ -284,7 +283,7 @@ def fps(
     page.goto(url)
     page.wait_for_selector("canvas", timeout=180_000)
     if css:
-        page.add_style_tag(content=PARTICIPANT_CSS.removeprefix("<style>").removesuffix("</style>"))
+        page.add_style_tag(content=PARTICIPANT_PAGE_CSS)
     page.wait_for_timeout(6000)  # the scene built, viser's adaptive resolution settled
     t0 = page.evaluate("() => { window.__wandRenders = []; return performance.now(); }")
     page.wait_for_timeout(seconds * 1000)

@@ -68,10 +68,11 @@ HOLD_S = 0.8  # between jumps: the picture settles, the next jump starts from re
 STREAM_RATE_HZ = 1000.0
 STREAM_STEP_M = 0.00002  # 2 cm/s at 1 kHz
 SIZES = ((1280, 800), (800, 500))
-#: Added to the bare page: the participant page's own CSS, which hides viser's panel and its
-#: notices. Without it the bare page's "Software WebGL rendering detected" notice covered its
-#: cube (only a sliver showed beside it) and the panel's blue buttons passed the blue mask.
-BARE_CSS = PARTICIPANT_CSS.removeprefix("<style>").removesuffix("</style>")
+#: The participant page's own CSS as a style sheet (viser's panel and notices hidden), added to
+#: the bare page here (and to bare viser pages by ``participant_frames.py``). Without it the
+#: bare page's "Software WebGL rendering detected" notice covered its cube (only a sliver
+#: showed beside it) and the panel's blue buttons passed the blue mask.
+PARTICIPANT_PAGE_CSS = PARTICIPANT_CSS.removeprefix("<style>").removesuffix("</style>")
 #: Width of the screencast's frames, pixels (Chrome scales the window's picture down to it).
 #: Chrome encodes every frame a page draws while it casts, in the browser, on the machine that
 #: draws the page. At the window's size that work loaded the page that redraws all the time (the
@@ -575,7 +576,13 @@ def main() -> int:
                     browser, f"{api}/participant", sender, size, args.jumps, args.cast_width
                 )
                 rows[("bare", key)] = measure_jumps(
-                    browser, bare.url, bare_sender, size, args.jumps, args.cast_width, BARE_CSS
+                    browser,
+                    bare.url,
+                    bare_sender,
+                    size,
+                    args.jumps,
+                    args.cast_width,
+                    PARTICIPANT_PAGE_CSS,
                 )
             tap = SceneTap(f"ws://127.0.0.1:{port}/participant")
             rows["serve_stream"] = stream_phase(

@@ -119,10 +119,11 @@ PARTICIPANT_PIXEL_RATIO = 0.75
 #: :data:`PARTICIPANT_MIN_PIXEL_RATIO` at least. A frame's cost in software WebGL is about its
 #: pixels (rasterised by the CPU, then read back by the compositor). At 0.75 of a 1280x800
 #: window (576 000 pixels) a frame cost about as long as the viewer's period, so while the arm
-#: moved the page was always drawing: a new pose waited behind the frame in progress, and pose
-#: to pixels was 1.12-1.14x the bare viser page's at p50, 1.26-1.31x at p95; at a ratio of
-#: 0.55 it was 0.89-1.00x and 1.00-1.09x in the same hour (``benchmarks/view.py``). This budget
-#: gives 0.56 there and 0.59 at 1280x720; windows up to 755x475 keep 0.75.
+#: moved the page was always drawing: a new pose waited behind the frame in progress. A/B at
+#: 1280x800, alternately in one hour (``benchmarks/view.py``, 40 jumps each), pose to pixels
+#: over the bare viser page's, p50/p95: 1.57/1.79x and 1.18/1.19x at 0.75, 1.02/1.01x and
+#: 1.16/1.12x at this budget. It gives 0.56 there and 0.59 at 1280x720; windows up to 755x475
+#: keep 0.75.
 PARTICIPANT_PIXEL_BUDGET = 320_000
 #: The lowest pixel ratio the budget may set (a 1920x1080 window gets it; 0.39 would fit).
 PARTICIPANT_MIN_PIXEL_RATIO = 0.4

@@ -53,8 +53,10 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
 
 # --- colours, in the participant's picture (the whole window is scene) --------------------------
 def blue(rgb: Pixels) -> Pixels:
-    """The desired cube's dark blue, lit or shaded, also seen through the magenta shell (the
-    workspace box's light blue edges are not: their green is high)."""
+    """The desired cube's dark blue, lit or shaded (the workspace box's light blue edges are
+    not: their green is high). Not its blue seen through the magenta shell, about
+    (98, 57, 152), which these thresholds reject: the count is of the blue that shows outside
+    the shell, the stricter test."""
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     return (b > r + 60) & (b > g + 70) & (r < 150) & (g < 130)
 
