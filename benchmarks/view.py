@@ -23,7 +23,19 @@ last pose it received over a WebSocket (the baseline), measured the same way:
 
 Goals (issue 13): pose to scene and pose to pixels within 1.2x of the bare baseline at both
 sizes; arrival to scene message p99 under one viewer frame (22 ms at 45 Hz). The machine is
-shared: the load average is printed with the table. Run from the worktree::
+shared: the load average is printed with the table.
+
+A second baseline is measured for information, not for the goals: the same bare page with a
+grey box beside the cube moved at the viewer's rate (:data:`DRIFT_M`), so that the page keeps
+drawing between jumps as the participant's page does while the arm follows a jump (the
+paper's servo takes seconds: viser sends the arm's links at the viewer's rate, and viser's page
+draws every frame for 250 ms after each message). The goals' baseline draws only on a jump: a
+pose finds its page idle. Traced in Chrome at 800x500 (software compositing), the participant's
+page missed the main thread's deadline in every scheduler state, the idle bare page in about a
+third, and the participant's page kept missing it however cheap its frames were made (its lines
+and table hidden: 4.6 ms of main thread a frame instead of 10.3). In the same runs the bare
+page's pose to pixels rose 12-13 ms (p50) when it kept drawing, for the same pose to scene.
+Run from the worktree::
 
     PYTHONPATH=. .venv/bin/python benchmarks/view.py
 """
@@ -82,6 +94,10 @@ PARTICIPANT_PAGE_CSS = PARTICIPANT_CSS.removeprefix("<style>").removesuffix("</s
 #: page's frames/s 41 -> 45-50. The swap timestamps (what is measured) are the window's,
 #: whatever the frames' size. ``--cast-width 0`` casts full size.
 CAST_WIDTH_PX = 640
+#: The drawing baseline's grey box: moved this far (sine, m) beside the cube, one step a viewer's
+#: frame, every frame (see the module's docstring).
+DRIFT_M = 0.01
+DRIFT_RGB = (150, 150, 150)
 SCENE_GOAL_RATIO = 1.2
 ARRIVAL_GOAL_MS = 22.0
 
@@ -168,9 +184,10 @@ def percentile(values: list[float], q: float) -> float:
 # --- the baseline: a bare viser server, one box, moved at the viewer's rate ------------
 class BareViser:
     """One box on a bare viser server, moved from a thread at 45 Hz to the last position a
-    WebSocket client sent (``{"position_m": [x, y, z]}``)."""
+    WebSocket client sent (``{"position_m": [x, y, z]}``); with ``drawing``, a grey box beside
+    it moved every frame too (the page never idles: see the module's docstring)."""
 
-    def __init__(self, position: tuple[float, float, float]) -> None:
+    def __init__(self, position: tuple[float, float, float], drawing: bool = False) -> None:
         layout = default_layout()
         self.port, self.pose_port = free_port(), free_port()
         self.server = viser.ViserServer(host="127.0.0.1", port=self.port, verbose=False)
@@ -186,6 +203,17 @@ class BareViser:
             "/cubes/desired", color=DESIRED_RGB, dimensions=(DESIRED_SIZE_M,) * 3, position=position
         )
         self.latest: tuple[float, ...] = position
+        self._drift_origin = (position[0] + 0.15, position[1], position[2])
+        self.drift = (
+            self.server.scene.add_box(
+                "/drift",
+                color=DRIFT_RGB,
+                dimensions=(DESIRED_SIZE_M,) * 3,
+                position=self._drift_origin,
+            )
+            if drawing
+            else None
+        )
         self._stop = threading.Event()
         self._loop = asyncio.new_event_loop()
         threading.Thread(target=self._serve, daemon=True).start()
@@ -208,10 +236,17 @@ class BareViser:
 
     def _move(self) -> None:
         sent: tuple[float, ...] | None = None
+        tick = 0
         while not self._stop.wait(1.0 / VIEWER_HZ):
-            if self.server.get_clients() and self.latest != sent:
+            if not self.server.get_clients():
+                continue
+            if self.latest != sent:
                 sent = self.latest
                 self.box.position = sent
+            if self.drift is not None:
+                tick += 1
+                x, y, z = self._drift_origin
+                self.drift.position = (x, y + DRIFT_M * float(np.sin(tick / 20.0)), z)
 
     def close(self) -> None:
         self._stop.set()
@@ -537,10 +572,10 @@ def main() -> int:
     load_before = os.getloadavg()
     port = free_port()
     api = f"http://127.0.0.1:{port}"
-    rows: dict[str, Any] = {}
+    rows: dict[Any, Any] = {}
     with tempfile.TemporaryDirectory() as tmp, chromium() as browser:
         serve = spawn_serve(port, Path(tmp) / "view.sqlite")
-        bare = None
+        bare = drawing = None
         try:
             wait_http(f"{api}/api/state", serve)
             state = httpx.get(f"{api}/api/state").json()
@@ -562,14 +597,17 @@ def main() -> int:
                 assert time.monotonic() < deadline, "no desired effector"
                 time.sleep(0.2)
             desired = httpx.get(f"{api}/api/state").json()["desired"]["position_m"]
-            bare = BareViser(tuple(desired))
-            bare_sender = Sender(
-                bare.ws_url,
-                lambda p: {
+
+            def bare_body(p: np.ndarray) -> dict[str, Any]:
+                return {
                     "position_m": (p - np.array(start["position_m"]) + np.array(desired)).tolist()
-                },
-                np.array(start["position_m"]),
-            )
+                }
+
+            bare = BareViser(tuple(desired))
+            bare_sender = Sender(bare.ws_url, bare_body, np.array(start["position_m"]))
+            # For information (the module's docstring): the bare page kept drawing.
+            drawing = BareViser(tuple(desired), drawing=True)
+            drawing_sender = Sender(drawing.ws_url, bare_body, np.array(start["position_m"]))
             for size in SIZES:
                 key = f"{size[0]}x{size[1]}"
                 rows[("serve", key)] = measure_jumps(
@@ -584,6 +622,18 @@ def main() -> int:
                     args.cast_width,
                     PARTICIPANT_PAGE_CSS,
                 )
+                rows[("drawing", key)] = measure_jumps(
+                    browser,
+                    drawing.url,
+                    drawing_sender,
+                    size,
+                    args.jumps,
+                    args.cast_width,
+                    PARTICIPANT_PAGE_CSS,
+                )
+            drawing_sender.close()
+            drawing.close()
+            drawing = None
             tap = SceneTap(f"ws://127.0.0.1:{port}/participant")
             rows["serve_stream"] = stream_phase(
                 browser,
@@ -622,8 +672,9 @@ def main() -> int:
             bare_sender.close()
         finally:
             stop(serve)
-            if bare is not None:
-                bare.close()
+            for server in (bare, drawing):
+                if server is not None:
+                    server.close()
     print_table(rows, args, load_before, os.getloadavg())
     return 0
 
@@ -661,6 +712,18 @@ def print_table(
                 f"{label + ' ' + key + f' (n={len(s)}/{len(b)})':<34}{s50:>8.0f}ms{s95:>6.0f}ms"
                 f"{b50:>8.0f}ms{b95:>6.0f}ms{r50:>9.2f}x{r95:>6.2f}x  <= {SCENE_GOAL_RATIO}x "
                 f"{met}"
+            )
+    print("for information, not the goals: against the bare page that kept drawing (a box moved")
+    print("beside the cube at the viewer's rate, as the arm moves on the participant's page)")
+    for size in SIZES:
+        key = f"{size[0]}x{size[1]}"
+        for what, label in (("scene", "pose to scene"), ("pixels", "pose to pixels")):
+            s, d = rows[("serve", key)][what], rows[("drawing", key)][what]
+            s50, s95 = percentile(s, 50), percentile(s, 95)
+            d50, d95 = percentile(d, 50), percentile(d, 95)
+            print(
+                f"{label + ' ' + key + f' (n={len(s)}/{len(d)})':<34}{s50:>8.0f}ms{s95:>6.0f}ms"
+                f"{d50:>8.0f}ms{d95:>6.0f}ms{s50 / d50:>9.2f}x{s95 / d95:>6.2f}x"
             )
     s, b = rows["serve_stream"], rows["bare_stream"]
     print(
