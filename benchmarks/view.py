@@ -613,24 +613,19 @@ def main() -> int:
                 rows[("serve", key)] = measure_jumps(
                     browser, f"{api}/participant", sender, size, args.jumps, args.cast_width
                 )
-                rows[("bare", key)] = measure_jumps(
-                    browser,
-                    bare.url,
-                    bare_sender,
-                    size,
-                    args.jumps,
-                    args.cast_width,
-                    PARTICIPANT_PAGE_CSS,
-                )
-                rows[("drawing", key)] = measure_jumps(
-                    browser,
-                    drawing.url,
-                    drawing_sender,
-                    size,
-                    args.jumps,
-                    args.cast_width,
-                    PARTICIPANT_PAGE_CSS,
-                )
+                for name, page_server, page_sender in (
+                    ("bare", bare, bare_sender),
+                    ("drawing", drawing, drawing_sender),
+                ):
+                    rows[(name, key)] = measure_jumps(
+                        browser,
+                        page_server.url,
+                        page_sender,
+                        size,
+                        args.jumps,
+                        args.cast_width,
+                        PARTICIPANT_PAGE_CSS,
+                    )
             drawing_sender.close()
             drawing.close()
             drawing = None
@@ -696,35 +691,30 @@ def print_table(
         f"{'measure':<34}{'serve p50':>10}{'p95':>8}{'bare p50':>10}{'p95':>8}"
         f"{'ratio p50':>10}{'p95':>7}  goal"
     )
-    for size in SIZES:
-        key = f"{size[0]}x{size[1]}"
-        for what, label in (("scene", "pose to scene"), ("pixels", "pose to pixels")):
-            s, b = rows[("serve", key)][what], rows[("bare", key)][what]
-            s50, s95, b50, b95 = (
-                percentile(s, 50),
-                percentile(s, 95),
-                percentile(b, 50),
-                percentile(b, 95),
-            )
-            r50, r95 = s50 / b50, s95 / b95
-            met = "met" if r50 <= SCENE_GOAL_RATIO and r95 <= SCENE_GOAL_RATIO else "NOT met"
-            print(
-                f"{label + ' ' + key + f' (n={len(s)}/{len(b)})':<34}{s50:>8.0f}ms{s95:>6.0f}ms"
-                f"{b50:>8.0f}ms{b95:>6.0f}ms{r50:>9.2f}x{r95:>6.2f}x  <= {SCENE_GOAL_RATIO}x "
-                f"{met}"
-            )
+
+    def jump_rows(baseline: str, goal: bool) -> None:
+        """Pose to scene and to pixels per size, serve against ``baseline``'s rows."""
+        for size in SIZES:
+            key = f"{size[0]}x{size[1]}"
+            for what, label in (("scene", "pose to scene"), ("pixels", "pose to pixels")):
+                s, b = rows[("serve", key)][what], rows[(baseline, key)][what]
+                s50, s95 = percentile(s, 50), percentile(s, 95)
+                b50, b95 = percentile(b, 50), percentile(b, 95)
+                r50, r95 = s50 / b50, s95 / b95
+                verdict = ""
+                if goal:
+                    met = r50 <= SCENE_GOAL_RATIO and r95 <= SCENE_GOAL_RATIO
+                    verdict = f"  <= {SCENE_GOAL_RATIO}x {'met' if met else 'NOT met'}"
+                print(
+                    f"{label + ' ' + key + f' (n={len(s)}/{len(b)})':<34}"
+                    f"{s50:>8.0f}ms{s95:>6.0f}ms{b50:>8.0f}ms{b95:>6.0f}ms"
+                    f"{r50:>9.2f}x{r95:>6.2f}x{verdict}"
+                )
+
+    jump_rows("bare", goal=True)
     print("for information, not the goals: against the bare page that kept drawing (a box moved")
     print("beside the cube at the viewer's rate, as the arm moves on the participant's page)")
-    for size in SIZES:
-        key = f"{size[0]}x{size[1]}"
-        for what, label in (("scene", "pose to scene"), ("pixels", "pose to pixels")):
-            s, d = rows[("serve", key)][what], rows[("drawing", key)][what]
-            s50, s95 = percentile(s, 50), percentile(s, 95)
-            d50, d95 = percentile(d, 50), percentile(d, 95)
-            print(
-                f"{label + ' ' + key + f' (n={len(s)}/{len(d)})':<34}{s50:>8.0f}ms{s95:>6.0f}ms"
-                f"{d50:>8.0f}ms{d95:>6.0f}ms{s50 / d50:>9.2f}x{s95 / d95:>6.2f}x"
-            )
+    jump_rows("drawing", goal=False)
     s, b = rows["serve_stream"], rows["bare_stream"]
     print(
         f"{'frames drawn / s, 1 kHz stream':<34}{s['fps']:>10.1f}{'':>8}{b['fps']:>10.1f}"
