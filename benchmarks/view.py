@@ -242,7 +242,7 @@ class BareViser:
                 continue
             if self.latest != sent:
                 sent = self.latest
-                self.box.position = sent
+                self.box.position = (sent[0], sent[1], sent[2])
             if self.drift is not None:
                 tick += 1
                 x, y, z = self._drift_origin
@@ -524,7 +524,14 @@ def stream_phase(
     origin = None if rest is None else np.asarray(rest(), dtype=float)
     t0 = time.time() * 1000.0
     done = threading.Event()
-    threading.Thread(target=lambda: (sender.stream(seconds), done.set()), daemon=True).start()
+
+    def stream() -> None:
+        try:
+            sender.stream(seconds)
+        finally:
+            done.set()
+
+    threading.Thread(target=stream, daemon=True).start()
     while not done.is_set():
         pages[0].wait_for_timeout(100)
     t1 = time.time() * 1000.0
