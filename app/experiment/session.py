@@ -795,7 +795,7 @@ class Session:
                 trial.number,
                 self._feedback,
                 t,
-                mapping=self._mapping_detail(trial.mode),
+                mapping=self._mapping_detail(trial.mode, anchored_now=True),
             )
             # The hand targets stored are those of this trial's actual anchor: the hand pose that
             # puts the desired effector on each target under the mapping just anchored (a trial
@@ -816,7 +816,7 @@ class Session:
             )
         detail = {
             "mode": trial.mode.value,
-            "mapping": self._mapping_detail(trial.mode),
+            "mapping": self._mapping_detail(trial.mode, anchored_now=True),
             "trial_number": trial.number,
             "feedback": self._feedback,
             "step_index": self._step if trial.step is not None else None,
@@ -1083,17 +1083,32 @@ class Session:
             if new is self._mode:
                 return
             old = self._mode
-            if self._state in RUNNING_STATES and self._T_world_desired is not None:
+            anchored = self._state in RUNNING_STATES and self._T_world_desired is not None
+            if anchored:
                 self._anchor(new, self._T_world_desired)
             self._mode = new
-            detail = {"from": old.value, "to": new.value, "mapping": self._mapping_detail(new)}
+            mapping = self._mapping_detail(new, anchored_now=anchored)
+            detail = {"from": old.value, "to": new.value, "mapping": mapping}
             self._event(self._t, "mode_changed", detail=detail)
 
-    def _mapping_detail(self, mode: Mode) -> dict[str, Any]:
-        """What storage records of a mapping: its mode and the parameters it uses."""
+    def _mapping_detail(self, mode: Mode, anchored_now: bool = False) -> dict[str, Any]:
+        """What storage records of a mapping: its mode and the parameters it uses.
+
+        A Wand ``anchored_now`` (a trial's start, a running mode switch) records its stick as
+        built:
+        palm to tip from where the hand and the effector were, which is the layout's length
+        only when the hand was on the start pose ("Begin now" starts it anywhere), and the
+        length its tip slides to when that differs (a practice length).
+        """
         params: dict[str, Any] = dict(self._params.for_mode(mode))
         if mode is Mode.WAND:
-            params["wand_length_m"] = self._wand_length_now()
+            mapping = self._mapping
+            if anchored_now and isinstance(mapping, WandMapping) and mapping.anchored:
+                params["wand_length_m"] = mapping.length_m
+                if abs(mapping.target_length_m - mapping.length_m) > 1e-9:
+                    params["wand_length_to_m"] = mapping.target_length_m
+            else:
+                params["wand_length_m"] = self._wand_length_now()
         return {"mode": mode.value, "params": params}
 
     def set_wand_length(self, length_m: float) -> float:

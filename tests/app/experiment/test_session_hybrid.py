@@ -224,6 +224,47 @@ def test_a_protocol_wand_trial_keeps_the_layouts_wand(robot: Any, layout: Any) -
     assert snap.wand_length_m == pytest.approx(0.45, abs=1e-3)
 
 
+def test_a_wand_trial_begun_off_the_start_records_the_stick_it_runs(
+    robot: Any, layout: Any
+) -> None:
+    """ "Begin now" anchors the wand wherever the hand is: the stick is then not the layout's
+    0.45 m, and what storage and the event record is the stick the trial runs with."""
+    rig = Rig(robot, layout)
+    rig.session = Session(
+        robot,
+        TeleportArm(robot, layout.T_base_effector_start),
+        layout,
+        Protocol.for_participant(1),  # starts with the Wand
+        config=rig.config,
+        recorder=rig.rec,
+        session_id=1,
+    )
+    off = layout.T_world_hand_start * pin.SE3(np.eye(3), np.array([-0.15, 0.0, 0.10]))
+    rig.tick(5, hand=off)
+    rig.session.start_trial()
+    rig.session.force_start()
+    rig.tick(5)
+    snap = rig.session.snapshot()
+    assert snap.state is SessionState.TARGET_ACTIVE and snap.mode is Mode.WAND
+    assert abs(snap.wand_length_m - 0.45) > 0.05  # the stick runs from the hand as it was
+    (start,) = [kw for n, _, kw in rig.rec.calls if n == "start_trial"]
+    assert start["mapping"]["params"]["wand_length_m"] == pytest.approx(snap.wand_length_m)
+    assert "wand_length_to_m" not in start["mapping"]["params"]
+    (event,) = rig.rec.events("trial_started")
+    assert event["mapping"] == start["mapping"]
+
+
+def test_a_practice_wand_records_the_stick_anchored_and_the_length_it_slides_to(
+    robot: Any, layout: Any
+) -> None:
+    rig = Rig(robot, layout)
+    rig.session.set_wand_length(0.3)
+    rig.practice("wand")
+    (start,) = [kw for n, _, kw in rig.rec.calls if n == "start_trial"]
+    assert start["mapping"]["params"]["wand_length_m"] == pytest.approx(0.45, abs=1e-3)
+    assert start["mapping"]["params"]["wand_length_to_m"] == 0.3
+
+
 def test_every_trial_records_its_mapping_and_parameters(robot: Any, layout: Any) -> None:
     rig = Rig(robot, layout, velocity_gain=3.0, scaled_gain=1.5)
     rig.practice("velocity")
