@@ -547,6 +547,9 @@ class Session:
         self._await_hand = False
         self._resume_on_effector = False
         self._lost_since: float | None = None  # session time the running trial's input was lost
+        # Session time the running trial's dwell was paused (input lost or e-stopped): the
+        # interval is not counted when the hand comes back.
+        self._paused_since: float | None = None
         self._workspace = layout.box
         if self._pending_q or self._step >= len(self.steps):
             self._settle_state()
@@ -615,12 +618,14 @@ class Session:
             self._anchor(self._mode, self._T_world_desired)
         self._resume_on_effector = False
         self._event(self._t, "reanchored", detail={"why": "fresh_hand"})
+        if self._paused_since is not None:
+            if self._in_tol:
+                # Dwell counted before the pause is kept; the paused interval is not counted.
+                counted = max(0.0, self._paused_since - self._t_enter)
+                self._t_enter = self._t - counted
+            self._paused_since = None
         if self._lost_since is not None:
             lost_s = max(0.0, self._t - self._lost_since)
-            if self._in_tol:
-                # Dwell counted before the loss is kept; the lost interval is not counted.
-                counted = max(0.0, self._lost_since - self._t_enter)
-                self._t_enter = self._t - counted
             self._event(self._t, "input_restored", self._k, {"lost_s": lost_s})
             self._lost_since = None
 
@@ -657,6 +662,8 @@ class Session:
                 # The hand stream stopped: the arm comes to rest and stays there until a fresh
                 # pose re-anchors the mapping (nothing else takes over).
                 self._lost_since = t
+                if self._paused_since is None:
+                    self._paused_since = t
                 self._await_hand = True
                 self._event(t, "input_lost", self._k)
         return cs
@@ -885,6 +892,10 @@ class Session:
         self._mapping = None
         self._trial_id = None
         self._in_tol = False
+        # A trial that ends while its input is lost or the arm stopped leaves none of that to
+        # the next one.
+        self._lost_since = self._paused_since = None
+        self._await_hand = False
         if not completed:
             self._state = SessionState.IDLE
             self._trial = None
@@ -1193,6 +1204,10 @@ class Session:
             self._force_start = False  # a force-start never fires at the re-arm
             if not self._estopped:
                 self._estopped = True
+                if self._state in RUNNING_STATES and self._paused_since is None:
+                    # The dwell stops with the arm: held through the stop, a target would
+                    # count as reached the moment the hand came back after the re-arm.
+                    self._paused_since = self._t
                 self._event(self._t, "estop")
 
     def rearm(self) -> None:
@@ -1237,6 +1252,7 @@ class Session:
             self._force_start = False
             self._await_hand = False
             self._lost_since = None
+            self._paused_since = None
             state = self._state
             try:
                 if state in RUNNING_STATES:

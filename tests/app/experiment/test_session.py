@@ -734,6 +734,43 @@ def test_the_dwell_does_not_count_a_lost_input_interval(rig: Rig) -> None:
     assert snap_of(s).targets_reached == 1
 
 
+def test_the_dwell_does_not_count_an_emergency_stop(rig: Rig) -> None:
+    """Held in tolerance through an e-stop, a target is not reached at the re-arm: the dwell
+    goes on from where the stop found it once the hand is back."""
+    rig.start()
+    s = rig.session
+    rig.put_robot_on_target()
+    rig.tick(400)  # 0.4 s of the 1 s dwell
+    assert s.state is SessionState.IN_TOLERANCE
+    s.emergency_stop()
+    rig.tick(3000)  # 3 s stopped, the hand streaming, the effector still in tolerance
+    assert s.state is SessionState.IN_TOLERANCE and snap_of(s).targets_reached == 0
+    s.rearm()
+    rig.tick(550)  # the hand back at once: 0.4 + 0.55 s < 1 s
+    assert snap_of(s).targets_reached == 0
+    rig.tick(100)
+    assert snap_of(s).targets_reached == 1
+
+
+def test_a_trial_stopped_while_its_input_is_lost_leaves_nothing_to_the_next(rig: Rig) -> None:
+    rig.start()
+    s = rig.session
+    for _ in range(300):  # no hand: the input is lost after 0.1 s
+        s.tick(rig.t)
+        rig.k += 1
+    assert snap_of(s).input_lost
+    s.stop_trial()
+    rig.tick()
+    rig.start()
+    snap = snap_of(s)
+    assert not snap.input_lost and not snap.awaiting_hand
+    for _ in range(300):  # lost again in the new trial: its own loss, reported as one
+        s.tick(rig.t)
+        rig.k += 1
+    kinds = [kind for _, kind, _, _ in rig.rec.events() if kind in ("input_lost", "trial_stopped")]
+    assert kinds == ["input_lost", "trial_stopped", "input_lost"]
+
+
 def test_the_desired_effector_is_kept_in_the_workspace(rig: Rig, layout: Any) -> None:
     rig.start()
     s = rig.session
