@@ -225,6 +225,9 @@ class Panel:
                 legend={"show": False},
                 title="Error to target: blue cm, red deg",
                 height=PLOT_HEIGHT_PX,
+                # Room above the plot for half its top tick's label (it sat under the title);
+                # viser's default is (0, 24, 0, 0): the right keeps room for the last x label.
+                padding=(12, 24, 0, 0),
             )
         with tabs.add_tab("Participant"):
             self.participant_text = gui.add_text("Label", initial_value=rt.participant_label)
@@ -406,7 +409,7 @@ class Panel:
             event.client,
             "Stop the trial?",
             text,
-            "Stop and discard the trial",
+            "Stop the trial",
             "Keep it running",
             lambda: self.command(self.runtime.stop_trial),
         )
@@ -466,7 +469,10 @@ class Panel:
         elif self.condition_note.content.startswith("Mode and feedback:"):
             self._set(self.condition_note, "")
         self._set(self.status, self._status(view))
-        self._set(self.summary, markdown_literal(summary_words(view.last_trial)))
+        # The last trial's summary while none runs: during the next trial the plot needs the
+        # room (at 1280x800 it was pushed below the screen's edge).
+        summary = "" if view.trial_running else summary_words(view.last_trial)
+        self._set(self.summary, markdown_literal(summary))
         self._set(self.hand_line, self._hand(view))
         dwell = round(float(np.clip(view.dwell_fraction * 100.0, 0.0, 100.0)), 0)
         if self.dwell.value != dwell:
@@ -482,7 +488,10 @@ class Panel:
         pos_err = "-" if view.position_error_m is None else f"{view.position_error_m * 100:.1f} cm"
         ang_err = "-" if view.angle_error_rad is None else f"{angle_deg(view.angle_error_rad):.1f}°"
         recent = ", ".join(f"{x:.1f}" for x in view.recent_target_times_s) or "none yet"
-        trial = "practice" if view.practice and view.trial_running else view.trial_number or "-"
+        if view.practice and view.trial_running:
+            trial = "**practice** trial"  # not one of the protocol's trials: no "of 7"
+        else:
+            trial = f"trial **{view.trial_number or '-'}** of {view.trials_per_mode}"
         target = "-" if view.target_index is None else view.target_index + 1
         lines = [
             *(
@@ -492,8 +501,8 @@ class Panel:
             ),
             # A label from an older database may hold markup: shown as text.
             f"**{markdown_literal(view.participant)}** · **{view.mode}** · feedback "
-            f"**{'shown' if view.feedback else 'removed'}** · trial **{trial}** of "
-            f"{view.trials_per_mode} · target **{target}** of {view.targets_per_trial}",
+            f"**{'shown' if view.feedback else 'removed'}** · {trial} · target **{target}** of "
+            f"{view.targets_per_trial}",
         ]
         if view.trial_running:
             lines.append(

@@ -365,7 +365,8 @@ class ConsoleOverlays:
         if participant_url:
             self.participant_link = gui.add_html(
                 f'<a href="{html.escape(participant_url)}" target="_blank" rel="noopener">'
-                "Participant view (open on the participant's screen)</a>",
+                # One line in the panel (two pushed the error plot off a 1280x800 screen).
+                "Participant view (new tab) ↗</a>",
                 order=-997.0,
             )
 

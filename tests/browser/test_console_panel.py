@@ -124,18 +124,29 @@ def test_the_protocol_cannot_be_broken_from_the_panel(served: ServeProcess, tmp_
         time.sleep(1.0)
         assert state()["trial_running"]
         page.get_by_role("button", name="Stop trial").click()
-        page.get_by_role("button", name="Stop and discard the trial").click()
+        page.get_by_role("button", name="Stop the trial", exact=True).click()
         assert _wait_for(lambda: state()["state"] == "idle")
         hand.close()
         assert hand.errors == []
         page.get_by_text("Last trial, direct trial 1, stopped (not completed").wait_for(timeout=MS)
         assert _wait_for(lambda: _condition_inputs(page) == [["Direct", False]])
+        # The next trial, after one ended: its lock's note and the status fill the panel, and
+        # the plot still fits (the last trial's summary waits for this one to end).
+        assert api.post("/api/trial/start", json={"force": True}).status_code == 200
+        assert _wait_for(lambda: state()["trial_running"])
+        page.get_by_text("then: direct trial 2 of 7").wait_for(timeout=MS)
+        page.get_by_text("Last trial, direct trial 1").wait_for(state="hidden", timeout=MS)
+        box = uplot.bounding_box()
+        assert box is not None and box["y"] + box["height"] <= 800, box
+        _shot(page, "panel_second_trial_1280x800.png")
+        assert api.post("/api/trial/stop").status_code == 200
+        page.get_by_text("Last trial, direct trial 1, stopped (not completed").wait_for(timeout=MS)
 
     served.stop()
     with Store(served.db_path) as store:
         rows = [(t.mode, t.trial_number, t.completed) for t in store.trials()]
-    # P03's earlier trial, then this serve's protocol step, stopped (not completed).
-    assert rows == [("direct", 1, True), ("direct", 1, False)]
+    # P03's earlier trial, then this serve's protocol step, stopped (not completed) twice.
+    assert rows == [("direct", 1, True), ("direct", 1, False), ("direct", 1, False)]
 
 
 def _open_console(context: Any, served: ServeProcess) -> Any:
@@ -163,7 +174,7 @@ def test_practice_is_its_own_button_and_the_estop_asks_before_re_arming(
         page.get_by_text("Now: practice (direct, feedback shown)").wait_for(timeout=MS)
         _shot(page, "panel_practice_1280x800.png")
         page.get_by_role("button", name="Stop trial").click()
-        page.get_by_role("button", name="Stop and discard the trial").click()
+        page.get_by_role("button", name="Stop the trial", exact=True).click()
         assert _wait_for(lambda: state()["state"] == "idle")
 
         # The e-stop button says it is engaged, and asks before re-arming.

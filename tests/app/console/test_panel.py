@@ -54,6 +54,24 @@ def test_the_next_step_is_not_the_trial_that_runs(viewer: ConsoleViewer) -> None
     assert viewer.panel.start_button.label == "Start the next step (a trial is on)"
 
 
+def test_the_status_line_names_a_practice_trial_apart_from_the_protocols(
+    viewer: ConsoleViewer,
+) -> None:
+    rt, panel = viewer.runtime, viewer.panel
+    rt.start_trial(force=True)
+    rt.loop.step_n(3)
+    drawn(viewer)
+    assert "· trial **1** of 7 ·" in panel.status.content
+    rt.stop_trial()
+    rt.start_trial(force=True, practice=True)
+    rt.loop.step_n(3)
+    viewer._panel_t = -float("inf")  # the panel's 10 Hz throttle, for the test
+    view = drawn(viewer)
+    assert view.practice and view.trial_running
+    assert "· **practice** trial ·" in panel.status.content
+    assert "of 7" not in panel.status.content.splitlines()[0]
+
+
 def test_the_condition_controls_show_the_session_and_lock_during_a_protocol_trial(
     viewer: ConsoleViewer,
 ) -> None:
