@@ -446,6 +446,13 @@ class Panel:
         practice = practice_label(view.mode, view.feedback)
         if self.practice_button.label != practice:
             self.practice_button.label = practice
+        # A button that can do nothing now looks it (its label says why).
+        trial_on = view.state in ("waiting_for_start", "target_active", "in_tolerance")
+        start_idle = trial_on or view.next_condition is None or view.next_number is None
+        if self.start_button.disabled != start_idle:
+            self.start_button.disabled = start_idle
+        if self.practice_button.disabled != trial_on:
+            self.practice_button.disabled = trial_on
         mode = view.mode.capitalize()
         if self.mode_control.value != mode:
             self.mode_control.value = mode  # type: ignore[misc]

@@ -52,6 +52,12 @@ def test_the_next_step_is_not_the_trial_that_runs(viewer: ConsoleViewer) -> None
         "Now: direct trial 1 of 7, feedback shown · then: direct trial 2 of 7, feedback shown"
     )
     assert viewer.panel.start_button.label == "Start the next step (a trial is on)"
+    assert viewer.panel.start_button.disabled and viewer.panel.practice_button.disabled
+    rt.stop_trial()
+    rt.loop.step_n(3)
+    viewer._panel_t = -float("inf")  # the panel's 10 Hz throttle, for the test
+    drawn(viewer)
+    assert not viewer.panel.start_button.disabled and not viewer.panel.practice_button.disabled
 
 
 def test_the_status_line_names_a_practice_trial_apart_from_the_protocols(
