@@ -59,6 +59,9 @@ class TrialInfo:
     feedback: bool
     completed: bool
     sample_rate_hz: float
+    #: session clock (s) at the trial's end; None while it runs or when a process that stopped
+    #: left it open (closed as interrupted at the next writable open of the file).
+    t_end: float | None = None
 
 
 def open_study(path: str | Path) -> sqlite3.Connection:
@@ -88,10 +91,12 @@ def open_study(path: str | Path) -> sqlite3.Connection:
 
 
 def load_trials(conn: sqlite3.Connection) -> list[TrialInfo]:
-    """Every trial, ordered by participant, then by start time."""
+    """Every trial (practice, stopped and interrupted ones too: the report's
+    ``select_trials`` chooses), ordered by participant, then by start time."""
     rows = conn.execute(
         "SELECT tr.id, tr.session_id, p.id, p.label, tr.mode, tr.trial_number, tr.feedback, "
-        "tr.completed, s.sample_rate_hz FROM trials tr JOIN sessions s ON s.id = tr.session_id "
+        "tr.completed, s.sample_rate_hz, tr.t_end FROM trials tr "
+        "JOIN sessions s ON s.id = tr.session_id "
         "JOIN participants p ON p.id = s.participant_id "
         "ORDER BY p.participant_index, p.id, tr.t_start, tr.id"
     ).fetchall()
@@ -106,6 +111,7 @@ def load_trials(conn: sqlite3.Connection) -> list[TrialInfo]:
             feedback=bool(r[6]),
             completed=bool(r[7]),
             sample_rate_hz=float(r[8]),
+            t_end=None if r[9] is None else float(r[9]),
         )
         for r in rows
     ]

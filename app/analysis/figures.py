@@ -2,9 +2,10 @@
 
 Every figure carries its own title, axis labels with units and a legend, so it reads without
 the report's text. Box plots are drawn with ``Axes.bxp`` from statistics computed here: the box
-is the quartiles with the median line; the whiskers are ``mean +- 1.96 sd`` (not Tukey's
-1.5 IQR); points beyond the whiskers are drawn as fliers. Green boxes are trials with the
-desired-effector feedback, magenta boxes trials without.
+is the quartiles with the median line; the whiskers reach the furthest values within
+``mean +- 1.96 sd`` (the paper's band where Tukey's rule has 1.5 IQR), so a whisker ends on a
+measured value, never past the data (no negative time); values beyond are drawn as fliers.
+Green boxes are trials with the desired-effector feedback, magenta boxes trials without.
 """
 
 from __future__ import annotations
@@ -51,8 +52,12 @@ def _name(mode: str, labels: Mapping[str, str] | None) -> str:
 
 
 def box_stats(values: FloatArray, label: str = "") -> dict[str, object] | None:
-    """Statistics for ``Axes.bxp``: median, quartiles, whiskers at mean +- 1.96 sd, fliers.
+    """Statistics for ``Axes.bxp``: median, quartiles, whiskers, fliers.
 
+    The whiskers end at the smallest and largest values within ``mean +- 1.96 sd`` (the
+    paper's band), as Tukey's end at the furthest values within 1.5 IQR of the box: a whisker
+    is a measured value, so it never reaches past the data (``mean - 1.96 sd`` is below zero
+    for a skewed positive quantity such as a time). The values outside the band are fliers.
     None when there is no finite value.
     """
     x = np.asarray(values, dtype=np.float64)
@@ -63,13 +68,18 @@ def box_stats(values: FloatArray, label: str = "") -> dict[str, object] | None:
     sd = float(x.std(ddof=1)) if len(x) > 1 else 0.0
     lo, hi = mean - 1.96 * sd, mean + 1.96 * sd
     q1, med, q3 = (float(v) for v in np.percentile(x, [25, 50, 75]))
+    inside = x[(x >= lo) & (x <= hi)]
+    # Never inside the box: a band narrower than the box (a few very skewed values) leaves the
+    # whisker on the quartile.
+    whislo = min(q1, float(inside.min())) if len(inside) else q1
+    whishi = max(q3, float(inside.max())) if len(inside) else q3
     return {
         "label": label,
         "med": med,
         "q1": q1,
         "q3": q3,
-        "whislo": lo,
-        "whishi": hi,
+        "whislo": whislo,
+        "whishi": whishi,
         "mean": mean,
         "fliers": x[(x < lo) | (x > hi)],
     }
@@ -149,7 +159,10 @@ def trial_boxplots(
         loc="upper right",
         fontsize=8,
     )
-    fig.suptitle(f"{title}\n(box: quartiles and median; whiskers: mean ± 1.96 sd)", fontsize=10)
+    fig.suptitle(
+        f"{title}\n(box: quartiles and median; whiskers: furthest values within mean ± 1.96 sd)",
+        fontsize=10,
+    )
     fig.tight_layout(rect=(0, 0, 0.88, 1))
     return _save(fig, path)
 
@@ -354,8 +367,8 @@ def questionnaire_figure(
     for ax in axes[:, 0]:
         ax.set_ylabel("answer (-3 very little … 3 very much)")
     fig.suptitle(
-        "Questionnaire answers per condition (box: quartiles and median; whiskers: mean ± 1.96 "
-        "sd; dots: participants)",
+        "Questionnaire answers per condition (box: quartiles and median; whiskers: furthest "
+        "answers within mean ± 1.96 sd; dots: participants)",
         fontsize=10,
     )
     fig.tight_layout()

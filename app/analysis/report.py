@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import html
+import json
 import math
 import multiprocessing
 import os
@@ -22,6 +23,7 @@ from collections.abc import Callable, Collection
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -101,6 +103,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+#: Why a trial is left out of the paper's analysis: the ``reason`` of ``excluded_trials.csv``
+#: (several, joined by "; ", in this order) and what each means.
+EXCLUSION_REASONS = {
+    "practice": "a practice trial (number 0), outside the protocol",
+    "stopped": "ended before its last target was reached (stopped from the console or the "
+    "API, by a fault, or, in a replay, when the recorded hand ended first)",
+    "interrupted": "left open by a process that stopped (a crash or a kill) and closed as "
+    "interrupted when the file was next opened",
+    "not ended": "no end recorded: still running when the report read the file, or left open "
+    "by a process that stopped and not yet closed as interrupted",
+    "mode changed": "its mapping was switched while it ran: its samples mix mappings",
+}
+EXCLUDED_COLUMNS = (
+    "participant",
+    "trial_id",
+    "mode",
+    "trial_number",
+    "feedback",
+    "reason",
+    "targets reached",
+    "detail",
+)
+
+
 @dataclass
 class StudyAnalysis:
     """Everything the report shows, computed from one database."""
@@ -134,6 +160,10 @@ class StudyAnalysis:
     #: the (mode, feedback) conditions of the summary and the questionnaire statistics (the
     #: paper's four for the paper's design; else those the trials ran, in ``modes`` order).
     conditions: tuple[tuple[str, bool], ...] = CONDITIONS
+    #: the trials left out (practice, not completed, mode changed), ``EXCLUDED_COLUMNS``.
+    excluded: pd.DataFrame = field(
+        default_factory=lambda: pd.DataFrame(columns=list(EXCLUDED_COLUMNS))
+    )
 
     def label(self, mode: str) -> str:
         """The design's label of ``mode`` (its name capitalised when the design has none)."""
@@ -165,27 +195,104 @@ TARGET_COLUMNS = (
 )
 
 
-def _analysed_trials(
-    conn: sqlite3.Connection, trials: list[TrialInfo]
-) -> tuple[list[TrialInfo], list[str]]:
-    """The trials this report compares: every mapping's, except those with a mode change while
-    they ran (practice runs: their samples mix mappings), with a note when some are left out."""
-    switched = {
-        int(r[0])
-        for r in conn.execute(
-            "SELECT DISTINCT trial_id FROM events WHERE kind = 'mode_changed'"
-            " AND trial_id IS NOT NULL"
+class TrialSelection(NamedTuple):
+    """The trials the report analyses and those it leaves out (``EXCLUDED_COLUMNS``)."""
+
+    analysed: list[TrialInfo]
+    excluded: pd.DataFrame
+
+
+def exclusion_reasons(trial: TrialInfo, events: Collection[str]) -> tuple[str, ...]:
+    """Why ``trial`` is not analysed (keys of :data:`EXCLUSION_REASONS`; empty: analysed).
+
+    ``events``: the kinds of the events recorded with the trial's id.
+    """
+    reasons: list[str] = []
+    if trial.trial_number < 1:
+        reasons.append("practice")
+    if not trial.completed:
+        if "trial_interrupted" in events:
+            reasons.append("interrupted")
+        elif trial.t_end is None:
+            reasons.append("not ended")
+        else:
+            reasons.append("stopped")
+    if "mode_changed" in events:
+        reasons.append("mode changed")
+    return tuple(reasons)
+
+
+def select_trials(conn: sqlite3.Connection, trials: list[TrialInfo]) -> TrialSelection:
+    """The paper's analysis uses the protocol trials that ran to completion: ``trials`` less
+    the practice trials (number 0), those not completed (stopped, interrupted, not ended) and
+    those whose mapping changed while they ran; the others are listed with their reasons."""
+    events: dict[int, set[str]] = defaultdict(set)
+    for trial_id, kind in conn.execute(
+        "SELECT DISTINCT trial_id, kind FROM events WHERE trial_id IS NOT NULL AND kind IN "
+        "('mode_changed', 'trial_interrupted', 'fault')"
+    ):
+        events[int(trial_id)].add(str(kind))
+    analysed: list[TrialInfo] = []
+    left_out: list[tuple[TrialInfo, tuple[str, ...]]] = []
+    for trial in trials:
+        reasons = exclusion_reasons(trial, events.get(trial.trial_id, ()))
+        if reasons:
+            left_out.append((trial, reasons))
+        else:
+            analysed.append(trial)
+    reached: dict[int, tuple[int, int]] = {}
+    replayed: set[int] = set()
+    if left_out:
+        reached = {
+            int(r[0]): (int(r[1]), int(r[2]))
+            for r in conn.execute(
+                "SELECT trial_id, count(t_reached), count(*) FROM targets GROUP BY trial_id"
+            )
+        }
+        for session_id, text in conn.execute("SELECT id, config_json FROM sessions"):
+            try:
+                config = json.loads(text) if text else {}
+            except ValueError:
+                config = {}
+            if isinstance(config, dict) and config.get("source") == "replay":
+                replayed.add(int(session_id))
+    rows = []
+    for trial, reasons in left_out:
+        detail = []
+        if "stopped" in reasons and "fault" in events.get(trial.trial_id, ()):
+            detail.append("a fault stopped it")
+        elif "stopped" in reasons and trial.session_id in replayed:
+            detail.append("replay: the recorded hand ended first")
+        done, total = reached.get(trial.trial_id, (0, 0))
+        rows.append(
+            (
+                trial.participant,
+                trial.trial_id,
+                trial.mode,
+                trial.trial_number,
+                trial.feedback,
+                "; ".join(reasons),
+                f"{done}/{total}",
+                "; ".join(detail),
+            )
         )
-    }
-    mixed = sum(1 for t in trials if t.trial_id in switched)
-    notes: list[str] = []
-    if mixed:
-        notes.append(
-            f"{mixed} trial(s) switched mapping while running (practice runs) are not "
-            "analysed: their samples mix mappings."
-        )
-    kept = [t for t in trials if t.trial_id not in switched]
-    return kept, notes
+    return TrialSelection(analysed, pd.DataFrame(rows, columns=list(EXCLUDED_COLUMNS)))
+
+
+def exclusion_note(excluded: pd.DataFrame) -> str | None:
+    """One line saying how many trials were left out and why (None: none was)."""
+    if excluded.empty:
+        return None
+    counts: dict[str, int] = dict.fromkeys(EXCLUSION_REASONS, 0)
+    for reason in excluded["reason"]:
+        for part in str(reason).split("; "):
+            counts[part] = counts.get(part, 0) + 1
+    why = ", ".join(f"{name}: {n}" for name, n in counts.items() if n)
+    return (
+        f"{len(excluded)} trial(s) are left out of every metric, statistic, table and figure "
+        f"({why}); the analysis uses the protocol trials that ran to completion. They are "
+        "listed under Trials left out (excluded_trials.csv)."
+    )
 
 
 def analyse(
@@ -202,13 +309,15 @@ def analyse(
     stored designs, else the paper's).
     """
     notes: list[str] = []
-    trials, skipped = _analysed_trials(conn, load_trials(conn))
-    notes.extend(skipped)
+    trials, excluded = select_trials(conn, load_trials(conn))
     participants = participant_labels(conn)
     if participants_only is not None:
         keep = set(participants_only)
         trials = [t for t in trials if t.participant in keep]
+        excluded = excluded[excluded["participant"].isin(keep)].reset_index(drop=True)
         participants = [p for p in participants if p in keep]
+    if (note := exclusion_note(excluded)) is not None:
+        notes.append(note)
     labels, paper, design_notes = condition_labels(conn, design)
     notes.extend(design_notes)
     # The design's conditions in its order (the paper's: direct, wand; each figure has a panel
@@ -269,7 +378,12 @@ def analyse(
                     speed_parts[key][name].append(reduction.speeds[name])
     targets_frame = pd.DataFrame(rows, columns=list(TARGET_COLUMNS))
     if not trials:
-        notes.append("The database holds no trials: there are no motion metrics or figures.")
+        notes.append(
+            "The database holds no trials to analyse (protocol trials that ran to completion): "
+            "there are no motion metrics or figures."
+            if not excluded.empty
+            else "The database holds no trials: there are no motion metrics or figures."
+        )
     elif targets_frame.empty:
         notes.append("The trials hold no targets: there are no motion metrics or figures.")
     elif n_samples == 0:
@@ -380,6 +494,7 @@ def analyse(
         paper_design=paper,
         modes=modes,
         conditions=conditions,
+        excluded=excluded,
     )
 
 
@@ -445,7 +560,7 @@ def summary_table(analysis: StudyAnalysis) -> pd.DataFrame:
         {
             "mode": "all",
             "feedback": "all",
-            "participants": len(analysis.participants),
+            "participants": len({tr.participant for tr in analysis.trials}),
             "trials": len(analysis.trials),
             "targets": len(t),
             "targets reached": int(t["reached"].sum()) if len(t) else 0,
@@ -774,9 +889,11 @@ profiles are cut at the mode's position split, renormalised 1 … 0 on that phas
 across a participant's targets of the rotation error is drawn against that of the position error
 (light lines); the bold line is the pointwise median of the participants' curves. The same for
 the hand (against the hand target) and the desired effector (against the effector target).</li>
-<li><b>Box plots</b>: box = quartiles with the median; whiskers = mean ± 1.96 sd (drawn with
-matplotlib's <code>bxp</code> from these computed statistics, not Tukey's 1.5 IQR); green =
-trials with feedback, magenta = without.</li>
+<li><b>Box plots</b>: box = quartiles with the median; whiskers = the smallest and largest
+values within mean ± 1.96 sd (the paper's band; as Tukey's whiskers end on the furthest values
+within 1.5 IQR, a whisker ends on a measured value and never past the data); values outside the
+band are drawn as points (drawn with matplotlib's <code>bxp</code> from these computed
+statistics); green = trials with feedback, magenta = without.</li>
 <li><b>Questionnaires</b>: Shapiro-Wilk per condition; {html.escape(TEST_NAME)} for every pair of
 conditions over the participants who answered both. Exact distribution without ties or zero
 differences, normal approximation otherwise; fewer than 3 paired participants or all differences
@@ -815,6 +932,29 @@ def simulated_notice(analysis: StudyAnalysis) -> list[str]:
     ]
 
 
+def excluded_section(excluded: pd.DataFrame) -> list[str]:
+    """The report's list of the trials it leaves out, with what each reason means."""
+    parts = ["<h2 id='excluded'>Trials left out</h2>"]
+    if excluded.empty:
+        parts.append(
+            "<p>None: every trial in the database is a protocol trial that ran to completion, "
+            "and every one is analysed.</p>"
+        )
+        return parts
+    reasons = "".join(
+        f"<li><b>{html.escape(name)}</b>: {html.escape(text)}</li>"
+        for name, text in EXCLUSION_REASONS.items()
+    )
+    parts += [
+        f"<p>The analysis uses the protocol trials that ran to completion; these "
+        f"{len(excluded)} trial(s) are in no metric, statistic, table or figure of this "
+        "report (their rows stay in the database and in <code>wand-teleop export</code>):</p>",
+        _html_table(excluded),
+        f"<ul>{reasons}</ul>",
+    ]
+    return parts
+
+
 FigureJob = tuple[Callable[..., Path], tuple[object, ...]]
 
 
@@ -849,6 +989,7 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         "learning.csv": learning,
         "participant_medians.csv": participant_medians(analysis),
         "targets.csv": t,
+        "excluded_trials.csv": analysis.excluded,
         "phase_split.csv": split_table(analysis),
         "profiles.csv": profile_table(analysis),
         "coordination.csv": coordination_table(analysis),
@@ -869,7 +1010,9 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         "<h1>wand-teleop study report</h1>",
         *simulated_notice(analysis),
         f"<p>Database: <code>{html.escape(str(analysis.db_path))}</code>; "
-        f"{len(analysis.participants)} participant(s), {len(analysis.trials)} trial(s), "
+        f"{len(analysis.participants)} participant(s); {len(analysis.trials)} trial(s) "
+        "analysed (the protocol trials that ran to completion), "
+        f"{len(analysis.excluded)} left out (Trials left out, below); "
         f"{analysis.n_samples} samples logged at "
         f"{', '.join(f'{r:g}' for r in analysis.sample_rates_hz) or 'n/a'} Hz.</p>",
         "<h2>Conditions of the study design</h2>",
@@ -885,6 +1028,7 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
     parts += ["<h2>Summary</h2>", _html_table(summary)]
     for note in analysis.notes:
         parts.append(f"<p class='note'>{html.escape(note)}</p>")
+    parts += excluded_section(analysis.excluded)
     parts += ["<h2>Definitions</h2>", DEFINITIONS]
     modes = analysis.modes
     labels = {mode: analysis.label(mode) for mode in modes}

@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from app.analysis.data import open_study
+from app.analysis.data import load_trials, open_study
 from app.analysis.metrics import coordination_side
-from app.analysis.report import analyse
+from app.analysis.report import analyse, exclusion_note, select_trials
 
 #: More combinations of the other keys than this and a curve is their marginal mean.
 MAX_LINES_PER_CONDITION = 4
@@ -217,12 +217,18 @@ def write_sweep_report(
     try:
         combos = combinations_of(conn)
         combo_of = {label: n for n, combo in combos.items() for label in combo["labels"]}
+        # The report's rule (analyse): protocol trials that ran to completion; the rest listed.
+        selection = select_trials(conn, load_trials(conn))
+        analysed = {t.trial_id for t in selection.analysed}
+        excluded = selection.excluded
         per_combo: dict[int, list[int]] = defaultdict(lambda: [0, 0])
-        for label, hit in conn.execute(
-            "SELECT p.label, tg.t_reached IS NOT NULL FROM targets tg "
+        for trial_id, label, hit in conn.execute(
+            "SELECT tr.id, p.label, tg.t_reached IS NOT NULL FROM targets tg "
             "JOIN trials tr ON tr.id = tg.trial_id JOIN sessions s ON s.id = tr.session_id "
             "JOIN participants p ON p.id = s.participant_id"
         ):
+            if int(trial_id) not in analysed:
+                continue
             number = combo_of.get(str(label), 0)
             per_combo[number][0] += int(hit)
             per_combo[number][1] += 1
@@ -260,6 +266,15 @@ def write_sweep_report(
         f"<p>Database <code>{html.escape(str(db))}</code>; design SHA-256 "
         f"<code>{html.escape(design[0] if design else 'none stored')}</code>; varied: "
         f"{html.escape(', '.join(varied))}; {len(combos)} combinations.</p>",
+        *(
+            [
+                f"<p class='note'>{html.escape(note)}</p>",
+                "<h2>Trials left out</h2>",
+                _table_html(excluded),
+            ]
+            if (note := exclusion_note(excluded)) is not None
+            else []
+        ),
         "<h2>Combinations</h2>",
         _table_html(combo_rows),
         "<p>Per participant and condition: the median over targets reached; shown: the mean "

@@ -1,6 +1,6 @@
-"""``wand-teleop report`` on a study with trials in the hybrid modes and a trial switched
-between modes: it analyses the hybrid modes' trials beside the paper's, and leaves the switched
-one out with a note."""
+"""``wand-teleop report`` on a study with protocol trials in the hybrid modes and a practice
+trial switched between modes: it analyses the hybrid modes' trials beside the paper's, and
+leaves the switched one out with a note and a row of the trials left out."""
 
 from __future__ import annotations
 
@@ -19,13 +19,14 @@ _COPY_SAMPLES = """INSERT INTO samples SELECT ?, t, target_index, feedback, ?, h
     WHERE trial_id = ?"""
 
 
-def _copy_trial(conn: sqlite3.Connection, trial_id: int, mode: str) -> int:
-    """A copy of a trial (targets and samples) recorded as ``mode``, as practice."""
+def _copy_trial(conn: sqlite3.Connection, trial_id: int, mode: str, number: int) -> int:
+    """A copy of a trial (targets and samples) recorded as ``mode``, numbered ``number`` (0:
+    practice)."""
     cur = conn.execute(
         "INSERT INTO trials(session_id, mode, trial_number, feedback, t_start, t_end, completed,"
-        " mapping_json) SELECT session_id, ?, 0, feedback, t_start + 1000, t_end + 1000,"
+        " mapping_json) SELECT session_id, ?, ?, feedback, t_start + 1000, t_end + 1000,"
         " completed, ? FROM trials WHERE id = ?",
-        (mode, json.dumps({"mode": mode, "params": {}}), trial_id),
+        (mode, number, json.dumps({"mode": mode, "params": {}}), trial_id),
     )
     new = int(cur.lastrowid or 0)
     columns = [r[1] for r in conn.execute("PRAGMA table_info(targets)") if r[1] not in ("id",)]
@@ -46,9 +47,9 @@ def test_the_report_analyses_hybrid_trials_and_leaves_out_switched_ones(tmp_path
     [(first, session)] = conn.execute(
         "SELECT id, session_id FROM trials WHERE mode = 'direct' ORDER BY id LIMIT 1"
     ).fetchall()
-    velocity = _copy_trial(conn, first, "velocity")
-    scaled = _copy_trial(conn, first, "scaled")
-    switched = _copy_trial(conn, first, "direct")
+    velocity = _copy_trial(conn, first, "velocity", 1)
+    scaled = _copy_trial(conn, first, "scaled", 1)
+    switched = _copy_trial(conn, first, "direct", 0)
     conn.execute(
         "INSERT INTO events(session_id, trial_id, t, kind, detail_json) VALUES (?, ?, 1001.0,"
         " 'mode_changed', ?)",
@@ -60,12 +61,16 @@ def test_the_report_analyses_hybrid_trials_and_leaves_out_switched_ones(tmp_path
     assert main(["report", "--db", str(study.path), "--out", str(out), "--no-progress"]) == 0
     html = (out / "index.html").read_text(encoding="utf-8")
     assert "not analysed (" not in html
-    assert "1 trial(s) switched mapping while running" in html
+    assert "1 trial(s) are left out of every metric" in html
+    assert "practice: 1, mode changed: 1" in html
+    excluded = pd.read_csv(out / "excluded_trials.csv")
+    assert list(excluded["trial_id"]) == [switched]
+    assert list(excluded["reason"]) == ["practice; mode changed"]
     targets = pd.read_csv(out / "targets.csv")
     assert {velocity, scaled, first} <= set(targets["trial_id"])
     assert switched not in set(targets["trial_id"])
     assert set(targets["mode"]) == {"direct", "wand", "scaled", "velocity"}
-    # The paper's four conditions, then the hybrids' (practice trials, with feedback).
+    # The paper's four conditions, then the hybrids' (trials with feedback).
     summary = pd.read_csv(out / "summary.csv")
     assert list(summary["mode"])[:6] == ["direct", "direct", "wand", "wand", "scaled", "velocity"]
     assert (summary["targets"][4:6] == 4).all()

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from app.data.storage import DES_COLUMNS, HAND_COLUMNS, ROB_COLUMNS, Store
@@ -100,6 +101,14 @@ def test_another_mode_and_wand_length_is_a_study_the_report_reads(
     )  # fmt: skip
     assert report.returncode == 0, report.stderr
     assert (tmp_path / "r" / "index.html").is_file()
+    # A replayed trial the hand ended before it finished is left out of the analysis, and said.
+    excluded = pd.read_csv(tmp_path / "r" / "excluded_trials.csv", keep_default_na=False)
+    unfinished = {t.id for t in trials if not t.completed}
+    assert set(excluded["trial_id"]) == unfinished
+    assert set(excluded["reason"]) <= {"stopped"}
+    assert set(excluded["detail"]) <= {"replay: the recorded hand ended first"}
+    analysed = set(pd.read_csv(tmp_path / "r" / "targets.csv")["trial_id"])
+    assert analysed == {t.id for t in trials if t.completed}
 
 
 def test_unknown_participants_and_existing_outputs_are_refused(study: Path, tmp_path: Path) -> None:
