@@ -108,7 +108,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 EXCLUSION_REASONS = {
     "practice": "a practice trial (number 0), outside the protocol",
     "stopped": "ended before its last target was reached (stopped from the console or the "
-    "API, by a fault, or, in a replay, when the recorded hand ended first)",
+    "API, or by a fault)",
     "interrupted": "left open by a process that stopped (a crash or a kill) and closed as "
     "interrupted when the file was next opened",
     "not ended": "no end recorded: still running when the report read the file, or left open "
@@ -196,16 +196,23 @@ TARGET_COLUMNS = (
 
 
 class TrialSelection(NamedTuple):
-    """The trials the report analyses and those it leaves out (``EXCLUDED_COLUMNS``)."""
+    """The trials the report analyses and those it leaves out (``EXCLUDED_COLUMNS``);
+    ``ended_with_hand``: the analysed replayed trials the recorded hand ended before their
+    last target (their reached targets are analysed)."""
 
     analysed: list[TrialInfo]
     excluded: pd.DataFrame
+    ended_with_hand: list[TrialInfo]
 
 
-def exclusion_reasons(trial: TrialInfo, events: Collection[str]) -> tuple[str, ...]:
+def exclusion_reasons(
+    trial: TrialInfo, events: Collection[str], replayed: bool = False
+) -> tuple[str, ...]:
     """Why ``trial`` is not analysed (keys of :data:`EXCLUSION_REASONS`; empty: analysed).
 
-    ``events``: the kinds of the events recorded with the trial's id.
+    ``events``: the kinds of the events recorded with the trial's id. A ``replayed`` trial
+    (``wand-teleop replay``) that ended with the recorded hand is analysed, what it reached:
+    that is the replay's answer ("what would this hand have done"), not a trial cut short.
     """
     reasons: list[str] = []
     if trial.trial_number < 1:
@@ -215,7 +222,7 @@ def exclusion_reasons(trial: TrialInfo, events: Collection[str]) -> tuple[str, .
             reasons.append("interrupted")
         elif trial.t_end is None:
             reasons.append("not ended")
-        else:
+        elif not replayed:
             reasons.append("stopped")
     if "mode_changed" in events:
         reasons.append("mode changed")
@@ -232,16 +239,25 @@ def select_trials(conn: sqlite3.Connection, trials: list[TrialInfo]) -> TrialSel
         "('mode_changed', 'trial_interrupted', 'fault')"
     ):
         events[int(trial_id)].add(str(kind))
+    replayed: set[int] = set()
+    for session_id, text in conn.execute("SELECT id, config_json FROM sessions"):
+        try:
+            config = json.loads(text) if text else {}
+        except ValueError:
+            config = {}
+        if isinstance(config, dict) and config.get("source") == "replay":
+            replayed.add(int(session_id))
     analysed: list[TrialInfo] = []
     left_out: list[tuple[TrialInfo, tuple[str, ...]]] = []
     for trial in trials:
-        reasons = exclusion_reasons(trial, events.get(trial.trial_id, ()))
+        reasons = exclusion_reasons(
+            trial, events.get(trial.trial_id, ()), trial.session_id in replayed
+        )
         if reasons:
             left_out.append((trial, reasons))
         else:
             analysed.append(trial)
     reached: dict[int, tuple[int, int]] = {}
-    replayed: set[int] = set()
     if left_out:
         reached = {
             int(r[0]): (int(r[1]), int(r[2]))
@@ -249,20 +265,11 @@ def select_trials(conn: sqlite3.Connection, trials: list[TrialInfo]) -> TrialSel
                 "SELECT trial_id, count(t_reached), count(*) FROM targets GROUP BY trial_id"
             )
         }
-        for session_id, text in conn.execute("SELECT id, config_json FROM sessions"):
-            try:
-                config = json.loads(text) if text else {}
-            except ValueError:
-                config = {}
-            if isinstance(config, dict) and config.get("source") == "replay":
-                replayed.add(int(session_id))
     rows = []
     for trial, reasons in left_out:
         detail = []
         if "stopped" in reasons and "fault" in events.get(trial.trial_id, ()):
             detail.append("a fault stopped it")
-        elif "stopped" in reasons and trial.session_id in replayed:
-            detail.append("replay: the recorded hand ended first")
         done, total = reached.get(trial.trial_id, (0, 0))
         rows.append(
             (
@@ -276,7 +283,10 @@ def select_trials(conn: sqlite3.Connection, trials: list[TrialInfo]) -> TrialSel
                 "; ".join(detail),
             )
         )
-    return TrialSelection(analysed, pd.DataFrame(rows, columns=list(EXCLUDED_COLUMNS)))
+    ended_with_hand = [t for t in analysed if not t.completed]
+    return TrialSelection(
+        analysed, pd.DataFrame(rows, columns=list(EXCLUDED_COLUMNS)), ended_with_hand
+    )
 
 
 def exclusion_note(excluded: pd.DataFrame) -> str | None:
@@ -309,15 +319,22 @@ def analyse(
     stored designs, else the paper's).
     """
     notes: list[str] = []
-    trials, excluded = select_trials(conn, load_trials(conn))
+    trials, excluded, ended_with_hand = select_trials(conn, load_trials(conn))
     participants = participant_labels(conn)
     if participants_only is not None:
         keep = set(participants_only)
         trials = [t for t in trials if t.participant in keep]
         excluded = excluded[excluded["participant"].isin(keep)].reset_index(drop=True)
+        ended_with_hand = [t for t in ended_with_hand if t.participant in keep]
         participants = [p for p in participants if p in keep]
     if (note := exclusion_note(excluded)) is not None:
         notes.append(note)
+    if ended_with_hand:
+        notes.append(
+            f"{len(ended_with_hand)} replayed trial(s) ended with the recorded hand before "
+            "their last target: the targets they reached are analysed, the others are not "
+            "(what that hand would have done)."
+        )
     labels, paper, design_notes = condition_labels(conn, design)
     notes.extend(design_notes)
     # The design's conditions in its order (the paper's: direct, wand; each figure has a panel

@@ -11,9 +11,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from app.analysis.data import open_study
+from app.analysis.data import TrialInfo, open_study
 from app.analysis.figures import box_stats
-from app.analysis.report import analyse
+from app.analysis.report import analyse, exclusion_reasons
 from app.analysis.synthetic import (
     HAND_OFFSET_M,
     SyntheticStudy,
@@ -221,3 +221,16 @@ def test_box_whiskers_end_on_the_data_not_below_zero() -> None:
     # A single value: everything on it.
     one = box_stats(np.array([3.0]))
     assert one is not None and one["whislo"] == one["whishi"] == one["med"] == 3.0
+
+
+def test_a_replayed_trial_the_recorded_hand_ended_is_analysed_not_stopped() -> None:
+    """A replay answers "what would this hand have done": a trial the recorded hand ended
+    before its last target is that answer; a trial cut short in a live session is not."""
+    cut = TrialInfo(1, 1, 1, "S01", "wand", 2, True, False, 100.0, t_end=40.0)
+    assert exclusion_reasons(cut, ()) == ("stopped",)
+    assert exclusion_reasons(cut, (), replayed=True) == ()
+    open_ = dataclasses.replace(cut, t_end=None)
+    assert exclusion_reasons(open_, (), replayed=True) == ("not ended",)
+    assert exclusion_reasons(cut, ("trial_interrupted",), replayed=True) == ("interrupted",)
+    practice = dataclasses.replace(cut, trial_number=0)
+    assert exclusion_reasons(practice, (), replayed=True) == ("practice",)

@@ -101,14 +101,16 @@ def test_another_mode_and_wand_length_is_a_study_the_report_reads(
     )  # fmt: skip
     assert report.returncode == 0, report.stderr
     assert (tmp_path / "r" / "index.html").is_file()
-    # A replayed trial the hand ended before it finished is left out of the analysis, and said.
-    excluded = pd.read_csv(tmp_path / "r" / "excluded_trials.csv", keep_default_na=False)
+    # A replayed trial the recorded hand ended before its last target is the replay's answer:
+    # analysed (what it reached), not left out as a stopped trial, and the page says so.
     unfinished = {t.id for t in trials if not t.completed}
-    assert set(excluded["trial_id"]) == unfinished
-    assert set(excluded["reason"]) <= {"stopped"}
-    assert set(excluded["detail"]) <= {"replay: the recorded hand ended first"}
+    assert unfinished  # the direct hand through a 30 cm wand misses targets
+    excluded = pd.read_csv(tmp_path / "r" / "excluded_trials.csv", keep_default_na=False)
+    assert excluded.empty
     analysed = set(pd.read_csv(tmp_path / "r" / "targets.csv")["trial_id"])
-    assert analysed == {t.id for t in trials if t.completed}
+    assert analysed == {t.id for t in trials}
+    page = (tmp_path / "r" / "index.html").read_text(encoding="utf-8")
+    assert f"{len(unfinished)} replayed trial(s) ended with the recorded hand" in page
 
 
 def test_unknown_participants_and_existing_outputs_are_refused(study: Path, tmp_path: Path) -> None:
