@@ -939,12 +939,10 @@ class Store:
         feedback_value = _feedback(feedback)
         values = _answers(answers)
         with self._lock, _Transaction(self._conn) as conn:
-            if (
-                conn.execute(
-                    "SELECT 1 FROM participants WHERE id = ?", (participant_id,)
-                ).fetchone()
-                is None
-            ):
+            participant = conn.execute(
+                "SELECT label FROM participants WHERE id = ?", (participant_id,)
+            ).fetchone()
+            if participant is None:
                 raise NotFound(f"no participant with id {participant_id}")
             try:
                 cursor = conn.execute(
@@ -954,7 +952,7 @@ class Store:
                 )
             except sqlite3.IntegrityError as exc:
                 raise DuplicateAnswer(
-                    f"participant {participant_id} already answered the questionnaire for "
+                    f"participant {participant['label']} already answered the questionnaire for "
                     f"{mode_value} mode {'with' if feedback_value else 'without'} feedback"
                 ) from exc
             return int(cursor.lastrowid or 0)

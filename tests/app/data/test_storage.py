@@ -146,7 +146,9 @@ def test_questionnaire_round_trip_and_duplicates(tmp_path: Path) -> None:
         qid = store.add_questionnaire(pid, "wand", True, [-3, -2, 0, 1, 2, 3])
         store.add_questionnaire(pid, "wand", False, [0] * 6)
         store.add_questionnaire(pid, "direct", True, np.array([1, 1, 1, 1, 1, 1]))
-        with pytest.raises(DuplicateAnswer, match="already answered"):
+        # The participant by their label (P01), not the database's id (1).
+        match = "^participant P01 already answered the questionnaire for wand mode with feedback$"
+        with pytest.raises(DuplicateAnswer, match=match):
             store.add_questionnaire(pid, "wand", True, [1] * 6)
         rows = store.questionnaires(pid)
         assert [(r.mode, r.feedback) for r in rows] == [
