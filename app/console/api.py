@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -33,6 +34,7 @@ from pydantic import (
     Field,
     StrictBool,
     ValidationError,
+    field_validator,
     model_validator,
 )
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -65,6 +67,12 @@ WEB_ASSETS = Path(__file__).resolve().parents[2] / "web_assets"
 #: The frames a pose may be given in; each is converted to the world frame W on arrival.
 FrameName = Literal["world", "tracker", "headset", "robot_base"]
 ModeName = Literal["direct", "wand", "scaled", "velocity"]
+
+#: The rule of a hand source's name, the same wherever a name arrives (a pose's, a stream's,
+#: PUT /api/hand-source): a source the hand is given to must be one that can send poses.
+SOURCE_PATTERN = r"^[A-Za-z0-9_.:\-]+$"
+SOURCE_MAX_LENGTH = 64
+_SOURCE_NAME = re.compile(SOURCE_PATTERN)
 
 Vector3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Quaternion = Annotated[list[float], Field(min_length=4, max_length=4)]
@@ -101,8 +109,8 @@ class PoseIn(_Edge):
     source: str = Field(
         default="api",
         min_length=1,
-        max_length=64,
-        pattern=r"^[A-Za-z0-9_.:\-]+$",
+        max_length=SOURCE_MAX_LENGTH,
+        pattern=SOURCE_PATTERN,
         description="Name of the hand source (one drives at a time; see PUT /api/hand-source).",
     )
     matrix: Matrix4 | None = Field(
@@ -147,8 +155,8 @@ class StreamPoseIn(PoseIn):
     source: str | None = Field(  # type: ignore[assignment]
         default=None,
         min_length=1,
-        max_length=64,
-        pattern=r"^[A-Za-z0-9_.:\-]+$",
+        max_length=SOURCE_MAX_LENGTH,
+        pattern=SOURCE_PATTERN,
         description="Name of the hand source; without one, each WebSocket connection is a "
         "source of its own (`ws:<n>`), so two unnamed streams never share the hand.",
     )
@@ -240,10 +248,27 @@ Label = Annotated[
 class HandSourceIn(_Edge):
     source: str | None = Field(
         default=None,
-        max_length=80,
+        min_length=1,
+        max_length=SOURCE_MAX_LENGTH,
+        pattern=SOURCE_PATTERN,
         description="The source that drives the hand from now on (`api`, a stream's name, "
-        "`gizmo:<client id>`); null: whichever sends next.",
+        "`gizmo:<client id>`), named as a pose names its source (letters, digits, `_.:-`, at "
+        "most 64 characters); null: whichever sends next.",
     )
+
+    @field_validator("source", mode="before")
+    @classmethod
+    def _a_name_poses_can_carry(cls, value: Any) -> Any:
+        # The schema's constraints say the same; this says it in words, before they run.
+        if isinstance(value, str) and not (
+            len(value) <= SOURCE_MAX_LENGTH and _SOURCE_NAME.fullmatch(value)
+        ):
+            shown = value if len(value) <= SOURCE_MAX_LENGTH else value[:SOURCE_MAX_LENGTH] + "…"
+            raise ValueError(
+                f"{shown!r} is no source a pose can name: a hand source is 1 to "
+                f"{SOURCE_MAX_LENGTH} letters, digits, '_', '.', ':' or '-'"
+            )
+        return value
 
 
 class ParticipantIn(_Edge):

@@ -464,3 +464,26 @@ def test_one_hand_source_at_a_time(runtime: Runtime, client: TestClient) -> None
     assert r.status_code == 200 and r.json()["hand_source"] == "tracker-b"
     assert client.post("/api/pose", json={**start, "source": "tracker-b"}).status_code == 200
     assert client.post("/api/pose", json={**start, "source": "tracker-a"}).status_code == 409
+
+
+def test_the_hand_source_is_only_a_name_a_pose_can_carry(
+    runtime: Runtime, client: TestClient
+) -> None:
+    start = pose_body(runtime.layout.T_world_hand_start)
+    assert client.post("/api/pose", json={**start, "source": "tracker-a"}).status_code == 200
+    for name in ("bad name!", "x" * 65, "t" * 80, "", "gizmo:<1>"):
+        r = client.put("/api/hand-source", json={"source": name})
+        assert r.status_code == 422, name
+        assert r.json()["errors"][0]["loc"] == ["body", "source"], name
+        assert r.json()["detail"].startswith("source: "), name
+        assert (
+            "is no source a pose can name: a hand source is 1 to 64 letters" in (r.json()["detail"])
+        ), name
+        # Nothing moved: the hand is still the source's that had it, and it still drives.
+        assert client.get("/api/state").json()["hand_source"] == "tracker-a", name
+        assert client.post("/api/pose", json={**start, "source": "tracker-a"}).status_code == 200
+    longest = "a" * 64  # the longest name a pose may carry
+    r = client.put("/api/hand-source", json={"source": longest})
+    assert r.status_code == 200 and r.json()["hand_source"] == longest
+    assert client.post("/api/pose", json={**start, "source": longest}).status_code == 200
+    assert client.put("/api/hand-source", json={"source": None}).status_code == 200
