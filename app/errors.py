@@ -57,6 +57,27 @@ class DuplicateAnswer(WandError):
     """A questionnaire for this participant, mode and feedback condition already exists."""
 
 
+class QuestionnaireNotDue(WandError):
+    """A questionnaire for a condition the participant does not owe now (a condition they have
+    not run yet, or one outside their protocol): storing it would block the real one later.
+
+    Attributes:
+        participant: the participant's label.
+        condition: the condition asked about, as ``"<mode>, feedback shown|removed"``.
+        due: the conditions whose questionnaire is due now, in the same words (may be empty).
+    """
+
+    def __init__(self, participant: str, condition: str, due: list[str]) -> None:
+        self.participant = participant
+        self.condition = condition
+        self.due = list(due)
+        owed = "; ".join(self.due) if self.due else "none"
+        super().__init__(
+            f"the questionnaire for {condition} is not due for {participant}: its trials are "
+            f"not done yet or it is not in their protocol; due now: {owed}"
+        )
+
+
 class SessionStateError(WandError):
     """A command that the session cannot carry out in its current state.
 

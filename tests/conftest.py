@@ -62,6 +62,26 @@ def _port_open(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
+def seed_participant(db: Path, label: str, index: int, steps: int, questionnaires: int = 0) -> None:
+    """Participant ``label`` (index ``index``) in database ``db`` with the first ``steps``
+    protocol trials completed in one ended session and the first ``questionnaires`` of their
+    protocol's questionnaires answered (all zeros), as a serve before this one left it."""
+    from app.data.storage import Recorder, Store
+    from app.experiment.protocol import Protocol
+
+    protocol = Protocol.for_participant(index)
+    with Recorder(db) as rec:
+        pid = rec.ensure_participant(label, index)
+        sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
+        for i, spec in enumerate(protocol.trials[:steps]):
+            trial = rec.start_trial(sid, spec.mode, spec.number, spec.feedback, float(i))
+            rec.end_trial(trial, i + 0.5, True)
+        rec.end_session(sid)
+    with Store(db) as store:
+        for due in protocol.questionnaires_due[:questionnaires]:
+            store.add_questionnaire(pid, due.condition.mode, due.condition.feedback, [0] * 6)
+
+
 @dataclass
 class ServeProcess:
     """A running ``serve``: its URLs, database and process (output in ``log_path``)."""

@@ -51,6 +51,7 @@ from app.errors import (
     InvalidParameter,
     InvalidPose,
     NotFound,
+    QuestionnaireNotDue,
     RegistrationError,
     RequestTooLarge,
     SessionStateError,
@@ -400,7 +401,11 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     401: {**_ERROR, "description": "Access token missing or wrong."},
     403: {**_ERROR, "description": "Cross-origin request, or a token without this right."},
     404: {**_ERROR, "description": "No such participant."},
-    409: {**_ERROR, "description": "Not possible in the session's state, or a duplicate."},
+    409: {
+        **_ERROR,
+        "description": "Not possible in the session's state, a duplicate, or a questionnaire "
+        "that is not due.",
+    },
     413: {**_ERROR, "description": "Request body too large."},
     415: {**_ERROR, "description": "The body is not application/json."},
     422: {**_ERROR, "description": "Invalid input: a field, a pose or an answer."},
@@ -427,7 +432,7 @@ def _status_of(exc: WandError) -> int:
         return 503
     if isinstance(exc, RequestTooLarge):
         return 413
-    if isinstance(exc, DuplicateAnswer | SessionStateError | SourceConflict):
+    if isinstance(exc, DuplicateAnswer | QuestionnaireNotDue | SessionStateError | SourceConflict):
         return 409
     if isinstance(exc, NotFound):
         return 404
@@ -679,7 +684,7 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
 
     @api.post("/questionnaires", status_code=201, response_model=QuestionnaireOut)
     def post_questionnaire(body: QuestionnaireIn) -> QuestionnaireOut:
-        """Store one questionnaire (one per participant, mode and feedback condition)."""
+        """Store one due questionnaire (one per participant, mode and feedback condition)."""
         row = host.add_questionnaire(body.participant, body.mode, body.feedback, body.answers)
         return QuestionnaireOut(**row)
 
@@ -687,12 +692,12 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
     def get_due_questionnaire() -> QuestionnaireDue:
         """The condition the tablet asks about: the due questionnaire's, else the current one."""
         state = host.state()
-        due = state.get("questionnaire_due")
+        due = host.questionnaires_due(state["participant"])
         if due:
             return QuestionnaireDue(
                 participant=state["participant"],
-                mode=due["mode"],
-                feedback=due["feedback"],
+                mode=due[0].mode.value,
+                feedback=due[0].feedback,
                 due=True,
             )
         return QuestionnaireDue(

@@ -8,7 +8,6 @@ session; what they show comes from :meth:`Runtime.snapshot`. The session clock i
 
 from __future__ import annotations
 
-import contextlib
 import os
 import sys
 import threading
@@ -31,6 +30,7 @@ from app.errors import (
     Faulted,
     InputError,
     NotFound,
+    QuestionnaireNotDue,
     SessionStateError,
     StorageError,
     ViewFailed,
@@ -39,7 +39,7 @@ from app.experiment.design import Design, load_design
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
 from app.experiment.layout import Layout, default_layout
 from app.experiment.loop import ControlLoop
-from app.experiment.mapping import MappingParams, Mode
+from app.experiment.mapping import MappingParams, Mode, parse_mode
 from app.experiment.protocol import TRIALS_PER_MODE, Condition, Protocol, TrialSpec
 from app.experiment.registration import FrameRegistry, Registration
 from app.experiment.session import (
@@ -425,11 +425,7 @@ class Runtime:
             completed, answered = self._progress(participant_id, protocol)
         done = set(completed)
         next_step = next((spec for spec in protocol.trials if spec not in done), None)
-        owed = sum(
-            1
-            for due in protocol.questionnaires_due
-            if due.after in done and due.condition not in set(answered)
-        )
+        owed = len(protocol.next_step(completed, answered).questionnaires)
         return ParticipantProgress(
             label,
             participant_id is not None,
@@ -819,20 +815,54 @@ class Runtime:
         }
 
     # --- questionnaires -------------------------------------------------------------------------
+    def questionnaires_due(self, participant: str) -> tuple[Condition, ...]:
+        """The questionnaires participant ``participant`` owes now, the oldest first (empty:
+        none). The one rule behind ``GET /api/questionnaires/due`` and the refusal of an undue
+        questionnaire: the current participant's are the session's (it knows a trial that just
+        ended before the database does); anyone else's follow from the database, by the same
+        protocol rule (due after their trial, until answered).
+
+        Raises:
+            NotFound: no participant with this label.
+        """
+        session = self.session
+        if participant == session.participant_label:
+            return session.questionnaires_due()
+        p = self.store.participant(participant)
+        protocol = self.design.protocol(p.participant_index)
+        completed, answered = self._progress(p.id, protocol)
+        return protocol.next_step(completed, answered).questionnaires
+
     def add_questionnaire(
         self, participant: str, mode: str, feedback: bool, answers: Sequence[int]
     ) -> dict[str, Any]:
-        """Store one questionnaire; raises NotFound, InvalidAnswer or DuplicateAnswer."""
+        """Store one questionnaire, if it is due (:meth:`questionnaires_due`).
+
+        Raises:
+            NotFound: no participant with this label.
+            InvalidAnswer: an answer outside the scale.
+            DuplicateAnswer: this condition's questionnaire is answered already.
+            QuestionnaireNotDue: not due (a condition not run yet, or not in the protocol):
+                stored, it would block the real questionnaire later and enter the report.
+        """
         p = self.store.participant(participant)
-        qid = self.store.add_questionnaire(p.id, mode, feedback, answers)
-        session = self.session
-        if (
-            session.participant_label == p.label
-            and session.snapshot().state is SessionState.QUESTIONNAIRE_DUE
-        ):
-            # Answered ahead of time (not due yet): stored, nothing to acknowledge.
-            with contextlib.suppress(SessionStateError):
-                session.acknowledge_questionnaire(mode, feedback)
+        condition = Condition(parse_mode(mode), bool(feedback))
+        # The lock keeps the participant (and so the session) from changing between the check
+        # and the acknowledgement.
+        with self._lock:
+            due = self.questionnaires_due(p.label)
+            answered = any(
+                (q.mode, q.feedback) == (condition.mode.value, condition.feedback)
+                for q in self.store.questionnaires(p.id)
+            )
+            if condition not in due and not answered:  # answered: the store says so (409)
+                raise QuestionnaireNotDue(
+                    p.label, condition.describe(), [c.describe() for c in due]
+                )
+            qid = self.store.add_questionnaire(p.id, mode, feedback, answers)
+            session = self.session
+            if session.participant_label == p.label:
+                session.acknowledge_questionnaire(condition.mode, condition.feedback)
         row = next(q for q in self.store.questionnaires(p.id) if q.id == qid)
         return self._questionnaire_json(p.label, row)
 

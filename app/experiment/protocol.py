@@ -73,6 +73,10 @@ class Condition(NamedTuple):
     mode: Mode
     feedback: bool
 
+    def describe(self) -> str:
+        """In words, as the questionnaire page says it: "direct, feedback removed"."""
+        return f"{self.mode.value}, feedback {'shown' if self.feedback else 'removed'}"
+
 
 class QuestionnaireDue(NamedTuple):
     """A questionnaire and the trial after which it becomes due."""

@@ -1282,6 +1282,12 @@ class Session:
         """The fault the session is in (None: none)."""
         return self._fault
 
+    def questionnaires_due(self) -> tuple[Condition, ...]:
+        """The questionnaires due now, the oldest first (empty: none); the snapshot's
+        ``questionnaire_due`` is the first of them."""
+        with self._lock:
+            return tuple(self._pending_q)
+
     def acknowledge_questionnaire(
         self, mode: Mode | str | None = None, feedback: bool | None = None
     ) -> Condition:

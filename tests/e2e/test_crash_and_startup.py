@@ -21,9 +21,16 @@ import httpx
 import numpy as np
 import pytest
 
-from app.data.storage import Recorder, Store
+from app.data.storage import Store
 from app.experiment.protocol import Protocol
-from tests.conftest import REPO, ServeProcess, free_port, mounted_tmpfs, start_serve
+from tests.conftest import (
+    REPO,
+    ServeProcess,
+    free_port,
+    mounted_tmpfs,
+    seed_participant,
+    start_serve,
+)
 from tests.conftest import wait_for as shared_wait_for
 
 pytestmark = pytest.mark.e2e
@@ -54,21 +61,6 @@ def _one_line(stderr: str) -> str:
     return lines[0]
 
 
-def _seed(db: Path, label: str, index: int, steps: int, questionnaires: int = 0) -> None:
-    """Participant ``label`` with the first ``steps`` protocol trials completed."""
-    protocol = Protocol.for_participant(index)
-    with Recorder(db) as rec:
-        pid = rec.ensure_participant(label, index)
-        sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
-        for i, spec in enumerate(protocol.trials[:steps]):
-            trial = rec.start_trial(sid, spec.mode, spec.number, spec.feedback, float(i))
-            rec.end_trial(trial, i + 0.5, True)
-        rec.end_session(sid)
-    with Store(db) as store:
-        for due in protocol.questionnaires_due[:questionnaires]:
-            store.add_questionnaire(pid, due.condition.mode, due.condition.feedback, [0] * 6)
-
-
 @pytest.fixture
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
     """A 4 MiB tmpfs mounted for this test (unmounted after)."""
@@ -84,8 +76,8 @@ def test_kill_9_mid_trial_loses_at_most_100_ms_and_never_the_protocol_place(
 ) -> None:
     db = tmp_path / "study.sqlite"
     steps = Protocol.for_participant(0).trials
-    _seed(db, "P01", 0, steps=3)
-    _seed(db, "P03", 2, steps=14, questionnaires=4)
+    seed_participant(db, "P01", 0, steps=3)
+    seed_participant(db, "P03", 2, steps=14, questionnaires=4)
 
     # The flag: P01 continues at the 4th step, from the database.
     (tmp_path / "a").mkdir()

@@ -26,6 +26,7 @@ from app.console.server import VIEW_NICE, VIEW_THREAD_NAME
 from app.data.storage import Store
 from app.experiment.frames import position_wxyz_from_se3, se3_from_position_wxyz
 from app.experiment.mapping import DirectMapping, WandMapping
+from tests.conftest import seed_participant
 
 pytestmark = pytest.mark.e2e
 
@@ -292,20 +293,37 @@ def test_malformed_poses_are_refused_and_the_robot_does_not_move(
 ANSWERS = [1, 2, 3, -1, 0, 2]
 
 
-def test_questionnaire_submitted_and_read_back(api: httpx.Client) -> None:
+def test_questionnaire_submitted_and_read_back(
+    api: httpx.Client, tmp_path: Path, serve_factory: Callable[..., Any]
+) -> None:
+    # This module's participant has done no trial: it owes no questionnaire, and one is refused.
     label = state(api)["participant"]
-    body = {
-        "participant": label,
-        "mode": "direct",
-        "feedback": True,
-        "answers": ANSWERS,
-    }
-    response = api.post("/api/questionnaires", json=body)
-    assert response.status_code == 201, response.text
-    rows = api.get("/api/questionnaires", params={"participant": label}).json()
-    assert [(r["mode"], r["feedback"], r["answers"]) for r in rows] == [("direct", True, ANSWERS)]
-    assert api.post("/api/questionnaires", json=body).status_code == 409
-    assert api.post("/api/questionnaires", json=dict(body, answers=[9] * 6)).status_code == 422
+    undue = {"participant": label, "mode": "direct", "feedback": True, "answers": ANSWERS}
+    refused = api.post("/api/questionnaires", json=undue)
+    assert refused.status_code == 409 and "due now: none" in refused.json()["detail"]
+    assert api.get("/api/questionnaires", params={"participant": label}).json() == []
+    # A participant who did every trial in an earlier serve owes their four, in order.
+    db = tmp_path / "done.sqlite"
+    seed_participant(db, "Q01", 0, steps=14)
+    served = serve_factory("--db", str(db), "--participant", "Q01")
+    with httpx.Client(base_url=served.api_url, timeout=10.0) as done:
+        answered = []
+        for _ in range(4):
+            due = done.get("/api/questionnaires/due").json()
+            assert due["participant"] == "Q01" and due["due"] is True, due
+            body = {"participant": "Q01", "mode": due["mode"], "feedback": due["feedback"]}
+            response = done.post("/api/questionnaires", json={**body, "answers": ANSWERS})
+            assert response.status_code == 201, response.text
+            answered.append((due["mode"], due["feedback"], ANSWERS))
+            again = done.post("/api/questionnaires", json={**body, "answers": ANSWERS})
+            assert again.status_code == 409
+            assert again.json()["detail"].startswith("participant Q01 already answered")
+        assert len({(mode, feedback) for mode, feedback, _ in answered}) == 4
+        rows = done.get("/api/questionnaires", params={"participant": "Q01"}).json()
+        assert [(r["mode"], r["feedback"], r["answers"]) for r in rows] == answered
+        assert done.get("/api/questionnaires/due").json()["due"] is False
+        assert state(done)["state"] == "finished"
+        assert done.post("/api/questionnaires", json=dict(body, answers=[9] * 6)).status_code == 422
 
 
 def test_sigterm_stops_serve_cleanly_and_leaves_the_database_consistent(

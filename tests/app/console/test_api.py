@@ -221,24 +221,81 @@ def test_mode_feedback_estop_and_rearm(runtime: Runtime, client: TestClient) -> 
 ANSWERS = [3, -3, 0, 1, 2, -1]
 
 
+def done_every_trial(runtime: Runtime, label: str, select: bool = True) -> list[dict[str, Any]]:
+    """Participant ``label`` (new, the next index) with every protocol trial completed in an
+    earlier session, selected unless ``select`` is false: the protocol's questionnaires are
+    due; their conditions ({mode, feedback}) in the order they are due."""
+    index = len(runtime.store.participants())
+    protocol = runtime.design.protocol(index)
+    rec = runtime.recorder
+    pid = rec.ensure_participant(label, index)
+    sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
+    for i, spec in enumerate(protocol.trials):
+        trial = rec.start_trial(sid, spec.mode, spec.number, spec.feedback, float(i))
+        rec.end_trial(trial, i + 0.5, True)
+    rec.end_session(sid)
+    if select:
+        runtime.set_participant(label)
+    return [
+        {"mode": d.condition.mode.value, "feedback": d.condition.feedback}
+        for d in protocol.questionnaires_due
+    ]
+
+
 def test_questionnaires_round_trip(runtime: Runtime, client: TestClient) -> None:
-    body = {
-        "participant": "P01",
-        "mode": "wand",
-        "feedback": False,
-        "answers": ANSWERS,
-    }
+    due = done_every_trial(runtime, "P02")
+    body = {"participant": "P02", **due[0], "answers": ANSWERS}
     response = client.post("/api/questionnaires", json=body)
     assert response.status_code == 201, response.text
-    assert client.post("/api/questionnaires", json=body).status_code == 409
-    rows = client.get("/api/questionnaires", params={"participant": "P01"}).json()
-    assert [(r["mode"], r["feedback"], r["answers"]) for r in rows] == [("wand", False, ANSWERS)]
+    duplicate = client.post("/api/questionnaires", json=body)
+    assert duplicate.status_code == 409
+    # The participant's label, not the database's id.
+    assert duplicate.json()["detail"].startswith("participant P02 already answered")
+    rows = client.get("/api/questionnaires", params={"participant": "P02"}).json()
+    assert [(r["mode"], r["feedback"], r["answers"]) for r in rows] == [
+        (due[0]["mode"], due[0]["feedback"], ANSWERS)
+    ]
     for answers in ([4, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0], [0.5, 0, 0, 0, 0, 0]):
-        bad = dict(body, feedback=True, answers=answers)
+        bad = dict(body, **due[1], answers=answers)
         assert client.post("/api/questionnaires", json=bad).status_code == 422
     unknown = dict(body, participant="P99")
     assert client.post("/api/questionnaires", json=unknown).status_code == 404
     assert len(client.get("/api/questionnaires").json()) == 1
+
+
+def test_a_questionnaire_that_is_not_due_is_refused_saying_what_is_due(
+    runtime: Runtime, client: TestClient
+) -> None:
+    # P01 (selected, no trial done) and P02 (known, no trial done) owe nothing.
+    assert client.put("/api/participant", json={"label": "P02"}).status_code == 200
+    assert client.put("/api/participant", json={"label": "P01"}).status_code == 200
+    for participant, mode, feedback in (("P02", "velocity", False), ("P01", "direct", True)):
+        body = {"participant": participant, "mode": mode, "feedback": feedback, "answers": [0] * 6}
+        r = client.post("/api/questionnaires", json=body)
+        assert r.status_code == 409, body
+        shown = "shown" if feedback else "removed"
+        assert r.json()["detail"] == (
+            f"the questionnaire for {mode}, feedback {shown} is not due for {participant}: its "
+            "trials are not done yet or it is not in their protocol; due now: none"
+        )
+    assert client.get("/api/questionnaires").json() == []
+    assert runtime.state()["state"] == "idle"
+    # P03 is done with every trial (P01 still selected): theirs are due, from the database;
+    # a condition outside their protocol is refused, naming the ones due.
+    due = done_every_trial(runtime, "P03", select=False)
+    r = client.post(
+        "/api/questionnaires",
+        json={"participant": "P03", "mode": "velocity", "feedback": True, "answers": [0] * 6},
+    )
+    assert r.status_code == 409
+    words = [f"{d['mode']}, feedback {'shown' if d['feedback'] else 'removed'}" for d in due]
+    assert r.json()["detail"].endswith("due now: " + "; ".join(words))
+    for condition in due:
+        body = {"participant": "P03", **condition, "answers": [1] * 6}
+        assert client.post("/api/questionnaires", json=body).status_code == 201, condition
+    rows = client.get("/api/questionnaires", params={"participant": "P03"}).json()
+    assert [{"mode": r["mode"], "feedback": r["feedback"]} for r in rows] == due
+    assert client.get("/api/participants/P03/progress").json()["questionnaires_owed"] == 0
 
 
 def test_the_questionnaire_page_is_self_contained(client: TestClient) -> None:
@@ -280,22 +337,17 @@ def test_booleans_are_json_booleans_only_and_errors_have_one_shape(
 
 
 def test_answers_may_be_integral_json_numbers_and_labels_follow_the_rule(
-    client: TestClient,
+    runtime: Runtime, client: TestClient
 ) -> None:
-    body = {
-        "participant": "P01",
-        "mode": "wand",
-        "feedback": True,
-        "answers": [1.0, 2, 3, 0, -1, -3],
-    }
+    due = done_every_trial(runtime, "P02")
+    body = {"participant": "P02", **due[0], "answers": [1.0, 2, 3, 0, -1, -3]}
     assert client.post("/api/questionnaires", json=body).json()["answers"] == [1, 2, 3, 0, -1, -3]
-    assert (
-        client.post("/api/questionnaires", json={**body, "answers": [1.5] * 6}).status_code == 422
-    )
-    hostile = {**body, "feedback": False, "participant": "<b>x</b>"}
+    again = {**body, **due[1], "answers": [1.5] * 6}
+    assert client.post("/api/questionnaires", json=again).status_code == 422
+    hostile = {**body, **due[1], "participant": "<b>x</b>"}
     assert client.post("/api/questionnaires", json=hostile).status_code == 422
     assert client.put("/api/participant", json={"label": "=1+1"}).status_code == 422
-    assert client.get("/api/state").json()["participant"] == "P01"
+    assert client.get("/api/state").json()["participant"] == "P02"
 
 
 def test_a_wrong_method_names_every_method_of_the_path(client: TestClient) -> None:
@@ -305,9 +357,20 @@ def test_a_wrong_method_names_every_method_of_the_path(client: TestClient) -> No
     assert client.delete("/api/state").headers["allow"] == "GET"
 
 
-def test_the_due_questionnaire_names_the_condition(client: TestClient) -> None:
+def test_the_due_questionnaire_names_the_condition(runtime: Runtime, client: TestClient) -> None:
     due = client.get("/api/questionnaires/due").json()
     assert due == {"participant": "P01", "mode": "direct", "feedback": True, "due": False}
+    # What the tablet's page does: answer what is due, ask again, answer the next one.
+    owed = done_every_trial(runtime, "P02")
+    assert len(owed) == 4
+    for condition in owed:
+        due = client.get("/api/questionnaires/due").json()
+        assert due == {"participant": "P02", **condition, "due": True}
+        body = {"participant": "P02", **condition, "answers": [0] * 6}
+        assert client.post("/api/questionnaires", json=body).status_code == 201, condition
+    due = client.get("/api/questionnaires/due").json()
+    assert due["participant"] == "P02" and due["due"] is False
+    assert runtime.state()["state"] == "finished"
 
 
 # --- issue 11: faults, request limits, e-stop, plausibility, one source ---------------------
