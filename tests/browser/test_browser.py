@@ -175,34 +175,87 @@ def dark_blue_pixels(path: Path) -> int:
     return int(mask.sum())
 
 
+def _owing_every_questionnaire(runtime: Any, label: str) -> list[tuple[str, bool]]:
+    """Participant ``label`` with every protocol trial completed in an earlier session,
+    selected: their questionnaires are due; the conditions (mode, feedback) in order."""
+    index = len(runtime.store.participants())
+    protocol = runtime.design.protocol(index)
+    rec = runtime.recorder
+    pid = rec.ensure_participant(label, index)
+    sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
+    for i, spec in enumerate(protocol.trials):
+        trial = rec.start_trial(sid, spec.mode, spec.number, spec.feedback, float(i))
+        rec.end_trial(trial, i + 0.5, True)
+    rec.end_session(sid)
+    runtime.set_participant(label)
+    return [(d.condition.mode.value, d.condition.feedback) for d in protocol.questionnaires_due]
+
+
+def _answer(page: Any, answers: list[int]) -> None:
+    for n, value in enumerate(answers, start=1):
+        suffix = f"m{-value}" if value < 0 else str(value)
+        page.click(f"label[for=q{n}_{suffix}]")  # the large touch target, not the radio dot
+
+
+def _shows(page: Any, participant: str, mode: str, feedback: bool) -> None:
+    """Wait until the form shows this condition, as the one due."""
+    words = f"Due now: {participant}, {mode}, feedback {'shown' if feedback else 'removed'}."
+    page.wait_for_function(
+        "([p, m, f, words]) => document.getElementById('participant').value === p"
+        " && document.getElementById('mode').value === m"
+        " && document.getElementById('feedback').value === f"
+        " && document.getElementById('due').textContent === words",
+        arg=[participant, mode, "true" if feedback else "false", words],
+        timeout=WAIT_S * 1000,
+    )
+
+
 def test_questionnaire_form_is_filled_and_submitted(console: Console, browser_context: Any) -> None:
     OUTPUT.mkdir(parents=True, exist_ok=True)
     page = browser_context.new_page()
     page.goto(console.tablet_link)  # the tablet's own link: the questionnaire and nothing else
+    # B01 has done no trial: the page says nothing is due (and shows the current condition).
     page.wait_for_function("document.getElementById('participant').value === 'B01'")
-    page.select_option("#mode", "wand")
-    page.select_option("#feedback", "false")
-    answers = [-3, -1, 0, 1, 2, 3]
-    for n, value in enumerate(answers, start=1):
-        suffix = f"m{-value}" if value < 0 else str(value)
-        page.click(f"label[for=q{n}_{suffix}]")  # the large touch target, not the radio dot
-    page.screenshot(path=str(OUTPUT / "questionnaire_filled.png"), full_page=True)
-    page.click("#submit")
-    page.wait_for_selector("#status.ok")
-    assert "saved" in page.inner_text("#status")
-    page.screenshot(path=str(OUTPUT / "questionnaire_submitted.png"), full_page=True)
-    rows = httpx.get(
-        f"{console.api_url}/api/questionnaires", params={"participant": "B01"}, headers=console.auth
-    ).json()
-    assert [(r["mode"], r["feedback"], r["answers"]) for r in rows] == [("wand", False, answers)]
-    # A second submission of the same condition is refused and says why.
-    for n, value in enumerate(answers, start=1):
-        suffix = f"m{-value}" if value < 0 else str(value)
-        page.click(f"label[for=q{n}_{suffix}]")
-    page.click("#submit")
-    page.wait_for_selector("#status.error")
-    assert "already answered" in page.inner_text("#status")
-    page.close()
+    page.wait_for_function("document.getElementById('due').textContent.startsWith('No quest')")
+    assert page.inner_text("#due") == (
+        "No questionnaire is due now for B01. Wait for the console to say one is due."
+    )
+    # B02 finished every trial: the page, asking again, shows the first due condition.
+    due = _owing_every_questionnaire(console.runtime, "B02")
+    try:
+        _shows(page, "B02", *due[0])
+        answers = [[-3, -1, 0, 1, 2, 3], [2, 2, 1, 0, -1, -2]]
+        _answer(page, answers[0])
+        page.screenshot(path=str(OUTPUT / "questionnaire_filled.png"), full_page=True)
+        page.click("#submit")
+        page.wait_for_selector("#status.ok")
+        assert "saved" in page.inner_text("#status")
+        # Once saved, the page asks what is due and shows the next condition: it is saved too.
+        _shows(page, "B02", *due[1])
+        page.screenshot(path=str(OUTPUT / "questionnaire_submitted.png"), full_page=True)
+        assert page.eval_on_selector_all(".scale input:checked", "els => els.length") == 0
+        _answer(page, answers[1])
+        page.click("#submit")
+        _shows(page, "B02", *due[2])  # saved (the rows below), and the third one is shown
+        rows = httpx.get(
+            f"{console.api_url}/api/questionnaires",
+            params={"participant": "B02"},
+            headers=console.auth,
+        ).json()
+        assert [(r["mode"], r["feedback"], r["answers"]) for r in rows] == [
+            (*due[0], answers[0]),
+            (*due[1], answers[1]),
+        ]
+        # The researcher picks an answered condition by hand: refused, and the page says why.
+        page.select_option("#mode", due[0][0])
+        page.select_option("#feedback", "true" if due[0][1] else "false")
+        _answer(page, answers[0])
+        page.click("#submit")
+        page.wait_for_selector("#status.error")
+        assert "participant B02 already answered" in page.inner_text("#status")
+    finally:
+        page.close()
+        console.runtime.set_participant("B01")  # the other tests run B01's trials
 
 
 def _wait_until(done: Any) -> None:
