@@ -479,6 +479,8 @@ class Panel:
         # The last trial's summary while none runs: during the next trial the plot needs the
         # room (at 1280x800 it was pushed below the screen's edge).
         summary = "" if view.trial_running else summary_words(view.last_trial)
+        if not view.trial_running and view.last_trial is None and view.interrupted_note:
+            summary = view.interrupted_note  # until a trial of this run ends
         self._set(self.summary, markdown_literal(summary))
         self._set(self.hand_line, self._hand(view))
         dwell = round(float(np.clip(view.dwell_fraction * 100.0, 0.0, 100.0)), 0)

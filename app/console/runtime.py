@@ -160,6 +160,9 @@ class ViewState:
     #: The wand's length now and the length it slides to (m).
     wand_length_m: float = 0.45
     wand_length_target_m: float = 0.45
+    #: What this start found left open by a process that stopped (a crash, a kill), in words
+    #: ("" : nothing): shown until a trial of this run ends.
+    interrupted_note: str = ""
 
 
 @dataclass(frozen=True)
@@ -258,6 +261,7 @@ class Runtime:
         except BaseException:
             self.recorder.close()
             raise
+        self.interrupted_note = self._interrupted_words()
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._loop_thread: threading.Thread | None = None
@@ -588,6 +592,25 @@ class Runtime:
         }
         return out
 
+    def _interrupted_words(self) -> str:
+        """The trials this start closed as interrupted, for the panel ("": none)."""
+        ids = set(self.recorder.interrupted.trials)
+        if not ids:
+            return ""
+        sessions = {s.id: s.participant_id for s in self.store.sessions()}
+        labels = {p.id: p.label for p in self.store.participants()}
+        named = [
+            f"{labels.get(sessions.get(t.session_id, -1), '?')} "
+            + ("practice" if t.trial_number == 0 else f"{t.mode} trial {t.trial_number}")
+            for t in self.store.trials()
+            if t.id in ids
+        ]
+        return (
+            "The last run stopped during a trial (a crash or a kill): "
+            + ", ".join(named)
+            + " closed as interrupted, kept as not completed (a protocol trial runs again)."
+        )
+
     def storage_state(self) -> dict[str, Any]:
         """The recorder's health (``app.data.storage.StorageHealth``) and what this start
         closed as interrupted: GET /api/state's ``storage``."""
@@ -675,6 +698,7 @@ class Runtime:
             questionnaire_due=questionnaire_due,
             wand_length_m=snap.wand_length_m,
             wand_length_target_m=snap.wand_length_target_m,
+            interrupted_note=self.interrupted_note,
         )
 
     def _storage_problem(self) -> str | None:

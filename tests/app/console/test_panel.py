@@ -5,8 +5,10 @@ the session, including changes made over the API."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
+import viser
 
 from app.console.panel import (
     ESTOP_LABEL,
@@ -16,10 +18,14 @@ from app.console.panel import (
     tablet_note,
     trial_words,
 )
+from app.console.runtime import Runtime, RuntimeConfig
 from app.console.viewer import ConsoleViewer
+from app.data.storage import Recorder
+from app.data.text import markdown_literal
 from app.experiment.mapping import Mode
 from app.experiment.session import TrialSummary
 from tests.app.console.conftest import drawn
+from tests.conftest import free_port
 
 
 def test_the_state_is_told_in_words(viewer: ConsoleViewer) -> None:
@@ -157,3 +163,45 @@ def test_the_tablet_link_says_whether_a_tablet_can_reach_it(viewer: ConsoleViewe
     assert "lab network" in tablet_note("http://10.1.2.3:8000/questionnaire?token=x")
     link = viewer.panel.tablet_link.content
     assert 'href="http://10.1.2.3:8000/questionnaire"' in link and 'target="_blank"' in link
+
+
+def test_a_restart_says_which_trial_the_last_run_left_open(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A killed serve leaves its trial open; the next start closes it as interrupted and the
+    panel says so (it was only in serve's log and /api/state)."""
+    db = tmp_path / "s.sqlite"
+    with Recorder(db) as rec:  # the trial and session left open, as a kill leaves them
+        pid = rec.ensure_participant("P02", 1)
+        sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
+        rec.start_trial(sid, Mode.WAND, 1, True, 0.0)
+    runtime = Runtime(RuntimeConfig(db_path=db, participant="P02"))
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    monkeypatch.setattr(server, "get_clients", lambda: {0: object()})
+    viewer = ConsoleViewer(server, runtime)
+    try:
+        runtime.loop.step_n(3)
+        note = (
+            "The last run stopped during a trial (a crash or a kill): P02 wand trial 1 closed "
+            "as interrupted, kept as not completed (a protocol trial runs again)."
+        )
+        assert drawn(viewer).interrupted_note == note
+        assert viewer.panel.summary.content == markdown_literal(note)
+        runtime.start_trial(force=True, practice=True)  # a trial of this run: it is its news
+        runtime.loop.step_n(3)
+        runtime.stop_trial()
+        runtime.loop.step_n(3)
+        viewer._panel_t = -float("inf")  # the panel's 10 Hz throttle, for the test
+        drawn(viewer)
+        assert viewer.panel.summary.content.startswith("Last trial, practice")
+    finally:
+        viewer.stop()
+        runtime.close()
+        server.stop()
+    fresh = Runtime(RuntimeConfig(db_path=db, participant="P02"))
+    try:
+        fresh.loop.step_n(3)
+        view = fresh.view_state()
+        assert view is not None and view.interrupted_note == ""  # closed once, said once
+    finally:
+        fresh.close()
