@@ -220,7 +220,7 @@ class Panel:
                 scales={"x": {"time": False}},
                 axes=(
                     {"label": "seconds of the trial", "size": 30, "labelSize": 16},
-                    {"size": 34},
+                    {"size": 42},  # room for "100" (34 px cut its first digit)
                 ),
                 legend={"show": False},
                 title="Error to target: blue cm, red deg",
