@@ -195,6 +195,28 @@ TARGET_COLUMNS = (
 )
 
 
+def _paused_by_target(
+    conn: sqlite3.Connection, trial_ids: Collection[int]
+) -> dict[tuple[int, int], float]:
+    """(trial id, target index) -> seconds the target's time was paused (e-stop, lost
+    input), from the ``target_reached`` events of ``trial_ids`` that say so."""
+    out: dict[tuple[int, int], float] = {}
+    for trial_id, k, text in conn.execute(
+        "SELECT trial_id, target_index, detail_json FROM events WHERE kind = 'target_reached'"
+        " AND trial_id IS NOT NULL AND target_index IS NOT NULL"
+    ):
+        if int(trial_id) not in trial_ids or not text:
+            continue
+        try:
+            detail = json.loads(text)
+        except ValueError:
+            continue
+        value = detail.get("paused_s") if isinstance(detail, dict) else None
+        if isinstance(value, int | float) and math.isfinite(value) and value > 0:
+            out[(int(trial_id), int(k))] = float(value)
+    return out
+
+
 class TrialSelection(NamedTuple):
     """The trials the report analyses and those it leaves out (``EXCLUDED_COLUMNS``);
     ``ended_with_hand``: the analysed replayed trials the recorded hand ended before their
@@ -394,6 +416,19 @@ def analyse(
                     profile_parts[key][name].append(reduction.profiles[name])
                     speed_parts[key][name].append(reduction.speeds[name])
     targets_frame = pd.DataFrame(rows, columns=list(TARGET_COLUMNS))
+    # The part of each target's time the arm was stopped or the input lost (the session's
+    # target_reached event says it; 0 for older files and unreached targets).
+    paused = _paused_by_target(conn, {t.trial_id for t in trials})
+    targets_frame["paused_s"] = [
+        paused.get((int(tid), int(k)), 0.0)
+        for tid, k in zip(targets_frame["trial_id"], targets_frame["target_index"], strict=True)
+    ]
+    if (n_paused := int((targets_frame["paused_s"] > 0).sum())) > 0:
+        notes.append(
+            f"{n_paused} target(s) were reached after the arm was e-stopped or the hand's input "
+            "lost while they were shown: their time per target counts that pause (paused_s in "
+            "targets.csv says how long it was)."
+        )
     if not trials:
         notes.append(
             "The database holds no trials to analyse (protocol trials that ran to completion): "

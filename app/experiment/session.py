@@ -550,6 +550,7 @@ class Session:
         # Session time the running trial's dwell was paused (input lost or e-stopped): the
         # interval is not counted when the hand comes back.
         self._paused_since: float | None = None
+        self._target_paused_s = 0.0  # of the target shown: time paused (stopped, input lost)
         self._workspace = layout.box
         if self._pending_q or self._step >= len(self.steps):
             self._settle_state()
@@ -623,6 +624,8 @@ class Session:
                 # Dwell counted before the pause is kept; the paused interval is not counted.
                 counted = max(0.0, self._paused_since - self._t_enter)
                 self._t_enter = self._t - counted
+            # The target's time counts the pause; its event says how much of it was one.
+            self._target_paused_s += max(0.0, self._t - max(self._paused_since, self._t_shown))
             self._paused_since = None
         if self._lost_since is not None:
             lost_s = max(0.0, self._t - self._lost_since)
@@ -844,6 +847,7 @@ class Session:
         self._k = k
         self._target_base = self._targets_base[self._trial.mode][k]
         self._t_shown = t
+        self._target_paused_s = 0.0
         self._in_tol = False
         self._state = SessionState.TARGET_ACTIVE
         if self.recorder is not None:
@@ -855,7 +859,7 @@ class Session:
         duration = t - self._t_shown
         if self.recorder is not None:
             self.recorder.target_reached(self._trial_id, k, t)
-        self._event(t, "target_reached", k, {"time_s": duration})
+        self._event(t, "target_reached", k, {"time_s": duration, "paused_s": self._target_paused_s})
         self._recent.append(duration)
         self._trial_times.append(duration)
         trial = self._trial

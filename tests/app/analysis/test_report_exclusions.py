@@ -22,7 +22,7 @@ from app.analysis.synthetic import (
     write_synthetic_study,
 )
 from app.cli import main
-from app.data.storage import Recorder
+from app.data.storage import Recorder, Store
 
 N_TARGETS = 4
 #: The practice target's extra time (s): the 83 s target of the walkthrough, 78 s e-stopped.
@@ -234,3 +234,30 @@ def test_a_replayed_trial_the_recorded_hand_ended_is_analysed_not_stopped() -> N
     assert exclusion_reasons(cut, ("trial_interrupted",), replayed=True) == ("interrupted",)
     practice = dataclasses.replace(cut, trial_number=0)
     assert exclusion_reasons(practice, (), replayed=True) == ("practice",)
+
+
+def test_a_targets_paused_time_is_in_its_row_and_counted_in_a_note(tmp_path: Path) -> None:
+    """A target reached after an e-stop or a lost input: the session's target_reached event
+    says how long the pause was, targets.csv carries it and the page counts such targets."""
+    path = tmp_path / "study.sqlite"
+    write_synthetic_study(path, participants=1, trial_numbers=(1,), targets_per_trial=N_TARGETS)
+    with Store(path) as store:
+        trial = store.trials()[0]
+    with Recorder(path) as recorder:
+        recorder.event(
+            trial.session_id, trial.id, 5.0, "target_reached", 1, {"time_s": 6.0, "paused_s": 2.5}
+        )
+        recorder.event(  # no pause: not counted
+            trial.session_id, trial.id, 9.0, "target_reached", 2, {"time_s": 3.0, "paused_s": 0.0}
+        )
+    out = tmp_path / "r"
+    assert main(["report", "--db", str(path), "--out", str(out), "--no-progress"]) == 0
+    targets = pd.read_csv(out / "targets.csv")
+    paused = {
+        (int(r.trial_id), int(r.target_index)): float(r.paused_s) for r in targets.itertuples()
+    }
+    assert len(paused) == 2 * N_TARGETS  # a direct and a wand trial
+    assert paused.pop((trial.id, 1)) == 2.5
+    assert set(paused.values()) == {0.0}
+    page = (out / "index.html").read_text(encoding="utf-8")
+    assert "1 target(s) were reached after the arm was e-stopped" in page

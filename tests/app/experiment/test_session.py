@@ -732,6 +732,8 @@ def test_the_dwell_does_not_count_a_lost_input_interval(rig: Rig) -> None:
     assert snap_of(s).targets_reached == 0
     rig.tick(100)
     assert snap_of(s).targets_reached == 1
+    (detail,) = [d for _, kind, _, d in rig.rec.events() if kind == "target_reached"]
+    assert detail["paused_s"] == pytest.approx(1.9, abs=0.002)  # 2 s less the 0.1 s to trip
 
 
 def test_the_dwell_does_not_count_an_emergency_stop(rig: Rig) -> None:
@@ -750,6 +752,10 @@ def test_the_dwell_does_not_count_an_emergency_stop(rig: Rig) -> None:
     assert snap_of(s).targets_reached == 0
     rig.tick(100)
     assert snap_of(s).targets_reached == 1
+    # The target's time counts the stop; its event says how long the stop was.
+    (detail,) = [d for _, kind, _, d in rig.rec.events() if kind == "target_reached"]
+    assert detail["paused_s"] == pytest.approx(3.0, abs=0.002)
+    assert detail["time_s"] > detail["paused_s"] + 0.95
 
 
 def test_a_trial_stopped_while_its_input_is_lost_leaves_nothing_to_the_next(rig: Rig) -> None:
