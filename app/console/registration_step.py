@@ -232,7 +232,14 @@ class RegistrationStep:
             self._world_pts.append(world)
             self._fit = None
             if len(self._world_pts) >= MIN_POINTS and len(self._world_pts) >= len(self._poses):
-                self._fit_now()
+                try:
+                    self._fit_now()
+                except RegistrationError:
+                    # A refused point changes nothing: recorded, it left the procedure with
+                    # every pose used and no fit (only "Redo" got out of it).
+                    self._tracker_pts.pop()
+                    self._world_pts.pop()
+                    raise
             else:
                 self._move_to_next()
             return self.status()

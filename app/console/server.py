@@ -174,6 +174,18 @@ def _nice(text: str) -> int | None:
     return value
 
 
+def _port(text: str) -> int:
+    """--port: a TCP port, 1..65535 (a larger number was bound modulo 65536, under other URLs
+    than the ones printed)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--port takes a number 1..65535, got {text}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"--port takes a number 1..65535, got {text}")
+    return value
+
+
 class StartupError(Exception):
     """serve cannot start; the message is the one line it prints before exiting with 2."""
 
@@ -246,9 +258,12 @@ def access_for(args: argparse.Namespace) -> Access:
     environment's ``WAND_TELEOP_TOKEN`` or a fresh one; the tablet's always fresh)."""
     given = os.environ.get(TOKEN_ENV) or None
     if args.token_file is not None:
-        given = args.token_file.read_text(encoding="utf-8").strip()
+        try:
+            given = args.token_file.read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise StartupError(f"cannot read the token file {args.token_file}: {exc}") from None
         if not given:
-            raise SystemExit(f"serve: the token file {args.token_file} is empty")
+            raise StartupError(f"the token file {args.token_file} is empty")
     required = args.token or args.token_file is not None or not is_loopback(args.host)
     console = (given or new_token()) if required else None
     tablet = new_token() if required else None
@@ -308,7 +323,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--port",
         "--api-port",
         dest="port",
-        type=int,
+        type=_port,
         default=8000,
         help="port of the console: the view, the API and the questionnaire page",
     )

@@ -178,6 +178,12 @@ def register_points(source_pts: object, world_pts: object, frame: str = "tracker
         UnknownFrame: ``frame`` is not a registrable frame.
     """
     _check_registrable(frame)
+    for values in (source_pts, world_pts):
+        if isinstance(values, list | tuple) and len(values) < 3:  # before the shape's words
+            raise RegistrationError(
+                f"{len(values)} corresponding points; a rigid transform needs at least 3 "
+                "non-collinear points"
+            )
     src = _points(source_pts, f"{frame} points")
     dst = _points(world_pts, "world points")
     if src.shape[0] != dst.shape[0]:

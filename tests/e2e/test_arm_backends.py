@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from robot import load_robot
-from tests.conftest import REPO, ServeProcess, wait_for
+from tests.conftest import REPO, ServeProcess, free_port, wait_for
 from tests.fakes.rosbridge import FakeRosbridge
 
 pytestmark = pytest.mark.e2e
@@ -38,7 +38,7 @@ def _log(path: Path) -> list[list[Any]]:
 
 def test_kortex_without_kortex_api_is_one_line_saying_how_to_install(tmp_path: Path) -> None:
     cmd = [
-        sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", "0",
+        sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(free_port()),
         "--db", str(tmp_path / "db.sqlite"), "--robot-backend", "kortex",
     ]  # fmt: skip
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}

@@ -119,3 +119,26 @@ def test_the_registration_is_stored_with_every_session(runtime: Runtime, tmp_pat
     with Store(tmp_path / "study.sqlite") as store:
         sessions = sorted(r.session_id for r in store.registrations() if r.frame == "tracker")
     assert sessions == [1, 2]
+
+
+def test_a_point_that_makes_the_fit_fail_is_not_kept(runtime: Runtime) -> None:
+    """The last pose's point refused (the points all coincide): the procedure is where it was
+    before it, and the point can be measured again (it was kept, leaving no pose and no fit)."""
+    step = runtime.registration
+    step.start(points=3)
+    for _ in range(2):
+        step.record(world_m=WORLD[0], tracker_m=[0.0, 0.0, 0.0])
+    with pytest.raises(RegistrationError, match="all coincide"):
+        step.record(world_m=WORLD[0], tracker_m=[0.0, 0.0, 0.0])
+    assert step.status()["procedure"]["points"] == 2
+    with pytest.raises(RegistrationError, match="at least 3"):
+        runtime.registration.fit()
+    assert step.status()["procedure"]["points"] == 2
+
+
+def test_a_fit_of_too_few_points_says_how_many_it_needs() -> None:
+    from app.experiment.registration import register_points
+
+    for n in (0, 1, 2):
+        with pytest.raises(RegistrationError, match=f"^{n} corresponding points; .* at least 3"):
+            register_points(WORLD[:n].tolist(), WORLD[:n].tolist())

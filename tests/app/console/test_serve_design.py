@@ -14,6 +14,7 @@ from app.console.server import _study_design
 from app.data.storage import Recorder, Store
 from app.experiment.design import load_design, parse_design
 from app.experiment.mapping import Mode
+from tests.conftest import free_port
 from tests.designs import MINIMAL
 
 pytestmark = pytest.mark.timeout(120)
@@ -66,7 +67,7 @@ def test_serve_refuses_a_bad_design_in_one_line(
     bad = tmp_path / "bad.toml"
     bad.write_text(MINIMAL.replace('use = "few"', 'use = "few"\nshuffle = true'))
     db = tmp_path / "s.sqlite"
-    code = main(["serve", "--design", str(bad), "--db", str(db), "--port", "0"])
+    code = main(["serve", "--design", str(bad), "--db", str(db), "--port", str(free_port())])
     assert code == 2
     err = capsys.readouterr().err.strip()
     assert err == (
