@@ -178,12 +178,15 @@ def register_points(source_pts: object, world_pts: object, frame: str = "tracker
         UnknownFrame: ``frame`` is not a registrable frame.
     """
     _check_registrable(frame)
-    for values in (source_pts, world_pts):
-        if isinstance(values, list | tuple) and len(values) < 3:  # before the shape's words
-            raise RegistrationError(
-                f"{len(values)} corresponding points; a rigid transform needs at least 3 "
-                "non-collinear points"
-            )
+    if (
+        isinstance(source_pts, list | tuple)
+        and isinstance(world_pts, list | tuple)
+        and len(source_pts) == len(world_pts) < 3
+    ):  # said before the shape's words (no points at all has no shape (N, 3))
+        raise RegistrationError(
+            f"{len(source_pts)} corresponding points; a rigid transform needs at least 3 "
+            "non-collinear points"
+        )
     src = _points(source_pts, f"{frame} points")
     dst = _points(world_pts, "world points")
     if src.shape[0] != dst.shape[0]:
