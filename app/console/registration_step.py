@@ -148,7 +148,8 @@ class RegistrationStep:
         if not self._frames or now - self._frames[-1][0] > FRESH_S or not recent:
             raise RegistrationError(
                 f"no tracked frame of the tool in the last {FRESH_S} s: is it tracked, and is "
-                "the tracker input running?"
+                f"the tracker input running (NatNet, or the tool's poses in the {self.frame!r} "
+                "frame over the API)? A point measured otherwise can be given as tracker_m"
             )
         points = np.array(recent)
         mean = points.mean(axis=0)

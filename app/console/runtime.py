@@ -722,6 +722,18 @@ class Runtime:
             Faulted: the loop is in its fault state (even for a pose the jump guard holds).
         """
         self._refuse_in_fault()
+        # During a registration the tool's poses in the frame being registered are the
+        # tracker's frames it reads a point from, as NatNet's are (log_tracker_frame): a
+        # tracker that streams over the API can "Record point" too. Read before the hand takes
+        # them (unregistered, the tracker's raw coordinates may be too far for the hand's
+        # guard), from the source that may drive only.
+        step = self.registration
+        if step.active:
+            self.hand.check_source(source)
+            now = self.clock()
+            for frame, T_frame_tool, _ in poses:
+                if frame == step.frame:
+                    step.observe(T_frame_tool, now)
         return self.hand.submit_stream(poses, source)
 
     def check_hand_source(self, source: str) -> None:

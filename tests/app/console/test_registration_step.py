@@ -14,7 +14,7 @@ from app.console.registration_panel import status_markdown
 from app.console.registration_step import POSE_OFFSETS_M, SETTLED_M
 from app.console.runtime import Runtime, RuntimeConfig
 from app.data.storage import Store
-from app.errors import RegistrationError, SessionStateError
+from app.errors import RegistrationError, SessionStateError, SourceConflict
 
 T_WORLD_TRACKER = pin.SE3(pin.utils.rpyToMatrix(0.0, 0.2, -0.3), np.array([0.2, 0.5, 0.1]))
 WORLD = np.array([[0.4, 0.0, 0.1], [0.6, 0.1, 0.1], [0.5, 0.3, 0.2], [0.4, 0.2, 0.35]])
@@ -142,3 +142,32 @@ def test_a_fit_of_too_few_points_says_how_many_it_needs() -> None:
     for n in (0, 1, 2):
         with pytest.raises(RegistrationError, match=f"^{n} corresponding points; .* at least 3"):
             register_points(WORLD[:n].tolist(), WORLD[:n].tolist())
+
+
+def test_a_tracker_streaming_over_the_api_is_read_as_natnets_is(runtime: Runtime) -> None:
+    """The default input (the API): the tool's tracker-frame poses are the frames a point is
+    read from (only NatNet's were, so "Record point" always said no tracked frame)."""
+    step = runtime.registration
+    step.start(points=3, tip_m=[0.0, 0.0, 0.12])
+    for _ in range(40):
+        runtime.loop.step_n(500)
+        if step.status()["procedure"]["arm_settled"]:
+            break
+    eff = runtime.snapshot().T_world_effector
+    assert eff is not None and step.status()["procedure"]["arm_settled"]
+    # The tool's body 12 cm from its tip, the tip on the effector, in the tracker's frame.
+    R = pin.utils.rpyToMatrix(0.3, -0.2, 0.5)
+    tip_tracker = T_WORLD_TRACKER.inverse().act(eff.translation)
+    T_tracker_tool = pin.SE3(R, tip_tracker - R @ np.array([0.0, 0.0, 0.12]))
+    headset = runtime.layout.T_world_hand_start  # a pose in another frame: not read
+    runtime.submit_hand_poses([("headset", headset, 0.0)], "tracker")
+    with pytest.raises(RegistrationError, match="no tracked frame"):
+        step.record()
+    for k in range(5):
+        runtime.submit_hand_poses([("tracker", T_tracker_tool, 0.01 * k)], "tracker")
+    status = step.record()
+    assert status["procedure"]["points"] == 1
+    np.testing.assert_allclose(step._tracker_pts[0], tip_tracker, atol=1e-9)
+    # Another source than the one driving the hand feeds nothing.
+    with pytest.raises(SourceConflict):
+        runtime.submit_hand_poses([("tracker", T_tracker_tool, 0.1)], "someone-else")
