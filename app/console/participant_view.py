@@ -57,9 +57,11 @@ DEPTH_MAP_RATE_HZ = 5.0
 #: child may be visible in a hidden parent), and the canvas not draggable.
 PARTICIPANT_CSS = (
     "<style>"
-    "[data-floating-window],[data-dock-side]{visibility:hidden!important}"
-    ".wand-overlay,.wand-overlay *{visibility:visible}"
-    ".wand-view-stale{visibility:hidden}"
+    # Nothing of viser's page but the scene's canvas and our overlays (the banner): not its
+    # floating panel or dock, nor a phone's bottom sheet ("Connected" and the settings with
+    # Reset View, which carries no attribute to pick it by), nor what a later viser adds.
+    "body *{visibility:hidden!important}"
+    "canvas,.wand-overlay,.wand-overlay *{visibility:visible!important}"
     ".mantine-Notifications-root{display:none!important}"
     "canvas{pointer-events:none!important}"
     "</style>"

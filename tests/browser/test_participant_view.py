@@ -324,6 +324,24 @@ def test_the_participant_page_draws_without_multisampling_within_its_pixel_budge
     console.close()
 
 
+def test_on_a_phone_the_participant_page_shows_the_scene_alone(
+    served: ServeProcess, browser: Any
+) -> None:
+    """viser lays a phone's page out with a bottom sheet ("Connected", the settings with Reset
+    View): the participant's page hides it as it hides the desktop's panel."""
+    page = browser.new_page()
+    page.set_viewport_size({"width": 390, "height": 844})
+    page.goto(served.participant_url)
+    page.wait_for_selector("canvas[data-engine]", timeout=WAIT_S * 1000)
+    assert page.locator("canvas[data-engine]").is_visible()
+    connected = page.get_by_text("Connected")
+    _wait_for(lambda: connected.count() > 0)  # viser's sheet is there, and not seen
+    assert not any(connected.nth(i).is_visible() for i in range(connected.count()))
+    assert page.locator("button:visible").count() == 0
+    page.screenshot(path=str(OUTPUT / "participant_phone.png"))
+    page.close()
+
+
 def test_the_participant_token_opens_the_participant_page_only(served: ServeProcess) -> None:
     token = served.participant_url.split("token=", 1)[1]
     assert token and token != served.token
