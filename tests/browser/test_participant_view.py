@@ -258,6 +258,8 @@ def test_an_estop_shows_a_latched_banner_over_both_views(
     assert participant.locator("#wand-estop").is_visible()
     assert console.locator("#wand-estop").is_visible()
     assert api.post("/api/rearm").status_code == 200
+    # A fault keeps the participant's "STOPPED" up: say which (from serve's state and log).
+    assert _state(api)["fault"] is None, (_state(api)["fault"], served.log_path.read_text()[-3000:])
     for page in (console, participant):
         page.wait_for_selector("#wand-estop", state="detached", timeout=WAIT_S * 1000)
     console.close()
@@ -430,6 +432,6 @@ def test_nothing_the_participant_page_sends_moves_the_hand_or_changes_the_sessio
     _as_viser_client(console_ws, served.token or "", drag)
     assert _wait_for(lambda: _state(api)["hand"] is not None, timeout_s=10.0)
     state = _state(api)
-    assert str(state["hand_source"]).startswith("gizmo:"), state["hand_source"]
+    assert str(state["hand_source"]).startswith("gizmo:"), (state["hand_source"], state["fault"])
     assert _distance(state["hand"], {"position_m": p.tolist()}) < 1e-3
     api.close()
