@@ -1151,6 +1151,9 @@ class Session:
     def _wand_length_now(self) -> float:
         if isinstance(self._mapping, WandMapping) and self._state in RUNNING_STATES:
             return self._mapping.length_m
+        trial = self._trial
+        if trial is not None and trial.step is not None and trial.mode is Mode.WAND:
+            return self.layout.wand_length_m  # a protocol Wand trial waits: the layout's wand
         if self._wand_length_m is not None:
             return self._wand_length_m
         return self.layout.wand_length_m

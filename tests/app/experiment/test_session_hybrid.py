@@ -218,6 +218,10 @@ def test_a_protocol_wand_trial_keeps_the_layouts_wand(robot: Any, layout: Any) -
     )
     rig.session.set_wand_length(0.3)
     rig.session.start_trial()
+    # Waiting for the start, it shows the length it will run with (it showed the practice's).
+    waiting = rig.session.snapshot()
+    assert waiting.state is SessionState.WAITING_FOR_START
+    assert waiting.wand_length_m == waiting.wand_length_target_m == 0.45
     rig.tick(500)
     snap = rig.session.snapshot()
     assert snap.mode is Mode.WAND and not snap.practice
