@@ -135,8 +135,16 @@ def test_the_console_registers_the_tracker_and_the_next_serve_reuses_it(
             # The arm still creeps inside the settled band (its approach is exponential) and
             # the tool follows it through 20 ms polls; the fit's rotation, taken over a few
             # cm and read at the workspace's corners 1 m away, magnifies a 0.1 mm lag tenfold:
-            # hold long enough for the averaging window to see the arm all but still.
-            threading.Event().wait(1.2)
+            # hold until the arm is all but still (0.3 mm from the pose: it creeps at 0.15
+            # mm/s), then for the averaging window. A fixed 1.2 s hold (the arm 1 mm out,
+            # creeping at 0.5 mm/s) put a corner 1.2 mm off in a slow period.
+            assert wait_for(
+                lambda: (
+                    httpx.get(f"{api}/api/registration").json()["procedure"]["arm_error_m"] < 0.0003
+                ),
+                timeout_s=30,
+            ), f"the arm never came within 0.3 mm of pose {k + 1}"
+            threading.Event().wait(0.5)
             r = httpx.post(f"{api}/api/registration/point", json={})
             assert r.status_code == 200, r.text
         # The arm went to 4 distinct poses spread in all three axes.
