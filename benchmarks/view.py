@@ -297,8 +297,23 @@ class Sender:
         self.stream_sent: list[tuple[float, float]] = []  # (epoch ms, y offset)
         self._stream_n = 0
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
+        #: What ended the sending thread (None: it runs, or was closed): the measuring thread
+        #: raises it rather than measure a hand that stopped (serve's watchdog rests the arm).
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, daemon=True)
         self._thread.start()
+
+    def _main(self) -> None:
+        try:
+            asyncio.run(self._run())
+        except BaseException as exc:  # the top of the thread: kept for check(), and said
+            self.error = exc
+            print(f"view.py: the hand's sender stopped: {exc!r}", file=sys.stderr, flush=True)
+
+    def check(self) -> None:
+        """Raise what stopped the sending thread (RuntimeError naming it), if it stopped."""
+        if self.error is not None or (not self._thread.is_alive() and not self._stop.is_set()):
+            raise RuntimeError(f"the hand's sender to {self.url} stopped: {self.error!r}")
 
     async def _connect(self) -> Any:
         """The socket, retried for a while: the bare server's pose socket is opened by its own
@@ -343,13 +358,16 @@ class Sender:
             reader.cancel()
 
     def jump(self, dy: float) -> None:
+        self.check()
         self.position = self.position + np.array([0.0, dy, 0.0])
         self.jumps.append(time.time() * 1000.0)
 
     def stream(self, seconds: float) -> None:
+        """Send the 1 kHz ramp; raises (see :meth:`check`) if the sending thread stops."""
         self.stream_sent.clear()
         self._stream_n = int(seconds * STREAM_RATE_HZ)
         while self._stream_n > 0:
+            self.check()  # a stopped sender never empties the count
             time.sleep(0.05)
 
     def close(self) -> None:
@@ -524,16 +542,21 @@ def stream_phase(
     origin = None if rest is None else np.asarray(rest(), dtype=float)
     t0 = time.time() * 1000.0
     done = threading.Event()
+    failed: list[BaseException] = []
 
     def stream() -> None:
         try:
             sender.stream(seconds)
+        except BaseException as exc:  # the top of the thread: raised below, in the caller's
+            failed.append(exc)
         finally:
             done.set()
 
     threading.Thread(target=stream, daemon=True).start()
     while not done.is_set():
         pages[0].wait_for_timeout(100)
+    if failed:  # no table from a stream that stopped part-way
+        raise RuntimeError("the 1 kHz stream stopped") from failed[0]
     t1 = time.time() * 1000.0
     frames = pages[0].evaluate("() => window.__wandFrames")
     after = httpx.get(state_url).json()["loop"] if state_url else None

@@ -10,9 +10,10 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -62,6 +63,36 @@ def _port_open(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
+def record_completed_trials(rec: Any, label: str, index: int, trials: Sequence[Any]) -> int:
+    """Participant ``label`` (index ``index``, created if new) with ``trials`` (the protocol's
+    ``TrialSpec``s) completed, in order, in one ended session of ``rec`` (a Recorder); the
+    participant's id."""
+    pid = int(rec.ensure_participant(label, index))
+    sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
+    for i, spec in enumerate(trials):
+        trial = rec.start_trial(sid, spec.mode, spec.number, spec.feedback, float(i))
+        rec.end_trial(trial, i + 0.5, True)
+    rec.end_session(sid)
+    return pid
+
+
+def owing_every_questionnaire(
+    runtime: Any, label: str, select: bool = True
+) -> list[dict[str, Any]]:
+    """Participant ``label`` (new, the next index) with every protocol trial completed in an
+    earlier session of ``runtime``'s database, selected unless ``select`` is false: their
+    questionnaires are due. Their conditions as API bodies ({mode, feedback}), in due order."""
+    index = len(runtime.store.participants())
+    protocol = runtime.design.protocol(index)
+    record_completed_trials(runtime.recorder, label, index, protocol.trials)
+    if select:
+        runtime.set_participant(label)
+    return [
+        {"mode": d.condition.mode.value, "feedback": d.condition.feedback}
+        for d in protocol.questionnaires_due
+    ]
+
+
 def seed_participant(db: Path, label: str, index: int, steps: int, questionnaires: int = 0) -> None:
     """Participant ``label`` (index ``index``) in database ``db`` with the first ``steps``
     protocol trials completed in one ended session and the first ``questionnaires`` of their
@@ -71,12 +102,7 @@ def seed_participant(db: Path, label: str, index: int, steps: int, questionnaire
 
     protocol = Protocol.for_participant(index)
     with Recorder(db) as rec:
-        pid = rec.ensure_participant(label, index)
-        sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
-        for i, spec in enumerate(protocol.trials[:steps]):
-            trial = rec.start_trial(sid, spec.mode, spec.number, spec.feedback, float(i))
-            rec.end_trial(trial, i + 0.5, True)
-        rec.end_session(sid)
+        pid = record_completed_trials(rec, label, index, protocol.trials[:steps])
     with Store(db) as store:
         for due in protocol.questionnaires_due[:questionnaires]:
             store.add_questionnaire(pid, due.condition.mode, due.condition.feedback, [0] * 6)

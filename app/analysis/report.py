@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import html
-import json
 import math
 import multiprocessing
 import os
@@ -115,12 +114,11 @@ EXCLUSION_REASONS = {
     "by a process that stopped and not yet closed as interrupted",
     "mode changed": "its mapping was switched while it ran: its samples mix mappings",
 }
+#: The columns that name a trial in the report's per-trial and per-target tables
+#: (:func:`_trial_key`'s values).
+TRIAL_KEY_COLUMNS = ("participant", "trial_id", "mode", "trial_number", "feedback")
 EXCLUDED_COLUMNS = (
-    "participant",
-    "trial_id",
-    "mode",
-    "trial_number",
-    "feedback",
+    *TRIAL_KEY_COLUMNS,
     "reason",
     "targets reached",
     "detail",
@@ -175,11 +173,7 @@ class StudyAnalysis:
 
 
 TARGET_COLUMNS = (
-    "participant",
-    "trial_id",
-    "mode",
-    "trial_number",
-    "feedback",
+    *TRIAL_KEY_COLUMNS,
     "target_index",
     "kind",
     "reached",
@@ -195,26 +189,31 @@ TARGET_COLUMNS = (
 )
 
 
+def _trial_key(trial: TrialInfo) -> tuple[object, ...]:
+    """A trial's :data:`TRIAL_KEY_COLUMNS` values."""
+    return (trial.participant, trial.trial_id, trial.mode, trial.trial_number, trial.feedback)
+
+
+def _json_field(column: str, path: str) -> str:
+    """SQL for ``column``'s JSON value at ``path``, NULL where the text is no JSON (a row
+    written by hand): json_extract alone fails the whole query on it."""
+    return f"CASE WHEN json_valid({column}) THEN json_extract({column}, '{path}') END"
+
+
 def _paused_by_target(
     conn: sqlite3.Connection, trial_ids: Collection[int]
 ) -> dict[tuple[int, int], float]:
     """(trial id, target index) -> seconds the target's time was paused (e-stop, lost
     input), from the ``target_reached`` events of ``trial_ids`` that say so."""
-    out: dict[tuple[int, int], float] = {}
-    for trial_id, k, text in conn.execute(
-        "SELECT trial_id, target_index, detail_json FROM events WHERE kind = 'target_reached'"
-        " AND trial_id IS NOT NULL AND target_index IS NOT NULL"
-    ):
-        if int(trial_id) not in trial_ids or not text:
-            continue
-        try:
-            detail = json.loads(text)
-        except ValueError:
-            continue
-        value = detail.get("paused_s") if isinstance(detail, dict) else None
-        if isinstance(value, int | float) and math.isfinite(value) and value > 0:
-            out[(int(trial_id), int(k))] = float(value)
-    return out
+    rows = conn.execute(
+        f"SELECT trial_id, target_index, {_json_field('detail_json', '$.paused_s')} AS paused "
+        "FROM events WHERE kind = 'target_reached' AND target_index IS NOT NULL AND paused > 0"
+    )
+    return {
+        (int(trial_id), int(k)): float(paused)
+        for trial_id, k, paused in rows
+        if trial_id is not None and int(trial_id) in trial_ids
+    }
 
 
 class TrialSelection(NamedTuple):
@@ -261,14 +260,12 @@ def select_trials(conn: sqlite3.Connection, trials: list[TrialInfo]) -> TrialSel
         "('mode_changed', 'trial_interrupted', 'fault')"
     ):
         events[int(trial_id)].add(str(kind))
-    replayed: set[int] = set()
-    for session_id, text in conn.execute("SELECT id, config_json FROM sessions"):
-        try:
-            config = json.loads(text) if text else {}
-        except ValueError:
-            config = {}
-        if isinstance(config, dict) and config.get("source") == "replay":
-            replayed.add(int(session_id))
+    replayed = {
+        int(r[0])
+        for r in conn.execute(
+            f"SELECT id FROM sessions WHERE {_json_field('config_json', '$.source')} = 'replay'"
+        )
+    }
     analysed: list[TrialInfo] = []
     left_out: list[tuple[TrialInfo, tuple[str, ...]]] = []
     for trial in trials:
@@ -289,20 +286,14 @@ def select_trials(conn: sqlite3.Connection, trials: list[TrialInfo]) -> TrialSel
         }
     rows = []
     for trial, reasons in left_out:
-        detail = []
-        if "stopped" in reasons and "fault" in events.get(trial.trial_id, ()):
-            detail.append("a fault stopped it")
+        faulted = "stopped" in reasons and "fault" in events.get(trial.trial_id, ())
         done, total = reached.get(trial.trial_id, (0, 0))
         rows.append(
             (
-                trial.participant,
-                trial.trial_id,
-                trial.mode,
-                trial.trial_number,
-                trial.feedback,
+                *_trial_key(trial),
                 "; ".join(reasons),
                 f"{done}/{total}",
-                "; ".join(detail),
+                "a fault stopped it" if faulted else "",
             )
         )
     ended_with_hand = [t for t in analysed if not t.completed]
@@ -399,17 +390,8 @@ def analyse(
             targets = load_targets(conn, trial.trial_id)
             n_samples += len(samples.t)
             reduction = reduce_trial(samples, targets)
-            for m in reduction.metrics:
-                rows.append(
-                    (
-                        trial.participant,
-                        trial.trial_id,
-                        trial.mode,
-                        trial.trial_number,
-                        trial.feedback,
-                        *m,
-                    )
-                )
+            named = _trial_key(trial)
+            rows.extend((*named, *m) for m in reduction.metrics)
             if trial.feedback:
                 key = (trial.participant, trial.mode)
                 for name in PROFILE_KEYS:

@@ -122,9 +122,14 @@ def summary_words(summary: TrialSummary | None) -> str:
     return line
 
 
+#: The session states in which a trial is on (waiting for its start or running): nothing new
+#: can start then.
+TRIAL_ON_STATES: Final = frozenset({"waiting_for_start", "target_active", "in_tolerance"})
+
+
 def start_label(view: ViewState) -> str:
     """The protocol button: it names the step it starts."""
-    if view.state in ("waiting_for_start", "target_active", "in_tolerance"):
+    if view.state in TRIAL_ON_STATES:
         return "Start the next step (a trial is on)"
     if view.next_condition is None or view.next_number is None:
         return "Protocol finished"
@@ -447,8 +452,8 @@ class Panel:
         if self.practice_button.label != practice:
             self.practice_button.label = practice
         # A button that can do nothing now looks it (its label says why).
-        trial_on = view.state in ("waiting_for_start", "target_active", "in_tolerance")
-        start_idle = trial_on or view.next_condition is None or view.next_number is None
+        trial_on = view.state in TRIAL_ON_STATES
+        start_idle = trial_on or view.next_number is None  # a trial on, or protocol finished
         if self.start_button.disabled != start_idle:
             self.start_button.disabled = start_idle
         if self.practice_button.disabled != trial_on:

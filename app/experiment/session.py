@@ -1110,10 +1110,9 @@ class Session:
         """What storage records of a mapping: its mode and the parameters it uses.
 
         A Wand ``anchored_now`` (a trial's start, a running mode switch) records its stick as
-        built:
-        palm to tip from where the hand and the effector were, which is the layout's length
-        only when the hand was on the start pose ("Begin now" starts it anywhere), and the
-        length its tip slides to when that differs (a practice length).
+        built: palm to tip from where the hand and the effector were, which is the layout's
+        length only when the hand was on the start pose ("Begin now" starts it anywhere), and
+        the length its tip slides to when that differs (a practice length).
         """
         params: dict[str, Any] = dict(self._params.for_mode(mode))
         if mode is Mode.WAND:

@@ -27,7 +27,7 @@ import pytest
 from PIL import Image
 
 from app.experiment.frames import position_wxyz_from_se3
-from tests.conftest import free_port, require
+from tests.conftest import free_port, owing_every_questionnaire, require
 
 pytestmark = pytest.mark.browser
 
@@ -175,22 +175,6 @@ def dark_blue_pixels(path: Path) -> int:
     return int(mask.sum())
 
 
-def _owing_every_questionnaire(runtime: Any, label: str) -> list[tuple[str, bool]]:
-    """Participant ``label`` with every protocol trial completed in an earlier session,
-    selected: their questionnaires are due; the conditions (mode, feedback) in order."""
-    index = len(runtime.store.participants())
-    protocol = runtime.design.protocol(index)
-    rec = runtime.recorder
-    pid = rec.ensure_participant(label, index)
-    sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
-    for i, spec in enumerate(protocol.trials):
-        trial = rec.start_trial(sid, spec.mode, spec.number, spec.feedback, float(i))
-        rec.end_trial(trial, i + 0.5, True)
-    rec.end_session(sid)
-    runtime.set_participant(label)
-    return [(d.condition.mode.value, d.condition.feedback) for d in protocol.questionnaires_due]
-
-
 def _answer(page: Any, answers: list[int]) -> None:
     for n, value in enumerate(answers, start=1):
         suffix = f"m{-value}" if value < 0 else str(value)
@@ -221,7 +205,7 @@ def test_questionnaire_form_is_filled_and_submitted(console: Console, browser_co
         "No questionnaire is due now for B01. Wait for the console to say one is due."
     )
     # B02 finished every trial: the page, asking again, shows the first due condition.
-    due = _owing_every_questionnaire(console.runtime, "B02")
+    due = [(c["mode"], c["feedback"]) for c in owing_every_questionnaire(console.runtime, "B02")]
     try:
         _shows(page, "B02", *due[0])
         answers = [[-3, -1, 0, 1, 2, 3], [2, 2, 1, 0, -1, -2]]

@@ -18,6 +18,7 @@ from app.console.api import WEB_ASSETS, create_app
 from app.console.runtime import Runtime, RuntimeConfig
 from app.experiment.frames import position_wxyz_from_se3, se3_from_position_wxyz
 from app.experiment.registration import Registration
+from tests.conftest import owing_every_questionnaire
 
 
 @pytest.fixture
@@ -221,29 +222,8 @@ def test_mode_feedback_estop_and_rearm(runtime: Runtime, client: TestClient) -> 
 ANSWERS = [3, -3, 0, 1, 2, -1]
 
 
-def done_every_trial(runtime: Runtime, label: str, select: bool = True) -> list[dict[str, Any]]:
-    """Participant ``label`` (new, the next index) with every protocol trial completed in an
-    earlier session, selected unless ``select`` is false: the protocol's questionnaires are
-    due; their conditions ({mode, feedback}) in the order they are due."""
-    index = len(runtime.store.participants())
-    protocol = runtime.design.protocol(index)
-    rec = runtime.recorder
-    pid = rec.ensure_participant(label, index)
-    sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
-    for i, spec in enumerate(protocol.trials):
-        trial = rec.start_trial(sid, spec.mode, spec.number, spec.feedback, float(i))
-        rec.end_trial(trial, i + 0.5, True)
-    rec.end_session(sid)
-    if select:
-        runtime.set_participant(label)
-    return [
-        {"mode": d.condition.mode.value, "feedback": d.condition.feedback}
-        for d in protocol.questionnaires_due
-    ]
-
-
 def test_questionnaires_round_trip(runtime: Runtime, client: TestClient) -> None:
-    due = done_every_trial(runtime, "P02")
+    due = owing_every_questionnaire(runtime, "P02")
     body = {"participant": "P02", **due[0], "answers": ANSWERS}
     response = client.post("/api/questionnaires", json=body)
     assert response.status_code == 201, response.text
@@ -282,7 +262,7 @@ def test_a_questionnaire_that_is_not_due_is_refused_saying_what_is_due(
     assert runtime.state()["state"] == "idle"
     # P03 is done with every trial (P01 still selected): theirs are due, from the database;
     # a condition outside their protocol is refused, naming the ones due.
-    due = done_every_trial(runtime, "P03", select=False)
+    due = owing_every_questionnaire(runtime, "P03", select=False)
     r = client.post(
         "/api/questionnaires",
         json={"participant": "P03", "mode": "velocity", "feedback": True, "answers": [0] * 6},
@@ -339,7 +319,7 @@ def test_booleans_are_json_booleans_only_and_errors_have_one_shape(
 def test_answers_may_be_integral_json_numbers_and_labels_follow_the_rule(
     runtime: Runtime, client: TestClient
 ) -> None:
-    due = done_every_trial(runtime, "P02")
+    due = owing_every_questionnaire(runtime, "P02")
     body = {"participant": "P02", **due[0], "answers": [1.0, 2, 3, 0, -1, -3]}
     assert client.post("/api/questionnaires", json=body).json()["answers"] == [1, 2, 3, 0, -1, -3]
     again = {**body, **due[1], "answers": [1.5] * 6}
@@ -361,7 +341,7 @@ def test_the_due_questionnaire_names_the_condition(runtime: Runtime, client: Tes
     due = client.get("/api/questionnaires/due").json()
     assert due == {"participant": "P01", "mode": "direct", "feedback": True, "due": False}
     # What the tablet's page does: answer what is due, ask again, answer the next one.
-    owed = done_every_trial(runtime, "P02")
+    owed = owing_every_questionnaire(runtime, "P02")
     assert len(owed) == 4
     for condition in owed:
         due = client.get("/api/questionnaires/due").json()
