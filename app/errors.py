@@ -82,12 +82,13 @@ class SessionStateError(WandError):
     """A command that the session cannot carry out in its current state.
 
     Attributes:
-        state: the session state when the command arrived.
+        state: the session state when the command arrived (None: the refusal does not depend
+            on it, and the message names none).
     """
 
-    def __init__(self, message: str, state: str) -> None:
+    def __init__(self, message: str, state: str | None) -> None:
         self.state = state
-        super().__init__(f"{message} (session state: {state})")
+        super().__init__(message if state is None else f"{message} (session state: {state})")
 
 
 class NotFound(WandError, LookupError):

@@ -195,7 +195,7 @@ class RegistrationStep:
 
     def _require_active(self) -> None:
         if not self.active:
-            raise SessionStateError("no registration in progress: start one first", "idle")
+            raise SessionStateError("no registration in progress: start one first", None)
 
     def record(self, tracker_m: object = None, world_m: object = None) -> dict[str, Any]:
         """Record one point pair; the arm then moves to the next pose.
@@ -219,7 +219,7 @@ class RegistrationStep:
                         "the arm is not at the registration pose yet "
                         f"({'no pose to go to' if error is None else f'{error * 1000:.1f} mm'}"
                         "): wait for it, or give the marked point's world coordinates",
-                        "registration",
+                        None,
                     )
                 T_eff = self.runtime.snapshot().T_world_effector
                 assert T_eff is not None  # settled implies a robot state
@@ -296,9 +296,12 @@ class RegistrationStep:
         with self._lock:
             self._require_active()
             if self._fit is None:
-                raise SessionStateError("nothing to accept: record points and fit first", "idle")
-            if self.runtime.snapshot().trial_running:
-                raise SessionStateError("stop the trial before changing the registration", "")
+                raise SessionStateError("nothing to accept: record points and fit first", None)
+            snap = self.runtime.snapshot()
+            if snap.trial_running:
+                raise SessionStateError(
+                    "stop the trial before changing the registration", snap.state.value
+                )
             fit, residuals = self._fit, self._residuals
             wall = time.time()
             self._install(fit, wall, "accepted")
@@ -327,7 +330,7 @@ class RegistrationStep:
         with self._lock:
             current = self._current.get(frame)
             if current is None or not self._flagged(current[0]):
-                raise SessionStateError(f"the {frame} registration is not flagged", "")
+                raise SessionStateError(f"the {frame} registration is not flagged", None)
             self._acknowledged.add(frame)
             self._record_event("registration_acknowledged", {"frame": frame})
             return self.status()
@@ -390,6 +393,31 @@ class RegistrationStep:
             with self._lock:
                 self._install(registration, wall, f"reused from session {session_id}")
 
+    def startup_lines(self) -> list[str]:
+        """What ``serve`` prints at its start about each frame's registration in force, and
+        whether it holds trials back: a flagged registration reused from an earlier run is
+        otherwise first seen when a trial is refused."""
+        with self._lock:
+            if not self._current:
+                return [
+                    "registration: none in force (poses in the tracker and headset frames are "
+                    "taken as world coordinates)"
+                ]
+            lines = []
+            for frame, (registration, wall, origin) in sorted(self._current.items()):
+                when = time.strftime("%Y-%m-%d %H:%M", time.localtime(wall))
+                line = (
+                    f"registration ({frame}): {origin}, accepted {when}, worst residual "
+                    f"{registration.worst_m * 1000:.1f} mm"
+                )
+                if self._flagged(registration) and frame not in self._acknowledged:
+                    line += (
+                        f"; FLAGGED (over {self.threshold_m * 1000:.1f} mm): trials are "
+                        "refused until it is redone or acknowledged"
+                    )
+                lines.append(line)
+            return lines
+
     def check_can_start(self) -> None:
         """Refuse a trial while a registration is in progress or flagged and not acknowledged.
 
@@ -399,8 +427,7 @@ class RegistrationStep:
         with self._lock:
             if self.active:
                 raise SessionStateError(
-                    "a registration is in progress: accept or cancel it before a trial",
-                    "registration",
+                    "a registration is in progress: accept or cancel it before a trial", None
                 )
             for frame, (registration, _, _) in self._current.items():
                 if self._flagged(registration) and frame not in self._acknowledged:
@@ -409,7 +436,7 @@ class RegistrationStep:
                         f"{registration.worst_m * 1000:.1f} mm is over "
                         f"{self.threshold_m * 1000:.1f} mm: redo the registration, or accept "
                         "it anyway (POST /api/registration/acknowledge)",
-                        "registration",
+                        None,
                     )
 
     # --- what the API and the panel show -------------------------------------------------------

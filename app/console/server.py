@@ -425,9 +425,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _read_input_options(args: argparse.Namespace) -> None:
+    """``--input natnet``'s options (``args.natnet_config``), or ``--input replay``'s and the
+    replayed track (``args.replay_config``, ``args.replay_track``), read before the database is
+    opened: a wrong option is one line and exit 2, and no default database is created for it.
+
+    Raises:
+        InputError: what is wrong with them.
+    """
+    if args.input == "natnet":
+        args.natnet_config = natnet.config_from_args(args)
+    elif args.input == "replay":
+        args.replay_config = replay.config_from_args(args)
+        args.replay_track = replay.load_track(args.replay_config)
+
+
 def _study_design(args: argparse.Namespace) -> Design:
     """``--design``'s study design; without it the replayed session's under ``--input replay``
-    (its track read here once, kept in ``args.replay_track``), else the paper's.
+    (read with its track by :func:`_read_input_options`), else the paper's.
 
     Raises:
         DesignError: a design file (or the replayed session's stored design) that is invalid.
@@ -435,16 +450,11 @@ def _study_design(args: argparse.Namespace) -> Design:
     from app.experiment.design import load_design, parse_design
 
     path = getattr(args, "design", None)
-    if path is None and getattr(args, "input", None) == "replay":
-        try:
-            track = replay.load_track(replay.config_from_args(args))
-        except InputError:
-            return load_design()  # _run reports the replay's error and exits 2
-        args.replay_track = track
-        if track.design_text is not None:
-            return parse_design(
-                track.design_text, f"{args.replay}: session {track.session_id}'s design"
-            )
+    track = getattr(args, "replay_track", None)
+    if path is None and track is not None and track.design_text is not None:
+        return parse_design(
+            track.design_text, f"{args.replay}: session {track.session_id}'s design"
+        )
     return load_design(path)
 
 
@@ -456,9 +466,11 @@ def run(args: argparse.Namespace) -> int:
     from robot.errors import BackendUnavailable, InvalidServoConfig
 
     try:
-        args.study_design = _study_design(args)  # before anything starts
+        _read_input_options(args)  # before anything starts, the database included
+        args.study_design = _study_design(args)
         return _run(args)
     except (
+        InputError,
         StartupError,
         StorageError,
         BackendUnavailable,
@@ -507,6 +519,8 @@ def _run(args: argparse.Namespace) -> int:
     # race), and a port in use is one line, not a traceback (viser itself has no TCP port).
     api_socket = _bind(args.host, args.port, "--port")
     signal.signal(signal.SIGTERM, _terminate)
+    # Said at the start: a mistyped --db is a new, empty study, not the one meant.
+    new_db = not Path(args.db).exists()
     try:
         runtime = _runtime(args)
     except BaseException:
@@ -519,30 +533,20 @@ def _run(args: argparse.Namespace) -> int:
     tls: TlsFiles | None = None
     try:
         if args.input == "natnet":
-            try:
-                tracker = natnet.NatNetHand(
-                    natnet.config_from_args(args),
-                    runtime.hand,
-                    runtime.clock,
-                    log=lambda frame: runtime.log_tracker_frame("natnet", frame),
-                    on_error=lambda exc: runtime.input_fault("natnet", exc),
-                )
-                tracker.start()
-            except InputError as exc:
-                print(f"error: {exc}", file=sys.stderr, flush=True)
-                return 2
+            tracker = natnet.NatNetHand(
+                args.natnet_config,
+                runtime.hand,
+                runtime.clock,
+                log=lambda frame: runtime.log_tracker_frame("natnet", frame),
+                on_error=lambda exc: runtime.input_fault("natnet", exc),
+            )
+            tracker.start()  # its socket: InputError, one line and exit 2 (run)
             runtime.add_input_status("natnet", tracker.status)
         elif args.input == "replay":
-            try:
-                replay_config = replay.config_from_args(args)
-                track = getattr(args, "replay_track", None) or replay.load_track(replay_config)
-            except InputError as exc:
-                print(f"error: {exc}", file=sys.stderr, flush=True)
-                return 2
             tracker = replay.ReplayHand(
-                track,
+                args.replay_track,
                 runtime.hand,
-                replay_config.speed,
+                args.replay_config.speed,
                 on_error=lambda exc: runtime.input_fault("replay", exc),
             )
             runtime.add_input_status("replay", tracker.status)
@@ -609,7 +613,8 @@ def _run(args: argparse.Namespace) -> int:
                 flush=True,
             )
         print(
-            f"participant {runtime.participant_label}, database {args.db}; Ctrl-C to stop",
+            f"participant {runtime.participant_label}, database {args.db}"
+            f"{' (a new file)' if new_db else ''}; Ctrl-C to stop",
             flush=True,
         )
         interrupted = runtime.recorder.interrupted
@@ -620,6 +625,8 @@ def _run(args: argparse.Namespace) -> int:
                 flush=True,
             )
         print(runtime.session.reachability.summary(), flush=True)
+        for line in runtime.registration.startup_lines():
+            print(line, flush=True)
         if cpu is not None:
             print(f"threads on CPU {cpu} (--cpu any to spread them)", flush=True)
         if nice is not None and view_nice is not None and view_nice > nice:

@@ -91,4 +91,8 @@ def test_natnet_needs_its_server_and_rigid_body(tmp_path: Path) -> None:
     ]  # fmt: skip
     out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
-    assert "--input natnet needs --natnet-server and --rigid-body" in out.stderr
+    assert out.stderr.strip() == (
+        "wand-teleop serve: --input natnet needs --natnet-server and --rigid-body"
+    )
+    # Read before the database is opened: a wrong option creates no database.
+    assert not (tmp_path / "s.sqlite").exists()

@@ -185,6 +185,12 @@ def test_the_console_registers_the_tracker_and_the_next_serve_reuses_it(
     second = serve_factory(*_flags(motive), "--db", str(serve.db_path))
     reused = httpx.get(f"{second.api_url}/api/registration").json()["in_force"]["tracker"]
     assert reused["origin"] == "reused from session 1"
+    # Both starts say what is in force (the first: nothing yet, in a new database).
+    assert "registration: none in force" in serve.output()
+    assert f"database {serve.db_path} (a new file)" in serve.output()
+    said = second.output()
+    assert "registration (tracker): reused from session 1, accepted " in said
+    assert f"database {serve.db_path};" in said and "FLAGGED" not in said
     assert reused["accepted_wall"] == pytest.approx(tracker["accepted_wall"])
     assert reused["worst_m"] == pytest.approx(fit["worst_m"])
     np.testing.assert_allclose(reused["matrix"], fit["matrix"], atol=1e-12)
@@ -225,3 +231,13 @@ def test_a_fit_over_the_threshold_is_flagged_before_a_trial(
     assert "over 5.0 mm" in refused.json()["detail"]
     assert httpx.post(f"{api}/api/registration/acknowledge").status_code == 200
     assert httpx.post(f"{api}/api/trial/start", json={"force": True}).status_code == 200
+    serve.stop()
+    # The next serve reuses it, flagged again (an acknowledgement holds for one run), and
+    # says so at its start rather than at the first refused trial.
+    second = serve_factory("--registration-threshold-mm", "5", "--db", str(serve.db_path))
+    said = second.output()
+    assert "registration (tracker): reused from session 1" in said
+    assert "FLAGGED (over 5.0 mm): trials are refused until it is redone or acknowledged" in said
+    refused = httpx.post(f"{second.api_url}/api/trial/start", json={"force": True})
+    assert refused.status_code == 409 and "over 5.0 mm" in refused.json()["detail"]
+    second.stop()

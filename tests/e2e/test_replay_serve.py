@@ -127,5 +127,9 @@ def test_bad_replay_flags_are_one_line_and_exit_2(recording: Path, tmp_path: Pat
         assert out.returncode == 2, (flags, out.stdout, out.stderr)
         assert message in out.stderr, (flags, out.stderr)
         assert "Traceback" not in out.stderr
+        # serve's one line (it began "error:"), read before the database is opened.
+        assert out.stderr.startswith("wand-teleop serve: --"), out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+        assert not (tmp_path / "s.sqlite").exists(), flags
     # The recording is never written by a replay.
     assert not (tmp_path / "missing.sqlite").exists()

@@ -70,10 +70,16 @@ def test_the_arm_goes_to_each_pose_and_the_tool_is_read_there(runtime: Runtime) 
     fit = status["procedure"]["fit"]
     np.testing.assert_allclose(fit["matrix"], T_WORLD_TRACKER.homogeneous, atol=1e-6)
     # A trial waits for the accept (or a cancel).
-    with pytest.raises(SessionStateError, match="in progress"):
+    with pytest.raises(SessionStateError, match="in progress") as refused:
         runtime.start_trial(force=True)
+    # The procedure refuses, whatever the session's state: the message names none (it ended
+    # in an empty "(session state: )").
+    assert "session state" not in str(refused.value)
     step.accept()
     assert runtime.registry.registration("tracker") is not None
+    with pytest.raises(SessionStateError) as refused:
+        step.acknowledge()
+    assert str(refused.value) == "the tracker registration is not flagged"
     runtime.start_trial(force=True)
     # No procedure during a trial: the arm follows the trial.
     with pytest.raises(SessionStateError, match="stop the trial first"):

@@ -10,7 +10,7 @@ import pytest
 
 from app.cli import main
 from app.console.runtime import Runtime, RuntimeConfig
-from app.console.server import _study_design
+from app.console.server import _read_input_options, _study_design
 from app.data.storage import Recorder, Store
 from app.experiment.design import load_design, parse_design
 from app.experiment.mapping import Mode
@@ -90,10 +90,13 @@ def _recording(path: Path, design: str | None) -> None:
 
 
 def _replay_args(db: Path, design: Path | None = None) -> argparse.Namespace:
-    return argparse.Namespace(
+    """serve's options for replaying ``db``, read as serve reads them before its design."""
+    args = argparse.Namespace(
         input="replay", design=design, replay=db, session=None, trial=None, speed=1.0,
         replay_participant=None,
     )  # fmt: skip
+    _read_input_options(args)
+    return args
 
 
 def test_serve_replaying_a_session_runs_its_design_unless_told_another(tmp_path: Path) -> None:
