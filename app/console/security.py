@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import hmac
+import html
 import ipaddress
 import json
 import secrets
@@ -72,6 +73,19 @@ POINTER_ROUTES = frozenset(
 PARTICIPANT_ROUTES = frozenset({("GET", "/participant")})
 #: Pages that a link with ``?token=`` opens: the token moves into a cookie and out of the URL.
 LINK_PAGES = frozenset({"/", "/questionnaire", "/pointer", "/participant", "/gamepad"})
+#: The 401's reason, by where the token was looked for: nowhere, or a wrong one in the
+#: Authorization header, in a link's ``?token=`` or in a cookie (an earlier run's: tokens are
+#: new each time serve starts, unless ``--token-file`` or the environment gives one).
+TOKEN_REFUSALS = {
+    "": "an access token is required: open the console through the URL serve printed, or "
+    "send 'Authorization: Bearer <token>'",
+    "header": "the Bearer token is not this server's: serve makes new tokens each time it "
+    "starts (unless --token-file gives one): use the token it printed this time",
+    "link": "this link's token is not this server's: serve makes new tokens each time it "
+    "starts (unless --token-file gives one): open the URL it printed this time",
+    "cookie": "this browser's access is from an earlier start of serve, whose tokens are no "
+    "longer valid: open the URL serve printed this time",
+}
 #: Where the middleware leaves the request's role ("console", "tablet", "pointer",
 #: "participant").
 ROLE_KEY = "wand_role"
@@ -277,6 +291,8 @@ class SecurityMiddleware:
             if scope["type"] == "websocket":
                 await receive()  # the handshake's websocket.connect
                 await _deny_websocket(scope, send, status, message)
+            elif _navigation(scope, headers):
+                await _respond_page(send, status, message, extra)
             else:
                 await _respond(send, status, message, extra)
             return
@@ -301,14 +317,10 @@ class SecurityMiddleware:
         site = headers.get("sec-fetch-site", "").lower()
         if site in ("cross-site", "same-site") and headers.get("sec-fetch-mode") != "navigate":
             return 403, "cross-site request refused", []
-        role = access.role(self._token(scope, headers))
+        token, source = self._token(scope, headers)
+        role = access.role(token)
         if role is None:
-            return (
-                401,
-                "an access token is required: open the console through the URL serve printed, "
-                "or send 'Authorization: Bearer <token>'",
-                [(b"www-authenticate", b"Bearer")],
-            )
+            return 401, TOKEN_REFUSALS[source if token else ""], [(b"www-authenticate", b"Bearer")]
         method = "GET" if scope["type"] == "websocket" else scope["method"]
         if role == "tablet" and (method, scope["path"]) not in TABLET_ROUTES:
             return 403, "the questionnaire tablet's token opens only the questionnaire", []
@@ -329,30 +341,34 @@ class SecurityMiddleware:
                 return 415, "this route takes application/json only", []
         return None
 
-    def _token(self, scope: Scope, headers: dict[str, str]) -> str | None:
+    def _token(self, scope: Scope, headers: dict[str, str]) -> tuple[str | None, str]:
+        """The token presented and where (a key of :data:`TOKEN_REFUSALS`): a valid one if
+        any cookie holds one, else the first stale cookie's (an earlier run's)."""
         auth = headers.get("authorization", "")
         if auth[:7].lower() == "bearer ":
-            return auth[7:].strip()
+            return auth[7:].strip(), "header"
         query = dict(parse_qsl(scope.get("query_string", b"").decode("latin-1")))
         if "token" in query:
-            return query["token"]
+            return query["token"], "link"
         if "cookie" in headers:
             cookie: SimpleCookie = SimpleCookie()
             try:
                 cookie.load(headers["cookie"])
             except Exception:  # a malformed cookie header is no token
-                return None
+                return None, ""
             # The console's cookie wins over the others when a browser holds several.
             access = self.access
-            for name in (
+            names = (
                 access.console_cookie,
                 access.tablet_cookie,
                 access.pointer_cookie,
                 access.participant_cookie,
-            ):
-                if name in cookie and self.access.role(cookie[name].value) is not None:
-                    return cookie[name].value
-        return None
+            )
+            held = [cookie[name].value for name in names if name in cookie]
+            valid = [value for value in held if access.role(value) is not None]
+            if valid or held:
+                return (valid or held)[0], "cookie"
+        return None, ""
 
     def _link_redirect(self, scope: Scope) -> tuple[str, str, str] | None:
         """(location, cookie name, token) when a link's ``?token=`` should become a cookie."""
@@ -388,6 +404,42 @@ async def _respond(
     headers = [
         (b"content-type", b"application/json"),
         (b"content-length", str(len(body)).encode()),
+        *SECURITY_HEADERS,
+        *(extra or []),
+    ]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+def _navigation(scope: Scope, headers: dict[str, str]) -> bool:
+    """A browser opening a page (not a script or a page's fetch): it gets its refusal as a page
+    to read instead of JSON."""
+    if scope["method"] != "GET":
+        return False
+    mode = headers.get("sec-fetch-mode")
+    if mode is not None:
+        return mode == "navigate"
+    return "text/html" in headers.get("accept", "")
+
+
+async def _respond_page(
+    send: Send, status: int, message: str, extra: list[tuple[bytes, bytes]] | None = None
+) -> None:
+    """``message`` as a small HTML page (the same words as the JSON ``detail``)."""
+    text = html.escape(message[:1].upper() + message[1:])
+    body = (
+        "<!doctype html><html lang=en><meta charset=utf-8>"
+        '<meta name=viewport content="width=device-width,initial-scale=1">'
+        f"<title>wand-teleop: {status}</title>"
+        '<body style="font:18px/1.5 system-ui,sans-serif;max-width:40em;margin:3em auto;'
+        'padding:0 1em;color:#222">'
+        f'<h1 style="font-size:1.4em">wand-teleop cannot open this page</h1><p>{text}.</p>'
+        "</body></html>"
+    ).encode()
+    headers = [
+        (b"content-type", b"text/html; charset=utf-8"),
+        (b"content-length", str(len(body)).encode()),
+        (b"cache-control", b"no-store"),
         *SECURITY_HEADERS,
         *(extra or []),
     ]

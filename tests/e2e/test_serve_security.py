@@ -93,6 +93,34 @@ def test_every_route_refuses_a_missing_or_wrong_token_and_changes_nothing(
     assert _observable(guarded) == before
 
 
+def test_a_refused_token_says_where_it_was_wrong_and_a_browser_gets_a_page(
+    guarded: ServeProcess,
+) -> None:
+    """No token, a wrong Bearer token, a wrong link and an earlier run's cookie each get their
+    own reason (they all read "a token is required" before, the stale cookie the commonest
+    after a restart); a browser opening a page reads it as a page, not as raw JSON, and a
+    script or a page's fetch still gets JSON."""
+    url = f"{guarded.api_url}/api/state"
+    cookie = f"wand_console_{guarded.api_port}=from-an-earlier-run"
+    reasons = {
+        "required": httpx.get(url),
+        "Bearer token is not this server's": httpx.get(url, headers={"Authorization": "Bearer x"}),
+        "link's token is not this server's": httpx.get(url, params={"token": "x"}),
+        "earlier start of serve": httpx.get(url, headers={"Cookie": cookie}),
+    }
+    for words, r in reasons.items():
+        assert r.status_code == 401 and words in r.json()["detail"], (words, r.text)
+    navigate = {"Sec-Fetch-Mode": "navigate", "Accept": "text/html,*/*", "Cookie": cookie}
+    for path in ("/", "/participant", "/questionnaire"):
+        page = httpx.get(f"{guarded.api_url}{path}", headers=navigate)
+        assert page.status_code == 401, path
+        assert page.headers["content-type"].startswith("text/html"), path
+        assert "earlier start of serve" in page.text and "<title>wand-teleop" in page.text
+        assert page.headers["x-frame-options"] == "DENY"
+    fetch = httpx.get(url, headers={"Sec-Fetch-Mode": "cors", "Accept": "text/html,*/*"})
+    assert fetch.status_code == 401 and fetch.json()["detail"]
+
+
 def test_the_tablet_token_opens_the_questionnaire_and_nothing_else(
     guarded: ServeProcess,
 ) -> None:
