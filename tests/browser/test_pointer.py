@@ -141,6 +141,21 @@ def test_the_pointer_page_streams_the_device_orientation_as_the_hand(
             page.mouse.up()
             assert wait_for(lambda: state_now()["input_lost"], WAIT_S)
             assert state_now()["watchdog_tripped"] is True
+            # The experimenter gives the hand to another input: the person holding the
+            # device reads why nothing moves in plain words (it read the console's "PUT
+            # /api/hand-source"); the console's words stay in the answer's tooltip.
+            given = client.put("/api/hand-source", json={"source": "script"}, headers=serve.auth)
+            assert given.status_code == 200, given.text
+            page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            page.mouse.down()
+            assert wait_for(
+                lambda: "another input drives it" in page.inner_text("#answer"), WAIT_S
+            ), page.inner_text("#answer")
+            answer = page.locator("#answer")
+            assert "/api/" not in answer.inner_text()
+            assert (answer.get_attribute("title") or "").startswith("409: ")
+            page.mouse.up()
+            assert state_now()["hand_source"] == "script"
 
     # The pointer's token streams as "pointer" only: it cannot pose as another source.
     message = {"seq": 1, "t_s": 0.0, "source": "natnet", **pose}
