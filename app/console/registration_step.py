@@ -3,7 +3,10 @@
 The experimenter holds the tracked tool's tip on the robot's effector while the console moves
 the arm to a few poses around the workspace's centre (:func:`registration_poses`); at each,
 one point pair is recorded: the tip in the tracker frame (the mean of the tracked frames of the
-last :data:`AVERAGE_S`, refused if the tool moved) and the effector in W. A marked point may be
+last :data:`AVERAGE_S`, refused if the tool moved) and the effector in W, the mean of where the
+effector was as each of those frames arrived (the same moments: the arm still creeps inside
+its settled band, the servo's time constant being 2 s, and the effector at the click paired
+with the frames' mean put a corner of the workspace 1.2 mm off). A marked point may be
 given instead (its W and tracker coordinates sent by a script). With at least 3 pairs
 (6 recommended) the fit (:func:`app.experiment.registration.register_points`) shows its RMS and
 worst residual; the experimenter accepts it or redoes the points.
@@ -115,7 +118,8 @@ class RegistrationStep:
         self.runtime = runtime
         self.threshold_m = float(threshold_m)
         self._lock = threading.RLock()
-        self._frames: deque[tuple[float, FloatArray]] = deque(maxlen=2000)
+        #: (session time, tip in the tracker frame, effector in W then or None) per frame.
+        self._frames: deque[tuple[float, FloatArray, FloatArray | None]] = deque(maxlen=2000)
         self._reset_procedure()
         #: The registration in force: (registration, accepted_wall, origin) per frame.
         self._current: dict[str, tuple[Registration, float, str]] = {}
@@ -138,13 +142,18 @@ class RegistrationStep:
         when untracked), at session time ``t``. Cheap: kept for the next recorded point."""
         if T_tracker_body is None:
             return
+        # Read before this step's lock: the session's lock is never taken inside it.
+        effector = self.runtime.session.effector_position() if self.active else None
         with self._lock:
             tip = T_tracker_body.act(self.tip_m) if self.active else T_tracker_body.translation
-            self._frames.append((t, np.array(tip, dtype=np.float64)))
+            self._frames.append((t, np.array(tip, dtype=np.float64), effector))
 
-    def _tracker_point(self) -> FloatArray:
+    def _tracker_point(self) -> tuple[FloatArray, FloatArray | None]:
+        """The tip's mean over the last :data:`AVERAGE_S` of frames, and the effector's over
+        the same frames (None when one of them came without it)."""
         now = self.runtime.clock()
-        recent = [p for t, p in self._frames if now - t <= AVERAGE_S]
+        window = [(p, e) for t, p, e in self._frames if now - t <= AVERAGE_S]
+        recent = [p for p, _ in window]
         if not self._frames or now - self._frames[-1][0] > FRESH_S or not recent:
             raise RegistrationError(
                 f"no tracked frame of the tool in the last {FRESH_S} s: is it tracked, and is "
@@ -159,7 +168,11 @@ class RegistrationStep:
                 f"the tool's tip moved {spread * 1000:.1f} mm while the point was recorded: "
                 "hold it still on the effector and record again"
             )
-        return np.asarray(mean, dtype=np.float64)
+        effectors = [e for _, e in window]
+        paired = None
+        if all(e is not None for e in effectors):
+            paired = np.mean(np.array(effectors), axis=0)
+        return np.asarray(mean, dtype=np.float64), paired
 
     # --- the procedure ------------------------------------------------------------------------
     def start(
@@ -221,14 +234,20 @@ class RegistrationStep:
                         "): wait for it, or give the marked point's world coordinates",
                         None,
                     )
+            marked = None if world_m is None else _vector(world_m, "world_m")
+            paired: FloatArray | None = None
+            if tracker_m is None:
+                tracker, paired = self._tracker_point()
+            else:
+                tracker = _vector(tracker_m, "tracker_m")
+            if marked is not None:
+                world = marked
+            elif paired is not None:  # where the effector was over the tracker's frames
+                world = paired
+            else:  # a tip measured by another program: the effector now
                 T_eff = self.runtime.snapshot().T_world_effector
                 assert T_eff is not None  # settled implies a robot state
                 world = np.array(T_eff.translation, dtype=np.float64)
-            else:
-                world = _vector(world_m, "world_m")
-            tracker = (
-                self._tracker_point() if tracker_m is None else _vector(tracker_m, "tracker_m")
-            )
             self._tracker_pts.append(tracker)
             self._world_pts.append(world)
             self._fit = None

@@ -1400,6 +1400,13 @@ class Session:
                 return None
             return self._T_world_desired.copy()
 
+    def effector_position(self) -> FloatArray | None:
+        """The effector's position in W now (None before the first tick), one lock and no
+        snapshot: the registration reads it with each tracker frame."""
+        with self._lock:
+            T = self._T_world_effector()
+            return None if T is None else np.array(T.translation, dtype=np.float64)
+
     def snapshot(self) -> SessionSnapshot:
         """A consistent copy of everything shown, taken under the lock.
 

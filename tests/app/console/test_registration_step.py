@@ -86,6 +86,31 @@ def test_the_arm_goes_to_each_pose_and_the_tool_is_read_there(runtime: Runtime) 
         step.start()
 
 
+def test_a_point_pairs_the_tool_and_the_effector_over_the_same_frames(runtime: Runtime) -> None:
+    """The arm still creeps inside its settled band (the servo's time constant is 2 s): the
+    world point is where the effector was as each tracked frame arrived, averaged like the
+    frames, not where it is at the click (which put a corner 1.2 mm off in the e2e test)."""
+    step = runtime.registration
+    step.start(points=3)
+    while not step.status()["procedure"]["arm_settled"]:
+        runtime.loop.step_n(20)
+    # A perfect tracker on the effector: each frame is the effector's tip as it arrives.
+    seen = []
+    for _ in range(15):  # 0.3 s of the arm, all inside the recording's window (wall clock)
+        runtime.loop.step_n(20)
+        eff = runtime.snapshot().T_world_effector
+        assert eff is not None
+        seen.append(eff.translation.copy())
+        body = T_WORLD_TRACKER.inverse() * pin.SE3(np.eye(3), eff.translation)
+        step.observe(body, runtime.clock())
+    crept = np.linalg.norm(seen[-1] - seen[0])
+    assert crept > 1e-4, crept  # moving: the click's effector would be off the frames' mean
+    step.record()
+    tracker, world = step._tracker_pts[0], step._world_pts[0]
+    np.testing.assert_allclose(world, np.mean(seen, axis=0), atol=1e-9)
+    np.testing.assert_allclose(T_WORLD_TRACKER.act(tracker), world, atol=1e-9)
+
+
 def test_bad_points_are_refused_with_a_reason(runtime: Runtime) -> None:
     step = runtime.registration
     with pytest.raises(SessionStateError, match="no registration in progress"):
