@@ -291,10 +291,8 @@ class SecurityMiddleware:
             if scope["type"] == "websocket":
                 await receive()  # the handshake's websocket.connect
                 await _deny_websocket(scope, send, status, message)
-            elif _navigation(scope, headers):
-                await _respond_page(send, status, message, extra)
             else:
-                await _respond(send, status, message, extra)
+                await _respond(send, status, message, extra, _navigation(scope, headers))
             return
         if scope["type"] == "http":
             link = self._link_redirect(scope)
@@ -398,11 +396,31 @@ def _with_security_headers(send: Send) -> Send:
 
 
 async def _respond(
-    send: Send, status: int, message: str, extra: list[tuple[bytes, bytes]] | None = None
+    send: Send,
+    status: int,
+    message: str,
+    extra: list[tuple[bytes, bytes]] | None = None,
+    page: bool = False,
 ) -> None:
-    body = json.dumps({"detail": message}).encode()
+    """The refusal ``message``: JSON ``{"detail": ...}``, or (``page``) a small HTML page with
+    the same words, for a browser that opened a page."""
+    if page:
+        text = html.escape(message[:1].upper() + message[1:])
+        body = (
+            "<!doctype html><html lang=en><meta charset=utf-8>"
+            '<meta name=viewport content="width=device-width,initial-scale=1">'
+            f"<title>wand-teleop: {status}</title>"
+            '<body style="font:18px/1.5 system-ui,sans-serif;max-width:40em;margin:3em auto;'
+            'padding:0 1em;color:#222">'
+            f'<h1 style="font-size:1.4em">wand-teleop cannot open this page</h1><p>{text}.</p>'
+            "</body></html>"
+        ).encode()
+        kind = [(b"content-type", b"text/html; charset=utf-8"), (b"cache-control", b"no-store")]
+    else:
+        body = json.dumps({"detail": message}).encode()
+        kind = [(b"content-type", b"application/json")]
     headers = [
-        (b"content-type", b"application/json"),
+        *kind,
         (b"content-length", str(len(body)).encode()),
         *SECURITY_HEADERS,
         *(extra or []),
@@ -420,31 +438,6 @@ def _navigation(scope: Scope, headers: dict[str, str]) -> bool:
     if mode is not None:
         return mode == "navigate"
     return "text/html" in headers.get("accept", "")
-
-
-async def _respond_page(
-    send: Send, status: int, message: str, extra: list[tuple[bytes, bytes]] | None = None
-) -> None:
-    """``message`` as a small HTML page (the same words as the JSON ``detail``)."""
-    text = html.escape(message[:1].upper() + message[1:])
-    body = (
-        "<!doctype html><html lang=en><meta charset=utf-8>"
-        '<meta name=viewport content="width=device-width,initial-scale=1">'
-        f"<title>wand-teleop: {status}</title>"
-        '<body style="font:18px/1.5 system-ui,sans-serif;max-width:40em;margin:3em auto;'
-        'padding:0 1em;color:#222">'
-        f'<h1 style="font-size:1.4em">wand-teleop cannot open this page</h1><p>{text}.</p>'
-        "</body></html>"
-    ).encode()
-    headers = [
-        (b"content-type", b"text/html; charset=utf-8"),
-        (b"content-length", str(len(body)).encode()),
-        (b"cache-control", b"no-store"),
-        *SECURITY_HEADERS,
-        *(extra or []),
-    ]
-    await send({"type": "http.response.start", "status": status, "headers": headers})
-    await send({"type": "http.response.body", "body": body})
 
 
 async def _redirect(send: Send, location: str, cookie_name: str, token: str) -> None:
