@@ -136,12 +136,20 @@ def run(args: argparse.Namespace) -> int:
         print("wand-teleop export: error: --chunk-rows must be >= 1", file=sys.stderr)
         return 2
     try:
-        store = Store(db)
+        store = Store(db, read_only=True)  # what it exports is never changed
     except StorageError as exc:
         print(f"wand-teleop export: error: {exc}", file=sys.stderr)
         return 2
     try:
+        if args.out.exists() and not args.out.is_dir():
+            print(f"wand-teleop export: error: --out {args.out} is a file; give a folder",
+                  file=sys.stderr)  # fmt: skip
+            return 2
         written = export(store, args.out, args.format, chunk_rows=args.chunk_rows)
+    except OSError as exc:  # a folder it cannot make or write, a full disk
+        print(f"wand-teleop export: error: cannot write to --out {args.out}: {exc}",
+              file=sys.stderr)  # fmt: skip
+        return 2
     finally:
         store.close()
     for name, rows in written.items():

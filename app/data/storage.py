@@ -370,28 +370,44 @@ def _feedback(feedback: Any) -> int:
 # Connection and the SQL both classes run
 
 
-def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
-    """Open (creating if needed) the database file, tuned and checked against the schema."""
+def _connect(path: str | os.PathLike[str], read_only: bool = False) -> sqlite3.Connection:
+    """Open (creating if needed) the database file, tuned and checked against the schema;
+    ``read_only``: an existing study only, opened by SQLite read-only (nothing created or
+    upgraded: the readers, export and replay, never change the file they read)."""
     file = Path(path)
     if str(path) == ":memory:" or file.is_dir():
         raise StorageError(f"{path}: the study database must be a file path")
+    if read_only and not file.is_file():
+        raise StorageError(f"no study database at {file}: give the path of an existing study")
     try:
-        file.parent.mkdir(parents=True, exist_ok=True)
-        # isolation_level=None: we issue BEGIN/COMMIT ourselves, one transaction per batch.
-        conn = sqlite3.connect(file, isolation_level=None, check_same_thread=False, timeout=30.0)
+        if read_only:
+            conn = sqlite3.connect(
+                f"file:{file.resolve()}?mode=ro", uri=True, isolation_level=None,
+                check_same_thread=False, timeout=30.0,
+            )  # fmt: skip
+        else:
+            file.parent.mkdir(parents=True, exist_ok=True)
+            # isolation_level=None: we issue BEGIN/COMMIT ourselves, one transaction per batch.
+            conn = sqlite3.connect(
+                file, isolation_level=None, check_same_thread=False, timeout=30.0
+            )
     except (OSError, sqlite3.Error) as exc:
         raise StorageError(_open_failure(file, exc)) from exc
     try:
-        mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-        if str(mode).lower() != "wal":
-            raise StorageError(f"{file}: cannot switch the database to WAL mode (got {mode})")
-        conn.execute("PRAGMA synchronous=NORMAL")
+        if not read_only:
+            mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise StorageError(f"{file}: cannot switch the database to WAL mode (got {mode})")
+            conn.execute("PRAGMA synchronous=NORMAL")
         conn.execute("PRAGMA foreign_keys=ON")
         conn.execute("PRAGMA temp_store=MEMORY")
         conn.execute("PRAGMA cache_size=-65536")  # 64 MiB page cache: the samples index
-        # Fewer, larger checkpoints: copying the WAL back every 4 MB slows bulk inserts.
-        conn.execute("PRAGMA wal_autocheckpoint=10000")
+        if not read_only:
+            # Fewer, larger checkpoints: copying the WAL back every 4 MB slows bulk inserts.
+            conn.execute("PRAGMA wal_autocheckpoint=10000")
         tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        if not tables and read_only:
+            raise StorageError(f"{file} is not a wand-teleop study database (it is empty)")
         if not tables:
             conn.execute("BEGIN IMMEDIATE")
             # Another process may have created the schema between our check and the lock.
@@ -417,12 +433,12 @@ def _connect(path: str | os.PathLike[str]) -> sqlite3.Connection:
                 f"{file} has schema version {versions or 'none'}, this program reads versions "
                 f"{readable}; use the wand-teleop release that wrote it or a new file"
             )
-        if versions[0] < SCHEMA_VERSION and not _read_only(file):
+        if versions[0] < SCHEMA_VERSION and not read_only and not _read_only(file):
             _upgrade(conn)
             conn.execute("PRAGMA foreign_keys=ON")
     except sqlite3.DatabaseError as exc:
         conn.close()
-        if _read_only(file) or isinstance(exc, sqlite3.OperationalError):
+        if (not read_only and _read_only(file)) or isinstance(exc, sqlite3.OperationalError):
             raise StorageError(_open_failure(file, exc)) from exc
         raise StorageError(f"{file} is not a wand-teleop study database: {exc}") from exc
     except BaseException:
@@ -773,13 +789,14 @@ class Store:
     One connection; every method takes a lock, so a Store may be shared between threads (the
     API's worker threads, for instance), though one Store per thread is the simpler use.
     Read access for the analysis: :attr:`connection` for queries, :meth:`iter_samples` to
-    stream the samples table in chunks.
+    stream the samples table in chunks. ``read_only``: an existing study, which is never
+    changed (no schema created in an empty file, no upgrade of an older one); its writes fail.
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], read_only: bool = False) -> None:
         self.path = Path(path)
         self._lock = threading.RLock()
-        self._conn = _connect(path)
+        self._conn = _connect(path, read_only)
         self._conn.row_factory = sqlite3.Row
 
     @classmethod

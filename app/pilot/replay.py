@@ -138,7 +138,7 @@ def replay_participant(
     new_mode = None if mode is None else parse_mode(mode)
     source_mode = None if from_mode is None else parse_mode(from_mode).value
     done: list[tuple[int, str, int, bool, str]] = []
-    with Store(db) as store:
+    with Store(db, read_only=True) as store:  # the recording is never changed
         try:
             person = store.participant(participant)
         except NotFound as exc:

@@ -456,6 +456,14 @@ def merge_database(source: Path, target: Path) -> None:
 # ----------------------------------------------------------------------------- workers
 
 
+def _quiet_worker() -> None:
+    """A worker's start: Ctrl-C is the parent's to handle (it stops the workers), not a
+    traceback from each of them."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _worker(config: StudyConfig, index: int, db: str, progress: Any) -> ParticipantRun:
     """Process-pool entry point: one participant into its own temporary database."""
 
@@ -489,27 +497,38 @@ def run_study(config: StudyConfig) -> list[ParticipantRun]:
             context = multiprocessing.get_context("spawn")
             with context.Manager() as manager:
                 progress = manager.Queue()
-                with concurrent.futures.ProcessPoolExecutor(
-                    max_workers=config.jobs, mp_context=context
-                ) as pool:
+                pool = concurrent.futures.ProcessPoolExecutor(
+                    max_workers=config.jobs, mp_context=context, initializer=_quiet_worker
+                )
+                try:
                     futures = {
                         index: pool.submit(
                             _worker, config, index, os.path.join(tmp, f"p{index}.sqlite"), progress
                         )
                         for index in indices
                     }
+                    order = list(indices)
                     pending = set(futures.values())
-                    while pending:
+                    while pending or len(runs) < len(order):
                         done, pending = concurrent.futures.wait(pending, timeout=0.2)
                         while not progress.empty():
                             bar.update(progress.get())
                         for future in done:
                             future.result()  # raise a worker's error now
-                    while not progress.empty():
-                        bar.update(progress.get())
-            for index in indices:
-                merge_database(Path(tmp, f"p{index}.sqlite"), config.db)
-                runs.append(futures[index].result())
+                        # Each participant into the study as soon as those before it are in
+                        # (ids follow the participants' order): an interrupted run keeps them.
+                        while len(runs) < len(order) and futures[order[len(runs)]].done():
+                            index = order[len(runs)]
+                            merge_database(Path(tmp, f"p{index}.sqlite"), config.db)
+                            runs.append(futures[index].result())
+                except BaseException:
+                    # Ctrl-C or a worker's error: the participants still running are stopped
+                    # now, not waited for.
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for child in multiprocessing.active_children():
+                        child.terminate()
+                    raise
+                pool.shutdown()
         return runs
     finally:
         bar.close()
@@ -643,11 +662,57 @@ def _check_labels_free(config: StudyConfig) -> None:
         )
 
 
+def interrupted_words(config: StudyConfig) -> str:
+    """After Ctrl-C: what ``config.db`` keeps of this run, with the trial and session that the
+    participant being simulated left open closed as interrupted (the report leaves its
+    unfinished trials out), and how to go on."""
+    from app.data.storage import Recorder, Store
+
+    try:
+        with Recorder(config.db) as recorder:  # its writer's open closes what was left open
+            closed = recorder.interrupted
+    except StorageError:  # Ctrl-C inside a Recorder's opening: its lock is still held here
+        closed = None  # the next writer of the file closes what was left open
+    labels = [
+        config.label(i) for i in range(config.first_index, config.first_index + config.participants)
+    ]
+    with Store(config.db, read_only=True) as store:
+        rows = store.connection.execute(
+            "SELECT p.label, count(t.id) FROM participants p "
+            "LEFT JOIN sessions s ON s.participant_id = p.id "
+            "LEFT JOIN trials t ON t.session_id = s.id AND t.completed = 1 GROUP BY p.id"
+        ).fetchall()
+    trials = {str(label): int(n) for label, n in rows if label in labels}
+    whole = [label for label in labels if trials.get(label, 0) >= config.trials_per_participant]
+    partial = [label for label in labels if label in trials and label not in whole]
+    words = [
+        f"wand-teleop simulate: interrupted; {config.db} keeps {len(whole)} of this run's "
+        f"{len(labels)} participant(s) complete ({', '.join(whole) or 'none'})"
+    ]
+    for label in partial:
+        words.append(
+            f"{label} has {trials[label]} of {config.trials_per_participant} trials"
+            + (
+                " (what it left open closed as interrupted)"
+                if closed is not None and label in closed.participants
+                else ""
+            )
+        )
+    if config.jobs > 1:
+        words.append("participants still running in the workers were not kept")
+    nxt = config.first_index + len(whole) + len(partial)
+    words.append(f"to add the rest: --first-index {nxt}, or start again with a new --db")
+    return "; ".join(words)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the study; prints the summary. Exit code 2 on bad arguments or an unusable file."""
     try:
         config = _config_from_args(args)
-        config.db.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            config.db.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"--db {config.db}: cannot make its folder ({exc})") from exc
         _check_labels_free(config)
         config.session_config()  # the design with the command line's values
         report = targets_report(config)  # a list of poses out of reach is refused here
@@ -661,6 +726,9 @@ def run(args: argparse.Namespace) -> int:
     except WandError as exc:  # a participant stuck on a target: say which, no traceback
         print(f"wand-teleop simulate: failed: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(interrupted_words(config), file=sys.stderr, flush=True)
+        return 130
     print(summary_table(runs))
     print(f"wall time {time.perf_counter() - started:.1f} s; database {config.db}")
     reached = sum(r.targets_reached for r in runs)

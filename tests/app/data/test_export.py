@@ -229,6 +229,40 @@ def test_foreign_database_is_a_clear_error(tmp_path: Path, capsys: pytest.Captur
     assert "not a wand-teleop study database" in capsys.readouterr().err
 
 
+def test_export_never_changes_the_file_it_reads(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """An empty file (a typo, a file touched by hand) is refused and stays empty: export wrote
+    the whole schema into it and reported success, after which report took it for a study."""
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    code = main(["export", "--db", str(empty), "--format", "csv", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "not a wand-teleop study database (it is empty)" in err, err
+    assert empty.stat().st_size == 0
+    assert not (tmp_path / "o").exists()
+    # A study's file is read, not written: its bytes are the same after the export.
+    db = tmp_path / "study.db"
+    _build(db)
+    before = db.read_bytes()
+    assert main(["export", "--db", str(db), "--format", "csv", "--out", str(tmp_path / "o")]) == 0
+    assert db.read_bytes() == before
+
+
+def test_an_output_that_cannot_be_a_folder_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    db = tmp_path / "study.db"
+    _build(db)
+    taken = tmp_path / "a-file"
+    taken.write_text("not a folder")
+    code = main(["export", "--db", str(db), "--format", "csv", "--out", str(taken)])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert err.strip() == f"wand-teleop export: error: --out {taken} is a file; give a folder"
+    assert taken.read_text() == "not a folder"
+
+
 @pytest.mark.parametrize("fmt", ["csv", "parquet"])
 def test_labels_that_are_spreadsheet_formulas_are_neutralised(tmp_path: Path, fmt: str) -> None:
     """A label stored by an older version (no label rule then) exports as text, not formula."""

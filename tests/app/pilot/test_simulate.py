@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import io
+import signal
 import sqlite3
 import statistics
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -228,3 +232,57 @@ def test_a_bad_design_exits_2_naming_the_file_and_the_key(
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"wand-teleop simulate: error: {bad}: tolerances.dwell: unknown key")
     assert len(err.splitlines()) == 1 and not db.exists()
+
+
+def _completed(db: Path) -> dict[str, int]:
+    """Completed trials per participant label, read while the pilot may be writing."""
+    if not db.exists():
+        return {}
+    with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as conn:
+        try:
+            rows = conn.execute(
+                "SELECT p.label, count(t.id) FROM participants p "
+                "JOIN sessions s ON s.participant_id = p.id "
+                "LEFT JOIN trials t ON t.session_id = s.id AND t.completed = 1 GROUP BY p.id"
+            ).fetchall()
+        except sqlite3.OperationalError:  # the schema not there yet
+            return {}
+    return {str(label): int(n) for label, n in rows}
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_ctrl_c_keeps_the_participants_done_and_says_so(tmp_path: Path, jobs: str) -> None:
+    """Ctrl-C once a participant is in: one line (it was a traceback) saying what is kept and
+    how to go on; the participants done stay, nothing is left open. With --jobs 2 the
+    participants merge as they finish (all were lost: they merged only at the end)."""
+    db = tmp_path / "study.sqlite"
+    cmd = [
+        sys.executable, "-m", "app.cli", "simulate", "--seed", "1", "--db", str(db),
+        "--targets", str(TARGETS), "--participants", "6", "--jobs", jobs, "--no-progress",
+    ]  # fmt: skip
+    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not any(n >= 14 for n in _completed(db).values()):
+            assert process.poll() is None, process.communicate()
+            assert time.monotonic() < deadline, "no participant finished"
+            time.sleep(0.2)
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, (out, err)
+    assert "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"wand-teleop simulate: interrupted; {db} keeps "), err
+    assert "to add the rest: --first-index" in last
+    done = _completed(db)
+    whole = sorted(label for label, n in done.items() if n == 14)
+    assert whole and whole == [f"S{i:02d}" for i in range(1, len(whole) + 1)]
+    assert f"complete ({', '.join(whole)})" in last
+    with contextlib.closing(sqlite3.connect(db)) as conn:
+        assert conn.execute("SELECT count(*) FROM trials WHERE t_end IS NULL").fetchone()[0] == 0
+        open_sessions = "SELECT count(*) FROM sessions WHERE ended_wall IS NULL"
+        assert conn.execute(open_sessions).fetchone()[0] == 0
+    assert not list(tmp_path.glob("wand-simulate-*"))  # the workers' files are gone
