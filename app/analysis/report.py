@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import argparse
 import html
+import json
 import math
 import multiprocessing
 import os
 import sqlite3
 import sys
 from collections import defaultdict
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -158,6 +159,8 @@ class StudyAnalysis:
     #: the (mode, feedback) conditions of the summary and the questionnaire statistics (the
     #: paper's four for the paper's design; else those the trials ran, in ``modes`` order).
     conditions: tuple[tuple[str, bool], ...] = CONDITIONS
+    #: the analysed sessions ran with different settings (and are pooled): which, by whom.
+    mixed_settings: str | None = None
     #: the trials left out (practice, not completed, mode changed), ``EXCLUDED_COLUMNS``.
     excluded: pd.DataFrame = field(
         default_factory=lambda: pd.DataFrame(columns=list(EXCLUDED_COLUMNS))
@@ -350,6 +353,7 @@ def analyse(
         )
     labels, paper, design_notes = condition_labels(conn, design)
     notes.extend(design_notes)
+    mixed = mixed_settings(conn, trials)
     # The design's conditions in its order (the paper's: direct, wand; each figure has a panel
     # or a curve for each, data or not), then any other mode recorded.
     modes = (*labels, *sorted({t.mode for t in trials} - set(labels)))
@@ -528,7 +532,65 @@ def analyse(
         paper_design=paper,
         modes=modes,
         conditions=conditions,
+        mixed_settings=mixed,
         excluded=excluded,
+    )
+
+
+#: The session settings that make trials comparable: (name in the note, column or
+#: config_json key). Participants who ran with different values are a different study.
+SESSION_SETTINGS = (
+    ("robot", "robot"),
+    ("wand length (m)", "wand_length_m"),
+    ("control period (s)", "control_period_s"),
+    ("sample rate (Hz)", "sample_rate_hz"),
+    ("targets' seed", "seed"),
+    ("targets per trial", "n_targets"),
+    ("position tolerance (m)", "position_tolerance_m"),
+    ("angle tolerance (deg)", "angle_tolerance_deg"),
+    ("dwell (s)", "dwell_s"),
+)
+
+
+def mixed_settings(conn: sqlite3.Connection, trials: Sequence[TrialInfo]) -> str | None:
+    """The settings in which the analysed trials' sessions differ, with the participants who
+    ran each value (None: all the same). ``simulate`` adds participants to an existing file
+    and ``serve`` takes flags: a second pilot with other targets or tolerances in the same
+    database would otherwise be pooled with the first without a word."""
+    wanted = {t.session_id for t in trials}
+    if len(wanted) < 2:
+        return None
+    rows = conn.execute(
+        "SELECT s.id, p.label, s.robot, s.wand_length_m, s.control_period_s, s.sample_rate_hz, "
+        "s.seed, s.config_json FROM sessions s JOIN participants p ON p.id = s.participant_id "
+        "ORDER BY p.participant_index, p.id, s.id"
+    ).fetchall()
+    values: dict[str, dict[object, list[str]]] = {name: {} for name, _ in SESSION_SETTINGS}
+    for session_id, label, robot, wand, period, rate, seed, config_json in rows:
+        if session_id not in wanted:
+            continue
+        try:
+            config = json.loads(config_json) if config_json else {}
+        except ValueError:
+            config = {}
+        columns = {"robot": robot, "wand_length_m": wand, "control_period_s": period,
+                   "sample_rate_hz": rate, "seed": seed}  # fmt: skip
+        for name, key in SESSION_SETTINGS:
+            value = columns[key] if key in columns else config.get(key)
+            who = values[name].setdefault(value, [])
+            if label not in who:
+                who.append(label)
+    differ = [
+        f"{name} " + "; ".join(f"{v} ({', '.join(who)})" for v, who in by_value.items())
+        for name, by_value in values.items()
+        if len(by_value) > 1
+    ]
+    if not differ:
+        return None
+    return (
+        "The analysed sessions did not all run with the same settings, and the report pools "
+        "them: " + "; and ".join(differ) + ". Unless that was meant, put each study in a "
+        "database of its own."
     )
 
 
@@ -1043,6 +1105,11 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
         f"<style>{_CSS}</style></head><body>",
         "<h1>wand-teleop study report</h1>",
         *simulated_notice(analysis),
+        *(
+            [f"<p class='note'><b>Mixed settings.</b> {html.escape(analysis.mixed_settings)}</p>"]
+            if analysis.mixed_settings
+            else []
+        ),
         f"<p>Database: <code>{html.escape(str(analysis.db_path))}</code>; "
         f"{len(analysis.participants)} participant(s); {len(analysis.trials)} trial(s) "
         "analysed (the protocol trials that ran to completion), "
@@ -1266,5 +1333,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"wand-teleop report: cannot write the report into {out}: {exc}", file=sys.stderr)
         return 2
+    if analysis.mixed_settings:
+        print(f"wand-teleop report: warning: {analysis.mixed_settings}", file=sys.stderr)
     print(f"report written to {index}")
     return 0

@@ -262,7 +262,7 @@ def write_synthetic_study(
             label = f"S{p + 1:02d}"
             participant_id = recorder.ensure_participant(label, p, simulated=True)
             session_id = recorder.create_session(
-                participant_id, "gen3", 0.45, 0.01, sample_rate_hz, seed=seed + p
+                participant_id, "gen3", 0.45, 0.01, sample_rate_hz, seed=seed
             )
             modes = ("direct", "wand") if p % 2 == 0 else ("wand", "direct")
             t = 0.0

@@ -180,6 +180,31 @@ def test_samples_are_streamed_per_trial_through_the_index(small_study: Synthetic
     conn.close()
 
 
+def test_a_second_pilot_with_other_settings_in_the_same_file_is_named_not_pooled_silently(
+    simulated_study: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``simulate`` adds participants to an existing file: a pilot of other targets there was
+    pooled with the first without a word. The report says which settings differ, by whom, on
+    its first screen and on stderr."""
+    same = tmp_path / "same"
+    assert _report(simulated_study, same) == 0
+    assert "Mixed settings" not in (same / "index.html").read_text(encoding="utf-8")
+    assert "warning" not in capsys.readouterr().err
+    mixed_db = tmp_path / "mixed.sqlite"
+    mixed_db.write_bytes(simulated_study.read_bytes())
+    args = ["simulate", "--participants", "1", "--first-index", "2", "--seed", "4"]
+    assert main([*args, "--targets", "4", "--db", str(mixed_db), "--no-progress"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "mixed"
+    assert _report(mixed_db, out) == 0
+    said = capsys.readouterr().err
+    expected = "targets' seed 3 (S01, S02); 4 (S03); and targets per trial 2 (S01, S02); 4 (S03)"
+    assert "wand-teleop report: warning: " in said and expected in said, said
+    page = (out / "index.html").read_text(encoding="utf-8")
+    assert page.index("Mixed settings.") < page.index("<table")
+    assert expected.replace("'", "&#x27;") in page
+
+
 def test_report_of_a_simulated_study_end_to_end(simulated_study: Path, tmp_path: Path):
     out = tmp_path / "report"
     assert _report(simulated_study, out) == 0
