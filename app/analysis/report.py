@@ -1054,19 +1054,38 @@ def excluded_section(excluded: pd.DataFrame) -> list[str]:
 FigureJob = tuple[Callable[..., Path], tuple[object, ...]]
 
 
-def draw_figures(jobs: list[FigureJob]) -> None:
+def draw_figures(jobs: list[FigureJob]) -> list[Path]:
     """Draw every figure: in two worker processes when the machine has two cores (matplotlib
-    holds the GIL while it renders, so threads would not help), else one after the other."""
+    holds the GIL while it renders, so threads would not help), else one after the other.
+    Returns the files drawn."""
     workers = min(2, len(jobs), os.cpu_count() or 1)
     if workers < 2:
-        for function, args in jobs:
-            function(*args)
-        return
+        return [function(*args) for function, args in jobs]
     # fork: the workers start without importing anything again (matplotlib takes ~1 s).
     context = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        for future in [pool.submit(function, *args) for function, args in jobs]:
-            future.result()
+        return [f.result() for f in [pool.submit(function, *args) for function, args in jobs]]
+
+
+#: The files a report wrote into its folder, listed there: the next report into the same
+#: folder removes those it does not write again (another study's figures would stay beside
+#: the new ones, unlinked from its page but there for anyone collecting the figures).
+MANIFEST = "report-files.txt"
+
+
+def replace_manifest(out: Path, written: Collection[str]) -> list[str]:
+    """Remove the files the last report listed in ``out`` and this one did not write; list
+    this one's. Returns the names removed."""
+    manifest = out / MANIFEST
+    before: set[str] = set()
+    if manifest.is_file():
+        before = {n for n in manifest.read_text(encoding="utf-8").splitlines() if n}
+    keep = {*written, MANIFEST}
+    stale = sorted(n for n in before - keep if Path(n).name == n and (out / n).is_file())
+    for name in stale:
+        (out / name).unlink()
+    manifest.write_text("".join(f"{n}\n" for n in sorted(keep)), encoding="utf-8")
+    return stale
 
 
 def write_report(analysis: StudyAnalysis, out: Path) -> Path:
@@ -1299,9 +1318,15 @@ def _finish(
     parts.append("<h2>Tables (CSV)</h2><ul>")
     parts += [f"<li><a href='{name}'>{name}</a></li>" for name in tables]
     parts.append("</ul></body></html>")
-    draw_figures(jobs)
+    drawn = draw_figures(jobs)
     index = out / "index.html"
     index.write_text("\n".join(parts), encoding="utf-8")
+    stale = replace_manifest(out, [*tables, *(p.name for p in drawn), index.name])
+    if stale:
+        print(
+            f"removed {len(stale)} file(s) of the earlier report in {out} that this one does "
+            f"not write: {', '.join(stale)}"
+        )
     return index
 
 

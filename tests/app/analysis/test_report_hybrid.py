@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import shutil
 from pathlib import Path
 
 import pandas as pd
@@ -70,3 +71,29 @@ def test_each_pair_of_conditions_and_each_feedback_effect_is_tested(report: Path
     assert "Comparisons between conditions" in page and "not analysed" not in page
     # Rate control has no hand movement to a hand target: said, not drawn empty in silence.
     assert "Velocity: no hand ballistic phase" in page
+
+
+def test_a_report_into_the_folder_of_another_removes_the_figures_it_does_not_draw(
+    report: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A paper-design study reported into the folder of this hybrid one: the Scaled and
+    Velocity profiles of the other study went on lying beside the new figures."""
+    out = tmp_path / "report"
+    shutil.copytree(report, out)
+    assert (out / "profiles_scaled.png").is_file()
+    mine = out / "my-notes.txt"  # not the report's: left alone
+    mine.write_text("keep me")
+    db = tmp_path / "paper.sqlite"
+    argv = ["simulate", "--db", str(db), "--participants", "2", "--targets", "2", "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main(["report", "--db", str(db), "--out", str(out), "--no-progress"]) == 0
+    said = capsys.readouterr().out
+    assert "removed 2 file(s) of the earlier report" in said, said
+    assert "profiles_scaled.png, profiles_velocity.png" in said
+    assert not (out / "profiles_scaled.png").exists()
+    assert not (out / "profiles_velocity.png").exists()
+    assert (out / "profiles_wand.png").is_file() and mine.read_text() == "keep me"
+    listed = (out / "report-files.txt").read_text().split()
+    assert "profiles_wand.png" in listed and "index.html" in listed
+    assert sorted(p.name for p in out.iterdir()) == sorted([*listed, mine.name])
