@@ -992,8 +992,8 @@ band are drawn as points (drawn with matplotlib's <code>bxp</code> from these co
 statistics); green = trials with feedback, magenta = without.</li>
 <li><b>Questionnaires</b>: Shapiro-Wilk per condition; {html.escape(TEST_NAME)} for every pair of
 conditions over the participants who answered both. Exact distribution without ties or zero
-differences, normal approximation otherwise; fewer than 3 paired participants or all differences
-zero give n/a with a note.</li>
+differences, normal approximation otherwise; fewer than 3 paired participants, or fewer than 3
+non-zero differences (the ones the test ranks), give n/a with a note.</li>
 </ul>
 """
 

@@ -84,7 +84,8 @@ def wilcoxon_paired(x: FloatArray, y: FloatArray) -> TestResult:
 
     ``n`` is the number of complete pairs. Exact p-value without ties or zero differences (up to
     ``EXACT_MAX_N`` pairs), normal approximation otherwise (noted). NaN with a note when fewer
-    than ``MIN_PARTICIPANTS`` pairs, or when every difference is zero.
+    than ``MIN_PARTICIPANTS`` pairs, or fewer non-zero differences (the ones the test ranks),
+    or when every difference is zero.
     """
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
@@ -98,6 +99,16 @@ def wilcoxon_paired(x: FloatArray, y: FloatArray) -> TestResult:
     nonzero = d[d != 0]
     if len(nonzero) == 0:
         return TestResult(math.nan, math.nan, n, "all paired differences are zero: no test")
+    if len(nonzero) < MIN_PARTICIPANTS:
+        # The test ranks the non-zero differences only: with one or two its p says nothing
+        # (one gave p = 0.317 from the normal approximation).
+        return TestResult(
+            math.nan,
+            math.nan,
+            n,
+            f"too few non-zero paired differences ({len(nonzero)} of {n} pairs, need "
+            f"{MIN_PARTICIPANTS})",
+        )
     ties = len(np.unique(np.abs(nonzero))) < len(nonzero)
     zeros = len(nonzero) < n
     notes = []

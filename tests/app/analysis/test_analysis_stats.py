@@ -48,6 +48,11 @@ def test_wilcoxon_gives_a_note_instead_of_a_crash():
     # Pairs with a missing answer are dropped before counting.
     missing = wilcoxon_paired(np.array([1.0, np.nan, 2.0, 3.0]), np.array([0.0, 0.0, np.nan, 1.0]))
     assert missing.n == 2 and "too few" in missing.note
+    # Three pairs, two of them equal: one non-zero difference is no test (it gave p = 0.317
+    # from the normal approximation, shown beside "n = 3").
+    one = wilcoxon_paired(np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 4.0]))
+    assert math.isnan(one.p_value) and one.n == 3
+    assert one.note == "too few non-zero paired differences (1 of 3 pairs, need 3)"
 
 
 def test_shapiro_matches_scipy_and_notes_undefined_cases():
