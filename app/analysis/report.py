@@ -357,6 +357,13 @@ def analyse(
     # The design's conditions in its order (the paper's: direct, wand; each figure has a panel
     # or a curve for each, data or not), then any other mode recorded.
     modes = (*labels, *sorted({t.mode for t in trials} - set(labels)))
+    if trials and (unrun := [labels[m] for m in labels if m not in {t.mode for t in trials}]):
+        these = (
+            "that condition of the design: its panels are"
+            if len(unrun) == 1
+            else ("those conditions of the design: their panels are")
+        )
+        notes.append(f"No analysed trial ran {', '.join(unrun)}, {these} empty.")
     # The paper's four conditions always for its design (its tables and matrices have them),
     # else those the trials ran; then any other the trials ran.
     ran = {(t.mode, t.feedback) for t in trials}
@@ -602,10 +609,22 @@ def condition_labels(
     paper = load_design()
     notes: list[str] = []
     designs: list[Design] = []
+    columns = {r[1] for r in conn.execute("PRAGMA table_info(sessions)")}
     if design is not None:
         designs = [design]
+        stored = []
+        if "design_text" in columns:
+            stored = conn.execute(
+                "SELECT DISTINCT design_sha256 FROM sessions WHERE design_sha256 IS NOT NULL"
+            ).fetchall()
+        ran = {str(r[0]) for r in stored} or {paper.sha256}  # none stored: the paper's
+        if ran != {design.sha256}:
+            notes.append(
+                f"The report uses the design given with --design ({design.name}), which is not "
+                "the one the sessions stored: its condition labels and panels may not match "
+                "what ran."
+            )
     else:
-        columns = {r[1] for r in conn.execute("PRAGMA table_info(sessions)")}
         if "design_text" in columns:
             rows = conn.execute(
                 "SELECT design_text, min(id) FROM sessions WHERE design_text IS NOT NULL "

@@ -110,6 +110,10 @@ def test_report_design_overrides_the_labels_and_a_bad_one_exits_2(
         )  # fmt: skip
     assert code == 0
     assert "One to one" in set(pd.read_csv(out / "conditions.csv")["condition"])
+    # Another design than the sessions stored is said so (it was taken without a word).
+    page = (out / "index.html").read_text(encoding="utf-8")
+    assert "The report uses the design given with --design" in page
+    assert "No analysed trial ran" not in page  # its conditions are the ones that ran
     bad = tmp_path / "bad.toml"
     bad.write_text(TWO_WANDS.replace("[trials]", "[trial]"))
     code = main(["report", "--db", str(db), "--out", str(tmp_path / "r2"), "--design", str(bad)])

@@ -89,6 +89,16 @@ def test_a_report_into_the_folder_of_another_removes_the_figures_it_does_not_dra
     capsys.readouterr()
     assert main(["report", "--db", str(db), "--out", str(out), "--no-progress"]) == 0
     said = capsys.readouterr().out
+    page = (out / "index.html").read_text(encoding="utf-8")
+    assert "--design" not in page  # the sessions' own design
+    # The hybrid design on this paper-design study: said to differ, its two conditions that
+    # never ran said to be empty (they were empty "no data" panels without a word).
+    hybrid_out = tmp_path / "hybrid-labels"
+    argv = ["report", "--db", str(db), "--out", str(hybrid_out), "--design", str(HYBRID)]
+    assert main([*argv, "--no-progress"]) == 0
+    hybrid_page = (hybrid_out / "index.html").read_text(encoding="utf-8")
+    assert "The report uses the design given with --design (hybrid)" in hybrid_page
+    assert "No analysed trial ran Scaled, Velocity, those conditions" in hybrid_page
     assert "removed 2 file(s) of the earlier report" in said, said
     assert "profiles_scaled.png, profiles_velocity.png" in said
     assert not (out / "profiles_scaled.png").exists()
