@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -267,9 +268,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="only the trials recorded in this mode (default: all)",
     )
     parser.add_argument(
-        "--wand-length", type=float, default=None, help="wand length, m (default: recorded)"
+        "--wand-length",
+        type=_positive_length,
+        default=None,
+        help="wand length, m (default: recorded)",
     )
     parser.add_argument("--out", type=Path, required=True, help="the new study database")
+
+
+def _positive_length(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"a length in metres above 0, got {text!r}")
+    return value
+
+
+#: How a replayed trial ended, in words (the session's state after it).
+END_WORDS = {"idle": "not completed: the recorded hand ended before the last target"}
+
+
+def _end_words(end: str) -> str:
+    return END_WORDS.get(end, "completed: every target reached")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -286,10 +308,10 @@ def run(args: argparse.Namespace) -> int:
     except WandError as exc:
         print(f"wand-teleop replay: {exc}", file=sys.stderr)
         return 2
-    completed = sum(1 for *_, end in done if end != "idle")
+    completed = sum(1 for *_, end in done if end not in END_WORDS)
     print(f"replayed {len(done)} trial(s) of {args.participant} into {args.out}")
     for source, mode, number, feedback, end in done:
-        fb = "feedback" if feedback else "no feedback"
-        print(f"  trial {source}: {mode} {number}, {fb}: {end}")
-    print(f"{completed} trial(s) completed by the replayed hand")
+        fb = "with feedback" if feedback else "without feedback"
+        print(f"  recorded trial {source} as {mode} trial {number}, {fb}: {_end_words(end)}")
+    print(f"{completed} of {len(done)} trial(s) completed by the replayed hand")
     return 0

@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from app.cli import main
 from app.data.storage import DES_COLUMNS, HAND_COLUMNS, ROB_COLUMNS, Store
 from app.pilot.replay import ReplayError, replay_participant
 from tests.conftest import REPO
@@ -162,3 +163,22 @@ def test_a_recorded_hand_replays_through_a_hybrid_mapping(
         still_away = (hand_step < 1e-7) & (hand_travel[1:] > 0.03)
         assert still_away.sum() > 10
         assert np.median(des_step[still_away]) > 1e-4  # > 1 cm/s at 100 Hz
+
+
+def test_the_command_says_how_each_trial_ended_in_words_and_checks_the_wand_length(
+    study: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """It printed the session's state names ("feedback: idle", "trial_done"); a negative wand
+    length was a traceback from deep inside."""
+    out = tmp_path / "words.sqlite"
+    argv = ["replay", "--db", str(study), "--participant", "S01", "--out", str(out)]
+    assert main([*argv, "--trial", "1"]) == 0
+    said = capsys.readouterr().out
+    assert ": completed: every target reached" in said, said
+    assert "idle" not in said and "trial_done" not in said
+    assert "of 2 trial(s) completed by the replayed hand" in said
+    with pytest.raises(SystemExit) as exit_:
+        main([*argv[:-1], str(tmp_path / "w.sqlite"), "--wand-length", "-1"])
+    assert exit_.value.code == 2
+    assert "--wand-length: a length in metres above 0, got '-1'" in capsys.readouterr().err
+    assert not (tmp_path / "w.sqlite").exists()
