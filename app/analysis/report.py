@@ -1086,6 +1086,8 @@ def draw_figures(jobs: list[FigureJob]) -> list[Path]:
         return [f.result() for f in [pool.submit(function, *args) for function, args in jobs]]
 
 
+#: How the report's CSV tables write a float.
+CSV_FLOAT_FORMAT = "%.10g"
 #: The files a report wrote into its folder, listed there: the next report into the same
 #: folder removes those it does not write again (another study's figures would stay beside
 #: the new ones, unlinked from its page but there for anyone collecting the figures).
@@ -1135,7 +1137,9 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
     }
     for name, frame in tables.items():
         # A label a spreadsheet would run as a formula is prefixed (app.data.text).
-        neutralise_frame(frame).to_csv(out / name, index=False)
+        # 10 significant digits: 8.31, not the float sum's 8.31000000000006 (the raw data,
+        # with every digit, is export's).
+        neutralise_frame(frame).to_csv(out / name, index=False, float_format=CSV_FLOAT_FORMAT)
 
     parts: list[str] = [
         "<!DOCTYPE html><html><head><meta charset='utf-8'>",

@@ -44,6 +44,29 @@ METRICS = {
     "coordination_side": "coordination: mean(rotation - position)",
 }
 SWEEP_KEY = "sweep"
+#: A session parameter's unit, from its name's ending.
+_UNITS = (("_m", "m"), ("_s", "s"), ("_deg", "deg"), ("_hz", "Hz"), ("_m_s", "m/s"))
+
+
+#: Units the name does not end with (serve's flags give the same).
+_NAMED_UNITS = {"velocity_gain": "1/s", "velocity_rotation_gain": "1/s"}
+
+
+def axis_label(key: str) -> str:
+    """A varied key as people read it: ``wand_length`` -> ``wand length (m)``, ``dwell`` ->
+    ``dwell (s)`` (the session parameter it names, as the design resolves it)."""
+    from app.experiment.design import DesignError, resolve_parameter
+
+    try:
+        name = resolve_parameter(key)
+    except DesignError:  # targets: a name, no unit
+        name = key
+    if name in _NAMED_UNITS:
+        return f"{name.replace('_', ' ')} ({_NAMED_UNITS[name]})"
+    for suffix, unit in sorted(_UNITS, key=lambda u: -len(u[0])):
+        if name.endswith(suffix):
+            return f"{name[: -len(suffix)].replace('_', ' ')} ({unit})"
+    return name.replace("_", " ")
 
 
 def report_path(db: Path) -> Path:
@@ -175,7 +198,7 @@ def _figure(table: pd.DataFrame, key: str, curve: list[str]) -> str:
             ax.errorbar(xs, mean, yerr=np.nan_to_num(err), marker="o", capsize=3, label=label)
         if not numeric:
             ax.set_xticks(range(len(values)), [str(v) for v in values])
-        ax.set_xlabel(key)
+        ax.set_xlabel(axis_label(key))
         ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
@@ -192,6 +215,8 @@ def _table_html(frame: pd.DataFrame) -> str:
             return "" if math.isnan(value) else f"{value:.4g}"
         return html.escape(str(value))
 
+    if "metric" in frame.columns:  # the metrics' names as the figures' titles give them
+        frame = frame.assign(metric=[METRICS.get(m, m) for m in frame["metric"]])
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in frame.columns)
     body = "".join(
         "<tr>" + "".join(f"<td>{cell(v)}</td>" for v in row) + "</tr>"
@@ -283,7 +308,7 @@ def write_sweep_report(
     for key in varied:
         table, curve = against(frame, key)
         parts += [
-            f"<h2>Against {html.escape(key)}</h2>",
+            f"<h2>Against {html.escape(axis_label(key))}</h2>",
             f"<img alt='metrics against {html.escape(key)}' "
             f"src='data:image/png;base64,{_figure(table, key, curve)}'>",
             "<details><summary>table</summary>",

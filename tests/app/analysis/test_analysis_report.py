@@ -221,6 +221,10 @@ def test_report_of_a_simulated_study_end_to_end(simulated_study: Path, tmp_path:
         n_answers = conn.execute("SELECT count(*) FROM questionnaires").fetchone()[0]
     targets = pd.read_csv(out / "targets.csv")
     assert len(targets) == len(stored) == 2 * 14 * 2
+    # At most 10 significant digits in the tables (8.31, not 8.31000000000006).
+    for number in re.findall(r"-?\d+\.\d+(?:e[-+]?\d+)?", (out / "targets.csv").read_text()):
+        digits = number.split("e")[0].replace("-", "").replace(".", "").lstrip("0")
+        assert len(digits) <= 10, number
     assert np.allclose(np.sort(targets["time_s"]), np.sort(stored["dt"]))
     # The simulated robot starts every target away from it: response times exist and precede
     # success, and the desired effector's ballistic phase covers most of the amplitude.

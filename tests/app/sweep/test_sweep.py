@@ -165,7 +165,9 @@ def test_the_sweep_report_is_one_page_with_every_metric_against_every_key(
     out = write_sweep_report(serial_db)
     assert out == report_path(serial_db) and out.parent == serial_db.parent
     page = out.read_text()
-    assert "Against wand_length" in page and "Against targets" in page
+    assert "Against wand length (m)" in page and "Against targets" in page
+    # The metrics by the names the figures' titles give them, not the columns' (time_s).
+    assert "<td>time per target (s)</td>" in page and "<td>time_s</td>" not in page
     assert len(re.findall(r"src='data:image/png;base64,", page)) == 2
     assert "src='http" not in page and "<script" not in page  # self-contained
 
@@ -249,7 +251,7 @@ def test_the_command_runs_the_sweep_and_writes_its_report(
     out = capsys.readouterr().out
     assert "2 combinations x 1 participants on this process" in out
     assert "targets reached: 8/8" in out and f"sweep report {report_path(db)}" in out
-    assert "Against dwell" in report_path(db).read_text()
+    assert "Against dwell (s)" in report_path(db).read_text()
     with sqlite3.connect(db) as conn:
         dwell = [r[0] for r in conn.execute("SELECT json_extract(config_json, '$.dwell_s') "
                                             "FROM sessions ORDER BY id")]  # fmt: skip
@@ -268,7 +270,7 @@ def test_a_sweep_of_the_hybrid_design_varies_the_velocity_gain(
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "targets reached: 48/48" in out  # 2 combinations x 4 conditions x 3 trials x 2
-    assert "Against velocity_gain" in report_path(db).read_text()
+    assert "Against velocity gain (1/s)" in report_path(db).read_text()
     with sqlite3.connect(db) as conn:
         query = "SELECT json_extract(config_json, '$.velocity_gain') FROM sessions ORDER BY id"
         gains = [r[0] for r in conn.execute(query)]
