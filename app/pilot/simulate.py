@@ -158,7 +158,9 @@ def simulated_answers(mode: Mode, feedback: bool, seed: int) -> tuple[int, ...]:
     measured times (a rule that read them would build the feedback effect in)."""
     attitude = int(np.random.default_rng([seed, 7]).integers(0, 3))
     base = [-attitude, -attitude, attitude, attitude, attitude, attitude]
-    rng = np.random.default_rng([seed, 7, int(mode is Mode.WAND), int(feedback)])
+    # The condition is the mode and the feedback (Direct 0 and Wand 1, as the paper's design
+    # always drew them; Scaled and Velocity drew Direct's noise, the same answers).
+    rng = np.random.default_rng([seed, 7, list(Mode).index(mode), int(feedback)])
     noise = rng.choice([-1, 0, 0, 1], size=6)
     return tuple(int(np.clip(b + n, -3, 3)) for b, n in zip(base, noise, strict=True))
 

@@ -206,6 +206,14 @@ def test_simulated_answers_follow_the_documented_rule_and_read_no_times() -> Non
         q3 = [values[2] for values in answers.values()]
         assert max(q3) - min(q3) <= 2
     assert simulated_answers(Mode.DIRECT, True, 3) == simulated_answers(Mode.DIRECT, True, 3)
+    # Each mode its own noise: Scaled and Velocity answered as Direct (a third of a hybrid
+    # design's comparisons read "all paired differences are zero").
+    for seed in range(3):
+        by_mode = {m: [simulated_answers(m, fb, seed) for fb in (True, False)] for m in Mode}
+        assert len({tuple(v) for v in by_mode.values()}) == len(Mode), seed
+    # The paper's two modes keep the answers they always had (their draws are unchanged).
+    assert simulated_answers(Mode.WAND, False, 0) == (-1, -3, 3, 1, 2, 3)
+    assert simulated_answers(Mode.DIRECT, True, 0) == (-3, -2, 1, 2, 2, 1)
     assert participant_label(0) == "S01" and participant_label(19) == "S20"
 
 
