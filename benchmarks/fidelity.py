@@ -396,6 +396,17 @@ def main() -> int:
         analysis = analyse(conn, path, progress=False)
     finally:
         conn.close()
+    if not analysis.paper_design:
+        # The rows are the paper's results for its protocol (Direct and Wand, trial 4 and 7
+        # without feedback): on another design they compare other trials (a hybrid design's
+        # trial 3 without feedback was counted as with) and fail on empty conditions.
+        print(
+            f"fidelity.py: {path} ran another study design than the paper's "
+            f"({', '.join(analysis.label(m) for m in analysis.modes)}); the fidelity rows are "
+            "the paper's and are not computed for it (its report compares its conditions)",
+            file=sys.stderr,
+        )
+        return 2
     print(
         f"study {path}: {len(analysis.participants)} participants, {len(analysis.targets)} targets"
     )
