@@ -75,6 +75,7 @@ from app.analysis.stats import (
     questionnaire_stats,
     wilcoxon_paired,
 )
+from app.data.storage import being_written
 from app.data.text import neutralise_cell, neutralise_frame
 from app.errors import StorageError
 from app.experiment.design import Design, DesignError, load_design, parse_design
@@ -345,6 +346,15 @@ def analyse(
         participants = [p for p in participants if p in keep]
     if (note := exclusion_note(excluded)) is not None:
         notes.append(note)
+    if any("not ended" in str(reason) for reason in excluded["reason"]):
+        notes.append(
+            "A wand-teleop serve or simulate writes the file now: the trials with no end may "
+            "still be running."
+            if being_written(db_path)
+            else "No wand-teleop process writes the file now: the trials with no end were left "
+            "open by a process that stopped; the next serve or simulate on the file closes "
+            "them as interrupted."
+        )
     if ended_with_hand:
         notes.append(
             f"{len(ended_with_hand)} replayed trial(s) ended with the recorded hand before "

@@ -719,6 +719,23 @@ def _lock_holder(path: Path) -> str:
     return "another process"
 
 
+def being_written(path: str | os.PathLike[str]) -> bool:
+    """Whether a Recorder (a serve or a simulate) holds the file's writer lock now: a reader
+    can then tell a trial still running from one a stopped process left open. Never blocks,
+    never takes the lock."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # closing drops the shared lock taken, if it was
+    return False
+
+
 def _take_writer_lock(path: Path) -> int:
     """An exclusive ``flock`` on the database file itself, held while its Recorder is open.
 

@@ -181,6 +181,8 @@ def test_the_left_out_trials_are_listed_with_their_reasons(
         assert f"<td>{reason}</td>" in section
     assert "5 trial(s) are left out of every metric" in page
     assert "practice: 2, stopped: 1, interrupted: 1, not ended: 1, mode changed: 1" in page
+    # Nothing writes the file: its trial with no end was left open, not still running.
+    assert "No wand-teleop process writes the file now: the trials with no end were" in page
     assert "8 trial(s) analysed" in page and "href='excluded_trials.csv'" in page
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.data.storage import CLOCK_AT_START_KEY, Recorder, StorageHealth, Store
+from app.data.storage import CLOCK_AT_START_KEY, Recorder, StorageHealth, Store, being_written
 from app.errors import StorageError
 from tests.conftest import mounted_tmpfs
 from tests.conftest import wait_for as shared_wait_for
@@ -61,6 +61,20 @@ def test_a_second_recorder_on_the_same_file_is_refused(tmp_path: Path) -> None:
             assert store.participant("P01").id == pid
     with Recorder(path) as again:  # closed: the lock is free
         assert again.ensure_participant("P01", 0) == pid
+
+
+def test_a_reader_can_tell_whether_the_file_is_being_written(tmp_path: Path) -> None:
+    """The report says whether a trial with no end may still run (a writer holds the file) or
+    was left open by a process that stopped; asking takes nothing from the writer."""
+    path = tmp_path / "s.db"
+    assert not being_written(path)  # no file yet
+    with Recorder(path) as recorder:
+        assert being_written(path)
+        assert being_written(path)  # asking twice took no lock of its own
+        recorder.ensure_participant("P01", 0)
+    assert not being_written(path)
+    with Recorder(path):  # the question left the lock free
+        pass
 
 
 def test_the_lock_of_a_killed_writer_is_free(tmp_path: Path) -> None:
