@@ -71,6 +71,10 @@ def open_study(path: str | Path) -> sqlite3.Connection:
         StorageError: the file does not exist, is not SQLite, or lacks a table of the schema.
     """
     path = Path(path)
+    if path.is_dir():
+        raise StorageError(
+            f"{path} is a folder: give the study database file in it (--db {path}/<name>.sqlite)"
+        )
     if not path.is_file():
         raise StorageError(
             f"no study database at {path}: run `wand-teleop simulate --db {path}` or give the "

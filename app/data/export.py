@@ -129,6 +129,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     db: Path = args.db
+    if db.is_dir():
+        print(f"wand-teleop export: error: --db {db} is a folder; give the study database file",
+              file=sys.stderr)  # fmt: skip
+        return 2
     if not db.is_file():
         print(f"wand-teleop export: error: database file {db} does not exist", file=sys.stderr)
         return 2

@@ -142,6 +142,11 @@ def test_a_missing_database_exits_2_with_a_message(tmp_path: Path, capsys: pytes
     err = capsys.readouterr().err
     assert str(missing) in err and "no study database" in err
     assert not (tmp_path / "out").exists()
+    # A folder: said so (it was told to run simulate there, which refuses a folder).
+    folder = tmp_path / "data"
+    folder.mkdir()
+    assert _report(folder, tmp_path / "out") == 2
+    assert f"{folder} is a folder: give the study database file in it" in capsys.readouterr().err
 
 
 def test_an_output_path_that_is_a_file_exits_2(

@@ -216,6 +216,8 @@ def test_missing_database_is_a_clear_error(tmp_path: Path, capsys: pytest.Captur
     assert "Traceback" not in err
     assert not missing.exists()  # export never creates a database
     assert not (tmp_path / "o").exists()
+    code = main(["export", "--db", str(tmp_path), "--format", "csv", "--out", str(tmp_path / "o")])
+    assert code == 2 and "is a folder; give the study database file" in capsys.readouterr().err
 
 
 def test_foreign_database_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
