@@ -718,6 +718,9 @@ def run(args: argparse.Namespace) -> int:
         _check_labels_free(config)
         config.session_config()  # the design with the command line's values
         report = targets_report(config)  # a list of poses out of reach is refused here
+        from app.data.storage import Store
+
+        Store(config.db).close()  # a file that cannot be a study: said now, before any run
     except (ValueError, WandError) as exc:
         print(f"wand-teleop simulate: error: {exc}", file=sys.stderr)
         return 2

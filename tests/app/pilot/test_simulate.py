@@ -294,3 +294,17 @@ def test_ctrl_c_keeps_the_participants_done_and_says_so(tmp_path: Path, jobs: st
         open_sessions = "SELECT count(*) FROM sessions WHERE ended_wall IS NULL"
         assert conn.execute(open_sessions).fetchone()[0] == 0
     assert not list(tmp_path.glob("wand-simulate-*"))  # the workers' files are gone
+
+
+def test_a_database_that_cannot_be_opened_is_refused_before_the_run(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """One line and exit 2 before anything runs (it was exit 1 after the targets' report)."""
+    code = main(["simulate", "--db", "/proc/wand-teleop.sqlite", "--participants", "1",
+                 "--targets", str(TARGETS), "--no-progress"])  # fmt: skip
+    said = capsys.readouterr()
+    assert code == 2 and said.out == ""
+    assert said.err.strip() == (
+        "wand-teleop simulate: error: /proc/wand-teleop.sqlite: cannot open the study database "
+        "(unable to open database file)"
+    )
