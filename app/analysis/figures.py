@@ -122,12 +122,15 @@ def trial_boxplots(
         stats_list: list[dict[str, object]] = []
         colours: list[str] = []
         positions: list[int] = []
+        counts: list[int] = []
         for number in sorted(rows["trial_number"].unique()) if len(rows) else []:
             trial_rows = rows[rows["trial_number"] == number]
-            st = box_stats(trial_rows[column].to_numpy(dtype=np.float64), str(number))
+            values = trial_rows[column].to_numpy(dtype=np.float64)
+            st = box_stats(values, str(number))
             if st is None:
                 continue
             stats_list.append(st)
+            counts.append(int(np.isfinite(values).sum()))
             feedback = bool(trial_rows["feedback"].iloc[0])
             colours.append(FEEDBACK_COLOUR if feedback else NO_FEEDBACK_COLOUR)
             positions.append(int(number))
@@ -143,11 +146,14 @@ def trial_boxplots(
             for patch, colour in zip(artists["boxes"], colours, strict=True):
                 patch.set_facecolor(colour)
                 patch.set_alpha(0.75)
-            ax.set_xticks(positions)
+            # Each box's number of targets under its trial number.
+            ax.set_xticks(
+                positions, [f"{p}\nn={n}" for p, n in zip(positions, counts, strict=True)]
+            )
         else:
             _no_data(ax)
         ax.set_title(f"{_name(mode, labels)} mapping")
-        ax.set_xlabel("trial number")
+        ax.set_xlabel("trial number (n: targets in the box)")
         ax.grid(axis="y", alpha=0.3)
     for row in grid:
         row[0].set_ylabel(ylabel)

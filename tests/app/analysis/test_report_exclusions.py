@@ -210,6 +210,29 @@ def test_a_sweep_combination_lists_only_its_participants_exclusions(
     assert all(t.completed and t.trial_number >= 1 for t in analysis.trials)
 
 
+def test_each_box_says_how_many_targets_it_holds(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A box of 3 targets looked like a box of 300: each trial number's tick says n."""
+    from app.analysis import figures
+
+    drawn = []
+    monkeypatch.setattr(figures, "_save", lambda fig, path: drawn.append(fig) or path)
+    targets = pd.DataFrame(
+        {
+            "mode": ["direct"] * 5 + ["wand"] * 3,
+            "trial_number": [1, 1, 1, 2, 2, 1, 1, 1],
+            "feedback": [True] * 8,
+            "time_s": [5.0, 6.0, np.nan, 7.0, 8.0, 4.0, 5.0, 6.0],
+        }
+    )
+    figures.trial_boxplots(targets, "time_s", "s", "time", tmp_path / "t.png")
+    (fig,) = drawn
+    direct, wand = fig.axes[:2]
+    assert [t.get_text() for t in direct.get_xticklabels()] == ["1\nn=2", "2\nn=2"]
+    assert [t.get_text() for t in wand.get_xticklabels()] == ["1\nn=3"]
+
+
 def test_box_whiskers_end_on_the_data_not_below_zero() -> None:
     # Nine quick targets and one slow one: mean - 1.96 sd is about -41 s.
     times = np.array([4.0, 4.5, 5.0, 5.0, 5.5, 6.0, 6.0, 6.5, 7.0, 83.0])
