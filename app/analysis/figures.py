@@ -211,7 +211,10 @@ def profile_figure(
                         label=f"ballistic | adjustment ({split.time_fraction:.0%} time, "
                         f"{split.amplitude_fraction:.0%} amplitude)",
                     )
-                ax.legend(fontsize=7, loc="upper right")
+                # Once a column, where the error has fallen (the speed panel below has the same
+                # lines and split; its legend covered the peak of its band).
+                if row == 0:
+                    ax.legend(fontsize=7, loc="upper right")
             ax.set_ylabel(what)
             ax.set_title(f"{component} ({summary.n_targets} targets)", fontsize=9)
             ax.grid(alpha=0.3)
