@@ -106,9 +106,15 @@ def summary_words(summary: TrialSummary | None) -> str:
         if summary.practice
         else f"{summary.mode.value} trial {summary.number}"
     )
-    how = "done" if summary.completed else "stopped (not completed: it runs again)"
+    how = (
+        "done"
+        if summary.completed
+        else "stopped by a fault (not completed: it runs again)"
+        if summary.ended_by == "fault"
+        else "stopped (not completed: it runs again)"
+    )
     if summary.practice and not summary.completed:
-        how = "stopped"
+        how = "stopped by a fault" if summary.ended_by == "fault" else "stopped"
     line = (
         f"Last trial, {name}, {how}: {summary.targets_reached} of {summary.n_targets} targets "
         f"reached in {summary.duration_s:.0f} s"

@@ -221,6 +221,9 @@ class TrialSummary:
     n_targets: int
     target_times_s: tuple[float, ...]
     duration_s: float
+    #: why a trial not completed ended: "fault" (the loop's fault state), else "" (stopped by
+    #: the experimenter, or the input's end in a replay).
+    ended_by: str = ""
 
     @property
     def median_time_s(self) -> float | None:
@@ -871,14 +874,17 @@ class Session:
         else:
             self._end_trial(t, completed=True)
 
-    def _end_trial(self, t: float, completed: bool) -> None:
+    def _end_trial(self, t: float, completed: bool, ended_by: str = "") -> None:
         trial = self._trial
         assert trial is not None
         if self._trial_id is not None and self.recorder is not None:
             self.recorder.end_trial(self._trial_id, t, completed)
         if self._state in RUNNING_STATES:
             kind = "trial_ended" if completed else "trial_stopped"
-            self._event(t, kind, detail={"targets_reached": self._reached})
+            detail: dict[str, Any] = {"targets_reached": self._reached}
+            if ended_by:
+                detail["ended_by"] = ended_by
+            self._event(t, kind, detail=detail)
             self._last_trial = TrialSummary(
                 trial.mode,
                 trial.number,
@@ -889,6 +895,7 @@ class Session:
                 self.config.n_targets,
                 tuple(self._trial_times),
                 max(0.0, t - self._t0),
+                ended_by,
             )
         # Hold the desired pose where the trial left it, so the robot settles and stays.
         if self._T_world_desired is not None:
@@ -1260,9 +1267,13 @@ class Session:
             self._lost_since = None
             self._paused_since = None
             state = self._state
+            # First, with the trial it stops: the trial's rows say a fault ended it (it read
+            # as stopped by the experimenter, the fault event on the session alone).
+            with contextlib.suppress(Exception):  # storage may be the fault's cause
+                self._event(t, "fault", detail={"reason": reason})
             try:
                 if state in RUNNING_STATES:
-                    self._end_trial(t, completed=False)
+                    self._end_trial(t, completed=False, ended_by="fault")
                 elif state is SessionState.WAITING_FOR_START:
                     self._trial = None
                     self._state = SessionState.IDLE
@@ -1273,8 +1284,6 @@ class Session:
                 self._trial = None
                 self._mapping = None
                 self._trial_id = None
-            with contextlib.suppress(Exception):  # see above
-                self._event(t, "fault", detail={"reason": reason})
             return True
 
     def clear_fault(self) -> SessionFault:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import socket
+import sqlite3
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -249,3 +250,12 @@ def test_a_failing_tick_latches_a_fault_that_the_loop_survives_and_the_experimen
     assert np.allclose(q_of(s), q, atol=1e-6)  # it holds where it stopped
     kinds = events(serve.db_path)
     assert "fault" in kinds and "fault_cleared" in kinds and "trial_stopped" in kinds
+    # The trial's own rows say a fault ended it (it read as the experimenter's Stop).
+    with contextlib.closing(sqlite3.connect(serve.db_path)) as conn:
+        (fault_trial,) = conn.execute("SELECT trial_id FROM events WHERE kind = 'fault'").fetchone()
+        ended_by = conn.execute(
+            "SELECT json_extract(detail_json, '$.ended_by') FROM events "
+            "WHERE kind = 'trial_stopped' AND trial_id = ?",
+            (fault_trial,),
+        ).fetchone()
+    assert fault_trial is not None and ended_by == ("fault",)

@@ -156,6 +156,10 @@ def test_a_trial_summary_reads_at_a_glance() -> None:
         "Last trial, wand trial 3, stopped (not completed: it runs again): 0 of 30 targets "
         "reached in 95 s"
     )
+    faulted = dataclasses.replace(stopped, ended_by="fault")
+    assert summary_words(faulted).startswith(
+        "Last trial, wand trial 3, stopped by a fault (not completed: it runs again)"
+    )
 
 
 def test_the_tablet_link_says_whether_a_tablet_can_reach_it(viewer: ConsoleViewer) -> None:

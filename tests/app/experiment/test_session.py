@@ -813,7 +813,13 @@ def test_a_fault_stops_the_trial_keeps_the_protocol_place_and_is_cleared_by_the_
     with pytest.raises(SessionStateError, match="no fault"):
         s.clear_fault()
     kinds = [e[1] for e in rig.rec.events()]
-    assert kinds[-3:] == ["trial_stopped", "fault", "fault_cleared"]
+    assert kinds[-3:] == ["fault", "trial_stopped", "fault_cleared"]
+    # The trial's rows say a fault ended it: the fault event carries the trial's id and the
+    # stop says why (it read as the experimenter's Stop, the fault on the session alone).
+    (fault_call,) = [a for n, a in rig.rec.calls if n == "event" and a[3] == "fault"]
+    assert fault_call[1] == rig.rec._trial
+    assert rig.rec.events("trial_stopped")[-1][3]["ended_by"] == "fault"
+    assert snap.last_trial is not None and snap.last_trial.ended_by == "fault"
     rig.start()
     assert snap_of(s).trial_number == 1
 
