@@ -191,27 +191,36 @@ PARTICIPANT_SCRIPTS = (
 PARTICIPANT_HEAD = PARTICIPANT_CSS + "".join(PARTICIPANT_SCRIPTS)
 
 
-def estop_banner_html(estopped: bool, fault: str | None, participant: bool) -> str:
+def estop_banner_html(
+    estopped: bool, fault: str | None, participant: bool, input_lost: bool = False
+) -> str:
     """The banner over a view while the arm is stopped (empty when it is not).
 
     E-stop: "E-STOPPED" in red, latched until re-armed (the controller latches it). A fault
     stops the arm too: the participant sees "STOPPED"; the console has its own fault banner
-    with the reason, in the panel.
+    with the reason, in the panel. ``input_lost`` (the running trial's hand is lost): the
+    participant sees, in amber, why the arm waits (the console says it in its panel).
     """
+    background = "#c0141c"
     if estopped:
         words = "E-STOPPED" if participant else "E-STOPPED: the arm is stopped until re-armed"
     elif fault is not None and participant:
         words = "STOPPED"
+    elif input_lost and participant:
+        words = "TRACKING LOST: the arm waits until your hand is seen again"
+        background = "#b35c00"
     else:
         return ""
     if participant:
-        place = "left:0;right:0;top:0;text-align:center;font-size:44px;padding:18px"
+        size = 44 if background == "#c0141c" else 30
+        place = f"left:0;right:0;top:0;text-align:center;font-size:{size}px;padding:18px"
     else:
         place = "left:16px;top:16px;font-size:24px;padding:10px 18px;border-radius:6px"
     return (
         f'<div class="wand-overlay" id="wand-estop" style="position:fixed;{place};'
-        "z-index:9000;background:#c0141c;color:#fff;font-family:sans-serif;font-weight:700;"
-        f'pointer-events:none;box-shadow:0 2px 10px rgba(0,0,0,.4)">{html.escape(words)}</div>'
+        f"z-index:9000;background:{background};color:#fff;font-family:sans-serif;"
+        'font-weight:700;pointer-events:none;box-shadow:0 2px 10px rgba(0,0,0,.4)">'
+        f"{html.escape(words)}</div>"
     )
 
 
@@ -336,7 +345,12 @@ class ParticipantView:
     def draw(self, view: ViewState, link_poses: list[pin.SE3]) -> None:
         with self.server.atomic():
             self.scene.draw(view, link_poses)
-            banner = estop_banner_html(view.estopped, view.fault, participant=True)
+            banner = estop_banner_html(
+                view.estopped,
+                view.fault,
+                participant=True,
+                input_lost=view.trial_running and view.input_lost,
+            )
             if self.estop_banner.content != banner:
                 self.estop_banner.content = banner
 

@@ -175,8 +175,19 @@ def test_the_participant_page_shows_each_cube_when_they_coincide(
     assert all(v == "hidden" for v in panels), panels
     assert page.get_by_text("Software WebGL rendering detected").count() == 0
 
-    # 1. The robot sits on its desired pose (the hand still at the start): blue inside magenta,
-    # both at the wrist, the red target elsewhere.
+    # 1. The robot sits on its desired pose (the hand still at the start, streamed as a
+    # tracker does): blue inside magenta, both at the wrist, the red target elsewhere.
+    tracking = threading.Event()
+    tracking.set()
+
+    def track() -> None:
+        while tracking.is_set():
+            api.post("/api/pose", json=_body(start))
+            time.sleep(0.02)
+
+    tracker = threading.Thread(target=track, daemon=True)
+    tracker.start()
+
     def on_desired() -> bool:
         state = _state(api)
         return _distance(state["effector"], state["desired"]) < 0.003
@@ -192,6 +203,13 @@ def test_the_participant_page_shows_each_cube_when_they_coincide(
     assert seen["blue"] > SEEN_PX, f"the desired cube shows at the wrist: {seen}"
     assert seen["magenta"] > SEEN_PX, f"the current effector shows at the wrist: {seen}"
     assert seen["red"] > SEEN_PX, f"the target shows: {seen}"
+    assert page.locator("#wand-estop").count() == 0, "no banner while the hand is tracked"
+    # The tracker loses the hand: the participant reads why the arm waits (it showed nothing).
+    tracking.clear()
+    tracker.join()
+    page.wait_for_selector("#wand-estop", state="visible", timeout=WAIT_S * 1000)
+    assert "TRACKING LOST" in page.inner_text("#wand-estop")
+    page.screenshot(path=str(OUTPUT / "participant_tracking_lost.png"))
 
     # 2. The target in tolerance: the hand moved so that the desired effector sits on the
     # target (Direct: T_desired = A T_hand, so T_hand' = T_hand T_desired^-1 T_target).

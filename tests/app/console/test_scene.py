@@ -110,6 +110,12 @@ def test_the_depth_map_and_the_banner_say_what_is_shown(rig: Any) -> None:
     # A fault stops the arm: the participant sees it stopped (the console has the fault banner).
     assert "STOPPED" in estop_banner_html(False, "disk full", participant=True)
     assert estop_banner_html(False, "disk full", participant=False) == ""
+    # A running trial's lost hand: the participant reads why the arm waits (the page showed
+    # nothing), in amber; the stops win over it; the console says it in its panel instead.
+    lost = estop_banner_html(False, None, participant=True, input_lost=True)
+    assert "TRACKING LOST: the arm waits" in lost and "#b35c00" in lost
+    assert "E-STOPPED" in estop_banner_html(True, None, participant=True, input_lost=True)
+    assert estop_banner_html(False, None, participant=False, input_lost=True) == ""
 
 
 def test_poses_go_through_the_fast_path_and_small_moves_send_nothing(rig: Any) -> None:
