@@ -615,7 +615,8 @@ def create_app(host: Runtime, dependencies: Sequence[Depends] = ()) -> FastAPI:
 
     @api.post("/fault/drill")
     def fault_drill() -> dict[str, Any]:
-        """Make the next control tick fail (a drill of the fault state); poll the state."""
+        """Make the next control tick fail (a drill of the fault state); poll the state. 409
+        in the fault state already (the drill would be dropped)."""
         host.fault_drill()
         return {"requested": True}
 

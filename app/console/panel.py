@@ -137,6 +137,10 @@ def start_label(view: ViewState) -> str:
     """The protocol button: it names the step it starts."""
     if view.state in TRIAL_ON_STATES:
         return "Start the next step (a trial is on)"
+    if view.fault is not None:
+        return "Start the next step (clear the fault first)"
+    if view.estopped:
+        return "Start the next step (re-arm first)"
     if view.next_condition is None or view.next_number is None:
         return "Protocol finished"
     mode, feedback = view.next_condition
@@ -458,12 +462,15 @@ class Panel:
         if self.practice_button.label != practice:
             self.practice_button.label = practice
         # A button that can do nothing now looks it (its label says why).
+        # A trial on, the arm stopped (a fault or the e-stop: the API refuses a start then),
+        # or the protocol finished.
         trial_on = view.state in TRIAL_ON_STATES
-        start_idle = trial_on or view.next_number is None  # a trial on, or protocol finished
+        cannot = trial_on or view.fault is not None or view.estopped
+        start_idle = cannot or view.next_number is None
         if self.start_button.disabled != start_idle:
             self.start_button.disabled = start_idle
-        if self.practice_button.disabled != trial_on:
-            self.practice_button.disabled = trial_on
+        if self.practice_button.disabled != cannot:
+            self.practice_button.disabled = cannot
         mode = view.mode.capitalize()
         if self.mode_control.value != mode:
             self.mode_control.value = mode  # type: ignore[misc]

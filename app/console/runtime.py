@@ -450,7 +450,18 @@ class Runtime:
 
     def fault_drill(self) -> None:
         """Make the next control tick raise, as a real failure would: the arm stops and the
-        fault is reported and recorded (a check of the safety chain before a session)."""
+        fault is reported and recorded (a check of the safety chain before a session).
+
+        Raises:
+            SessionStateError: the loop is in its fault state already (a drill then would
+                only be dropped: the first fault is the one kept).
+        """
+        fault = self.session.fault
+        if fault is not None:
+            raise SessionStateError(
+                f"already in the fault state ({fault.reason}): clear the fault before a drill",
+                self.session.snapshot().state,
+            )
         self._drill_requested = True
 
     def _on_fault(self, exc: Exception, t: float) -> None:

@@ -221,6 +221,10 @@ def test_a_failing_tick_latches_a_fault_that_the_loop_survives_and_the_experimen
         assert api.post("/api/fault/drill").json() == {"requested": True}
         s = wait_for(api, "the fault", lambda s: s["fault"] is not None)
         assert "FaultDrill" in s["fault"]["reason"] and s["fault"]["wall"] > 0
+        # A second drill now would be dropped (the first fault is kept): refused, not "200
+        # requested" for nothing.
+        again = api.post("/api/fault/drill")
+        assert again.status_code == 409 and "already in the fault state" in again.text
         assert s["state"] == "idle" and not s["trial_running"]  # trial stopped, not completed
         assert s["step_index"] == 0  # the protocol keeps its place
         time.sleep(0.3)

@@ -64,6 +64,23 @@ def test_the_next_step_is_not_the_trial_that_runs(viewer: ConsoleViewer) -> None
     viewer._panel_t = -float("inf")  # the panel's 10 Hz throttle, for the test
     drawn(viewer)
     assert not viewer.panel.start_button.disabled and not viewer.panel.practice_button.disabled
+    # The arm stopped: nothing can start (the API refuses it), and the button says why; it
+    # looked ready, green and clickable, during a fault.
+    for stop, words, resume in (
+        (rt.emergency_stop, "re-arm first", rt.rearm),
+        (rt.fault_drill, "clear the fault first", rt.clear_fault),
+    ):
+        stop()
+        rt.loop.step_n(3)
+        viewer._panel_t = -float("inf")
+        drawn(viewer)
+        assert viewer.panel.start_button.label == f"Start the next step ({words})"
+        assert viewer.panel.start_button.disabled and viewer.panel.practice_button.disabled
+        resume()
+        rt.loop.step_n(3)
+        viewer._panel_t = -float("inf")
+        drawn(viewer)
+        assert not viewer.panel.start_button.disabled
 
 
 def test_the_status_line_names_a_practice_trial_apart_from_the_protocols(
