@@ -664,6 +664,32 @@ def _check_labels_free(config: StudyConfig) -> None:
         )
 
 
+def other_settings_note(config: StudyConfig) -> str | None:
+    """A note when ``config.db`` holds participants run with another targets' seed or another
+    number of targets per trial than this run (None: none, or a new file): the report would
+    pool them (and name them as Mixed settings)."""
+    if not config.db.is_file():
+        return None
+    from app.data.storage import Store
+
+    with Store(config.db, read_only=True) as store:
+        rows = store.connection.execute(
+            "SELECT DISTINCT seed, json_extract(config_json, '$.n_targets') FROM sessions"
+        ).fetchall()
+    theirs = {(r[0], r[1]) for r in rows} - {(config.seed, config.targets_per_trial)}
+    if not theirs:
+        return None
+    held = "; ".join(
+        f"{'no seed' if seed is None else f'seed {seed}'}, {n} targets per trial"
+        for seed, n in sorted(theirs, key=str)
+    )
+    return (
+        f"note: {config.db} holds participants run with other settings ({held}); this run: "
+        f"seed {config.seed}, {config.targets_per_trial} targets per trial. The report will "
+        "pool them (and name them as Mixed settings): use a new --db for a separate study"
+    )
+
+
 def interrupted_words(config: StudyConfig) -> str:
     """After Ctrl-C: what ``config.db`` keeps of this run, with the trial and session that the
     participant being simulated left open closed as interrupted (the report leaves its
@@ -725,6 +751,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"wand-teleop simulate: error: {exc}", file=sys.stderr)
         return 2
     print(report, flush=True)
+    if (note := other_settings_note(config)) is not None:
+        print(note, file=sys.stderr, flush=True)
     started = time.perf_counter()
     try:
         runs = run_study(config)

@@ -199,7 +199,11 @@ def test_a_second_pilot_with_other_settings_in_the_same_file_is_named_not_pooled
     mixed_db.write_bytes(simulated_study.read_bytes())
     args = ["simulate", "--participants", "1", "--first-index", "2", "--seed", "4"]
     assert main([*args, "--targets", "4", "--db", str(mixed_db), "--no-progress"]) == 0
-    capsys.readouterr()
+    # simulate says so as it adds them.
+    assert (
+        f"note: {mixed_db} holds participants run with other settings (seed 3, 2 targets per "
+        "trial); this run: seed 4, 4 targets per trial"
+    ) in capsys.readouterr().err
     out = tmp_path / "mixed"
     assert _report(mixed_db, out) == 0
     said = capsys.readouterr().err
