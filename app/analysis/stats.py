@@ -76,7 +76,11 @@ def shapiro(values: FloatArray) -> TestResult:
     if np.ptp(x) == 0:
         return TestResult(math.nan, math.nan, len(x), "all answers equal: normality undefined")
     result = stats.shapiro(x)
-    return TestResult(float(result.statistic), float(result.pvalue), len(x), "")
+    # With 3 answers scipy's p is exact and falls to 0 for two equal answers and a third apart
+    # (W = 0.75, its least): printed as is, it reads as a bug.
+    least = len(x) == 3 and float(result.pvalue) < 1e-6
+    note = "n = 3, two answers equal: W = 0.75 is the least W, whose exact p is 0" if least else ""
+    return TestResult(float(result.statistic), float(result.pvalue), len(x), note)
 
 
 def wilcoxon_paired(x: FloatArray, y: FloatArray) -> TestResult:

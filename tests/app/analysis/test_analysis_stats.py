@@ -63,6 +63,10 @@ def test_shapiro_matches_scipy_and_notes_undefined_cases():
     assert result.p_value == pytest.approx(expected.pvalue)
     assert "equal" in shapiro(np.full(6, 2.0)).note
     assert "too few" in shapiro(np.array([1.0, 2.0])).note
+    # Three answers, two equal: p is (numerically) 0, said why beside it; otherwise no note.
+    least = shapiro(np.array([1.0, 1.0, 2.0]))
+    assert least.p_value < 1e-6 and least.note.startswith("n = 3, two answers equal")
+    assert shapiro(np.array([0.0, 1.0, 3.0])).note == ""
 
 
 def _answers(rng: np.random.Generator, n: int) -> pd.DataFrame:
