@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import html
-import json
 import math
 import multiprocessing
 import os
@@ -554,18 +553,19 @@ def analyse(
     )
 
 
-#: The session settings that make trials comparable: (name in the note, column or
-#: config_json key). Participants who ran with different values are a different study.
+#: The session settings that make trials comparable: (name in the note, the sessions' column,
+#: or the JSON path of a key of their config_json). Participants who ran with different
+#: values are a different study.
 SESSION_SETTINGS = (
     ("robot", "robot"),
     ("wand length (m)", "wand_length_m"),
     ("control period (s)", "control_period_s"),
     ("sample rate (Hz)", "sample_rate_hz"),
     ("targets' seed", "seed"),
-    ("targets per trial", "n_targets"),
-    ("position tolerance (m)", "position_tolerance_m"),
-    ("angle tolerance (deg)", "angle_tolerance_deg"),
-    ("dwell (s)", "dwell_s"),
+    ("targets per trial", "$.n_targets"),
+    ("position tolerance (m)", "$.position_tolerance_m"),
+    ("angle tolerance (deg)", "$.angle_tolerance_deg"),
+    ("dwell (s)", "$.dwell_s"),
 )
 
 
@@ -577,23 +577,19 @@ def mixed_settings(conn: sqlite3.Connection, trials: Sequence[TrialInfo]) -> str
     wanted = {t.session_id for t in trials}
     if len(wanted) < 2:
         return None
+    columns = ", ".join(
+        _json_field("s.config_json", key) if key.startswith("$.") else f"s.{key}"
+        for _, key in SESSION_SETTINGS
+    )
     rows = conn.execute(
-        "SELECT s.id, p.label, s.robot, s.wand_length_m, s.control_period_s, s.sample_rate_hz, "
-        "s.seed, s.config_json FROM sessions s JOIN participants p ON p.id = s.participant_id "
-        "ORDER BY p.participant_index, p.id, s.id"
+        f"SELECT s.id, p.label, {columns} FROM sessions s "
+        "JOIN participants p ON p.id = s.participant_id ORDER BY p.participant_index, p.id, s.id"
     ).fetchall()
     values: dict[str, dict[object, list[str]]] = {name: {} for name, _ in SESSION_SETTINGS}
-    for session_id, label, robot, wand, period, rate, seed, config_json in rows:
+    for session_id, label, *settings in rows:
         if session_id not in wanted:
             continue
-        try:
-            config = json.loads(config_json) if config_json else {}
-        except ValueError:
-            config = {}
-        columns = {"robot": robot, "wand_length_m": wand, "control_period_s": period,
-                   "sample_rate_hz": rate, "seed": seed}  # fmt: skip
-        for name, key in SESSION_SETTINGS:
-            value = columns[key] if key in columns else config.get(key)
+        for (name, _), value in zip(SESSION_SETTINGS, settings, strict=True):
             who = values[name].setdefault(value, [])
             if label not in who:
                 who.append(label)

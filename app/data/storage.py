@@ -849,6 +849,12 @@ class Store:
         with self._lock, _Transaction(self._conn) as conn:
             return _ensure_participant(conn, label, participant_index, simulated, params)
 
+    def progress(self, participant_id: int) -> Progress:
+        """The participant's completed protocol trials and answered questionnaires (the
+        Recorder's :meth:`Recorder.progress`, for a reader)."""
+        with self._lock:
+            return _progress(self._conn, participant_id)
+
     def participant(self, label_or_id: str | int) -> Participant:
         """The participant with this label (str) or id (int); :class:`NotFound` otherwise."""
         column = "label" if isinstance(label_or_id, str) else "id"

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from app.data.recording import TrialDeferredRecorder
-from app.errors import StorageError, WandError
+from app.errors import NotFound, StorageError, WandError
 from app.experiment.design import Design, load_design
 from app.experiment.layout import default_layout
 from app.experiment.mapping import Mode
@@ -646,13 +646,20 @@ def _config_from_args(args: argparse.Namespace) -> StudyConfig:
     )
 
 
-def _check_labels_free(config: StudyConfig) -> None:
+def _check_existing(config: StudyConfig) -> str | None:
+    """An existing ``config.db``, read once: refuses this run's labels when the file has them
+    (ValueError), and returns a note when its participants ran another targets' seed or another
+    number of targets per trial (the report would pool them and name them as Mixed settings).
+    None: no such note, or a new file."""
     if not config.db.exists():
-        return
+        return None
     from app.data.storage import Store
 
     with Store(config.db) as store:
         taken = {p.label for p in store.participants()}
+        rows = store.connection.execute(
+            "SELECT DISTINCT seed, json_extract(config_json, '$.n_targets') FROM sessions"
+        ).fetchall()
     labels = [
         config.label(i) for i in range(config.first_index, config.first_index + config.participants)
     ]
@@ -662,20 +669,6 @@ def _check_labels_free(config: StudyConfig) -> None:
             f"{config.db} already has participants {', '.join(clash)}; use a new --db or "
             f"--first-index {config.first_index + len(taken)}"
         )
-
-
-def other_settings_note(config: StudyConfig) -> str | None:
-    """A note when ``config.db`` holds participants run with another targets' seed or another
-    number of targets per trial than this run (None: none, or a new file): the report would
-    pool them (and name them as Mixed settings)."""
-    if not config.db.is_file():
-        return None
-    from app.data.storage import Store
-
-    with Store(config.db, read_only=True) as store:
-        rows = store.connection.execute(
-            "SELECT DISTINCT seed, json_extract(config_json, '$.n_targets') FROM sessions"
-        ).fetchall()
     theirs = {(r[0], r[1]) for r in rows} - {(config.seed, config.targets_per_trial)}
     if not theirs:
         return None
@@ -704,13 +697,13 @@ def interrupted_words(config: StudyConfig) -> str:
     labels = [
         config.label(i) for i in range(config.first_index, config.first_index + config.participants)
     ]
+    trials: dict[str, int] = {}  # protocol trials completed, of this run's participants in it
     with Store(config.db, read_only=True) as store:
-        rows = store.connection.execute(
-            "SELECT p.label, count(t.id) FROM participants p "
-            "LEFT JOIN sessions s ON s.participant_id = p.id "
-            "LEFT JOIN trials t ON t.session_id = s.id AND t.completed = 1 GROUP BY p.id"
-        ).fetchall()
-    trials = {str(label): int(n) for label, n in rows if label in labels}
+        for label in labels:
+            try:
+                trials[label] = len(store.progress(store.participant(label).id).completed)
+            except NotFound:
+                continue
     whole = [label for label in labels if trials.get(label, 0) >= config.trials_per_participant]
     partial = [label for label in labels if label in trials and label not in whole]
     words = [
@@ -741,17 +734,18 @@ def run(args: argparse.Namespace) -> int:
             config.db.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ValueError(f"--db {config.db}: cannot make its folder ({exc})") from exc
-        _check_labels_free(config)
+        note = _check_existing(config)
         config.session_config()  # the design with the command line's values
         report = targets_report(config)  # a list of poses out of reach is refused here
-        from app.data.storage import Store
+        if not config.db.exists():
+            from app.data.storage import Store
 
-        Store(config.db).close()  # a file that cannot be a study: said now, before any run
+            Store(config.db).close()  # a file that cannot be a study: said now, before a run
     except (ValueError, WandError) as exc:
         print(f"wand-teleop simulate: error: {exc}", file=sys.stderr)
         return 2
     print(report, flush=True)
-    if (note := other_settings_note(config)) is not None:
+    if note is not None:
         print(note, file=sys.stderr, flush=True)
     started = time.perf_counter()
     try:

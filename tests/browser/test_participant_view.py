@@ -179,11 +179,15 @@ def test_the_participant_page_shows_each_cube_when_they_coincide(
     # tracker does): blue inside magenta, both at the wrist, the red target elsewhere.
     tracking = threading.Event()
     tracking.set()
+    track_failed: list[BaseException] = []
 
     def track() -> None:
-        while tracking.is_set():
-            api.post("/api/pose", json=_body(start))
-            time.sleep(0.02)
+        try:
+            while tracking.is_set():
+                api.post("/api/pose", json=_body(start)).raise_for_status()
+                time.sleep(0.02)
+        except BaseException as exc:  # the top of the thread: raised below, in the test's
+            track_failed.append(exc)
 
     tracker = threading.Thread(target=track, daemon=True)
     tracker.start()
@@ -207,6 +211,7 @@ def test_the_participant_page_shows_each_cube_when_they_coincide(
     # The tracker loses the hand: the participant reads why the arm waits (it showed nothing).
     tracking.clear()
     tracker.join()
+    assert not track_failed, f"the tracker's stream stopped early: {track_failed}"
     page.wait_for_selector("#wand-estop", state="visible", timeout=WAIT_S * 1000)
     assert "TRACKING LOST" in page.inner_text("#wand-estop")
     page.screenshot(path=str(OUTPUT / "participant_tracking_lost.png"))
