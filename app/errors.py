@@ -2,9 +2,25 @@
 
 One base class, :class:`WandError`; each subclass carries what went wrong so that a person can
 act on the message. Only ``app/console/api.py`` translates them into HTTP status codes.
+:func:`say_failure` is how the long-lived threads' fault paths say what failed.
 """
 
 from __future__ import annotations
+
+import sys
+import traceback
+
+
+def say_failure(text: str, exc: BaseException | None = None) -> None:
+    """Write ``text`` (and ``exc``'s traceback) to stderr; never raises. A fault's report
+    must not become a second failure: a closed or broken stderr (serve's output piped to a
+    program that quit) raised in the loop's fault path, which then ended the control thread."""
+    try:
+        print(text, file=sys.stderr)
+        if exc is not None:
+            traceback.print_exception(exc, file=sys.stderr)
+    except Exception:  # nowhere left to say it: the fault itself is latched by the caller
+        pass
 
 
 class WandError(Exception):
@@ -106,6 +122,11 @@ class InputError(WandError, RuntimeError):
 class ViewFailed(WandError, RuntimeError):
     """The view's drawing thread failed a frame: the participant may no longer see the cubes
     they steer by (the session's fault state, as for a failed input)."""
+
+
+class LoopFailed(WandError, RuntimeError):
+    """The control loop failed outside a tick (its clock, its pacing): the arm is stopped and
+    the loop run again, in the session's fault state until the experimenter clears it."""
 
 
 class InvalidLabel(WandError, ValueError):

@@ -8,11 +8,10 @@ session; what they show comes from :meth:`Runtime.snapshot`. The session clock i
 
 from __future__ import annotations
 
+import contextlib
 import os
-import sys
 import threading
 import time
-import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,11 +28,13 @@ from app.errors import (
     FaultDrill,
     Faulted,
     InputError,
+    LoopFailed,
     NotFound,
     QuestionnaireNotDue,
     SessionStateError,
     StorageError,
     ViewFailed,
+    say_failure,
 )
 from app.experiment.design import Design, load_design
 from app.experiment.frames import angle_deg, position_wxyz_from_se3
@@ -59,6 +60,9 @@ from robot.servo import ServoConfig
 FloatArray = npt.NDArray[np.float64]
 
 DEFAULT_DB = Path("data") / "wand-teleop.sqlite"
+#: After the control loop failed outside a tick: the wait before it runs again (s), so that a
+#: failure that repeats (a broken clock) neither spins a core nor floods the log.
+LOOP_RESTART_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -263,6 +267,11 @@ class Runtime:
             raise
         self.interrupted_note = self._interrupted_words()
         self._lock = threading.Lock()
+        # Orders what acts on the current session at once (an e-stop, a fault, a trial's
+        # start) against set_participant's swap of it. Held only to read or replace
+        # ``self.session`` and make that one call, never across a wait for the database: the
+        # recorder's writer thread reports a failing file through _on_fault, which takes it.
+        self._swap = threading.Lock()
         self._stop = threading.Event()
         self._loop_thread: threading.Thread | None = None
         self._closed = False
@@ -399,12 +408,27 @@ class Runtime:
             if label == snap.participant_label:
                 return
             old_id = self.session_id
-            mode = snap.mode
-            new = self._new_session(label)
-            _keep_mode(new, mode)
-            if snap.estopped:
-                new.emergency_stop()
-            self.session = new
+            new = self._new_session(label)  # three round trips to the database's writer
+            _keep_mode(new, snap.mode)
+            with self._swap:
+                # What reached the old session while the new one was made goes with the swap:
+                # an e-stop or a fault latched now must not be left behind on a session no
+                # view shows (the new one would have accepted poses and trials).
+                now = self.session.snapshot()
+                started = now.state is SessionState.WAITING_FOR_START or (
+                    now.state in RUNNING_STATES
+                )
+                if not started:
+                    if now.fault is not None:
+                        new.enter_fault(now.fault.reason, now.fault.t)
+                    if now.estopped:
+                        new.emergency_stop()
+                    self.session = new
+            if started:  # a trial began meanwhile (another tab, a script): it keeps its session
+                self.session_id = old_id
+                if new.session_id is not None:
+                    self.recorder.end_session(new.session_id)
+                raise SessionStateError("stop the trial before changing participant", now.state)
             self.registration.store_with_session()
             if old_id is not None:
                 self.recorder.end_session(old_id)
@@ -469,18 +493,18 @@ class Runtime:
         by /api/state, the view's banner and a ``fault`` event). Never raises."""
         try:
             self.backend.stop()
-        except Exception:  # the session's e-stop below commands zero again
-            traceback.print_exc(file=sys.stderr)
+        except Exception as stop_exc:  # the session's e-stop below commands zero again
+            say_failure("stopping the arm failed:", stop_exc)
         reason = f"{type(exc).__name__}: {exc}"[:500]
         try:
-            new = self.session.enter_fault(reason, t)
-        except Exception:
-            traceback.print_exc(file=sys.stderr)
+            with self._swap:  # the session current now (see set_participant)
+                new = self.session.enter_fault(reason, t)
+        except Exception as latch_exc:
+            say_failure("latching the fault state failed:", latch_exc)
             new = True
         if new:
             self.fault_wall = time.time()
-            print(f"FAULT at t={t:.3f} s, the arm is stopped: {reason}", file=sys.stderr)
-            traceback.print_exception(exc, file=sys.stderr)
+            say_failure(f"FAULT at t={t:.3f} s, the arm is stopped: {reason}", exc)
 
     def input_fault(self, source: str, exc: Exception) -> None:
         """A pose source's thread failed (not a refused pose): the fault state, as for a tick
@@ -538,7 +562,8 @@ class Runtime:
         ``force``.
         """
         self.registration.check_can_start()
-        self.session.start_trial(mode=mode, feedback=feedback, force=force, practice=practice)
+        with self._swap:
+            self.session.start_trial(mode=mode, feedback=feedback, force=force, practice=practice)
 
     def protocol_lock(self) -> str | None:
         """Why mode and feedback cannot change now (a protocol trial), or None."""
@@ -564,7 +589,8 @@ class Runtime:
         self.session.reanchor()
 
     def emergency_stop(self) -> None:
-        self.session.emergency_stop()
+        with self._swap:  # the session current now, not one set_participant is replacing
+            self.session.emergency_stop()
 
     def rearm(self) -> None:
         self.session.rearm()
@@ -821,9 +847,26 @@ class Runtime:
         self._loop_ready.wait(timeout=5.0)
 
     def _run_loop(self) -> None:
-        self.realtime_scheduling = _ask_realtime(self.config.realtime_priority)
-        self._loop_ready.set()
-        self.loop.run_realtime(self._stop, clock=self.clock)
+        """The control thread. It ends only when the runtime closes: ``run_realtime`` takes
+        every tick's exception to the fault state itself, and one raised outside a tick (the
+        clock, the pacing sleep) stops the arm, latches the fault and the loop is run again."""
+        try:
+            self.realtime_scheduling = _ask_realtime(self.config.realtime_priority)
+        except Exception as exc:  # the loop runs at the default priority, as when refused
+            say_failure("asking for real-time scheduling failed:", exc)
+        finally:
+            self._loop_ready.set()
+        while not self._stop.is_set():
+            try:
+                self.loop.run_realtime(self._stop, clock=self.clock)
+            except Exception as exc:  # the top of the control thread
+                self._on_fault(LoopFailed(f"control loop: {type(exc).__name__}: {exc}"), 0.0)
+                self._stop.wait(LOOP_RESTART_S)
+            except BaseException as exc:  # not an error to tick on: the arm is stopped first
+                with contextlib.suppress(Exception):
+                    self.backend.stop()
+                say_failure("the control loop ended, the arm is stopped:", exc)
+                raise
 
     def close(self) -> None:
         """Stop the loop, stop the arm, close the recorder (everything written). Idempotent."""

@@ -35,7 +35,14 @@ import numpy as np
 import numpy.typing as npt
 
 from app.data.recording import MODES, row7, sample_row
-from app.errors import DuplicateAnswer, InvalidAnswer, InvalidPose, NotFound, StorageError
+from app.errors import (
+    DuplicateAnswer,
+    InvalidAnswer,
+    InvalidPose,
+    NotFound,
+    StorageError,
+    say_failure,
+)
 
 SCHEMA_VERSION = 3
 #: Versions this program opens: older files are upgraded when opened writable (version 2 adds
@@ -1387,7 +1394,14 @@ class Recorder:
                 raise StorageError(f"the recorder of {self.path} is closed")
             self._hand_off_locked()
             self._queue.put(("call", (fn, future)))
-        return future.result()
+        while True:
+            try:
+                return future.result(timeout=0.5)
+            except concurrent.futures.TimeoutError:
+                if not self._thread.is_alive():  # nobody will ever answer (see _run)
+                    raise StorageError(
+                        f"the writer thread of {self.path} has stopped ({self._failure})"
+                    ) from None
 
     def ensure_participant(
         self,
@@ -1673,6 +1687,45 @@ class Recorder:
     # -- the writer thread ---------------------------------------------------------------------
 
     def _run(self) -> None:
+        """The writer thread's top: what ends it otherwise (a failure outside the statements it
+        runs) is reported as the file failing, through :meth:`health` and ``on_health`` (the
+        console's fault state: the arm stops and the fault is shown), and the calls waiting
+        for it fail at once instead of waiting for ever."""
+        try:
+            self._write_loop()
+        except BaseException as exc:
+            self._writer_stopped(exc)
+            if not isinstance(exc, Exception):
+                raise
+
+    def _writer_stopped(self, exc: BaseException) -> None:
+        with self._lock:
+            self._failure = f"the writer thread stopped: {type(exc).__name__}: {exc}"
+            if self._failing_since is None:
+                self._failing_since = time.time()
+            health = self._health_locked()
+        say_failure(f"{self.path}: {self._failure}", exc)
+        while True:  # nothing more is taken from the queue: answer whoever waits on it
+            try:
+                kind, payload = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if kind == "call":
+                payload[1].set_exception(StorageError(f"writing to {self.path} failed: {exc}"))
+            elif kind in ("mark", "stop"):
+                payload.set()
+        self._notify(health)
+
+    def _notify(self, health: StorageHealth) -> None:
+        """``on_health(health)``; a failing callback is said, and does not end the writer."""
+        if self._on_health is None:
+            return
+        try:
+            self._on_health(health)
+        except Exception as exc:
+            say_failure(f"{self.path}: reporting the database's health failed", exc)
+
+    def _write_loop(self) -> None:
         held: list[_Op] = []  # operations not committed because the file cannot be written
         held_rows = 0
         next_try = 0.0
@@ -1761,8 +1814,8 @@ class Recorder:
             self._failure = None
             self._failing_since = None
             health = self._health_locked()
-        if recovered and self._on_health is not None:
-            self._on_health(health)
+        if recovered:
+            self._notify(health)
 
     def _failing(self, ops: list[_Op], exc: BaseException) -> list[_Op]:
         """The file cannot be written: keep ``ops`` (calls fail at once); returns them."""
@@ -1772,8 +1825,8 @@ class Recorder:
             if first:
                 self._failing_since = time.time()
             health = self._health_locked()
-        if first and self._on_health is not None:
-            self._on_health(health)
+        if first:
+            self._notify(health)
         kept: list[_Op] = []
         for op in ops:
             if op[0] == "call":

@@ -18,12 +18,12 @@ stop at its first error.
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
-import traceback
 from collections.abc import Callable
 from typing import Protocol
+
+from app.errors import say_failure
 
 
 class Tickable(Protocol):
@@ -134,15 +134,15 @@ class ControlLoop:
             self._default_fault(exc, t)
 
     def _default_fault(self, exc: Exception, t: float) -> None:
+        """Stop the backend and say so; never raises."""
         stop = getattr(self.backend, "stop", None)
         if stop is not None:
             try:
                 stop()
-            except Exception:
-                traceback.print_exc(file=sys.stderr)
+            except Exception as stop_exc:
+                say_failure("stopping the arm failed:", stop_exc)
         if self.faulted_ticks == 1 or self.faulted_ticks % 1000 == 0:
-            print(f"control tick at t={t:.3f} s failed:", file=sys.stderr)
-            traceback.print_exception(exc, file=sys.stderr)
+            say_failure(f"control tick at t={t:.3f} s failed:", exc)
 
     def run_for(self, duration_s: float, on_tick: OnTick | None = None) -> float:
         """Run simulated ticks covering ``duration_s`` seconds; returns the next tick's time."""

@@ -4,6 +4,8 @@ read-only cases on a small tmpfs this test mounts (root, loopback nothing: no ne
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import functools
 import json
 import os
@@ -11,9 +13,11 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -214,7 +218,6 @@ def test_held_rows_are_bounded_and_events_always_kept(tmpfs: Path) -> None:
         with filler.open("wb", buffering=0) as f, pytest.raises(OSError):
             while True:
                 f.write(b"\0" * 65536)
-                f.flush()
         n = 0
         for _ in range(30):  # 3000 rows over ~0.3 s: three times the bound
             for _ in range(100):
@@ -295,3 +298,74 @@ def test_a_read_only_database_is_refused_with_one_line(tmpfs: Path) -> None:
         Recorder(path)
     assert "\n" not in str(info.value)
     assert str(path) in str(info.value)
+
+
+def _answered(call: Callable[[], Any], timeout_s: float = 20.0) -> Any:
+    """``call()``'s answer, from a daemon thread: a call that waits for ever (on a writer
+    that stopped) fails the test after ``timeout_s`` instead of hanging it."""
+    answer: concurrent.futures.Future[Any] = concurrent.futures.Future()
+
+    def run() -> None:
+        try:
+            answer.set_result(call())
+        except BaseException as exc:  # the top of the thread: raised in the test
+            answer.set_exception(exc)
+
+    threading.Thread(target=run, daemon=True).start()
+    return answer.result(timeout=timeout_s)
+
+
+def test_a_failing_health_callback_does_not_end_the_writer(tmpfs: Path) -> None:
+    """``on_health`` raises when the file fails (a console's handler with a bug): the writer
+    goes on, writes the held rows when the file is back, and answers its callers (it ended,
+    and the next call waited for ever)."""
+    calls: list[bool] = []
+
+    def on_health(health: StorageHealth) -> None:
+        calls.append(health.ok)
+        raise RuntimeError("the handler has a bug")
+
+    rec = Recorder(tmpfs / "s.db", retry_interval_s=0.05, on_health=on_health)
+    try:
+        pid = rec.ensure_participant("P01", 0)
+        sid = rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
+        rec.flush()
+        filler = tmpfs / "filler"
+        with filler.open("wb", buffering=0) as f, contextlib.suppress(OSError):
+            while True:  # the disk full to the last byte
+                f.write(b"\0" * 4096)
+        trial = rec.start_trial(sid, "wand", 1, True, 0.0)
+        for i in range(2000):  # enough rows to need new pages of the file
+            _sample(rec, trial, i)
+        rec.event(sid, None, 0.5, "target_shown", 0)
+        assert _wait_for(lambda: not rec.health().ok)
+        filler.unlink()
+        assert _wait_for(lambda: rec.health().ok)
+        assert _answered(lambda: rec.ensure_participant("P02", 1)) != pid
+        rec.flush()
+        assert rec.health().recorded_rows == 2000 and rec.health().dropped_rows == 0
+    finally:
+        rec.close()
+    assert calls == [False, True]
+    with Store(tmpfs / "s.db") as store:
+        assert [e.kind for e in store.events(sid)] == ["target_shown"]
+
+
+def test_a_writer_that_stops_fails_its_callers_and_reports_it(tmp_path: Path) -> None:
+    """Whatever ends the writer thread outside a statement: the health says so (the console's
+    fault state) and a caller waiting for an answer gets a StorageError, not a hang."""
+    health: list[StorageHealth] = []
+    rec = Recorder(tmp_path / "s.db", on_health=health.append)
+
+    def broken(batch: list[Any]) -> list[Any]:
+        raise MemoryError("no memory for the batch")
+
+    rec._write = broken  # type: ignore[method-assign]  # a failure outside any statement
+    try:
+        with pytest.raises(StorageError, match="MemoryError: no memory"):
+            _answered(lambda: rec.ensure_participant("P01", 0))
+        assert not rec.health().ok and "writer thread stopped" in str(rec.health().error)
+        assert health and not health[-1].ok
+    finally:
+        with pytest.raises(StorageError):  # close says the rows were not written
+            rec.close()

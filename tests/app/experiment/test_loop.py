@@ -183,3 +183,39 @@ def test_simulated_ticks_raise_unless_a_handler_is_given() -> None:
     )
     assert loop.step_n(5) == pytest.approx(0.05)
     assert faults == [pytest.approx(0.01)]
+
+
+class BrokenStream:
+    """A stderr whose reader is gone (serve's output piped to a program that quit)."""
+
+    def write(self, text: str) -> int:
+        raise BrokenPipeError(32, "Broken pipe")
+
+    def flush(self) -> None:
+        raise BrokenPipeError(32, "Broken pipe")
+
+
+def test_a_fault_with_a_broken_stderr_stops_the_arm_and_the_loop_lives_on(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The fault's report fails too: the handler, then the default one, print to stderr. The
+    arm is stopped all the same and the loop keeps ticking (it ended the control thread)."""
+    clock = FakeClock()
+    session = RaisingSession({2})
+    arm = StoppableArm()
+
+    def handler(exc: Exception, t: float) -> None:
+        raise OSError("the handler's own report failed")
+
+    loop = ControlLoop(session, arm, 0.001, on_fault=handler)
+    stop = threading.Event()
+
+    def sleep(dt: float) -> None:
+        clock.now += dt
+        if session.n >= 8:
+            stop.set()
+
+    monkeypatch.setattr("sys.stderr", BrokenStream())
+    loop.run_realtime(stop, clock=clock, sleep=sleep)
+    assert session.n >= 8 and loop.ticks >= 8
+    assert arm.stops == 1 and loop.faulted_ticks == 1

@@ -1,0 +1,107 @@
+"""The runtime (app.console.runtime): what acts on the session while a participant change
+builds the next one, and the control loop's thread outliving what fails in it."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from app.console.runtime import Runtime, RuntimeConfig
+from app.errors import Faulted
+from app.experiment.session import SessionState, SessionStateError
+
+
+@pytest.fixture
+def runtime(tmp_path: Path) -> Iterator[Runtime]:
+    rt = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="P01"))
+    rt.loop.step_n(3)
+    try:
+        yield rt
+    finally:
+        rt.close()
+
+
+def during_new_session(rt: Runtime, monkeypatch: pytest.MonkeyPatch, act: Callable[[], None]):
+    """Run ``act`` while set_participant builds the next session (after its database round
+    trips, before the swap), as an e-stop or a fault from another thread would."""
+    build = rt._new_session
+
+    def slow(label: str | None):
+        new = build(label)
+        act()
+        return new
+
+    monkeypatch.setattr(rt, "_new_session", slow)
+
+
+def test_an_estop_while_the_participant_changes_stays_latched(runtime, monkeypatch) -> None:
+    during_new_session(runtime, monkeypatch, runtime.emergency_stop)
+    runtime.set_participant("P02")
+    snap = runtime.snapshot()
+    assert snap.participant_label == "P02"
+    assert snap.estopped  # it was latched on P01's session alone, which no view shows
+
+
+def test_a_fault_while_the_participant_changes_stays_latched(runtime, monkeypatch) -> None:
+    during_new_session(
+        runtime, monkeypatch, lambda: runtime._on_fault(RuntimeError("encoder lost"), 1.0)
+    )
+    runtime.set_participant("P02")
+    snap = runtime.snapshot()
+    assert snap.participant_label == "P02"
+    assert snap.fault is not None and "encoder lost" in snap.fault.reason
+    with pytest.raises(Faulted):  # the new session refuses trials until cleared
+        runtime.start_trial(force=True)
+
+
+def test_a_trial_started_while_the_participant_changes_keeps_its_session(
+    runtime, monkeypatch
+) -> None:
+    during_new_session(runtime, monkeypatch, lambda: runtime.start_trial(force=True))
+    with pytest.raises(SessionStateError, match="stop the trial"):
+        runtime.set_participant("P02")
+    snap = runtime.snapshot()
+    assert snap.participant_label == "P01"
+    assert snap.state is SessionState.WAITING_FOR_START
+    runtime.stop_trial()
+    monkeypatch.undo()  # no trial starts this time
+    runtime.set_participant("P02")  # once stopped, the change goes through
+    assert runtime.snapshot().participant_label == "P02"
+    runtime.recorder.flush()
+    sessions = runtime.store.sessions(runtime.store.participant("P02").id)
+    # The session made for the refused change is ended, not left open.
+    assert len(sessions) == 2
+    assert sessions[0].ended_wall is not None and sessions[1].ended_wall is None
+
+
+def test_the_control_thread_outlives_a_failure_outside_a_tick(tmp_path: Path) -> None:
+    """The loop's clock raises once (outside any tick): the arm is stopped, the fault is
+    latched and shown, and the loop runs again (the control thread had ended, silently)."""
+    rt = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="P01"))
+    clock = rt.clock
+    calls = {"n": 0}
+
+    def flaky() -> float:
+        calls["n"] += 1
+        if calls["n"] == 50:
+            raise OSError("clock_gettime failed")
+        return clock()
+
+    rt.clock = flaky
+    try:
+        rt.start()
+        deadline = time.monotonic() + 20.0
+        while rt.snapshot().fault is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        fault = rt.snapshot().fault
+        assert fault is not None and "clock_gettime failed" in fault.reason
+        ticks = rt.loop.ticks
+        while rt.loop.ticks <= ticks + 10 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert rt.loop.ticks > ticks + 10  # ticking again, in the fault state
+        assert rt._loop_thread is not None and rt._loop_thread.is_alive()
+    finally:
+        rt.close()
