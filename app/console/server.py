@@ -26,6 +26,7 @@ import signal
 import socket
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -34,7 +35,7 @@ from app.console import arms
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
 from app.console.security import TOKEN_ENV, Access, host_names, is_loopback, new_token
 from app.data.text import check_label
-from app.errors import InputError, InvalidLabel
+from app.errors import InputError, InvalidLabel, say_failure
 from app.experiment.mapping import MappingParams, Mode
 from app.inputs import natnet, replay
 
@@ -659,21 +660,36 @@ def _run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:  # a signal while starting up
         return 0
     finally:
-        api_socket.close()
-        if viewer is not None:
-            viewer.stop()
-        if tracker is not None:
-            tracker.close()
+        close_all(
+            api_socket.close,
+            viewer.stop if viewer is not None else None,
+            tracker.close if tracker is not None else None,
+            runtime.close,  # the arm stopped, the database closed
+            view.stop if view is not None else None,
+            tls.remove if tls is not None else None,
+            participant_view.stop if participant_view is not None else None,
+        )
+        print("stopped; database closed", flush=True)
+
+
+def close_all(*steps: Callable[[], object] | None) -> None:
+    """Run every step of serve's shutdown in order, whatever the earlier ones raised: a view
+    or a tracker that fails to stop must not leave the arm unstopped and the database open
+    (``runtime.close`` was skipped). The first failure is raised after all have run, the
+    others are said."""
+    first: BaseException | None = None
+    for step in steps:
+        if step is None:
+            continue
         try:
-            runtime.close()
-        finally:
-            if view is not None:
-                view.stop()
-            if tls is not None:
-                tls.remove()
-            if participant_view is not None:
-                participant_view.stop()
-            print("stopped; database closed", flush=True)
+            step()
+        except BaseException as exc:
+            if first is None:
+                first = exc
+            else:
+                say_failure(f"shutting down: {getattr(step, '__qualname__', step)} failed", exc)
+    if first is not None:
+        raise first
 
 
 #: serve's flags for the hybrid mappings' parameters (MappingParams' fields) and their units.

@@ -206,7 +206,6 @@ class ReplayHand:
         track: the recorded hand.
         hand: the console's hand input.
         speed: times real time.
-        sleep: waits that many seconds (``time.sleep``; a test may pass its own).
         clock: the monotonic clock the pacing reads.
     """
 
@@ -217,14 +216,12 @@ class ReplayHand:
         speed: float = 1.0,
         on_error: Callable[[Exception], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
-        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         self.track = track
         self.hand = hand
         self.speed = float(speed)
         self._on_error = on_error
         self._clock = clock
-        self._sleep = sleep
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.poses_sent = 0
@@ -251,7 +248,10 @@ class ReplayHand:
             self.error = f"{type(exc).__name__}: {exc}"
             log.exception("replay failed")
             if self._on_error is not None:
-                self._on_error(exc)
+                try:
+                    self._on_error(exc)
+                except Exception:  # the fault path itself failed: said, and the thread ends
+                    log.exception("reporting the replay's failure failed")
 
     def play(self) -> None:
         """Submit every pose at its time (blocks until done or :meth:`close`)."""
@@ -262,9 +262,9 @@ class ReplayHand:
             wait = t0 + float(offsets[i]) - self._clock()
             if (wait > 0 and self._stop.wait(wait)) or self._stop.is_set():
                 return
-            T = se3_from_position_wxyz(track.position_m[i].tolist(), track.wxyz[i].tolist())
             self.poses_sent += 1
-            try:
+            try:  # a stored row that is no pose (a zero quaternion) is refused like any other
+                T = se3_from_position_wxyz(track.position_m[i].tolist(), track.wxyz[i].tolist())
                 ack = self.hand.submit_stream([("world", T, float(offsets[i]))], REPLAY_SOURCE)
             except WandError as exc:
                 self.poses_refused += 1

@@ -11,7 +11,7 @@ import textwrap
 
 import pytest
 
-from app.console.server import ANY_CPU, _cpu, _nice, tablet_host
+from app.console.server import ANY_CPU, _cpu, _nice, close_all, tablet_host
 
 pytestmark = pytest.mark.skipif(
     not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
@@ -151,3 +151,24 @@ def test_the_view_threads_are_the_ones_viser_started() -> None:
     (line,) = [x for x in out.stdout.splitlines() if x.startswith("threads ")]
     count, new_and_alive, has_main = line.split()[1:]
     assert int(count) >= 1 and new_and_alive == "True" and has_main == "False"
+
+
+def test_shutdown_runs_every_step_whatever_an_earlier_one_raised(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A view that fails to stop must not leave the arm unstopped and the database open: every
+    step runs, the first failure is raised after them, the others are said."""
+    done: list[str] = []
+
+    def view_stop() -> None:
+        done.append("view")
+        raise RuntimeError("viser would not stop")
+
+    def tracker_close() -> None:
+        done.append("tracker")
+        raise OSError("socket already closed")
+
+    with pytest.raises(RuntimeError, match="viser would not stop"):
+        close_all(view_stop, None, tracker_close, lambda: done.append("runtime (the arm)"))
+    assert done == ["view", "tracker", "runtime (the arm)"]
+    assert "socket already closed" in capsys.readouterr().err

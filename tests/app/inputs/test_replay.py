@@ -105,3 +105,20 @@ def test_a_participant_chooses_their_last_session_and_an_unknown_one_is_named(
         load_track(ReplayConfig(db, participant="P09"))
     with pytest.raises(InputError, match="session 2 has no recorded hand; sessions with one: 1"):
         load_track(ReplayConfig(db, session_id=2, participant="P01"))
+
+
+def test_a_stored_row_that_is_no_pose_is_refused_and_the_replay_goes_on(tmp_path: Path) -> None:
+    """A row with a zero quaternion (a file edited or damaged): that pose is refused and
+    counted, as a refused live pose is, and the rest plays (it ended the replay in a fault)."""
+    db = tmp_path / "r.sqlite"
+    _record(db, [[(i * 0.01, 0.001 * i) for i in range(6)]])
+    track = load_track(ReplayConfig(db))
+    wxyz = track.wxyz.copy()
+    wxyz[2] = 0.0
+    sink = _Sink()
+    clock = iter(range(10_000))
+    player = ReplayHand(track._replace(wxyz=wxyz), _hand(sink), clock=lambda: float(next(clock)))
+    player.play()
+    assert player.finished and player.poses_sent == 6
+    assert player.poses_refused == 1 and player.poses_followed == 5
+    assert "quaternion" in player.last_refusal
