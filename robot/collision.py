@@ -136,7 +136,7 @@ class CollisionEnvelope:
         self._geom_data = self.geometry.createData()
         self._slow = float(cfg.slow_distance_m)
         self._stop = float(cfg.stop_distance_m)
-        self._lever = _lever(robot, self.geometry)
+        self._lever = _lever(robot)
         objects = self.geometry.geometryObjects
         self._pairs = [
             (p.first, p.second, objects[p.first].parentJoint, objects[p.second].parentJoint)
@@ -303,7 +303,7 @@ def _geometry(robot: RobotModel) -> pin.GeometryModel:
     return gm
 
 
-def _lever(robot: RobotModel, gm: pin.GeometryModel) -> float:
+def _lever(robot: RobotModel) -> float:
     """A bound on how far a geometry point moves per radian of any joint, m/rad: the chain's
     length from the first joint plus the largest geometry's half-diagonal."""
     model = robot.model

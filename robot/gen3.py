@@ -16,7 +16,6 @@ import math
 from typing import NamedTuple
 
 NAME = "gen3"
-BASE_FRAME = "base_link"
 EE_FRAME = "end_effector_link"
 
 
@@ -69,7 +68,7 @@ JOINTS: tuple[JointSpec, ...] = (
 
 CONTINUOUS_JOINTS: tuple[str, ...] = tuple(j.name for j in JOINTS if j.kind == "continuous")
 
-#: Home configuration, radians (the manufacturer's "home": (0, 15, 180, -130, 0, 55, 90) deg).
+#: Home configuration, degrees (the manufacturer's "home": (0, 15, 180, -130, 0, 55, 90) deg).
 Q_HOME_DEG: tuple[float, ...] = (0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0)
 #: Retract configuration, degrees (manufacturer's "retract").
 Q_RETRACT_DEG: tuple[float, ...] = (0.0, -20.0, 180.0, -146.0, 0.0, -50.0, 90.0)

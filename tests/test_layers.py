@@ -52,16 +52,19 @@ def _covers(allowed: str, imported: str) -> bool:
     return imported == allowed or imported.startswith(allowed + ".")
 
 
-def imports_of(source: str, module: str) -> list[tuple[int, str]]:
-    """(line, imported module) for every import of an ``app`` or ``robot`` module in ``source``."""
+def imports_of(source: str, module: str, is_package: bool = False) -> list[tuple[int, str]]:
+    """(line, imported module) for every import of an ``app`` or ``robot`` module in ``source``
+    (``is_package``: the source is ``module``'s ``__init__.py``, the package a relative import
+    starts from; else the module's own package)."""
     found = []
-    package_path = module.split(".")
+    parts = module.split(".")
+    package_path = parts if is_package else parts[:-1]
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Import):
             found += [(node.lineno, a.name) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:  # relative: resolve against the module's package
-                base = package_path[: len(package_path) - node.level]
+                base = package_path[: len(package_path) - (node.level - 1)]
                 name = ".".join([*base, node.module] if node.module else base)
             else:
                 name = node.module or ""
@@ -71,12 +74,12 @@ def imports_of(source: str, module: str) -> list[tuple[int, str]]:
     return [(line, name) for line, name in found if name.split(".")[0] in ("app", "robot")]
 
 
-def violations(source: str, module: str) -> list[str]:
+def violations(source: str, module: str, is_package: bool = False) -> list[str]:
     """The imports in ``source`` (the text of ``module``) that its package does not allow."""
     own = package_of(module)
     allowed = ALLOWED[own] | {own}
     bad = []
-    for line, imported in imports_of(source, module):
+    for line, imported in imports_of(source, module, is_package):
         if imported in ("app", "robot") and module.split(".")[0] == imported:
             continue  # `from robot import gen3` inside robot: checked by the submodule name
         if any(_covers(a, imported) for a in allowed):
@@ -98,7 +101,7 @@ def _modules() -> list[tuple[str, Path]]:
 
 @pytest.mark.parametrize(("module", "path"), _modules(), ids=lambda v: str(v))
 def test_every_import_follows_the_layers(module: str, path: Path) -> None:
-    assert violations(path.read_text(), module) == []
+    assert violations(path.read_text(), module, path.name == "__init__.py") == []
 
 
 def test_the_tree_has_the_packages_the_layers_name() -> None:
@@ -122,6 +125,13 @@ def test_the_tree_has_the_packages_the_layers_name() -> None:
 )
 def test_an_import_against_the_flow_is_caught(module: str, source: str) -> None:
     assert len(violations(source, module)) >= 1
+
+
+def test_a_relative_import_in_a_package_s_init_is_resolved_from_that_package() -> None:
+    """In ``app/data/__init__.py``, ``..experiment`` is app.experiment (it was resolved one
+    level too high, to a name outside app, and let through)."""
+    assert len(violations("from ..experiment import layout\n", "app.data", True)) >= 1
+    assert violations("from .storage import Store\n", "app.data", True) == []
 
 
 @pytest.mark.parametrize(

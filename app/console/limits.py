@@ -18,7 +18,8 @@ import json
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
-#: Largest request body the API reads, bytes (a 1 000-pose batch is about 50 kB).
+#: Largest request body the API reads, bytes (a 1 000-pose batch is about 100-160 kB of JSON,
+#: by how many digits its numbers carry).
 MAX_BODY_BYTES = 1_000_000
 #: Most poses in one POST /api/poses batch.
 MAX_BATCH_POSES = 1_000

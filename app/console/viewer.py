@@ -31,14 +31,12 @@ import html
 import logging
 import threading
 import time
-from collections import deque
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 import viser
-import viser.uplot
 
 from app.console.gizmo import HandGizmo
 from app.console.participant_view import ConsoleOverlays
@@ -62,9 +60,6 @@ ESTOP_HOTKEY: Final = "space"
 #: The desired cube's pose is sent this many times per frame (the fast lane, see the module's
 #: docstring): twice, so its wait for the next send is at most half a frame (11 ms at 45 Hz).
 FAST_LANE_FACTOR: Final = 2
-
-#: How many points the live error plot keeps.
-PLOT_POINTS = 300
 
 #: The panel's running times, errors and dwell bar are redrawn at most this often (s); any
 #: other change of what it shows is drawn in the frame it happens.
@@ -133,8 +128,6 @@ class ConsoleViewer:
         self._data = self.robot.new_data()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._errors: deque[tuple[float, float, float]] = deque(maxlen=PLOT_POINTS)
-        self._last_plot_t = 0.0
         self._gizmo_dragging = False
         self.frames_drawn = 0
         #: Frames whose drawing raised (logged, and drawing went on).

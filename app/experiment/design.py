@@ -57,7 +57,6 @@ import hashlib
 import math
 import tomllib
 from collections.abc import Iterator
-from collections.abc import Mapping as MappingABC
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -725,11 +724,3 @@ def hand_targets(ts: TargetSet, layout: Layout) -> list[pin.SE3]:
     else:
         raise DesignError(f"target set {ts.name}: kind {ts.kind!r} has no explicit hand targets")
     return [_offset_hand(T_start, translation, rotvec) for translation, rotvec in offsets]
-
-
-def stored_design(config: MappingABC[str, Any] | None) -> dict[str, Any] | None:
-    """The design summary a session's ``config_json`` carries (None when it has none)."""
-    if not config:
-        return None
-    value = config.get("design")
-    return value if isinstance(value, dict) else None

@@ -490,9 +490,8 @@ class Session:
             watchdog_timeout_s=self.config.watchdog_timeout_s,
         )
         cfg = self.config
-        self._pos_tol = cfg.position_tolerance_m
         self._pos_tol2: float = cfg.position_tolerance_m**2
-        self._cos_half_tol: float = math.cos(math.radians(cfg.angle_tolerance_deg))
+        self._cos_angle_tol: float = math.cos(math.radians(cfg.angle_tolerance_deg))
         self._dwell = cfg.dwell_s
         self._sample_period = 1.0 / cfg.sample_rate_hz
         self._T_world_base = layout.T_world_base.copy()
@@ -578,7 +577,10 @@ class Session:
     # ------------------------------------------------------------------ pose input
 
     def submit_hand_pose(self, T_world_hand: pin.SE3, t: float, reanchor: bool = False) -> bool:
-        """The hand's pose in W (already converted and validated at the edge), at time ``t``.
+        """The hand's pose in W (already converted and validated at the edge).
+
+        ``t`` is the edge's time of the pose (s); the session does not read it: the pose is
+        timed by the session's own clock, at its last tick, as its other records are.
 
         ``reanchor``: the edge held inconsistent poses before this one (the jump guard), so the
         mapping is re-anchored on this hand and the current desired pose instead of followed.
@@ -703,7 +705,7 @@ class Session:
         within = dx * dx + dy * dy + dz * dz <= self._pos_tol2
         if within:
             # cos(angle) = (trace(R_t^T R) - 1) / 2; compared with cos(tolerance) (no arccos).
-            within = (float(np.vdot(R_target, T.rotation)) - 1.0) * 0.5 >= self._cos_half_tol
+            within = (float(np.vdot(R_target, T.rotation)) - 1.0) * 0.5 >= self._cos_angle_tol
         if within and not self._in_tol:
             self._in_tol = True
             self._t_enter = t

@@ -33,7 +33,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -483,8 +483,3 @@ def _cluster_errors() -> tuple[type[BaseException], ...]:
     except ImportError:  # no Dask: only a serial sweep ran
         return (OSError,)
     return (KilledWorker, OSError)
-
-
-def with_workers(config: SweepConfig, workers: int, db: Path) -> SweepConfig:
-    """``config`` on ``workers`` workers into ``db`` (benchmarks, tests)."""
-    return replace(config, workers=workers, db=db)
