@@ -8,15 +8,17 @@ profiles, and the report aggregates those.
 
 Definitions (the report repeats them):
 
-* **Time per target**: ``t_reached - t_shown``, from the target's appearance to success (the
-  robot held within 2 cm and 10 deg for 1 s). NaN when the target was never reached.
+* **Time per target**: ``t_reached - t_shown``, from the target's appearance to success as the
+  session recorded it (the robot held within the session's tolerances for its dwell: 2 cm and
+  10 deg for 1 s in the paper). NaN when the target was never reached.
 * **Overshoot** of the *desired* effector, translation: with ``p0`` the desired position when
   the target appears, ``p*`` the target and ``d0 = |p* - p0|``, the progress along the approach
   direction ``u = (p* - p0) / d0`` is ``s(t) = (p(t) - p0) . u``. The excursion past the target
   is ``max_t s(t) - d0``; the overshoot is ``max(0, excursion - tolerance) / d0 * 100`` %, with
-  the 2 cm tolerance. Rotation: the same in the tangent space at the initial orientation ``R0``:
-  ``w* = log(R0^T R*)``, ``theta0 = |w*|``, ``a = w* / theta0``, ``s(t) = log(R0^T R(t)) . a``,
-  excursion ``max_t s(t) - theta0``, tolerance 10 deg. The window is ``[t_shown, t_reached]``.
+  the session's position tolerance (the paper's 2 cm by default). Rotation: the same in the
+  tangent space at the initial orientation ``R0``: ``w* = log(R0^T R*)``, ``theta0 = |w*|``,
+  ``a = w* / theta0``, ``s(t) = log(R0^T R(t)) . a``, excursion ``max_t s(t) - theta0``, with
+  the session's angle tolerance (10 deg by default). The window is ``[t_shown, t_reached]``.
   NaN when the initial distance is within the tolerance (nothing to overshoot).
 * **80 % response time** of the *desired* effector (``response80_des_*``, what the paper uses to
   time the ballistic motion): the first time after ``t_shown`` at which its position error to
@@ -43,9 +45,14 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
-#: Success tolerances of the protocol (position in m, angle in rad).
+#: The paper's success rule (position in m, angle in deg and rad, dwell in s): the defaults of
+#: the metrics' tolerances, and what the report takes for a session that stored no rule of its
+#: own. A study design may set others; the session stores the ones it ran with.
 TOLERANCE_POSITION_M = 0.02
-TOLERANCE_ANGLE_RAD = math.radians(10.0)
+TOLERANCE_ANGLE_DEG = 10.0
+TOLERANCE_ANGLE_RAD = math.radians(TOLERANCE_ANGLE_DEG)
+#: The metrics never use the dwell (``t_reached`` is the session's), the report states it.
+DWELL_S = 1.0
 #: Fraction of the initial error covered for the response time.
 RESPONSE_FRACTION = 0.8
 #: Points of every resampled profile on normalised time [0, 1].

@@ -10,7 +10,8 @@ Each target's motion is built in closed form so its metrics are known exactly:
 * the robot effector closes its error to the target exponentially, ``e(t) = e0 exp(-k t)``
   (``k`` drawn per target around 0.5 1/s), so its 80 % response time is ``ln(5) / k`` in both
   translation and rotation;
-* the target is reached when both errors are within the tolerance, plus the 1 s dwell;
+* the target is reached when both errors are within the tolerance, plus the dwell (the paper's
+  2 cm, 10 deg and 1 s unless told others, which the sessions store as a real session does);
 * the hand is the desired effector shifted by a constant offset (same orientation).
 
 Poses are in W, position (m) + wxyz quaternion; times in seconds on the session clock. The file
@@ -33,6 +34,8 @@ import pandas as pd
 from tqdm import tqdm
 
 from app.analysis.metrics import (
+    DWELL_S,
+    TOLERANCE_ANGLE_DEG,
     TOLERANCE_ANGLE_RAD,
     TOLERANCE_POSITION_M,
     quat_from_rotvec,
@@ -46,7 +49,6 @@ FloatArray = npt.NDArray[np.float64]
 CENTRE_M = np.array([0.45, 0.0, 0.35])
 CENTRE_WXYZ = np.array([0.0, 1.0, 0.0, 0.0])  # effector pointing down
 HAND_OFFSET_M = np.array([-0.45, 0.0, 0.0])
-DWELL_S = 1.0
 ROBOT_GAIN = 0.5
 #: Trial numbers 1..7 of a mode; 4 and 6 without feedback (the protocol).
 TRIAL_NUMBERS = (1, 2, 3, 4, 5, 6, 7)
@@ -81,6 +83,9 @@ class TargetMotion:
     move_s: float
     back_s: float
     robot_gain: float = ROBOT_GAIN
+    #: the success tolerances the target was reached with (its known metrics use them).
+    tolerance_m: float = TOLERANCE_POSITION_M
+    tolerance_rad: float = TOLERANCE_ANGLE_RAD
 
     @property
     def initial_distance_m(self) -> float:
@@ -90,22 +95,31 @@ class TargetMotion:
     def initial_angle_rad(self) -> float:
         return float(np.linalg.norm(rotvec_between(self.q0, self.q_target)))
 
-    def known(self) -> dict[str, float]:
-        """The metrics this target must give (definitions in app.analysis.metrics)."""
+    def known(self, rate_hz: float | None = None) -> dict[str, float]:
+        """The metrics this target must give (definitions in app.analysis.metrics), logged at
+        ``rate_hz`` (None: continuously; the window then ends at ``t_reached`` itself)."""
         d0, th0 = self.initial_distance_m, self.initial_angle_rad
 
         def pct(ratio: float, size: float, tol: float) -> float:
             return math.nan if size <= tol else max(0.0, ratio * size - tol) / size * 100.0
 
+        # The robot's 80 % response, NaN when it falls after the window's last sample: a
+        # tolerance wider than a fifth of the initial error can end it first (the paper's 2 cm
+        # of 15 cm, and its 1 s dwell, never do).
+        response = math.log(5.0) / self.robot_gain
+        window = self.t_reached - self.t_shown
+        if rate_hz is not None:
+            window = (self.n_samples(rate_hz) - 1) / rate_hz
+        timed = response <= window
         return {
             "time_s": self.t_reached - self.t_shown,
-            "overshoot_position_pct": pct(self.ratio_position, d0, TOLERANCE_POSITION_M),
-            "overshoot_angle_pct": pct(self.ratio_angle, th0, TOLERANCE_ANGLE_RAD),
+            "overshoot_position_pct": pct(self.ratio_position, d0, self.tolerance_m),
+            "overshoot_angle_pct": pct(self.ratio_angle, th0, self.tolerance_rad),
             "response80_robot_position_s": (
-                math.log(5.0) / self.robot_gain if d0 > TOLERANCE_POSITION_M else math.nan
+                response if d0 > self.tolerance_m and timed else math.nan
             ),
             "response80_robot_angle_s": (
-                math.log(5.0) / self.robot_gain if th0 > TOLERANCE_ANGLE_RAD else math.nan
+                response if th0 > self.tolerance_rad and timed else math.nan
             ),
         }
 
@@ -159,8 +173,12 @@ def trial_motions(
     quats: FloatArray,
     rng: np.random.Generator,
     t_start: float,
+    tolerance_m: float = TOLERANCE_POSITION_M,
+    tolerance_rad: float = TOLERANCE_ANGLE_RAD,
+    dwell_s: float = DWELL_S,
 ) -> list[TargetMotion]:
-    """One trial's targets, one after the other, starting from the centre pose at ``t_start``."""
+    """One trial's targets, one after the other, starting from the centre pose at ``t_start``;
+    each is reached once the robot is within both tolerances, plus ``dwell_s``."""
     motions = []
     p0, q0, t = CENTRE_M.copy(), CENTRE_WXYZ.copy(), t_start
     for k in range(len(kinds)):
@@ -169,13 +187,13 @@ def trial_motions(
         th0 = float(np.linalg.norm(rotvec_between(q0, q_target)))
         gain = float(rng.uniform(0.8, 1.2)) * ROBOT_GAIN
         settle = max(
-            math.log(max(d0, 1e-9) / TOLERANCE_POSITION_M) / gain,
-            math.log(max(th0, 1e-9) / TOLERANCE_ANGLE_RAD) / gain,
+            math.log(max(d0, 1e-9) / tolerance_m) / gain,
+            math.log(max(th0, 1e-9) / tolerance_rad) / gain,
             0.0,
         )
         motion = TargetMotion(
             t_shown=t,
-            t_reached=t + settle + DWELL_S,
+            t_reached=t + settle + dwell_s,
             p0=p0,
             q0=q0,
             p_target=p_target,
@@ -185,6 +203,8 @@ def trial_motions(
             move_s=float(rng.uniform(0.6, 1.2)),
             back_s=float(rng.uniform(0.3, 0.8)),
             robot_gain=gain,
+            tolerance_m=tolerance_m,
+            tolerance_rad=tolerance_rad,
         )
         motions.append(motion)
         p0, q0, t = p_target, q_target, motion.t_reached
@@ -240,12 +260,20 @@ def write_synthetic_study(
     questionnaires: bool = True,
     bulk_samples: bool = False,
     progress: bool = False,
+    position_tolerance_m: float = TOLERANCE_POSITION_M,
+    angle_tolerance_deg: float = TOLERANCE_ANGLE_DEG,
+    dwell_s: float = DWELL_S,
+    first_index: int = 0,
 ) -> SyntheticStudy:
     """Write a synthetic study (schema version 1) and return its known per-target metrics.
 
     Every participant does both modes (direct first for even indices) with ``trial_numbers``;
     trials 4 and 6 have no feedback. Questionnaire answers are random integers in -3..3 (four
-    per participant) when ``questionnaires`` is true.
+    per participant) when ``questionnaires`` is true. The targets are reached with the success
+    rule ``position_tolerance_m``, ``angle_tolerance_deg``, ``dwell_s``, stored in each
+    session's ``config_json`` under a real session's keys. ``first_index``: the participants'
+    first index (labels from ``S{first_index + 1:02d}``), to add participants to an existing
+    file.
     """
     from app.data.storage import Recorder, Store  # the writer is optional for the reading side
 
@@ -256,15 +284,23 @@ def write_synthetic_study(
     known_rows: list[dict[str, object]] = []
     n_samples = 0
     bulk: list[tuple[int, int, bool, str, TargetMotion]] = []
+    # SessionConfig's names for the rule: the report reads them as a real session's.
+    rule = {
+        "position_tolerance_m": position_tolerance_m,
+        "angle_tolerance_deg": angle_tolerance_deg,
+        "dwell_s": dwell_s,
+    }
+    tolerance_rad = math.radians(angle_tolerance_deg)
     recorder = Recorder(path)
     try:
         for p in tqdm(range(participants), desc="synthetic study", disable=not progress):
-            label = f"S{p + 1:02d}"
-            participant_id = recorder.ensure_participant(label, p, simulated=True)
+            index = first_index + p
+            label = f"S{index + 1:02d}"
+            participant_id = recorder.ensure_participant(label, index, simulated=True)
             session_id = recorder.create_session(
-                participant_id, "gen3", 0.45, 0.01, sample_rate_hz, seed=seed
+                participant_id, "gen3", 0.45, 0.01, sample_rate_hz, seed=seed, config=rule
             )
-            modes = ("direct", "wand") if p % 2 == 0 else ("wand", "direct")
+            modes = ("direct", "wand") if index % 2 == 0 else ("wand", "direct")
             t = 0.0
             for mode in modes:
                 for number in trial_numbers:
@@ -279,7 +315,17 @@ def write_synthetic_study(
                             for k in range(targets_per_trial)
                         ],
                     )
-                    for k, motion in enumerate(trial_motions(kinds, positions, quats, rng, t)):
+                    motions = trial_motions(
+                        kinds,
+                        positions,
+                        quats,
+                        rng,
+                        t,
+                        position_tolerance_m,
+                        tolerance_rad,
+                        dwell_s,
+                    )
+                    for k, motion in enumerate(motions):
                         recorder.target_shown(trial_id, k, motion.t_shown)
                         if bulk_samples:
                             bulk.append((trial_id, k, feedback, mode, motion))
@@ -308,7 +354,7 @@ def write_synthetic_study(
                                 "feedback": feedback,
                                 "target_index": k,
                                 "kind": kinds[k],
-                                **motion.known(),
+                                **motion.known(sample_rate_hz),
                             }
                         )
                         t = motion.t_reached
@@ -334,7 +380,7 @@ def write_synthetic_study(
     if questionnaires:
         with Store(path) as store:
             for p in range(participants):
-                pid = store.participant(f"S{p + 1:02d}").id
+                pid = store.participant(f"S{first_index + p + 1:02d}").id
                 for mode in ("direct", "wand"):
                     for feedback in (True, False):
                         answers = [int(v) for v in rng.integers(-3, 4, size=6)]
