@@ -41,6 +41,7 @@ from app.analysis.data import (
     simulated_participants,
 )
 from app.analysis.metrics import (
+    DWELL_S,
     MOTION_END_ERROR,
     PROFILE_KEYS,
     PROFILE_POINTS,
@@ -50,7 +51,7 @@ from app.analysis.metrics import (
     SPLIT_MAX_SPEED_SHARE,
     SPLIT_PLATEAU_SHARE,
     SPLIT_SMOOTHING,
-    TOLERANCE_ANGLE_RAD,
+    TOLERANCE_ANGLE_DEG,
     TOLERANCE_POSITION_M,
     BallisticProfile,
     CoordinationCurve,
@@ -161,6 +162,9 @@ class StudyAnalysis:
     conditions: tuple[tuple[str, bool], ...] = CONDITIONS
     #: the analysed sessions ran with different settings (and are pooled): which, by whom.
     mixed_settings: str | None = None
+    #: the success rules the analysed trials ran with (their metrics use them) -> the
+    #: participants who ran each, in trial order; empty without trials.
+    success_rules: dict[SuccessRule, list[str]] = field(default_factory=dict)
     #: the trials left out (practice, not completed, mode changed), ``EXCLUDED_COLUMNS``.
     excluded: pd.DataFrame = field(
         default_factory=lambda: pd.DataFrame(columns=list(EXCLUDED_COLUMNS))
@@ -363,6 +367,22 @@ def analyse(
     labels, paper, design_notes = condition_labels(conn, design)
     notes.extend(design_notes)
     mixed = mixed_settings(conn, trials)
+    # Each trial's metrics use the tolerances its session ran with (a design's, a sweep's
+    # varied dwell), not the paper's: the overshoot is measured past them.
+    rules, unstored = session_rules(conn, {t.session_id for t in trials})
+    success_rules: dict[SuccessRule, list[str]] = {}
+    for trial in trials:
+        who = success_rules.setdefault(rules[trial.session_id], [])
+        if trial.participant not in who:
+            who.append(trial.participant)
+    if unstored:
+        who = sorted({t.participant for t in trials if t.session_id in unstored})
+        notes.append(
+            f"{len(unstored)} session(s) ({', '.join(who)}) stored no success rule of their "
+            "own (position tolerance, angle tolerance, dwell; a file from before sessions "
+            "stored it, or a row made by hand): their metrics and the definitions use the "
+            f"paper's, {PAPER_RULE.text()}."
+        )
     # The design's conditions in its order (the paper's: direct, wand; each figure has a panel
     # or a curve for each, data or not), then any other mode recorded.
     modes = (*labels, *sorted({t.mode for t in trials} - set(labels)))
@@ -409,7 +429,13 @@ def analyse(
             )
             targets = load_targets(conn, trial.trial_id)
             n_samples += len(samples.t)
-            reduction = reduce_trial(samples, targets)
+            rule = rules[trial.session_id]
+            reduction = reduce_trial(
+                samples,
+                targets,
+                tolerance_m=rule.position_m,
+                tolerance_rad=math.radians(rule.angle_deg),
+            )
             named = _trial_key(trial)
             rows.extend((*named, *m) for m in reduction.metrics)
             if trial.feedback:
@@ -549,6 +575,7 @@ def analyse(
         modes=modes,
         conditions=conditions,
         mixed_settings=mixed,
+        success_rules=success_rules,
         excluded=excluded,
     )
 
@@ -605,6 +632,52 @@ def mixed_settings(conn: sqlite3.Connection, trials: Sequence[TrialInfo]) -> str
         "them: " + "; and ".join(differ) + ". Unless that was meant, put each study in a "
         "database of its own."
     )
+
+
+class SuccessRule(NamedTuple):
+    """A session's success rule: a target is reached when the robot effector stays within
+    ``position_m`` (m) and ``angle_deg`` (deg, geodesic) of it for ``dwell_s`` (s)."""
+
+    position_m: float
+    angle_deg: float
+    dwell_s: float
+
+    def text(self) -> str:
+        """``within 2 cm and 10° of the target for 1 s``."""
+        held = f"for {self.dwell_s:g} s" if self.dwell_s > 0 else "(no dwell: on entering)"
+        return f"within {self.position_m * 100:g} cm and {self.angle_deg:g}° of the target {held}"
+
+
+#: The paper's rule (SessionConfig's defaults): what a session that stored none is measured with.
+PAPER_RULE = SuccessRule(TOLERANCE_POSITION_M, TOLERANCE_ANGLE_DEG, DWELL_S)
+#: The rule's keys in a session's config_json (SessionConfig's names), in SuccessRule's order.
+RULE_KEYS = ("position_tolerance_m", "angle_tolerance_deg", "dwell_s")
+
+
+def session_rules(
+    conn: sqlite3.Connection, session_ids: Collection[int]
+) -> tuple[dict[int, SuccessRule], set[int]]:
+    """(session id -> the success rule it ran with, the sessions that stored none) for
+    ``session_ids``. A value missing from the session's config_json, or not a number the session
+    could have run with (a row written by hand), is the paper's; its session is in the set."""
+    columns = ", ".join(_json_field("config_json", f"$.{key}") for key in RULE_KEYS)
+    rules: dict[int, SuccessRule] = {}
+    unstored: set[int] = set()
+    for session_id, *stored in conn.execute(f"SELECT id, {columns} FROM sessions"):
+        if session_id not in session_ids:
+            continue
+        values = []
+        for key, value, paper in zip(RULE_KEYS, stored, PAPER_RULE, strict=True):
+            usable = (
+                isinstance(value, int | float)
+                and math.isfinite(value)
+                and (value >= 0 if key == "dwell_s" else value > 0)
+            )
+            values.append(float(value) if usable else paper)
+            if not usable:
+                unstored.add(int(session_id))
+        rules[int(session_id)] = SuccessRule(*values)
+    return rules, unstored
 
 
 def condition_labels(
@@ -967,25 +1040,42 @@ img { max-width: 100%; }
 code { background: #f2f2f2; padding: 0 0.2em; }
 """
 
-DEFINITIONS = f"""
+
+def definitions(rules: dict[SuccessRule, list[str]]) -> str:
+    """The report's definitions, with the success rule and tolerances the analysed trials ran
+    with (``rules``: :attr:`StudyAnalysis.success_rules`; empty: the paper's). Sessions of
+    different rules get each rule with who ran it: one rule stated for all would be false."""
+    if len(rules) <= 1:
+        rule = next(iter(rules), PAPER_RULE)
+        success = html.escape(rule.text())
+        position_tolerance = f"{rule.position_m * 100:g} cm"
+        angle_tolerance = f"{rule.angle_deg:g}°"
+    else:
+        each = "; ".join(f"{rule.text()} ({', '.join(who)})" for rule, who in rules.items())
+        success = html.escape(
+            "within its session's tolerances for its dwell; the sessions' rules differ (Mixed "
+            f"settings, above): {each}"
+        )
+        position_tolerance = "the session's position tolerance"
+        angle_tolerance = "the session's angle tolerance"
+    return f"""
 <ul>
 <li><b>Time per target</b>: from the target's appearance (<code>t_shown</code>) to success
-(<code>t_reached</code>: the robot effector held within {TOLERANCE_POSITION_M * 100:.0f} cm and
-{math.degrees(TOLERANCE_ANGLE_RAD):.0f}° of the target for 1 s).</li>
+(<code>t_reached</code>, as the session recorded it: the robot effector held {success}).</li>
 <li><b>Overshoot</b> of the desired effector, translation: with <i>p</i><sub>0</sub> the desired
 position when the target appears, <i>p</i>* the target and <i>d</i><sub>0</sub> =
 |<i>p</i>* − <i>p</i><sub>0</sub>|, the progress along the approach direction <i>u</i> is
 <i>s</i>(t) = (<i>p</i>(t) − <i>p</i><sub>0</sub>)·<i>u</i>; the overshoot is
 max(0, max<sub>t</sub> <i>s</i>(t) − <i>d</i><sub>0</sub> − tolerance) / <i>d</i><sub>0</sub> ×
-100 %, over [t_shown, t_reached]. Rotation: the same with the rotation vector
-log(R<sub>0</sub><sup>T</sup>R(t)) projected on the axis of log(R<sub>0</sub><sup>T</sup>R*),
-tolerance {math.degrees(TOLERANCE_ANGLE_RAD):.0f}°. Targets whose initial distance is within the
-tolerance have no overshoot (n/a).</li>
+100 %, over [t_shown, t_reached], tolerance {position_tolerance}. Rotation: the same with the
+rotation vector log(R<sub>0</sub><sup>T</sup>R(t)) projected on the axis of
+log(R<sub>0</sub><sup>T</sup>R*), tolerance {angle_tolerance}. Targets whose initial distance is
+within the tolerance have no overshoot (n/a).</li>
 <li><b>{RESPONSE_FRACTION:.0%} response time</b> of the desired effector (the paper's timing of
 the ballistic motion) and, beside it, of the robot effector (bounded by the servo): the first
 time after <code>t_shown</code> at which its position error (resp. angle error) to the target is
 at most {1 - RESPONSE_FRACTION:.0%} of its initial value (linear interpolation between
-samples).</li>
+samples); n/a when the initial error is within the tolerance.</li>
 <li><b>Normalised profiles</b> (desired effector, trials with feedback): each target's error is
 mapped to time 0 (shown) … 1 (reached) and amplitude 1 … 0, resampled on {PROFILE_POINTS} points;
 the speed is −d(error)/d(time) in these units. Median and standard deviation across targets.</li>
@@ -1178,7 +1268,7 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
     for note in analysis.notes:
         parts.append(f"<p class='note'>{html.escape(note)}</p>")
     parts += excluded_section(analysis.excluded)
-    parts += ["<h2>Definitions</h2>", DEFINITIONS]
+    parts += ["<h2>Definitions</h2>", definitions(analysis.success_rules)]
     modes = analysis.modes
     labels = {mode: analysis.label(mode) for mode in modes}
 
