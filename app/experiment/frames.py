@@ -1,8 +1,8 @@
 """Poses at the edge: the one place that converts quaternions, and pose validation.
 
 Interfaces (API, storage, viewer) carry quaternions in **wxyz** order, as viser does. Pinocchio
-stores quaternion coefficients as xyzw. Every conversion between the two goes through this module
-so the order is handled exactly once.
+stores quaternion coefficients as xyzw, and so does NatNet (Motive's stream). Every conversion
+between the orders goes through this module so the order is handled exactly once.
 """
 
 from __future__ import annotations
@@ -97,11 +97,28 @@ def se3_from_position_wxyz(position_m: object, wxyz: object) -> pin.SE3:
     """
     px, py, pz = _finite_floats(position_m, 3, "position")
     w, x, y, z = _finite_floats(wxyz, 4, "quaternion (wxyz)")
+    return _se3_from_xyzquat(px, py, pz, x, y, z, w, "quaternion (wxyz)")
+
+
+def se3_from_position_xyzw(position_m: object, xyzw: object) -> pin.SE3:
+    """Pose from a position (m) and an xyzw quaternion (scalar last: NatNet's order, and
+    Pinocchio's), with the checks of :func:`se3_from_position_wxyz`.
+
+    Raises:
+        InvalidPose: see :func:`se3_from_position_wxyz`.
+    """
+    px, py, pz = _finite_floats(position_m, 3, "position")
+    x, y, z, w = _finite_floats(xyzw, 4, "quaternion (xyzw)")
+    return _se3_from_xyzquat(px, py, pz, x, y, z, w, "quaternion (xyzw)")
+
+
+def _se3_from_xyzquat(
+    px: float, py: float, pz: float, x: float, y: float, z: float, w: float, what: str
+) -> pin.SE3:
     norm = math.sqrt(w * w + x * x + y * y + z * z)
     if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
         raise InvalidPose(
-            f"quaternion (wxyz) must have unit norm (within {QUATERNION_NORM_TOLERANCE}), "
-            f"got norm {norm:.4f}"
+            f"{what} must have unit norm (within {QUATERNION_NORM_TOLERANCE}), got norm {norm:.4f}"
         )
     # XYZQUAT order is (px, py, pz, qx, qy, qz, qw).
     return pin.XYZQUATToSE3(np.array([px, py, pz, x / norm, y / norm, z / norm, w / norm]))

@@ -43,7 +43,7 @@ from natnet.server_info import ServerInfo
 from natnet.version import Version
 
 from app.errors import InputError, WandError
-from app.experiment.frames import se3_from_position_wxyz
+from app.experiment.frames import se3_from_position_xyzw
 from app.inputs.hand import HandInput
 
 log = logging.getLogger(__name__)
@@ -141,8 +141,7 @@ def suffix_params(data: bytes, parsed_end: int, version: Version) -> int:
 
 
 def _body_pose(position: Any, xyzw: Any, up_axis: str) -> pin.SE3:
-    x, y, z, w = (float(v) for v in xyzw)
-    T_motive_body = se3_from_position_wxyz(position, (w, x, y, z))  # NatNet sends x, y, z, w
+    T_motive_body = se3_from_position_xyzw(position, xyzw)  # NatNet sends x, y, z, w
     return T_TRACKER_MOTIVE_YUP * T_motive_body if up_axis == "y" else T_motive_body
 
 

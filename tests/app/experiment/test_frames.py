@@ -1,4 +1,4 @@
-"""Poses at the edge: wxyz quaternions, pose matrices, pose errors."""
+"""Poses at the edge: wxyz and xyzw quaternions, pose matrices, pose errors."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from app.experiment.frames import (
     rotation_from_wxyz,
     se3_from_matrix,
     se3_from_position_wxyz,
+    se3_from_position_xyzw,
     se3_from_row,
     wxyz_from_rotation,
 )
@@ -144,3 +145,33 @@ def test_pose_error_is_the_translation_and_the_geodesic_angle(
 
 def test_angle_deg() -> None:
     assert angle_deg(math.pi / 2) == pytest.approx(90.0)
+
+
+@SETTINGS
+@given(poses())
+def test_an_xyzw_quaternion_is_the_same_rotation_as_its_wxyz_reordering(T: pin.SE3) -> None:
+    # NatNet (Motive) sends x, y, z, w; the interfaces w, x, y, z: one pose either way.
+    p, (w, x, y, z) = position_wxyz_from_se3(T)
+    from_xyzw = se3_from_position_xyzw(p.tolist(), [x, y, z, w])
+    assert np.allclose(from_xyzw.homogeneous, T.homogeneous, atol=1e-12)
+
+
+def test_xyzw_order_is_w_last() -> None:
+    s = math.sqrt(0.5)
+    T = se3_from_position_xyzw((0.1, 0.2, 0.3), (0.0, 0.0, s, s))  # 90 deg about z
+    assert np.allclose(T.rotation, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    assert np.allclose(T.translation, [0.1, 0.2, 0.3])
+
+
+@pytest.mark.parametrize(
+    ("xyzw", "message"),
+    [
+        ((0.0, 0.0, 0.0, 0.0), r"quaternion \(xyzw\) must have unit norm"),
+        ((0.0, 0.0, 0.0, 2.0), "unit norm"),
+        ((0.0, 0.0, math.nan, 1.0), "NaN"),
+        ((0.0, 0.0, 1.0), "shape"),
+    ],
+)
+def test_bad_xyzw_quaternions_are_refused(xyzw: object, message: str) -> None:
+    with pytest.raises(InvalidPose, match=message):
+        se3_from_position_xyzw([0.0, 0.0, 0.0], xyzw)
