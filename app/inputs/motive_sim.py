@@ -19,9 +19,11 @@ pilot the NatNet path without Motive. The layout follows NatNet's published 4.1 
   changed) and a 4-byte end-of-data tag.
 
 Unicast only, as Motive's unicast mode: a client's CONNECT on the command port is answered with
-SERVERINFO, and frames are then sent to the address that connected. The server binds to
-``127.0.0.1`` on an ephemeral port unless told otherwise; it never sends to multicast or
-broadcast addresses.
+SERVERINFO, and frames are then sent to the address that connected, from the data port that
+SERVERINFO advertises (another port than the command port, as Motive's 1511 and 1510). The server
+binds to ``127.0.0.1`` on ephemeral ports unless told otherwise; it never sends to multicast or
+broadcast addresses (``multicast=True`` only sets SERVERINFO's flag, to play a Motive left in
+multicast).
 """
 
 from __future__ import annotations
@@ -62,11 +64,13 @@ def server_info(
     server_version: tuple[int, int, int, int] = (3, 1, 0, 0),
     natnet_version: tuple[int, int, int, int] = (4, 1, 0, 0),
     data_port: int = 1511,
+    multicast: bool = False,
 ) -> bytes:
-    """A SERVERINFO datagram."""
+    """A SERVERINFO datagram (``multicast``: the IsMulticast flag, with Motive's default group)."""
     name = app_name.encode()[:255].ljust(256, b"\0")
     body = name + bytes(server_version) + bytes(natnet_version)
-    body += struct.pack("<QHB", CLOCK_FREQUENCY_HZ, data_port, 0) + bytes(4)
+    body += struct.pack("<QHB", CLOCK_FREQUENCY_HZ, data_port, int(multicast))
+    body += bytes((239, 255, 42, 99)) if multicast else bytes(4)
     return packet(NAT_SERVERINFO, body)
 
 
@@ -140,17 +144,27 @@ class MotiveSim:
     Args:
         bodies: the rigid bodies it describes.
         host: address to bind (loopback by default).
-        port: command port; 0 picks a free one (see :attr:`address`).
+        port: command port; 0 picks a free one (see :attr:`address`). The data port is always
+            a free one (:attr:`data_address`).
+        multicast: say in SERVERINFO that it streams multicast (it still sends nothing there).
     """
 
     def __init__(
-        self, bodies: Sequence[RigidBodyModel], host: str = "127.0.0.1", port: int = 0
+        self,
+        bodies: Sequence[RigidBodyModel],
+        host: str = "127.0.0.1",
+        port: int = 0,
+        multicast: bool = False,
     ) -> None:
         self.bodies = list(bodies)
+        self.multicast = multicast
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((host, port))
         self._sock.settimeout(0.05)
         self.address: tuple[str, int] = self._sock.getsockname()
+        self._data_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._data_sock.bind((host, 0))
+        self.data_address: tuple[str, int] = self._data_sock.getsockname()
         self._clients: list[tuple[str, int]] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -171,6 +185,7 @@ class MotiveSim:
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
         self._sock.close()
+        self._data_sock.close()
 
     def _serve(self) -> None:
         while not self._stop.is_set():
@@ -193,7 +208,8 @@ class MotiveSim:
             with self._lock:
                 if client not in self._clients:
                     self._clients.append(client)
-            self._sock.sendto(server_info(), client)
+            info = server_info(data_port=self.data_address[1], multicast=self.multicast)
+            self._sock.sendto(info, client)
             self.connected.set()
         elif message_id == NAT_REQUEST_MODELDEF:
             self._sock.sendto(model_definitions(self.bodies), client)
@@ -205,11 +221,12 @@ class MotiveSim:
                     self._clients.remove(client)
 
     def send(self, datagram: bytes) -> int:
-        """Send one datagram to every connected client; how many received it."""
+        """Send one datagram to every connected client, from the data port; how many received
+        it."""
         with self._lock:
             clients = list(self._clients)
         for client in clients:
-            self._sock.sendto(datagram, client)
+            self._data_sock.sendto(datagram, client)
         return len(clients)
 
     def stream(self, datagrams: Sequence[bytes], rate_hz: float) -> float:

@@ -19,6 +19,13 @@ The tracker frame is Z-up: Motive streams Y-up by default, converted here by a r
 +90 deg about x (Motive's y becomes z, its z becomes -y); ``up_axis="z"`` takes Motive's Z-up
 option as it is. The registration (:mod:`app.experiment.registration`) then maps the tracker
 frame to the world frame W.
+
+Only Motive's address is listened to: a datagram from any other address (another host on the lab
+network, a second Motive) is refused before it is parsed, counted by sender in :meth:`status` and
+logged once per sender, so nothing else can move the hand or change the parsed protocol version
+or rigid-body id. The check is on the address, not the port: Motive answers commands from its
+command port and streams frames from its data port. A Motive set to multicast answers CONNECT but
+never streams to this socket: that is refused at start with what to change in Motive.
 """
 
 from __future__ import annotations
@@ -61,6 +68,25 @@ T_TRACKER_MOTIVE_YUP = pin.SE3(pin.utils.rotate("x", math.pi / 2), np.zeros(3))
 
 _HEADER = struct.Struct("<HH")
 _PARAMS = struct.Struct("<h")
+#: SERVERINFO's payload is the NatNet SDK's ``sSender_Server`` (``NatNetTypes.h``, packed): the
+#: sender (name[256], version u8[4], NatNet version u8[4]: 264 bytes), then the high-resolution
+#: clock frequency u64, the data port u16, IsMulticast (a bool, one byte) and the multicast group
+#: u8[4]. The SDK's Python sample reads only the first 264 bytes.
+_SENDER_BYTES = 264
+_SERVER_TAIL = struct.Struct("<QHB")
+
+#: Refusing a datagram from another sender than Motive: the senders counted one by one in the
+#: status; any further ones are counted together under OTHER_SENDERS (a flood of forged source
+#: addresses must not grow the status, or the log, without bound).
+MAX_REFUSED_SENDERS = 16
+OTHER_SENDERS = "other"
+
+#: What a Motive in multicast needs (Motive 3's Settings > Streaming; Motive 2's Data Streaming
+#: pane calls the setting Type).
+MULTICAST_ERROR = (
+    "Motive streams multicast: set its Streaming > Transmission Type to Unicast "
+    "(Settings > Streaming in Motive 3, the Data Streaming pane's Type in Motive 2)"
+)
 
 
 @dataclass(frozen=True)
@@ -71,7 +97,8 @@ class NatNetConfig:
         server: Motive's address (unicast only).
         rigid_body: the rigid body's name in Motive, or its streaming id as digits.
         command_port: Motive's command port (1510 by default).
-        local_address: the local address to bind ("" for any interface).
+        local_address: the local address to bind ("" for the one the routing table uses to
+            reach ``server``).
         up_axis: Motive's up axis ("y", Motive's default, or "z").
         keepalive_s: period of the keepalives a unicast client sends, s.
         connect_timeout_s: how long to wait for Motive's SERVERINFO at start, s.
@@ -140,6 +167,34 @@ def suffix_params(data: bytes, parsed_end: int, version: Version) -> int:
     return int(_PARAMS.unpack_from(data, offset)[0])
 
 
+def _server_ipv4(server: str, port: int) -> str:
+    """Motive's IPv4 address (``server`` may be a host name): the one address listened to."""
+    try:
+        infos = socket.getaddrinfo(server, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except OSError as exc:
+        raise InputError(
+            f"NatNet: cannot resolve Motive's address {server!r} ({exc}): give its IPv4 "
+            "address as --natnet-server"
+        ) from exc
+    return str(infos[0][4][0])
+
+
+def _local_address_towards(server_ip: str, port: int) -> str:
+    """The local address the routing table uses to reach Motive. Connecting a UDP socket
+    sends nothing: it only asks the kernel for the route."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect((server_ip, port))
+        return str(probe.getsockname()[0])
+    except OSError as exc:
+        raise InputError(
+            f"NatNet: no route to Motive at {server_ip} ({exc}): check this machine's network, "
+            "or give the local address to receive on as --natnet-local"
+        ) from exc
+    finally:
+        probe.close()
+
+
 def _body_pose(position: Any, xyzw: Any, up_axis: str) -> pin.SE3:
     T_motive_body = se3_from_position_xyzw(position, xyzw)  # NatNet sends x, y, z, w
     return T_TRACKER_MOTIVE_YUP * T_motive_body if up_axis == "y" else T_motive_body
@@ -177,6 +232,12 @@ class NatNetSource:
         self._version: Version | None = None
         self._server_app = ""
         self._clock_hz = 0
+        self._data_port: int | None = None
+        self._multicast = False
+        self._server_ip = ""  # resolved at start
+        self._local = ""
+        self._refused_by_sender: dict[str, int] = {}
+        self.refused = 0
         self._names: dict[str, int] = {}
         self._body_id: int | None = int(config.rigid_body) if config.rigid_body.isdigit() else None
         self._last_keepalive = -math.inf
@@ -194,14 +255,23 @@ class NatNetSource:
         """Connect, wait for Motive's SERVERINFO, ask for the model list, start reading.
 
         Raises:
-            InputError: no SERVERINFO within ``connect_timeout_s``, or the socket cannot be made.
+            InputError: no SERVERINFO within ``connect_timeout_s``, Motive in multicast, its
+                address cannot be resolved or reached, or the socket cannot be made.
         """
         cfg = self.config
+        self._server_ip = _server_ipv4(cfg.server, cfg.command_port)
+        # Bound to the interface that reaches Motive rather than to all of them: nothing sent to
+        # this machine's other addresses reaches the reader (the sender check is the guard; this
+        # narrows what it has to refuse).
+        local = cfg.local_address or _local_address_towards(self._server_ip, cfg.command_port)
         try:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sock.bind((cfg.local_address, 0))
+            sock.bind((local, 0))
         except OSError as exc:
-            raise InputError(f"NatNet: cannot open a UDP socket: {exc}") from exc
+            raise InputError(
+                f"NatNet: cannot open a UDP socket on {local or 'any interface'}: {exc}"
+            ) from exc
+        self._local = "{}:{}".format(*sock.getsockname())
         # Room for bursts (a 1 kHz stream while this thread waits for the GIL): 4 MiB asked, the
         # kernel caps it at net.core.rmem_max.
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
@@ -215,10 +285,22 @@ class NatNetSource:
             self._server_info.wait(0.25)
         if not self._server_info.is_set():
             self.close()
+            with self._lock:
+                others = [s for s in self._refused_by_sender if s != OTHER_SENDERS]
+            hint = (
+                f"; datagrams came from {', '.join(others)} instead (if that is Motive, give "
+                "that address as --natnet-server)"
+                if others
+                else ""
+            )
             raise InputError(
                 f"NatNet: no answer from Motive at {cfg.server}:{cfg.command_port} within "
                 f"{cfg.connect_timeout_s:g} s (is streaming on, in unicast, to this address?)"
+                f"{hint}"
             )
+        if self._multicast:  # it answered, but its frames go to the multicast group
+            self.close()
+            raise InputError(f"NatNet: {MULTICAST_ERROR}")
         self._send(NAT_REQUEST_MODELDEF)
 
     def close(self) -> None:
@@ -238,8 +320,10 @@ class NatNetSource:
         with self._lock:
             return {
                 "server": f"{self.config.server}:{self.config.command_port}",
-                "connected": self._server_info.is_set(),
+                "local": self._local or None,
+                "connected": self._server_info.is_set() and not self._multicast,
                 "motive": self._server_app,
+                "motive_data_port": self._data_port,
                 "natnet_version": str(self._version) if self._version else None,
                 "rigid_body": self.config.rigid_body,
                 "rigid_body_id": self._body_id,
@@ -249,13 +333,15 @@ class NatNetSource:
                 "malformed": self.malformed,
                 "model_changes": self.model_changes,
                 "callback_errors": self.callback_errors,
+                "refused": self.refused,
+                "refused_by_sender": dict(self._refused_by_sender),
                 "last_error": self.last_error,
             }
 
     # --- the reader thread -------------------------------------------------------------------
     def _send(self, message_id: int, payload: bytes = b"\0") -> None:
         if self._sock is not None:
-            address = (self.config.server, self.config.command_port)
+            address = (self._server_ip, self.config.command_port)
             self._sock.sendto(_HEADER.pack(message_id, len(payload)) + payload, address)
 
     def _run(self) -> None:
@@ -287,7 +373,7 @@ class NatNetSource:
             self._last_keepalive = now
             self._send(NAT_KEEPALIVE)
         try:
-            data = sock.recv(65536)
+            data, (sender, _port) = sock.recvfrom(65536)
         except (TimeoutError, BlockingIOError):
             return
         except ConnectionRefusedError:  # ICMP port unreachable: nothing listens at Motive's port
@@ -298,7 +384,29 @@ class NatNetSource:
             if self._stop.is_set():
                 return
             raise
+        if sender != self._server_ip:
+            self._refuse(sender)
+            return
         self.handle_datagram(data, self._clock())
+
+    def _refuse(self, sender: str) -> None:
+        """A datagram not from Motive's address: counted, never parsed; the first from each
+        sender is logged and shown as the last problem (a flood logs once per sender)."""
+        message = None
+        with self._lock:
+            refused = self._refused_by_sender
+            known = sender in refused or len(refused) < MAX_REFUSED_SENDERS
+            key = sender if known else OTHER_SENDERS
+            if key not in refused:
+                who = sender if known else f"{sender} and further senders"
+                message = self.last_error = (
+                    f"refused datagrams from {who}: not Motive at {self._server_ip} (if Motive "
+                    f"is at {sender}, give that address as --natnet-server)"
+                )
+            refused[key] = refused.get(key, 0) + 1
+            self.refused += 1
+        if message is not None:
+            log.warning("NatNet: %s", message)
 
     def _problem(self, message: str) -> None:
         with self._lock:
@@ -307,7 +415,8 @@ class NatNetSource:
     def handle_datagram(self, data: bytes, t_arrival_s: float) -> TrackerFrame | None:
         """Parse one datagram; a frame of the rigid body goes to ``on_frame`` and is returned.
 
-        Malformed datagrams are counted (``malformed``) and return None; nothing raises.
+        Malformed datagrams are counted (``malformed``) and return None; nothing raises. The
+        sender is checked before this, by the reader (a datagram from elsewhere never gets here).
         """
         try:
             if len(data) < 4:
@@ -349,13 +458,21 @@ class NatNetSource:
         buffer = PacketBuffer(data)
         buffer.pointer = 4
         info = ServerInfo.read_from_buffer(buffer, Version(0))
-        clock_hz = 0
-        if len(data) >= 4 + 264 + 8:
-            (clock_hz,) = struct.unpack_from("<Q", data, 4 + 264)
+        clock_hz, data_port, multicast = 0, None, False
+        tail = 4 + _SENDER_BYTES
+        if len(data) >= tail + _SERVER_TAIL.size:
+            clock_hz, data_port, is_multicast = _SERVER_TAIL.unpack_from(data, tail)
+            multicast = bool(is_multicast)
+        elif len(data) >= tail + 8:  # a server that sends the clock and no connection info
+            (clock_hz,) = struct.unpack_from("<Q", data, tail)
         with self._lock:
             self._version = info.nat_net_protocol_version
             self._server_app = info.application_name
             self._clock_hz = int(clock_hz)
+            self._data_port = data_port
+            self._multicast = multicast
+            if multicast:
+                self.last_error = MULTICAST_ERROR
         self._server_info.set()
 
     def _on_model_definitions(self, data: bytes) -> None:
@@ -491,7 +608,9 @@ def add_arguments(parser: Any) -> None:
         "--natnet-up", choices=("y", "z"), default="y", help="Motive's up axis (Y by default)"
     )
     group.add_argument(
-        "--natnet-local", default="", help="local address to receive on (default: any)"
+        "--natnet-local",
+        default="",
+        help="local address to receive on (default: the one that reaches Motive)",
     )
 
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import logging
 import math
+import socket
 import struct
 import threading
 import time
@@ -20,7 +23,13 @@ from app.errors import InputError
 from app.experiment.registration import FrameRegistry, Registration
 from app.inputs import motive_sim as ms
 from app.inputs.hand import HandInput
-from app.inputs.natnet import NatNetConfig, NatNetSource, TrackerFrame, suffix_params
+from app.inputs.natnet import (
+    NatNetConfig,
+    NatNetHand,
+    NatNetSource,
+    TrackerFrame,
+    suffix_params,
+)
 from tests.conftest import wait_for as shared_wait_for
 
 HAND = ms.RigidBodyModel("hand", 3)
@@ -315,3 +324,153 @@ def test_a_malformed_datagram_is_no_failure_to_report(motive: ms.MotiveSim) -> N
         assert reported == []
     finally:
         source.close()
+
+
+# --- only Motive's address is listened to ---------------------------------------------------
+FORGER = "127.0.0.2"  # another sender on loopback (another host on the lab network, in the lab)
+
+
+def forge(datagram: bytes, to: str) -> None:
+    """Send ``datagram`` from FORGER to the reader's ``local`` address ("ip:port")."""
+    host, port = to.rsplit(":", 1)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as forger:
+        forger.bind((FORGER, 0))
+        forger.sendto(datagram, (host, int(port)))
+
+
+def test_a_frame_from_another_address_is_refused_counted_and_moves_no_hand(
+    motive: ms.MotiveSim, caplog: pytest.LogCaptureFixture
+) -> None:
+    got: list[pin.SE3] = []
+    registry = FrameRegistry([Registration.from_transform("tracker", pin.SE3.Identity())])
+    hand = HandInput(registry, lambda T, t, reanchor: got.append(T) or False, time.monotonic)
+    host, port = motive.address
+    cfg = NatNetConfig(server=host, command_port=port, rigid_body="hand")
+    natnet_hand = NatNetHand(cfg, hand)
+    natnet_hand.start()
+    try:
+        local = natnet_hand.status()["local"]
+        forged = ms.frame_of_data(7, [ms.RigidBodySample(3, (0.9, 0.9, 0.9))])
+        with caplog.at_level(logging.WARNING, logger="app.inputs.natnet"):
+            forge(forged, local)
+            forge(forged, local)
+            # Motive's own frame, sent from its data port (not its command port): accepted.
+            assert motive.data_address[1] != port
+            motive.send(ms.frame_of_data(8, [ms.RigidBodySample(3, (0.1, 0.2, 0.3))]))
+            assert wait_for(lambda: len(got) == 1)  # the forged ones came first, on one socket
+        T_expected = pin.SE3(pin.utils.rotate("x", math.pi / 2), np.zeros(3)) * pin.SE3(
+            np.eye(3), np.array([0.1, 0.2, 0.3])
+        )
+        assert got[0].isApprox(T_expected, 1e-6)  # the only pose the hand took is Motive's
+        status = natnet_hand.status()
+        assert status["refused"] == 2 and status["refused_by_sender"] == {FORGER: 2}
+        assert status["frames_received"] == 1 and status["malformed"] == 0
+        assert FORGER in status["last_error"] and "--natnet-server" in status["last_error"]
+        assert len([r for r in caplog.records if FORGER in r.getMessage()]) == 1  # logged once
+    finally:
+        natnet_hand.close()
+
+
+def test_a_forged_serverinfo_or_model_list_changes_neither_the_version_nor_the_body(
+    motive: ms.MotiveSim,
+) -> None:
+    received = Received()
+    source = connect(motive, received, rigid_body="hand")
+    try:
+        local = source.status()["local"]
+        forge(ms.server_info(natnet_version=(3, 0, 0, 0)), local)
+        forge(ms.model_definitions([ms.RigidBodyModel("hand", 9)]), local)
+        motive.send(ms.frame_of_data(1, [ms.RigidBodySample(3, (0.1, 0.2, 0.3))]))
+        assert wait_for(lambda: len(received) == 1)
+        status = source.status()
+        assert status["natnet_version"] == "4.1.0.0" and status["rigid_body_id"] == 3
+        assert status["refused"] == 2 and status["malformed"] == 0
+        assert received.frames[0].T_tracker_body is not None  # parsed as 4.1, as Motive sends
+    finally:
+        source.close()
+
+
+def test_the_reader_binds_to_the_interface_that_reaches_motive_by_default(
+    motive: ms.MotiveSim,
+) -> None:
+    host, port = motive.address
+    source = NatNetSource(NatNetConfig(server=host, command_port=port, rigid_body="3"), Received())
+    source.start()
+    try:
+        assert source.status()["local"].startswith("127.0.0.1:")  # not 0.0.0.0: all of them
+    finally:
+        source.close()
+
+
+def test_answers_from_another_address_at_start_are_named_in_the_error() -> None:
+    # A Motive that answers from another address than the one given (two network adapters).
+    with (
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as given,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other,
+    ):
+        given.bind(("127.0.0.1", 0))
+        given.settimeout(2.0)
+        other.bind((FORGER, 0))
+
+        def answer_from_the_other_address() -> None:
+            with contextlib.suppress(OSError):
+                _, client = given.recvfrom(1024)
+                other.sendto(ms.server_info(), client)
+
+        answerer = threading.Thread(target=answer_from_the_other_address, daemon=True)
+        answerer.start()
+        cfg = NatNetConfig(
+            server="127.0.0.1",
+            command_port=given.getsockname()[1],
+            rigid_body="hand",
+            connect_timeout_s=0.5,
+        )
+        with pytest.raises(InputError, match=f"came from {FORGER} instead.*--natnet-server"):
+            NatNetSource(cfg, Received()).start()
+        answerer.join(timeout=2.0)
+
+
+# --- a Motive left in multicast ---------------------------------------------------------------
+def sdk_server_info(multicast: bool, data_port: int = 1511) -> bytes:
+    """SERVERINFO as the NatNet SDK lays it out (NatNetTypes.h, sSender_Server, packed)."""
+    payload = struct.pack(
+        "<256s4B4BQHB4B",
+        b"Motive",
+        *(3, 1, 0, 0),  # Motive's version
+        *(4, 1, 0, 0),  # NatNet's
+        ms.CLOCK_FREQUENCY_HZ,
+        data_port,
+        int(multicast),  # IsMulticast, payload byte 274
+        *((239, 255, 42, 99) if multicast else (0, 0, 0, 0)),
+    )
+    assert len(payload) == 279
+    return struct.pack("<HH", 1, len(payload)) + payload
+
+
+def test_the_simulator_s_serverinfo_is_the_sdk_s_layout() -> None:
+    assert ms.server_info(multicast=True) == sdk_server_info(True)
+    assert ms.server_info(data_port=4321) == sdk_server_info(False, 4321)
+
+
+def test_a_serverinfo_saying_multicast_is_no_connection_and_says_what_to_change() -> None:
+    source = NatNetSource(NatNetConfig("127.0.0.1", "hand"), Received())
+    source.handle_datagram(sdk_server_info(multicast=True), 0.0)
+    status = source.status()
+    assert status["connected"] is False and status["natnet_version"] == "4.1.0.0"
+    assert "Transmission Type to Unicast" in status["last_error"]
+    unicast = NatNetSource(NatNetConfig("127.0.0.1", "hand"), Received())
+    unicast.handle_datagram(sdk_server_info(multicast=False, data_port=1511), 0.0)
+    assert unicast.status()["connected"] is True
+    assert unicast.status()["motive_data_port"] == 1511
+
+
+def test_motive_in_multicast_is_a_clear_error_at_start() -> None:
+    with ms.MotiveSim([HAND], multicast=True) as sim:
+        host, port = sim.address
+        cfg = NatNetConfig(
+            server=host, command_port=port, rigid_body="hand", connect_timeout_s=30.0
+        )
+        t0 = time.monotonic()
+        with pytest.raises(InputError, match=r"Motive streams multicast: .*Transmission Type"):
+            NatNetSource(cfg, Received()).start()
+        assert time.monotonic() - t0 < 10.0  # at its answer, not after the connect timeout
