@@ -63,6 +63,12 @@ DEFAULT_DB = Path("data") / "wand-teleop.sqlite"
 #: After the control loop failed outside a tick: the wait before it runs again (s), so that a
 #: failure that repeats (a broken clock) neither spins a core nor floods the log.
 LOOP_RESTART_S = 0.05
+#: The control loop not ticking for this long while it runs (s) is the fault state: the arm is
+#: stopped and the fault shown, where the view would have drawn the last state as current. A
+#: tick stuck inside the session (its lock held) stops the view's frames too ("view stale");
+#: this catches the rest (the backend's integration, the clock, the pacing). Far above what a
+#: loaded machine delays a tick (missed deadlines are counted, not faulted): 1 s.
+LOOP_STALL_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -600,6 +606,7 @@ class Runtime:
 
     def state(self) -> dict[str, Any]:
         """What GET /api/state returns: the snapshot, the loop counters, the hand source."""
+        self.check_loop()
         snap = self.snapshot()
         out = state_json(snap)
         out["trials_per_mode"] = self.design.per_condition
@@ -670,6 +677,7 @@ class Runtime:
         Only the snapshot is read: the robot model's and the backend's Pinocchio data belong
         to the control thread.
         """
+        self.check_loop()
         snap = self.snapshot()
         T_eff = snap.T_world_effector
         if T_eff is None or not snap.q.size:
@@ -845,6 +853,18 @@ class Runtime:
         self._loop_thread.start()
 
         self._loop_ready.wait(timeout=5.0)
+
+    def check_loop(self) -> None:
+        """The control loop's liveness, checked by its readers (the view's frames, GET
+        /api/state): no tick for :data:`LOOP_STALL_S` while it runs is the fault state."""
+        last = self.loop.last_tick_wall
+        if self._loop_thread is None or last is None or self._stop.is_set():
+            return
+        age = self.clock() - last
+        if age > LOOP_STALL_S and self.session.fault is None:
+            self._thread_fault(
+                LoopFailed(f"control loop: no tick for {age:.1f} s (stalled); the arm is stopped")
+            )
 
     def _run_loop(self) -> None:
         """The control thread. It ends only when the runtime closes: ``run_realtime`` takes

@@ -3,6 +3,7 @@ builds the next one, and the control loop's thread outliving what fails in it.""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -104,4 +105,41 @@ def test_the_control_thread_outlives_a_failure_outside_a_tick(tmp_path: Path) ->
         assert rt.loop.ticks > ticks + 10  # ticking again, in the fault state
         assert rt._loop_thread is not None and rt._loop_thread.is_alive()
     finally:
+        rt.close()
+
+
+def test_a_stalled_control_loop_is_the_fault_state(tmp_path: Path) -> None:
+    """The arm's integration blocks outside the session (its lock free, so the view would go
+    on drawing the last state as current): its readers find no tick for over a second, the arm
+    is stopped and the fault latched, and it stays latched when the loop ticks again."""
+    rt = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="P01"))
+    release = threading.Event()
+    stuck = threading.Event()
+    step = rt.loop._step
+    assert step is not None
+
+    def blocking_step(dt: float) -> None:
+        if not release.is_set() and rt.loop.ticks > 20:
+            stuck.set()
+            release.wait(10.0)
+        step(dt)
+
+    rt.loop._step = blocking_step
+    try:
+        rt.start()
+        assert stuck.wait(10.0)
+        assert rt.state()["fault"] is None  # a tick just late is no fault
+        deadline = time.monotonic() + 10.0
+        while rt.snapshot().fault is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+            rt.view_state()  # the view's frame reads it
+        fault = rt.snapshot().fault
+        assert fault is not None and "stalled" in fault.reason
+        release.set()
+        ticks = rt.loop.ticks
+        while rt.loop.ticks < ticks + 10 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert rt.snapshot().fault is not None  # cleared by the experimenter, not by itself
+    finally:
+        release.set()
         rt.close()
