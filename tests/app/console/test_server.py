@@ -12,11 +12,17 @@ import textwrap
 import pytest
 
 from app.console.server import ANY_CPU, _cpu, _nice, close_all, tablet_host
+from tests.conftest import require
 
-pytestmark = pytest.mark.skipif(
-    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
-    reason="needs sched_setaffinity and at least two CPUs to choose from",
-)
+
+@pytest.fixture(autouse=True)
+def _two_cpus() -> None:
+    """Pinning and priorities need CPUs to choose from: skipped without, failed under CI (it
+    was a plain skip, which CI passed)."""
+    require(
+        hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) >= 2,
+        "needs sched_setaffinity and at least two CPUs to choose from",
+    )
 
 
 def _run(code: str) -> subprocess.CompletedProcess[str]:
