@@ -13,7 +13,8 @@ collision module (coal): ``updateGeometryPlacements`` + ``computeDistances`` ove
 - table pairs: every link but the base, against the table.
 
 :meth:`CollisionEnvelope.limit` is MoveIt Servo's collision check as a directional step: for a
-pair closer than ``slow_distance_m`` (MoveIt's 2 cm) the part of the joint motion that closes
+pair closer than ``slow_distance_m`` (2 cm: where MoveIt Servo starts slowing near the scene;
+it starts at 1 cm near itself) the part of the joint motion that closes
 it (its component along the distance's gradient in joint space) is scaled by
 ``(d - stop) / (slow - stop)``: 1 at 2 cm, 0 at ``stop_distance_m`` (1 cm), reversed below it (so
 a step that lands inside is pushed out); the rest of the motion keeps its speed, so the arm
