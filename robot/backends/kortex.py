@@ -1,21 +1,27 @@
 """A Kinova Gen3 through Kinova's Kortex API (``kortex_api``), as a :class:`RobotBackend`.
 
-The controller runs at 1 kHz; the arm's high-level API takes commands at about 40 Hz. So the
-controller's calls only store and read (no network in them), and a thread of this backend
-streams at ``rate_hz``: each cycle it refreshes the cyclic feedback (UDP 10001: joint positions
-and velocities, the arm's state), then sends the latest command over TCP 10000, either as
-``Base_pb2.JointSpeeds`` (deg/s, all seven joints) or as a tool-frame ``Base_pb2.TwistCommand``
-(m/s and deg/s; the twist the joints would give, ``J(q) dq`` in the effector frame, which is
-Kortex's tool frame with no tool offset).
+The controller runs at 1 kHz; the arm's high-level API takes commands at about 40 Hz. So
+:meth:`KortexArm.command_joint_velocities` and :meth:`KortexArm.read_state` only store and read
+(under a lock never held across a call to the arm: no network in them), and a thread of this
+backend streams at ``rate_hz``: each cycle it refreshes the cyclic feedback (UDP 10001: joint
+positions and velocities, the arm's state), then sends the latest command over TCP 10000, either
+as ``Base_pb2.JointSpeeds`` (deg/s, all seven joints) or as a tool-frame
+``Base_pb2.TwistCommand`` (m/s and deg/s; the twist the joints would give, ``J(q) dq`` in the
+effector frame, which is Kortex's tool frame with no tool offset). Every call of the stream and
+every ``Base.Stop()`` carries a timeout of two stream periods (:func:`call_timeout_ms`; Kortex's
+own default is 10 s); a call that times out is a fault like a refused one.
 
 Before sending, Kinova's limits are enforced (uniformly, so the direction is kept): joints 80
 deg/s on the four large actuators and 70 deg/s on the three small ones (firmware 2.2 and
 later), twist 0.5 m/s and 100 deg/s. ``Base.Stop()`` is called on the watchdog (no command from
 the controller for ``command_timeout_s``), on :meth:`KortexArm.stop` (the controller's e-stop,
-the console's fault state), on a failure of the stream and on :meth:`KortexArm.close`. A call
-the arm refuses (``KServerException``), a lost connection or the arm reporting
-``ARMSTATE_IN_FAULT`` is raised from the next :meth:`KortexArm.read_state`, in the control
-thread, where the control loop's fault handler makes it the console's fault state.
+the console's fault state), on a failure of the stream and on :meth:`KortexArm.close`;
+:meth:`KortexArm.stop` never waits for a feedback under way, at most for one command being sent
+(bounded by its timeout), and no command decided before it reaches the arm after it. A call
+the arm refuses (``KServerException``), a call with no answer within its timeout, a lost
+connection or the arm reporting ``ARMSTATE_IN_FAULT`` is raised from the next
+:meth:`KortexArm.read_state`, in the control thread, where the control loop's fault handler
+makes it the console's fault state.
 
 ``kortex_api`` is not on PyPI (Kinova ships the wheel, which pins protobuf 3.x): it is imported
 only when this backend is built (:func:`load_kortex_api`).
@@ -59,6 +65,17 @@ TWIST_LINEAR_LIMIT_MPS = 0.5
 TWIST_ANGULAR_LIMIT_DEG_S = 100.0
 
 COMMAND_MODES = ("joint", "twist")
+
+#: The timeout of every call of the stream and of every ``Base.Stop()``, in stream periods.
+#: Kortex's default is 10 s, for which a stalled call would keep the arm on its last command
+#: (and hold up a stop behind it) for 400 periods; two periods lets one late answer through,
+#: and the next makes the cycle a fault (the arm stopped) instead of a stream that silently
+#: falls behind. At 40 Hz: 50 ms.
+CALL_TIMEOUT_PERIODS = 2.0
+#: The timeout of the calls that set up the connection (session, actuator count, arm state,
+#: servoing mode, first feedback) and close it, ms: outside the stream, nothing moves yet, and a
+#: session's creation takes longer than a stream period; bounded all the same.
+SETUP_CALL_TIMEOUT_MS = 2000
 
 
 @dataclass(frozen=True)
@@ -133,6 +150,12 @@ def load_kortex_api() -> SimpleNamespace:
     )
 
 
+def call_timeout_ms(rate_hz: float) -> int:
+    """The timeout of the stream's calls at ``rate_hz``, ms: ``CALL_TIMEOUT_PERIODS`` periods,
+    rounded up to a whole millisecond (Kortex takes an integer)."""
+    return max(1, math.ceil(CALL_TIMEOUT_PERIODS * 1000.0 / rate_hz))
+
+
 def limit_joint_speeds(speeds_deg_s: Vector) -> tuple[Vector, bool]:
     """Scale joint speeds (deg/s) uniformly into Kinova's limits; (speeds, whether scaled)."""
     ratio = float(np.max(np.abs(speeds_deg_s) / np.asarray(JOINT_SPEED_LIMITS_DEG_S)))
@@ -194,6 +217,9 @@ class KortexArm(StreamedArm):
         self.config = config if config is not None else KortexConfig()
         self._init_stream(robot, clock, self.config.rate_hz)
         self.api = api if api is not None else load_kortex_api()
+        self.call_timeout_ms = call_timeout_ms(self.config.rate_hz)
+        self._options = self._send_options(self.call_timeout_ms)
+        self._setup_options = self._send_options(SETUP_CALL_TIMEOUT_MS)
         self._data = robot.new_data()
         self._fid = robot.ee_frame_id
         self._q_prev: Vector | None = None
@@ -204,6 +230,11 @@ class KortexArm(StreamedArm):
         self._sessions: list[Any] = []
         self._base: Any = None
         self._start(f"drive the Gen3 at {self.config.address}", "kortex-stream")
+
+    def _send_options(self, timeout_ms: int) -> Any:
+        options = self.api.RouterClientSendOptions()
+        options.timeout_ms = timeout_ms
+        return options
 
     # --- connection ---------------------------------------------------------------------------
     def _connect(self) -> None:
@@ -221,21 +252,22 @@ class KortexArm(StreamedArm):
             info.session_inactivity_timeout = round(cfg.session_timeout_s * 1000)  # ms
             info.connection_inactivity_timeout = round(cfg.connection_timeout_s * 1000)  # ms
             manager = api.SessionManager(r)
-            manager.CreateSession(info)
+            manager.CreateSession(info, options=self._setup_options)
             self._sessions.append(manager)
         self._base = api.BaseClient(router)
         self._cyclic = api.BaseCyclicClient(router_rt)
-        count = int(self._base.GetActuatorCount().count)
+        count = int(self._base.GetActuatorCount(options=self._setup_options).count)
         if count != self._nq:
             raise BackendUnavailable(f"the arm at {cfg.address} has {count} actuators, not 7")
-        if self._base.GetArmState().active_state == api.Common_pb2.ARMSTATE_IN_FAULT:
+        state = self._base.GetArmState(options=self._setup_options)
+        if state.active_state == api.Common_pb2.ARMSTATE_IN_FAULT:
             raise BackendUnavailable(
                 f"the arm at {cfg.address} is in fault: clear it (Kinova's web app) first"
             )
         mode = api.Base_pb2.ServoingModeInformation()
         mode.servoing_mode = api.Base_pb2.SINGLE_LEVEL_SERVOING
-        self._base.SetServoingMode(mode)
-        self._refresh()
+        self._base.SetServoingMode(mode, options=self._setup_options)
+        self._refresh(self._setup_options)
 
     def _router_error(self, exc: BaseException) -> None:
         """The router's callback for an error outside a call (e.g. the connection dropped)."""
@@ -245,15 +277,11 @@ class KortexArm(StreamedArm):
         """Stop the arm, close the sessions, disconnect (each step tried, whatever fails)."""
         if self._base is not None:
             with contextlib.suppress(Exception):
-                self._base.Stop()
+                self._base.Stop(options=self._options)
                 self.stops += 1
-        options = None
-        with contextlib.suppress(Exception):
-            options = self.api.RouterClientSendOptions()
-            options.timeout_ms = 1000
         for manager in self._sessions:
             with contextlib.suppress(Exception):
-                manager.CloseSession(options)
+                manager.CloseSession(self._setup_options)
         self._sessions = []
         for transport in (self._udp, self._tcp):
             if transport is not None:
@@ -263,11 +291,14 @@ class KortexArm(StreamedArm):
 
     # --- RobotBackend -------------------------------------------------------------------------
     def stop(self) -> None:
-        """``Base.Stop()`` now (waits for a call under way); nothing is sent until the next
-        command. A failure is not raised here: it becomes the fault (next read_state)."""
+        """``Base.Stop()`` now: never after a feedback under way, at most after a command being
+        sent (within its timeout, two stream periods), and no command decided before this stop
+        follows it; nothing is sent until the controller commands again (after its re-arm). A
+        failure is not raised here: it becomes the fault (next read_state)."""
         with self._lock:
             self._command = np.zeros(self._nq)
             self._stopped = True
+        with self._send_lock:
             self._send_stop()
 
     def close(self) -> None:
@@ -275,7 +306,7 @@ class KortexArm(StreamedArm):
         if self._closed:
             return
         self._end_stream()
-        with self._lock:
+        with self._send_lock:
             self._disconnect()
 
     def status(self) -> dict[str, Any]:
@@ -285,6 +316,7 @@ class KortexArm(StreamedArm):
             "address": self.config.address,
             "command": self.config.command,
             "rate_hz": self.config.rate_hz,
+            "call_timeout_ms": self.call_timeout_ms,
             "cycles": self.cycles,
             "commands_sent": self.commands_sent,
             "limited_commands": self.limited_commands,
@@ -295,33 +327,44 @@ class KortexArm(StreamedArm):
 
     # --- the stream ---------------------------------------------------------------------------
     def _cycle(self) -> None:
-        feedback = self._refresh()
+        # The feedback without a lock: a stop meanwhile goes out at once.
+        feedback = self._refresh(self._options)
         if feedback.base.active_state == self.api.Common_pb2.ARMSTATE_IN_FAULT:
             raise BackendFault(
                 f"the Gen3 reports a fault (fault_bank_a={feedback.base.fault_bank_a:#x}, "
                 f"fault_bank_b={feedback.base.fault_bank_b:#x}); clear it in Kinova's web app"
             )
-        if self._stopped:
-            return
-        if not self._commanded_recently(self.config.command_timeout_s):
-            # The controller went quiet (a stalled loop): stop, send nothing until it is back.
-            self._stopped = True
-            self.watchdog_stops += 1
-            self._send_stop()
-            return
-        self._send(self._command)
+        with self._send_lock:
+            # Decided here, under the send lock: a stop() since the feedback is seen, and one
+            # from now on waits for this send and goes out after it.
+            with self._lock:
+                if self._stopped:
+                    return
+                quiet = not self._commanded_recently(self.config.command_timeout_s)
+                if quiet:
+                    # The controller went quiet (a stalled loop): stop, send nothing until it
+                    # is back.
+                    self._stopped = True
+                command = self._command
+            if quiet:
+                self.watchdog_stops += 1
+                self._send_stop()
+            else:
+                self._send(command)
 
     def _on_command(self) -> None:
         """Nothing else: a stop is one ``Base.Stop()``, with nothing left to send after it."""
 
     def _on_stream_error(self) -> None:
         """The arm stops: ``Base.Stop()``, and nothing is sent until the next command."""
-        self._stopped = True
-        self._send_stop()
+        with self._lock:
+            self._stopped = True
+        with self._send_lock:
+            self._send_stop()
 
-    def _refresh(self) -> Any:
+    def _refresh(self, options: Any) -> Any:
         """One cyclic feedback -> the state (degrees -> radians; continuous joints unwrapped)."""
-        feedback = self._cyclic.RefreshFeedback()
+        feedback = self._call("RefreshFeedback", self._cyclic.RefreshFeedback, options=options)
         t = self._clock()
         pos = [math.radians(_wrap_deg(a.position)) for a in feedback.actuators]
         vel = [math.radians(a.velocity) for a in feedback.actuators]
@@ -349,7 +392,7 @@ class KortexArm(StreamedArm):
                 js.joint_identifier = i
                 js.value = value  # deg/s
                 js.duration = 0
-            self._call(self._base.SendJointSpeedsCommand, message)
+            self._call("SendJointSpeedsCommand", self._base.SendJointSpeedsCommand, message)
         else:
             state = self._state
             assert state is not None
@@ -364,23 +407,35 @@ class KortexArm(StreamedArm):
             tw = message.twist
             tw.linear_x, tw.linear_y, tw.linear_z = lin.tolist()  # m/s
             tw.angular_x, tw.angular_y, tw.angular_z = ang.tolist()  # deg/s
-            self._call(self._base.SendTwistCommand, message)
+            self._call("SendTwistCommand", self._base.SendTwistCommand, message)
         self.commands_sent += 1
         if limited:
             self.limited_commands += 1
 
-    def _call(self, method: Callable[[Any], Any], message: Any) -> None:
+    def _call(self, name: str, method: Callable[..., Any], *args: Any, options: Any = None) -> Any:
+        """One call of the stream, with its timeout (the stream's unless ``options`` is given).
+
+        Raises:
+            BackendFault: the arm refused it, or did not answer within the timeout.
+        """
+        options = options if options is not None else self._options
         try:
-            method(message)
+            return method(*args, options=options)
         except self.api.KServerException as exc:
-            raise BackendFault(f"the Gen3 refused the command: {exc}") from exc
+            raise BackendFault(f"the Gen3 refused {name}: {exc}") from exc
+        except TimeoutError as exc:  # concurrent.futures.TimeoutError too (the same class)
+            raise BackendFault(
+                f"{name} got no answer from the Gen3 at {self.config.address} within "
+                f"{options.timeout_ms} ms (the stream's cycle overran: the arm is stopped)"
+            ) from exc
 
     def _send_stop(self) -> None:
-        """Base.Stop(), with the lock held; a failure is latched as the fault."""
+        """Base.Stop() with the stream's timeout, ``_send_lock`` held; a failure is latched as
+        the fault."""
         if self._base is None:
             return
         try:
-            self._base.Stop()
+            self._base.Stop(options=self._options)
             self.stops += 1
         except Exception as exc:
             self._latch(BackendFault(f"Base.Stop() failed: {type(exc).__name__}: {exc}"))

@@ -260,11 +260,13 @@ class RosServoArm(StreamedArm):
 
     def stop(self) -> None:
         """Publish the stop now (zero twist, or the current pose) and nothing after a few of
-        them until the next command."""
+        them until the controller commands again (after its re-arm); no command the stream
+        decided on before this stop is published after it."""
         with self._lock:
             self._command = np.zeros(self._nq)
             self._stopped = True
             self._stopping = STOP_MESSAGES
+        with self._send_lock:
             self.stops += 1
             self._publish_stop()
 
@@ -275,6 +277,7 @@ class RosServoArm(StreamedArm):
         with self._lock:
             self._stopped = True
             self._stopping = 0
+        with self._send_lock:
             try:
                 for _ in range(STOP_MESSAGES):
                     self._publish_stop()
@@ -301,18 +304,25 @@ class RosServoArm(StreamedArm):
     def _cycle(self) -> None:
         if self._ros is None or not self._ros.is_connected:
             raise BackendFault(f"rosbridge at ws://{self.config.host}:{self.config.port} is gone")
-        if self._stopped:
-            if self._stopping > 0:
-                self._stopping -= 1
+        with self._send_lock:
+            # Decided under the send lock: a stop() since is seen, a later one goes out after.
+            with self._lock:
+                if self._stopped:
+                    action = "stop" if self._stopping > 0 else ""
+                    self._stopping = max(0, self._stopping - 1)
+                elif not self._commanded_recently(self.config.command_timeout_s):
+                    action = "watchdog"
+                    self._stopped = True
+                    self._stopping = STOP_MESSAGES - 1
+                else:
+                    action = "command"
+                command = self._command
+            if action == "command":
+                self._publish(command)
+            elif action:
+                if action == "watchdog":
+                    self.watchdog_stops += 1
                 self._publish_stop()
-            return
-        if not self._commanded_recently(self.config.command_timeout_s):
-            self._stopped = True
-            self._stopping = STOP_MESSAGES - 1
-            self.watchdog_stops += 1
-            self._publish_stop()
-            return
-        self._publish(self._command)
 
     def _on_stream_error(self) -> None:
         """Nothing more: a publish that failed cannot be followed by a stop that would get
@@ -365,7 +375,7 @@ class RosServoArm(StreamedArm):
         }
 
     def _publish_stop(self) -> None:
-        """Zero twist (Servo halts), or the pose the arm is at; the lock is held."""
+        """Zero twist (Servo halts), or the pose the arm is at; ``_send_lock`` is held."""
         if self._ros is None or self._state is None:
             return
         if self.config.command == "twist":

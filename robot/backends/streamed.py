@@ -2,12 +2,17 @@
 command to the arm at ``rate_hz``.
 
 A real arm's command interface is slower than the 1 kHz controller (Kortex's high-level API at
-about 40 Hz, MoveIt Servo's input topic at its publish period), so the controller's calls only
-store and read, and the stream thread talks to the arm:
+about 40 Hz, MoveIt Servo's input topic at its publish period), and a call to it can stall (a
+lost packet, a busy arm). So the controller's calls never wait on the network, and the stream
+thread talks to the arm:
 
-- :meth:`StreamedArm.command_joint_velocities` checks and stores the command with its time;
-- every cycle, :meth:`StreamedArm._cycle` (the backend's, run with the lock held) reads the arm
-  and sends the stored command, or stops the arm when the controller has gone quiet;
+- :meth:`StreamedArm.command_joint_velocities` checks and stores the command with its time,
+  under ``_lock``, which is held only for a few assignments and never across a call to the arm;
+- every cycle, :meth:`StreamedArm._cycle` (the backend's, run without a lock held) reads the arm
+  and sends the stored command, or stops the arm when the controller has gone quiet; it decides
+  what to send and sends it with ``_send_lock`` held, which a stop takes too, so a stop is never
+  overtaken by a command decided before it (a stop waits at most for one send under way, which
+  the backend bounds by its calls' timeout; never for a read of the arm);
 - an exception in a cycle never ends the thread: it is kept (the first one wins) and raised from
   the next :meth:`StreamedArm.read_state`, in the control thread, whose fault handler stops
   everything; the backend's :meth:`StreamedArm._on_stream_error` says what the stream itself
@@ -51,9 +56,15 @@ class StreamedArm(ABC):
         self._clock = clock
         self._period_s = 1.0 / rate_hz
         self._nq = robot.nq
-        # Held around every cycle and every call to the arm: stop() (any thread) and the
-        # stream never interleave.
+        # Guards the stored command, its time, _stopped and the subclass's flags: held for a
+        # few assignments only, never across a call to the arm, so the control loop's
+        # command_joint_velocities (1 kHz, inside the controller's and the session's locks)
+        # never waits on the network.
         self._lock = threading.Lock()
+        # Orders what goes to the arm: held while a cycle decides on and sends a command, and
+        # around every stop, so no command decided before a stop reaches the arm after it.
+        # Never taken by the controller's calls; never held around a read of the arm.
+        self._send_lock = threading.Lock()
         self._command: Vector = np.zeros(self._nq)
         self._t_command = -math.inf
         self._stopped = True  # nothing to send until the controller commands
@@ -97,11 +108,12 @@ class StreamedArm(ABC):
 
     @abstractmethod
     def _cycle(self) -> None:
-        """One cycle of the stream, with the lock held (never called once closed)."""
+        """One cycle of the stream, no lock held (never called once closed): it takes
+        ``_lock`` to read the command and ``_send_lock`` around what it sends."""
 
     @abstractmethod
     def _on_stream_error(self) -> None:
-        """After a cycle raised (the fault is latched), with the lock held."""
+        """After a cycle raised (the fault is latched), no lock held."""
 
     # --- the controller's side ----------------------------------------------------------------
     def read_state(self) -> RobotState:
@@ -141,7 +153,8 @@ class StreamedArm(ABC):
 
     @abstractmethod
     def _on_command(self) -> None:
-        """A command was stored (lock held): what else the subclass resets."""
+        """A command was stored (``_lock`` held, so no call to the arm here): what else the
+        subclass resets."""
 
     def _commanded_recently(self, timeout_s: float) -> bool:
         """Whether the controller's last command is at most ``timeout_s`` old."""
@@ -165,7 +178,7 @@ class StreamedArm(ABC):
             try:
                 with self._lock:
                     self._stopped = True
-                    self._on_stream_error()
+                self._on_stream_error()
             except Exception:
                 _log.exception("%s: the stop after the thread's end failed", self.STREAM_NAME)
 
@@ -173,13 +186,11 @@ class StreamedArm(ABC):
         deadline = time.monotonic()
         while not self._closed:
             try:
-                with self._lock:
-                    if not self._closed:
-                        self._cycle()
+                if not self._closed:
+                    self._cycle()
             except Exception as exc:  # the thread must outlive any cycle
                 self._latch(exc)
-                with self._lock:
-                    self._on_stream_error()
+                self._on_stream_error()
             self.cycles += 1
             deadline += self._period_s
             now = time.monotonic()

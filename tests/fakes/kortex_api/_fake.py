@@ -12,7 +12,16 @@ before any service call, single-level servoing before a high-level command, seve
 with identifiers 0-6, the joint limits (80 deg/s joints 1-4, 70 deg/s joints 5-7, firmware 2.2)
 and the twist limits (0.5 m/s, 100 deg/s). A command outside them is refused with
 ``KServerException``, as the arm refuses it. Every call is logged (``FakeGen3.log``, and one JSON
-line per call in ``$FAKE_KORTEX_LOG`` when set, for a serve subprocess).
+line per call in ``$FAKE_KORTEX_LOG`` when set, for a serve subprocess), with the timeout it
+was given (``FakeGen3.timeouts``).
+
+Every service call takes Kinova's keyword ``options`` (a ``RouterClientSendOptions``, as in
+api_python/examples/000-Getting_Started/03-api_mechanism.py; without it the router's default
+``timeout_ms`` of 10000 applies). :meth:`FakeGen3.hang` makes the next call of a method stall as
+a call to an unresponsive arm does: it blocks for the given seconds (then answers), or until its
+timeout, when it raises ``TimeoutError`` (what the router's wait for the answer raises,
+``concurrent.futures.TimeoutError``, the same class since Python 3.11), or until
+:meth:`FakeGen3.release`.
 
 Only loopback addresses (127.x) have an arm; any other address is unreachable.
 """
@@ -27,6 +36,9 @@ import time
 from typing import Any
 
 import numpy as np
+
+#: The router's default call timeout, ms (RouterClientSendOptions.timeout_ms).
+DEFAULT_TIMEOUT_MS = 10000
 
 # --- protobuf-like messages -------------------------------------------------------------------
 SINGLE_LEVEL_SERVOING = 2
@@ -98,7 +110,7 @@ class RouterClientSendOptions:
     def __init__(self) -> None:
         self.andForget = False
         self.delay_ms = 0
-        self.timeout_ms = 10000
+        self.timeout_ms = DEFAULT_TIMEOUT_MS
 
 
 class KServerException(Exception):
@@ -139,6 +151,10 @@ class FakeGen3:
         self.violations: list[str] = []  # what a real arm refused
         self.refuse_next = 0  # refuse this many high-level commands (a KServerException each)
         self.fail_feedback = False
+        self.timeouts: list[tuple[str, int | None]] = []  # (method, timeout_ms or None: none)
+        self._hangs: dict[str, float] = {}  # method -> seconds its next call blocks
+        self.hanging = threading.Event()  # set while a call hangs
+        self._release = threading.Event()
         self._t = time.monotonic()
         self._lock = threading.Lock()
         self._model: Any = None
@@ -149,6 +165,40 @@ class FakeGen3:
         if path:
             with open(path, "a", encoding="utf-8") as f:
                 f.write(json.dumps([entry[0], *[_plain(e) for e in entry[1:]]]) + "\n")
+
+    def hang(self, name: str, seconds: float) -> None:
+        """Make the next call of method ``name`` block for ``seconds`` (then answer), or until
+        its timeout (then raise ``TimeoutError``), or until :meth:`release`."""
+        self._release.clear()
+        self._hangs[name] = seconds
+
+    def release(self) -> None:
+        """End a hang now (the call answers) and drop the hangs not yet started."""
+        self._hangs.clear()
+        self._release.set()
+
+    def service(self, name: str, options: RouterClientSendOptions | None) -> None:
+        """One service call arriving: its timeout noted, and its hang if one was set. Logs
+        ``("hang ended", name, how)`` when a hang ends (``how``: "answered", "released" or
+        "timed out")."""
+        timeout_ms = None if options is None else int(options.timeout_ms)
+        self.timeouts.append((name, timeout_ms))
+        seconds = self._hangs.pop(name, None)
+        if seconds is None:
+            return
+        limit_s = (DEFAULT_TIMEOUT_MS if timeout_ms is None else timeout_ms) / 1000.0
+        self.hanging.set()
+        try:
+            released = self._release.wait(min(seconds, limit_s))
+        finally:
+            self.hanging.clear()
+        if released:
+            self.record("hang ended", name, "released")
+        elif limit_s <= seconds:
+            self.record("hang ended", name, "timed out")
+            raise TimeoutError(f"{name}: no answer within {limit_s * 1000:.0f} ms")
+        else:
+            self.record("hang ended", name, "answered")
 
     def calls(self, name: str | None = None) -> list[tuple[Any, ...]]:
         """The logged calls (without their times), all or those of one method."""
@@ -285,7 +335,9 @@ class SessionManager:
     def __init__(self, router: RouterClient) -> None:
         self.router = router
 
-    def CreateSession(self, info: CreateSessionInfo) -> None:
+    def CreateSession(
+        self, info: CreateSessionInfo, options: RouterClientSendOptions | None = None
+    ) -> None:
         arm = self.router.arm(need_session=False)
         arm.record(
             "CreateSession",
@@ -294,6 +346,7 @@ class SessionManager:
             info.session_inactivity_timeout,
             info.connection_inactivity_timeout,
         )
+        arm.service("CreateSession", options)
         if (info.username, info.password) != (arm.username, arm.password):
             raise KServerException("login failed: wrong username or password")
         self.router.session = info
@@ -302,6 +355,7 @@ class SessionManager:
     def CloseSession(self, options: RouterClientSendOptions | None = None) -> None:
         arm = self.router.arm()
         arm.record("CloseSession", self.router.transport.port_kind)
+        arm.service("CloseSession", options)
         self.router.session = None
 
 
@@ -312,23 +366,35 @@ class BaseClient:
         if router.transport.port_kind != "tcp":
             raise KServerException("BaseClient needs the TCP router (port 10000)")
 
-    def GetActuatorCount(self) -> Any:
-        self.router.arm().record("GetActuatorCount")
+    def GetActuatorCount(
+        self, deviceId: int = 0, options: RouterClientSendOptions | None = None
+    ) -> Any:
+        arm = self.router.arm()
+        arm.record("GetActuatorCount")
+        arm.service("GetActuatorCount", options)
         return _NS(count=7)
 
-    def GetArmState(self) -> Any:
+    def GetArmState(self, deviceId: int = 0, options: RouterClientSendOptions | None = None) -> Any:
         arm = self.router.arm()
         arm.record("GetArmState")
+        arm.service("GetArmState", options)
         return _NS(active_state=arm.active_state)
 
-    def SetServoingMode(self, info: ServoingModeInformation) -> None:
+    def SetServoingMode(
+        self,
+        info: ServoingModeInformation,
+        deviceId: int = 0,
+        options: RouterClientSendOptions | None = None,
+    ) -> None:
         arm = self.router.arm()
         arm.record("SetServoingMode", info.servoing_mode)
+        arm.service("SetServoingMode", options)
         arm.servoing_mode = info.servoing_mode
 
-    def Stop(self) -> None:
+    def Stop(self, deviceId: int = 0, options: RouterClientSendOptions | None = None) -> None:
         arm = self.router.arm()
         arm.record("Stop")
+        arm.service("Stop", options)
         arm.stop()
 
     def _check_ready(self, arm: FakeGen3) -> None:
@@ -340,10 +406,16 @@ class BaseClient:
             arm.refuse_next -= 1
             arm.refuse("command refused (injected)")
 
-    def SendJointSpeedsCommand(self, speeds: JointSpeeds) -> None:
+    def SendJointSpeedsCommand(
+        self,
+        speeds: JointSpeeds,
+        deviceId: int = 0,
+        options: RouterClientSendOptions | None = None,
+    ) -> None:
         arm = self.router.arm()
         values = [(s.joint_identifier, s.value, s.duration) for s in speeds.joint_speeds]
         arm.record("SendJointSpeedsCommand", values)
+        arm.service("SendJointSpeedsCommand", options)
         self._check_ready(arm)
         if sorted(i for i, _, _ in values) != list(range(7)):
             arm.refuse(f"joint speeds must name joints 0-6 once each, got {values}")
@@ -356,12 +428,18 @@ class BaseClient:
             arm._integrate()
             arm.speeds_deg, arm.twist = out, None
 
-    def SendTwistCommand(self, command: TwistCommand) -> None:
+    def SendTwistCommand(
+        self,
+        command: TwistCommand,
+        deviceId: int = 0,
+        options: RouterClientSendOptions | None = None,
+    ) -> None:
         arm = self.router.arm()
         tw = command.twist
         lin = np.array([tw.linear_x, tw.linear_y, tw.linear_z], dtype=float)
         ang = np.array([tw.angular_x, tw.angular_y, tw.angular_z], dtype=float)
         arm.record("SendTwistCommand", command.reference_frame, lin.tolist(), ang.tolist())
+        arm.service("SendTwistCommand", options)
         self._check_ready(arm)
         if np.linalg.norm(lin) > TWIST_LINEAR_LIMIT + 1e-9:
             arm.refuse(f"linear speed {np.linalg.norm(lin)} m/s beyond 0.5")
@@ -380,7 +458,10 @@ class BaseCyclicClient:
         if router.transport.port_kind != "udp":
             raise KServerException("BaseCyclicClient needs the UDP router (port 10001)")
 
-    def RefreshFeedback(self) -> Any:
+    def RefreshFeedback(
+        self, deviceId: int = 0, options: RouterClientSendOptions | None = None
+    ) -> Any:
         arm = self.router.arm()
         arm.record("RefreshFeedback")
+        arm.service("RefreshFeedback", options)
         return arm.feedback()

@@ -311,3 +311,151 @@ def test_a_stream_thread_that_ends_stops_the_arm_and_every_read_raises(
         assert arm.status()["faults"] == 1
     finally:
         arm.close()
+
+
+# --- a stalled call (the fake's hang): the control loop and the stop never wait on it ---------
+# A stream at 2 Hz gives its calls a timeout of 1 s: a hang lasts that long unless released,
+# ample time for the assertions, which are about order (what happened while the call hung),
+# not about how fast this machine is.
+SLOW_RATE_HZ = 2.0
+
+
+def _hung(fake_arm: Any, name: str) -> None:
+    """Make the stream's next ``name`` hang (until released, or its timeout) and wait for it."""
+    fake_arm.hang(name, 30.0)
+    assert fake_arm.hanging.wait(5.0), f"the stream never called {name}"
+
+
+def _in_thread(call: Any, fake_arm: Any) -> tuple[threading.Thread, dict[str, bool]]:
+    """Run ``call`` in a thread; the dict says whether it returned, and whether the fake's call
+    was still hanging when it did."""
+    out: dict[str, bool] = {}
+
+    def run() -> None:
+        call()
+        out["hanging_at_return"] = fake_arm.hanging.is_set()
+        out["returned"] = True
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread, out
+
+
+def test_every_call_carries_a_timeout_of_two_stream_periods(fake: Any, gen3: Any) -> None:
+    """Kortex's default call timeout is 10 s: every call passes its own (the stream's, 50 ms at
+    40 Hz; the setup's, bounded too)."""
+    arm = _arm(gen3, rate_hz=40.0)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) >= 2, 5.0)
+        arm.stop()
+        status = arm.status()
+    finally:
+        arm.close()
+    timeouts = fake_arm.timeouts
+    assert all(ms is not None for _, ms in timeouts), timeouts
+    from robot.backends.kortex import SETUP_CALL_TIMEOUT_MS
+
+    assert arm.call_timeout_ms == 50 and status["call_timeout_ms"] == 50
+    setup = {"CreateSession", "GetActuatorCount", "GetArmState", "SetServoingMode", "CloseSession"}
+    for name, ms in timeouts:
+        if name in setup:
+            assert ms == SETUP_CALL_TIMEOUT_MS, (name, ms)
+    stream = [(n, ms) for n, ms in timeouts if n not in setup]
+    assert stream[0] == ("RefreshFeedback", SETUP_CALL_TIMEOUT_MS)  # the first, at connect
+    assert {n for n, _ in stream[1:]} >= {"RefreshFeedback", "SendJointSpeedsCommand", "Stop"}
+    assert all(ms == 50 for _, ms in stream[1:]), stream
+
+
+@pytest.mark.parametrize("hung", ["RefreshFeedback", "SendJointSpeedsCommand"])
+def test_the_control_loops_command_returns_while_a_call_to_the_arm_hangs(
+    fake: Any, gen3: Any, hung: str
+) -> None:
+    arm = _arm(gen3, rate_hz=SLOW_RATE_HZ, command_timeout_s=30.0)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        arm.command_joint_velocities(np.full(7, 0.05))
+        _hung(fake_arm, hung)
+        thread, out = _in_thread(lambda: arm.command_joint_velocities(np.full(7, 0.02)), fake_arm)
+        thread.join(1.5)
+        assert out.get("returned"), "command_joint_velocities waited for the hung call"
+        assert out["hanging_at_return"]
+    finally:
+        fake_arm.release()
+        arm.close()
+
+
+def test_stop_reaches_the_arm_while_a_feedback_hangs_and_no_stale_command_follows(
+    fake: Any, gen3: Any
+) -> None:
+    arm = _arm(gen3, rate_hz=SLOW_RATE_HZ, command_timeout_s=30.0)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) >= 1, 5.0)
+        # The cycle has read nothing yet of what follows: it hangs in its feedback.
+        _hung(fake_arm, "RefreshFeedback")
+        thread, out = _in_thread(arm.stop, fake_arm)
+        thread.join(1.5)
+        assert out.get("returned"), "stop() waited for the hung feedback"
+        names = _names(fake_arm)
+        assert "Stop" in names and "hang ended" not in names  # Stop while it hung
+        sends = len(fake_arm.calls("SendJointSpeedsCommand"))
+        fake_arm.release()  # the feedback answers: the cycle goes on, after the stop
+        assert wait_for(lambda: arm.cycles >= 2 and not fake_arm.hanging.is_set(), 5.0)
+        cycles = arm.cycles
+        assert wait_for(lambda: arm.cycles > cycles, 5.0)  # one more full cycle since
+        assert len(fake_arm.calls("SendJointSpeedsCommand")) == sends  # the stop holds
+        np.testing.assert_array_equal(fake_arm.speeds_deg, 0.0)
+        # The controller's next command (after its re-arm) moves the arm again.
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) > sends, 5.0)
+    finally:
+        fake_arm.release()
+        arm.close()
+
+
+def test_a_stop_during_a_hung_send_goes_out_after_it_never_before(fake: Any, gen3: Any) -> None:
+    """The command being sent when stop() comes cannot overtake the Stop: stop() waits for that
+    one send (bounded by its timeout) and nothing is sent after the Stop."""
+    arm = _arm(gen3, rate_hz=SLOW_RATE_HZ, command_timeout_s=30.0)
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        arm.command_joint_velocities(np.full(7, 0.05))
+        _hung(fake_arm, "SendJointSpeedsCommand")
+        thread, _ = _in_thread(arm.stop, fake_arm)
+        assert not wait_for(lambda: "Stop" in _names(fake_arm), 0.2)
+        fake_arm.release()
+        thread.join(5.0)
+        names = _names(fake_arm)
+        assert names.index("hang ended") < names.index("Stop")
+        cycles = arm.cycles
+        assert wait_for(lambda: arm.cycles > cycles + 1, 5.0)
+        after = _names(fake_arm)[names.index("Stop") :]
+        assert "SendJointSpeedsCommand" not in after
+    finally:
+        fake_arm.release()
+        arm.close()
+
+
+@pytest.mark.parametrize("hung", ["RefreshFeedback", "SendJointSpeedsCommand"])
+def test_a_call_that_times_out_is_a_fault_and_the_arm_is_stopped(
+    fake: Any, gen3: Any, hung: str
+) -> None:
+    arm = _arm(gen3, rate_hz=40.0, command_timeout_s=30.0)  # calls time out after 50 ms
+    fake_arm = fake.ARMS[ADDRESS]
+    try:
+        arm.command_joint_velocities(np.full(7, 0.05))
+        assert wait_for(lambda: len(fake_arm.calls("SendJointSpeedsCommand")) >= 1, 5.0)
+        fake_arm.hang(hung, 30.0)
+        assert wait_for(lambda: arm.status()["faults"] >= 1, 3.0)  # not after 10 s, or never
+        with pytest.raises(BackendFault, match=rf"{hung} got no answer .* within 50 ms"):
+            arm.read_state()
+        names = _names(fake_arm)
+        assert ("hang ended", hung, "timed out") in fake_arm.calls("hang ended")
+        assert wait_for(lambda: "Stop" in _names(fake_arm)[names.index("hang ended") :], 3.0)
+        np.testing.assert_array_equal(fake_arm.speeds_deg, 0.0)
+    finally:
+        fake_arm.release()
+        arm.close()
