@@ -87,6 +87,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--ros-rate", type=float, default=rd.rate_hz, help="messages per second (above 10)"
     )
     r.add_argument("--ros-joint-prefix", default=rd.joint_prefix, help="joint name prefix")
+    r.add_argument(
+        "--ros-joint-state-timeout",
+        type=float,
+        default=rd.joint_state_timeout_s,
+        help="joint states older than this (s) stop the arm and are a fault (0.2: ten periods "
+        "at 50 Hz; raise it for a slower joint_states)",
+    )
     s = parser.add_argument_group("the servo's safety options (every backend)")
     s.add_argument(
         "--collision-envelope",
@@ -138,6 +145,7 @@ def backend_factory(args: argparse.Namespace) -> BackendFactory | None:
             twist_frame=args.ros_twist_frame,
             rate_hz=args.ros_rate,
             joint_prefix=args.ros_joint_prefix,
+            joint_state_timeout_s=args.ros_joint_state_timeout,
         )
         return lambda robot: RosServoArm(robot, rcfg)
     return None

@@ -15,11 +15,15 @@ backend turns them into MoveIt Servo's input and streams it at ``rate_hz``, fast
 
 The arm's joint positions come back from ``sensor_msgs/JointState`` (by joint name; a message
 without the model's joints is ignored). Stopping (the controller's e-stop, the console's fault
-state, the backend's watchdog when the controller goes quiet for ``command_timeout_s``, and
-:meth:`RosServoArm.close`) publishes a zero twist (or the arm's current pose) a few times and then
-nothing, so Servo halts at once and its own timeout holds it. A lost connection or missing joint
-states are raised from the next :meth:`RosServoArm.read_state` (in the control thread, where the
-control loop makes them the console's fault state).
+state, the backend's watchdog when the controller goes quiet for ``command_timeout_s``, joint
+states older than ``joint_state_timeout_s``, and :meth:`RosServoArm.close`) publishes a zero
+twist (or the arm's current pose) a few times and then nothing, so Servo halts at once and its
+own timeout holds it. A lost connection, no joint state at the start, and joint states that
+stop coming (older than ``joint_state_timeout_s``: the servo would be commanding from a frozen
+q) are raised from the next :meth:`RosServoArm.read_state` (in the control thread, where the
+control loop makes them the console's fault state); while the joint states stay stale, the
+stream publishes no moving command (a command from the controller meanwhile stops the arm and
+is raised again).
 
 ``roslibpy`` is an optional dependency (``pip install 'wand-teleop[ros]'``), imported only when
 this backend is built.
@@ -56,6 +60,13 @@ TWIST_FRAMES = ("base", "effector")
 SERVO_INCOMING_TIMEOUT_S = 0.1
 #: Messages published when stopping (Servo halts on a zero twist; then its timeout holds it).
 STOP_MESSAGES = 3
+#: How old the latest joint state may be before the backend stops the arm and faults, s. Joint
+#: states come at 50 Hz or more (ros2_control's joint_state_broadcaster, MoveIt's setups), so
+#: 0.2 s is ten periods or more: rosbridge's WebSocket and its Python thread deliver in bursts,
+#: and a tighter bound would fault on jitter. Against SERVO_INCOMING_TIMEOUT_S (0.1 s, how long
+#: Servo keeps moving once our commands stop): commands from a frozen q go out for at most 0.2 s
+#: plus one stream period, then Servo gets a zero twist and halts at once.
+JOINT_STATE_TIMEOUT_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -76,6 +87,8 @@ class RosConfig:
         rate_hz: messages per second; above 1 / Servo's incoming timeout (10 Hz), 50 by default.
         pose_lead_s: pose mode: how far ahead of the arm, in time, the published pose is, s.
         command_timeout_s: the backend's watchdog: no command for this long and it stops.
+        joint_state_timeout_s: the latest joint state older than this (s) and the arm is
+            stopped and a fault raised (see ``JOINT_STATE_TIMEOUT_S``).
         connect_timeout_s: how long to wait for rosbridge and the first joint state, s.
         joint_prefix: prefix of the joint names on the ROS side (e.g. ``"left_"``).
     """
@@ -92,6 +105,7 @@ class RosConfig:
     rate_hz: float = 50.0
     pose_lead_s: float = 0.1
     command_timeout_s: float = 0.1
+    joint_state_timeout_s: float = JOINT_STATE_TIMEOUT_S
     connect_timeout_s: float = 5.0
     joint_prefix: str = ""
 
@@ -107,7 +121,12 @@ class RosConfig:
             )
         if self.rate_hz > 1000.0:
             raise InvalidServoConfig(f"ROS rate_hz at most 1000, got {self.rate_hz}")
-        for name in ("pose_lead_s", "command_timeout_s", "connect_timeout_s"):
+        for name in (
+            "pose_lead_s",
+            "command_timeout_s",
+            "joint_state_timeout_s",
+            "connect_timeout_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise InvalidServoConfig(f"RosConfig.{name} must be > 0, got {value}")
@@ -175,9 +194,13 @@ class RosServoArm(StreamedArm):
         model = robot.model
         self.joint_names = [cfg.joint_prefix + model.names[j] for j in range(1, model.njoints)]
         self._stopping = 0  # stop messages still to publish
+        # The stale joint states were raised (once, unless the controller commands meanwhile);
+        # cleared by a fresh joint state.
+        self._stale_raised = False
         self._first_state = threading.Event()
         self.published = 0
         self.joint_states = 0
+        self.stale_stops = 0
         self._ros: Any = None
         self._start(f"reach rosbridge at ws://{cfg.host}:{cfg.port}", "ros-servo-stream")
 
@@ -249,6 +272,7 @@ class RosServoArm(StreamedArm):
             pin.forwardKinematics(self.robot.model, self._data_js, q)
             T = pin.updateFramePlacement(self.robot.model, self._data_js, self._fid)
             self._state = RobotState(self._clock(), q, dq, T)
+            self._stale_raised = False
             self.joint_states += 1
             self._first_state.set()
         except Exception as exc:  # never into rosbridge's loop: the fault state takes it
@@ -297,6 +321,7 @@ class RosServoArm(StreamedArm):
             "joint_states": self.joint_states,
             "stops": self.stops,
             "watchdog_stops": self.watchdog_stops,
+            "stale_stops": self.stale_stops,
             "faults": self.faults,
         }
 
@@ -304,14 +329,18 @@ class RosServoArm(StreamedArm):
     def _cycle(self) -> None:
         if self._ros is None or not self._ros.is_connected:
             raise BackendFault(f"rosbridge at ws://{self.config.host}:{self.config.port} is gone")
+        stale = self._stale_joint_states()
         with self._send_lock:
             # Decided under the send lock: a stop() since is seen, a later one goes out after.
             with self._lock:
+                newly_stale = stale is not None and not self._stopped
                 if self._stopped:
                     action = "stop" if self._stopping > 0 else ""
                     self._stopping = max(0, self._stopping - 1)
-                elif not self._commanded_recently(self.config.command_timeout_s):
-                    action = "watchdog"
+                elif stale is not None or not self._commanded_recently(
+                    self.config.command_timeout_s
+                ):
+                    action = "stale" if stale is not None else "watchdog"
                     self._stopped = True
                     self._stopping = STOP_MESSAGES - 1
                 else:
@@ -322,7 +351,28 @@ class RosServoArm(StreamedArm):
             elif action:
                 if action == "watchdog":
                     self.watchdog_stops += 1
+                elif action == "stale":
+                    self.stale_stops += 1
                 self._publish_stop()
+        if stale is not None and (newly_stale or not self._stale_raised):
+            # Raised when the joint states go stale, and again whenever the controller
+            # commands while they still are (the stop above came first).
+            self._stale_raised = True
+            raise BackendFault(stale)
+
+    def _stale_joint_states(self) -> str | None:
+        """Why the latest joint state is too old to servo from (None: it is fresh)."""
+        state = self._state
+        if state is None:
+            return None
+        age = self._clock() - state.t
+        if age <= self.config.joint_state_timeout_s:
+            return None
+        return (
+            f"no joint state on {self.config.joint_state_topic} for {age:.2f} s (more than "
+            f"{self.config.joint_state_timeout_s:g} s): the arm's position is unknown, it was "
+            "stopped"
+        )
 
     def _on_stream_error(self) -> None:
         """Nothing more: a publish that failed cannot be followed by a stop that would get
@@ -377,6 +427,10 @@ class RosServoArm(StreamedArm):
     def _publish_stop(self) -> None:
         """Zero twist (Servo halts), or the pose the arm is at; ``_send_lock`` is held."""
         if self._ros is None or self._state is None:
+            return
+        if self.config.command == "pose" and self._stale_joint_states() is not None:
+            # Where the arm is, is unknown: the last pose read would move it back there. Nothing
+            # is published, and Servo halts after its incoming_command_timeout.
             return
         if self.config.command == "twist":
             frame = (

@@ -56,6 +56,8 @@ class FakeRosbridge:
     problems: list[str] = field(default_factory=list)
     gaps: list[float] = field(default_factory=list)  # s between messages while moving
     play_joint_states: bool = True
+    #: Set: the joint states stop (the connection stays up), as when the arm's driver stalls.
+    joint_states_paused: bool = False
 
     def __post_init__(self) -> None:
         self.q = self.robot.q_home.copy()
@@ -206,6 +208,8 @@ class FakeRosbridge:
                 self.q = self.q + dq * (now - last)
                 q = self.q.copy()
             last = now
+            if self.joint_states_paused:
+                continue
             ns = time.time_ns()
             msg = {
                 "header": {

@@ -88,6 +88,27 @@ def test_the_kortex_flags_reach_the_backend(fake_kortex: Any) -> None:
         arm.close()
 
 
+def test_the_ros_joint_state_timeout_flag_reaches_the_backend() -> None:
+    from robot import load_robot
+    from robot.backends.ros import JOINT_STATE_TIMEOUT_S, RosServoArm
+    from tests.fakes.rosbridge import FakeRosbridge
+
+    assert _args().ros_joint_state_timeout == JOINT_STATE_TIMEOUT_S
+    gen3 = load_robot("gen3")
+    bridge = FakeRosbridge(gen3).start()
+    try:
+        args = ("--ros-port", str(bridge.port), "--ros-joint-state-timeout", "0.5")
+        factory = arms.backend_factory(_args("--robot-backend", "ros", *args))
+        assert factory is not None
+        arm = factory(gen3)
+        try:
+            assert isinstance(arm, RosServoArm) and arm.config.joint_state_timeout_s == 0.5
+        finally:
+            arm.close()
+    finally:
+        bridge.stop()
+
+
 def test_a_refused_command_is_the_fault_state(fake_kortex: Any, tmp_path: Path) -> None:
     factory = arms.backend_factory(
         _args("--robot-backend", "kortex", "--kortex-address", "127.0.0.1")

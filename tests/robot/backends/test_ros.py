@@ -237,3 +237,74 @@ def test_close_halts_servo_and_leaves_the_topics(gen3: Any, bridge: FakeRosbridg
     assert "unsubscribe" in bridge.ops and bridge.problems == []
     time.sleep(0.2)
     assert len(bridge.command_messages(TWIST_TOPIC)) == n + len(after)  # nothing after it
+
+
+def test_joint_states_that_stop_coming_are_a_fault_and_no_moving_command_follows(
+    gen3: Any, bridge: FakeRosbridge
+) -> None:
+    """rosbridge stays connected but the joint states stop: the servo would command from a
+    frozen q. The backend stops MoveIt Servo (a zero twist), raises the fault, and publishes
+    no moving command while they stay stale, even as the controller keeps commanding."""
+    arm = _arm(gen3, bridge, command_timeout_s=5.0)
+    dq = np.full(7, 0.05)
+    try:
+        arm.command_joint_velocities(dq)
+        assert wait_for(lambda: len(bridge.command_messages(TWIST_TOPIC)) >= 2, 5.0)
+        bridge.joint_states_paused = True
+        seen = len(bridge.command_messages(TWIST_TOPIC))
+        faulted = False
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and not faulted:
+            arm.command_joint_velocities(dq)  # the control loop, not yet told
+            time.sleep(0.002)
+            try:
+                arm.read_state()
+            except BackendFault as exc:
+                faulted = True
+                assert "/joint_states" in str(exc) and "stopped" in str(exc)
+        assert faulted, "no fault while the joint states were stale"
+        # The controller keeps commanding from the frozen q a while longer.
+        for _ in range(100):
+            arm.command_joint_velocities(dq)
+            time.sleep(0.002)
+        after = bridge.command_messages(TWIST_TOPIC)[seen:]
+        first_zero = next(i for i, m in enumerate(after) if not FakeRosbridge._moving(m.msg))
+        assert not any(FakeRosbridge._moving(m.msg) for m in after[first_zero:])
+        assert arm.status()["stale_stops"] >= 1
+        # Fresh joint states again: the next command moves the arm.
+        bridge.joint_states_paused = False
+        n = len(bridge.command_messages(TWIST_TOPIC))
+
+        def moving_again() -> bool:
+            arm.command_joint_velocities(dq)
+            return any(
+                FakeRosbridge._moving(m.msg) for m in bridge.command_messages(TWIST_TOPIC)[n:]
+            )
+
+        assert wait_for(moving_again, 5.0)
+        assert bridge.problems == []
+    finally:
+        arm.close()
+
+
+def test_stale_joint_states_in_pose_mode_publish_no_pose(gen3: Any, bridge: FakeRosbridge) -> None:
+    """In pose mode the stop is the pose the arm is at; with stale joint states that pose is
+    unknown (the last one read would move the arm back): nothing is published, Servo halts on
+    its own incoming timeout."""
+    arm = _arm(gen3, bridge, command="pose", command_timeout_s=5.0)
+    dq = np.full(7, 0.05)
+    try:
+        arm.command_joint_velocities(dq)
+        assert wait_for(lambda: len(bridge.command_messages(POSE_TOPIC)) >= 2, 5.0)
+        bridge.joint_states_paused = True
+        assert wait_for(lambda: arm.status()["stale_stops"] >= 1, 3.0)
+        n = len(bridge.command_messages(POSE_TOPIC))
+        for _ in range(100):
+            arm.command_joint_velocities(dq)
+            time.sleep(0.002)
+        arm.stop()
+        assert len(bridge.command_messages(POSE_TOPIC)) == n
+        with pytest.raises(BackendFault, match="joint state"):
+            arm.read_state()
+    finally:
+        arm.close()
