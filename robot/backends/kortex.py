@@ -48,11 +48,17 @@ from robot.model import RobotModel
 
 Vector = npt.NDArray[np.float64]
 
-#: What to do when ``kortex_api`` is missing (one line, printed by serve).
+#: What to do when ``kortex_api`` is missing or fails to import (one line, printed by serve).
+#: The wheel pins protobuf 3.x, whose old releases fail on Python 3.10 and later ("module
+#: 'collections' has no attribute 'MutableMapping'"); the workaround is Kinova's maintainers'
+#: (Kinovarobotics/Kinova-kortex2_Gen3_G3L issue #191).
 INSTALL_HINT = (
     "the Kortex backend needs Kinova's kortex_api, which is not on PyPI: download the wheel "
     "from https://github.com/Kinovarobotics/kortex (Download links) and "
-    "`pip install kortex_api-<version>-py3-none-any.whl` into this environment"
+    "`pip install kortex_api-<version>-py3-none-any.whl` into this environment; on Python 3.10 "
+    "and later (an AttributeError: 'collections' has no attribute 'MutableMapping') first "
+    "`pip install protobuf==3.20 deprecated==1.2.7`, then the wheel with `--no-deps` (Kinova's "
+    "advice, Kinovarobotics/Kinova-kortex2_Gen3_G3L#191)"
 )
 
 TCP_PORT = 10000  # BaseClient (commands, configuration)
@@ -122,7 +128,8 @@ def load_kortex_api() -> SimpleNamespace:
     """Import the parts of ``kortex_api`` this backend uses.
 
     Raises:
-        BackendUnavailable: ``kortex_api`` is not installed (the message says how to install it).
+        BackendUnavailable: ``kortex_api`` is not installed or fails to import (the message, one
+            line, says how to install it and names the import's error).
     """
     try:
         from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
@@ -133,8 +140,9 @@ def load_kortex_api() -> SimpleNamespace:
         from kortex_api.SessionManager import SessionManager
         from kortex_api.TCPTransport import TCPTransport
         from kortex_api.UDPTransport import UDPTransport
-    except ImportError as exc:
-        raise BackendUnavailable(f"{INSTALL_HINT} ({exc})") from None
+    except Exception as exc:  # not only ImportError: the wheel's old protobuf, see INSTALL_HINT
+        detail = " ".join(f"{type(exc).__name__}: {exc}".split())  # one line
+        raise BackendUnavailable(f"{INSTALL_HINT} ({detail})") from None
     return SimpleNamespace(
         BaseClient=BaseClient,
         BaseCyclicClient=BaseCyclicClient,

@@ -71,6 +71,29 @@ def test_missing_kortex_api_says_how_to_install_it(monkeypatch: pytest.MonkeyPat
     assert "pip install" in message and "github.com/Kinovarobotics/kortex" in message
 
 
+def test_a_kortex_api_that_fails_to_import_is_one_line_with_the_workaround(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Kinova's wheel with its old protobuf on Python >= 3.10 fails with an AttributeError, not
+    an ImportError: still the one line, with Kinova's workaround, not a traceback."""
+    package = tmp_path / "kortex_api"
+    package.mkdir()
+    # What protobuf 3.x's containers.py does at import.
+    (package / "__init__.py").write_text("import collections\n\ncollections.MutableMapping\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    forget_kortex_api()
+    try:
+        with pytest.raises(BackendUnavailable) as info:
+            load_kortex_api()
+    finally:
+        forget_kortex_api()
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(INSTALL_HINT)
+    assert "AttributeError: module 'collections' has no attribute 'MutableMapping'" in message
+    assert "pip install protobuf==3.20 deprecated==1.2.7" in message and "--no-deps" in message
+    assert info.value.__cause__ is None and info.value.__suppress_context__
+
+
 def test_connects_in_kinovas_order_and_reads_joint_positions(fake: Any, gen3: Any) -> None:
     arm = _arm(gen3, session_timeout_s=12.0, connection_timeout_s=1.5)
     try:
