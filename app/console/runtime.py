@@ -59,6 +59,10 @@ from robot.servo import ServoConfig
 FloatArray = npt.NDArray[np.float64]
 
 DEFAULT_DB = Path("data") / "wand-teleop.sqlite"
+#: In the fault state, a tick that keeps raising re-sends the backend's stop at most this often,
+#: s: the loop ticks at 1 kHz and a real arm's stop is a network call (the Gen3's Base.Stop);
+#: the session's e-stop already holds the controller at zero. A new fault stops at once.
+FAULT_STOP_REPEAT_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -267,6 +271,7 @@ class Runtime:
         self._loop_thread: threading.Thread | None = None
         self._closed = False
         self.realtime_scheduling = False
+        self._fault_stop_t: float | None = None  # clock time of the last stop sent by _on_fault
         self._loop_ready = threading.Event()
         self._input_status: dict[str, Callable[[], dict[str, Any]]] = {}
         from robot.backends.sim import SimulatedArm
@@ -466,11 +471,18 @@ class Runtime:
 
     def _on_fault(self, exc: Exception, t: float) -> None:
         """A tick raised: stop the arm first, then latch the session's fault state (reported
-        by /api/state, the view's banner and a ``fault`` event). Never raises."""
-        try:
-            self.backend.stop()
-        except Exception:  # the session's e-stop below commands zero again
-            traceback.print_exc(file=sys.stderr)
+        by /api/state, the view's banner and a ``fault`` event). Already in the fault state,
+        the stop is re-sent at most every ``FAULT_STOP_REPEAT_S``. Never raises."""
+        session = getattr(self, "session", None)
+        now = self.clock()
+        last = self._fault_stop_t
+        repeated = session is not None and session.fault is not None
+        if not repeated or last is None or now - last >= FAULT_STOP_REPEAT_S:
+            self._fault_stop_t = now
+            try:
+                self.backend.stop()
+            except Exception:  # the session's e-stop below commands zero again
+                traceback.print_exc(file=sys.stderr)
         reason = f"{type(exc).__name__}: {exc}"[:500]
         try:
             new = self.session.enter_fault(reason, t)
