@@ -206,8 +206,9 @@ class StreamedArm(ABC):
 
     def _latch(self, exc: BaseException) -> None:
         """Keep the failure for the control thread's next read_state (the first one wins)."""
-        self.faults += 1
         if not isinstance(exc, BackendFault):
             exc = BackendFault(f"{self.STREAM_NAME}: {type(exc).__name__}: {exc}")
         if self._error is None:
             self._error = exc
+        # Counted once kept: whoever sees the count go up finds the fault in read_state.
+        self.faults += 1

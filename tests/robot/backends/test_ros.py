@@ -298,12 +298,13 @@ def test_stale_joint_states_in_pose_mode_publish_no_pose(gen3: Any, bridge: Fake
         assert wait_for(lambda: len(bridge.command_messages(POSE_TOPIC)) >= 2, 5.0)
         bridge.joint_states_paused = True
         assert wait_for(lambda: arm.status()["stale_stops"] >= 1, 3.0)
-        n = len(bridge.command_messages(POSE_TOPIC))
+        # Counted where they are published: one sent just before may still be on its way.
+        n = arm.status()["published"]
         for _ in range(100):
             arm.command_joint_velocities(dq)
             time.sleep(0.002)
         arm.stop()
-        assert len(bridge.command_messages(POSE_TOPIC)) == n
+        assert arm.status()["published"] == n
         with pytest.raises(BackendFault, match="joint state"):
             arm.read_state()
     finally:
