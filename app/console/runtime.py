@@ -69,6 +69,10 @@ LOOP_RESTART_S = 0.05
 #: this catches the rest (the backend's integration, the clock, the pacing). Far above what a
 #: loaded machine delays a tick (missed deadlines are counted, not faulted): 1 s.
 LOOP_STALL_S = 1.0
+#: In the fault state, a tick that keeps raising re-sends the backend's stop at most this often,
+#: s: the loop ticks at 1 kHz and a real arm's stop is a network call (the Gen3's Base.Stop);
+#: the session's e-stop already holds the controller at zero. A new fault stops at once.
+FAULT_STOP_REPEAT_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -282,6 +286,7 @@ class Runtime:
         self._loop_thread: threading.Thread | None = None
         self._closed = False
         self.realtime_scheduling = False
+        self._fault_stop_t: float | None = None  # clock time of the last stop sent by _on_fault
         self._loop_ready = threading.Event()
         self._input_status: dict[str, Callable[[], dict[str, Any]]] = {}
         from robot.backends.sim import SimulatedArm
@@ -496,11 +501,21 @@ class Runtime:
 
     def _on_fault(self, exc: Exception, t: float) -> None:
         """A tick raised: stop the arm first, then latch the session's fault state (reported
-        by /api/state, the view's banner and a ``fault`` event). Never raises."""
+        by /api/state, the view's banner and a ``fault`` event). Already in the fault state,
+        the stop is re-sent at most every ``FAULT_STOP_REPEAT_S``. Never raises."""
+        session = getattr(self, "session", None)
         try:
-            self.backend.stop()
-        except Exception as stop_exc:  # the session's e-stop below commands zero again
-            say_failure("stopping the arm failed:", stop_exc)
+            now: float | None = self.clock()
+        except Exception:  # the clock may be what failed (LoopFailed): stop regardless
+            now = None
+        last = self._fault_stop_t
+        repeated = session is not None and session.fault is not None
+        if not repeated or now is None or last is None or now - last >= FAULT_STOP_REPEAT_S:
+            self._fault_stop_t = now
+            try:
+                self.backend.stop()
+            except Exception as stop_exc:  # the session's e-stop below commands zero again
+                say_failure("stopping the arm failed:", stop_exc)
         reason = f"{type(exc).__name__}: {exc}"[:500]
         try:
             with self._swap:  # the session current now (see set_participant)
