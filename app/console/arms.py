@@ -84,7 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the frame the twist is expressed in (its header's frame id)",
     )
     r.add_argument(
-        "--ros-rate", type=float, default=rd.rate_hz, help="messages per second (above 10)"
+        "--ros-rate", type=float, default=rd.rate_hz, help="messages per second (at least 20)"
     )
     r.add_argument("--ros-joint-prefix", default=rd.joint_prefix, help="joint name prefix")
     r.add_argument(

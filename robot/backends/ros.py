@@ -25,6 +25,15 @@ control loop makes them the console's fault state); while the joint states stay 
 stream publishes no moving command (a command from the controller meanwhile stops the arm and
 is raised again).
 
+Stamps are in the ROS side's time, estimated from the joint states' own stamps: Servo takes a
+command as stale when its node's clock is ``incoming_command_timeout`` past the stamp, so
+stamped with this machine's clock, a clock of the ROS side running ahead by d kept the last
+command moving for d + 0.1 s after a crash (behind by more than 0.1 s, the arm never moved), and
+a simulation on ``use_sim_time`` refused everything. The offset (ROS stamp minus this machine's
+time at arrival, the largest of the last :data:`CLOCK_SAMPLES`: the least delayed) is in
+:meth:`RosServoArm.status`; joint states without stamps leave the commands on this machine's
+clock.
+
 ``roslibpy`` is an optional dependency (``pip install 'wand-teleop[ros]'``), imported only when
 this backend is built.
 """
@@ -34,6 +43,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -58,6 +68,10 @@ COMMAND_MODES = ("twist", "pose")
 TWIST_FRAMES = ("base", "effector")
 #: MoveIt Servo's default incoming_command_timeout, s: the stream must be faster than this.
 SERVO_INCOMING_TIMEOUT_S = 0.1
+#: The slowest stream, messages per second: two within Servo's incoming timeout, so one late
+#: message does not halt the arm (just above 10 Hz, a gap of 91 ms left 9 ms for the jitter of
+#: this process, the network and rosbridge).
+MIN_RATE_HZ = 2.0 / SERVO_INCOMING_TIMEOUT_S
 #: Messages published when stopping (Servo halts on a zero twist; then its timeout holds it).
 STOP_MESSAGES = 3
 #: How old the latest joint state may be before the backend stops the arm and faults, s. Joint
@@ -67,6 +81,9 @@ STOP_MESSAGES = 3
 #: Servo keeps moving once our commands stop): commands from a frozen q go out for at most 0.2 s
 #: plus one stream period, then Servo gets a zero twist and halts at once.
 JOINT_STATE_TIMEOUT_S = 0.2
+#: Joint states whose stamp - arrival offsets the ROS clock's estimate is the largest of (the
+#: least delayed in transit): 64, a second or more of joint states.
+CLOCK_SAMPLES = 64
 
 
 @dataclass(frozen=True)
@@ -84,7 +101,7 @@ class RosConfig:
         effector_frame_id: the frame id of the effector (the model's effector frame).
         twist_frame: ``"base"`` or ``"effector"``: which frame the twist is expressed in
             (and whose id its header carries).
-        rate_hz: messages per second; above 1 / Servo's incoming timeout (10 Hz), 50 by default.
+        rate_hz: messages per second; at least :data:`MIN_RATE_HZ`, 50 by default.
         pose_lead_s: pose mode: how far ahead of the arm, in time, the published pose is, s.
         command_timeout_s: the backend's watchdog: no command for this long and it stops.
         joint_state_timeout_s: the latest joint state older than this (s) and the arm is
@@ -114,10 +131,11 @@ class RosConfig:
             raise InvalidServoConfig(f"ROS command must be one of {COMMAND_MODES}")
         if self.twist_frame not in TWIST_FRAMES:
             raise InvalidServoConfig(f"ROS twist frame must be one of {TWIST_FRAMES}")
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 1.0 / SERVO_INCOMING_TIMEOUT_S):
+        if not (math.isfinite(self.rate_hz) and self.rate_hz >= MIN_RATE_HZ):
             raise InvalidServoConfig(
-                f"ROS rate_hz must be above {1.0 / SERVO_INCOMING_TIMEOUT_S:g} (MoveIt Servo's "
-                f"incoming command timeout is {SERVO_INCOMING_TIMEOUT_S} s), got {self.rate_hz}"
+                f"ROS rate_hz must be at least {MIN_RATE_HZ:g} (two messages within MoveIt "
+                f"Servo's incoming command timeout of {SERVO_INCOMING_TIMEOUT_S} s), got "
+                f"{self.rate_hz}"
             )
         if self.rate_hz > 1000.0:
             raise InvalidServoConfig(f"ROS rate_hz at most 1000, got {self.rate_hz}")
@@ -198,6 +216,10 @@ class RosServoArm(StreamedArm):
         # cleared by a fresh joint state.
         self._stale_raised = False
         self._first_state = threading.Event()
+        # The ROS side's clock minus this one's, s (None: no stamped joint state yet).
+        self._clock_samples: deque[float] = deque(maxlen=CLOCK_SAMPLES)
+        self.ros_clock_offset_s: float | None = None
+        self._last_stamp = -math.inf  # Unix s of the last stamp published: never back in time
         self.published = 0
         self.joint_states = 0
         self.stale_stops = 0
@@ -272,11 +294,23 @@ class RosServoArm(StreamedArm):
             pin.forwardKinematics(self.robot.model, self._data_js, q)
             T = pin.updateFramePlacement(self.robot.model, self._data_js, self._fid)
             self._state = RobotState(self._clock(), q, dq, T)
+            self._clock_sample(message.get("header"))
             self._stale_raised = False
             self.joint_states += 1
             self._first_state.set()
         except Exception as exc:  # never into rosbridge's loop: the fault state takes it
             self._latch(exc)
+
+    def _clock_sample(self, header: Any) -> None:
+        """One joint state's stamp against this machine's clock at its arrival."""
+        st = header.get("stamp") if isinstance(header, dict) else None
+        if not isinstance(st, dict):
+            return
+        t = float(st.get("sec", 0)) + float(st.get("nanosec", 0)) * 1e-9
+        if not (math.isfinite(t) and t > 0.0):  # an unstamped joint state
+            return
+        self._clock_samples.append(t - self._wall())
+        self.ros_clock_offset_s = max(self._clock_samples)
 
     # --- RobotBackend -------------------------------------------------------------------------
     def _on_command(self) -> None:
@@ -323,6 +357,7 @@ class RosServoArm(StreamedArm):
             "watchdog_stops": self.watchdog_stops,
             "stale_stops": self.stale_stops,
             "faults": self.faults,
+            "ros_clock_offset_s": self.ros_clock_offset_s,
         }
 
     # --- the stream ---------------------------------------------------------------------------
@@ -387,7 +422,11 @@ class RosServoArm(StreamedArm):
         return J.dot(dq), state.T_base_ee
 
     def _header(self, frame_id: str) -> dict[str, Any]:
-        return {"stamp": stamp(self._wall()), "frame_id": frame_id}
+        """A header stamped now in the ROS side's time (see the module's docstring)."""
+        t = self._wall() + (self.ros_clock_offset_s or 0.0)
+        t = max(t, self._last_stamp + 1e-6)  # the estimate may step back; the stamps may not
+        self._last_stamp = t
+        return {"stamp": stamp(t), "frame_id": frame_id}
 
     def _publish(self, dq: Vector) -> None:
         cfg = self.config

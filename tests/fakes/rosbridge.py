@@ -58,6 +58,9 @@ class FakeRosbridge:
     play_joint_states: bool = True
     #: Set: the joint states stop (the connection stays up), as when the arm's driver stalls.
     joint_states_paused: bool = False
+    #: The ROS side's clock minus this machine's, s (another machine's clock, or a simulation's
+    #: time): the joint states are stamped with it and the commands' stamps checked against it.
+    clock_offset_s: float = 0.0
 
     def __post_init__(self) -> None:
         self.q = self.robot.q_home.copy()
@@ -151,8 +154,9 @@ class FakeRosbridge:
             self.problems.append(f"{topic}: stamp {st} is not builtin_interfaces/Time")
             return
         t_stamp = st["sec"] + st["nanosec"] * 1e-9
-        if abs(t_stamp - time.time()) > 0.5:
-            self.problems.append(f"{topic}: stale stamp {t_stamp} (now {time.time()})")
+        ros_now = time.time() + self.clock_offset_s
+        if abs(t_stamp - ros_now) > 0.5:
+            self.problems.append(f"{topic}: stale stamp {t_stamp} (ROS time now {ros_now})")
         if t_stamp <= self._last_stamp.get(topic, -1.0):
             self.problems.append(f"{topic}: stamp not increasing")
         self._last_stamp[topic] = t_stamp
@@ -210,7 +214,7 @@ class FakeRosbridge:
             last = now
             if self.joint_states_paused:
                 continue
-            ns = time.time_ns()
+            ns = time.time_ns() + round(self.clock_offset_s * 1e9)
             msg = {
                 "header": {
                     "stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9},

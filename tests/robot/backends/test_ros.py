@@ -219,6 +219,9 @@ def test_a_lost_connection_is_a_backend_fault(gen3: Any, bridge: FakeRosbridge) 
 def test_the_stream_must_beat_servos_incoming_timeout() -> None:
     with pytest.raises(InvalidServoConfig, match=r"0\.1 s"):
         RosConfig(rate_hz=10.0)
+    with pytest.raises(InvalidServoConfig, match="at least 20"):  # one late message halts it
+        RosConfig(rate_hz=11.0)
+    assert RosConfig(rate_hz=20.0).rate_hz == 20.0
     with pytest.raises(InvalidServoConfig):
         RosConfig(twist_topic="relative/topic")
 
@@ -309,3 +312,26 @@ def test_stale_joint_states_in_pose_mode_publish_no_pose(gen3: Any, bridge: Fake
             arm.read_state()
     finally:
         arm.close()
+
+
+@pytest.mark.parametrize("offset_s", [2.0, -3.0])
+def test_commands_are_stamped_in_the_ros_sides_time(gen3: Any, offset_s: float) -> None:
+    """The ROS side's clock is 2 s ahead of this machine's (or 3 s behind: another machine, a
+    simulation's time): the commands carry stamps in its time, which Servo's timeout compares
+    with its own clock (stamped with this machine's, Servo would hold the last command for 2.1 s
+    after a crash, or take every command as stale)."""
+    bridge = FakeRosbridge(gen3, clock_offset_s=offset_s).start()
+    try:
+        arm = _arm(gen3, bridge, command_timeout_s=5.0)
+        try:
+            for _ in range(30):
+                arm.command_joint_velocities(np.full(7, 0.05))
+                time.sleep(0.01)
+            assert wait_for(lambda: len(bridge.command_messages(TWIST_TOPIC)) >= 5, 5.0)
+            offset = arm.status()["ros_clock_offset_s"]
+            assert offset is not None and abs(offset - offset_s) < 0.25
+        finally:
+            arm.close()
+        assert bridge.problems == []  # every stamp within the fake's 0.5 s of its ROS time
+    finally:
+        bridge.stop()
