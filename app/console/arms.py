@@ -68,9 +68,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--ros-command",
         choices=ros.COMMAND_MODES,
         default=rd.command,
-        help="TwistStamped on the twist topic, or PoseStamped on the pose topic",
+        help="TwistStamped on the twist topic, PoseStamped on the pose topic, or JointJog on "
+        "the joint topic (the only one that keeps the servo's joint motion: see README)",
     )
     r.add_argument("--ros-twist-topic", default=rd.twist_topic, help="Servo's delta-twist input")
+    r.add_argument("--ros-joint-topic", default=rd.joint_topic, help="Servo's joint-jog input")
     r.add_argument("--ros-pose-topic", default=rd.pose_topic, help="Servo's pose input")
     r.add_argument("--ros-joint-states", default=rd.joint_state_topic, help="joint state topic")
     r.add_argument("--ros-base-frame", default=rd.base_frame_id, help="the base's frame id")
@@ -139,6 +141,7 @@ def backend_factory(args: argparse.Namespace) -> BackendFactory | None:
             command=args.ros_command,
             twist_topic=args.ros_twist_topic,
             pose_topic=args.ros_pose_topic,
+            joint_topic=args.ros_joint_topic,
             joint_state_topic=args.ros_joint_states,
             base_frame_id=args.ros_base_frame,
             effector_frame_id=args.ros_effector_frame,

@@ -12,6 +12,11 @@ backend turns them into MoveIt Servo's input and streams it at ``rate_hz``, fast
 - ``"pose"``: ``geometry_msgs/PoseStamped`` on the pose topic, in the base frame: the effector
   pose that ``pose_lead_s`` of that twist would reach from where the arm is, so Servo's pose
   tracking follows the motion this project's servo chose.
+- ``"joint"``: ``control_msgs/JointJog`` on the delta-joint topic, the joint velocities
+  themselves (rad/s, by joint name; Servo's JointJog input takes rad/s). The only mode that keeps
+  the arm on the joint motion this project's servo chose: from a twist or a pose, Servo's own
+  inverse kinematics picks the motion of a 7-joint arm's redundant axis, so the collision
+  envelope and the joint limits' margins hold for the effector's path only.
 
 The arm's joint positions come back from ``sensor_msgs/JointState`` (by joint name; a message
 without the model's joints is ignored). Stopping (the controller's e-stop, the console's fault
@@ -64,7 +69,7 @@ INSTALL_HINT = (
     "roslibpy==2.1.0`), and a rosbridge_server running next to MoveIt Servo"
 )
 
-COMMAND_MODES = ("twist", "pose")
+COMMAND_MODES = ("twist", "pose", "joint")
 TWIST_FRAMES = ("base", "effector")
 #: MoveIt Servo's default incoming_command_timeout, s: the stream must be faster than this.
 SERVO_INCOMING_TIMEOUT_S = 0.1
@@ -93,9 +98,11 @@ class RosConfig:
     Attributes:
         host: rosbridge's address.
         port: rosbridge's port (9090 by default).
-        command: ``"twist"`` (TwistStamped) or ``"pose"`` (PoseStamped).
+        command: ``"twist"`` (TwistStamped), ``"pose"`` (PoseStamped) or ``"joint"``
+            (JointJog).
         twist_topic: Servo's delta-twist input (``~/delta_twist_cmds`` of the servo node).
         pose_topic: Servo's pose input (``~/pose_target_cmds``; older setups differ).
+        joint_topic: Servo's joint-jog input (``~/delta_joint_cmds``).
         joint_state_topic: where the arm's joint states are published.
         base_frame_id: the frame id of the arm's base (the model's base frame).
         effector_frame_id: the frame id of the effector (the model's effector frame).
@@ -115,6 +122,7 @@ class RosConfig:
     command: str = "twist"
     twist_topic: str = "/servo_node/delta_twist_cmds"
     pose_topic: str = "/servo_node/pose_target_cmds"
+    joint_topic: str = "/servo_node/delta_joint_cmds"
     joint_state_topic: str = "/joint_states"
     base_frame_id: str = "base_link"
     effector_frame_id: str = "end_effector_link"
@@ -148,7 +156,7 @@ class RosConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise InvalidServoConfig(f"RosConfig.{name} must be > 0, got {value}")
-        for name in ("twist_topic", "pose_topic", "joint_state_topic"):
+        for name in ("twist_topic", "pose_topic", "joint_topic", "joint_state_topic"):
             if not getattr(self, name).startswith("/"):
                 raise InvalidServoConfig(f"RosConfig.{name} must be an absolute topic name")
         if not (self.base_frame_id and self.effector_frame_id):
@@ -236,6 +244,8 @@ class RosServoArm(StreamedArm):
         self._ros.on("close", self._on_close)
         if cfg.command == "twist":
             self._topic = rl.Topic(self._ros, cfg.twist_topic, "geometry_msgs/msg/TwistStamped")
+        elif cfg.command == "joint":
+            self._topic = rl.Topic(self._ros, cfg.joint_topic, "control_msgs/msg/JointJog")
         else:
             self._topic = rl.Topic(self._ros, cfg.pose_topic, "geometry_msgs/msg/PoseStamped")
         self._topic.advertise()
@@ -428,8 +438,22 @@ class RosServoArm(StreamedArm):
         self._last_stamp = t
         return {"stamp": stamp(t), "frame_id": frame_id}
 
+    def _joint_jog(self, dq: Vector) -> dict[str, Any]:
+        """A JointJog of joint velocities ``dq`` (rad/s) by the arm's joint names."""
+        return {
+            "header": self._header(self.config.base_frame_id),
+            "joint_names": self.joint_names,
+            "displacements": [],
+            "velocities": [float(v) for v in dq],
+            "duration": 0.0,
+        }
+
     def _publish(self, dq: Vector) -> None:
         cfg = self.config
+        if cfg.command == "joint":
+            self._topic.publish(self._rl.Message(self._joint_jog(dq)))
+            self.published += 1
+            return
         twist, T_base_ee = self._twist(dq)
         if cfg.command == "twist":
             if cfg.twist_frame == "base":
@@ -471,7 +495,9 @@ class RosServoArm(StreamedArm):
             # Where the arm is, is unknown: the last pose read would move it back there. Nothing
             # is published, and Servo halts after its incoming_command_timeout.
             return
-        if self.config.command == "twist":
+        if self.config.command == "joint":
+            message = self._joint_jog(np.zeros(self._nq))
+        elif self.config.command == "twist":
             frame = (
                 self.config.base_frame_id
                 if self.config.twist_frame == "base"

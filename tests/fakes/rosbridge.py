@@ -7,7 +7,7 @@ increasing; the gaps between messages while moving are kept in ``gaps``, for the
 compare with Servo's 0.1 s incoming timeout), and plays
 ``sensor_msgs/JointState`` back at ``joint_rate_hz`` from a simulated arm that follows the
 commands (a twist, through the model's Jacobian; a pose, approached as Servo's pose tracking
-does, here at a fixed gain).
+does, here at a fixed gain; a JointJog's velocities, rad/s by joint name, as they are).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from robot.model import RobotModel
 TWIST_TYPES = {"geometry_msgs/msg/TwistStamped", "geometry_msgs/TwistStamped"}
 POSE_TYPES = {"geometry_msgs/msg/PoseStamped", "geometry_msgs/PoseStamped"}
 JOINT_STATE_TYPES = {"sensor_msgs/msg/JointState", "sensor_msgs/JointState"}
+JOINT_JOG_TYPES = {"control_msgs/msg/JointJog", "control_msgs/JointJog"}
 
 
 @dataclass
@@ -67,6 +68,7 @@ class FakeRosbridge:
         self._data = self.robot.new_data()
         self._twist: tuple[str, np.ndarray] | None = None  # (frame id, [v; w])
         self._pose: pin.SE3 | None = None
+        self._jog: np.ndarray | None = None  # rad/s, the model's joint order
         self._last_stamp: dict[str, float] = {}
         self._lock = threading.Lock()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -167,16 +169,27 @@ class FakeRosbridge:
                 t = msg["twist"]
                 v = [t["linear"][a] for a in "xyz"] + [t["angular"][a] for a in "xyz"]
                 self._twist, self._pose = (frame, np.array(v, dtype=float)), None
+                self._jog = None
+            elif kind in JOINT_JOG_TYPES:
+                names, velocities = msg.get("joint_names", []), msg.get("velocities", [])
+                if sorted(names) != sorted(self.names) or len(velocities) != len(names):
+                    self.problems.append(f"{topic}: joint names {names} / velocities {velocities}")
+                    return
+                by_name = dict(zip(names, velocities, strict=True))
+                self._jog = np.array([float(by_name[n]) for n in self.names])
+                self._twist = self._pose = None
             elif kind in POSE_TYPES:
                 p, o = msg["pose"]["position"], msg["pose"]["orientation"]
                 quat = pin.Quaternion(o["w"], o["x"], o["y"], o["z"])
                 self._pose = pin.SE3(quat.normalized().matrix(), np.array([p[a] for a in "xyz"]))
-                self._twist = None
+                self._twist = self._jog = None
             else:
                 self.problems.append(f"{topic}: unexpected type {kind}")
 
     @staticmethod
     def _moving(msg: dict[str, Any]) -> bool:
+        if "velocities" in msg:
+            return any(abs(v) > 0.0 for v in msg["velocities"])
         t = msg.get("twist")
         if t is None:
             return True
@@ -185,6 +198,8 @@ class FakeRosbridge:
     # --- the simulated arm --------------------------------------------------------------------
     def _joint_velocity(self) -> np.ndarray:
         model, data, fid = self.robot.model, self._data, self.robot.ee_frame_id
+        if self._jog is not None:
+            return self._jog.copy()
         if self._twist is None and self._pose is None:
             return np.zeros(self.robot.nq)
         pin.forwardKinematics(model, data, self.q)

@@ -19,6 +19,7 @@ from tests.fakes.rosbridge import FakeRosbridge
 
 TWIST_TOPIC = "/servo_node/delta_twist_cmds"
 POSE_TOPIC = "/servo_node/pose_target_cmds"
+JOINT_TOPIC = "/servo_node/delta_joint_cmds"
 
 
 @pytest.fixture
@@ -335,3 +336,34 @@ def test_commands_are_stamped_in_the_ros_sides_time(gen3: Any, offset_s: float) 
         assert bridge.problems == []  # every stamp within the fake's 0.5 s of its ROS time
     finally:
         bridge.stop()
+
+
+def test_joint_mode_streams_the_servos_joint_velocities_as_they_are(
+    gen3: Any, bridge: FakeRosbridge
+) -> None:
+    """JointJog on Servo's delta-joint input: the joint velocities this project's servo chose
+    (rad/s, by joint name), so the redundant axis moves as the collision envelope and the joint
+    limits' margins were computed for (from a twist, Servo's own IK chooses it); the stop is
+    zero velocities."""
+    arm = _arm(gen3, bridge, command="joint", command_timeout_s=5.0)
+    dq = np.array([0.05, -0.04, 0.03, 0.02, -0.01, 0.06, -0.02])
+    try:
+        q0 = bridge.q.copy()
+        for _ in range(40):
+            arm.command_joint_velocities(dq)
+            time.sleep(0.01)
+        sent = bridge.command_messages(JOINT_TOPIC)
+        assert len(sent) >= 5 and bridge.advertised[JOINT_TOPIC] == "control_msgs/msg/JointJog"
+        assert sent[-1].msg["joint_names"] == arm.joint_names
+        np.testing.assert_allclose(sent[-1].msg["velocities"], dq)
+        moved = bridge.q - q0
+        assert np.dot(moved, dq) / (np.linalg.norm(moved) * np.linalg.norm(dq)) > 0.999
+        arm.stop()
+        n = len(bridge.command_messages(JOINT_TOPIC))
+        assert wait_for(lambda: len(bridge.command_messages(JOINT_TOPIC)) > n, 2.0)
+        sent = bridge.command_messages(JOINT_TOPIC)
+        first_zero = next(i for i, m in enumerate(sent) if not FakeRosbridge._moving(m.msg))
+        assert not any(FakeRosbridge._moving(m.msg) for m in sent[first_zero:])  # the stop on
+        assert bridge.problems == []
+    finally:
+        arm.close()
