@@ -127,6 +127,10 @@ class ServoConfig:
             the servo; None: off.
         reduced_speed_mps: the reduced-speed mode's cap on the effector's linear speed, m/s
             (ISO 10218-1: 0.25), on top of the arm's Cartesian caps; None: off.
+        tool_length_m: with ``reduced_speed_mps``, how far the tool's farthest point (a
+            gripper's fingertips, the tool centre point) is from the effector frame's origin,
+            m: the cap then holds there, ``|v| + |w| * tool_length_m`` (ISO 10218-1's reduced
+            speed is the tool centre point's; a rotation moves it faster than the flange).
         workspace: the box the effector's origin may not leave (:class:`WorkspaceBox`), the
             servo's last step; None: none (the session always gives its layout's).
     """
@@ -141,6 +145,7 @@ class ServoConfig:
     stop_deceleration_rps2: float = 3.0
     envelope: EnvelopeConfig | None = None
     reduced_speed_mps: float | None = None
+    tool_length_m: float = 0.0
     workspace: WorkspaceBox | None = None
 
     def __post_init__(self) -> None:
@@ -167,6 +172,9 @@ class ServoConfig:
         r = self.reduced_speed_mps
         if r is not None and not (math.isfinite(r) and r > 0.0):
             raise InvalidServoConfig(f"ServoConfig.reduced_speed_mps must be > 0, got {r}")
+        tool = self.tool_length_m
+        if not (math.isfinite(tool) and 0.0 <= tool <= 1.0):
+            raise InvalidServoConfig(f"ServoConfig.tool_length_m must be in [0, 1] m, got {tool}")
 
 
 class ServoCommand(NamedTuple):
@@ -262,8 +270,11 @@ class ResolvedRateServo:
         self._max_v = float(robot.max_linear_speed_mps)
         self._max_w = float(robot.max_angular_speed_rps)
         # The optional steps (see _envelope_step): reduced speed, collision envelope.
+        # The tool point's cap (reduced speed with a tool): |v| + |w| r <= reduced; r 0: none.
+        self._tip_r = 0.0
         if cfg.reduced_speed_mps is not None:
             self._max_v = min(self._max_v, float(cfg.reduced_speed_mps))
+            self._tip_r = float(cfg.tool_length_m)
         self.envelope = None if cfg.envelope is None else CollisionEnvelope(robot, cfg.envelope)
         self._cap_floor = min(self._max_v, self._max_w)
         box = cfg.workspace
@@ -685,6 +696,10 @@ class ResolvedRateServo:
             factor = self._max_v / lin
         if ang * factor > self._max_w:
             factor = self._max_w / ang
+        if self._tip_r:
+            tip = lin + ang * self._tip_r  # the tool point's speed, bounded
+            if tip * factor > self._max_v:
+                factor = self._max_v / tip
         return factor
 
     def _limits_factor(self, q: Vector, J: Vector, dq: Vector) -> tuple[float, Vector]:

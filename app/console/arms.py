@@ -110,6 +110,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"effector at most {REDUCED_SPEED_MPS * 1000:.0f} mm/s (ISO 10218-1's reduced "
         "speed), for sessions with a person close to the arm",
     )
+    s.add_argument(
+        "--tool-length",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="with --reduced-speed: the tool's farthest point (a gripper's fingertips) is this "
+        "far from the effector frame, m, and the cap holds there (default 0: the flange)",
+    )
 
 
 def backend_factory(args: argparse.Namespace) -> BackendFactory | None:
@@ -166,4 +174,5 @@ def servo_config(args: argparse.Namespace) -> ServoConfig:
         layout = default_layout(args.robot, wand)
         envelope = EnvelopeConfig.with_table(layout.T_world_base, layout.box.table_z_m)
     reduced = REDUCED_SPEED_MPS if getattr(args, "reduced_speed", False) else None
-    return ServoConfig(envelope=envelope, reduced_speed_mps=reduced)
+    tool = float(getattr(args, "tool_length", 0.0))
+    return ServoConfig(envelope=envelope, reduced_speed_mps=reduced, tool_length_m=tool)

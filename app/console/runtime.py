@@ -648,6 +648,7 @@ class Runtime:
         out["servo"] = {
             "collision_envelope": servo is not None and servo.envelope is not None,
             "reduced_speed_mps": None if servo is None else servo.reduced_speed_mps,
+            "tool_length_m": None if servo is None else servo.tool_length_m,
         }
         return out
 

@@ -250,6 +250,31 @@ def test_reduced_speed_caps_the_effector_at_250_mm_per_s(gen3: Any) -> None:
     assert 0.2 < peak <= 0.25 * (1 + 1e-3)  # measured after the step: 1e-3 of discretisation
 
 
+def test_reduced_speed_with_a_tool_caps_the_tool_point(gen3: Any) -> None:
+    """A target turned 60 deg and moved 20 cm: with a 15 cm tool the reduced speed holds at the
+    tool's farthest point, |v| + |w| * 0.15 <= 0.25 m/s (without it, only the flange is capped
+    and that point goes faster)."""
+    T = gen3.forward(gen3.q_home)
+    T = pin.SE3(T.rotation @ pin.exp3(np.array([0.0, math.radians(60.0), 0.0])), T.translation)
+    T.translation = T.translation + np.array([0.0, 0.2, 0.0])
+
+    def tip_peak(config: ServoConfig) -> float:
+        peak = 0.0
+        data = gen3.new_data()
+        for q, dq in _run(gen3, config, T, 800):
+            J = pin.computeFrameJacobian(gen3.model, data, q, gen3.ee_frame_id, pin.LOCAL)
+            twist = J.dot(dq)
+            peak = max(peak, float(np.linalg.norm(twist[:3]) + 0.15 * np.linalg.norm(twist[3:])))
+        return peak
+
+    flange = ServoConfig(gain=5.0, reduced_speed_mps=0.25)
+    assert tip_peak(flange) > 0.3
+    tool = ServoConfig(gain=5.0, reduced_speed_mps=0.25, tool_length_m=0.15)
+    assert 0.2 < tip_peak(tool) <= 0.25 * (1 + 1e-3)
+    with pytest.raises(InvalidServoConfig, match="tool_length_m"):
+        ServoConfig(reduced_speed_mps=0.25, tool_length_m=-0.1)
+
+
 def test_a_far_configuration_costs_no_full_check(gen3: Any) -> None:
     """Between checks the bound on the distances' change decides: far away and slow, most
     steps compute no distance."""

@@ -50,6 +50,9 @@ def test_the_envelope_is_on_by_default_with_the_layouts_table() -> None:
     assert (config.envelope.slow_distance_m, config.envelope.stop_distance_m) == (0.02, 0.01)
     off = arms.servo_config(_args("--collision-envelope", "off", "--reduced-speed"))
     assert off.envelope is None and off.reduced_speed_mps == 0.25
+    assert off.tool_length_m == 0.0
+    tool = arms.servo_config(_args("--reduced-speed", "--tool-length", "0.12"))
+    assert tool.reduced_speed_mps == 0.25 and tool.tool_length_m == 0.12
 
 
 def test_the_runtime_servoes_with_the_flags_options(tmp_path: Path) -> None:
@@ -58,7 +61,11 @@ def test_the_runtime_servoes_with_the_flags_options(tmp_path: Path) -> None:
     try:
         servo = runtime.session._controller.servo
         assert servo.envelope is not None and servo.config.reduced_speed_mps == 0.25
-        assert runtime.state()["servo"] == {"collision_envelope": True, "reduced_speed_mps": 0.25}
+        assert runtime.state()["servo"] == {
+            "collision_envelope": True,
+            "reduced_speed_mps": 0.25,
+            "tool_length_m": 0.0,
+        }
     finally:
         runtime.close()
 
