@@ -71,6 +71,9 @@ TWIST_LINEAR_LIMIT_MPS = 0.5
 TWIST_ANGULAR_LIMIT_DEG_S = 100.0
 
 COMMAND_MODES = ("joint", "twist")
+#: How far the arm's tool frame may be from the model's effector frame in twist mode, m: the
+#: feedback's pose is given to 0.1 mm; more than this is a tool set on the arm.
+TOOL_MISMATCH_M = 0.005
 
 #: The timeout of every call of the stream and of every ``Base.Stop()``, in stream periods.
 #: Kortex's default is 10 s, for which a stalled call would keep the arm on its last command
@@ -233,6 +236,7 @@ class KortexArm(StreamedArm):
         self._q_prev: Vector | None = None
         self.commands_sent = 0
         self.limited_commands = 0
+        self.tool_offset_m: float | None = None  # the arm's tool frame from the model's, m
         self._tcp: Any = None
         self._udp: Any = None
         self._sessions: list[Any] = []
@@ -275,7 +279,28 @@ class KortexArm(StreamedArm):
         mode = api.Base_pb2.ServoingModeInformation()
         mode.servoing_mode = api.Base_pb2.SINGLE_LEVEL_SERVOING
         self._base.SetServoingMode(mode, options=self._setup_options)
-        self._refresh(self._setup_options)
+        feedback = self._refresh(self._setup_options)
+        self._check_tool(feedback)
+
+    def _check_tool(self, feedback: Any) -> None:
+        """The arm's tool frame against the model's effector frame. Twist commands act at the
+        tool frame's origin: with a tool set in Kinova's web app, a twist meant for the
+        effector would move the arm otherwise. Refused in twist mode; the offset is in
+        :meth:`status` either way (joint speeds do not depend on it)."""
+        base = feedback.base
+        if not all(hasattr(base, f"tool_pose_{a}") for a in "xyz"):
+            return
+        state = self._state
+        assert state is not None
+        tool = np.array([float(getattr(base, f"tool_pose_{a}")) for a in "xyz"])
+        self.tool_offset_m = float(np.linalg.norm(tool - state.T_base_ee.translation))
+        if self.config.command == "twist" and self.tool_offset_m > TOOL_MISMATCH_M:
+            raise BackendUnavailable(
+                f"the arm's tool frame is {self.tool_offset_m * 1000:.0f} mm from the model's "
+                "effector frame (a tool is set in Kinova's web app): a twist would act at the "
+                "tool's point. Set the tool to none (Kinova's web app, Robot > Tool), or use "
+                "--kortex-command joint"
+            )
 
     def _router_error(self, exc: BaseException) -> None:
         """The router's callback for an error outside a call (e.g. the connection dropped)."""
@@ -331,6 +356,7 @@ class KortexArm(StreamedArm):
             "stops": self.stops,
             "watchdog_stops": self.watchdog_stops,
             "faults": self.faults,
+            "tool_offset_m": self.tool_offset_m,
         }
 
     # --- the stream ---------------------------------------------------------------------------

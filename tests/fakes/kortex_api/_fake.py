@@ -158,6 +158,8 @@ class FakeGen3:
         self._t = time.monotonic()
         self._lock = threading.Lock()
         self._model: Any = None
+        #: A tool set in Kinova's web app: its tool frame this far (m) along the flange's z.
+        self.tool_offset_m = 0.0
 
     def record(self, *entry: Any) -> None:
         self.log.append((time.monotonic(), *entry))
@@ -216,6 +218,22 @@ class FakeGen3:
         else:
             self.q_deg += self.speeds_deg * dt
 
+    def _tool_position(self) -> tuple[float, float, float]:
+        """BaseFeedback's tool_pose_x/y/z (m, base frame): the tool frame's origin, the model's
+        effector frame moved ``tool_offset_m`` along its z (a tool configured on the arm)."""
+        import pinocchio as pin
+
+        from robot.model import load_robot
+
+        if self._model is None:
+            self._model = load_robot("gen3")
+        robot = self._model
+        data = robot.new_data()
+        pin.forwardKinematics(robot.model, data, np.radians(self.q_deg))
+        T = pin.updateFramePlacement(robot.model, data, robot.ee_frame_id)
+        p = T.translation + T.rotation[:, 2] * self.tool_offset_m
+        return float(p[0]), float(p[1]), float(p[2])
+
     def _twist_to_joints(self, lin: np.ndarray, ang_deg: np.ndarray) -> np.ndarray:
         import pinocchio as pin
 
@@ -239,10 +257,14 @@ class FakeGen3:
                 _NS(position=float(np.mod(p, 360.0)), velocity=float(v))
                 for p, v in zip(self.q_deg, self._velocity_deg(), strict=True)
             ]
+            x, y, z = self._tool_position()
             base = _NS(
                 active_state=self.active_state,
                 fault_bank_a=self.fault_bank_a,
                 fault_bank_b=0,
+                tool_pose_x=x,
+                tool_pose_y=y,
+                tool_pose_z=z,
             )
             return _NS(base=base, actuators=actuators, frame_id=len(self.log))
 

@@ -482,3 +482,26 @@ def test_a_call_that_times_out_is_a_fault_and_the_arm_is_stopped(
     finally:
         fake_arm.release()
         arm.close()
+
+
+def test_a_tool_set_on_the_arm_is_refused_in_twist_mode_and_shown_in_joint_mode(
+    fake: Any, gen3: Any
+) -> None:
+    """A tool set in Kinova's web app moves the arm's tool frame 12 cm out: a twist meant for
+    the effector would act at the tool's point, so twist mode is refused at connection and
+    says what to change; joint speeds do not depend on it (connected, the offset shown)."""
+    fake.arm_at(ADDRESS).tool_offset_m = 0.12
+    with pytest.raises(BackendUnavailable, match=r"120 mm .* tool") as info:
+        _arm(gen3, command="twist")
+    assert "--kortex-command joint" in str(info.value)
+    arm = _arm(gen3, command="joint")
+    try:
+        assert arm.status()["tool_offset_m"] == pytest.approx(0.12, abs=1e-6)
+    finally:
+        arm.close()
+    fake.arm_at(ADDRESS).tool_offset_m = 0.0  # no tool: twist mode connects
+    arm = _arm(gen3, command="twist")
+    try:
+        assert arm.status()["tool_offset_m"] == pytest.approx(0.0, abs=1e-6)
+    finally:
+        arm.close()
