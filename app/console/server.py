@@ -551,9 +551,6 @@ def _run(args: argparse.Namespace) -> int:
                 on_error=lambda exc: runtime.input_fault("replay", exc),
             )
             runtime.add_input_status("replay", tracker.status)
-        runtime.start()
-        if isinstance(tracker, replay.ReplayHand):
-            tracker.start()  # after the loop: the first poses meet a running session
         view = PrivateViser()
         # The participant's page: a viser server of its own (the scene, no GUI to click).
         participant_view = PrivateViser()
@@ -642,17 +639,24 @@ def _run(args: argparse.Namespace) -> int:
                 "CAP_SYS_NICE); other programs on its CPU may delay its answers",
                 flush=True,
             )
+        # Everything built so far (the modules, the model, viser's scene, the app) lives as long
+        # as serve: frozen out of the cyclic collector, whose full collections then scan only
+        # what came later instead of pausing every thread for the whole heap.
+        gc.collect()
+        gc.freeze()
+        # The control loop last, once the start-up's computing (the view's scene, the collection
+        # above) is done: while it ran the loop's ticks were late and a real arm's backend went
+        # without its joint states for over 0.2 s (the ROS backend's fault). Nothing can
+        # command before: the API answers from the next line on.
+        runtime.start()
+        if isinstance(tracker, replay.ReplayHand):
+            tracker.start()  # after the loop: the first poses meet a running session
         if not runtime.realtime_scheduling:
             print(
                 "note: no real-time priority for the control loop (needs CAP_SYS_NICE); "
                 "it may miss deadlines on a busy machine",
                 flush=True,
             )
-        # Everything built so far (the modules, the model, viser's scene, the app) lives as long
-        # as serve: frozen out of the cyclic collector, whose full collections then scan only
-        # what came later instead of pausing every thread for the whole heap.
-        gc.collect()
-        gc.freeze()
         # uvicorn handles Ctrl-C / SIGTERM, then re-raises the signal it caught.
         with contextlib.suppress(KeyboardInterrupt):
             api_server.run(sockets=[api_socket])

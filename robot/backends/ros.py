@@ -24,11 +24,12 @@ state, the backend's watchdog when the controller goes quiet for ``command_timeo
 states older than ``joint_state_timeout_s``, and :meth:`RosServoArm.close`) publishes a zero
 twist (or the arm's current pose) a few times and then nothing, so Servo halts at once and its
 own timeout holds it. A lost connection, no joint state at the start, and joint states that
-stop coming (older than ``joint_state_timeout_s``: the servo would be commanding from a frozen
-q) are raised from the next :meth:`RosServoArm.read_state` (in the control thread, where the
-control loop makes them the console's fault state); while the joint states stay stale, the
-stream publishes no moving command (a command from the controller meanwhile stops the arm and
-is raised again).
+stop coming while the controller commands (older than ``joint_state_timeout_s``: the servo
+would be commanding from a frozen q) are raised from the next :meth:`RosServoArm.read_state`
+(in the control thread, where the control loop makes them the console's fault state); while
+the joint states stay stale, the stream publishes no moving command (a command from the
+controller meanwhile stops the arm and is raised again). Stale joint states while nothing is
+commanded are not a fault until a command comes.
 
 Stamps are in the ROS side's time, estimated from the joint states' own stamps: Servo takes a
 command as stale when its node's clock is ``incoming_command_timeout`` past the stamp, so
@@ -220,9 +221,6 @@ class RosServoArm(StreamedArm):
         model = robot.model
         self.joint_names = [cfg.joint_prefix + model.names[j] for j in range(1, model.njoints)]
         self._stopping = 0  # stop messages still to publish
-        # The stale joint states were raised (once, unless the controller commands meanwhile);
-        # cleared by a fresh joint state.
-        self._stale_raised = False
         self._first_state = threading.Event()
         # The ROS side's clock minus this one's, s (None: no stamped joint state yet).
         self._clock_samples: deque[float] = deque(maxlen=CLOCK_SAMPLES)
@@ -305,7 +303,6 @@ class RosServoArm(StreamedArm):
             T = pin.updateFramePlacement(self.robot.model, self._data_js, self._fid)
             self._state = RobotState(self._clock(), q, dq, T)
             self._clock_sample(message.get("header"))
-            self._stale_raised = False
             self.joint_states += 1
             self._first_state.set()
         except Exception as exc:  # never into rosbridge's loop: the fault state takes it
@@ -399,10 +396,12 @@ class RosServoArm(StreamedArm):
                 elif action == "stale":
                     self.stale_stops += 1
                 self._publish_stop()
-        if stale is not None and (newly_stale or not self._stale_raised):
-            # Raised when the joint states go stale, and again whenever the controller
-            # commands while they still are (the stop above came first).
-            self._stale_raised = True
+        if newly_stale:
+            # Raised when the joint states go stale while the controller commands, and again
+            # whenever it commands while they still are (the stop above came first). Not while
+            # nothing is commanded: serve's start-up (the targets' check, a second of computing
+            # before the control loop runs) delayed the joint states past the timeout and
+            # faulted an arm that nothing moved; the loop's first command finds it.
             raise BackendFault(stale)
 
     def _stale_joint_states(self) -> str | None:

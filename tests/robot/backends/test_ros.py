@@ -367,3 +367,22 @@ def test_joint_mode_streams_the_servos_joint_velocities_as_they_are(
         assert bridge.problems == []
     finally:
         arm.close()
+
+
+def test_stale_joint_states_while_nothing_is_commanded_are_no_fault_until_a_command(
+    gen3: Any, bridge: FakeRosbridge
+) -> None:
+    """serve's start-up computes for a second before its control loop commands: joint states
+    delayed past the timeout then must not fault an arm that nothing moves. The first command
+    while they are still stale stops the arm and is the fault."""
+    arm = _arm(gen3, bridge)
+    try:
+        bridge.joint_states_paused = True
+        time.sleep(0.5)  # over twice the 0.2 s timeout, nothing commanded
+        arm.read_state()  # no fault
+        arm.command_joint_velocities(np.full(7, 0.05))
+        with pytest.raises(BackendFault, match="joint state"):
+            assert wait_for(lambda: arm.read_state() is None, 3.0)
+        assert not any(FakeRosbridge._moving(m.msg) for m in bridge.command_messages(TWIST_TOPIC))
+    finally:
+        arm.close()
