@@ -621,7 +621,10 @@ def mixed_settings(conn: sqlite3.Connection, trials: Sequence[TrialInfo]) -> str
             if label not in who:
                 who.append(label)
     differ = [
-        f"{name} " + "; ".join(f"{v} ({', '.join(who)})" for v, who in by_value.items())
+        f"{name} "
+        + "; ".join(
+            f"{'not stored' if v is None else v} ({', '.join(who)})" for v, who in by_value.items()
+        )
         for name, by_value in values.items()
         if len(by_value) > 1
     ]

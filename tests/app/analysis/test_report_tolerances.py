@@ -199,6 +199,8 @@ def test_a_session_that_stored_no_rule_is_measured_with_the_papers_said_once(
     )
     assert page.count(note) == 1 and page.count("stored no success rule") == 1
     assert f"use the paper&#x27;s, {PAPER_TEXT}." in page
+    # The Mixed settings note names the missing value as such (it printed "None (S03)").
+    assert "not stored (S03)" in page and "None (S03)" not in page
 
 
 def _design(tolerances: str) -> str:
