@@ -603,8 +603,7 @@ class Session:
             if self._await_hand:
                 self._resume_on_hand()
             elif reanchor and self._T_world_desired is not None:
-                self._anchor(self._mode, self._T_world_desired)
-                self._event(self._t, "reanchored", detail={"why": "jump_guard"})
+                self._reanchor_in_trial(self._T_world_desired, "jump_guard")
             else:
                 # The desired pose follows the hand at once (one SE3 product), so a snapshot
                 # never shows a new hand with the previous desired pose; the tick servoes
@@ -619,11 +618,10 @@ class Session:
         T_world_ee = self._T_world_effector()
         if self._resume_on_effector or self._T_world_desired is None:
             if T_world_ee is not None:
-                self._anchor(self._mode, self._workspace.clamp(T_world_ee))
+                self._reanchor_in_trial(self._workspace.clamp(T_world_ee), "fresh_hand")
         else:
-            self._anchor(self._mode, self._T_world_desired)
+            self._reanchor_in_trial(self._T_world_desired, "fresh_hand")
         self._resume_on_effector = False
-        self._event(self._t, "reanchored", detail={"why": "fresh_hand"})
         if self._paused_since is not None:
             if self._in_tol:
                 # Dwell counted before the pause is kept; the paused interval is not counted.
@@ -776,6 +774,28 @@ class Session:
 
     def _T_world_effector(self) -> pin.SE3 | None:
         return None if self._cs is None else self._T_world_base.act(self._cs.T_base_ee)
+
+    def _reanchor_in_trial(self, T_world_desired: pin.SE3, why: str) -> None:
+        """A re-anchor the session makes by itself during a trial (a fresh hand after a loss or
+        a re-arm, the jump guard), recorded as a ``reanchored`` event.
+
+        Wand: the stick is kept. Its geometry (the tip in the hand frame, constant for the trial
+        in the paper) is the condition; rebuilt from wherever the hand and the effector were, it
+        took a new length and direction silently (0.45 -> 0.52 m after a re-arm) while the trial
+        was stored and analysed as the 45 cm wand. The tip goes where the hand holds it now and
+        the arm follows at the servo's pace (the desired pose may move; the workspace box holds).
+        The other mappings re-anchor on the hand and ``T_world_desired``: they map the hand's
+        displacement, so nothing jumps and the condition is the same.
+        """
+        mapping, hand = self._mapping, self._hand
+        if self._mode is Mode.WAND and isinstance(mapping, WandMapping) and hand is not None:
+            self._T_world_desired = self._workspace.clamp(mapping.follow(hand))
+            self._controller.set_desired(self._T_base_world * self._T_world_desired, self._t)
+            detail: dict[str, Any] = {"why": why, "wand": "kept", "wand_length_m": mapping.length_m}
+        else:
+            self._anchor(self._mode, T_world_desired)
+            detail = {"why": why}
+        self._event(self._t, "reanchored", detail=detail)
 
     def _anchor(self, mode: Mode, T_world_desired: pin.SE3) -> None:
         """A new mapping for ``mode`` anchored on the current hand and ``T_world_desired``."""
@@ -1193,7 +1213,11 @@ class Session:
             if self._state not in RUNNING_STATES or self._T_world_desired is None:
                 raise self._refuse("re-anchoring needs a running trial")
             self._anchor(self._mode, self._T_world_desired)
-            self._event(self._t, "reanchored")
+            mapping = self._mapping
+            if isinstance(mapping, WandMapping):  # the clutch rebuilds the stick: its new length
+                self._event(self._t, "reanchored", detail={"wand_length_m": mapping.length_m})
+            else:
+                self._event(self._t, "reanchored")
 
     def hold_at(self, T_world_effector: pin.SE3) -> pin.SE3:
         """Move the arm to ``T_world_effector`` and hold it there, outside a trial (the
