@@ -60,7 +60,10 @@ PARTICIPANT_CSS = (
     # Nothing of viser's page but the scene's canvas and our overlays (the banner): not its
     # floating panel or dock, nor a phone's bottom sheet ("Connected" and the settings with
     # Reset View, which carries no attribute to pick it by), nor what a later viser adds.
-    "body *{visibility:hidden!important}"
+    # The "view stale" overlay is left out of the rule: its own animation shows it (an
+    # !important visibility overrides an animation; hidden here, the participant's scene froze
+    # with no word when serve stopped, while the console said "view stale").
+    "body *:not(.wand-view-stale,.wand-view-stale *){visibility:hidden!important}"
     "canvas,.wand-overlay,.wand-overlay *{visibility:visible!important}"
     ".mantine-Notifications-root{display:none!important}"
     "canvas{pointer-events:none!important}"

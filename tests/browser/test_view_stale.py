@@ -66,19 +66,23 @@ WATCH_JS = """() => {
 }"""
 
 
+@pytest.mark.parametrize("which", ["console", "participant"])
 def test_a_frozen_view_says_view_stale_over_the_scene(
-    serve_proc: ServeProcess, tmp_path: Path
+    serve_proc: ServeProcess, tmp_path: Path, which: str
 ) -> None:
+    """Both pages: the participant's hides everything of viser's but the scene and its
+    overlays, and hid this one too (its scene froze with no word when serve stopped)."""
     OUTPUT.mkdir(parents=True, exist_ok=True)
+    url = serve_proc.viser_url if which == "console" else serve_proc.participant_url
     with chromium_context(tmp_path / "chromium-profile") as context:
         page = context.new_page()
-        page.goto(serve_proc.viser_url)
+        page.goto(url)
         page.wait_for_selector(STALE, state="attached", timeout=WAIT_S * 1000)
         page.evaluate(WATCH_JS)
         # Updated: the heartbeat keeps the words hidden (they may show for a moment while
         # the page loads, before the first heartbeat arrives).
         assert _wait_visibility(page, "hidden", WAIT_S), _visibility(page)
-        page.screenshot(path=str(OUTPUT / "view_live.png"))
+        page.screenshot(path=str(OUTPUT / f"view_live_{which}.png"))
         time.sleep(1.0)
         # Stays hidden while updates come (on a loaded machine serve may really stall for
         # half a second, which the overlay then rightly shows, for that moment only).
@@ -87,7 +91,7 @@ def test_a_frozen_view_says_view_stale_over_the_scene(
         serve_proc.process.send_signal(signal.SIGSTOP)
         try:
             assert _wait_visibility(page, "visible", 10.0)
-            page.screenshot(path=str(OUTPUT / "view_stale.png"))
+            page.screenshot(path=str(OUTPUT / f"view_stale_{which}.png"))
             box = page.locator(f"{STALE} span").bounding_box()
             text = page.locator(f"{STALE} span").inner_text()
         finally:
