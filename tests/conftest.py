@@ -166,9 +166,10 @@ class ServeProcess:
         return int(self.process.returncode)
 
 
-def start_serve(tmp_dir: Path, *extra: str) -> ServeProcess:
-    """Start ``wand-teleop serve`` on free ports with a database in ``tmp_dir``; wait for it."""
-    api_port = free_port()
+def start_serve(tmp_dir: Path, *extra: str, api_port: int | None = None) -> ServeProcess:
+    """Start ``wand-teleop serve`` on free ports (``api_port``: on that one, as a restart
+    does) with a database in ``tmp_dir``; wait for it."""
+    api_port = free_port() if api_port is None else api_port
     db_path = tmp_dir / "study.sqlite"
     log_path = tmp_dir / "serve.log"
     cmd = [

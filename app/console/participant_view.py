@@ -62,8 +62,9 @@ PARTICIPANT_CSS = (
     # Reset View, which carries no attribute to pick it by), nor what a later viser adds.
     # The "view stale" overlay is left out of the rule: its own animation shows it (an
     # !important visibility overrides an animation; hidden here, the participant's scene froze
-    # with no word when serve stopped, while the console said "view stale").
-    "body *:not(.wand-view-stale,.wand-view-stale *){visibility:hidden!important}"
+    # with no word when serve stopped, while the console said "view stale"). In :where(), of
+    # no specificity: a :not() of a class outweighed the canvas's rule below and hid the scene.
+    "body *:where(:not(.wand-view-stale,.wand-view-stale *)){visibility:hidden!important}"
     "canvas,.wand-overlay,.wand-overlay *{visibility:visible!important}"
     ".mantine-Notifications-root{display:none!important}"
     "canvas{pointer-events:none!important}"

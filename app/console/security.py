@@ -29,7 +29,9 @@ foreign page cannot trick a click on a button) and sniffing content types.
 
 from __future__ import annotations
 
+import base64
 import contextlib
+import hashlib
 import hmac
 import html
 import ipaddress
@@ -83,6 +85,11 @@ TOKEN_REFUSALS = {
     "starts (unless --token-file gives one): use the token it printed this time",
     "link": "this link's token is not this server's: serve makes new tokens each time it "
     "starts (unless --token-file gives one): open the URL it printed this time",
+    # A tablet's, pointer's or participant's page: their links are this start's, shown by the
+    # console (they stay the same across starts only with --token-file or the environment).
+    "role link": "this link's token is not this server's: serve makes new links each time it "
+    "starts, unless it is given its console token (--token-file): open the link the console "
+    "shows now (its Tablet tab, the pointer's and the participant's links)",
     "cookie": "this browser's access is from an earlier start of serve, whose tokens are no "
     "longer valid: open the URL serve printed this time",
 }
@@ -100,6 +107,16 @@ SECURITY_HEADERS = (
 def new_token() -> str:
     """A fresh random token (256 bits, URL-safe)."""
     return secrets.token_urlsafe(32)
+
+
+def role_token(console_token: str, role: str) -> str:
+    """The token of ``role`` (``"tablet"``, ``"pointer"``, ``"participant"``) derived from a
+    console token that outlives a restart (``--token-file``, the environment): HMAC-SHA256 of
+    the role under it, URL-safe. The same links then open the tablet, the pointer and the
+    participant's page after serve restarts (a crash mid-session: the participant's screen
+    reconnects by itself), and none of them tells the console's token."""
+    digest = hmac.new(console_token.encode(), f"wand-teleop {role}".encode(), hashlib.sha256)
+    return base64.urlsafe_b64encode(digest.digest()).rstrip(b"=").decode()
 
 
 def is_loopback(host: str) -> bool:
@@ -347,7 +364,8 @@ class SecurityMiddleware:
             return auth[7:].strip(), "header"
         query = dict(parse_qsl(scope.get("query_string", b"").decode("latin-1")))
         if "token" in query:
-            return query["token"], "link"
+            role_page = scope.get("path") in ("/questionnaire", "/pointer", "/participant")
+            return query["token"], "role link" if role_page else "link"
         if "cookie" in headers:
             cookie: SimpleCookie = SimpleCookie()
             try:

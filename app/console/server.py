@@ -33,7 +33,14 @@ from typing import TYPE_CHECKING, Any
 
 from app.console import arms
 from app.console.runtime import DEFAULT_DB, Runtime, RuntimeConfig
-from app.console.security import TOKEN_ENV, Access, host_names, is_loopback, new_token
+from app.console.security import (
+    TOKEN_ENV,
+    Access,
+    host_names,
+    is_loopback,
+    new_token,
+    role_token,
+)
 from app.data.text import check_label
 from app.errors import InputError, InvalidLabel, say_failure
 from app.experiment.mapping import MappingParams, Mode
@@ -256,7 +263,9 @@ def _label(text: str) -> str:
 def access_for(args: argparse.Namespace) -> Access:
     """Host names and tokens for ``args``: tokens whenever serve binds beyond loopback or
     ``--token``/``--token-file`` asks for them (the console token from ``--token-file``, the
-    environment's ``WAND_TELEOP_TOKEN`` or a fresh one; the tablet's always fresh)."""
+    environment's ``WAND_TELEOP_TOKEN`` or a fresh one; the tablet's, the pointer's and the
+    participant page's derived from a given one, so that their links survive a restart, else
+    fresh)."""
     given = os.environ.get(TOKEN_ENV) or None
     if args.token_file is not None:
         try:
@@ -267,9 +276,14 @@ def access_for(args: argparse.Namespace) -> Access:
             raise StartupError(f"the token file {args.token_file} is empty")
     required = args.token or args.token_file is not None or not is_loopback(args.host)
     console = (given or new_token()) if required else None
-    tablet = new_token() if required else None
-    pointer = new_token() if required else None
-    participant = new_token() if required else None
+
+    def for_role(role: str) -> str | None:
+        # A console token that outlives a restart gives the other links one too (role_token).
+        if not required:
+            return None
+        return role_token(given, role) if given else new_token()
+
+    tablet, pointer, participant = (for_role(r) for r in ("tablet", "pointer", "participant"))
     scheme = "https" if getattr(args, "tls", False) else "http"
     hosts = host_names(args.host, args.server_name)
     return Access(

@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from tests.browser.test_browser import OUTPUT, WAIT_S, chromium_context
@@ -109,3 +110,48 @@ def test_a_frozen_view_says_view_stale_over_the_scene(
         print(f"overlay shown {shown[-1] - last_beat:.0f} ms after the last heartbeat")
 
         assert _wait_visibility(page, "hidden", WAIT_S), "updates came back"
+
+
+def _blank_share(png: Path) -> float:
+    """The share of a screenshot's pixels that are white (the page's background: no scene)."""
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(png).convert("RGB"))
+    return float((rgb.min(axis=2) > 250).mean())
+
+
+def test_the_participants_page_comes_back_by_itself_after_a_crash_and_restart(
+    tmp_path: Path,
+) -> None:
+    """serve killed mid-session and started again with its console token (--token-file): the
+    participant's screen says "view stale", then shows the scene again without anyone touching
+    it (its link's token is derived from the console's; it was new at every start, and the
+    screen stayed frozen until someone opened the new link)."""
+    token_file = tmp_path / "console.token"
+    token_file.write_text("a-lab-token-kept-between-starts\n")
+    first = start_serve(tmp_path, "--token-file", str(token_file))
+    second = None
+    try:
+        with chromium_context(tmp_path / "chromium-profile") as context:
+            page = context.new_page()
+            page.goto(first.participant_url)
+            page.wait_for_selector(STALE, state="attached", timeout=WAIT_S * 1000)
+            assert _wait_visibility(page, "hidden", WAIT_S), _visibility(page)
+            page.screenshot(path=str(OUTPUT / "participant_before_kill.png"))
+            first.process.send_signal(signal.SIGKILL)
+            first.process.wait(timeout=30)
+            assert _wait_visibility(page, "visible", 10.0)
+            second = start_serve(tmp_path, "--token-file", str(token_file), api_port=first.api_port)
+            assert second.participant_url == first.participant_url
+            assert _wait_visibility(page, "hidden", 60.0), "the page did not come back"
+            shot = OUTPUT / "participant_after_restart.png"
+            deadline = time.monotonic() + 20.0
+            page.screenshot(path=str(shot))
+            while _blank_share(shot) >= 0.9 and time.monotonic() < deadline:
+                time.sleep(0.5)  # the scene arrives with the page's first messages
+                page.screenshot(path=str(shot))
+            assert _blank_share(shot) < 0.9, "the scene is not drawn after the restart"
+    finally:
+        first.stop()
+        if second is not None:
+            second.stop()

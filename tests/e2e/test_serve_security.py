@@ -119,6 +119,11 @@ def test_a_refused_token_says_where_it_was_wrong_and_a_browser_gets_a_page(
         assert page.headers["x-frame-options"] == "DENY"
     fetch = httpx.get(url, headers={"Sec-Fetch-Mode": "cors", "Accept": "text/html,*/*"})
     assert fetch.status_code == 401 and fetch.json()["detail"]
+    # An old tablet or participant link: where this start's links are (--token-file keeps the
+    # console's token only when it is given; it said so for every link).
+    for path in ("/participant", "/questionnaire"):
+        r = httpx.get(f"{guarded.api_url}{path}", params={"token": "an-earlier-start"})
+        assert r.status_code == 401 and "the link the console shows now" in r.json()["detail"]
 
 
 def test_the_tablet_token_opens_the_questionnaire_and_nothing_else(
@@ -308,7 +313,16 @@ def test_tokens_follow_the_bind_address_and_come_from_the_environment(
     assert access("--host", "0.0.0.0").console_token == "from-the-environment"
     assert access().console_token is None, "a token in the environment alone changes nothing"
     (tmp_path / "token").write_text("from-a-file\n")
-    assert access("--token-file", str(tmp_path / "token")).console_token == "from-a-file"
+    first = access("--token-file", str(tmp_path / "token"))
+    assert first.console_token == "from-a-file"
+    # The other links survive a restart with the same console token (the participant's
+    # screen and the tablet reconnect), each its own and none the console's.
+    again = access("--token-file", str(tmp_path / "token"))
+    roles = (first.tablet_token, first.pointer_token, first.participant_token)
+    assert roles == (again.tablet_token, again.pointer_token, again.participant_token)
+    assert len({first.console_token, *roles}) == 4
+    assert all(t and "from-a-file" not in t for t in roles)
+    assert access("--host", "0.0.0.0").tablet_token != lan.tablet_token, "fresh without a file"
     assert "lab-pc.local" in access("--host", "0.0.0.0", "--server-name", "lab-pc.local").hosts
     assert access("--host", "192.0.2.7").hosts == frozenset({"192.0.2.7"})
 
