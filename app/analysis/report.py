@@ -1044,6 +1044,18 @@ code { background: #f2f2f2; padding: 0 0.2em; }
 """
 
 
+def participants_words(analysis: StudyAnalysis) -> str:
+    """How many participants the report is about: those with analysed trials, and the file's
+    others that have none (a serve started without ``--participant`` makes the next label's
+    row and session, which the headline counted as a participant of the study)."""
+    with_trials = {t.participant for t in analysis.trials}
+    others = [p for p in analysis.participants if p not in with_trials]
+    words = f"{len(analysis.participants) - len(others)} participant(s) with analysed trials"
+    if others:
+        words += f" (also in the file, with none: {', '.join(others)})"
+    return words
+
+
 def definitions(rules: dict[SuccessRule, list[str]]) -> str:
     """The report's definitions, with the success rule and tolerances the analysed trials ran
     with (``rules``: :attr:`StudyAnalysis.success_rules`; empty: the paper's). Sessions of
@@ -1252,7 +1264,7 @@ def write_report(analysis: StudyAnalysis, out: Path) -> Path:
             else []
         ),
         f"<p>Database: <code>{html.escape(str(analysis.db_path))}</code>; "
-        f"{len(analysis.participants)} participant(s); {len(analysis.trials)} trial(s) "
+        f"{html.escape(participants_words(analysis))}; {len(analysis.trials)} trial(s) "
         "analysed (the protocol trials that ran to completion), "
         f"{len(analysis.excluded)} left out (Trials left out, below); "
         f"{analysis.n_samples} samples logged at "

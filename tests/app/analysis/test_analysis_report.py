@@ -276,3 +276,22 @@ def test_a_label_from_an_old_database_is_neither_markup_nor_formula_in_the_repor
         for line in csv.read_text(encoding="utf-8").splitlines():
             assert not any(cell.startswith("=") for cell in line.split(",")), (csv.name, line)
     assert "<script>" not in (out / "index.html").read_text(encoding="utf-8")
+
+
+def test_a_participant_with_no_trials_is_not_counted_as_one_of_the_study(
+    simulated_study: Path, tmp_path: Path
+) -> None:
+    """A serve started without --participant makes the next label's row and an empty session:
+    the headline counted it ("3 participant(s)" beside two analysed); it counts those with
+    analysed trials and names the others."""
+    from app.data.storage import Recorder
+
+    db = tmp_path / "with_empty.sqlite"
+    db.write_bytes(simulated_study.read_bytes())
+    with Recorder(db) as rec:
+        pid = rec.ensure_participant("P09", 9)
+        rec.create_session(pid, "gen3", 0.45, 0.001, 100.0)
+    out = tmp_path / "out"
+    assert _report(db, out) == 0
+    page = (out / "index.html").read_text(encoding="utf-8")
+    assert "2 participant(s) with analysed trials (also in the file, with none: P09)" in page
