@@ -204,6 +204,10 @@ class Panel:
         self.state_line = gui.add_markdown("")
         self.dwell = gui.add_progress_bar(0.0, color="green")
         self.message = gui.add_markdown("")
+        # The session's (participant, state, trial) when ``message`` last showed a refusal: a
+        # refusal stands until that changes (a double-clicked Start's second click was refused,
+        # and its "stop the current one first" stayed beside the whole trial it had started).
+        self._refused_at: tuple[str, str, int | None] | None = None
         tabs = gui.add_tab_group()
         with tabs.add_tab("Trial"):
             self.trial_line = gui.add_markdown("")
@@ -334,8 +338,11 @@ class Panel:
         except WandError as exc:
             # The message may quote what was typed (a label): shown as text, never as markup.
             self.message.content = f"**Refused:** {markdown_literal(str(exc))}"
+            snap = self.runtime.snapshot()
+            self._refused_at = (snap.participant_label, snap.state.value, snap.trial_number or None)
             return
         self.message.content = ""
+        self._refused_at = None
 
     def _condition(self, fn: Callable[..., Any], value: Any) -> None:
         """A mode or feedback choice: a refusal's reason goes beside the controls."""
@@ -448,6 +455,13 @@ class Panel:
     # --- drawing (the viewer's display thread) ----------------------------------------------------
     def draw(self, view: ViewState) -> None:
         """Update every widget from one view state; only what changed is sent."""
+        if self._refused_at is not None and self._refused_at != (
+            view.participant,
+            view.state,
+            view.trial_number or None,
+        ):
+            self._refused_at = None
+            self._set(self.message, "")
         self._set(self.state_line, f"**{markdown_literal(state_words(view))}**")
         self._set(self.trial_line, markdown_literal(trial_words(view)))
         estop_label = ESTOPPED_LABEL if view.estopped else ESTOP_LABEL

@@ -134,6 +134,25 @@ def test_a_refused_choice_shows_its_reason_beside_the_controls(viewer: ConsoleVi
     assert rt.snapshot().mode is Mode.DIRECT
 
 
+def test_a_double_clicked_start_s_refusal_goes_when_the_trial_moves_on(
+    viewer: ConsoleViewer,
+) -> None:
+    """The second click of a double-clicked Start is refused ("stop the current one first"):
+    the refusal stands while the session is as it was refused, and goes when the trial begins
+    (it stayed beside the whole trial the first click started)."""
+    rt, panel = viewer.runtime, viewer.panel
+    panel.command(rt.start_trial, None, None, True)  # force: it begins at the next tick
+    panel.command(rt.start_trial, None, None, True)
+    assert "Refused" in panel.message.content
+    viewer._panel_t = -float("inf")
+    drawn(viewer)
+    assert "Refused" in panel.message.content  # nothing moved yet
+    rt.loop.step_n(3)
+    viewer._panel_t = -float("inf")
+    drawn(viewer)
+    assert panel.message.content == ""
+
+
 def test_the_estop_button_says_it_is_engaged(viewer: ConsoleViewer) -> None:
     rt, panel = viewer.runtime, viewer.panel
     drawn(viewer)
