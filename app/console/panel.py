@@ -151,6 +151,19 @@ def practice_label(mode: str, feedback: bool) -> str:
     return f"Practice: {mode}, feedback {'shown' if feedback else 'removed'}"
 
 
+def database_words(runtime: Runtime) -> str:
+    """The study file this serve writes (the Participant tab): a mistyped ``--db`` starts a
+    new, empty study, and only the terminal said so."""
+    storage = runtime.storage_state()
+    words = f"Database: {markdown_literal(storage['path'])}"
+    if storage["new_file"]:
+        words += (
+            " **(a new file, made at this start: if you meant an existing study, stop serve "
+            "and give its path with --db)**"
+        )
+    return words
+
+
 def tablet_note(url: str) -> str:
     """Where the tablet's link points, and whether a tablet can reach it."""
     host = urlsplit(url).hostname or ""
@@ -252,6 +265,7 @@ class Panel:
             self.participant_text = gui.add_text("Label", initial_value=rt.participant_label)
             self.participant_button = gui.add_button("Use participant (new or existing)")
             self.progress_line = gui.add_markdown("")
+            self.database_line = gui.add_markdown(database_words(rt))
         with tabs.add_tab("Hand"):
             self.hand_line = gui.add_markdown("")
             self.hand_to_start_button = gui.add_button("Hand to start (gizmo)")

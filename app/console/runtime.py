@@ -269,6 +269,9 @@ class Runtime:
         # closes what a killed serve left open, before anything reads the protocol position.
         # A database that stops taking rows stops the arm (the fault state) until it is back
         # and the experimenter clears the fault; the rows are held meanwhile (Recorder).
+        #: The study file did not exist before this start (a mistyped --db is a new, empty
+        #: study): serve's start lines, /api/state's storage and the console's panel say so.
+        self.new_database = not Path(config.db_path).exists()
         self.recorder = Recorder(config.db_path, on_health=self._on_storage_health)
         try:
             self.store = Store(config.db_path)
@@ -675,6 +678,8 @@ class Runtime:
         """The recorder's health (``app.data.storage.StorageHealth``) and what this start
         closed as interrupted: GET /api/state's ``storage``."""
         out = self.recorder.health().as_json()
+        out["path"] = str(Path(self.config.db_path).resolve())
+        out["new_file"] = self.new_database
         interrupted = self.recorder.interrupted
         out["interrupted_at_start"] = {
             "trials": list(interrupted.trials),

@@ -534,8 +534,6 @@ def _run(args: argparse.Namespace) -> int:
     # race), and a port in use is one line, not a traceback (viser itself has no TCP port).
     api_socket = _bind(args.host, args.port, "--port")
     signal.signal(signal.SIGTERM, _terminate)
-    # Said at the start: a mistyped --db is a new, empty study, not the one meant.
-    new_db = not Path(args.db).exists()
     try:
         runtime = _runtime(args)
     except BaseException:
@@ -626,7 +624,7 @@ def _run(args: argparse.Namespace) -> int:
             )
         print(
             f"participant {runtime.participant_label}, database {args.db}"
-            f"{' (a new file)' if new_db else ''}; Ctrl-C to stop",
+            f"{' (a new file)' if runtime.new_database else ''}; Ctrl-C to stop",
             flush=True,
         )
         interrupted = runtime.recorder.interrupted

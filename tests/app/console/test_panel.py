@@ -245,3 +245,26 @@ def test_a_restart_says_which_trial_the_last_run_left_open(
         assert view is not None and view.interrupted_note == ""  # closed once, said once
     finally:
         fresh.close()
+
+
+def test_the_participant_tab_names_the_study_file_and_a_new_one(tmp_path: Path) -> None:
+    """A mistyped --db starts a new, empty study: the terminal said so, the console did not
+    (a walkthrough re-ran P01 into a stray file). The tab names the file, and a new one as
+    such; /api/state's storage has both."""
+    from app.console.panel import database_words
+
+    db = tmp_path / "study.sqlite"
+    first = Runtime(RuntimeConfig(db_path=db, participant="P01"))
+    try:
+        words = database_words(first)
+        assert markdown_literal(str(db.resolve())) in words and "a new file" in words
+        assert first.state()["storage"]["new_file"] is True
+    finally:
+        first.close()
+    again = Runtime(RuntimeConfig(db_path=db, participant="P01"))
+    try:
+        assert "a new file" not in database_words(again)
+        assert again.state()["storage"]["path"] == str(db.resolve())
+        assert again.state()["storage"]["new_file"] is False
+    finally:
+        again.close()
