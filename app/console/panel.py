@@ -205,6 +205,7 @@ class Panel:
         self._errors: deque[tuple[float, float, float]] = deque(maxlen=PLOT_POINTS)
         self._last_plot_t = -float("inf")
         self._plot_trial: tuple[int, float] | None = None
+        self._plot_participant: str | None = None  # whose trial the plot shows
         gui = server.gui
         rt = runtime
         self.stale_overlay = gui.add_html(stale_overlay_html(0), order=-1000.0)
@@ -241,8 +242,9 @@ class Panel:
             self.status = gui.add_markdown("")
             self.summary = gui.add_markdown("")
             x = np.zeros(2)
+            self._empty_plot = (x, x, x)
             self.plot = gui.add_uplot(
-                data=(x, x, x),
+                data=self._empty_plot,
                 series=(
                     viser.uplot.Series(label="trial time (s)"),
                     viser.uplot.Series(label="position (cm)", stroke="blue", width=2),
@@ -548,6 +550,12 @@ class Panel:
         else:
             trial = f"trial **{view.trial_number or '-'}** of {view.trials_per_mode}"
         target = "-" if view.target_index is None else view.target_index + 1
+        where = f"{trial} · target **{target}** of {view.targets_per_trial}"
+        if view.state not in TRIAL_ON_STATES:
+            # Between trials the number is the next step's, which may be of the other mode
+            # ("direct · trial 1" while the next step was wand trial 1): the trial line above
+            # says what is next.
+            where = "no trial on"
         lines = [
             *(
                 [f"**STORAGE: {markdown_literal(view.storage_problem)}**"]
@@ -556,8 +564,7 @@ class Panel:
             ),
             # A label from an older database may hold markup: shown as text.
             f"**{markdown_literal(view.participant)}** · **{view.mode}** · feedback "
-            f"**{'shown' if view.feedback else 'removed'}** · {trial} · target **{target}** of "
-            f"{view.targets_per_trial}",
+            f"**{'shown' if view.feedback else 'removed'}** · {where}",
         ]
         if view.trial_running:
             lines.append(
@@ -576,6 +583,12 @@ class Panel:
 
     def _draw_plot(self, view: ViewState) -> None:
         """The error to the target against the seconds of the running trial (10 Hz)."""
+        if view.participant != self._plot_participant:
+            if self._plot_participant is not None:  # not this participant's curves
+                self._errors.clear()
+                self._plot_trial = None
+                self.plot.data = self._empty_plot
+            self._plot_participant = view.participant
         if view.trial_elapsed_s is None or view.position_error_m is None:
             return
         if view.angle_error_rad is None:

@@ -268,3 +268,27 @@ def test_the_participant_tab_names_the_study_file_and_a_new_one(tmp_path: Path) 
         assert again.state()["storage"]["new_file"] is False
     finally:
         again.close()
+
+
+def test_after_a_participant_change_the_panel_shows_nothing_of_the_last_ones_trial(
+    viewer: ConsoleViewer,
+) -> None:
+    """The error plot kept the previous participant's last trial, and between trials the status
+    line paired the current mode with the next step's number ("P02 · direct · trial 1" while
+    the next step was wand trial 1)."""
+    rt, panel = viewer.runtime, viewer.panel
+    rt.start_trial(force=True)
+    for _ in range(5):
+        rt.loop.step_n(200)
+        viewer._panel_t = -float("inf")
+        panel._last_plot_t = -float("inf")
+        drawn(viewer)
+    assert len(panel.plot.data[0]) > 2  # P01's trial is plotted
+    rt.stop_trial()
+    rt.set_participant("P02")
+    rt.loop.step_n(3)
+    viewer._panel_t = -float("inf")
+    drawn(viewer)
+    assert len(panel.plot.data[0]) == 2 and not panel.plot.data[1].any()
+    first = panel.status.content.splitlines()[0]
+    assert "no trial on" in first and "trial **" not in first
