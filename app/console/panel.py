@@ -519,9 +519,9 @@ class Panel:
             assert view.protocol_lock is not None
             self._set(
                 self.condition_note,
-                f"Mode and feedback: {markdown_literal(view.protocol_lock)}.",
+                f"Mode, feedback and wand length: {markdown_literal(view.protocol_lock)}.",
             )
-        elif self.condition_note.content.startswith("Mode and feedback:"):
+        elif self.condition_note.content.startswith("Mode, feedback and wand length:"):
             self._set(self.condition_note, "")
         self._set(self.status, self._status(view))
         # The last trial's summary while none runs: during the next trial the plot needs the

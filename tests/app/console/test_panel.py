@@ -121,6 +121,10 @@ def test_the_condition_controls_show_the_session_and_lock_during_a_protocol_tria
     assert panel.mode_control.value == "Direct" and panel.feedback_checkbox.value is True
     assert panel.mode_control.disabled and panel.feedback_checkbox.disabled
     assert "fixed by the protocol during direct trial 1 of 7" in panel.condition_note.content
+    # The wand's length is locked too, and said (its number box took a typed value that
+    # silently reverted, under a note naming mode and feedback only).
+    assert panel.wand_length_slider.disabled
+    assert panel.condition_note.content.startswith("Mode, feedback and wand length:")
     rt.stop_trial()
     drawn(viewer)
     assert not panel.mode_control.disabled and panel.condition_note.content == ""
