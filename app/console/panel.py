@@ -439,7 +439,8 @@ class Panel:
         else:
             name = "the trial"
         text = (
-            f"Stop {name}? {snap.targets_reached} of {snap.n_targets} targets reached so far. "
+            f"Stop {name}? {snap.targets_reached} of {snap.n_targets} targets were reached "
+            "when you asked (the trial runs on until you choose). "
             "The trial is kept as not completed"
             + ("." if snap.practice else " and the protocol runs it again.")
         )
