@@ -573,6 +573,7 @@ class Session:
         self._last_trial: TrialSummary | None = None
         # The active target's (position, rotation) in the base frame, for the per-tick check.
         self._target_base: _BaseTarget = ((0.0, 0.0, 0.0), np.eye(3))
+        self._trial_wand_length_m: float | None = None  # the running Wand trial's, m
 
     # ------------------------------------------------------------------ pose input
 
@@ -777,24 +778,28 @@ class Session:
 
     def _reanchor_in_trial(self, T_world_desired: pin.SE3, why: str) -> None:
         """A re-anchor the session makes by itself during a trial (a fresh hand after a loss or
-        a re-arm, the jump guard), recorded as a ``reanchored`` event.
+        a re-arm, the jump guard), recorded as a ``reanchored`` event: on the hand and
+        ``T_world_desired``, so nothing jumps (the arm does not move towards where the hand
+        went meanwhile, nor swing with a 90 deg tracker glitch).
 
-        Wand: the stick is kept. Its geometry (the tip in the hand frame, constant for the trial
-        in the paper) is the condition; rebuilt from wherever the hand and the effector were, it
-        took a new length and direction silently (0.45 -> 0.52 m after a re-arm) while the trial
-        was stored and analysed as the 45 cm wand. The tip goes where the hand holds it now and
-        the arm follows at the servo's pace (the desired pose may move; the workspace box holds).
-        The other mappings re-anchor on the hand and ``T_world_desired``: they map the hand's
-        displacement, so nothing jumps and the condition is the same.
+        Wand: the stick is rebuilt from where the hand and the desired effector are, which gave
+        it a new length silently (0.45 -> 0.52 m after a re-arm) in a trial stored and analysed
+        as the 45 cm wand. Its tip now slides back along it to the length the trial began with,
+        at the wand's length rate (no jump), and the event records both lengths.
         """
-        mapping, hand = self._mapping, self._hand
-        if self._mode is Mode.WAND and isinstance(mapping, WandMapping) and hand is not None:
-            self._T_world_desired = self._workspace.clamp(mapping.follow(hand))
-            self._controller.set_desired(self._T_base_world * self._T_world_desired, self._t)
-            detail: dict[str, Any] = {"why": why, "wand": "kept", "wand_length_m": mapping.length_m}
-        else:
-            self._anchor(self._mode, T_world_desired)
-            detail = {"why": why}
+        self._anchor(self._mode, T_world_desired)
+        detail: dict[str, Any] = {"why": why}
+        mapping = self._mapping
+        if isinstance(mapping, WandMapping):
+            detail["wand_length_m"] = mapping.length_m
+            trial_length = self._trial_wand_length_m
+            if (
+                trial_length is not None
+                and self._trial is not None
+                and self._trial.step is not None
+            ):
+                mapping.set_length(trial_length)  # a protocol trial: its wand, restored
+                detail["wand_length_to_m"] = trial_length
         self._event(self._t, "reanchored", detail=detail)
 
     def _anchor(self, mode: Mode, T_world_desired: pin.SE3) -> None:
@@ -822,6 +827,10 @@ class Session:
         T_world_ee = self._T_world_effector()
         assert T_world_ee is not None
         self._anchor(trial.mode, T_world_ee)
+        # The wand this trial runs with (the re-anchors restore it: _reanchor_in_trial).
+        self._trial_wand_length_m = (
+            self._mapping.target_length_m if isinstance(self._mapping, WandMapping) else None
+        )
         self._hand_new = False
         if self.recorder is not None:
             self._trial_id = self.recorder.start_trial(

@@ -494,13 +494,14 @@ def test_emergency_stop_freezes_the_robot_and_rearm_does_not_jump(
         s.rearm()
 
 
-def test_a_wand_trial_keeps_its_stick_through_a_rearm_and_the_jump_guard(
+def test_a_wand_trial_gets_its_stick_back_after_a_rearm_and_the_jump_guard(
     robot: Any, layout: Any, q_start: Any
 ) -> None:
-    """The wand is the condition: its tip in the hand frame is constant for the trial. After an
-    e-stop (the hand moved on meanwhile) and after the jump guard, the session resumes with the
-    same stick, the tip where the hand holds it now (it rebuilt the stick from the hand and the
-    effector: 0.45 -> 0.52 m, unrecorded, in a trial stored as the 45 cm wand)."""
+    """The wand is the condition. After an e-stop (the hand moved on meanwhile) the session
+    re-anchors without a jump, then the tip slides back along the stick to the trial's 45 cm;
+    the events record both lengths (the stick was rebuilt 0.45 -> 0.52 m and kept so, with no
+    record, in a trial stored and analysed as the 45 cm wand). A 10 deg jump held by the jump
+    guard re-anchors without moving the desired effector."""
     arm = SimulatedArm(robot, q0=q_start, control_period_s=DT)
     rec = FakeRecorder()
     s = Session(robot, arm, layout, Protocol.for_participant(1), SessionConfig(), rec, 1)
@@ -511,24 +512,36 @@ def test_a_wand_trial_keeps_its_stick_through_a_rearm_and_the_jump_guard(
     loop.step_n(1)
     snap = snap_of(s)
     assert snap.mode is Mode.WAND and snap.trial_running
-    T_hand_tip = hand.inverse() * snap.T_world_desired
-    length = float(np.linalg.norm(T_hand_tip.translation))
+    length = float(np.linalg.norm(snap.T_world_desired.translation - hand.translation))
     assert length == pytest.approx(0.45, abs=1e-3)
     s.emergency_stop()
-    moved = pin.SE3(hand.rotation, hand.translation + np.array([0.0, 0.07, 0.0]))
+    moved = pin.SE3(hand.rotation, hand.translation + np.array([0.0, 0.0, -0.07]))
     s.submit_hand_pose(moved, loop.t)  # while stopped: recorded, moves nothing
     loop.step_n(10)
     s.rearm()
+    before = snap_of(s).T_world_desired
     s.submit_hand_pose(moved, loop.t)  # the fresh hand after the re-arm
     loop.step_n(1)
-    assert snap_of(s).T_world_desired.isApprox(moved * T_hand_tip, 1e-9)
-    swung = moved * pin.SE3(pin.exp3(np.array([0.0, 0.0, math.radians(5)])), np.zeros(3))
+    # No jump: one tick of sliding (0.1 mm at 0.1 m/s) from where it was.
+    assert np.linalg.norm(snap_of(s).T_world_desired.translation - before.translation) < 1e-3
+    rebuilt = float(np.linalg.norm(before.translation - moved.translation))
+    assert abs(rebuilt - length) > 0.02  # the hand moved 7 cm: a shorter stick
+    for _ in range(300):  # the tip slides back at 0.1 m/s
+        s.submit_hand_pose(moved, loop.t)
+        loop.step_n(10)
+    now = snap_of(s).T_world_desired
+    assert float(np.linalg.norm(now.translation - moved.translation)) == pytest.approx(
+        length, abs=1e-6
+    )
+    desired1 = snap_of(s).T_world_desired
+    swung = moved * pin.SE3(pin.exp3(np.array([0.0, 0.0, math.radians(10)])), np.zeros(3))
     s.submit_hand_pose(swung, loop.t, reanchor=True)  # the jump guard held poses before it
     loop.step_n(1)
-    assert snap_of(s).T_world_desired.isApprox(swung * T_hand_tip, 1e-9)
-    kept = [e[3] for e in rec.events("reanchored")]
-    assert [(d["why"], d["wand"]) for d in kept] == [("fresh_hand", "kept"), ("jump_guard", "kept")]
-    assert all(d["wand_length_m"] == pytest.approx(length, abs=1e-9) for d in kept)
+    assert snap_of(s).T_world_desired.isApprox(desired1, 1e-9)
+    events = [e[3] for e in rec.events("reanchored")]
+    assert [d["why"] for d in events] == ["fresh_hand", "jump_guard"]
+    assert events[0]["wand_length_m"] == pytest.approx(rebuilt, abs=1e-6)
+    assert all(d["wand_length_to_m"] == pytest.approx(length, abs=1e-9) for d in events)
 
 
 def test_watchdog_trips_when_the_hand_stream_stops(rig: Rig) -> None:
