@@ -777,8 +777,8 @@ class Session:
         return None if self._cs is None else self._T_world_base.act(self._cs.T_base_ee)
 
     def _reanchor_in_trial(self, T_world_desired: pin.SE3, why: str) -> None:
-        """A re-anchor the session makes by itself during a trial (a fresh hand after a loss or
-        a re-arm, the jump guard), recorded as a ``reanchored`` event: on the hand and
+        """A re-anchor during a trial (a fresh hand after a loss or a re-arm, the jump guard,
+        the experimenter's clutch: ``why``), recorded as a ``reanchored`` event: on the hand and
         ``T_world_desired``, so nothing jumps (the arm does not move towards where the hand
         went meanwhile, nor swing with a 90 deg tracker glitch).
 
@@ -1221,12 +1221,7 @@ class Session:
         with self._lock:
             if self._state not in RUNNING_STATES or self._T_world_desired is None:
                 raise self._refuse("re-anchoring needs a running trial")
-            self._anchor(self._mode, self._T_world_desired)
-            mapping = self._mapping
-            if isinstance(mapping, WandMapping):  # the clutch rebuilds the stick: its new length
-                self._event(self._t, "reanchored", detail={"wand_length_m": mapping.length_m})
-            else:
-                self._event(self._t, "reanchored")
+            self._reanchor_in_trial(self._T_world_desired, "clutch")
 
     def hold_at(self, T_world_effector: pin.SE3) -> pin.SE3:
         """Move the arm to ``T_world_effector`` and hold it there, outside a trial (the

@@ -1,5 +1,5 @@
-"""The console's panel tests' shared viewer: a real Runtime (SQLite file) drawn on a real viser
-server, as if a browser were connected."""
+"""The console tests' shared runtime (a real Runtime on a SQLite file) and viewer (that runtime
+drawn on a real viser server, as if a browser were connected)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,18 @@ import viser
 from app.console.runtime import Runtime, RuntimeConfig, ViewState
 from app.console.viewer import ConsoleViewer
 from tests.conftest import free_port
+
+
+@pytest.fixture
+def runtime(tmp_path: Path) -> Iterator[Runtime]:
+    """A real Runtime on a new SQLite file, participant P01, a few simulated ticks run (the
+    loop is not started)."""
+    rt = Runtime(RuntimeConfig(db_path=tmp_path / "study.sqlite", participant="P01"))
+    rt.loop.step_n(5)
+    try:
+        yield rt
+    finally:
+        rt.close()
 
 
 @pytest.fixture

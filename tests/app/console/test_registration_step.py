@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -12,22 +11,12 @@ import pytest
 
 from app.console.registration_panel import status_markdown
 from app.console.registration_step import POSE_OFFSETS_M, SETTLED_M
-from app.console.runtime import Runtime, RuntimeConfig
+from app.console.runtime import Runtime
 from app.data.storage import Store
 from app.errors import RegistrationError, SessionStateError, SourceConflict
 
 T_WORLD_TRACKER = pin.SE3(pin.utils.rpyToMatrix(0.0, 0.2, -0.3), np.array([0.2, 0.5, 0.1]))
 WORLD = np.array([[0.4, 0.0, 0.1], [0.6, 0.1, 0.1], [0.5, 0.3, 0.2], [0.4, 0.2, 0.35]])
-
-
-@pytest.fixture
-def runtime(tmp_path: Path) -> Iterator[Runtime]:
-    rt = Runtime(RuntimeConfig(db_path=tmp_path / "study.sqlite", participant="P01"))
-    rt.loop.step_n(5)
-    try:
-        yield rt
-    finally:
-        rt.close()
 
 
 def _tracker(world: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -21,16 +21,6 @@ from robot import BackendFault
 from robot.backends.base import RobotState
 from robot.backends.sim import SimulatedArm
 from robot.model import RobotModel
-
-
-@pytest.fixture
-def runtime(tmp_path: Path) -> Iterator[Runtime]:
-    rt = Runtime(RuntimeConfig(db_path=tmp_path / "s.sqlite", participant="P01"))
-    rt.loop.step_n(3)
-    try:
-        yield rt
-    finally:
-        rt.close()
 
 
 def during_new_session(rt: Runtime, monkeypatch: pytest.MonkeyPatch, act: Callable[[], None]):

@@ -538,8 +538,9 @@ def test_a_wand_trial_gets_its_stick_back_after_a_rearm_and_the_jump_guard(
     s.submit_hand_pose(swung, loop.t, reanchor=True)  # the jump guard held poses before it
     loop.step_n(1)
     assert snap_of(s).T_world_desired.isApprox(desired1, 1e-9)
+    s.reanchor()  # the experimenter's clutch: the same re-anchor, the same record
     events = [e[3] for e in rec.events("reanchored")]
-    assert [d["why"] for d in events] == ["fresh_hand", "jump_guard"]
+    assert [d["why"] for d in events] == ["fresh_hand", "jump_guard", "clutch"]
     assert events[0]["wand_length_m"] == pytest.approx(rebuilt, abs=1e-6)
     assert all(d["wand_length_to_m"] == pytest.approx(length, abs=1e-9) for d in events)
 

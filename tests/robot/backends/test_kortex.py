@@ -349,13 +349,17 @@ def _hung(fake_arm: Any, name: str) -> None:
     assert fake_arm.hanging.wait(5.0), f"the stream never called {name}"
 
 
-def _in_thread(call: Any, fake_arm: Any) -> tuple[threading.Thread, dict[str, bool]]:
-    """Run ``call`` in a thread; the dict says whether it returned, and whether the fake's call
-    was still hanging when it did."""
-    out: dict[str, bool] = {}
+def _in_thread(call: Any, fake_arm: Any) -> tuple[threading.Thread, dict[str, Any]]:
+    """Run ``call`` in a thread; the dict says whether it returned, whether the fake's call was
+    still hanging when it did, and what it raised (``"error"``, for the test's message)."""
+    out: dict[str, Any] = {}
 
     def run() -> None:
-        call()
+        try:
+            call()
+        except BaseException as exc:  # the top of the thread: kept for the test's assertion
+            out["error"] = exc
+            return
         out["hanging_at_return"] = fake_arm.hanging.is_set()
         out["returned"] = True
 
@@ -402,7 +406,7 @@ def test_the_control_loops_command_returns_while_a_call_to_the_arm_hangs(
         _hung(fake_arm, hung)
         thread, out = _in_thread(lambda: arm.command_joint_velocities(np.full(7, 0.02)), fake_arm)
         thread.join(1.5)
-        assert out.get("returned"), "command_joint_velocities waited for the hung call"
+        assert out.get("returned"), f"command_joint_velocities waited or raised: {out}"
         assert out["hanging_at_return"]
     finally:
         fake_arm.release()
@@ -421,7 +425,7 @@ def test_stop_reaches_the_arm_while_a_feedback_hangs_and_no_stale_command_follow
         _hung(fake_arm, "RefreshFeedback")
         thread, out = _in_thread(arm.stop, fake_arm)
         thread.join(1.5)
-        assert out.get("returned"), "stop() waited for the hung feedback"
+        assert out.get("returned"), f"stop() waited for the hung feedback or raised: {out}"
         names = _names(fake_arm)
         assert "Stop" in names and "hang ended" not in names  # Stop while it hung
         sends = len(fake_arm.calls("SendJointSpeedsCommand"))
